@@ -1,0 +1,1 @@
+"""tasai built-in plugins (import package ``tasai_plugins``; sources in ``plugins/``)."""

@@ -1,0 +1,2 @@
+"""(under construction)"""
+from tasai import hookimpl  # noqa: F401

@@ -1,0 +1,1 @@
+"""Prompt templates for the LLM committee (package data)."""

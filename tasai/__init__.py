@@ -1,0 +1,20 @@
+"""tasai: autonomous triple-axis neutron spectroscopy of spin waves.
+
+Plugins write ``from tasai import hookimpl`` and return spec records from the registration hooks.
+"""
+from __future__ import annotations
+
+import os as _os
+
+# Small-matrix linear algebra is 10-60x slower with default BLAS threading on small machines.
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    _os.environ.setdefault(_v, "1")
+
+__version__ = "0.1.0"
+
+from .hookspecs import hookimpl, hookspec  # noqa: E402
+from .types import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec,  # noqa: E402
+                    LLMProviderSpec, PluginSpec, RefinementPolicySpec, SequencerSpec)
+
+__all__ = ["hookimpl", "hookspec", "PluginSpec", "BackendSpec", "DiscoveryPolicySpec", "RefinementPolicySpec",
+           "SequencerSpec", "AuditorSpec", "LLMProviderSpec", "InstrumentDriverSpec", "__version__"]

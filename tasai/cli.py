@@ -1,0 +1,61 @@
+"""The ``tasai`` command line.  Each subcommand lives in its own module under :mod:`tasai.commands`
+with a ``register(subparsers)`` function; usage and config errors exit 2 with one line, no traceback."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import UsageError
+
+#: subcommand modules, in help order
+COMMANDS = ("run", "resume", "plugins", "schema", "preview", "resolution", "report", "bench",
+            "instrument", "auditor", "watch")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse usage errors: one line, exit 2
+        self.print_usage(sys.stderr)
+        raise SystemExit(f"{self.prog}: error: {message}") if False else _usage_exit(f"{self.prog}: error: {message}")
+
+
+def _usage_exit(msg: str):
+    print(msg, file=sys.stderr)
+    raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+    p = _Parser(prog="tasai", description="Autonomous triple-axis spin-wave experiments.")
+    p.add_argument("--version", action="version", version=f"tasai {__version__}")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output (for scripts)")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"tasai.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"tasai.commands.{name}":
+                continue
+            raise
+        mod.register(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if not argv:
+        argv = ["run"]  # the main job: the built-in pilot
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        rc = args.func(args)
+    except UsageError as exc:
+        print(f"tasai: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tasai: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)

@@ -1,0 +1,1 @@
+"""One module per ``tasai`` subcommand, each with ``register(subparsers)``."""

@@ -1,0 +1,437 @@
+"""The experiment configuration (TOML), its validation, and dotted ``--set`` overrides.
+
+Every table forbids unknown keys.  Errors are reported as one line naming the dotted key, the value and
+what is allowed (:class:`tasai.errors.ConfigError`).  Plugin-specific settings live in an ``options``
+table next to the plugin name and are validated against the plugin's own options model.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .errors import ConfigError
+
+
+class _Cfg(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ---------------------------------------------------------------------------------------------- physics
+
+
+class ObservationConfig(_Cfg):
+    """How modes become counts-per-second: I = background + amplitude * |F(Q)|^2 * n(E,T)+1 * sum_m w_m L_m(E)."""
+    amplitude: float = Field(default=1.0, ge=0)
+    background: float = Field(default=0.0, ge=0)
+    temperature: float | None = Field(default=None, ge=0, description="K; None = no Bose factor")
+    form_factor: str | None = Field(default=None, description="magnetic ion, e.g. 'Fe3+'; None = 1")
+    lattice: tuple[float, float, float] | None = Field(
+        default=None, description="a, b, c in Angstrom for |Q| (form factor); orthogonal axes assumed")
+    linewidth: float = Field(default=0.0, ge=0, description="intrinsic HWHM (meV) if the model gives none")
+    lineshape: Literal["lorentzian", "gaussian"] = "lorentzian"
+    resolution: Literal["instrument", "none"] = Field(
+        default="instrument", description="'instrument' = Cooper-Nathans projected energy width")
+    min_sigma_e: float = Field(default=0.0, ge=0, description="meV floor on the Gaussian resolution sigma")
+
+
+class ParamConfig(_Cfg):
+    """A model parameter: fixed (value) or free (bounds, optional Gaussian prior)."""
+    value: float | None = None
+    min: float | None = None
+    max: float | None = None
+    prior_mean: float | None = None
+    prior_sigma: float | None = Field(default=None, gt=0)
+    fixed: bool = False
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.fixed:
+            if self.value is None:
+                raise ValueError("a fixed parameter needs a value")
+        else:
+            if self.min is None or self.max is None:
+                raise ValueError("a free parameter needs min and max (its bounds)")
+            if not self.min < self.max:
+                raise ValueError(f"min ({self.min}) must be below max ({self.max})")
+            if self.prior_mean is not None and not (self.min <= self.prior_mean <= self.max):
+                raise ValueError(f"prior_mean {self.prior_mean} is outside [min, max] = [{self.min}, {self.max}]")
+        return self
+
+
+class CandidateModelConfig(_Cfg):
+    """A candidate Hamiltonian for inference."""
+    name: str = Field(min_length=1, max_length=64)
+    backend: str = "analytic"
+    model: str
+    backend_options: dict[str, Any] = Field(default_factory=dict)
+    params: dict[str, ParamConfig]
+    prior: float = Field(default=1.0, gt=0, description="prior weight P(M); normalised over models")
+    nested_in: list[str] = Field(default_factory=list, description="names of models this one is a special case of")
+    observation: dict[str, Any] = Field(default_factory=dict, description="overrides of [observation]")
+    frozen_after_discovery: list[str] = Field(
+        default_factory=list, description="parameters (e.g. background) frozen at their discovery-phase value")
+
+
+class TruthConfig(_Cfg):
+    """The hidden truth of a simulated instrument.  Only the instrument sees it."""
+    backend: str = "analytic"
+    model: str
+    backend_options: dict[str, Any] = Field(default_factory=dict)
+    params: dict[str, float]
+    observation: dict[str, Any] = Field(default_factory=dict, description="overrides of [observation]")
+
+
+# ---------------------------------------------------------------------------------------------- instrument
+
+
+class MotorConfig(_Cfg):
+    model: Literal["simple", "angles"] = "simple"
+    # simple (H, E) model, paper section 3.7
+    v_h: float = Field(default=0.12, gt=0, description="r.l.u./s along the cut")
+    v_e: float = Field(default=2.0, gt=0, description="meV/s")
+    overhead: float = Field(default=3.0, ge=0, description="s per move, paid even for a zero move")
+    # angle-space model
+    speeds: dict[str, float] = Field(default_factory=lambda: {"a1": 0.5, "a2": 1.0, "a3": 1.0, "a4": 1.0,
+                                                             "a5": 0.5, "a6": 1.0})
+    settle: float = Field(default=1.0, ge=0, description="s settling per moving motor (angle model)")
+
+
+class NoiseConfig(_Cfg):
+    kind: Literal["poisson", "gaussian", "none"] = "poisson"
+    counts_per_unit: float = Field(default=1.0, gt=0, description="counts per second per unit intensity")
+    systematic: float = Field(default=0.0, ge=0, description="fractional systematic floor added in quadrature")
+    floor: float = Field(default=1e-4, gt=0, description="minimum sigma")
+    gaussian_var_slope: float = Field(default=0.03, ge=0, description="gaussian: var = slope*max(I_ref, ref_min) + offset")
+    gaussian_var_offset: float = Field(default=0.10, ge=0)
+    gaussian_ref_min: float = Field(default=0.1, ge=0)
+    gaussian_sigma: float | None = Field(default=None, gt=0, description="gaussian: fixed sigma if given")
+
+
+class InstrumentConfig(_Cfg):
+    driver: str = "simulated_tas"
+    name: str = "simulated-tas"
+    efixed: float = Field(default=14.7, gt=0, description="meV")
+    fixed: Literal["ef", "ei"] = "ef"
+    mono_d: float = Field(default=3.355, gt=0, description="Angstrom; PG(002)")
+    ana_d: float = Field(default=3.355, gt=0)
+    mono_mosaic: float = Field(default=30.0, gt=0, description="arc minutes")
+    ana_mosaic: float = Field(default=30.0, gt=0)
+    sample_mosaic: float = Field(default=30.0, gt=0)
+    sample_vmosaic: float | None = Field(default=None, gt=0)
+    mono_vmosaic: float | None = Field(default=None, gt=0)
+    ana_vmosaic: float | None = Field(default=None, gt=0)
+    hcol: tuple[float, float, float, float] = (80.0, 40.0, 40.0, 80.0)
+    vcol: tuple[float, float, float, float] = (120.0, 120.0, 120.0, 120.0)
+    senses: tuple[int, int, int] = Field(default=(1, -1, 1), description="mono, sample, analyser scattering senses")
+    lattice: tuple[float, float, float, float, float, float] = (4.0, 4.0, 10.0, 90.0, 90.0, 90.0)
+    orient1: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    orient2: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    limits: dict[str, tuple[float, float]] = Field(default_factory=lambda: {
+        "a1": (5.0, 85.0), "a2": (10.0, 170.0), "a3": (-180.0, 180.0), "a4": (-130.0, 130.0),
+        "a5": (5.0, 85.0), "a6": (10.0, 170.0)})
+    e_limits: tuple[float, float] = Field(default=(-20.0, 60.0), description="meV allowed energy transfer")
+    count_time_limits: tuple[float, float] = Field(default=(0.1, 3600.0), description="s")
+    motors: MotorConfig = Field(default_factory=MotorConfig)
+    noise: NoiseConfig = Field(default_factory=NoiseConfig)
+    kinematics: Literal["tas", "none"] = Field(
+        default="tas", description="'none' only for abstract toy benchmarks with no spectrometer (fixed-Q toys)")
+    start: tuple[float, float, float, float] = Field(default=(0.0, 0.0, 0.0, 5.0), description="h, k, l, E")
+    truth: TruthConfig | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------- planning
+
+
+class WindowConfig(_Cfg):
+    """The measured cut: Q = origin + H * direction, H in [h_min, h_max], E in [e_min, e_max]."""
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    direction: tuple[float, float, float] = (1.0, 1.0, 0.0)
+    h_min: float
+    h_max: float
+    e_min: float
+    e_max: float
+    n_h: int = Field(default=61, ge=1, le=5000, description="candidate grid points along H")
+    n_e: int = Field(default=60, ge=1, le=5000, description="candidate grid points along E")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.h_max < self.h_min:
+            raise ValueError(f"h_max ({self.h_max}) must be >= h_min ({self.h_min})")
+        if not self.e_max > self.e_min:
+            raise ValueError(f"e_max ({self.e_max}) must be > e_min ({self.e_min})")
+        return self
+
+
+class DiscoveryConfig(_Cfg):
+    policy: str = "enhanced_loggp"
+    grid_points: int = Field(default=25, ge=0, description="coarse-grid points before the active policy")
+    max_points: int = Field(default=40, ge=0, description="discovery budget before a forced handoff")
+    min_active: int = Field(default=5, ge=0, description="active points before the handoff rule may fire")
+    handoff: Literal["auto", "fixed"] = "auto"
+    signal_snr: float = Field(default=3.0, gt=0, description="auto handoff: a point is signal if (I-bkg)/sigma > this")
+    min_signal_points: int = Field(default=6, ge=1)
+    min_signal_h_bins: int = Field(default=3, ge=1, description="distinct H bins (of 10) holding signal")
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class RefinementConfig(_Cfg):
+    policy: str = "info_rate"
+    gamma: float = Field(default=0.7, gt=0, le=2)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class SequencerConfig(_Cfg):
+    name: str = "greedy"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class CommitteeMember(_Cfg):
+    provider: str
+    model: str | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class CommitteeConfig(_Cfg):
+    members: list[CommitteeMember] = Field(default_factory=list)
+    decider: str = Field(default="rotate", description="'rotate' or the index/provider name of a pinned decider")
+    timeout: float = Field(default=120.0, gt=0, le=3600)
+    templates: str | None = Field(default=None, description="folder overriding the built-in prompt templates")
+    keys_file: str | None = None
+    max_reply_chars: int = Field(default=20000, ge=100)
+
+
+class AuditConfig(_Cfg):
+    auditor: str = "none"
+    max_inject: int = Field(default=2, ge=0)
+    options: dict[str, Any] = Field(default_factory=dict)
+    committee: CommitteeConfig = Field(default_factory=CommitteeConfig)
+
+
+class StopConfig(_Cfg):
+    decisive_ratio: float = Field(default=100.0, gt=1)
+    max_rel_stderr: float | None = Field(default=None, gt=0, description="stop when every free parameter is this precise")
+    min_measurements: int = Field(default=0, ge=0)
+
+
+class InferenceConfig(_Cfg):
+    n_starts: int = Field(default=6, ge=1, le=200)
+    escalate_chi2: float = Field(default=5.0, gt=0)
+    mcmc: bool = Field(default=True, description="escalate to emcee when local fits fail (needs the mcmc extra)")
+    mcmc_steps: int = Field(default=600, ge=50)
+    mcmc_walkers: int = Field(default=24, ge=4)
+    bound_penalty: bool = False
+
+
+class BusConfig(_Cfg):
+    mode: Literal["embedded", "zenoh"] = "embedded"
+    connect: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(default_factory=list)
+    user: str | None = None
+    password_env: str | None = Field(default=None, description="environment variable holding the password")
+    tls_root_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    timeout: float = Field(default=30.0, gt=0)
+    prefix: str = "tasai"
+
+
+class RunConfig(_Cfg):
+    name: str = "run"
+    seed: int = Field(default=0, ge=0)
+    budget: int = Field(default=90, ge=1, le=100000)
+    batch_size: int = Field(default=5, ge=1, le=1000)
+    count_time: float = Field(default=60.0, gt=0)
+
+
+class ExperimentConfig(_Cfg):
+    run: RunConfig = Field(default_factory=RunConfig)
+    instrument: InstrumentConfig = Field(default_factory=InstrumentConfig)
+    observation: ObservationConfig = Field(default_factory=ObservationConfig)
+    window: WindowConfig
+    models: list[CandidateModelConfig] = Field(default_factory=list)
+    discovery: DiscoveryConfig = Field(default_factory=DiscoveryConfig)
+    refinement: RefinementConfig = Field(default_factory=RefinementConfig)
+    sequencer: SequencerConfig = Field(default_factory=SequencerConfig)
+    audit: AuditConfig = Field(default_factory=AuditConfig)
+    stop: StopConfig = Field(default_factory=StopConfig)
+    inference: InferenceConfig = Field(default_factory=InferenceConfig)
+    bus: BusConfig = Field(default_factory=BusConfig)
+    seeds: list[tuple[float, float]] = Field(default_factory=list, description="(H, E) points measured first")
+    # the truth is reachable as truth.params.<name> (an alias of instrument.truth)
+
+    @model_validator(mode="after")
+    def _check(self):
+        names = [m.name for m in self.models]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"models: duplicate model names {sorted(dup)}")
+        for m in self.models:
+            for parent in m.nested_in:
+                if parent not in names:
+                    raise ValueError(f"models.{m.name}.nested_in: unknown model {parent!r}; models are {names}")
+        return self
+
+    def observation_for(self, overrides: dict[str, Any]) -> ObservationConfig:
+        data = self.observation.model_dump()
+        data.update(overrides)
+        return ObservationConfig.model_validate(data)
+
+
+# ---------------------------------------------------------------------------------------------- loading
+
+
+def _fmt_loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def _raise_pydantic(exc: ValidationError, prefix: str = "", data: Any = None) -> None:
+    err = exc.errors()[0]
+    loc = _fmt_loc(tuple(err.get("loc", ())))
+    key = f"{prefix}.{loc}" if prefix and loc != "(top level)" else (prefix or loc)
+    msg = err.get("msg", "invalid value")
+    if err.get("type") == "extra_forbidden":
+        msg = "unknown key (check the spelling; see `tasai schema experiment-config`)"
+    elif err.get("type") == "missing":
+        msg = "required key is missing"
+    val = err.get("input", None)
+    if err.get("type") not in ("missing",) and not isinstance(val, dict):
+        msg = f"{msg} (got {val!r})"
+    raise ConfigError(key, msg, val) from None
+
+
+def validate_config(data: dict[str, Any]) -> ExperimentConfig:
+    data = copy.deepcopy(data)
+    if "truth" in data:  # alias: [truth] is the simulated instrument's hidden truth
+        truth = data.pop("truth")
+        data.setdefault("instrument", {})
+        if isinstance(data["instrument"], dict):
+            base = data["instrument"].get("truth") or {}
+            if isinstance(base, dict) and isinstance(truth, dict):
+                merged = {**base, **truth}
+                if isinstance(base.get("params"), dict) and isinstance(truth.get("params"), dict):
+                    merged["params"] = {**base["params"], **truth["params"]}
+                data["instrument"]["truth"] = merged
+    try:
+        return ExperimentConfig.model_validate(data)
+    except ValidationError as exc:
+        _raise_pydantic(exc)
+    raise AssertionError("unreachable")
+
+
+def validate_options(model: type[BaseModel], options: dict[str, Any], where: str) -> dict[str, Any]:
+    """Validate a plugin's options table; return it as plain keyword arguments."""
+    try:
+        obj = model.model_validate(options or {})
+    except ValidationError as exc:
+        _raise_pydantic(exc, prefix=f"{where}.options")
+    return {k: getattr(obj, k) for k in type(obj).model_fields}
+
+
+def parse_value(text: str) -> Any:
+    """Parse a ``--set`` value as TOML (numbers, booleans, strings, arrays, inline tables); fall back to a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``dotted.key=value`` overrides.  List items are addressed by index or, for ``models``, by name."""
+    data = copy.deepcopy(data)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(item, "an override must look like dotted.key=value")
+        key, _, raw = item.partition("=")
+        key = key.strip()
+        parts = key.split(".")
+        if not key or any(not p for p in parts):
+            raise ConfigError(key or item, "empty key segment in override")
+        node: Any = data
+        for i, part in enumerate(parts[:-1]):
+            nxt_is_index = parts[i + 1].isdigit()
+            if isinstance(node, list):
+                node = _list_item(node, part, ".".join(parts[: i + 1]))
+                continue
+            if part not in node or node[part] is None:
+                node[part] = [] if nxt_is_index else {}
+            node = node[part]
+        last = parts[-1]
+        value = parse_value(raw.strip())
+        if isinstance(node, list):
+            if last.isdigit() and int(last) < len(node):
+                node[int(last)] = value
+            else:
+                raise ConfigError(key, f"no list item {last!r}")
+        elif isinstance(node, dict):
+            node[last] = value
+        else:
+            raise ConfigError(key, f"cannot set a key inside a {type(node).__name__} value")
+    return data
+
+
+def _list_item(node: list, part: str, key: str) -> Any:
+    if part.isdigit():
+        idx = int(part)
+        if idx >= len(node):
+            raise ConfigError(key, f"index {idx} is out of range (the list has {len(node)} items)")
+        return node[idx]
+    for item in node:
+        if isinstance(item, dict) and item.get("name") == part:
+            return item
+    names = [it.get("name") for it in node if isinstance(it, dict)]
+    raise ConfigError(key, f"no item named {part!r}; items are {names}")
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(str(path), "config file not found")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), f"malformed TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(str(path), "config file is not UTF-8 text") from None
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None,
+                data: dict[str, Any] | None = None) -> tuple[ExperimentConfig, dict[str, Any]]:
+    """Read, override and validate a config.  Returns the model and the raw (overridden) mapping."""
+    if data is None:
+        data = read_toml(path) if path is not None else builtin_config("pilot")
+    data = apply_overrides(data, overrides or [])
+    return validate_config(data), data
+
+
+def builtin_config(name: str) -> dict[str, Any]:
+    from importlib import resources
+    try:
+        text = resources.files("tasai").joinpath("configs", f"{name}.toml").read_text()
+    except FileNotFoundError:
+        raise ConfigError(name, "no built-in config of that name") from None
+    return tomllib.loads(text)
+
+
+def config_json_schema() -> dict[str, Any]:
+    return ExperimentConfig.model_json_schema()
+
+
+def finite(x: float) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def dumps(data: Any) -> str:
+    return json.dumps(data, indent=2, sort_keys=True, default=str)

@@ -1,0 +1,138 @@
+"""Interfaces of the planning plugins and the loop state they receive.
+
+Data flows one way: the controller builds a :class:`LoopContext`, policies and sequencers *propose*
+(they never talk to the instrument), auditors *decide* from an :class:`tasai.models.AuditRequest`, the
+controller turns proposals into :class:`tasai.models.MeasurementRequest` s, the instrument measures,
+and the run log records.  Every random choice uses ``ctx.rng`` (one ``numpy.random.Generator`` per run).
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .instrument import InstrumentModel, Position
+from .models import AuditDecision, AuditRequest
+from .window import Candidates, Cut
+
+
+@dataclass
+class Dataset:
+    """All measurements so far, as arrays (read-only for policies)."""
+    H: np.ndarray
+    hkl: np.ndarray
+    E: np.ndarray
+    I: np.ndarray
+    sigma: np.ndarray
+    count_time: np.ndarray
+    phase: list[str]
+    falsification: np.ndarray  # bool: flagged falsification probes
+
+    @classmethod
+    def empty(cls) -> "Dataset":
+        z = np.zeros(0)
+        return cls(z, np.zeros((0, 3)), z, z, z, z, [], np.zeros(0, bool))
+
+    def __len__(self) -> int:
+        return len(self.E)
+
+    def append(self, H, hkl, E, I, sigma, count_time, phase, falsification=False) -> None:
+        self.H = np.append(self.H, H)
+        self.hkl = np.vstack([self.hkl, np.asarray(hkl, float).reshape(1, 3)])
+        self.E = np.append(self.E, E)
+        self.I = np.append(self.I, I)
+        self.sigma = np.append(self.sigma, sigma)
+        self.count_time = np.append(self.count_time, count_time)
+        self.phase.append(phase)
+        self.falsification = np.append(self.falsification, bool(falsification))
+
+
+@dataclass
+class Proposal:
+    """A point a policy proposes.  ``score`` is policy-specific (higher is better)."""
+    H: float
+    E: float
+    hkl: tuple[float, float, float]
+    score: float = 0.0
+    phase: str = "discovery"
+    policy: str = ""
+    count_time: float | None = None
+    is_falsification_probe: bool = False
+    menu_id: str | None = None
+    auditor: str | None = None
+
+
+@dataclass
+class LoopContext:
+    cut: Cut
+    data: Dataset
+    instrument: InstrumentModel
+    position: Position
+    rng: np.random.Generator
+    candidates: Candidates
+    count_time: float
+    batch: int = 0
+    budget_left: int = 0
+    inference: Any = None          # tasai.inference.InferenceState during the physics phase
+    planned: list[Proposal] = field(default_factory=list)  # already chosen for this batch (avoid repeats)
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+class DiscoveryPolicy(ABC):
+    """Model-agnostic: proposes from the data alone."""
+    name: str = "discovery"
+
+    @abstractmethod
+    def suggest(self, ctx: LoopContext, n: int) -> list[Proposal]:
+        """Up to ``n`` proposals (reachable candidates), best first."""
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+class RefinementPolicy(ABC):
+    """Physics-informed: scores candidates with the live models (``ctx.inference``)."""
+    name: str = "refinement"
+
+    @abstractmethod
+    def score(self, ctx: LoopContext, candidates: Candidates) -> "ScoredPool":
+        """Score every candidate; the sequencer chooses and orders the batch from the pool."""
+
+
+@dataclass
+class ScoredPool:
+    """Candidates with what a sequencer needs to value sets of them.
+
+    ``info`` is the one-step expected information gain per candidate (nats); ``gain_fn(indices)``, when
+    given, is the joint information of a *set* (diminishing returns), used by set-aware sequencers."""
+    candidates: Candidates
+    info: np.ndarray
+    count_time: np.ndarray
+    gamma: float = 0.7
+    bonus: np.ndarray | None = None
+    gain_fn: Callable[[Sequence[int]], float] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Sequencer(ABC):
+    name: str = "sequencer"
+
+    @abstractmethod
+    def plan(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
+        """Choose up to ``n`` indices into ``pool.candidates``, in execution order."""
+
+
+class Auditor(ABC):
+    name: str = "auditor"
+
+    @abstractmethod
+    def decide(self, request: AuditRequest) -> AuditDecision:
+        """Choose the next mode and up to ``request.max_inject`` menu ids.  Never invent a point."""
+
+    def close(self) -> None:
+        pass
