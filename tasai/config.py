@@ -207,9 +207,31 @@ class CommitteeConfig(_Cfg):
     max_reply_chars: int = Field(default=20000, ge=100)
 
 
+class FamilyConfig(_Cfg):
+    """A named region of (H, E) used to label menu probes; ``falsification`` marks falsification regions."""
+    name: str
+    h_min: float = -1e9
+    h_max: float = 1e9
+    e_min: float = -1e9
+    e_max: float = 1e9
+    falsification: bool = False
+
+
+class MenuConfig(_Cfg):
+    """The vetted candidate menu the numerical planner hands to auditors."""
+    n_items: int = Field(default=12, ge=1, le=64)
+    families: list[FamilyConfig] = Field(default_factory=list)
+    exclusion_h: float = Field(default=0.06, ge=0, description="drop probes this close (H) to a measured point...")
+    exclusion_e: float = Field(default=1.5, ge=0, description="...and this close in E")
+    min_predicted: float = Field(default=0.0, ge=0, description="drop probes whose predicted intensity is below this")
+    falsify_z: float = Field(default=2.0, ge=0, description="flag a probe as falsification when z >= this in a falsification family")
+
+
 class AuditConfig(_Cfg):
     auditor: str = "none"
     max_inject: int = Field(default=2, ge=0)
+    scenario: str = Field(default="generic", description="prompt hint name for LLM auditors")
+    menu: MenuConfig = Field(default_factory=MenuConfig)
     options: dict[str, Any] = Field(default_factory=dict)
     committee: CommitteeConfig = Field(default_factory=CommitteeConfig)
 

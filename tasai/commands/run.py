@@ -1,0 +1,61 @@
+"""``tasai run [CONFIG] [--out DIR] [--seed N] [--set dotted.key=value ...] [--connect ENDPOINT]``.
+
+With no CONFIG it runs the built-in pilot (the AFM J1-J2-D system on the simulated TAS, one process)."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run an experiment (no CONFIG: the built-in pilot)")
+    p.add_argument("config", nargs="?", help="experiment TOML (default: the built-in pilot)")
+    p.add_argument("--out", help="run folder (default: ./tasai-runs/NAME-sSEED-TIMESTAMP)")
+    p.add_argument("--seed", type=int, help="override run.seed")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config value by dotted key, e.g. --set run.budget=60")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint of a remote instrument/auditor host (sets bus.mode=zenoh)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def progress_printer(quiet: bool):
+    if quiet:
+        return lambda msg: None
+    t0 = time.perf_counter()
+
+    def show(msg: str) -> None:
+        print(f"{time.perf_counter() - t0:7.1f}s {msg}", file=sys.stderr, flush=True)
+    return show
+
+
+def print_summary(summary: dict, folder) -> None:
+    print(f"run folder: {folder}")
+    print(f"measurements: {summary['n_measurements']}   leader: {summary['leader']}   "
+          f"decisive: {summary['decisive']}   evidence ratio: {summary['evidence_ratio']}")
+    t = summary["time"]
+    print(f"time: science {t['science_s']:.0f} s, moves {t['move_s']:.0f} s, total {t['total_s']:.0f} s")
+    for name, m in sorted(summary["models"].items(), key=lambda kv: -kv[1]["posterior"]):
+        pars = "  ".join(f"{p}={v['value']:.4g}±{v['stderr']:.2g}" for p, v in m["params"].items() if v.get("free"))
+        print(f"  {name:<6} P={m['posterior']:.4g}  AIC={m['aic']:.2f}  {pars}")
+
+
+def run(args) -> int:
+    from ..config import load_config, read_toml
+    from ..controller import run_experiment
+    overrides = list(args.set)
+    if args.seed is not None:
+        overrides.append(f"run.seed={args.seed}")
+    if args.connect:
+        overrides.append("bus.mode=\"zenoh\"")
+        overrides.append("bus.connect=" + json.dumps(args.connect))
+    text = Path(args.config).read_text() if args.config and Path(args.config).is_file() else None
+    cfg, raw = load_config(args.config, overrides)
+    out = Path(args.out) if args.out else Path("tasai-runs") / f"{cfg.run.name}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    res = run_experiment(cfg, out=out, raw=raw, config_text=text,
+                         progress=progress_printer(args.quiet or getattr(args, "quiet", False)))
+    print_summary(res.summary, res.folder)
+    return 0

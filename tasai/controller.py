@@ -1,0 +1,645 @@
+"""The hybrid controller: detection -> inference -> refinement in one run, with explicit handoff.
+
+Phases (each measurement's phase is in the run log):
+
+1. ``seed``       the configured seed points (``seeds = [[H, E], ...]``), if any;
+2. ``grid``       the discovery policy's coarse initial grid;
+3. ``discovery``  active model-agnostic discovery (e.g. enhanced Log-GP) until the handoff rule fires;
+4. ``physics``    batches chosen by the refinement policy and the sequencer, with an optional auditor
+                  choosing the mode (``physics`` or ``loggp_active``) and injecting vetted menu probes
+                  (phase ``audit``) at every batch boundary.
+
+**Handoff rule** (``discovery.handoff = "auto"``): after each discovery batch, once the coarse grid is
+done and at least ``min_active`` active points were measured, estimate the background b as the median
+of the lower half of the discovery intensities; a point is *signal* if (I - b)/sigma > ``signal_snr``.
+Hand off when at least ``min_signal_points`` signal points cover at least ``min_signal_h_bins`` of ten
+equal H bins of the window (a fixed-Q window counts as covered), or when ``max_points`` discovery
+points are spent.  At the handoff the background of every candidate model that lists it in
+``frozen_after_discovery`` is frozen at b (paper section 3.3).
+
+**Stopping**: the budget, or - when ``stop.max_rel_stderr`` is set - decisive evidence (leader /
+runner-up >= ``stop.decisive_ratio``) with every free parameter of the leader at least that precise.
+
+**Resume** is replay (see :mod:`tasai.runlog`): the run restarts from its config and seed; requests
+already answered in the log take the logged measurement, logged audit decisions are reused, and the
+instrument is synchronised to the last logged position and clock before the first live request.
+"""
+from __future__ import annotations
+
+import inspect
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .config import ExperimentConfig
+from .errors import RequestRefused, TasaiError, UsageError
+from .instrument import InstrumentDriver, Position
+from .models import AuditDecision, Measurement, MeasurementRequest, Provenance, RecentPoint, RunEvent
+from .plugins import Registry, default_registry
+from .policy import Dataset, LoopContext, Proposal
+from .runlog import RunLog, read_records
+from .window import Cut, grid_candidates
+
+
+@dataclass
+class RunResult:
+    summary: dict[str, Any]
+    measurements: list[Measurement]
+    history: list[dict[str, Any]]
+    folder: Path | None = None
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+
+class _Replay:
+    """Logged measurements and audit decisions of an interrupted run, consumed in order."""
+
+    def __init__(self, records: list[dict[str, Any]]):
+        self.requests = {r["data"]["id"]: r["data"] for r in records if r["kind"] == "request"}
+        self.measurements = {r["data"]["request_id"]: r["data"] for r in records if r["kind"] == "measurement"}
+        self.refusals = {r["data"]["request_id"]: r["data"] for r in records if r["kind"] == "refusal"}
+        self.audits = {r["data"]["batch"]: r["data"] for r in records if r["kind"] == "audit"}
+        self.used = 0
+
+    def __bool__(self) -> bool:
+        return bool(self.requests)
+
+
+def _call_factory(factory: Callable, *args, **maybe) -> Any:
+    """Call a plugin factory passing only the keyword arguments it accepts."""
+    try:
+        sig = inspect.signature(factory)
+        params = sig.parameters
+        if any(p.kind == p.VAR_KEYWORD for p in params.values()):
+            kw = maybe
+        else:
+            kw = {k: v for k, v in maybe.items() if k in params}
+    except (TypeError, ValueError):
+        kw = {}
+    return factory(*args, **kw)
+
+
+def _entropy(post: dict[str, float]) -> float:
+    p = np.maximum(np.array(list(post.values()), float), 1e-12)
+    p = p / p.sum()
+    return float(-(p * np.log(p)).sum())
+
+
+class Controller:
+    def __init__(self, cfg: ExperimentConfig, *, registry: Registry | None = None, log: RunLog | None = None,
+                 replay: _Replay | None = None, progress: Callable[[str], None] | None = None,
+                 instrument: InstrumentDriver | None = None, auditor=None, run_id: str | None = None):
+        self.cfg = cfg
+        self.reg = registry or default_registry()
+        self.log = log
+        self.replay = replay or _Replay([])
+        self.progress = progress or (lambda msg: None)
+        self.run_id = run_id or f"{cfg.run.name}-s{cfg.run.seed}"
+        self.rng = np.random.default_rng(cfg.run.seed)
+        self.events: list[dict[str, Any]] = []
+        self.history: list[dict[str, Any]] = []
+        self.measurements: list[Measurement] = []
+        self.data = Dataset.empty()
+        self.seq = 0
+        self.batch = 0
+        self.phase = "seed"
+        self.phases: list[dict[str, Any]] = []
+        self.science_s = 0.0
+        self.move_s = 0.0
+        self.clock = 0.0
+        self.state = None
+        self.last_mode: str | None = None
+        self.last_reason: str | None = None
+        self.mode_run_len = 0
+        self.points_since_loggp = 0
+        self.frozen: dict[str, float] = {}
+        self._closers: list[Callable[[], None]] = []
+        self._live = False
+        self._replaying = bool(self.replay)  # events of the replayed part are already in the log
+
+        # ---- instrument
+        if instrument is None:
+            spec = self.reg.get("instrument", cfg.instrument.driver)
+            driver = _call_factory(spec.factory, cfg.instrument, observation=cfg.observation, seed=cfg.run.seed,
+                                   registry=self.reg)
+            instrument = self._wrap_bus(driver)
+        self.instrument = instrument
+        self.model = instrument.model
+        p = instrument.position()
+        self.position = Position(p.h, p.k, p.l, p.E)
+        self.cut = Cut.from_config(cfg.window)
+        self.candidates = grid_candidates(self.cut, cfg.window.n_h, cfg.window.n_e, self.model)
+        if len(self.candidates) == 0:
+            raise UsageError("window: no candidate point in the window is reachable by the instrument "
+                             "(check [window] ranges and [instrument] limits with `tasai resolution`)")
+
+        # ---- inference
+        self.engine = None
+        if cfg.models:
+            from .inference import InferenceEngine, build_candidates
+            self.models = build_candidates(cfg, self.reg)
+            self.engine = InferenceEngine(self.models, cfg.inference, np.random.default_rng([cfg.run.seed, 1]),
+                                          log=self._event)
+        # ---- policies
+        d = cfg.discovery
+        self.discovery_enabled = (d.grid_points > 0 or d.max_points > 0)
+        self.discovery = self.reg.create("discovery", d.policy, **d.options)
+        self.refinement = None
+        if self.engine is not None:
+            self.refinement = self.reg.create("refinement", cfg.refinement.policy,
+                                              **{"gamma": cfg.refinement.gamma, **cfg.refinement.options}) \
+                if self._accepts(cfg.refinement.policy, "gamma") else \
+                self.reg.create("refinement", cfg.refinement.policy, **cfg.refinement.options)
+        self.sequencer = self.reg.create("sequencer", cfg.sequencer.name, **cfg.sequencer.options)
+        self.auditor = auditor
+        if self.auditor is None and cfg.audit.auditor != "none":
+            spec = self.reg.get("auditor", cfg.audit.auditor)
+            opts = dict(cfg.audit.options)
+            self.auditor = _call_factory(spec.factory, log=self._llm_log, committee=cfg.audit.committee,
+                                         registry=self.reg, **opts) if not spec.options else \
+                self.reg.create("auditor", cfg.audit.auditor, **opts)
+        elif self.auditor is None and "none" in self.reg.names("auditor"):
+            self.auditor = None
+
+    # ------------------------------------------------------------------ helpers
+    def _accepts(self, name: str, key: str) -> bool:
+        spec = self.reg.get("refinement", name)
+        if spec.options is not None:
+            return key in spec.options.model_fields
+        try:
+            return key in inspect.signature(spec.factory).parameters
+        except (TypeError, ValueError):
+            return False
+
+    def _wrap_bus(self, driver):
+        bus = self.cfg.bus
+        if bus.mode == "zenoh":
+            from .bus import connect_instrument
+            remote = connect_instrument(bus, self.run_id, driver.model if driver is not None else None)
+            self._closers.append(getattr(remote, "close", lambda: None))
+            return remote
+        try:
+            from .bus import embedded_pair
+        except ImportError:
+            return driver
+        remote, closer = embedded_pair(driver, run_id=self.run_id) if "run_id" in inspect.signature(embedded_pair).parameters \
+            else embedded_pair(driver)
+        self._closers.append(closer)
+        return remote
+
+    def _event(self, type_: str, data: dict[str, Any]) -> None:
+        ev = RunEvent(type=type_ if type_ in RunEvent.model_fields["type"].annotation.__args__ else "warning",
+                      seq=len(self.measurements), t=self.clock, data={"event": type_, **data} if type_ not in
+                      RunEvent.model_fields["type"].annotation.__args__ else data)
+        rec = ev.model_dump(mode="json")
+        self.events.append(rec)
+        if self.log is not None and (not self._replaying or type_ == "run_resumed"):
+            self.log.append("event", rec)
+
+    def _llm_log(self, data: dict[str, Any]) -> None:
+        self._event("llm_call", data)
+
+    def _ctx(self, planned: list[Proposal] | None = None) -> LoopContext:
+        return LoopContext(cut=self.cut, data=self.data, instrument=self.model, position=self.position,
+                           rng=self.rng, candidates=self.candidates, count_time=self.cfg.run.count_time,
+                           batch=self.batch, budget_left=self.cfg.run.budget - len(self.measurements),
+                           inference=self.state, planned=list(planned or []))
+
+    def _set_phase(self, phase: str) -> None:
+        if self.phases and self.phases[-1]["phase"] == phase:
+            return
+        if self.phases:
+            self.phases[-1]["end"] = len(self.measurements)
+        self.phases.append({"phase": phase, "start": len(self.measurements), "end": None})
+        if phase != self.phase or len(self.phases) == 1:
+            self._event("phase_changed", {"phase": phase})
+        self.phase = phase
+        if self.log is not None and not self._replaying:
+            self.log.checkpoint(phase, self._checkpoint_payload())
+
+    def _checkpoint_payload(self) -> dict[str, Any]:
+        return {"phase": self.phase, "n_measurements": len(self.measurements), "batch": self.batch,
+                "clock": self.clock, "frozen": self.frozen,
+                "inference": self.state.to_dict() if self.state is not None else None,
+                "discovery_state": self.discovery.state_dict() if hasattr(self.discovery, "state_dict") else {},
+                "written_at": time.time()}
+
+    # ------------------------------------------------------------------ measuring
+    def _measure(self, prop: Proposal, phase: str) -> Measurement | None:
+        seq = self.seq
+        self.seq += 1
+        req = MeasurementRequest(
+            id=f"{self.run_id}-{seq:05d}", seq=seq, run_id=self.run_id,
+            h=float(prop.hkl[0]), k=float(prop.hkl[1]), l=float(prop.hkl[2]), E=float(prop.E),
+            count_time=float(prop.count_time or self.cfg.run.count_time),
+            provenance=Provenance(phase=phase, policy=prop.policy or "unknown", auditor=prop.auditor,
+                                  menu_id=prop.menu_id, batch=self.batch,
+                                  is_falsification_probe=bool(prop.is_falsification_probe)))
+        rec = req.model_dump(mode="json")
+        logged = self.replay.requests.get(req.id)
+        if logged is not None:
+            if any(abs(float(logged[k]) - float(rec[k])) > 1e-9 for k in ("h", "k", "l", "E")):
+                raise TasaiError(f"resume: the replayed run diverged from its log at request {req.id} "
+                                 f"(logged h,k,l,E = {[logged[k] for k in 'hklE']}, now {[rec[k] for k in 'hklE']})")
+            if req.id in self.replay.measurements:
+                m = Measurement.model_validate(self.replay.measurements[req.id])
+                self._record(m, prop, replayed=True)
+                return m
+            if req.id in self.replay.refusals:
+                return None
+        elif self.log is not None:
+            self.log.append("request", rec)
+        if not self._live:
+            self._go_live()
+        try:
+            m = self.instrument.measure(req)
+        except RequestRefused as exc:
+            ref = {"request_id": req.id, "reason": exc.reason}
+            if self.log is not None:
+                self.log.append("refusal", ref)
+            self._event("refused", ref)
+            return None
+        if self.log is not None:
+            self.log.append("measurement", m.model_dump(mode="json"))
+        self._record(m, prop)
+        return m
+
+    def _go_live(self) -> None:
+        self._live = True
+        self._replaying = False
+        if self.measurements:
+            done = {m.request_id: m for m in self.measurements}
+            try:
+                self.instrument.sync(self.position, self.clock, done)
+            except TypeError:
+                self.instrument.sync(self.position, self.clock)
+
+    def _record(self, m: Measurement, prop: Proposal, replayed: bool = False) -> None:
+        self.measurements.append(m)
+        H = float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0])
+        self.data.append(H, (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, m.provenance.phase,
+                         m.provenance.is_falsification_probe)
+        self.position = Position(m.h, m.k, m.l, m.E)
+        self.science_s += m.count_time
+        self.move_s += m.move_time
+        self.clock = m.finished_at
+
+    # ------------------------------------------------------------------ batches
+    def _run_batch(self, props: list[Proposal], mode: str, injected: list[str]) -> list[Measurement]:
+        done = []
+        for p in props:
+            if len(self.measurements) >= self.cfg.run.budget:
+                break
+            phase = "audit" if p.menu_id else p.phase
+            m = self._measure(p, phase)
+            if m is not None:
+                done.append((p, m))
+        self._after_batch(done, mode, injected)
+        self.batch += 1
+        return [m for _, m in done]
+
+    def _sigma_e_data(self) -> np.ndarray:
+        if len(self.data) == 0:
+            return np.zeros(0)
+        s = self.model.sigma_e(self.data.hkl, self.data.E)
+        return np.nan_to_num(np.asarray(s, float), nan=0.0)
+
+    def _update_inference(self) -> None:
+        if self.engine is None or len(self.data) < 3:
+            return
+        self.state = self.engine.update(self.data, self._sigma_e_data(), batch_boundary=True)
+
+    def _after_batch(self, done, mode: str, injected: list[str]) -> None:
+        self._update_inference()
+        if mode == "loggp_active":
+            self.points_since_loggp = 0
+        else:
+            self.points_since_loggp += len(done)
+        st = self.state
+        entry = {"batch": self.batch, "n_measurements": len(self.measurements), "batch_size": len(done),
+                 "phase": self.phase, "mode": mode, "injected": list(injected),
+                 "falsification_probe": any(p.is_falsification_probe for p, _ in done),
+                 "posterior": dict(st.posterior) if st is not None else {},
+                 "leader": st.leader if st is not None else None,
+                 "runner_up": st.runner_up if st is not None else None,
+                 "evidence_ratio": float(st.evidence_ratio) if st is not None else None,
+                 "points": [{"H": float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0]), "E": m.E,
+                             "I": m.intensity, "sigma": m.sigma, "phase": m.provenance.phase,
+                             "menu_id": m.provenance.menu_id,
+                             "is_falsification_probe": m.provenance.is_falsification_probe} for _, m in done]}
+        self.history.append(entry)
+        if self.log is not None:
+            self._event("batch_planned", {k: entry[k] for k in ("batch", "n_measurements", "mode", "injected",
+                                                                 "posterior", "leader", "evidence_ratio")})
+        lead = ""
+        if st is not None:
+            top = sorted(st.posterior.items(), key=lambda kv: -kv[1])[:3]
+            lead = f"leader {st.leader}  " + " ".join(f"{k}={v:.3f}" for k, v in top) + \
+                   (f"  ratio {st.evidence_ratio:.3g}" if st.evidence_ratio is not None else "")
+        self.progress(f"[{self.phase:>9}] {len(self.measurements):4d}/{self.cfg.run.budget}  {mode:<12} {lead}")
+
+    def _discovery_props(self, n: int, planned: list[Proposal]) -> list[Proposal]:
+        props = self.discovery.suggest(self._ctx(planned), n)
+        for p in props:
+            if not p.policy:
+                p.policy = self.cfg.discovery.policy
+        return props[:n]
+
+    def _handoff_ready(self, n_grid: int, n_active: int) -> bool:
+        d = self.cfg.discovery
+        n_disc = n_grid + n_active
+        if n_disc >= d.max_points:
+            return True
+        if d.handoff == "fixed":
+            return False
+        if n_grid < min(d.grid_points, d.max_points) or n_active < d.min_active:
+            return False
+        mask = np.array([ph in ("grid", "discovery", "seed") for ph in self.data.phase])
+        I, s, H = self.data.I[mask], self.data.sigma[mask], self.data.H[mask]
+        if len(I) < 4:
+            return False
+        b = float(np.median(np.sort(I)[: max(1, len(I) // 2)]))
+        sig = (I - b) / np.maximum(s, 1e-12) > d.signal_snr
+        if sig.sum() < d.min_signal_points:
+            return False
+        h0, h1 = self.cut.h_range
+        if h1 - h0 <= 1e-12:
+            return True
+        bins = np.unique(np.clip(((H[sig] - h0) / (h1 - h0) * 10).astype(int), 0, 9))
+        return len(bins) >= d.min_signal_h_bins
+
+    def _background_estimate(self) -> float:
+        I = np.sort(self.data.I)
+        return float(np.median(I[: max(1, len(I) // 2)]))
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> RunResult:
+        cfg = self.cfg
+        bs = cfg.run.batch_size
+        self._event("run_resumed" if self.replay else "run_started",
+                    {"run_id": self.run_id, "seed": cfg.run.seed, "budget": cfg.run.budget})
+        try:
+            # 1. seeds
+            if cfg.seeds:
+                self._set_phase("seed")
+                props = [Proposal(H=h, E=e, hkl=tuple(self.cut.hkl([h])[0]), phase="seed", policy="seed")
+                         for h, e in cfg.seeds]
+                self._run_batch(props, "seed", [])
+            # 2-3. discovery
+            if self.discovery_enabled and len(self.measurements) < cfg.run.budget:
+                n_grid = n_active = 0
+                grid_target = min(cfg.discovery.grid_points, cfg.discovery.max_points)
+                while len(self.measurements) < cfg.run.budget:
+                    if self._handoff_ready(n_grid, n_active):
+                        break
+                    n = min(bs, cfg.run.budget - len(self.measurements), cfg.discovery.max_points - n_grid - n_active)
+                    if n <= 0:
+                        break
+                    props = self._discovery_props(n, [])
+                    if not props:
+                        break
+                    self._set_phase("grid" if props[0].phase == "grid" else "discovery")
+                    got = self._run_batch(props, "loggp_active", [])
+                    for m in got:
+                        if m.provenance.phase == "grid":
+                            n_grid += 1
+                        else:
+                            n_active += 1
+                    if len(got) == 0:
+                        break
+                    if n_grid < grid_target and all(p.phase != "grid" for p in props):
+                        n_grid = grid_target  # the policy has no (more) grid points
+                if self.engine is not None and len(self.data):
+                    b = self._background_estimate()
+                    self.frozen = {"background": b}
+                    self.engine.freeze(self.frozen)
+                    self._event("phase_changed", {"phase": "handoff", "background": b,
+                                                  "n_discovery": n_grid + n_active})
+                    self._update_inference()
+            # 4. physics
+            if self.engine is not None:
+                while len(self.measurements) < cfg.run.budget:
+                    if self._should_stop():
+                        self._event("stopped", {"reason": "decisive and precise"})
+                        break
+                    self._set_phase("physics")
+                    self._physics_batch(min(bs, cfg.run.budget - len(self.measurements)))
+            elif not self.discovery_enabled:
+                raise UsageError("models: no candidate models and discovery disabled: nothing to do")
+            else:
+                # discovery-only run: keep discovering to the budget
+                while len(self.measurements) < cfg.run.budget:
+                    props = self._discovery_props(min(bs, cfg.run.budget - len(self.measurements)), [])
+                    if not props:
+                        break
+                    self._set_phase("discovery")
+                    if not self._run_batch(props, "loggp_active", []):
+                        break
+        finally:
+            if self.phases:
+                self.phases[-1]["end"] = len(self.measurements)
+        summary = self.summary()
+        self._event("run_finished", {"n_measurements": len(self.measurements)})
+        if self.log is not None:
+            self.log.write_summary(summary)
+        return RunResult(summary, self.measurements, self.history, self.log.folder if self.log else None, self.events)
+
+    def _should_stop(self) -> bool:
+        st, s = self.state, self.cfg.stop
+        if st is None or s.max_rel_stderr is None or len(self.measurements) < s.min_measurements:
+            return False
+        if not st.decisive(s.decisive_ratio):
+            return False
+        fit = st.fits[st.leader]
+        for p in fit.free:
+            v, e = fit.values.get(p, 0.0), fit.stderr.get(p, math.inf)
+            if not (math.isfinite(e) and abs(e) <= s.max_rel_stderr * max(abs(v), 1e-12)):
+                return False
+        return True
+
+    # ------------------------------------------------------------------ physics + audit
+    def _physics_batch(self, n: int) -> None:
+        mode, injected_props, injected_ids = "physics", [], []
+        if self.auditor is not None and self.state is not None:
+            decision, menu = self._audit()
+            mode = decision.mode
+            by_id = {it.id: it for it in menu.items} if menu is not None else {}
+            for mid in decision.inject_ids[: self.cfg.audit.max_inject]:
+                it = by_id.get(mid)
+                if it is None:
+                    continue  # never an unvetted point
+                injected_ids.append(mid)
+                injected_props.append(Proposal(H=float(self.cut.H_of(np.array([[it.h, it.k, it.l]]))[0]), E=it.E,
+                                               hkl=(it.h, it.k, it.l), score=it.score, phase="audit",
+                                               policy=self.cfg.audit.auditor, menu_id=mid,
+                                               auditor=decision.auditor,
+                                               is_falsification_probe=it.is_falsification_probe))
+            if mode == self.last_mode:
+                self.mode_run_len += n
+            else:
+                self.mode_run_len = n
+            self.last_mode, self.last_reason = mode, decision.reason
+        rest = max(0, n - len(injected_props))
+        props = list(injected_props)
+        if rest:
+            if mode == "loggp_active":
+                props += self._discovery_props(rest, props)
+            else:
+                ctx = self._ctx(props)
+                pool = self.refinement.score(ctx, self.candidates)
+                idx = self.sequencer.plan(ctx, pool, rest)
+                c = pool.candidates
+                for i in idx:
+                    props.append(Proposal(H=float(c.H[i]), E=float(c.E[i]), hkl=tuple(c.hkl[i]),
+                                          score=float(pool.info[i]), phase="physics",
+                                          policy=f"{self.cfg.refinement.policy}+{self.cfg.sequencer.name}",
+                                          count_time=float(pool.count_time[i]) if pool.count_time is not None else None,
+                                          is_falsification_probe=bool(pool.extra.get("falsification", np.zeros(len(c), bool))[i])
+                                          if isinstance(pool.extra.get("falsification"), np.ndarray) else False))
+        self._run_batch(props, mode, injected_ids)
+
+    def _audit(self):
+        from .menu import build_menu
+        st = self.state
+        cfg = self.cfg
+        competitors = "all" if cfg.audit.auditor in ("max_disagreement_all", "llm_committee") else "runner_up"
+        menu = _call_factory(build_menu, st, self.candidates, self.data, self.position, self.model, cfg.audit.menu,
+                             cfg.instrument.noise, cfg.run.count_time, self.batch, self.run_id,
+                             competitors=competitors)
+        logged = self.replay.audits.get(self.batch)
+        if logged is not None:
+            decision = AuditDecision.model_validate(logged["decision"])
+            return decision, menu
+        req = self._audit_request(menu)
+        try:
+            decision = self.auditor.decide(req)
+        except Exception as exc:  # an auditor must never stop the run: fall back to physics, recorded
+            decision = AuditDecision(mode="physics", auditor=cfg.audit.auditor, fallback=True,
+                                     fallback_reason=f"auditor raised {type(exc).__name__}: {exc}")
+        valid = {it.id for it in menu.items}
+        bad = [i for i in decision.inject_ids if i not in valid]
+        if bad:
+            decision = decision.model_copy(update={"inject_ids": [i for i in decision.inject_ids if i in valid],
+                                                   "fallback": True,
+                                                   "fallback_reason": f"dropped off-menu ids {bad}"})
+        if self.log is not None:
+            self.log.append("audit", {"batch": self.batch, "menu": menu.model_dump(mode="json"),
+                                      "decision": decision.model_dump(mode="json")})
+        self._event("audit", {"batch": self.batch, "mode": decision.mode, "inject_ids": decision.inject_ids,
+                              "auditor": decision.auditor, "fallback": decision.fallback})
+        return decision, menu
+
+    def _audit_request(self, menu):
+        from .models import AuditRequest
+        st, cfg = self.state, self.cfg
+        post = dict(st.posterior)
+        ranked = sorted(post.values(), reverse=True)
+        margin = ranked[0] - (ranked[1] if len(ranked) > 1 else 0.0)
+        fam = [f for f in cfg.audit.menu.families if f.falsification]
+        if fam and len(self.data):
+            inside = np.zeros(len(self.data), bool)
+            for f in fam:
+                inside |= ((self.data.H >= f.h_min) & (self.data.H <= f.h_max)
+                           & (self.data.E >= f.e_min) & (self.data.E <= f.e_max))
+            coverage = float(inside.mean())
+        else:
+            coverage = float(self.data.falsification.mean()) if len(self.data) else 0.0
+        recent = [RecentPoint(h=float(self.data.hkl[i, 0]), k=float(self.data.hkl[i, 1]), l=float(self.data.hkl[i, 2]),
+                              E=float(self.data.E[i]), intensity=float(self.data.I[i]), sigma=float(self.data.sigma[i]),
+                              phase=self.data.phase[i]) for i in range(max(0, len(self.data) - 20), len(self.data))]
+        runner = st.runner_up or "none"
+        amb = (f"leader {st.leader} (p={post.get(st.leader, 0):.3f}) vs {runner} "
+               f"(p={post.get(runner, 0):.3f}); evidence ratio {st.evidence_ratio:.3g}; "
+               f"{coverage:.0%} of points in falsification regions; entropy {_entropy(post):.3f} nats")
+        return AuditRequest(
+            run_id=self.run_id, batch=self.batch, batch_size=cfg.run.batch_size, n_measurements=len(self.measurements),
+            budget=cfg.run.budget, max_inject=min(cfg.audit.max_inject, cfg.run.batch_size),
+            allowed_modes=["loggp_active", "physics"], last_mode=self.last_mode if self.last_mode in ("loggp_active", "physics") else None,
+            last_reason=self.last_reason, points_since_loggp=self.points_since_loggp, posterior=post,
+            entropy=_entropy(post), margin=float(margin), coverage=coverage, ambiguity=amb,
+            scenario=cfg.audit.scenario, window={"H": list(self.cut.h_range), "E": list(self.cut.e_range)},
+            recent=recent, menu=menu)
+
+    # ------------------------------------------------------------------ summary
+    def summary(self) -> dict[str, Any]:
+        st = self.state
+        out: dict[str, Any] = {"run_id": self.run_id, "seed": self.cfg.run.seed, "n_measurements": len(self.measurements),
+                               "leader": None, "decisive": False, "evidence_ratio": None, "models": {},
+                               "time": {"science_s": self.science_s, "move_s": self.move_s,
+                                        "total_s": self.clock},
+                               "phases": self.phases, "frozen": self.frozen}
+        counts: dict[str, int] = {}
+        for ph in self.data.phase:
+            counts[ph] = counts.get(ph, 0) + 1
+        out["phase_counts"] = counts
+        if st is not None:
+            out["leader"] = st.leader
+            out["decisive"] = bool(st.decisive(self.cfg.stop.decisive_ratio))
+            out["evidence_ratio"] = float(st.evidence_ratio) if st.evidence_ratio is not None and \
+                math.isfinite(st.evidence_ratio) else (None if st.evidence_ratio is None else 1e300)
+            for name, fit in st.fits.items():
+                out["models"][name] = {
+                    "posterior": float(st.posterior.get(name, 0.0)), "aic": float(st.aic.get(name, float("nan"))),
+                    "chi2": float(fit.chi2), "redchi": float(fit.redchi), "method": fit.method,
+                    "params": {p: {"value": float(fit.values[p]),
+                                   "stderr": float(fit.stderr.get(p, float("nan"))) if p in fit.free else 0.0,
+                                   "free": p in fit.free} for p in fit.values}}
+        return out
+
+    def close(self) -> None:
+        for c in reversed(self._closers):
+            try:
+                c()
+            except Exception:
+                pass
+        if self.auditor is not None and hasattr(self.auditor, "close"):
+            try:
+                self.auditor.close()
+            except Exception:
+                pass
+        try:
+            self.instrument.close()
+        except Exception:
+            pass
+
+
+def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, registry: Registry | None = None,
+                   progress: Callable[[str], None] | None = None, raw: dict[str, Any] | None = None,
+                   config_text: str | None = None, instrument: InstrumentDriver | None = None, auditor=None,
+                   run_id: str | None = None) -> RunResult:
+    """Run one experiment.  With ``out`` the run folder and its durable log are written."""
+    log = None
+    if out is not None:
+        log = RunLog.create(out, raw if raw is not None else cfg.model_dump(mode="json"), config_text)
+    ctl = Controller(cfg, registry=registry, log=log, progress=progress, instrument=instrument, auditor=auditor,
+                     run_id=run_id)
+    try:
+        return ctl.run()
+    finally:
+        ctl.close()
+        if log is not None:
+            log.close()
+
+
+def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
+                      progress: Callable[[str], None] | None = None) -> RunResult:
+    """Continue an interrupted run from its folder (replay; see module docstring)."""
+    from .config import validate_config
+    log = RunLog.open(folder)
+    raw = log.config()
+    cfg = validate_config(raw)
+    replay = _Replay(log.records())
+    run_id = None
+    if replay.requests:
+        run_id = next(iter(replay.requests.values()))["run_id"]
+    ctl = Controller(cfg, registry=registry, log=log, replay=replay, progress=progress, run_id=run_id)
+    try:
+        return ctl.run()
+    finally:
+        ctl.close()
+        log.close()
