@@ -613,11 +613,17 @@ def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, regi
                    config_text: str | None = None, instrument: InstrumentDriver | None = None, auditor=None,
                    run_id: str | None = None) -> RunResult:
     """Run one experiment.  With ``out`` the run folder and its durable log are written."""
+    # Build everything first: a bad plugin name or option fails before any run folder exists.
+    ctl = Controller(cfg, registry=registry, log=None, progress=progress, instrument=instrument, auditor=auditor,
+                     run_id=run_id)
     log = None
     if out is not None:
-        log = RunLog.create(out, raw if raw is not None else cfg.model_dump(mode="json"), config_text)
-    ctl = Controller(cfg, registry=registry, log=log, progress=progress, instrument=instrument, auditor=auditor,
-                     run_id=run_id)
+        try:
+            log = RunLog.create(out, raw if raw is not None else cfg.model_dump(mode="json"), config_text)
+        except BaseException:
+            ctl.close()
+            raise
+        ctl.log = log
     try:
         return ctl.run()
     finally:

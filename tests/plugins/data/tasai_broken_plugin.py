@@ -1,0 +1,2 @@
+"""A deliberately broken third-party plugin: importing it fails."""
+raise ImportError("this plugin is broken on purpose")

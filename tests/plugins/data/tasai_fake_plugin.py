@@ -1,0 +1,38 @@
+"""A third-party tasai plugin distribution used by the tests (installed via its own dist-info)."""
+import numpy as np
+
+from tasai import BackendSpec, DiscoveryPolicySpec, hookimpl
+from tasai.backend import ForwardModel, Modes
+from tasai.policy import DiscoveryPolicy, Proposal
+
+
+class FlatBand(ForwardModel):
+    name = "flat"
+    param_names = ("E0",)
+    conventions = "a dispersionless mode at E0 with unit weight"
+
+    def modes(self, params, hkl):
+        n = len(hkl)
+        return Modes(np.full((n, 1), float(params["E0"])), np.ones((n, 1)))
+
+
+class Centre(DiscoveryPolicy):
+    name = "centre_first"
+
+    def suggest(self, ctx, n):
+        c = ctx.candidates
+        mid_h, mid_e = np.mean(ctx.cut.h_range), np.mean(ctx.cut.e_range)
+        order = np.argsort((c.H - mid_h) ** 2 + ((c.E - mid_e) / 10) ** 2)
+        return [Proposal(H=float(c.H[i]), E=float(c.E[i]), hkl=tuple(c.hkl[i]), phase="discovery",
+                         policy=self.name) for i in order[:n]]
+
+
+@hookimpl
+def tasai_forward_backends():
+    yield BackendSpec(name="fake_flat", factory=lambda model, **kw: FlatBand(), summary="Flat band (test plugin)",
+                      models=("flat",))
+
+
+@hookimpl
+def tasai_discovery_policies():
+    yield DiscoveryPolicySpec(name="centre_first", factory=lambda **kw: Centre(), summary="Centre first (test plugin)")
