@@ -16,7 +16,7 @@ COMMANDS = ("run", "resume", "plugins", "schema", "preview", "resolution", "repo
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # argparse usage errors: one line, exit 2
         self.print_usage(sys.stderr)
-        raise SystemExit(f"{self.prog}: error: {message}") if False else _usage_exit(f"{self.prog}: error: {message}")
+        _usage_exit(f"{self.prog}: error: {message}")
 
 
 def _usage_exit(msg: str):
@@ -28,7 +28,6 @@ def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     p = _Parser(prog="tasai", description="Autonomous triple-axis spin-wave experiments.")
     p.add_argument("--version", action="version", version=f"tasai {__version__}")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress output (for scripts)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:
         try:

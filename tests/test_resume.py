@@ -1,0 +1,90 @@
+"""Kill -9 a run mid-way (and between phases), resume it, and get exactly the uninterrupted run."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tasai.runlog import read_records
+
+ROOT = Path(__file__).parent.parent
+SHORT = ["--set", "run.budget=40", "--set", "discovery.grid_points=10", "--set", "discovery.max_points=20",
+         "--set", "window.n_h=31", "--set", "window.n_e=30"]
+
+
+def _env():
+    return dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+
+
+def _run(out: Path):
+    r = subprocess.run([sys.executable, "-m", "tasai", "run", "--out", str(out), "-q", *SHORT], env=_env(),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+def _measurements(folder: Path):
+    return [r["data"] for r in read_records(folder) if r["kind"] == "measurement"]
+
+
+def _kill_after(out: Path, n: int):
+    p = subprocess.Popen([sys.executable, "-m", "tasai", "run", "--out", str(out), "-q", *SHORT], env=_env(),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        t0 = time.time()
+        while time.time() - t0 < 240:
+            if (out / "log.jsonl").exists() and len(_measurements(out)) >= n:
+                break
+            if p.poll() is not None:
+                pytest.fail(f"run ended before it could be killed: {p.stderr.read().decode()[-2000:]}")
+            time.sleep(0.02)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        p.stderr.close()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    _run(out)
+    return out
+
+
+@pytest.mark.parametrize("kill_at", [7, 23])  # inside the grid; inside the physics phase
+def test_kill_and_resume_equals_uninterrupted(reference, tmp_path, kill_at):
+    out = tmp_path / "run"
+    _kill_after(out, kill_at)
+    n_before = len(_measurements(out))
+    assert 0 < n_before < 40
+    r = subprocess.run([sys.executable, "-m", "tasai", "resume", str(out), "-q"], env=_env(), capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got, want = _measurements(out), _measurements(reference)
+    assert [m["request_id"] for m in got] == [m["request_id"] for m in want]
+    assert got == want  # same points, counts, clock: nothing lost or repeated
+    ids = [m["request_id"] for m in got]
+    assert len(ids) == len(set(ids))
+    s1 = json.loads((out / "summary.json").read_text())
+    s2 = json.loads((reference / "summary.json").read_text())
+    assert s1["phases"] == s2["phases"] and s1["n_measurements"] == 40
+    assert any(r["kind"] == "event" and r["data"]["type"] == "run_resumed" for r in read_records(out))
+
+
+def test_resume_of_finished_run_measures_nothing(reference, tmp_path):
+    import shutil
+    out = tmp_path / "copy"
+    shutil.copytree(reference, out)
+    before = _measurements(out)
+    r = subprocess.run([sys.executable, "-m", "tasai", "resume", str(out), "-q"], env=_env(), capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert _measurements(out) == before
