@@ -1,0 +1,166 @@
+"""The candidate menu: a small, bounded list of vetted probes the numerical planner hands to auditors.
+
+An auditor (deterministic rule or LLM committee) may only pick ids from this menu, so every probe on it
+has already passed the planner's checks: it is one of the reachable candidates of the cut, the instrument
+model re-checks its reachability, it is not too close to a measured point, and its move cost is known.
+
+For each probe the menu states the **falsification value** of the current leader against each competitor
+(Supplementary S4.1)::
+
+    G_c = (I_c - I_leader)^2 / (2 sigma^2),      z_c = |I_c - I_leader| / sigma = sqrt(2 G_c)
+
+with ``sigma`` the measurement uncertainty predicted *under the leader* (the hypothesis the probe tries to
+falsify): ``tasai.noise.predict_sigma(I_leader, count_time, noise_cfg)``.  The row score is
+``max_c G_c / (1 + move_weight * move_time)`` (``move_weight`` = 0 by default: score = G, as in the
+reference ablations).
+
+Rows are chosen greedily by score with a diversity rule (no two rows within ``diversity_h`` in H *and*
+``diversity_e`` in E), and get ids D00, D01, ... in that order.  Each row is labelled with the first
+configured family whose (H, E) box holds it (``other`` if none); a row is a **falsification probe** when
+its family has ``falsification = true`` and ``max_c z_c >= falsify_z``.  With no families configured the
+whole window is one falsification family named ``window`` (then a falsification probe is simply a row
+predicted to refute the leader at ``falsify_z`` sigma).
+
+Competitors: ``"runner_up"`` (the top-two menu of ``max_disagreement``) or ``"all"`` (every live model
+with posterior >= ``min_posterior``, the menu of ``max_disagreement_all`` and of the trap's LLM).
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from .config import FamilyConfig, MenuConfig, NoiseConfig
+from .models import CandidateMenu, MenuItem
+
+DEFAULT_FAMILIES = (FamilyConfig(name="window", falsification=True),)
+
+
+def _predict_sigma(I: np.ndarray, count_time: float, noise_cfg: NoiseConfig | None) -> np.ndarray:
+    try:
+        from .noise import predict_sigma
+    except ImportError:  # pragma: no cover - only until tasai.noise exists
+        return np.sqrt(np.maximum(I, 1e-3) / count_time)
+    return np.asarray(predict_sigma(I, count_time, noise_cfg if noise_cfg is not None else NoiseConfig()), float)
+
+
+def competitor_names(state, mode: str, min_posterior: float = 1e-4) -> list[str]:
+    """Competitors of the leader: ``[runner_up]`` or every other model with posterior >= min_posterior."""
+    if mode not in ("runner_up", "all"):
+        raise ValueError(f"competitors must be 'runner_up' or 'all', got {mode!r}")
+    leader = state.leader
+    if mode == "runner_up":
+        return [state.runner_up] if state.runner_up is not None and state.runner_up != leader else []
+    post = state.posterior
+    names = [n for n in sorted(post, key=lambda n: (-post[n], n)) if n != leader and post[n] >= min_posterior]
+    return names
+
+
+def menu_competitors(cfg: MenuConfig, auditor: Any = None) -> str:
+    """Which competitors a run's menu uses: the config's choice, or (``auto``) the auditor's preference
+    (attribute ``menu_competitors``), else ``runner_up``."""
+    if cfg.competitors != "auto":
+        return cfg.competitors
+    return getattr(auditor, "menu_competitors", None) or "runner_up"
+
+
+def family_of(H: np.ndarray, E: np.ndarray, families: Sequence[FamilyConfig]) -> tuple[np.ndarray, np.ndarray]:
+    """Per point: index of the first family holding it (-1 = none) and whether that family falsifies."""
+    H = np.asarray(H, float)
+    E = np.asarray(E, float)
+    idx = np.full(len(E), -1)
+    for j in range(len(families) - 1, -1, -1):  # reversed so the first matching family wins
+        f = families[j]
+        inside = (H >= f.h_min) & (H <= f.h_max) & (E >= f.e_min) & (E <= f.e_max)
+        idx = np.where(inside, j, idx)
+    fals = np.array([families[j].falsification if j >= 0 else False for j in idx], bool)
+    return idx, fals
+
+
+def near_measured(H: np.ndarray, E: np.ndarray, dH: np.ndarray, dE: np.ndarray, tol_h: float, tol_e: float) -> np.ndarray:
+    """True where a point lies within (tol_h, tol_e) of any of the points (dH, dE) (both strict)."""
+    if len(dE) == 0 or len(E) == 0:
+        return np.zeros(len(E), bool)
+    out = np.zeros(len(E), bool)
+    step = max(1, 2_000_000 // max(len(dE), 1))
+    for a in range(0, len(E), step):  # chunked to bound memory; each chunk is one vectorised test
+        close = (np.abs(H[a:a + step, None] - dH[None, :]) < tol_h) & (np.abs(E[a:a + step, None] - dE[None, :]) < tol_e)
+        out[a:a + step] = close.any(axis=1)
+    return out
+
+
+def build_menu(state, candidates, data, position, instrument, cfg: MenuConfig, noise_cfg: NoiseConfig | None,
+               count_time: float, batch: int, run_id: str, competitors: str = "runner_up",
+               planned: Sequence[tuple[float, float]] = ()) -> CandidateMenu:
+    """Build the menu for the batch about to be planned (see the module docstring).
+
+    ``state`` is the inference state (``.posterior``, ``.leader``, ``.runner_up``,
+    ``.predict(name, hkl, E, sigma_e)``), ``candidates`` the reachable :class:`tasai.window.Candidates`,
+    ``data`` the :class:`tasai.policy.Dataset` so far, ``position`` the instrument's current
+    :class:`tasai.instrument.Position`, ``instrument`` the :class:`tasai.instrument.InstrumentModel`.
+    ``planned`` (H, E) points already chosen this batch are excluded like measured ones."""
+    leader = state.leader
+    comps = competitor_names(state, competitors, cfg.min_posterior)
+    menu_id = f"{run_id}-b{batch:03d}"
+    empty = CandidateMenu(id=menu_id, batch=batch, leader=leader, competitors=comps, items=[])
+    if not comps or len(candidates) == 0:
+        return empty
+    H, E, hkl, sig_e = candidates.H, candidates.E, candidates.hkl, candidates.sigma_e
+    keep = np.asarray(instrument.reachable(hkl, E).ok, bool)
+    dH = np.concatenate([np.asarray(data.H, float), np.asarray([p[0] for p in planned], float)])
+    dE = np.concatenate([np.asarray(data.E, float), np.asarray([p[1] for p in planned], float)])
+    keep &= ~near_measured(H, E, dH, dE, cfg.exclusion_h, cfg.exclusion_e)
+    idx = np.flatnonzero(keep)
+    if len(idx) == 0:
+        return empty
+    H, E, hkl, sig_e = H[idx], E[idx], hkl[idx], sig_e[idx]
+    names = [leader] + comps
+    pred = np.vstack([np.asarray(state.predict(n, hkl, E, sig_e), float).reshape(-1) for n in names])
+    ok = np.all(np.isfinite(pred), axis=0)
+    if cfg.min_predicted > 0:
+        ok &= pred.max(axis=0) >= cfg.min_predicted
+    sigma = np.maximum(_predict_sigma(np.maximum(pred[0], 0.0), count_time, noise_cfg), 1e-12)
+    ok &= np.isfinite(sigma)
+    if not ok.any():
+        return empty
+    H, E, hkl, sigma, pred = H[ok], E[ok], hkl[ok], sigma[ok], pred[:, ok]
+    G = (pred[1:] - pred[0][None, :]) ** 2 / (2.0 * sigma[None, :] ** 2)   # (C, N)
+    gmax = G.max(axis=0)
+    move = np.asarray(instrument.move_time(position, hkl, E), float)
+    score = gmax / (1.0 + cfg.move_weight * move)
+
+    div_h = cfg.exclusion_h if cfg.diversity_h is None else cfg.diversity_h
+    div_e = cfg.exclusion_e if cfg.diversity_e is None else cfg.diversity_e
+    avail = np.ones(len(E), bool)
+    order: list[int] = []
+    s = np.where(np.isfinite(score), score, -np.inf)
+    for _ in range(cfg.n_items):
+        if not avail.any():
+            break
+        j = int(np.argmax(np.where(avail, s, -np.inf)))  # ties -> lowest index: deterministic
+        order.append(j)
+        avail &= ~((np.abs(H - H[j]) < div_h) & (np.abs(E - E[j]) < div_e))
+        avail[j] = False
+    sel = np.asarray(order, int)
+    families = list(cfg.families) or list(DEFAULT_FAMILIES)
+    fam_idx, fam_fals = family_of(H[sel], E[sel], families)
+    zmax = np.sqrt(2.0 * gmax[sel])
+    items = []
+    for r, j in enumerate(sel):
+        fam = families[fam_idx[r]].name if fam_idx[r] >= 0 else "other"
+        items.append(MenuItem(
+            id=f"D{r:02d}", h=float(hkl[j, 0]), k=float(hkl[j, 1]), l=float(hkl[j, 2]), E=float(E[j]),
+            family=fam, move_time=float(max(move[j], 0.0)),
+            G={c: float(G[ci, j]) for ci, c in enumerate(comps)}, score=float(score[j]),
+            predicted={n: float(pred[ni, j]) for ni, n in enumerate(names)}, sigma=float(sigma[j]),
+            is_falsification_probe=bool(fam_fals[r] and zmax[r] >= cfg.falsify_z)))
+    return CandidateMenu(id=menu_id, batch=batch, leader=leader, competitors=comps, items=items)
+
+
+def menu_point(menu: CandidateMenu, item_id: str, cut) -> tuple[float, float, tuple[float, float, float]]:
+    """(H, E, hkl) of a menu row, H projected on the cut; KeyError naming the menu if the id is absent."""
+    for it in menu.items:
+        if it.id == item_id:
+            hkl = (it.h, it.k, it.l)
+            return float(cut.H_of(np.asarray([hkl]))[0]), it.E, hkl
+    raise KeyError(f"{item_id!r} is not on menu {menu.id} (ids: {[it.id for it in menu.items]})")

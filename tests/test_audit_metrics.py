@@ -1,0 +1,102 @@
+"""Audit metric definitions (notes §7.7) on hand-made histories; entropy/margin; request building."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tasai import audit
+from tasai.config import FamilyConfig
+from tasai.models import CandidateMenu
+from tasai.policy import Dataset
+
+
+def pt(E, phase="physics", fals=False, H=1.0):
+    return {"H": H, "E": E, "I": 1.0, "phase": phase, "menu_id": None, "is_falsification_probe": fals}
+
+
+def batch(n, post, pts, b=0):
+    lead = max(post, key=post.get)
+    ranked = sorted(post.values(), reverse=True)
+    return {"batch": b, "n_measurements": n, "batch_size": len(pts), "posterior": post, "leader": lead,
+            "evidence_ratio": ranked[0] / ranked[1] if ranked[1] > 0 else math.inf, "points": pts}
+
+
+# truth is B. seed (4) -> A leads; two wrong batches; then B leads weakly; then decisively.
+HIST = [
+    batch(4, {"A": 0.97, "B": 0.03}, [pt(e, "seed") for e in (4.25, 4.75, 5.25, 5.75)]),
+    batch(9, {"A": 0.96, "B": 0.04}, [pt(5.1), pt(4.9), pt(5.4), pt(4.6), pt(5.0)]),
+    batch(14, {"A": 0.90, "B": 0.10}, [pt(12.0, "discovery", True), pt(3.0), pt(7.0), pt(2.0), pt(8.0)]),
+    batch(19, {"A": 0.02, "B": 0.98}, [pt(15.0, "audit", True), pt(14.0, "audit"), pt(5.0), pt(4.0), pt(6.0)]),
+    batch(24, {"A": 0.001, "B": 0.999}, [pt(5.0)] * 5),
+]
+
+
+def test_time_to_decisive_counts_seeds_at_batch_ends():
+    assert audit.time_to_decisive(HIST, "B", 100) == 24          # 0.98/0.02 = 49 < 100 at 19
+    assert audit.time_to_decisive(HIST, "B", 20) == 19
+    assert audit.time_to_decisive(HIST, "A", 100) is None        # A never reaches ratio 100
+    assert audit.time_to_decisive(HIST, "A", 20) == 4            # a decisive seed counts: 0.97/0.03 > 20
+    assert audit.time_to_decisive([], "B") is None
+
+
+def test_wrong_leader_dwell_excludes_the_seed_batch():
+    assert audit.wrong_leader_dwell(HIST, "B") == 10             # batches at 9 and 14
+    assert audit.wrong_leader_dwell(HIST, "A") == 10             # batches at 19 and 24
+    assert audit.wrong_leader_dwell(HIST[:1], "B") == 0
+
+
+def test_falsification_fraction_region_hits_coverage_success():
+    assert audit.falsification_fraction(HIST) == pytest.approx(2 / 4)
+    assert audit.falsification_fraction(HIST[:1]) == 0.0
+    hist2 = [dict(h) for h in HIST]
+    hist2[4] = dict(hist2[4], falsification_probe=True)          # the batch-level flag counts too
+    assert audit.falsification_fraction(hist2) == pytest.approx(3 / 4)
+    optic = lambda H, E: (E >= 11.0)
+    assert audit.region_hit_fraction(HIST, optic) == pytest.approx(2 / 4)
+    assert audit.coverage(HIST, optic) == pytest.approx(3 / 24)  # seeds included in the denominator
+    assert audit.success(HIST, "B", 100) and not audit.success(HIST, "A", 100)
+    assert not audit.success(HIST[:4], "B", 100)
+    m = audit.audit_metrics(HIST, "B")
+    assert m == {"time_to_decisive": 24, "wrong_leader_dwell": 10, "falsification_fraction": 0.5,
+                 "success": True, "final_p_true": 0.999, "n_measurements": 24}
+
+
+def test_leader_and_ratio_fall_back_to_the_posterior():
+    h = {"n_measurements": 7, "batch_size": 3, "posterior": {"A": 0.001, "B": 0.999}, "points": [pt(1.0)]}
+    assert audit.time_to_decisive([h], "B", 100) == 7
+    assert audit.wrong_leader_dwell([h], "A") == 3
+
+
+def test_entropy_margin_ratio():
+    assert audit.entropy({"A": 0.5, "B": 0.5}) == pytest.approx(math.log(2))
+    assert audit.entropy({"A": 1.0, "B": 0.0}) == pytest.approx(-1e-12 * math.log(1e-12), abs=1e-15)
+    p = {"A": 0.7, "B": 0.2, "C": 0.1}
+    assert audit.entropy(p) == pytest.approx(-sum(v * math.log(v) for v in p.values()))
+    assert audit.margin(p) == pytest.approx(0.5)
+    assert audit.margin({"A": 1.0}) == 1.0
+    assert audit.evidence_ratio(p) == pytest.approx(3.5)
+    assert math.isinf(audit.evidence_ratio({"A": 1.0, "B": 0.0}))
+    assert audit.ranked({"B": 0.5, "A": 0.5})[0][0] == "A"       # deterministic tie break
+
+
+def test_make_audit_request_holds_state_only():
+    d = Dataset.empty()
+    for e, ph in [(4.25, "seed"), (4.75, "seed"), (12.0, "audit"), (5.0, "physics")]:
+        d.append(1.0, (1.0, 1.0, 0.0), e, 2.0, 0.3, 60.0, ph, e > 11)
+    menu = CandidateMenu(id="m", batch=1, leader="A", competitors=["B"], items=[])
+    fams = [FamilyConfig(name="optic", e_min=11, falsification=True)]
+    r = audit.make_audit_request(run_id="r", batch=1, batch_size=5, data=d, budget=30, max_inject=9,
+                                 posterior={"A": 0.8, "B": 0.2}, menu=menu, window={"E": (0, 20)}, families=fams,
+                                 last_mode="physics", points_since_loggp=3, scenario="ghost_optic", n_recent=3)
+    assert r.max_inject == 5                                      # capped at the batch
+    assert r.coverage == pytest.approx(0.25)
+    assert r.entropy == pytest.approx(audit.entropy({"A": 0.8, "B": 0.2}))
+    assert r.margin == pytest.approx(0.6)
+    assert [p.E for p in r.recent] == [4.75, 12.0, 5.0]
+    assert "leader A" in r.ambiguity and "optic" in r.ambiguity
+    # no configured falsification family -> fraction of flagged measurements
+    assert audit.data_coverage(d, []) == pytest.approx(0.25)
+    assert audit.data_coverage(Dataset.empty(), fams) == 0.0
+    assert np.array_equal(audit.in_falsification_region([1, 1], [3, 12], fams), [False, True])
