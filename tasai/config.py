@@ -225,6 +225,12 @@ class MenuConfig(_Cfg):
     exclusion_e: float = Field(default=1.5, ge=0, description="...and this close in E")
     min_predicted: float = Field(default=0.0, ge=0, description="drop probes whose predicted intensity is below this")
     falsify_z: float = Field(default=2.0, ge=0, description="flag a probe as falsification when z >= this in a falsification family")
+    diversity_h: float | None = Field(default=None, ge=0, description="menu rows at least this far apart in H... (None = exclusion_h)")
+    diversity_e: float | None = Field(default=None, ge=0, description="...or this far apart in E (None = exclusion_e)")
+    move_weight: float = Field(default=0.0, ge=0, description="row score = max G / (1 + move_weight * move_time[s])")
+    min_posterior: float = Field(default=1e-4, ge=0, le=1, description="a competitor is live when its posterior >= this")
+    competitors: Literal["auto", "runner_up", "all"] = Field(
+        default="auto", description="G against the runner-up or every live competitor; auto = the auditor's choice")
 
 
 class AuditConfig(_Cfg):
