@@ -1,2 +1,227 @@
-"""(under construction)"""
-from tasai import hookimpl  # noqa: F401
+"""``info_rate``: the physics-informed refinement policy (paper section 3.2 and Supplementary S4.1).
+
+For every candidate x and every *live* model m (posterior weight > ``live_threshold``), at m's current fit:
+
+* refinement information (Laplace):  R_m(x) = ½ ln(1 + g_mᵀ Σ_m g_m / σ_m²), with g_m = dI_m/dθ at the
+  fit, Σ_m the fit covariance (Laplace or escalated MCMC) and σ_m the predicted measurement uncertainty
+  at the predicted intensity I_m(x) for the count time (``tasai.noise.predict_sigma`` with the run's
+  noise model);
+* model contrast (falsification value):  G_c(x) = (I_L - I_c)² / (2 σ_Lc²) between the leader L and each
+  live competitor c, with σ_Lc² = ½(σ_L² + σ_c²) (the expected log-likelihood ratio per point);
+* forced diagnostic coverage: while no measurement lies within ``diagnostic_radius`` (in H) of a
+  high-symmetry point of the cut, the best candidate of that column receives ``diagnostic_boost`` x the
+  largest information in the pool.  High-symmetry points are, by default, the H values where
+  Q = origin + H·direction has every component a multiple of ½ (zone centres and boundaries, e.g. H =
+  0.5, 1.0, 1.5 on the pilot's (H,H,0) cut); ``diagnostic_h`` lists them explicitly instead.  The best
+  candidate of a column is the one with the highest posterior-weighted predicted signal-to-noise
+  (I - background)/σ, i.e. where the live models put the branch.
+
+The one-step information handed to the sequencer is
+
+    info(x) = Σ_m w_m R_m(x) + contrast_weight · Σ_{c≠L} w_c G_c(x) + diagnostic(x)
+
+(weights w renormalised over the live models), and the sequencer ranks by α = info^γ / (count + move).
+``pool.gain_fn(S)`` is the joint information of a set S,
+
+    Σ_m w_m ½ log det(I + Σ_m^{½} G_Sᵀ W_S G_S Σ_m^{½}) + contrast_weight · Σ_{i∈S} C(i) + diagnostic bonus
+    of each distinct high-symmetry column in S,
+
+which has diminishing returns in the refinement part (the contrast part is additive: independent
+points add log-likelihood ratios) and equals ``info`` for a single point.  ``pool.extra["marginal_gain"]
+(S)`` returns gain(S ∪ {j}) - gain(S) for every candidate j at once (matrix-determinant lemma, one
+p x p solve per model), for greedy set builders.  Components are in ``pool.extra``: ``info_refine``,
+``contrast``, ``diagnostic``, ``predicted`` (posterior-mean intensity), ``sigma`` and ``live``.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from tasai import RefinementPolicySpec, hookimpl
+from tasai.errors import UsageError
+from tasai.policy import LoopContext, RefinementPolicy, ScoredPool
+
+
+class InfoRateOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    gamma: float = Field(default=0.7, gt=0, le=2, description="exponent of the information rate info^γ/(t+move)")
+    contrast_weight: float = Field(default=1.0, ge=0, description="weight of the leader-vs-competitor contrast term")
+    live_threshold: float = Field(default=1e-3, ge=0, lt=1, description="models with posterior above this are live")
+    forced_seeds: bool = Field(default=True, description="boost unmeasured high-symmetry columns (diagnostic seeds)")
+    diagnostic_h: list[float] | None = Field(default=None, description="explicit high-symmetry H values of the cut")
+    diagnostic_radius: float = Field(default=0.03, gt=0, description="a column counts as measured within this |ΔH|")
+    diagnostic_boost: float = Field(default=2.0, ge=0, description="diagnostic info = boost x the pool's largest info")
+    noise: dict | None = Field(default=None, description="a [instrument.noise] table overriding the instrument's")
+
+
+def _noise_cfg(opt_noise, ctx: LoopContext):
+    from tasai.config import NoiseConfig
+    if opt_noise is not None:
+        return NoiseConfig.model_validate(opt_noise)
+    if isinstance(ctx.options.get("noise"), NoiseConfig):
+        return ctx.options["noise"]
+    cfg = getattr(ctx.instrument, "config", None)
+    if cfg is not None and getattr(cfg, "noise", None) is not None:
+        return cfg.noise
+    raise UsageError("refinement.options.noise: the info_rate policy needs the noise model to predict σ; the "
+                     "instrument model has no config.noise - pass it as refinement.options.noise")
+
+
+def high_symmetry_h(cut, H: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Distinct candidate H values where every component of the cut's Q is a multiple of ½."""
+    Hu = np.unique(np.round(H, 9))
+    lo, hi = float(Hu.min()), float(Hu.max())
+    d = np.asarray(cut.direction, float)
+    o = np.asarray(cut.origin, float)
+    # candidate H values where one component hits a half-integer, then keep those where all do
+    out = []
+    nz = np.flatnonzero(np.abs(d) > 1e-12)
+    if len(nz) == 0:
+        return np.zeros(0)
+    j = nz[0]
+    k0 = int(np.ceil(2 * (o[j] + min(lo * d[j], hi * d[j])) - 1e-9))
+    k1 = int(np.floor(2 * (o[j] + max(lo * d[j], hi * d[j])) + 1e-9))
+    for k in range(k0, k1 + 1):
+        h = (k / 2 - o[j]) / d[j]
+        q = o + h * d
+        if np.all(np.abs(2 * q - np.round(2 * q)) < 1e-6) and lo - tol <= h <= hi + tol:
+            out.append(h)
+    return np.array(sorted(out))
+
+
+class InfoRatePolicy(RefinementPolicy):
+    name = "info_rate"
+
+    def __init__(self, **options):
+        self.opt = InfoRateOptions(**options)
+        self.gamma = self.opt.gamma
+
+    def score(self, ctx: LoopContext, candidates) -> ScoredPool:
+        st = ctx.inference
+        if st is None:
+            raise UsageError("the info_rate refinement policy needs ctx.inference (an InferenceState): "
+                             "run it in the physics phase after at least one inference update")
+        from tasai.noise import predict_sigma
+        noise = _noise_cfg(self.opt.noise, ctx)
+        o = self.opt
+        c = candidates
+        N = len(c)
+        t = np.full(N, float(ctx.count_time))
+        post = st.posterior
+        live = [n for n in st.ranking() if post[n] > o.live_threshold] or [st.leader]
+        wl = np.array([post[n] for n in live])
+        wl = wl / wl.sum()
+        leader = live[0] if st.leader not in live else st.leader
+        preds, sigs, As = {}, {}, {}
+        refine = np.zeros(N)
+        for n, w in zip(live, wl):
+            I = st.predict(n, c.hkl, c.E, c.sigma_e)
+            s = predict_sigma(I, t, noise)
+            preds[n], sigs[n] = I, s
+            f = st.fits[n]
+            if f.free:
+                G = st.gradient(n, c.hkl, c.E, c.sigma_e)
+                Lc = _sqrt_psd(np.asarray(f.cov, float))
+                A = (G @ Lc) / s[:, None]
+                As[n] = A
+                refine += w * 0.5 * np.log1p(np.einsum("ij,ij->i", A, A))
+        contrast = np.zeros(N)
+        if o.contrast_weight > 0:
+            IL, sL = preds[leader], sigs[leader]
+            for n, w in zip(live, wl):
+                if n == leader:
+                    continue
+                var = 0.5 * (sL ** 2 + sigs[n] ** 2)
+                contrast += w * (IL - preds[n]) ** 2 / (2 * var)
+        info = refine + o.contrast_weight * contrast
+        Ibar = sum(w * preds[n] for n, w in zip(live, wl))
+        sbar = np.sqrt(sum(w * sigs[n] ** 2 for n, w in zip(live, wl)))
+        diag = np.zeros(N)
+        column = np.full(N, -1)
+        diag_h = np.zeros(0)
+        if o.forced_seeds and N:
+            diag_h = np.asarray(o.diagnostic_h, float) if o.diagnostic_h is not None else high_symmetry_h(ctx.cut, c.H)
+            if len(diag_h):
+                bkg = sum(w * st.params(n).get("background", 0.0) for n, w in zip(live, wl))
+                snr = (Ibar - bkg) / sbar
+                top = float(info.max()) if np.isfinite(info).any() and info.max() > 0 else 1.0
+                for k, h in enumerate(diag_h):
+                    if len(ctx.data) and np.any(np.abs(np.asarray(ctx.data.H) - h) <= o.diagnostic_radius):
+                        continue
+                    if any(abs(p.H - h) <= o.diagnostic_radius for p in ctx.planned):
+                        continue
+                    dist = np.abs(c.H - h)
+                    near = dist <= max(o.diagnostic_radius, float(dist.min()) + 1e-9)
+                    if not near.any():
+                        continue
+                    col = np.flatnonzero(near)
+                    column[col] = k
+                    best = col[np.argmax(snr[col])]
+                    diag[best] = o.diagnostic_boost * top
+        info = info + diag
+        bonus_of = diag.copy()
+        cw = o.contrast_weight
+        weights = {n: w for n, w in zip(live, wl)}
+
+        def gain_fn(indices: Sequence[int]) -> float:
+            idx = np.asarray(list(indices), int)
+            if idx.size == 0:
+                return 0.0
+            g = 0.0
+            for n, A in As.items():
+                As_ = A[idx]
+                M = np.eye(A.shape[1]) + As_.T @ As_
+                g += weights[n] * 0.5 * np.linalg.slogdet(M)[1]
+            g += cw * float(contrast[idx].sum())
+            if diag.any():
+                seen = {}
+                for i in idx:
+                    if bonus_of[i] > 0 and column[i] >= 0:
+                        seen[column[i]] = max(seen.get(column[i], 0.0), bonus_of[i])
+                g += sum(seen.values())
+            return float(g)
+
+        def marginal_gain(indices: Sequence[int]) -> np.ndarray:
+            idx = np.asarray(list(indices), int)
+            out = cw * contrast.copy()
+            for n, A in As.items():
+                p = A.shape[1]
+                M = np.eye(p) + (A[idx].T @ A[idx] if idx.size else 0.0)
+                X = np.linalg.solve(M, A.T)
+                out += weights[n] * 0.5 * np.log1p(np.einsum("ij,ji->i", A, X))
+            if diag.any():
+                covered = {int(column[i]) for i in idx if bonus_of[i] > 0}
+                d = bonus_of.copy()
+                for k in covered:
+                    d[column == k] = 0.0
+                out += d
+            return out
+
+        extra = {"info_refine": refine, "contrast": contrast, "diagnostic": diag, "predicted": Ibar,
+                 "sigma": sbar, "live": list(live), "leader": leader, "diagnostic_h": diag_h,
+                 "marginal_gain": marginal_gain}
+        return ScoredPool(candidates=c, info=info, count_time=t, gamma=o.gamma, bonus=None, gain_fn=gain_fn,
+                          extra=extra)
+
+
+def _sqrt_psd(S: np.ndarray) -> np.ndarray:
+    """A matrix L with L Lᵀ = S for a symmetric positive semi-definite S."""
+    if S.size == 0:
+        return S
+    try:
+        return np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(0.5 * (S + S.T))
+        return V * np.sqrt(np.maximum(w, 0.0))
+
+
+def make(**options) -> InfoRatePolicy:
+    return InfoRatePolicy(**options)
+
+
+@hookimpl
+def tasai_refinement_policies():
+    yield RefinementPolicySpec(name="info_rate", factory=make, options=InfoRateOptions,
+                               summary="Laplace information rate + leader/competitor contrast + diagnostic seeds")

@@ -1,0 +1,73 @@
+"""Model weights from AIC (paper section 3.3).
+
+    AIC_k = chi2_k + 2 p_k            (p_k = number of free parameters actually fitted)
+    w_k  ∝ exp(-AIC_k / 2) * P(M_k)   (P normalised over the candidate models)
+
+The evidence ratio is w_leader / w_runner_up (capped at :data:`RATIO_CAP` so it stays a finite JSON
+number), the entropy is the natural-log Shannon entropy of the weights with each weight floored at
+1e-12 (the floored values are *not* renormalised), and the margin is p1 - p2.  A single model has no
+runner-up: its ratio is :data:`RATIO_CAP` and its margin 1.
+"""
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import numpy as np
+
+RATIO_CAP = 1e300
+ENTROPY_FLOOR = 1e-12
+
+
+def aic(chi2: float, p: int) -> float:
+    return float(chi2) + 2.0 * int(p)
+
+
+def model_weights(aics: Mapping[str, float], priors: Mapping[str, float]) -> dict[str, float]:
+    """Normalised posterior weights; priors are renormalised over the models given."""
+    names = list(aics)
+    if not names:
+        return {}
+    pri = np.array([float(priors[n]) for n in names])
+    if np.any(pri <= 0) or not np.all(np.isfinite(pri)):
+        raise ValueError(f"model priors must be positive and finite, got {dict(zip(names, pri))}")
+    a = np.array([float(aics[n]) for n in names])
+    logw = -0.5 * np.where(np.isfinite(a), a, np.inf) + np.log(pri / pri.sum())
+    if not np.any(np.isfinite(logw)):
+        logw = np.log(pri / pri.sum())  # every model failed: fall back to the priors, not NaN
+    m = np.max(logw)
+    w = np.exp(logw - m)
+    w /= w.sum()
+    return dict(zip(names, map(float, w)))
+
+
+def rank(weights: Mapping[str, float]) -> list[str]:
+    """Model names, highest weight first (ties keep declaration order)."""
+    names = list(weights)
+    return sorted(names, key=lambda n: (-weights[n], names.index(n)))
+
+
+def evidence_ratio(aics: Mapping[str, float], priors: Mapping[str, float], leader: str,
+                   runner_up: str | None) -> float:
+    """w_leader / w_runner_up computed in log space (exact even when the weights underflow)."""
+    if runner_up is None:
+        return RATIO_CAP
+    tot = sum(float(priors[n]) for n in aics)
+    la = -0.5 * aics[leader] + math.log(priors[leader] / tot)
+    lb = -0.5 * aics[runner_up] + math.log(priors[runner_up] / tot)
+    d = la - lb
+    if not math.isfinite(d):
+        return RATIO_CAP if (d > 0 or math.isnan(d)) else 0.0
+    return float(min(math.exp(min(d, 700.0)), RATIO_CAP))
+
+
+def entropy(weights: Mapping[str, float]) -> float:
+    w = np.maximum(np.array(list(weights.values()), float), ENTROPY_FLOOR)
+    return float(-np.sum(w * np.log(w)))
+
+
+def margin(weights: Mapping[str, float]) -> float:
+    v = sorted(weights.values(), reverse=True)
+    if not v:
+        return 0.0
+    return float(v[0] - (v[1] if len(v) > 1 else 0.0))
