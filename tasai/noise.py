@@ -1,0 +1,99 @@
+"""The counting-noise model shared by the simulated instrument and the planner's σ prediction.
+
+Notation: ``I`` is the true intensity (model units), ``t`` the count time (s), ``r = counts_per_unit``
+(counts per second per unit intensity), ``s = systematic`` and ``floor`` the minimum σ.
+
+``kind = "poisson"``
+    counts ~ Poisson(max(I, 0) · r · t);  intensity = counts / (r·t);
+    σ_P = sqrt(max(counts, 1)) / (r·t);  σ = max(sqrt(σ_P² + (s·intensity)²), floor).
+    ``predict_sigma`` uses the expected counts max(I, 0)·r·t in place of the observed counts.
+
+``kind = "gaussian"``
+    σ_G² = gaussian_var_slope · max(I_ref, gaussian_ref_min) + gaussian_var_offset  (I_ref defaults to I),
+    or σ_G = gaussian_sigma when that is set; independent of the count time.
+    intensity ~ N(I, σ_G²);  σ = max(sqrt(σ_G² + (s·I)²), floor);  counts = max(intensity, 0)·r·t
+    (the equivalent counts, for the record only).
+
+``kind = "none"``
+    intensity = I exactly, counts = max(I, 0)·r·t; σ is the Poisson prediction (so fits stay weighted).
+
+:func:`describe` renders the same formula with the configured numbers (benchmarks print it as
+``noise_model``).  All functions are vectorised; the RNG is always passed in.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .config import NoiseConfig
+from .errors import ConfigError
+
+
+def _rt(count_time, cfg: NoiseConfig) -> np.ndarray:
+    t = np.asarray(count_time, float)
+    if np.any(~(t > 0)):
+        raise ConfigError("count_time", f"count times must be > 0 s, got {t[~(t > 0)].ravel()[:3].tolist()}")
+    return cfg.counts_per_unit * t
+
+
+def _gauss_sigma(I, cfg: NoiseConfig, I_ref) -> np.ndarray:
+    I = np.asarray(I, float)
+    if cfg.gaussian_sigma is not None:
+        return np.full(I.shape, float(cfg.gaussian_sigma))
+    ref = I if I_ref is None else np.broadcast_to(np.asarray(I_ref, float), I.shape)
+    var = cfg.gaussian_var_slope * np.maximum(ref, cfg.gaussian_ref_min) + cfg.gaussian_var_offset
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+def predict_sigma(I, count_time, cfg: NoiseConfig, I_ref=None) -> np.ndarray:
+    """Expected one-sigma uncertainty of the measured intensity at true intensity ``I`` (vectorised)."""
+    I = np.asarray(I, float)
+    rt = np.broadcast_to(_rt(count_time, cfg), I.shape)
+    if cfg.kind == "gaussian":
+        sig2 = _gauss_sigma(I, cfg, I_ref) ** 2
+    else:
+        mu = np.maximum(I, 0.0) * rt
+        sig2 = np.maximum(mu, 1.0) / rt ** 2
+    sig = np.sqrt(sig2 + (cfg.systematic * I) ** 2)
+    return np.maximum(sig, cfg.floor)
+
+
+def sample(I_true, count_time, cfg: NoiseConfig, rng: np.random.Generator, I_ref=None):
+    """Draw a measurement at true intensity ``I_true``: returns ``(counts, intensity, sigma)`` arrays."""
+    I = np.asarray(I_true, float)
+    if np.any(~np.isfinite(I)):
+        raise ConfigError("I_true", "true intensities must be finite")
+    rt = np.broadcast_to(_rt(count_time, cfg), I.shape)
+    if cfg.kind == "poisson":
+        counts = rng.poisson(np.maximum(I, 0.0) * rt).astype(float)
+        inten = counts / rt
+        sig = np.sqrt(np.maximum(counts, 1.0) / rt ** 2 + (cfg.systematic * inten) ** 2)
+    elif cfg.kind == "gaussian":
+        sg = _gauss_sigma(I, cfg, I_ref)
+        inten = I + sg * rng.standard_normal(I.shape)
+        counts = np.maximum(inten, 0.0) * rt
+        sig = np.sqrt(sg ** 2 + (cfg.systematic * I) ** 2)
+    elif cfg.kind == "none":
+        inten = I.copy()
+        counts = np.maximum(I, 0.0) * rt
+        return counts, inten, predict_sigma(I, count_time, cfg)
+    else:  # pragma: no cover - the config model restricts kind
+        raise ConfigError("instrument.noise.kind", f"unknown noise kind {cfg.kind!r}; use poisson, gaussian or none")
+    return counts, inten, np.maximum(sig, cfg.floor)
+
+
+def describe(cfg: NoiseConfig) -> str:
+    """One line stating the noise formula with the configured numbers."""
+    s = f" (+) {cfg.systematic:g}*I systematic in quadrature" if cfg.systematic else ""
+    fl = f", sigma >= {cfg.floor:g}"
+    if cfg.kind == "poisson":
+        return (f"poisson: counts ~ Poisson(I*{cfg.counts_per_unit:g}*t), I_obs = counts/({cfg.counts_per_unit:g}*t), "
+                f"sigma = sqrt(max(counts,1))/({cfg.counts_per_unit:g}*t){s}{fl}")
+    if cfg.kind == "gaussian":
+        if cfg.gaussian_sigma is not None:
+            core = f"sigma_G = {cfg.gaussian_sigma:g}"
+        else:
+            core = (f"sigma_G^2 = {cfg.gaussian_var_slope:g}*max(I_ref,{cfg.gaussian_ref_min:g}) + "
+                    f"{cfg.gaussian_var_offset:g}")
+        return f"gaussian: I_obs ~ N(I, sigma_G^2), {core}, independent of count time{s}{fl}"
+    return (f"none: I_obs = I (no noise); sigma reported as the Poisson expectation "
+            f"sqrt(max(I*{cfg.counts_per_unit:g}*t,1))/({cfg.counts_per_unit:g}*t){s}{fl}")
