@@ -100,6 +100,9 @@ class MotorConfig(_Cfg):
     speeds: dict[str, float] = Field(default_factory=lambda: {"a1": 0.5, "a2": 1.0, "a3": 1.0, "a4": 1.0,
                                                              "a5": 0.5, "a6": 1.0})
     settle: float = Field(default=1.0, ge=0, description="s settling per moving motor (angle model)")
+    accel: dict[str, float] = Field(default_factory=dict, description="angle model: deg/s^2 per motor "
+                                    "(trapezoidal profile); a motor not listed accelerates instantly")
+    angle_overhead: float = Field(default=0.0, ge=0, description="s per move in the angle model, paid even for a zero move")
 
 
 class NoiseConfig(_Cfg):
