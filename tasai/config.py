@@ -277,6 +277,18 @@ class BusConfig(_Cfg):
     tls_key: str | None = None
     timeout: float = Field(default=30.0, gt=0)
     prefix: str = "tasai"
+    # distributed runs (tasai.bus); additive fields
+    session_mode: Literal["auto", "peer", "client"] = Field(
+        default="auto", description="zenoh mode: 'auto' = peer when listening, client when only connecting")
+    password_file: str | None = Field(default=None, description="file whose first line is the password")
+    users_file: str | None = Field(
+        default=None, description="listening side: file of 'user:password' lines; peers must authenticate")
+    tls_mtls: bool = Field(default=False, description="mutual TLS: both sides present a certificate")
+    shared_memory: bool = Field(default=False, description="zenoh shared-memory transport (/dev/shm files)")
+    lease: float = Field(default=2.0, ge=0.2, le=600, description="s; link lease, bounds hung-peer detection")
+    reconnect_timeout: float = Field(
+        default=600.0, gt=0, description="s the planner waits for a lost instrument before giving up")
+    audit_timeout: float = Field(default=180.0, gt=0, description="s to wait for a remote auditor's decision")
 
 
 class RunConfig(_Cfg):

@@ -1,0 +1,145 @@
+"""``tasai instrument serve CONFIG --listen tcp/HOST:PORT [--run-id ID] [--seed N] [--set k=v ...]``.
+
+Hosts the instrument driver named in ``[instrument] driver`` on the bus (:class:`tasai.bus.InstrumentServer`).
+Prints one line ``READY instrument run=ID listen=ENDPOINT[,..] instance=HEX`` once the queryables and the
+liveliness token are declared, then serves until SIGTERM, SIGINT or end of stdin (stdin is ignored when it
+is ``/dev/null``), closes the session and exits 0.  The run id defaults to ``{run.name}-s{seed}``, the
+controller's default, so ``tasai run CONFIG --connect ENDPOINT`` finds it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import stat
+import sys
+import threading
+from typing import Any, Callable
+
+
+def register(sub) -> None:
+    p = sub.add_parser("instrument", help="host an instrument driver on the zenoh bus")
+    isub = p.add_subparsers(dest="action", metavar="ACTION")
+    s = isub.add_parser("serve", help="serve the configured instrument until SIGTERM/SIGINT/stdin EOF")
+    add_bus_args(s, listen_required=True)
+    s.add_argument("--seed", type=int, help="override run.seed (the simulated instrument's noise seed)")
+    s.set_defaults(func=serve)
+    p.set_defaults(func=lambda args: _need_action(p))
+
+
+def _need_action(p) -> int:
+    from ..errors import UsageError
+    raise UsageError("instrument: give an action: `tasai instrument serve CONFIG --listen tcp/HOST:PORT`")
+
+
+def add_bus_args(s, listen_required: bool = False) -> None:
+    s.add_argument("config", help="experiment TOML")
+    s.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (port 0 = pick a free port)"
+                        + ("" if listen_required else "; or use --connect"))
+    s.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint of a host to connect to (e.g. the instrument host acting as hub)")
+    s.add_argument("--run-id", help="run id served (default: {run.name}-s{seed}, the controller's default)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    s.add_argument("--no-stdin", action="store_true", help="do not stop at end of stdin")
+
+
+def load(args, need_listen: bool):
+    """Load the config with overrides; return (cfg, bus_cfg, run_id)."""
+    from ..config import load_config
+    from ..errors import UsageError
+    overrides = list(args.set)
+    if getattr(args, "seed", None) is not None:
+        overrides.append(f"run.seed={args.seed}")
+    cfg, _ = load_config(args.config, overrides)
+    bus = cfg.bus.model_copy(update={
+        "listen": list(args.listen) if args.listen else list(cfg.bus.listen),
+        "connect": list(args.connect) if args.connect else list(cfg.bus.connect)})
+    if need_listen and not bus.listen:
+        raise UsageError("--listen: give an endpoint to listen on, e.g. --listen tcp/127.0.0.1:7447")
+    if not bus.listen and not bus.connect:
+        raise UsageError("--listen/--connect: give an endpoint to listen on or to connect to")
+    run_id = args.run_id or f"{cfg.run.name}-s{cfg.run.seed}"
+    return cfg, bus, run_id
+
+
+def _stdin_is_null() -> bool:
+    try:
+        st = os.fstat(0)
+        null = os.stat(os.devnull)
+        return stat.S_ISCHR(st.st_mode) and st.st_rdev == null.st_rdev
+    except OSError:
+        return True
+
+
+def wait_for_shutdown(watch_stdin: bool = True) -> str:
+    """Block until SIGTERM, SIGINT or stdin EOF; return which one."""
+    stop = threading.Event()
+    why: list[str] = []
+
+    def on_signal(signum, frame):
+        why.append(signal.Signals(signum).name)
+        stop.set()
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    if watch_stdin and not _stdin_is_null():
+        def reader():
+            try:
+                while sys.stdin.readline():
+                    pass
+            except Exception:
+                pass
+            why.append("stdin EOF")
+            stop.set()
+        threading.Thread(target=reader, name="tasai-stdin", daemon=True).start()
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    return why[0] if why else "stop"
+
+
+def call_factory(factory: Callable, *args, **maybe) -> Any:
+    """Call a plugin factory with only the keyword arguments it accepts."""
+    import inspect
+    try:
+        params = inspect.signature(factory).parameters
+        if any(p.kind == p.VAR_KEYWORD for p in params.values()):
+            kw = maybe
+        else:
+            kw = {k: v for k, v in maybe.items() if k in params}
+    except (TypeError, ValueError):
+        kw = {}
+    return factory(*args, **kw)
+
+
+def build_driver(cfg, registry=None):
+    from ..plugins import Registry
+    reg = registry or Registry()
+    spec = reg.get("instrument", cfg.instrument.driver)
+    return call_factory(spec.factory, cfg.instrument, observation=cfg.observation, seed=cfg.run.seed,
+                        registry=reg)
+
+
+def serve(args) -> int:
+    from ..bus import Bus, InstrumentServer
+    cfg, buscfg, run_id = load(args, need_listen=True)
+    driver = build_driver(cfg)
+    try:
+        with Bus(buscfg, run_id) as bus:
+            server = InstrumentServer(bus, driver)
+            d = bus.describe()
+            print(f"READY instrument run={run_id} listen={','.join(bus.listen)} instance={server.instance} "
+                  f"driver={cfg.instrument.driver} auth={'usrpwd' if buscfg.users_file else 'none'} "
+                  f"tls={'yes' if d['tls'] else 'no'}", flush=True)
+            why = wait_for_shutdown(not args.no_stdin)
+            print(json.dumps({"stopped": why, "counted": server.counted, "refused": server.refused,
+                              "table": len(server.table)}), file=sys.stderr, flush=True)
+    finally:
+        try:
+            driver.close()
+        except Exception:
+            pass
+    return 0
