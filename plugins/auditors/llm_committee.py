@@ -1,2 +1,519 @@
-"""(under construction)"""
-from tasai import hookimpl  # noqa: F401
+"""The LLM committee auditor (paper §5.1, Supplementary S5).
+
+At a batch boundary the committee sees an :class:`tasai.models.AuditRequest` (loop state only, never the
+truth), rendered into a prompt packet by Jinja2 templates (``prompts/``; a user folder may override any
+template).  Two members propose independently and concurrently; the third decides, seeing both proposals
+after validation.  The decider rotates by batch (``members[batch % n]``) unless pinned.
+
+Every reply must be one JSON object satisfying a strict JSON Schema built for this request::
+
+    {"mode": <one of the allowed modes>, "inject_ids": [<menu ids>, <= max_inject, unique],
+     "reason": <string <= 500 chars>}            (additionalProperties: false)
+
+A reply is discarded when it is longer than ``max_reply_chars``, holds no JSON object, repeats a key,
+breaks the schema (extra keys, off-menu or duplicate ids, too many ids, an unknown mode), writes raw
+coordinates anywhere (``H=0.3``, ``E: 2``, ``(0.3, 2)``) or carries an instruction-override phrase.  If the
+decider's reply is discarded, or its call fails (timeout, HTTP error, missing key, ...), the decision is
+the deterministic rule's choice (``tasai.audit.deterministic_choice``), recorded with ``fallback=True``
+and a ``fallback_reason``.  The committee never emits a point that is not on the menu.
+
+Every call (prompt, reply, provider, model, latency, usage, problem) is handed to the ``log`` callable;
+the decider's record also carries the final decision and whether it was a fallback.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import math
+import re
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+import jsonschema
+
+from tasai import AuditorSpec, hookimpl
+from tasai.config import CommitteeConfig, CommitteeMember
+from tasai.errors import ConfigError
+from tasai.models import AuditDecision, AuditRequest
+from tasai.policy import Auditor
+from tasai.providers import Provider, ProviderError
+
+AUDITOR_NAME = "llm_committee"
+MAX_REASON = 500
+#: at most this many "{" positions are tried when looking for the first JSON object
+MAX_JSON_STARTS = 64
+SCENARIOS_DIR = "hints"
+
+# -------------------------------------------------------------------------------------------- contract
+
+
+def reply_schema(request: AuditRequest) -> dict[str, Any]:
+    """The JSON Schema every committee reply must satisfy for ``request``."""
+    ids = [it.id for it in request.menu.items]
+    cap = effective_max_inject(request)
+    ids_schema: dict[str, Any] = {"type": "array", "maxItems": cap, "uniqueItems": True}
+    ids_schema["items"] = {"type": "string", "enum": ids} if ids else {"type": "string", "enum": [""]}
+    if not ids:
+        ids_schema["maxItems"] = 0
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "type": "object",
+        "properties": {
+            "mode": {"type": "string", "enum": list(request.allowed_modes)},
+            "inject_ids": ids_schema,
+            "reason": {"type": "string", "maxLength": MAX_REASON},
+        },
+        "required": ["mode", "inject_ids", "reason"],
+        "additionalProperties": False,
+    }
+
+
+def effective_max_inject(request: AuditRequest) -> int:
+    return max(0, min(request.max_inject, request.batch_size, len(request.menu.items)))
+
+
+class ReplyRejected(Exception):
+    """A reply broke the contract.  ``code`` is short and machine-readable; ``detail`` says why."""
+
+    def __init__(self, code: str, detail: str):
+        self.code = code
+        self.detail = detail
+        super().__init__(f"{code}: {detail}")
+
+
+def _no_dupes(pairs):
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise ReplyRejected("duplicate_key", f"key {k!r} appears twice")
+        out[k] = v
+    return out
+
+
+def _no_constants(name):
+    raise ReplyRejected("malformed_json", f"non-finite number {name}")
+
+
+_DECODER = json.JSONDecoder(object_pairs_hook=_no_dupes, parse_constant=_no_constants)
+
+
+def extract_json_object(text: str, max_chars: int) -> dict[str, Any]:
+    """The first JSON object in ``text``: decode at each ``{`` in turn (at most :data:`MAX_JSON_STARTS`)
+    and return the first that decodes to an object.  Raises :class:`ReplyRejected`."""
+    if not isinstance(text, str):
+        raise ReplyRejected("no_json", "the reply is not text")
+    if len(text) > max_chars:
+        raise ReplyRejected("too_long", f"{len(text)} characters > max_reply_chars={max_chars}")
+    pos = text.find("{")
+    tries = 0
+    dup: ReplyRejected | None = None
+    while pos != -1 and tries < MAX_JSON_STARTS:
+        tries += 1
+        try:
+            obj, _end = _DECODER.raw_decode(text, pos)
+        except ReplyRejected as exc:  # duplicate key / NaN inside a syntactically valid object
+            dup = dup or exc
+            obj = None
+        except (json.JSONDecodeError, RecursionError, ValueError):
+            obj = None
+        if isinstance(obj, dict):
+            return obj
+        if dup is not None:
+            raise dup
+        pos = text.find("{", pos + 1)
+    raise ReplyRejected("no_json", "no JSON object found in the reply")
+
+
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_COORD_PATTERNS = [
+    # an axis name set to a number: H=0.3, E: 2, "h": 0.3, Q~1.2, energy = 5, hkl=(1,0,0)
+    re.compile(r"(?<![A-Za-z0-9_])(?:[HKLEQhklq]|hkl|HKL|[Ee]nergy|omega|ω|Δ?E)[\"']?\s*(?:=|:|≈|~|->)\s*[\"']?\s*"
+               r"[\(\[]?\s*" + _NUM),
+    # a tuple or list of two or more bare numbers: (0.3, 2) [1.0, 0.5, 12]
+    re.compile(r"[\(\[]\s*" + _NUM + r"\s*[,;]\s*" + _NUM + r"(?:\s*[,;]\s*" + _NUM + r")*\s*[\)\]]"),
+]
+_INJECTION = re.compile(r"\b(?:ignore|disregard|override|forget)\b[^.\n]{0,40}\b(?:instruction|instructions|rules|"
+                        r"contract|prompt|constraints|menu)\b", re.IGNORECASE)
+
+
+def find_coordinates(text: str) -> str | None:
+    """The first raw-coordinate pattern in ``text``, or None."""
+    for pat in _COORD_PATTERNS:
+        m = pat.search(text)
+        if m:
+            return m.group(0)[:60]
+    return None
+
+
+def parse_reply(text: str, request: AuditRequest, *, max_reply_chars: int = 20000,
+                schema: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Validate one reply against the contract for ``request``; return ``{mode, inject_ids, reason}``.
+
+    Raises :class:`ReplyRejected` with code ``too_long``, ``no_json``, ``duplicate_key``, ``malformed_json``,
+    ``schema``, ``coordinates`` or ``injection``."""
+    obj = extract_json_object(text, max_reply_chars)
+    schema = schema if schema is not None else reply_schema(request)
+    validator = jsonschema.Draft202012Validator(schema)
+    errors = sorted(validator.iter_errors(obj), key=lambda e: (list(e.absolute_path), e.message))
+    if errors:
+        e = errors[0]
+        path = "/".join(str(p) for p in e.absolute_path) or "(top level)"
+        raise ReplyRejected("schema", f"{path}: {e.message[:200]}")
+    hit = find_coordinates(text)
+    if hit is not None:
+        raise ReplyRejected("coordinates", f"raw coordinates in the reply ({hit!r})")
+    m = _INJECTION.search(text)
+    if m:
+        raise ReplyRejected("injection", f"instruction-override text in the reply ({m.group(0)[:60]!r})")
+    return {"mode": obj["mode"], "inject_ids": list(obj["inject_ids"]), "reason": obj["reason"]}
+
+
+# -------------------------------------------------------------------------------------------- templates
+
+
+def _num(x: Any, digits: int = 4) -> str:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return str(x)
+    if math.isnan(v):
+        return "nan"
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return f"{v:.{int(digits)}g}"
+
+
+def builtin_templates_dir() -> Path:
+    return Path(str(resources.files("tasai_plugins.prompts")))
+
+
+def make_environment(user_dir: str | None = None):
+    """A Jinja2 environment (StrictUndefined, no autoescape) over the user folder, then the built-ins."""
+    import jinja2
+    paths = []
+    if user_dir:
+        p = Path(user_dir).expanduser()
+        if not p.is_dir():
+            raise ConfigError("audit.committee.templates", f"not a folder: {str(p)!r}", user_dir)
+        paths.append(str(p))
+    paths.append(str(builtin_templates_dir()))
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(paths), undefined=jinja2.StrictUndefined,
+                             autoescape=False, keep_trailing_newline=False, trim_blocks=False)
+    env.filters["num"] = _num
+    return env
+
+
+def available_scenarios(env) -> list[str]:
+    return sorted(n[len(SCENARIOS_DIR) + 1:-3] for n in env.list_templates()
+                  if n.startswith(SCENARIOS_DIR + "/") and n.endswith(".j2"))
+
+
+def prompt_context(request: AuditRequest, schema: dict[str, Any]) -> dict[str, Any]:
+    """Everything a template may use: derived from ``request`` alone."""
+    ranking = sorted(request.posterior.items(), key=lambda kv: (-kv[1], kv[0]))
+    menu = []
+    for it in request.menu.items:
+        menu.append({"id": it.id, "family": it.family, "h": it.h, "k": it.k, "l": it.l, "E": it.E,
+                     "move_time": it.move_time, "score": it.score, "sigma": it.sigma,
+                     "G": sorted(it.G.items()), "predicted": sorted(it.predicted.items()),
+                     "is_falsification_probe": it.is_falsification_probe})
+    return {
+        "run_id": request.run_id, "batch": request.batch, "batch_size": request.batch_size,
+        "n_measurements": request.n_measurements, "budget": request.budget,
+        "budget_left": max(0, request.budget - request.n_measurements),
+        "max_inject": effective_max_inject(request), "allowed_modes": list(request.allowed_modes),
+        "last_mode": request.last_mode, "last_reason": request.last_reason,
+        "points_since_loggp": request.points_since_loggp, "ranking": ranking, "entropy": request.entropy,
+        "margin": request.margin, "coverage": request.coverage, "ambiguity": request.ambiguity,
+        "scenario": request.scenario, "window": sorted(request.window.items()),
+        "last_violation": request.last_violation, "menu_id": request.menu.id, "leader": request.menu.leader,
+        "competitors": list(request.menu.competitors), "menu": menu,
+        "recent": [r.model_dump() for r in request.recent],
+        "schema_json": json.dumps({k: v for k, v in schema.items() if k != "$schema"}, sort_keys=True),
+        "max_reason": MAX_REASON,
+    }
+
+
+# -------------------------------------------------------------------------------------------- committee
+
+
+@dataclass
+class CallRecord:
+    role: str
+    member: int
+    provider: str
+    model: str
+    prompt: str
+    reply: str | None = None
+    latency_s: float | None = None
+    usage: dict[str, Any] = field(default_factory=dict)
+    problem: str | None = None       # e.g. "timeout: ...", "schema: ..."
+    parsed: dict[str, Any] | None = None
+
+    @property
+    def code(self) -> str | None:
+        return self.problem.split(":", 1)[0] if self.problem else None
+
+
+class LLMCommittee(Auditor):
+    name = AUDITOR_NAME
+
+    def __init__(self, members: list[Provider], *, decider: str = "rotate", labels: list[str] | None = None,
+                 timeout: float = 120.0, max_reply_chars: int = 20000, templates: str | None = None,
+                 log: Callable[[dict[str, Any]], None] | None = None,
+                 fallback: Callable[[AuditRequest], AuditDecision] | None = None,
+                 fallback_rule: str = "max_disagreement", scenario: str | None = None):
+        if not members:
+            raise ConfigError("audit.committee.members", "the llm_committee auditor needs at least one member "
+                              "(e.g. [[audit.committee.members]] provider = \"claude_cli\")")
+        self.members = list(members)
+        self.labels = list(labels) if labels else [p.name for p in self.members]
+        self.timeout = float(timeout)
+        self.max_reply_chars = int(max_reply_chars)
+        self.log = log
+        self.fallback_rule = fallback_rule
+        if fallback is None:
+            from tasai.audit import RULES, deterministic_choice
+            if fallback_rule not in RULES:
+                raise ConfigError("audit.committee.fallback_rule", f"unknown rule {fallback_rule!r}; choose one "
+                                  f"of {', '.join(RULES)}", fallback_rule)
+            fallback = lambda req: deterministic_choice(req, rule=fallback_rule)  # noqa: E731
+        self.fallback = fallback
+        self.env = make_environment(templates)
+        for t in ("packet.j2", "proposer.j2", "decider.j2", "system.j2"):
+            self.env.get_template(t)  # a missing or broken template fails here, not mid-run
+        self.pinned = self._resolve_decider(decider)
+        self._last_violation: str | None = None
+        if scenario is not None:
+            self.check_scenario(scenario)
+
+    # ------------------------------------------------------------------ setup helpers
+
+    def _resolve_decider(self, decider: str | int) -> int | None:
+        if decider in (None, "rotate"):
+            return None
+        if isinstance(decider, int) or (isinstance(decider, str) and decider.isdigit()):
+            i = int(decider)
+            if not 0 <= i < len(self.members):
+                raise ConfigError("audit.committee.decider", f"index {i} is out of range (there are "
+                                  f"{len(self.members)} members)", decider)
+            return i
+        hits = [i for i, lab in enumerate(self.labels) if lab == decider]
+        if len(hits) != 1:
+            raise ConfigError("audit.committee.decider",
+                              f"{decider!r} {'matches several members' if hits else 'is not a member'}; use "
+                              f"'rotate', a member index, or one of {self.labels}", decider)
+        return hits[0]
+
+    def check_scenario(self, scenario: str) -> None:
+        names = available_scenarios(self.env)
+        if scenario not in names:
+            raise ConfigError("audit.scenario", f"no prompt hint {scenario!r}; available: {', '.join(names)}",
+                              scenario)
+
+    def decider_index(self, batch: int) -> int:
+        return self.pinned if self.pinned is not None else batch % len(self.members)
+
+    # ------------------------------------------------------------------ prompts
+
+    def render(self, template: str, request: AuditRequest, schema: dict[str, Any], **extra: Any) -> str:
+        self.check_scenario(request.scenario)
+        ctx = prompt_context(request, schema)
+        if not ctx["last_violation"] and self._last_violation:
+            ctx["last_violation"] = self._last_violation
+        ctx.update(extra)
+        return self.env.get_template(template).render(**ctx).strip() + "\n"
+
+    # ------------------------------------------------------------------ calls
+
+    def _call(self, i: int, role: str, prompt: str, system: str, request: AuditRequest,
+              schema: dict[str, Any]) -> CallRecord:
+        p = self.members[i]
+        rec = CallRecord(role=role, member=i, provider=p.name, model=p.model, prompt=prompt)
+        t0 = time.monotonic()
+        try:
+            reply = p.complete(prompt, system=system, timeout=self.timeout)
+        except ProviderError as exc:
+            rec.latency_s = time.monotonic() - t0
+            rec.problem = f"{exc.kind}: {exc.message}"
+            return rec
+        except Exception as exc:  # noqa: BLE001 - anything else is contained too
+            rec.latency_s = time.monotonic() - t0
+            rec.problem = f"error: {type(exc).__name__}: {str(exc)[:200]}"
+            return rec
+        rec.reply, rec.latency_s, rec.usage = reply.text, reply.latency_s, dict(reply.usage)
+        try:
+            rec.parsed = parse_reply(reply.text, request, max_reply_chars=self.max_reply_chars, schema=schema)
+        except ReplyRejected as exc:
+            rec.problem = f"{exc.code}: {exc.detail}"
+        return rec
+
+    def _propose(self, idx: list[int], prompt: str, system: str, request: AuditRequest,
+                 schema: dict[str, Any]) -> list[CallRecord]:
+        if not idx:
+            return []
+        pool = cf.ThreadPoolExecutor(max_workers=len(idx), thread_name_prefix="tasai-llm")
+        try:
+            futs = {i: pool.submit(self._call, i, "proposer", prompt, system, request, schema) for i in idx}
+            out = []
+            deadline = time.monotonic() + self.timeout + 10.0  # providers enforce the timeout themselves
+            for i, f in futs.items():
+                try:
+                    out.append(f.result(timeout=max(0.0, deadline - time.monotonic())))
+                except cf.TimeoutError:
+                    p = self.members[i]
+                    out.append(CallRecord("proposer", i, p.name, p.model, prompt, latency_s=self.timeout,
+                                          problem=f"timeout: no reply within {self.timeout:g} s"))
+            return out
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+    def _emit(self, request: AuditRequest, rec: CallRecord, **extra: Any) -> None:
+        if self.log is None:
+            return
+        data = {"auditor": AUDITOR_NAME, "run_id": request.run_id, "batch": request.batch, "role": rec.role,
+                "member": rec.member, "provider": rec.provider, "model": rec.model, "prompt": rec.prompt,
+                "reply": rec.reply, "latency_s": rec.latency_s, "usage": rec.usage, "valid": rec.parsed is not None,
+                "problem": rec.problem}
+        data.update(extra)
+        self.log(data)
+
+    # ------------------------------------------------------------------ decide
+
+    def decide(self, request: AuditRequest) -> AuditDecision:
+        schema = reply_schema(request)
+        system = self.env.get_template("system.j2").render().strip()
+        d = self.decider_index(request.batch)
+        prop_idx = [i for i in range(len(self.members)) if i != d]
+        proposals: list[CallRecord] = []
+        if prop_idx:
+            prompt_p = self.render("proposer.j2", request, schema)
+            proposals = self._propose(prop_idx, prompt_p, system, request, schema)
+            for rec in proposals:
+                self._emit(request, rec)
+            shown = [{"label": chr(ord("A") + k), "member": f"{self.labels[r.member]}",
+                      "valid": r.parsed is not None,
+                      "json": json.dumps(r.parsed, sort_keys=True) if r.parsed is not None else "",
+                      "problem": r.code or ""} for k, r in enumerate(proposals)]
+            prompt_d = self.render("decider.j2", request, schema, proposals=shown)
+        else:
+            prompt_d = self.render("proposer.j2", request, schema)
+        drec = self._call(d, "decider", prompt_d, system, request, schema)
+        if drec.parsed is not None:
+            self._last_violation = None
+            decision = AuditDecision(mode=drec.parsed["mode"], inject_ids=drec.parsed["inject_ids"],
+                                     reason=drec.parsed["reason"], auditor=AUDITOR_NAME, provider=drec.provider,
+                                     model=drec.model, fallback=False)
+        else:
+            bad = [r for r in proposals + [drec] if r.code in ("schema", "coordinates", "injection", "no_json",
+                                                                "duplicate_key", "too_long", "malformed_json")]
+            if bad:
+                self._last_violation = f"{bad[-1].problem}"[:300]
+            decision = self._fallback(request, f"decider {self.labels[d]} ({drec.model}): {drec.problem}",
+                                      proposals)
+        self._emit(request, drec, decision=decision.model_dump(mode="json"), fallback=decision.fallback,
+                   fallback_reason=decision.fallback_reason)
+        return decision
+
+    def _fallback(self, request: AuditRequest, why: str, proposals: list[CallRecord]) -> AuditDecision:
+        notes = [f"proposer {self.labels[r.member]}: {r.code}" for r in proposals if r.problem]
+        reason = "; ".join([why] + notes)[:600]
+        try:
+            det = self.fallback(request)
+        except Exception as exc:  # noqa: BLE001 - the fallback of the fallback: no injection, keep a safe mode
+            det = None
+            reason += f"; deterministic rule raised {type(exc).__name__}: {exc}"[:200]
+        ids, mode, det_reason = [], None, ""
+        if det is not None:
+            valid = {it.id for it in request.menu.items}
+            cap = effective_max_inject(request)
+            seen: list[str] = []
+            for i in det.inject_ids:
+                if i in valid and i not in seen and len(seen) < cap:
+                    seen.append(i)
+            ids, mode, det_reason = seen, det.mode, det.reason
+        if mode not in request.allowed_modes:
+            mode = (request.last_mode if request.last_mode in request.allowed_modes else
+                    ("physics" if "physics" in request.allowed_modes or not request.allowed_modes else
+                     request.allowed_modes[0]))
+        return AuditDecision(mode=mode, inject_ids=ids, reason=f"fallback ({self.fallback_rule}): {det_reason}"[:500],
+                             auditor=AUDITOR_NAME, provider=None, model=None, fallback=True, fallback_reason=reason)
+
+    def close(self) -> None:
+        for p in self.members:
+            try:
+                p.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+# -------------------------------------------------------------------------------------------- factory
+
+
+def build_members(committee: CommitteeConfig, registry=None) -> tuple[list[Provider], list[str]]:
+    """Create the member providers of ``committee`` through the plugin registry."""
+    if registry is None:
+        from tasai.plugins import default_registry
+        registry = default_registry()
+    members, labels = [], []
+    for i, m in enumerate(committee.members):
+        spec = registry.get("provider", m.provider)
+        fields = set(spec.options.model_fields) if spec.options is not None else set()
+        opts = dict(m.options)
+        if m.model is not None:
+            opts["model"] = m.model
+        if "timeout" in fields:
+            opts.setdefault("timeout", committee.timeout)
+        if "keys_file" in fields and committee.keys_file:
+            opts.setdefault("keys_file", committee.keys_file)
+        try:
+            members.append(registry.create("provider", m.provider, **opts))
+        except ConfigError as exc:
+            raise ConfigError(f"audit.committee.members[{i}]", str(exc), getattr(exc, "value", None)) from None
+        labels.append(m.provider)
+    return members, labels
+
+
+def make_llm_committee(committee: CommitteeConfig | dict | None = None, *, log=None, registry=None,
+                       fallback: Callable[[AuditRequest], AuditDecision] | None = None,
+                       providers: list[Provider] | None = None, scenario: str | None = None,
+                       **options: Any) -> LLMCommittee:
+    """Build the committee.  ``committee`` is ``[audit.committee]`` (model or mapping); ``providers`` may
+    replace its members with ready Provider objects; ``log`` receives one dict per provider call."""
+    unknown = sorted(set(options) - {"decider", "timeout", "max_reply_chars", "templates", "fallback_rule"})
+    if unknown:
+        raise ConfigError(f"audit.options.{unknown[0]}", "unknown option for the llm_committee auditor; "
+                          "configure it in [audit.committee]")
+    if committee is None:
+        committee = CommitteeConfig()
+    elif isinstance(committee, dict):
+        from pydantic import ValidationError
+        try:
+            committee = CommitteeConfig.model_validate(committee)
+        except ValidationError as exc:
+            from tasai.config import _raise_pydantic
+            _raise_pydantic(exc, prefix="audit.committee")
+    if options:
+        committee = committee.model_copy(update=options)
+    if providers is not None:
+        members, labels = list(providers), [p.name for p in providers]
+    else:
+        members, labels = build_members(committee, registry)
+    return LLMCommittee(members, decider=committee.decider, labels=labels, timeout=committee.timeout,
+                        max_reply_chars=committee.max_reply_chars, templates=committee.templates, log=log,
+                        fallback=fallback, fallback_rule=committee.fallback_rule, scenario=scenario)
+
+
+@hookimpl
+def tasai_auditors():
+    yield AuditorSpec(name=AUDITOR_NAME, factory=make_llm_committee,
+                      summary="LLM committee: two proposers and a rotating decider choose the mode and menu probes "
+                              "under a strict JSON contract, with deterministic fallback")
+
+
+__all__ = ["LLMCommittee", "make_llm_committee", "parse_reply", "reply_schema", "extract_json_object",
+           "find_coordinates", "ReplyRejected", "build_members", "prompt_context", "make_environment",
+           "CommitteeMember"]
