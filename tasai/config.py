@@ -208,6 +208,8 @@ class CommitteeConfig(_Cfg):
     templates: str | None = Field(default=None, description="folder overriding the built-in prompt templates")
     keys_file: str | None = None
     max_reply_chars: int = Field(default=20000, ge=100)
+    fallback_rule: str = Field(default="max_disagreement",
+                               description="deterministic rule (tasai.audit) used when the committee gives no valid answer")
 
 
 class FamilyConfig(_Cfg):
