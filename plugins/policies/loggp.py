@@ -1,2 +1,337 @@
-"""(under construction)"""
-from tasai import hookimpl  # noqa: F401
+"""Log-GP discovery policies: ``loggp`` (bare) and ``enhanced_loggp`` (paper section 3.1, Supplementary S1).
+
+Both regress z = ln(I + eps) with :class:`tasai.gp.LogGP` (per-point noise, Matern-5/2, hyperparameters
+refitted on a schedule, incremental Cholesky and candidate-cache updates in between) and choose from the
+reachable ``ctx.candidates``.  A batch of n picks is chosen sequentially; after each pick the GP
+variance is conditioned on the picked points (and on ``ctx.planned``) -- the exact posterior variance of
+the batch, since a GP's variance does not depend on the unseen values -- so picks spread out.
+
+``loggp`` (bare): score = latent log-space variance; no grid, taper, clamp or exclusion beyond never
+re-proposing a measured or planned candidate.
+
+``enhanced_loggp``, what is adopted:
+
+1. a coarse initial grid of ``grid_points`` (default 25) nodes: the smallest odd n x n checkerboard with
+   enough nodes, in boustrophedon order (rows of constant E, H alternating), truncated, snapped to the
+   nearest reachable candidates (``phase="grid"``);
+2. ranking by the linear-intensity variance of the lognormal posterior,
+   Var(I) = (e^{s^2} - 1) e^{2 mu + s^2} (optionally capped, ``variance_cap``);
+3. consumed-area exclusion: a candidate c is consumed when some measured (or planned) point p has
+   (dH / a_H)^2 + (dE / a_E(c))^2 < 1 with a_E(c) = max(exclusion_e_min, k_sigma * sigma_E(c)), sigma_E(c)
+   the candidate's cached projected Cooper-Nathans resolution, and a_H = ``exclusion_h`` (r.l.u.) or by
+   default ``exclusion_h_fraction`` of the H range (0.03: 0.015 r.l.u. on a 0.5 r.l.u. window, the
+   reference benchmark value; the candidate set carries only the energy resolution, so the Q half-axis is
+   a configured width).  ``exclusion_e_min`` defaults to ``exclusion_e_fraction`` (0.03) of the E range.
+   When fewer eligible candidates than needed remain, the ellipses are halved (at most 4 times) and then
+   only measured/planned candidates are excluded -- recorded in the proposal score, never silent;
+4. a soft 1-D cosine taper on the outer ``taper_fraction`` (10 %) of the energy window,
+   w = 1/2 (1 - cos(pi u / 0.1)) for u < 0.1, mirrored above 0.9 (``taper="energy_h"`` also tapers H);
+5. optional motion term: score / (1 + motion_weight * MoveTime(position -> candidate)) with
+   ``ctx.instrument.move_time``; the position advances along the batch;
+6. optional clamp of the GP input (``clamp="decile"``, the JCNS heuristic of the closed loop, made
+   scale-free): from the decile medians m_0..m_9 of the intensities, the background is m_i of the first
+   i <= 4 whose relative step (m_{i+1} - m_i) / |m_i| exceeds 0.35 (else m_0), tau = bkg + 0.65 (max m - bkg),
+   and the GP sees max(0, min(I, tau) - bkg).  The absolute-step test (>= 0.4 in intensity units) of the
+   reference is dropped because it depends on the intensity scale.  The clamp is computed from the first r
+   points, r the last scheduled refit count, so it changes only when the GP refits.  Off by default.
+
+The policy is a pure function of (data, candidates, planned points): it keeps caches for speed, but a
+fresh instance given the same data reproduces the same choices bit for bit.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from tasai import DiscoveryPolicySpec, hookimpl
+from tasai.gp import LogGP, last_refit
+from tasai.instrument import Position
+from tasai.policy import DiscoveryPolicy, LoopContext, Proposal
+
+from .basic import boustrophedon_nodes, grid_shape, nearest_candidates, proposal, snapped_sequence, taken_mask
+
+
+class _GPOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    epsilon: float | None = Field(default=None, gt=0,
+                                  description="log offset eps in ln(I + eps); None = 10th percentile of I at each refit")
+    refit_every: int = Field(default=25, ge=1, description="refit hyperparameters at least every this many points")
+    refit_growth: float = Field(default=1.25, gt=1.0, le=4.0, description="...or when N has grown by this factor")
+    fit_hyperparameters: bool = Field(default=True, description="False keeps the initial hyperparameters")
+    length_h: float = Field(default=0.2, gt=0, description="initial H length scale (fraction of the window)")
+    length_e: float = Field(default=0.2, gt=0, description="initial E length scale (fraction of the window)")
+
+
+class BareOptions(_GPOptions):
+    pass
+
+
+class EnhancedOptions(_GPOptions):
+    grid_points: int = Field(default=25, ge=0, le=10000, description="coarse checkerboard nodes before active picks")
+    score: Literal["linear_variance", "log_variance"] = "linear_variance"
+    variance_cap: float | None = Field(default=None, gt=0, description="cap sigma_I at this (score <= cap^2)")
+    taper: Literal["energy", "energy_h", "none"] = "energy"
+    taper_fraction: float = Field(default=0.1, gt=0, lt=0.5)
+    exclusion: bool = True
+    exclusion_h: float | None = Field(default=None, gt=0, description="ellipse H half-axis, r.l.u.")
+    exclusion_h_fraction: float = Field(default=0.03, gt=0, le=1, description="...default: this fraction of the H range")
+    exclusion_e_min: float | None = Field(default=None, ge=0, description="floor of the E half-axis, meV")
+    exclusion_e_fraction: float = Field(default=0.03, ge=0, le=1, description="...default: this fraction of the E range")
+    exclusion_k_sigma: float = Field(default=3.0, ge=0, description="E half-axis = max(floor, k * sigma_E)")
+    motion_weight: float = Field(default=0.0, ge=0, description="s in score / (1 + s * MoveTime[s])")
+    clamp: Literal["none", "decile"] = "none"
+
+
+def taper_weight(u: np.ndarray, frac: float = 0.1) -> np.ndarray:
+    """Soft cosine window on [0, 1]: 1/2 (1 - cos(pi u / frac)) for u < frac, mirrored for u > 1 - frac."""
+    u = np.clip(np.asarray(u, float), 0.0, 1.0)
+    w = np.ones_like(u)
+    lo = u < frac
+    hi = u > 1.0 - frac
+    w[lo] = 0.5 * (1.0 - np.cos(np.pi * u[lo] / frac))
+    w[hi] = 0.5 * (1.0 - np.cos(np.pi * (1.0 - u[hi]) / frac))
+    return w
+
+
+def decile_clamp(I: np.ndarray) -> tuple[float, float] | None:
+    """(background, tau) of the scale-free decile heuristic, or None with fewer than 10 points."""
+    I = np.sort(np.asarray(I, float))
+    if len(I) < 10:
+        return None
+    m = np.array([np.median(b) for b in np.array_split(I, 10)])
+    bkg = m[0]
+    for i in range(5):
+        if (m[i + 1] - m[i]) / max(abs(m[i]), 1e-12) > 0.35:
+            bkg = m[i]
+            break
+    tau = bkg + 0.65 * (m.max() - bkg)
+    return float(bkg), float(tau)
+
+
+class LogGPPolicy(DiscoveryPolicy):
+    """The bare Log-GP explorer (also the engine of the enhanced one)."""
+    name = "loggp"
+    OPTIONS = BareOptions
+
+    def __init__(self, **options):
+        self.opt = self.OPTIONS(**options)
+        self.gp: LogGP | None = None
+        self._gp_key = None
+        self.last_info: dict = {}
+
+    # ------------------------------------------------------------------------------------------ GP
+    def _gp_for(self, ctx: LoopContext) -> LogGP:
+        key = (tuple(ctx.cut.h_range), tuple(ctx.cut.e_range))
+        if self.gp is None or key != self._gp_key:
+            o = self.opt
+            self.gp = LogGP(ctx.cut.h_range, ctx.cut.e_range, eps=o.epsilon, growth=o.refit_growth, every=o.refit_every,
+                            fit_hyper=o.fit_hyperparameters, init=(1.0, o.length_h, o.length_e, 1e-3))
+            self._gp_key = key
+        return self.gp
+
+    def gp_inputs(self, ctx: LoopContext):
+        d = ctx.data
+        return d.H, d.E, d.I, d.sigma
+
+    def fitted_cache(self, ctx: LoopContext):
+        gp = self._gp_for(ctx)
+        gp.update(*self.gp_inputs(ctx))
+        return gp, gp.attach(ctx.candidates.H, ctx.candidates.E)
+
+    # ------------------------------------------------------------------------------------------ scoring
+    def base_score(self, ctx: LoopContext, cache, var: np.ndarray) -> np.ndarray:
+        return var
+
+    def eligible(self, ctx: LoopContext, taken: np.ndarray, chosen: list[int], need: int):
+        return ~taken, "measured/planned excluded"
+
+    def active(self, ctx: LoopContext, n: int, taken: np.ndarray, phase_out: list[Proposal]) -> list[Proposal]:
+        if n <= 0:
+            return []
+        c = ctx.candidates
+        gp, cache = self.fitted_cache(ctx)
+        planned_idx = list(nearest_candidates(ctx, [p.H for p in ctx.planned], [p.E for p in ctx.planned])) \
+            if ctx.planned else []
+        fixed = planned_idx + [int(np.flatnonzero((c.H == p.H) & (c.E == p.E))[0]) for p in phase_out
+                               if np.any((c.H == p.H) & (c.E == p.E))]
+        chosen: list[int] = []
+        out: list[Proposal] = []
+        pos = ctx.position
+        for k in range(n):
+            fantasy = fixed + chosen
+            var = cache.conditioned_variance(fantasy) if fantasy else cache.latent()[1]
+            score = self.base_score(ctx, cache, var)
+            score = self.modulate(ctx, score, pos)
+            taken_now = taken.copy()
+            if chosen:
+                taken_now[chosen] = True
+            ok, how = self.eligible(ctx, taken_now, fantasy, n - k)
+            if not ok.any():
+                break
+            s = np.where(ok, score, -np.inf)
+            j = int(np.argmax(s))
+            chosen.append(j)
+            out.append(proposal(ctx, j, float(score[j]), "discovery", self.name))
+            pos = Position(*[float(v) for v in c.hkl[j]], float(c.E[j]))
+            self.last_info = {"exclusion": how, "n_data": len(ctx.data), "n_fit": gp.n_fit, "hyper": gp.hyper.as_dict()}
+        return out
+
+    def modulate(self, ctx: LoopContext, score: np.ndarray, pos: Position) -> np.ndarray:
+        return score
+
+    def suggest(self, ctx: LoopContext, n: int) -> list[Proposal]:
+        if n <= 0 or len(ctx.candidates) == 0:
+            return []
+        taken = taken_mask(ctx)
+        return self.active(ctx, n, taken, [])
+
+    # ------------------------------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        """Informational: the choices are recomputed from the data (a fresh instance reproduces them)."""
+        return {"gp": self.gp.state_dict() if self.gp is not None else None}
+
+    def load_state_dict(self, state: dict) -> None:
+        # nothing to restore: hyperparameters are a deterministic function of data[:r] (r = the last
+        # scheduled refit count) and are recomputed on the first suggest()
+        pass
+
+
+class EnhancedLogGPPolicy(LogGPPolicy):
+    name = "enhanced_loggp"
+    OPTIONS = EnhancedOptions
+
+    def __init__(self, **options):
+        super().__init__(**options)
+        self._grid_key = None
+        self._grid_seq = np.zeros(0, int)
+        self._excl = None   # (cand key, n points seen, H seen, E seen, dmin)
+
+    # ------------------------------------------------------------------------------------------ grid
+    def grid_sequence(self, ctx: LoopContext) -> np.ndarray:
+        c = ctx.candidates
+        key = (len(c), float(c.H.sum()), float(c.E.sum()), tuple(ctx.cut.h_range), tuple(ctx.cut.e_range))
+        if key != self._grid_key:
+            g = self.opt.grid_points
+            if g > 0:
+                n_h, n_e = grid_shape(g, True)
+                Hn, En = boustrophedon_nodes(ctx.cut.h_range, ctx.cut.e_range, n_h, n_e, True, "e_rows")
+                self._grid_seq = snapped_sequence(ctx, Hn[:g], En[:g])
+            else:
+                self._grid_seq = np.zeros(0, int)
+            self._grid_key = key
+        return self._grid_seq
+
+    # ------------------------------------------------------------------------------------------ GP input
+    def gp_inputs(self, ctx: LoopContext):
+        d = ctx.data
+        if self.opt.clamp == "none":
+            return d.H, d.E, d.I, d.sigma
+        r = last_refit(len(d), self.opt.refit_growth, self.opt.refit_every) if self.opt.fit_hyperparameters else len(d)
+        cl = decile_clamp(d.I[:r]) if r >= 10 else None
+        if cl is None:
+            return d.H, d.E, d.I, d.sigma
+        bkg, tau = cl
+        return d.H, d.E, np.maximum(0.0, np.minimum(d.I, tau) - bkg), d.sigma
+
+    # ------------------------------------------------------------------------------------------ scoring
+    def base_score(self, ctx, cache, var):
+        if self.opt.score == "log_variance":
+            return var
+        s = cache.linear_variance(var)
+        if self.opt.variance_cap is not None:
+            s = np.minimum(s, self.opt.variance_cap ** 2)
+        return s
+
+    def taper(self, ctx: LoopContext) -> np.ndarray:
+        c = ctx.candidates
+        if self.opt.taper == "none":
+            return np.ones(len(c))
+        e0, e1 = ctx.cut.e_range
+        w = taper_weight((c.E - e0) / ((e1 - e0) or 1.0), self.opt.taper_fraction)
+        if self.opt.taper == "energy_h":
+            h0, h1 = ctx.cut.h_range
+            w = w * taper_weight((c.H - h0) / ((h1 - h0) or 1.0), self.opt.taper_fraction)
+        return w
+
+    def modulate(self, ctx, score, pos):
+        score = score * self.taper(ctx)
+        if self.opt.motion_weight > 0:
+            c = ctx.candidates
+            mt = np.asarray(ctx.instrument.move_time(pos, c.hkl, c.E), float)
+            score = score / (1.0 + self.opt.motion_weight * mt)
+        return score
+
+    def half_axes(self, ctx: LoopContext) -> tuple[float, np.ndarray]:
+        c = ctx.candidates
+        h0, h1 = ctx.cut.h_range
+        e0, e1 = ctx.cut.e_range
+        ah = self.opt.exclusion_h if self.opt.exclusion_h is not None else self.opt.exclusion_h_fraction * ((h1 - h0) or 1.0)
+        emin = self.opt.exclusion_e_min if self.opt.exclusion_e_min is not None else self.opt.exclusion_e_fraction * (e1 - e0)
+        sig = np.nan_to_num(np.asarray(c.sigma_e, float), nan=0.0)
+        ae = np.maximum(emin, self.opt.exclusion_k_sigma * sig)
+        return float(ah), np.maximum(ae, 1e-12)
+
+    def ellipse_dmin(self, ctx: LoopContext) -> np.ndarray:
+        """Per candidate: min over measured points of the ellipse distance (< 1 = consumed), incremental."""
+        c = ctx.candidates
+        d = ctx.data
+        key = (len(c), float(c.H.sum()), float(c.E.sum()), tuple(ctx.cut.h_range), tuple(ctx.cut.e_range))
+        st = self._excl
+        if st is None or st[0] != key or len(d) < st[1] or not (
+                np.array_equal(d.H[:st[1]], st[2]) and np.array_equal(d.E[:st[1]], st[3])):
+            st = (key, 0, np.zeros(0), np.zeros(0), np.full(len(c), np.inf))
+        dmin = st[4]
+        if len(d) > st[1]:
+            ah, ae = self.half_axes(ctx)
+            dmin = dmin.copy()
+            for i in range(st[1], len(d), 32):
+                dh = (c.H[:, None] - d.H[None, i:i + 32]) / ah
+                de = (c.E[:, None] - d.E[None, i:i + 32]) / ae[:, None]
+                dmin = np.minimum(dmin, np.sqrt((dh * dh + de * de).min(axis=1)))
+        self._excl = (key, len(d), d.H.copy(), d.E.copy(), dmin)
+        return dmin
+
+    def eligible(self, ctx, taken, fantasy, need):
+        free = ~taken
+        if not self.opt.exclusion:
+            return free, "measured/planned excluded"
+        dmin = self.ellipse_dmin(ctx)
+        if fantasy:
+            c = ctx.candidates
+            ah, ae = self.half_axes(ctx)
+            f = np.asarray(fantasy, int)
+            dh = (c.H[:, None] - c.H[None, f]) / ah
+            de = (c.E[:, None] - c.E[None, f]) / ae[:, None]
+            dmin = np.minimum(dmin, np.sqrt((dh * dh + de * de).min(axis=1)))
+        scale = 1.0
+        for _ in range(5):
+            ok = free & (dmin >= scale)
+            if ok.sum() >= min(need, free.sum()) and ok.any():
+                return ok, f"ellipses x{scale:g}"
+            scale *= 0.5
+        return free, "ellipses exhausted: measured/planned excluded"
+
+    def suggest(self, ctx: LoopContext, n: int) -> list[Proposal]:
+        if n <= 0 or len(ctx.candidates) == 0:
+            return []
+        taken = taken_mask(ctx)
+        seq = self.grid_sequence(ctx)
+        out: list[Proposal] = []
+        if len(seq):
+            todo = seq[~taken[seq]][:n]
+            out = [proposal(ctx, int(j), 1.0, "grid", self.name) for j in todo]
+            taken[todo] = True
+        if len(out) < n:
+            out += self.active(ctx, n - len(out), taken, out)
+        return out
+
+
+@hookimpl
+def tasai_discovery_policies():
+    yield DiscoveryPolicySpec(name="loggp", factory=LogGPPolicy, options=BareOptions,
+                              summary="Bare Log-GP: maximum log-space GP variance, no taper/clamp/exclusion")
+    yield DiscoveryPolicySpec(name="enhanced_loggp", factory=EnhancedLogGPPolicy, options=EnhancedOptions,
+                              summary="Enhanced Log-GP: coarse grid, linear-intensity variance, resolution "
+                                      "ellipse exclusion, energy taper, optional motion term and clamp")

@@ -1,0 +1,312 @@
+"""``tasai bench blind``: blind reconstruction (paper Table 1, Figs 2-4, Table S1; notes sections 3.6 and 4.1).
+
+Each method measures a scenario ``budget`` times (one point per suggestion, the same action space for
+every method: the reachable 101 x 101 candidate grid over the scenario window) and the reconstruction
+error of :mod:`tasai.scoring` is checked after every ``check_every`` measurements and at the end.
+
+Truth and noise
+---------------
+* The five analytic scenarios use the ``analytic`` backend models ``blind_*`` through
+  :class:`tasai.observation.ObservationModel` (Lorentzian A gamma / pi / (x^2 + gamma^2) + background,
+  no resolution broadening, as the paper's analytic columns).  They are fixed-Q toys with no real lattice:
+  the cut is Q = (H, 0, 0) and the instrument model is :class:`tasai.tas.TASModel` with
+  ``kinematics = "none"`` (every point reachable, sigma_E = 0, simple motor model).
+* Counting noise: Poisson with 6000 counts per unit intensity (100 counts/s per unit, 60 s), the
+  reference value: counts ~ Poisson(6000 I), I_obs = counts / 6000, sigma = sqrt(max(counts, 1)) / 6000,
+  no systematic floor.  Measurements are simulated directly from the observation model (not through the
+  ``simulated_tas`` driver: the driver adds nothing for kinematics-free toys but a request round trip).
+* The PySpinW rows need the ``pyspinw`` backend presets ``blind_pyspinw_single`` / ``blind_pyspinw_gapped``
+  and Cooper-Nathans broadening; they are reported as "skipped: reason" until those presets exist.
+
+Methods
+-------
+``METHODS`` maps a name to ``fn(scenario, seed, rng, budget) -> list[(H, E, I, sigma)]`` (a
+:class:`Trace`, a list that also carries the per-suggestion planner times).  grid, random and
+enhanced Log-GP are the discovery plugins of this package; physics-only and hybrid are added by the
+controller (rows are "skipped" until then).  Each run uses ``rng = numpy.random.default_rng(seed)`` for
+both the method and the noise.
+"""
+from __future__ import annotations
+
+import inspect
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..scoring import BlindScorer
+from . import BenchOutput
+
+NAME = "blind"
+
+COUNTS_PER_UNIT = 6000.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    model: str                       # analytic backend model
+    params: dict
+    amplitude: float
+    background: float
+    h_range: tuple[float, float]
+    e_range: tuple[float, float]
+
+
+SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
+    Scenario("single_branch", "blind_single_branch", {"J": 5.0, "D": 0.1, "gamma": 0.5}, 1.0, 0.01, (0.0, 0.5), (0.0, 40.0)),
+    Scenario("two_branches", "blind_two_branches", {"J1": 5.0, "J2": 3.0, "D": 0.1, "A2": 0.5, "gamma": 0.5}, 1.0, 0.01,
+             (0.0, 0.5), (0.0, 40.0)),
+    Scenario("weak_signal", "blind_weak_signal", {"J": 5.0, "gamma": 0.5}, 0.1, 0.05, (0.0, 0.5), (0.0, 40.0)),
+    Scenario("sharp_feature", "blind_sharp_feature", {"J": 5.0, "gamma": 0.1}, 1.0, 0.01, (0.0, 0.5), (0.0, 40.0)),
+    Scenario("gap_mode", "blind_gap_mode", {"J": 5.0, "Delta": 2.0, "gamma": 0.5}, 1.0, 0.01, (0.0, 0.5), (0.0, 30.0)),
+)}
+PYSPINW_SCENARIOS = ("pyspinw_single", "pyspinw_gapped")
+
+
+class Protocol(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    budget: int = Field(default=300, ge=5, le=5000, description="measurements per run")
+    threshold: float = Field(default=0.20, gt=0, description="success when the error falls below this")
+    check_every: int = Field(default=5, ge=1, description="error checked every this many measurements")
+    scenarios: list[str] = Field(default_factory=lambda: list(SCENARIOS) + list(PYSPINW_SCENARIOS))
+    methods: list[str] = Field(default_factory=lambda: ["grid", "random", "enhanced_loggp", "physics", "hybrid"])
+    n_h: int = Field(default=101, ge=2, le=1000, description="candidate grid along H")
+    n_e: int = Field(default=101, ge=2, le=1000, description="candidate grid along E")
+    batch_size: int = Field(default=1, ge=1, le=50, description="points per suggestion, the same for all methods")
+    reference_n: int = Field(default=30, ge=2, le=500, description="reference grid n x n of the scorer")
+    loggp_options: dict[str, Any] = Field(default_factory=dict, description="options of enhanced_loggp")
+
+
+# paper Table 1 (success, median measurements-to-threshold, *mean* final error) and Table S1 (ms)
+_T1 = {
+    "single_branch": {"grid": ("5/5", 140, 0.079), "random": ("5/5", 15, 0.122), "enhanced_loggp": ("5/5", 20, 0.433),
+                      "physics": ("5/5", 85, 0.160)},
+    "two_branches": {"grid": ("5/5", 160, 0.087), "random": ("5/5", 35, 0.122), "enhanced_loggp": ("5/5", 20, 0.343),
+                     "physics": ("5/5", 150, 0.137)},
+    "weak_signal": {"grid": ("5/5", 5, 0.034), "random": ("5/5", 5, 0.042), "enhanced_loggp": ("5/5", 5, 0.234),
+                    "physics": ("5/5", 5, 0.074)},
+    "sharp_feature": {"grid": ("5/5", 35, 0.122), "random": ("5/5", 5, 0.152), "enhanced_loggp": ("5/5", 15, 0.271),
+                      "physics": ("5/5", 80, 0.173)},
+    "gap_mode": {"grid": ("5/5", 105, 0.075), "random": ("5/5", 15, 0.076), "enhanced_loggp": ("4/5", 22, 0.303),
+                 "physics": ("1/5", 70, 0.200)},
+    "pyspinw_single": {"grid": ("0/5", None, 0.430), "random": ("0/5", None, 0.571), "enhanced_loggp": ("0/5", None, 0.449),
+                       "physics": ("0/5", None, 0.885)},
+    "pyspinw_gapped": {"grid": ("0/5", None, 0.639), "random": ("0/5", None, 0.562), "enhanced_loggp": ("0/5", None, 0.490),
+                       "physics": ("0/5", None, 0.913)},
+}
+_S1 = {"analytic": {"grid": 0.00028, "random": 0.00959, "enhanced_loggp": 847.8, "physics": 15.98},
+       "pyspinw": {"grid": 0.00081, "random": 0.01658, "enhanced_loggp": 965.9, "physics": 16.03}}
+
+PAPER: dict[str, dict[str, Any]] = {}
+for _sc, _rows in _T1.items():
+    for _m, (_succ, _mtt, _err) in _rows.items():
+        _fam = "pyspinw" if _sc.startswith("pyspinw") else "analytic"
+        PAPER[f"{_sc}/{_m}"] = {"success": _succ, "measurements_to_threshold": _mtt, "final_error": _err,
+                                "ms_per_suggestion": _S1[_fam][_m]}
+
+
+# ---------------------------------------------------------------------------------------------- the world
+class Trace(list):
+    """The (H, E, I, sigma) measurements of one run, with the planner time of each suggestion (ms)."""
+
+    def __init__(self, *a):
+        super().__init__(*a)
+        self.suggest_ms: list[float] = []
+
+
+@dataclass
+class World:
+    """One scenario: truth, candidates, instrument model and the noisy measurement."""
+    scenario: Scenario
+    protocol: Protocol
+    truth: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    cut: Any
+    candidates: Any
+    instrument: Any
+    notes: list[str] = field(default_factory=list)
+
+    def measure(self, H: float, E: float, rng: np.random.Generator) -> tuple[float, float]:
+        lam = max(float(self.truth(np.array([H]), np.array([E]))[0]), 0.0) * COUNTS_PER_UNIT
+        counts = float(rng.poisson(lam))
+        return counts / COUNTS_PER_UNIT, float(np.sqrt(max(counts, 1.0))) / COUNTS_PER_UNIT
+
+
+_REGISTRY = None
+
+
+def _registry():
+    global _REGISTRY
+    if _REGISTRY is None:
+        from ..plugins import default_registry
+        _REGISTRY = default_registry()
+    return _REGISTRY
+
+
+def make_world(name: str, protocol: Protocol) -> World:
+    from ..config import InstrumentConfig, ObservationConfig
+    from ..observation import ObservationModel
+    from ..tas import TASModel
+    from ..window import Cut, grid_candidates
+
+    sc = SCENARIOS[name]
+    model = _registry().create("backend", "analytic", sc.model)
+    obs = ObservationModel(model, ObservationConfig(amplitude=sc.amplitude, background=sc.background,
+                                                    resolution="none", lineshape="lorentzian"))
+    cut = Cut(np.zeros(3), np.array([1.0, 0.0, 0.0]), sc.h_range, sc.e_range)
+    params = dict(sc.params)
+
+    def truth(H, E):
+        return obs.intensity(params, cut.hkl(H), np.asarray(E, float))
+
+    inst = TASModel(InstrumentConfig(kinematics="none", start=(0.0, 0.0, 0.0, 5.0)), cut_direction=cut.direction)
+    cands = grid_candidates(cut, protocol.n_h, protocol.n_e, inst)
+    return World(sc, protocol, truth, cut, cands, inst)
+
+
+def run_policy(world: World, policy, seed: int, rng: np.random.Generator, budget: int, batch: int) -> Trace:
+    """Drive a discovery policy: suggest, measure, append, until ``budget`` points."""
+    from ..instrument import Position
+    from ..policy import Dataset, LoopContext
+
+    data = Dataset.empty()
+    pos = Position(0.0, 0.0, 0.0, 5.0)
+    trace = Trace()
+    while len(data) < budget:
+        ctx = LoopContext(cut=world.cut, data=data, instrument=world.instrument, position=pos, rng=rng,
+                          candidates=world.candidates, count_time=60.0, batch=len(trace.suggest_ms),
+                          budget_left=budget - len(data))
+        t0 = time.perf_counter()
+        props = policy.suggest(ctx, min(batch, budget - len(data)))
+        trace.suggest_ms.append(1e3 * (time.perf_counter() - t0))
+        if not props:
+            break
+        for p in props:
+            I, s = world.measure(p.H, p.E, rng)
+            data.append(p.H, p.hkl, p.E, I, s, 60.0, p.phase)
+            trace.append((p.H, p.E, I, s))
+            pos = Position(*p.hkl, p.E)
+    return trace
+
+
+def _plugin_method(name: str, options_fn: Callable[[Scenario, int], dict]):
+    def method(scenario: str, seed: int, rng: np.random.Generator, budget: int, *, world: World | None = None,
+               batch: int = 1) -> Trace:
+        world = world or make_world(scenario, Protocol())
+        policy = _registry().create("discovery", name, **options_fn(world.scenario, budget, world.protocol))
+        return run_policy(world, policy, seed, rng, budget, batch)
+    method.__name__ = f"method_{name}"
+    return method
+
+
+#: method name -> fn(scenario, seed, rng, budget) -> Trace of (H, E, I, sigma)
+METHODS: dict[str, Callable[..., Trace]] = {
+    # grid sized to the budget: round(sqrt(N))^2 nodes (17 x 17 = 289 at N = 300, as the reference)
+    "grid": _plugin_method("grid", lambda sc, budget, p: {"n_points": budget}),
+    "random": _plugin_method("random", lambda sc, budget, p: {}),
+    "enhanced_loggp": _plugin_method("enhanced_loggp", lambda sc, budget, p: dict(p.loggp_options)),
+}
+#: methods registered elsewhere (the controller), with the reason they are not here yet
+UNAVAILABLE: dict[str, str] = {
+    "physics": "physics-only TAS-AI runs through the controller (not registered in blind.METHODS yet)",
+    "hybrid": "the hybrid loop runs through the controller (not registered in blind.METHODS yet)",
+}
+
+
+def register_method(name: str, fn: Callable[..., Trace]) -> None:
+    """Add a method (e.g. the controller's physics-only and hybrid loops)."""
+    METHODS[name] = fn
+    UNAVAILABLE.pop(name, None)
+
+
+def score_trace(world: World, trace: Trace, protocol: Protocol) -> dict[str, Any]:
+    scorer = BlindScorer(world.truth, world.scenario.h_range, world.scenario.e_range, n=protocol.reference_n)
+    a = np.asarray([t[:3] for t in trace], float).reshape(-1, 3)
+    n = len(a)
+    checks = list(range(protocol.check_every, n + 1, protocol.check_every))
+    if n and (not checks or checks[-1] != n):
+        checks.append(n)
+    errs = [(k, scorer(a[:k, 0], a[:k, 1], a[:k, 2])) for k in checks]
+    mtt = next((k for k, e in errs if e < protocol.threshold), None)
+    ms = trace.suggest_ms
+    return {"success": mtt is not None, "measurements_to_threshold": mtt,
+            "final_error": errs[-1][1] if errs else None,
+            "ms_per_suggestion": float(np.mean(ms)) if ms else None,
+            "ms_per_suggestion_median": float(np.median(ms)) if ms else None,
+            "n_measurements": n, "errors": [[k, round(e, 6)] for k, e in errs]}
+
+
+def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
+    runs: list[dict] = []
+    skipped: dict[str, str] = {}
+    notes = [
+        "analytic rows: analytic backend blind_* models, no resolution broadening, kinematics='none' (fixed-Q toys, "
+        f"Q = (H,0,0)), candidates {protocol.n_h}x{protocol.n_e} over the window, batch {protocol.batch_size} for every method",
+        "scorer: 30x30 reference grid, IDW k=8 p=2 d^2=dH^2+dE^2/100; success = error < threshold at a check "
+        f"(every {protocol.check_every} measurements and at the end)",
+        "paper final_error is the mean over seeds; tasai's column is the median [IQR]",
+    ]
+    for sc in protocol.scenarios:
+        if sc in PYSPINW_SCENARIOS:
+            for m in protocol.methods:
+                skipped[f"{sc}/{m}"] = ("skipped: the pyspinw backend presets blind_pyspinw_single/blind_pyspinw_gapped "
+                                        "with Cooper-Nathans broadening are not available yet")
+            continue
+        if sc not in SCENARIOS:
+            from ..errors import ConfigError
+            raise ConfigError("bench.blind.scenarios", f"unknown scenario {sc!r}; choose from "
+                                                       f"{list(SCENARIOS) + list(PYSPINW_SCENARIOS)}")
+        world = make_world(sc, protocol)
+        for m in protocol.methods:
+            if m not in METHODS:
+                if m in UNAVAILABLE:
+                    skipped[f"{sc}/{m}"] = f"skipped: {UNAVAILABLE[m]}"
+                    continue
+                from ..errors import ConfigError
+                raise ConfigError("bench.blind.methods", f"unknown method {m!r}; choose from "
+                                                         f"{list(METHODS) + list(UNAVAILABLE)}")
+            for seed in seeds:
+                rng = np.random.default_rng(seed)
+                t0 = time.perf_counter()
+                fn = METHODS[m]
+                kw = inspect.signature(fn).parameters
+                extra = {k: v for k, v in (("world", world), ("batch", protocol.batch_size)) if k in kw}
+                trace = fn(sc, seed, rng, protocol.budget, **extra)
+                row = {"policy": f"{sc}/{m}", "scenario": sc, "method": m, "seed": seed}
+                row.update(score_trace(world, trace, protocol))
+                runs.append(row)
+                progress(f"{sc}/{m} seed {seed}: final error {row['final_error']:.3f}, to threshold "
+                         f"{row['measurements_to_threshold']}, {row['ms_per_suggestion']:.2f} ms/suggestion, "
+                         f"{time.perf_counter() - t0:.1f} s")
+    return BenchOutput(runs=runs, noise_model="poisson: counts ~ Poisson(6000 I); I = counts/6000; sigma = "
+                                              "sqrt(max(counts,1))/6000; no systematic floor",
+                       metrics=["measurements_to_threshold", "final_error", "ms_per_suggestion"],
+                       skipped=skipped, notes=notes)
+
+
+def plot(doc: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scen = list(dict.fromkeys(r["scenario"] for r in doc["runs"]))
+    fig, axes = plt.subplots(1, max(1, len(scen)), figsize=(4 * max(1, len(scen)), 3.2), squeeze=False)
+    for ax, sc in zip(axes[0], scen):
+        for m in dict.fromkeys(r["method"] for r in doc["runs"] if r["scenario"] == sc):
+            rows = [r for r in doc["runs"] if r["scenario"] == sc and r["method"] == m]
+            ks = np.array([k for k, _ in rows[0]["errors"]])
+            E = np.array([[e for _, e in r["errors"]] for r in rows if len(r["errors"]) == len(ks)])
+            med = np.median(E, axis=0)
+            ax.plot(ks, med, label=m)
+            ax.fill_between(ks, np.percentile(E, 25, axis=0), np.percentile(E, 75, axis=0), alpha=0.2)
+        ax.axhline(doc["config"]["threshold"], color="k", lw=0.8, ls="--")
+        ax.set_title(sc)
+        ax.set_xlabel("measurements")
+        ax.set_ylabel("reconstruction error")
+        ax.set_ylim(0, 1.2)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
