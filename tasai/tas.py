@@ -413,74 +413,87 @@ class TASModel(InstrumentModel):
 # ---------------------------------------------------------------------------------------------- CN core
 
 
+def _inv2(a, b, d):
+    """Inverse of the symmetric 2x2 [[a, b], [b, d]] (arrays): (ia, ib, id, det)."""
+    det = a * d - b * b
+    return d / det, -b / det, a / det, det
+
+
 def cooper_nathans(ki, kf, q, theta_m, theta_a, two_theta, phi, alpha, beta, eta, eta_s, eta_sv,
                    want_r0: bool = False):
     """Vectorised Cooper-Nathans matrices for N points (all angles in rad, widths as Gaussian sigmas).
 
-    Returns ``(M, var_E, R0)``: ``M`` (N, 4, 4) in (Qx, Qy, E, Qz) with Qx ∥ Q, the projected energy
-    variance (M⁻¹)_EE (N,), and R0 (N,) or None."""
+    Path variables: alpha_0..alpha_3 (horizontal) and beta_0..beta_3 (vertical), collimator weights
+    ``G = diag(1/alpha^2, 1/beta^2)``; mosaic weights for the block rotations ``C x``: mono in plane
+    ``(a0 + a1)/2``, mono tilt ``(b0 - b1)/(2 sin th_M)``, analyser ``(a2 + a3)/2``, ``(b2 - b3)/(2 sin th_A)``.
+    ``W = G + C^T F C`` separates into four 2x2 blocks (mono/analyser x horizontal/vertical), so k_i and k_f
+    are uncorrelated and their covariances follow in closed form from the 2x2 inverses:
+
+    * k_i: longitudinal ``(ki / (2 tan th_M)) (a0 - a1)`` (Bragg's law), transverse ``ki a1``, vertical ``ki b1``;
+    * k_f: longitudinal ``(kf / (2 tan th_A)) (a2 - a3)``, transverse ``kf a2``, vertical ``kf b2``.
+
+    Returns ``(M, var_E, R0)``: ``M`` (N, 4, 4) in (Qx, Qy, E, Qz) with Qx along Q, the projected energy
+    variance (M^-1)_EE (N,), and R0 (N,) or None."""
     n = len(ki)
-    # path variables: 0..3 = alpha_0..alpha_3 (horizontal), 4..7 = beta_0..beta_3 (vertical)
-    G = np.diag(np.concatenate([1 / alpha ** 2, 1 / beta ** 2]))
-    F = np.diag(1 / eta ** 2)                      # mono h, mono v, ana h, ana v
-    C = np.zeros((n, 4, 8))
-    C[:, 0, 0] = C[:, 0, 1] = 0.5                  # mono block rotation in plane
-    C[:, 1, 4] = 0.5 / np.sin(theta_m)             # mono block tilt (vertical)
-    C[:, 1, 5] = -0.5 / np.sin(theta_m)
-    C[:, 2, 2] = C[:, 2, 3] = 0.5                  # analyser block rotation
-    C[:, 3, 6] = 0.5 / np.sin(theta_a)
-    C[:, 3, 7] = -0.5 / np.sin(theta_a)
-    # wave-vector changes: rows = ki_par, ki_perp, ki_z, kf_par, kf_perp, kf_z
-    A = np.zeros((n, 6, 8))
-    A[:, 0, 0] = 0.5 * ki / np.tan(theta_m)        # Bragg: dk = -k cot(theta) dtheta, dtheta = (a1 - a0)/2
-    A[:, 0, 1] = -A[:, 0, 0]
-    A[:, 1, 1] = ki
-    A[:, 2, 5] = ki
-    A[:, 3, 2] = 0.5 * kf / np.tan(theta_a)
-    A[:, 3, 3] = -A[:, 3, 2]
-    A[:, 4, 2] = kf
-    A[:, 5, 6] = kf
-    W = G[None] + np.einsum("nji,jk,nkl->nil", C, F, C)   # G + C^T F C
-    Winv = np.linalg.inv(W)
-    cov_k = A @ Winv @ np.transpose(A, (0, 2, 1))          # (N, 6, 6)
-    # (dki, dkf) -> (dQx, dQy, dQz, dE), Qx along Q; ki at angle -phi, kf at angle -(phi - 2theta) from Q
-    Bq = np.zeros((n, 4, 6))
+    a0, a1, a2, a3 = (1.0 / alpha ** 2)
+    b0, b1, b2, b3 = (1.0 / beta ** 2)
+    fm, fmv, fa, fav = (1.0 / eta ** 2)
+    # horizontal blocks (constant): mono (a0, a1) and analyser (a2, a3)
+    pm = _inv2(a0 + fm / 4, fm / 4, a1 + fm / 4)
+    pa = _inv2(a2 + fa / 4, fa / 4, a3 + fa / 4)
+    # vertical blocks (depend on the Bragg angles)
+    sm2 = fmv / (4 * np.sin(theta_m) ** 2)
+    sa2 = fav / (4 * np.sin(theta_a) ** 2)
+    vm = _inv2(b0 + sm2, -sm2, b1 + sm2)
+    va = _inv2(b2 + sa2, -sa2, b3 + sa2)
+    # k_i covariance (longitudinal, transverse), and k_f
+    gm = ki / (2 * np.tan(theta_m))
+    ki_ll = gm ** 2 * (pm[0] - 2 * pm[1] + pm[2])
+    ki_lt = gm * ki * (pm[1] - pm[2])
+    ki_tt = ki ** 2 * pm[2]
+    ga = kf / (2 * np.tan(theta_a))
+    kf_ll = ga ** 2 * (pa[0] - 2 * pa[1] + pa[2])
+    kf_lt = ga * kf * (pa[0] - pa[1])
+    kf_tt = kf ** 2 * pa[0]
+    var_z = ki ** 2 * vm[2] + kf ** 2 * va[0]
+    # (Qx, Qy, E) rows: Q = k_i - k_f with k_i at angle -phi and k_f at -(phi - 2theta) from Q
     cp, sp = np.cos(phi), np.sin(phi)
     c2, s2 = np.cos(phi - two_theta), np.sin(phi - two_theta)
-    Bq[:, 0, 0], Bq[:, 0, 1], Bq[:, 0, 3], Bq[:, 0, 4] = cp, sp, -c2, -s2
-    Bq[:, 1, 0], Bq[:, 1, 1], Bq[:, 1, 3], Bq[:, 1, 4] = -sp, cp, s2, -c2
-    Bq[:, 2, 2], Bq[:, 2, 5] = 1.0, -1.0
-    Bq[:, 3, 0], Bq[:, 3, 3] = 2 * HBAR2_2M * ki, -2 * HBAR2_2M * kf
-    cov = Bq @ cov_k @ np.transpose(Bq, (0, 2, 1))         # (x, y, z, E)
-    order = [0, 1, 3, 2]                                   # -> (x, y, E, z)
-    cov = cov[:, order][:, :, order]
-    M0 = np.linalg.inv(cov) if want_r0 else None
-    cov[:, 1, 1] += (q * eta_s) ** 2
-    cov[:, 3, 3] += (q * eta_sv) ** 2
-    M = np.linalg.inv(cov)
-    M = 0.5 * (M + np.transpose(M, (0, 2, 1)))
+    Bi = np.empty((n, 3, 2))
+    Bi[:, 0, 0], Bi[:, 0, 1] = cp, sp
+    Bi[:, 1, 0], Bi[:, 1, 1] = -sp, cp
+    Bi[:, 2, 0], Bi[:, 2, 1] = 2 * HBAR2_2M * ki, 0.0
+    Bf = np.empty((n, 3, 2))
+    Bf[:, 0, 0], Bf[:, 0, 1] = -c2, -s2
+    Bf[:, 1, 0], Bf[:, 1, 1] = s2, -c2
+    Bf[:, 2, 0], Bf[:, 2, 1] = -2 * HBAR2_2M * kf, 0.0
+    Ki = np.empty((n, 2, 2))
+    Ki[:, 0, 0], Ki[:, 0, 1], Ki[:, 1, 0], Ki[:, 1, 1] = ki_ll, ki_lt, ki_lt, ki_tt
+    Kf = np.empty((n, 2, 2))
+    Kf[:, 0, 0], Kf[:, 0, 1], Kf[:, 1, 0], Kf[:, 1, 1] = kf_ll, kf_lt, kf_lt, kf_tt
+    cov3 = Bi @ Ki @ np.swapaxes(Bi, 1, 2) + Bf @ Kf @ np.swapaxes(Bf, 1, 2)
+    det0 = np.linalg.det(cov3) * var_z if want_r0 else None
+    cov3[:, 1, 1] += (q * eta_s) ** 2          # sample mosaic: rotation of Q in plane
+    vz = var_z + (q * eta_sv) ** 2             # and out of plane
+    M3 = np.linalg.inv(cov3)
+    M = np.zeros((n, 4, 4))
+    M[:, :3, :3] = 0.5 * (M3 + np.swapaxes(M3, 1, 2))
+    M[:, 3, 3] = 1.0 / vz
     R0 = None
     if want_r0:
-        R0 = _r0(ki, kf, theta_m, theta_a, G, F, C, W, M0, M)
-    return M, cov[:, 2, 2].copy(), R0
-
-
-def _r0(ki, kf, theta_m, theta_a, G, F, C, W, M0, M):
-    rm = ki ** 3 / np.tan(theta_m)
-    ra = kf ** 3 / np.tan(theta_a)
-    r0 = rm * ra * (2 * np.pi) ** 4 / (64 * np.pi ** 2 * np.sin(theta_m) * np.sin(theta_a)) \
-        * np.sqrt(np.linalg.det(F) / np.linalg.det(W))
-    # monitor correction: the monitor sees the monochromator part only (horizontal+vertical mono variables)
-    sel = [0, 1, 4, 5]
-    g = G[np.ix_(sel, sel)]
-    f = F[:2, :2]
-    c = C[:, :2][:, :, sel]
-    wm = g[None] + np.einsum("nji,jk,nkl->nil", c, f, c)
-    rmon = rm * (2 * np.pi) ** 2 / (8 * np.pi * np.sin(theta_m)) * np.sqrt(np.linalg.det(f) / np.linalg.det(wm))
-    r0 = r0 / rmon * ki
-    r0 = r0 / (2 * np.pi) ** 2 * np.sqrt(np.linalg.det(M0))
-    r0 = r0 * kf / ki
-    return np.abs(r0 * np.sqrt(np.linalg.det(M) / np.linalg.det(M0)))
+        detF = fm * fmv * fa * fav
+        detW = pm[3] * pa[3] * vm[3] * va[3]
+        rm = ki ** 3 / np.tan(theta_m)
+        ra = kf ** 3 / np.tan(theta_a)
+        r0 = rm * ra * (2 * np.pi) ** 4 / (64 * np.pi ** 2 * np.sin(theta_m) * np.sin(theta_a)) * np.sqrt(detF / detW)
+        # monitor correction: the monitor sees the monochromator variables (a0, a1, b0, b1) only
+        rmon = rm * (2 * np.pi) ** 2 / (8 * np.pi * np.sin(theta_m)) * np.sqrt(fm * fmv / (pm[3] * vm[3]))
+        r0 = r0 / rmon * ki
+        r0 = r0 / (2 * np.pi) ** 2 / np.sqrt(det0)          # Chesser-Axe: sqrt(det M) before the sample mosaic
+        r0 = r0 * kf / ki
+        det1 = np.linalg.det(cov3) * vz
+        R0 = np.abs(r0 * np.sqrt(det0 / det1))              # sample mosaic: volume-preserving
+    return M, cov3[:, 2, 2].copy(), R0
 
 
 def model_from_config(config: InstrumentConfig, window=None) -> TASModel:
