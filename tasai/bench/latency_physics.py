@@ -5,8 +5,8 @@
   σ_E precomputed as the planner caches it (goal ≤ 1 ms; paper §4.4: "2 ms for intensity calculation");
 * the dispersion alone at 100 points (paper: 0.5 ms);
 * the vectorised Cooper-Nathans resolution (matrix + both energy widths) at 1000 points (goal ≤ 20 ms;
-  the paper gives no number), and for reference the peer rescalculator 2.0.1 NumPy backend on the same
-  points when it is installed.
+  the paper gives no number) and the reachability mask (goal ≤ 1 ms); with ``rows(peer=True)`` also the
+  peer rescalculator 2.0.1 NumPy backend on the same points, for reference.
 
 Each row: ``{"component", "ms" (median), "p90", "goal_ms", "paper_ms", "repeats"}``; a component that
 cannot run has ``ms = None`` and ``skipped`` naming the reason.  Timings use one BLAS thread (set by
@@ -48,7 +48,8 @@ def _row(component, fn, repeats, goal, paper, **extra):
             "repeats": repeats, **extra}
 
 
-def rows() -> list[dict]:
+def rows(peer: bool = False) -> list[dict]:
+    """The timing rows; ``peer=True`` adds rescalculator's CN on the same points (informational, no goal)."""
     from ..config import builtin_config, validate_config
     from ..observation import ObservationModel
     from ..plugins import default_registry
@@ -69,7 +70,7 @@ def rows() -> list[dict]:
         skip = (f"skipped: the pilot truth backend {getattr(truth, 'backend', None)!r} is not installed "
                 f"(backends: {', '.join(have)})")
     if skip:
-        for comp, goal, paper in (("intensity, 1000 points (analytic AFM, broadened)", 1.0, 2.0),
+        for comp, goal, paper in (("intensity", 1.0, 2.0),
                                   ("dispersion, 100 points", 0.5, 0.5)):
             out.append({"component": comp, "ms": None, "p90": None, "goal_ms": goal, "paper_ms": paper,
                         "skipped": skip})
@@ -79,13 +80,14 @@ def rows() -> list[dict]:
         params = obs.full_params(truth.params)
         sig = tas.sigma_e(hkl, E)
         phys = {k: params[k] for k in fwd.param_names}
-        out.append(_row(f"intensity, {len(E)} points (analytic AFM, broadened)",
-                        lambda: obs.intensity(params, hkl, E, sigma_e=sig), 50, 1.0, 2.0))
+        out.append(_row("intensity", lambda: obs.intensity(params, hkl, E, sigma_e=sig), 50, 1.0, 2.0,
+                        detail=f"{len(E)} points, analytic {truth.model}, CN-broadened line shapes"))
         out.append(_row("dispersion, 100 points", lambda: fwd.modes(phys, hkl[:100]), 100, 0.5, 0.5))
 
     out.append(_row(f"Cooper-Nathans resolution, {len(E)} points", lambda: tas.resolution(hkl, E), 30, 20.0, None))
-    out.append(_row(f"reachability mask, {len(E)} points", lambda: tas.reachable_mask(hkl, E), 50, None, None))
-
+    out.append(_row(f"reachability mask, {len(E)} points", lambda: tas.reachable_mask(hkl, E), 50, 1.0, None))
+    if not peer:
+        return out
     try:
         import rescalculator  # noqa: F401
         from lattice_calculator import Lattice
@@ -109,5 +111,5 @@ def rows() -> list[dict]:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    for r in rows():
-        print(r)
+    for r in rows(peer=True):
+        print(r)  # python -m tasai.bench.latency_physics  (adds the peer row)
