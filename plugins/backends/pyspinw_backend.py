@@ -45,7 +45,8 @@ Conventions
   factor, form factor or resolution: tasai's ObservationModel adds them.
 * Goldstone modes: ``omega_floor`` (meV, default 0) scales each weight by min(1, omega/omega_floor), i.e.
   the weight's 1/omega is capped at 1/omega_floor; the ``afm_square`` preset sets it from the parameters
-  exactly as the analytic model (v q_res/2), so both backends agree at Goldstone points too.
+  exactly as the analytic model (v q_res/2), so both backends agree at Goldstone points too; the chain
+  presets use the same rule for their cone (v = 4 pi S J1, floor 2 pi S J1 q_res, q_res = 0.01 r.l.u.).
 
 Performance: one Hamiltonian is built per distinct parameter set and kept in an LRU cache
 (``cache_size``); q points go to the Rust core in one vectorised call.
@@ -296,6 +297,12 @@ def _fm_square_stable(p):
     return None
 
 
+def _chain_floor(q_res: float):
+    def floor(p):  # gapless cone omega ~ 2SJ |2 pi q| near k: v = 4 pi S J1, floor v q_res / 2 (S = 1)
+        return 2 * np.pi * 1.0 * max(p["J1"], 0.0) * q_res
+    return floor
+
+
 def _chain_stable(p):
     if p["J1"] <= 0:
         return "J1", f"J1 = {p['J1']} <= 0: the k = (1/2, 0, 0) chain needs antiferromagnetic J1 > 0"
@@ -314,7 +321,7 @@ class PySpinWOptions(BaseModel):
     lattice: tuple[float, float, float] | None = Field(
         default=None, description="fm_square/afm_square presets: a, b, c (A); default 4, 4, 10")
     q_res: float | None = Field(default=None, gt=0, le=0.5,
-                                description="afm_square preset: Goldstone regularisation radius (r.l.u.), 0.01")
+                                description="afm_square and chain presets: Goldstone regularisation radius (r.l.u.), 0.01")
     cache_size: int = Field(default=64, ge=1, le=100000, description="Hamiltonians kept (LRU)")
 
 
@@ -494,12 +501,13 @@ def make(model: str, description=None, lattice=None, q_res=None, cache_size: int
         return PySpinWModel(parse_description(_square(True, lattice)), model, cache_size, stability=stable,
                             floor=floor, conventions="as analytic afm_square (J > 0 AFM, D(2S-1), weight S_perp "
                                                      "per spin, Goldstone floor v q_res/2), 2x2 DirectSupercell")
-    if lattice is not None or q_res is not None:
-        raise ConfigError("backend_options", f"preset {model!r} takes no lattice / q_res options")
+    if lattice is not None:
+        raise ConfigError("backend_options.lattice", f"preset {model!r} has its own lattice (3 x 3 x 6 A)")
     return PySpinWModel(parse_description(_chain(model.endswith("gapped"))), model, cache_size,
-                        stability=_chain_stable,
+                        stability=_chain_stable, floor=_chain_floor(0.01 if q_res is None else float(q_res)),
                         conventions="AFM chain along a (3x3x6 A, S = 1, k = (1/2,0,0)), J1 > 0 AFM, D easy axis "
-                                    "c with gap convention D(2S-1); weight S_perp per spin")
+                                    "c with gap convention D(2S-1); weight S_perp per spin, Goldstone floor "
+                                    "2 pi S J1 q_res")
 
 
 @hookimpl

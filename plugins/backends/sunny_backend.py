@@ -40,7 +40,7 @@ from tasai import BackendSpec, hookimpl
 from tasai.backend import ForwardModel, Modes, as_hkl
 from tasai.errors import ConfigError, MissingDependencyError
 
-from .pyspinw_backend import (PRESETS, Description, _afm_square_extra, _chain, _chain_stable, _fm_square_stable,
+from .pyspinw_backend import (PRESETS, Description, _afm_square_extra, _chain, _chain_floor, _chain_stable, _fm_square_stable,
                               _square, parse_description)
 
 INSTALL_HINT = ("install the extra with `pip install 'tasai[sunny]'` (juliacall), a Julia >= 1.10 that "
@@ -236,7 +236,8 @@ def resolve(model: str, description=None, lattice=None, q_res=None):
     if model == "afm_square":
         stable, floor = _afm_square_extra(0.01 if q_res is None else float(q_res))
         return parse_description(_square(True, lattice)), stable, floor
-    return parse_description(_chain(model.endswith("gapped"))), _chain_stable, None
+    return (parse_description(_chain(model.endswith("gapped"))), _chain_stable,
+            _chain_floor(0.01 if q_res is None else float(q_res)))
 
 
 def make(model: str, description=None, lattice=None, q_res=None, cache_size: int = 64) -> SunnyModel:
