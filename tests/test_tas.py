@@ -245,3 +245,28 @@ def test_bad_config_errors():
         TASModel(InstrumentConfig(limits={"a7": (0.0, 1.0)}))
     with pytest.raises(ConfigError, match="speeds"):
         TASModel(InstrumentConfig(motors=MotorConfig(model="angles", speeds={"a1": 1.0})))
+
+
+def test_vectorised_motor_paths_match_the_per_leg_loop():
+    from tasai.instrument import InstrumentModel
+    rng = np.random.default_rng(3)
+    H = rng.uniform(0.5, 1.7, 25)
+    E = rng.uniform(0.5, 12, 25)
+    hkl = np.c_[H, H, 0 * H]
+    for model in ("simple", "angles"):
+        m = TASModel(InstrumentConfig(motors=MotorConfig(model=model, accel={"a3": 2.0})), cut_direction=(1, 1, 0))
+        start = Position(0.5, 0.5, 0.0, 5.0)
+        fast = m.path_move_times(start, hkl, E)
+        slow = InstrumentModel.path_move_times(m, start, hkl, E)  # the kernel's reference loop
+        np.testing.assert_allclose(fast, slow, rtol=1e-12)
+        one = np.array([m.move_time(start, hkl[i:i + 1], E[i:i + 1])[0] for i in range(5)])
+        np.testing.assert_allclose(m.move_time(start, hkl[:5], E[:5]), one, rtol=1e-12)
+
+
+def test_resolution_nan_outside_motor_limits():
+    lim = {**InstrumentConfig().limits, "a4": (-40.0, 40.0)}
+    m = TASModel(InstrumentConfig(limits=lim))
+    res = m.resolution(np.array([[1.0, 1.0, 0], [0.6, 0.6, 0]]), [5.0, 5.0])
+    assert res.ok.tolist() == [False, True]
+    assert np.isnan(res.fwhm_e_projected[0]) and np.isfinite(res.fwhm_e_projected[1])
+    assert np.isnan(m.sigma_e(np.array([[1.0, 1.0, 0]]), [5.0])[0])
