@@ -126,7 +126,7 @@ class Controller:
         if instrument is None:
             spec = self.reg.get("instrument", cfg.instrument.driver)
             driver = _call_factory(spec.factory, cfg.instrument, observation=cfg.observation, seed=cfg.run.seed,
-                                   registry=self.reg)
+                                   registry=self.reg, window=cfg.window)
             instrument = self._wrap_bus(driver)
         self.instrument = instrument
         self.model = instrument.model
