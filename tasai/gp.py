@@ -15,7 +15,9 @@ hyperparameter fit).  Inputs are normalised to the unit box of the window, x = (
 so every point keeps *its own* noise variance (the reference implementation dropped it); ``tau2`` is a
 small learned excess ("model") noise shared by all points.  ``theta = ln(s2, l_H, l_E, tau2)`` is found
 by maximising the marginal likelihood with L-BFGS-B (analytic gradient, bounded, two deterministic
-starts; no random restarts, so a fit is a pure function of the data).
+starts; no random restarts, so a fit is a pure function of the data).  Above ``fit_max`` (200) points the
+likelihood is evaluated on an evenly strided subsample of the points being fitted (the hyperparameters are
+global; the GP itself always conditions on every point), which bounds a refit to about 0.1-0.3 s.
 
 Refit schedule and incremental updates
 --------------------------------------
@@ -133,7 +135,7 @@ class LogGP:
 
     def __init__(self, h_range, e_range, eps: float | None = None, *, growth: float = 1.25, every: int = 25,
                  min_fit: int = 5, bounds=DEFAULT_BOUNDS, jitter: float = 1e-8, chunk: int = 2048,
-                 fit_hyper: bool = True, init=(1.0, 0.2, 0.2, 1e-3), maxiter: int = 100):
+                 fit_hyper: bool = True, init=(1.0, 0.2, 0.2, 1e-3), maxiter: int = 100, fit_max: int = 200):
         self.h0, self.h1 = float(h_range[0]), float(h_range[1])
         self.e0, self.e1 = float(e_range[0]), float(e_range[1])
         if eps is not None and not eps > 0:
@@ -146,6 +148,7 @@ class LogGP:
         self.fit_hyper = bool(fit_hyper)
         self.init = np.asarray(init, float)
         self.maxiter = int(maxiter)
+        self.fit_max = int(fit_max)
         self.caches: list[CandidateCache] = []
         self.reset()
 
@@ -238,6 +241,10 @@ class LogGP:
         theta = np.log(self.init.copy())
         if self.fit_hyper and len(I) >= self.min_fit:
             X = self.normalise(H, E)
+            if len(y) > self.fit_max:
+                # hyperparameters are global: fit them on an evenly strided, deterministic subsample
+                sel = np.unique(np.linspace(0, len(y) - 1, self.fit_max).round().astype(int))
+                X, y, sz2 = X[sel], y[sel], sz2[sel]
             D2h = (X[:, None, 0] - X[None, :, 0]) ** 2
             D2e = (X[:, None, 1] - X[None, :, 1]) ** 2
             lo, hi = self.log_bounds[:, 0], self.log_bounds[:, 1]

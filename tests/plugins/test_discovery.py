@@ -1,0 +1,200 @@
+"""Discovery policies: grid, random, bare and enhanced Log-GP."""
+import numpy as np
+import pytest
+
+from tasai.config import InstrumentConfig
+from tasai.errors import UsageError
+from tasai.instrument import Position
+from tasai.plugins import Registry, get_plugin_manager
+from tasai.policy import Dataset, LoopContext, Proposal
+from tasai.tas import TASModel
+from tasai.window import Cut, grid_candidates
+from tasai_plugins.policies.basic import boustrophedon_nodes, grid_shape
+from tasai_plugins.policies.loggp import EnhancedLogGPPolicy, decile_clamp, taper_weight
+
+POLICIES = ("grid", "random", "loggp", "enhanced_loggp")
+
+
+@pytest.fixture(scope="module")
+def reg():
+    return Registry(get_plugin_manager(load_entrypoints=False))
+
+
+@pytest.fixture(scope="module")
+def world():
+    cut = Cut(np.zeros(3), np.array([1.0, 0, 0]), (0.0, 0.5), (0.0, 40.0))
+    inst = TASModel(InstrumentConfig(kinematics="none"), cut_direction=cut.direction)
+    cands = grid_candidates(cut, 31, 41, inst)
+    return cut, inst, cands
+
+
+def truth(H, E):
+    return 0.01 + 0.5 / np.pi / ((E - 10 * (1 - np.cos(2 * np.pi * H)) - 0.1) ** 2 + 0.25)
+
+
+def ctx_for(world, data, rng, planned=()):
+    cut, inst, cands = world
+    return LoopContext(cut=cut, data=data, instrument=inst, position=Position(0, 0, 0, 5.0), rng=rng,
+                       candidates=cands, count_time=60.0, planned=list(planned))
+
+
+def measure(data, p, rng):
+    c = rng.poisson(truth(p.H, p.E) * 6000)
+    data.append(p.H, p.hkl, p.E, c / 6000, np.sqrt(max(c, 1)) / 6000, 60.0, p.phase)
+
+
+def drive(world, policy, n, seed, batch=1):
+    rng = np.random.default_rng(seed)
+    data = Dataset.empty()
+    props = []
+    while len(data) < n:
+        ps = policy.suggest(ctx_for(world, data, rng), min(batch, n - len(data)))
+        assert ps
+        for p in ps:
+            props.append(p)
+            measure(data, p, rng)
+    return data, props
+
+
+def test_registered_with_options(reg):
+    for name in POLICIES:
+        assert reg.get("discovery", name).options is not None
+    with pytest.raises(UsageError, match="taper"):
+        reg.create("discovery", "enhanced_loggp", taper="sideways")
+    with pytest.raises(UsageError, match="grid_points"):
+        reg.create("discovery", "enhanced_loggp", grid_points=-1)
+    with pytest.raises(UsageError):
+        reg.create("discovery", "loggp", taper="energy")   # the bare variant has no taper option
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_inside_candidates_no_repeats_deterministic(reg, world, name):
+    _, _, cands = world
+    d1, p1 = drive(world, reg.create("discovery", name), 45, seed=3, batch=3)
+    d2, p2 = drive(world, reg.create("discovery", name), 45, seed=3, batch=3)
+    keys = {(h, e) for h, e in zip(cands.H, cands.E)}
+    assert all((p.H, p.E) in keys for p in p1)
+    assert len({(p.H, p.E) for p in p1}) == len(p1)            # never re-measures a candidate
+    assert [(p.H, p.E) for p in p1] == [(p.H, p.E) for p in p2]
+    assert all(p.policy == name for p in p1)
+    assert all(p.phase in ("grid", "discovery") for p in p1)
+
+
+@pytest.mark.parametrize("name", ("loggp", "enhanced_loggp"))
+def test_fresh_instance_reproduces_choices(reg, world, name):
+    """Resume: a new policy given the same data makes the same choice as the one that ran all along."""
+    pol = reg.create("discovery", name)
+    data, _ = drive(world, pol, 40, seed=1)
+    rng_a, rng_b = np.random.default_rng(9), np.random.default_rng(9)
+    a = pol.suggest(ctx_for(world, data, rng_a), 4)
+    fresh = reg.create("discovery", name)
+    fresh.load_state_dict(pol.state_dict())
+    b = fresh.suggest(ctx_for(world, data, rng_b), 4)
+    assert [(p.H, p.E, p.score) for p in a] == [(p.H, p.E, p.score) for p in b]
+
+
+def test_random_uses_ctx_rng(reg, world):
+    pol = reg.create("discovery", "random")
+    a = pol.suggest(ctx_for(world, Dataset.empty(), np.random.default_rng(0)), 5)
+    b = pol.suggest(ctx_for(world, Dataset.empty(), np.random.default_rng(0)), 5)
+    c = pol.suggest(ctx_for(world, Dataset.empty(), np.random.default_rng(1)), 5)
+    assert [(p.H, p.E) for p in a] == [(p.H, p.E) for p in b] != [(p.H, p.E) for p in c]
+
+
+def test_planned_points_are_avoided(reg, world):
+    _, _, cands = world
+    pol = reg.create("discovery", "grid", n_points=9)
+    first = pol.suggest(ctx_for(world, Dataset.empty(), np.random.default_rng(0)), 3)
+    nxt = pol.suggest(ctx_for(world, Dataset.empty(), np.random.default_rng(0), planned=first), 3)
+    assert not {(p.H, p.E) for p in first} & {(p.H, p.E) for p in nxt}
+
+
+def test_boustrophedon_checkerboard():
+    assert grid_shape(25, True) == (7, 7) and grid_shape(26, True) == (9, 9) and grid_shape(300, False) == (17, 17)
+    H, E = boustrophedon_nodes((0, 1), (0, 2), 3, 3, True)
+    # rows of constant E, alternating H direction, (i + j) even only
+    assert list(zip(H, E)) == [(0, 0), (1, 0), (0.5, 1), (0, 2), (1, 2)]
+    H, E = boustrophedon_nodes((0, 1), (0, 1), 3, 2, False)
+    assert list(H) == [0, 0.5, 1, 1, 0.5, 0]
+
+
+def test_grid_policy_order_then_maximin(reg, world):
+    pol = reg.create("discovery", "grid", n_points=4)
+    data, props = drive(world, pol, 6, seed=0)
+    assert [(p.H, p.E) for p in props[:4]] == [(0.0, 0.0), (0.5, 0.0), (0.5, 40.0), (0.0, 40.0)]
+    assert all(p.phase == "grid" for p in props)
+    # maximin fill after the 4 corners: the centre of the window first
+    assert (props[4].H, props[4].E) == (0.25, 20.0)
+
+
+def test_taper_values():
+    u = np.array([0.0, 0.05, 0.1, 0.5, 0.9, 0.95, 1.0, 0.025])
+    w = taper_weight(u, 0.1)
+    np.testing.assert_allclose(w[:7], [0, 0.5, 1, 1, 1, 0.5, 0], atol=1e-12)
+    assert w[7] == pytest.approx(0.5 * (1 - np.cos(np.pi * 0.25)))
+
+
+def test_enhanced_grid_phase_then_active(reg, world):
+    pol = reg.create("discovery", "enhanced_loggp", grid_points=25)
+    data, props = drive(world, pol, 30, seed=0)
+    assert [p.phase for p in props] == ["grid"] * 25 + ["discovery"] * 5
+    # active picks avoid the tapered edges: w(E) = 0 at both energy limits
+    assert all(0 < p.E < 40 for p in props[25:])
+
+
+def test_ellipse_exclusion_uses_candidate_resolution(world):
+    cut, inst, cands = world
+    c2 = cands.subset(np.arange(len(cands)))
+    c2.sigma_e = np.where(c2.H < 0.25, 2.0, 0.0)   # 6 meV half-axis on the left, the 1.2 meV floor on the right
+    pol = EnhancedLogGPPolicy(grid_points=0)
+    data = Dataset.empty()
+    for h, e in [(0.1, 20.0), (0.4, 20.0)]:
+        data.append(h, cut.hkl([h])[0], e, 0.2, 0.01, 60.0, "discovery")
+    ctx = LoopContext(cut=cut, data=data, instrument=inst, position=Position(0, 0, 0, 5), rng=np.random.default_rng(0),
+                      candidates=c2, count_time=60.0)
+    d = pol.ellipse_dmin(ctx)
+    def at(h, e):
+        return d[np.flatnonzero(np.isclose(c2.H, h) & np.isclose(c2.E, e))[0]]
+    assert at(0.1, 25.0) < 1 and at(0.1, 27.0) > 1                 # |dE| 5 < 6 consumed, 7 > 6 free
+    assert at(0.4, 21.0) < 1 and at(0.4, 22.0) > 1                 # floor 0.03 * 40 = 1.2 meV
+    assert at(0.1 + 1 / 60, 20.0) > 1 and at(0.1, 20.0) == 0   # H half-axis 0.03 * 0.5 = 0.015 < spacing 1/60
+    ok, how = pol.eligible(ctx, np.zeros(len(c2), bool), [], 1)
+    assert not ok[np.flatnonzero(np.isclose(c2.H, 0.1) & np.isclose(c2.E, 24.0))[0]]
+    props = pol.suggest(ctx, 6)
+    for p in props:
+        for h, e in [(0.1, 20.0), (0.4, 20.0)]:
+            ae = 6.0 if p.H < 0.25 else 1.2
+            assert ((p.H - h) / 0.015) ** 2 + ((p.E - e) / ae) ** 2 >= 1
+
+
+def test_bare_loggp_has_no_taper(reg, world):
+    """Bare Log-GP with data in the interior goes for the edges/corners the taper would suppress."""
+    pol = reg.create("discovery", "loggp")
+    rng = np.random.default_rng(0)
+    data = Dataset.empty()
+    cut = world[0]
+    for h in (0.15, 0.25, 0.35):
+        for e in (10.0, 20.0, 30.0):
+            data.append(h, cut.hkl([h])[0], e, 0.05, 0.005, 60.0, "grid")
+    p = pol.suggest(ctx_for(world, data, rng), 1)[0]
+    assert p.E in (0.0, 40.0) or p.H in (0.0, 0.5)
+
+
+def test_motion_term_prefers_nearby(reg, world):
+    far = reg.create("discovery", "enhanced_loggp", grid_points=0)
+    near = reg.create("discovery", "enhanced_loggp", grid_points=0, motion_weight=5.0)
+    data, _ = drive(world, reg.create("discovery", "grid", n_points=16), 16, seed=0)
+    rng = np.random.default_rng(0)
+    ctx = ctx_for(world, data, rng)
+    ctx.position = Position(0.5, 0, 0, 38.0)
+    pf, pn = far.suggest(ctx, 1)[0], near.suggest(ctx, 1)[0]
+    mt = lambda p: world[1].move_time(ctx.position, np.array([p.hkl]), np.array([p.E]))[0]
+    assert mt(pn) <= mt(pf)
+
+
+def test_decile_clamp():
+    assert decile_clamp(np.ones(5)) is None
+    I = np.r_[np.full(80, 0.01), np.linspace(0.1, 1.0, 20)]
+    bkg, tau = decile_clamp(I)
+    assert bkg == pytest.approx(0.01)
+    assert 0.01 < tau < 1.0
