@@ -3,7 +3,9 @@
 For every candidate x and every *live* model m (posterior weight > ``live_threshold``), at m's current fit:
 
 * refinement information (Laplace):  R_m(x) = ½ ln(1 + g_mᵀ Σ_m g_m / σ_m²), with g_m = dI_m/dθ at the
-  fit, Σ_m the fit covariance (Laplace or escalated MCMC) and σ_m the predicted measurement uncertainty
+  fit, Σ_m the fit's planning covariance (the escalated MCMC covariance, else the joint Laplace inverse,
+  which keeps the correlated width of a parameter pinned at a bound - treating it as known would hide
+  exactly the direction that needs data) and σ_m the predicted measurement uncertainty
   at the predicted intensity I_m(x) for the count time (``tasai.noise.predict_sigma`` with the run's
   noise model);
 * model contrast (falsification value):  G_c(x) = (I_L - I_c)² / (2 σ_Lc²) between the leader L and each
@@ -123,7 +125,7 @@ class InfoRatePolicy(RefinementPolicy):
             f = st.fits[n]
             if f.free:
                 G = st.gradient(n, c.hkl, c.E, c.sigma_e)
-                Lc = _sqrt_psd(np.asarray(f.cov, float))
+                Lc = _sqrt_psd(f.planning_cov() if hasattr(f, "planning_cov") else np.asarray(f.cov, float))
                 A = (G @ Lc) / s[:, None]
                 As[n] = A
                 refine += w * 0.5 * np.log1p(np.einsum("ij,ij->i", A, A))

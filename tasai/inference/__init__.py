@@ -164,6 +164,12 @@ class FitResult:
     needs_escalation: bool = False
     mcmc: dict[str, Any] | None = None
     ms: float = 0.0
+    #: covariance for planning: the MCMC covariance when escalated, else the joint Laplace inverse that keeps
+    #: pinned parameters' correlated width (``cov`` itself excludes them, see :mod:`tasai.inference.laplace`)
+    cov_plan: np.ndarray | None = None
+
+    def planning_cov(self) -> np.ndarray:
+        return np.asarray(self.cov if self.cov_plan is None else self.cov_plan, float)
 
     def interval(self, name: str, level: float = 0.90) -> tuple[float, float]:
         """Central credible interval of one parameter: MCMC quantiles when escalated (5/95 % at 0.90),
@@ -181,6 +187,8 @@ class FitResult:
              "aic": _fin(self.aic), "at_bounds": list(self.at_bounds), "method": self.method,
              "success": bool(self.success), "nfev": int(self.nfev), "needs_escalation": bool(self.needs_escalation),
              "ms": float(self.ms)}
+        if self.cov_plan is not None:
+            d["cov_plan"] = np.asarray(self.cov_plan).tolist()
         if self.mcmc is not None:
             d["mcmc"] = {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v) for k, v in self.mcmc.items()}
         return d
@@ -198,7 +206,9 @@ class FitResult:
                    chi2=inf(d["chi2"]), n=int(d["n"]), redchi=inf(d["redchi"]), aic=inf(d["aic"]),
                    at_bounds=list(d["at_bounds"]), method=d.get("method", "laplace"),
                    success=bool(d.get("success", True)), nfev=int(d.get("nfev", 0)),
-                   needs_escalation=bool(d.get("needs_escalation", False)), mcmc=mc, ms=float(d.get("ms", 0.0)))
+                   needs_escalation=bool(d.get("needs_escalation", False)), mcmc=mc, ms=float(d.get("ms", 0.0)),
+                   cov_plan=(np.asarray(d["cov_plan"], float).reshape(len(free), len(free))
+                             if d.get("cov_plan") is not None else None))
 
 
 def _fin(x: float):
@@ -218,6 +228,7 @@ class InferenceState:
         self.leader = order[0]
         self.runner_up = order[1] if len(order) > 1 else None
         self.evidence_ratio = W.evidence_ratio(self.aic, self.priors, self.leader, self.runner_up)
+        self.log_evidence_ratio = W.log_evidence_ratio(self.aic, self.priors, self.leader, self.runner_up)
         self.entropy = W.entropy(self.posterior)
         self.margin = W.margin(self.posterior)
         self.n = max((f.n for f in fits.values()), default=0)
@@ -252,6 +263,7 @@ class InferenceState:
         return {"fits": {n: f.to_dict() for n, f in self.fits.items()}, "posterior": dict(self.posterior),
                 "aic": {n: _fin(a) for n, a in self.aic.items()}, "leader": self.leader,
                 "runner_up": self.runner_up, "evidence_ratio": float(self.evidence_ratio),
+                "log_evidence_ratio": _fin(self.log_evidence_ratio),
                 "entropy": self.entropy, "margin": self.margin, "n": self.n}
 
 
@@ -403,8 +415,11 @@ class InferenceEngine:
             from .laplace import pinned
             poor = (not best.success) or best.chi2 / dof > cfg.escalate_chi2 or bool(
                 np.any(pinned(best.x, lo, hi, cfg.bound_tol)))
+            # a fit that *becomes* poor gets multi-starts at once; one that stays poor (e.g. the wrong
+            # Hamiltonian) gets them at batch boundaries only, so mid-batch updates stay fast
+            was_poor = (not prev.success) or prev.redchi > cfg.escalate_chi2 or bool(prev.at_bounds)
             scheduled = boundary and (self._n_boundary % cfg.multistart_every == 0)
-            if poor or scheduled:
+            if (poor and (boundary or not was_poor)) or scheduled:
                 starts = draw_starts(self.rng, cfg.n_starts, lo, hi, pm, ps)
                 alt, k = fit_from_starts(resid, m.free, starts, lo, hi, cfg.multistart_nfev)
                 nfev += k
@@ -434,9 +449,12 @@ class InferenceEngine:
         lo, hi, pm, ps = m.arrays()
         values = dict(zip(m.free, map(float, x)))
         G = m.obs.gradient(m.params(values), hkl, E, sig_e, names=m.free)
-        lcov, pin = laplace_cov(G, sigma, np.asarray(x, float), lo, hi, self.cfg.bound_tol, ps)
+        lcov, pin, jcov = laplace_cov(G, sigma, np.asarray(x, float), lo, hi, self.cfg.bound_tol, ps, joint=True)
         if cov is None:
             cov = lcov
+            plan = jcov
+        else:
+            plan = np.asarray(cov, float)
         at_bounds = [k for k, b in zip(m.free, pin) if b]
         stderr = dict(zip(m.free, map(float, np.sqrt(np.maximum(np.diag(cov), 0.0)))))
         redchi = chi2 / max(n - m.p, 1)
@@ -444,7 +462,7 @@ class InferenceEngine:
                  and ((redchi > self.cfg.escalate_chi2) or bool(at_bounds)))
         return FitResult(values, stderr, cov, list(m.free), float(chi2), n, float(redchi), W.aic(chi2, m.p),
                          at_bounds, method, bool(success), int(nfev), bool(needs), mcmc,
-                         (time.perf_counter() - t0) * 1e3)
+                         (time.perf_counter() - t0) * 1e3, plan)
 
     def _nested_repair(self, X) -> None:
         for child in self.models:

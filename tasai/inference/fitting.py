@@ -60,8 +60,15 @@ def local_fit(resid: Callable[[np.ndarray], np.ndarray], names: Sequence[str], x
             return np.full_like(r, 1e150) if r.size else r
         return r
 
+    import warnings
     try:
-        out = lmfit.minimize(fcn, params, method="leastsq", max_nfev=int(max_nfev))
+        # MINPACK LM needs at least as many residuals as parameters; with fewer points (the first fits of a
+        # run) use the trust-region reflective solver, which handles under-determined problems
+        n_res = len(resid(x0))
+        method = "leastsq" if n_res >= len(keys) else "least_squares"
+        with warnings.catch_warnings():  # lmfit's own covariance of a degenerate fit warns; we compute ours
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out = lmfit.minimize(fcn, params, method=method, max_nfev=int(max_nfev), calc_covar=False)
         x = np.array([out.params[k].value for k in keys])
         r = resid(x)
         chi2 = float(r @ r) if np.all(np.isfinite(r)) else np.inf

@@ -33,11 +33,16 @@ def prior_precision(lo: np.ndarray, hi: np.ndarray, prior_sigma: np.ndarray | No
 
 
 def laplace_cov(G: np.ndarray, sigma: np.ndarray, values: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                tol: float = 1e-3, prior_sigma: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Covariance (p, p) and the boolean pinned mask (p,) from the intensity gradient G = dI/dθ (n, p)."""
+                tol: float = 1e-3, prior_sigma: np.ndarray | None = None,
+                joint: bool = False):
+    """Covariance (p, p) and the boolean pinned mask (p,) from the intensity gradient G = dI/dθ (n, p).
+
+    With ``joint=True`` also return the joint inverse (F + Σ0⁻¹)⁻¹ that ignores the bounds: the width of
+    the curvature Gaussian along every direction, including the pinned ones (used for *planning*, where a
+    parameter on a bound is an uncertain direction, not a known one)."""
     p = len(values)
     if p == 0:
-        return np.zeros((0, 0)), np.zeros(0, bool)
+        return (np.zeros((0, 0)), np.zeros(0, bool), np.zeros((0, 0))) if joint else (np.zeros((0, 0)), np.zeros(0, bool))
     A = G / np.asarray(sigma, float)[:, None]
     F = A.T @ A
     P = prior_precision(lo, hi, prior_sigma)
@@ -50,6 +55,8 @@ def laplace_cov(G: np.ndarray, sigma: np.ndarray, values: np.ndarray, lo: np.nda
         cov[np.ix_(f, f)] = _inv_psd(Hf)
     for k in np.flatnonzero(pin):
         cov[k, k] = 1.0 / H[k, k]
+    if joint:
+        return cov, pin, (cov.copy() if not pin.any() else _inv_psd(H))
     return cov, pin
 
 

@@ -61,6 +61,16 @@ def evidence_ratio(aics: Mapping[str, float], priors: Mapping[str, float], leade
     return float(min(math.exp(min(d, 700.0)), RATIO_CAP))
 
 
+def log_evidence_ratio(aics: Mapping[str, float], priors: Mapping[str, float], leader: str,
+                       runner_up: str | None) -> float:
+    """ln(w_leader / w_runner_up), uncapped (inf without a runner-up)."""
+    if runner_up is None:
+        return math.inf
+    tot = sum(float(priors[n]) for n in aics)
+    return float((-0.5 * aics[leader] + math.log(priors[leader] / tot))
+                 - (-0.5 * aics[runner_up] + math.log(priors[runner_up] / tot)))
+
+
 def entropy(weights: Mapping[str, float]) -> float:
     w = np.maximum(np.array(list(weights.values()), float), ENTROPY_FLOOR)
     return float(-np.sum(w * np.log(w)))

@@ -1,0 +1,206 @@
+"""``tasai bench discrimination``: in-loop model selection, NN vs J1-J2 (paper Fig. 6).
+
+Truth: square-lattice FM (J1, J2, D) = (5.0, 0.5, 0.1), S = 1, the refinement benchmark's observation
+(Lorentzian η = 0.5 meV, T = 5 K, amplitude 1, background 0.01) and noise (Poisson, 20 counts/s per unit
+intensity), 30 s counts.  Candidates: ``NN`` (fm_square with J2 = 0 fixed; J1, D free) nested in ``J1J2``
+(J1, J2, D free), equal priors, fits started from the priors (J1 ~ N(4, 2) in [2, 10], J2 ~ N(0, 0.5) in
+[-0.5, 2], D ~ N(0.1, 0.1) in [0, 1]) - never the truth.
+
+Seeds: six points at H = 0.1, 0.2, 0.25, 0.3, 0.35, 0.4 "on the observed branch (what a discovery phase
+hands over)".  The branch energy is *located from data*, not taken from the truth: a model-free
+constant-H energy scan (``locate_step`` meV steps, ``locate_time`` s each, not counted in the budget and
+not handed to the fit) gives the energy of the highest observed intensity at each H, and the seed is
+measured there (snapped to the candidate grid).
+
+Then the refinement policy ``info_rate`` (posterior-weighted Laplace information + leader/competitor
+contrast) and the registry sequencer ``greedy`` choose ``batch_size`` points per batch; ``random`` (uniform
+over the candidates) is the baseline.  Metric: ``measurements_to_decisive`` = the measurement count, seeds
+included, at the end of the first batch where the leader is the true family (J1J2) and the evidence ratio
+≥ ``decisive_ratio`` (100); ``final_evidence_ratio`` at the budget (log10 is also reported);
+``success`` = decisive within ``decisive_within`` (8) measurements.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from . import BenchOutput
+
+NAME = "discrimination"
+
+PAPER = {"tasai": {"measurements_to_decisive": 8, "success": "1/1 (one representative seed)"}}
+
+
+class Protocol(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    truth: dict[str, float] = Field(default_factory=lambda: {"J1": 5.0, "J2": 0.5, "D": 0.1, "S": 1.0})
+    linewidth: float = Field(default=0.5, gt=0)
+    temperature: float = Field(default=5.0, gt=0)
+    amplitude: float = Field(default=1.0, gt=0)
+    background: float = Field(default=0.01, ge=0)
+    rate: float = Field(default=20.0, gt=0)
+    count_time: float = Field(default=30.0, gt=0)
+    h_min: float = 0.05
+    h_max: float = 0.45
+    e_min: float = 0.5
+    e_max: float = 45.0
+    n_h: int = Field(default=41, ge=2)
+    n_e: int = Field(default=90, ge=2)
+    seed_h: list[float] = Field(default_factory=lambda: [0.1, 0.2, 0.25, 0.3, 0.35, 0.4])
+    locate_step: float = Field(default=1.0, gt=0, description="meV step of the branch-locating scan")
+    locate_time: float = Field(default=5.0, gt=0, description="s per point of the branch-locating scan")
+    budget: int = Field(default=20, ge=1)
+    batch_size: int = Field(default=1, ge=1)
+    decisive_ratio: float = Field(default=100.0, gt=1)
+    decisive_within: int = Field(default=8, ge=1)
+    policies: list[str] = Field(default_factory=lambda: ["tasai", "random"])
+    gamma: float = Field(default=0.7, gt=0)
+    sequencer: str = "greedy"
+    mcmc: bool = False
+
+
+class Scenario:
+    def __init__(self, proto: Protocol, seed: int, stream: int, registry):
+        from ..config import (InferenceConfig, InstrumentConfig, MotorConfig, NoiseConfig, ObservationConfig,
+                              TruthConfig, WindowConfig)
+        from ..inference import CandidateModel, InferenceEngine
+        from ..observation import ObservationModel
+        from ..policy import Dataset
+        from ..window import Cut, grid_candidates
+        self.proto = proto
+        self.reg = registry
+        self.rng = np.random.default_rng([seed, stream, 7])
+        self.obs_cfg = ObservationConfig(amplitude=proto.amplitude, background=proto.background,
+                                         temperature=proto.temperature, linewidth=proto.linewidth,
+                                         lineshape="lorentzian", resolution="none")
+        self.window = WindowConfig(origin=(0, 0, 0), direction=(1, 1, 0), h_min=proto.h_min, h_max=proto.h_max,
+                                   e_min=proto.e_min, e_max=proto.e_max, n_h=proto.n_h, n_e=proto.n_e)
+        self.noise = NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)
+        icfg = InstrumentConfig(kinematics="none", motors=MotorConfig(model="simple"), noise=self.noise,
+                                start=(0.0, 0.0, 0.0, 5.0),
+                                truth=TruthConfig(backend="analytic", model="fm_square", params=dict(proto.truth)))
+        self.driver = registry.get("instrument", "simulated_tas").factory(
+            icfg, observation=self.obs_cfg, seed=seed, registry=registry, window=self.window)
+        self.cut = Cut.from_config(self.window)
+        self.cands = grid_candidates(self.cut, proto.n_h, proto.n_e, self.driver.model)
+        fwd = registry.create("backend", "analytic", "fm_square")
+        obs = ObservationModel(fwd, self.obs_cfg)
+        S = proto.truth.get("S", 1.0)
+        pm = {"J1": 4.0, "J2": 0.0, "D": 0.1}
+        ps = {"J1": 2.0, "J2": 0.5, "D": 0.1}
+        b = {"J1": (2.0, 10.0), "J2": (-0.5, 2.0), "D": (0.0, 1.0)}
+        nn = CandidateModel(name="NN", obs=obs, free=["J1", "D"], bounds={k: b[k] for k in ("J1", "D")},
+                            fixed={"S": S, "J2": 0.0}, prior=0.5, nested_in=["J1J2"],
+                            prior_mean={k: pm[k] for k in ("J1", "D")}, prior_sigma={k: ps[k] for k in ("J1", "D")})
+        full = CandidateModel(name="J1J2", obs=obs, free=["J1", "J2", "D"], bounds=dict(b), fixed={"S": S},
+                              prior=0.5, prior_mean=dict(pm), prior_sigma=dict(ps))
+        self.truth_model = "J1J2"
+        self.engine = InferenceEngine([nn, full], InferenceConfig(mcmc=proto.mcmc), self.rng)
+        self.data = Dataset.empty()
+        self.state = None
+        self.trace: list[dict[str, Any]] = []
+        self.run_id = f"bench-{NAME}-{seed}-{stream}"
+        self._seq = 0
+
+    def _request(self, hkl, E, t, phase, policy):
+        from ..models import MeasurementRequest, Provenance
+        req = MeasurementRequest(id=f"{self.run_id}-{self._seq}", seq=self._seq, run_id=self.run_id,
+                                 h=float(hkl[0]), k=float(hkl[1]), l=float(hkl[2]), E=float(E), count_time=t,
+                                 provenance=Provenance(phase=phase, policy=policy))
+        self._seq += 1
+        return self.driver.measure(req)
+
+    def locate_branch(self, h: float) -> float:
+        """Energy of the highest observed intensity in a model-free constant-H scan (discovery stand-in)."""
+        p = self.proto
+        Es = np.arange(p.e_min, p.e_max + 1e-9, p.locate_step)
+        hkl = self.cut.hkl([h])[0]
+        I = [self._request(hkl, e, p.locate_time, "discovery", "locate").intensity for e in Es]
+        return float(Es[int(np.argmax(I))])
+
+    def nearest(self, H: float, E: float) -> int:
+        c = self.cands
+        dh = (self.proto.h_max - self.proto.h_min) / max(self.proto.n_h - 1, 1)
+        de = (self.proto.e_max - self.proto.e_min) / max(self.proto.n_e - 1, 1)
+        return int(np.argmin(((c.H - H) / dh) ** 2 + ((c.E - E) / de) ** 2))
+
+    def measure(self, i: int, phase: str, policy: str, boundary: bool) -> None:
+        c = self.cands
+        m = self._request(c.hkl[i], c.E[i], self.proto.count_time, phase, policy)
+        self.data.append(float(c.H[i]), (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, phase)
+        self.state = self.engine.update(self.data, np.zeros(len(self.data)), batch_boundary=boundary)
+        st = self.state
+        self.trace.append({"n": len(self.data), "H": float(c.H[i]), "E": float(c.E[i]), "leader": st.leader,
+                           "ratio": float(st.evidence_ratio), "ln_ratio": float(st.log_evidence_ratio), "p_true": float(st.posterior[self.truth_model]),
+                           "boundary": boundary})
+
+    def ctx(self):
+        from ..instrument import Position
+        from ..policy import LoopContext
+        p = self.driver.position()
+        return LoopContext(cut=self.cut, data=self.data, instrument=self.driver.model,
+                           position=Position(p.h, p.k, p.l, p.E), rng=self.rng, candidates=self.cands,
+                           count_time=self.proto.count_time, batch=len(self.data),
+                           budget_left=self.proto.budget - len(self.data), inference=self.state,
+                           options={"noise": self.noise})
+
+
+def run_policy(name: str, proto: Protocol, seed: int, registry, stream: int) -> dict[str, Any] | str:
+    sc = Scenario(proto, seed, stream, registry)
+    if name == "tasai":
+        pol = registry.create("refinement", "info_rate", gamma=proto.gamma)
+        seq = registry.create("sequencer", proto.sequencer)
+
+        def choose(n):
+            ctx = sc.ctx()
+            return [int(i) for i in seq.plan(ctx, pol.score(ctx, sc.cands), n)]
+    elif name == "random":
+        def choose(n):
+            return [int(i) for i in sc.rng.choice(len(sc.cands), size=n, replace=False)]
+    else:
+        raise ValueError(f"policies: unknown policy {name!r}; choose from tasai, random")
+    seeds = [sc.nearest(h, sc.locate_branch(h)) for h in proto.seed_h]
+    for k, i in enumerate(seeds):
+        sc.measure(i, "seed", "seed", boundary=(k == len(seeds) - 1))
+    while len(sc.data) < proto.budget:
+        n = min(proto.batch_size, proto.budget - len(sc.data))
+        idx = choose(n)
+        for k, i in enumerate(idx):
+            sc.measure(i, "physics", name, boundary=(k == len(idx) - 1))
+    hit = next((r for r in sc.trace if r["boundary"] and r["leader"] == sc.truth_model
+                and r["ratio"] >= proto.decisive_ratio), None)
+    last = sc.trace[-1]
+    lr = last["ln_ratio"] / math.log(10.0)
+    return {"policy": name, "seed": seed, "measurements_to_decisive": hit["n"] if hit else None,
+            "final_evidence_ratio": last["ratio"] if last["leader"] == sc.truth_model else 1.0 / last["ratio"],
+            "log10_final_ratio": lr if last["leader"] == sc.truth_model else -lr,
+            "final_p_true": last["p_true"], "success": bool(hit and hit["n"] <= proto.decisive_within),
+            "seed_E": [float(sc.cands.E[i]) for i in seeds], "trace": sc.trace}
+
+
+def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
+    from ..noise import describe
+    from ..plugins import default_registry
+    reg = default_registry()
+    runs = []
+    for k, name in enumerate(protocol.policies):
+        for seed in seeds:
+            progress(f"{name} seed {seed}")
+            runs.append(run_policy(name, protocol, seed, reg, stream=k))
+    notes = [f"decisive = leader is J1J2 with evidence ratio >= {protocol.decisive_ratio:g}, checked at batch ends "
+             f"(batch {protocol.batch_size}); count includes the {len(protocol.seed_h)} seeds; success = decisive "
+             f"within {protocol.decisive_within}",
+             "seed energies located by a model-free energy scan (not counted, not fitted), never the truth",
+             "final_evidence_ratio is J1J2 / NN (< 1 when NN leads); not done: end-to-end count with discovery "
+             "from nothing"]
+    return BenchOutput(runs=runs, noise_model=describe(NoiseConfig_for(protocol)),
+                       metrics=["measurements_to_decisive", "final_evidence_ratio", "log10_final_ratio",
+                                "final_p_true"], notes=notes)
+
+
+def NoiseConfig_for(proto):
+    from ..config import NoiseConfig
+    return NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)

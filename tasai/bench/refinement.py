@@ -1,0 +1,341 @@
+"""``tasai bench refinement``: wall-clock-aware parameter refinement with a known model family (paper Fig. 5,
+Supplementary S3.1-S3.2).
+
+Scenario (``../shared/spec/benchmarks.md``): square-lattice FM with the paper's dispersion
+ω = 2S[2J1(1-cos2πH) + 2J2(1-cos²2πH)] + D(2S-1) along (H,H,0), truth (J1, J2, D) = (5.3, 0.6, 0.28),
+S = 1; I = background + amplitude·L(E-ω; η)·[n(E,T)+1] with the area-normalised Lorentzian of HWHM
+η = 0.5 meV, T = 5 K, amplitude 1, background 0.01 (no resolution: a fixed-Q toy); Poisson counts at 20
+counts/s per unit intensity, 10 s per point (notes §2.4).  Simplified motors v_H = 0.01 r.l.u./s, v_E =
+0.5 meV/s, 3 s overhead, start (0, 0, 0, 5 meV).  Budget 18 measurements including three prior-triplet
+seeds at H = 0.07, 0.18, 0.30 with E = ω_prior(H) + {0, +0.35, -0.35} (ω_prior from the prior means
+(4.2, 0.35, 0.12), never the truth).
+
+Every policy uses the same action space (the reachable 47 x 199 candidate grid of the window H ∈ [0.02,
+0.48], E ∈ [0.5, 50]), the same batch size (1: re-planned after every point), the same simulated
+instrument (registry driver ``simulated_tas`` with ``kinematics = "none"``) and the same inference engine
+(fits of J1, J2, D after every point; amplitude and background known).  Policies:
+
+* ``tasai``: registry refinement policy ``info_rate`` + registry sequencer ``greedy`` (α = InfoGain^γ /
+  (count + move), γ = 0.7);
+* ``random``: H uniform in the window, E = ω_fit(H) + U(-2, 2), snapped to the nearest candidate
+  (the reference baseline);
+* ``grid``: 60 H values across the window visited in order, E = ω_fit(H), snapped;
+* ``loggp``: registry discovery policy ``loggp`` (model-agnostic GP variance), or "skipped: reason".
+
+Metrics: ``measurements_to_threshold`` and ``time_to_threshold_s`` (instrument clock at the end of the
+first measurement after whose fit RMS(θ̂ - θ) over (J1, J2, D) ≤ 0.05 meV, counted once the fit has
+at least ``min_points`` = 4 points - fewer points than 3 parameters + 1 can cross by luck; None if never),
+``final_rms`` after the budget, ``success`` = threshold reached within the budget.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from . import BenchOutput
+
+NAME = "refinement"
+
+PAPER = {
+    "tasai": {"measurements_to_threshold": 8, "time_to_threshold_s": 205.0,
+              "note": "median over five seeds 205 s; the representative (searched) seed 170.3 s at 8 points"},
+    "random": {"measurements_to_threshold": 17, "time_to_threshold_s": 542.2},
+    "grid": {"final_rms": 0.576, "success": "0/1"},
+    "loggp": {"final_rms": 0.152, "success": "0/1"},
+}
+
+PARAMS = ("J1", "J2", "D")
+
+
+class Protocol(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    truth: dict[str, float] = Field(default_factory=lambda: {"J1": 5.3, "J2": 0.6, "D": 0.28, "S": 1.0})
+    prior_mean: dict[str, float] = Field(default_factory=lambda: {"J1": 4.2, "J2": 0.35, "D": 0.12})
+    prior_sigma: dict[str, float] = Field(default_factory=lambda: {"J1": 1.0, "J2": 0.3, "D": 0.15})
+    bounds: dict[str, tuple[float, float]] = Field(
+        default_factory=lambda: {"J1": (3.0, 7.0), "J2": (0.0, 1.2), "D": (0.0, 1.0)})
+    linewidth: float = Field(default=0.5, gt=0)
+    temperature: float = Field(default=5.0, gt=0)
+    amplitude: float = Field(default=1.0, gt=0)
+    background: float = Field(default=0.01, ge=0)
+    rate: float = Field(default=20.0, gt=0, description="counts/s per unit intensity")
+    count_time: float = Field(default=10.0, gt=0)
+    v_h: float = Field(default=0.01, gt=0)
+    v_e: float = Field(default=0.5, gt=0)
+    overhead: float = Field(default=3.0, ge=0)
+    start: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 5.0)
+    h_min: float = 0.02
+    h_max: float = 0.48
+    e_min: float = 0.5
+    e_max: float = 50.0
+    n_h: int = Field(default=47, ge=2)
+    n_e: int = Field(default=199, ge=2)
+    seed_h: list[float] = Field(default_factory=lambda: [0.07, 0.18, 0.30])
+    seed_de: list[float] = Field(default_factory=lambda: [0.0, 0.35, -0.35])
+    budget: int = Field(default=18, ge=1)
+    threshold: float = Field(default=0.05, gt=0)
+    policies: list[str] = Field(default_factory=lambda: ["tasai", "random", "grid", "loggp"])
+    gamma: float = Field(default=0.7, gt=0)
+    sequencer: str = "greedy"
+    mcmc: bool = Field(default=False, description="escalate to MCMC inside the loop (off: the paper's fast loop)")
+    grid_columns: int = Field(default=60, ge=2)
+    batch_size: int = Field(default=1, ge=1, description="points planned per batch (the same for every policy)")
+    min_points: int = Field(default=4, ge=1, description="the threshold counts only once the fit has this many "
+                                                         "points (and more than the 3 parameters): the reference "
+                                                         "fits from 4 points; earlier crossings are luck")
+
+
+# ---------------------------------------------------------------------------------------------- setup
+
+
+def omega_fm(p: dict[str, float], H: np.ndarray) -> np.ndarray:
+    """The paper's FM dispersion along (H,H,0) (used only for seeds from the prior and baselines' targets)."""
+    c = np.cos(2 * np.pi * np.asarray(H, float))
+    S = p.get("S", 1.0)
+    return 2 * S * (2 * p["J1"] * (1 - c) + 2 * p["J2"] * (1 - c * c)) + p["D"] * (2 * S - 1)
+
+
+class Scenario:
+    """One seeded run's instrument, candidates, engine and bookkeeping (shared by refinement and coverage)."""
+
+    def __init__(self, proto: Protocol, seed: int, stream: int, registry, inference_overrides=None):
+        from ..config import (InferenceConfig, InstrumentConfig, MotorConfig, NoiseConfig, ObservationConfig,
+                              TruthConfig, WindowConfig)
+        from ..inference import CandidateModel, InferenceEngine
+        from ..observation import ObservationModel
+        from ..policy import Dataset
+        from ..window import Cut, grid_candidates
+
+        self.proto = proto
+        self.reg = registry
+        self.rng = np.random.default_rng([seed, stream])
+        self.obs_cfg = ObservationConfig(amplitude=proto.amplitude, background=proto.background,
+                                         temperature=proto.temperature, linewidth=proto.linewidth,
+                                         lineshape="lorentzian", resolution="none")
+        self.window = WindowConfig(origin=(0, 0, 0), direction=(1, 1, 0), h_min=proto.h_min, h_max=proto.h_max,
+                                   e_min=proto.e_min, e_max=proto.e_max, n_h=proto.n_h, n_e=proto.n_e)
+        self.noise = NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)
+        icfg = InstrumentConfig(kinematics="none", motors=MotorConfig(model="simple", v_h=proto.v_h, v_e=proto.v_e,
+                                                                      overhead=proto.overhead),
+                                noise=self.noise, start=proto.start,
+                                truth=TruthConfig(backend="analytic", model="fm_square", params=dict(proto.truth)))
+        spec = registry.get("instrument", "simulated_tas")
+        self.driver = spec.factory(icfg, observation=self.obs_cfg, seed=seed, registry=registry, window=self.window)
+        self.cut = Cut.from_config(self.window)
+        self.cands = grid_candidates(self.cut, proto.n_h, proto.n_e, self.driver.model)
+        fwd = registry.create("backend", "analytic", "fm_square")
+        self.fwd = fwd
+        obs = ObservationModel(fwd, self.obs_cfg)
+        self.model = CandidateModel(name="fm", obs=obs, free=list(PARAMS), bounds=dict(proto.bounds),
+                                    fixed={"S": proto.truth.get("S", 1.0)}, prior_mean=dict(proto.prior_mean),
+                                    prior_sigma=dict(proto.prior_sigma))
+        icfg_inf = InferenceConfig(mcmc=proto.mcmc, **(inference_overrides or {}))
+        self.events: list[tuple[str, dict]] = []
+        self.engine = InferenceEngine([self.model], icfg_inf, self.rng, log=lambda t, d: self.events.append((t, d)))
+        self.data = Dataset.empty()
+        self.state = None
+        self.trace: list[dict[str, Any]] = []
+        self.run_id = f"bench-{NAME}-{seed}-{stream}"
+
+    # ------------------------------------------------------------------------------------------ loop
+
+    def measure(self, i: int, phase: str, policy: str) -> None:
+        from ..models import MeasurementRequest, Provenance
+        c = self.cands
+        h, k, l = (float(x) for x in c.hkl[i])
+        req = MeasurementRequest(id=f"{self.run_id}-{len(self.data)}", seq=len(self.data), run_id=self.run_id,
+                                 h=h, k=k, l=l, E=float(c.E[i]), count_time=self.proto.count_time,
+                                 provenance=Provenance(phase=phase, policy=policy))
+        m = self.driver.measure(req)
+        self.data.append(float(c.H[i]), (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, phase)
+        self.state = self.engine.update(self.data, np.zeros(len(self.data)), batch_boundary=True)
+        f = self.state.fits["fm"]
+        err = np.array([f.values[p] - self.proto.truth[p] for p in PARAMS])
+        self.trace.append({"n": len(self.data), "t": self.driver.clock(), "H": float(c.H[i]), "E": float(c.E[i]),
+                           "rms": float(np.sqrt(np.mean(err ** 2))), "move": m.move_time,
+                           **{p: f.values[p] for p in PARAMS}})
+
+    def nearest(self, H: float, E: float) -> int:
+        c = self.cands
+        dh = (self.proto.h_max - self.proto.h_min) / max(self.proto.n_h - 1, 1)
+        de = (self.proto.e_max - self.proto.e_min) / max(self.proto.n_e - 1, 1)
+        return int(np.argmin(((c.H - H) / dh) ** 2 + ((c.E - E) / de) ** 2))
+
+    def seed_points(self) -> list[int]:
+        pm = dict(self.proto.prior_mean, S=self.proto.truth.get("S", 1.0))
+        out = []
+        for h, de in zip(self.proto.seed_h, self.proto.seed_de):
+            e = float(np.clip(omega_fm(pm, np.array([h]))[0] + de, self.proto.e_min, self.proto.e_max))
+            out.append(self.nearest(h, e))
+        return out
+
+    def ctx(self):
+        from ..instrument import Position
+        from ..policy import LoopContext
+        p = self.driver.position()
+        return LoopContext(cut=self.cut, data=self.data, instrument=self.driver.model,
+                           position=Position(p.h, p.k, p.l, p.E), rng=self.rng, candidates=self.cands,
+                           count_time=self.proto.count_time, batch=len(self.data),
+                           budget_left=self.proto.budget - len(self.data), inference=self.state,
+                           options={"noise": self.noise})
+
+    def omega_fit(self, H) -> np.ndarray:
+        p = self.state.params("fm")
+        return omega_fm(p, np.asarray(H, float))
+
+
+def _chooser(name: str, sc: Scenario, proto: Protocol):
+    """A function () -> candidate index for policy ``name``, or a skip reason (str)."""
+    reg = sc.reg
+    if name == "tasai":
+        pol = reg.create("refinement", "info_rate", gamma=proto.gamma)
+        try:
+            seq = reg.create("sequencer", proto.sequencer)
+        except Exception as exc:  # noqa: BLE001 - reported as a skipped row
+            return f"skipped: sequencer {proto.sequencer!r} unavailable ({exc})"
+
+        def choose(n=1):
+            ctx = sc.ctx()
+            pool = pol.score(ctx, sc.cands)
+            return [int(i) for i in seq.plan(ctx, pool, n)]
+        return choose
+    if name == "random":
+        @_batched
+        def choose():
+            h = sc.rng.uniform(proto.h_min, proto.h_max)
+            e = float(sc.omega_fit([h])[0]) + sc.rng.uniform(-2.0, 2.0)
+            return sc.nearest(h, float(np.clip(e, proto.e_min, proto.e_max)))
+        return choose
+    if name == "grid":
+        cols = np.linspace(proto.h_min, proto.h_max, proto.grid_columns)
+        state = {"k": 0}
+
+        @_batched
+        def choose():
+            h = cols[state["k"] % len(cols)]
+            state["k"] += 1
+            e = float(sc.omega_fit([h])[0])
+            return sc.nearest(h, float(np.clip(e, proto.e_min, proto.e_max)))
+        return choose
+    if name == "loggp":
+        try:
+            pol = reg.create("discovery", "loggp")
+        except Exception as exc:  # noqa: BLE001
+            return f"skipped: discovery policy 'loggp' unavailable ({exc})"
+
+        def choose(n=1):
+            return [sc.nearest(p.H, p.E) for p in pol.suggest(sc.ctx(), n)]
+        return choose
+    raise ValueError(f"policies: unknown policy {name!r}; choose from tasai, random, grid, loggp")
+
+
+def _batched(fn):
+    def choose(n=1):
+        return [fn() for _ in range(n)]
+    return choose
+
+
+def run_policy(name: str, proto: Protocol, seed: int, registry, stream: int) -> dict[str, Any] | str:
+    sc = Scenario(proto, seed, stream, registry)
+    choose = _chooser(name, sc, proto)
+    if isinstance(choose, str):
+        return choose
+    for i in sc.seed_points()[: proto.budget]:
+        sc.measure(i, "seed", "seed")
+    while len(sc.data) < proto.budget:
+        n = min(proto.batch_size, proto.budget - len(sc.data))
+        idx = choose(n)
+        if not idx:
+            break
+        for i in idx:
+            sc.measure(i, "physics", name)
+    n_min = max(proto.min_points, len(PARAMS) + 1)
+    hit = next((r for r in sc.trace if r["n"] >= n_min and r["rms"] <= proto.threshold), None)
+    last = sc.trace[-1]
+    return {"policy": name, "seed": seed,
+            "measurements_to_threshold": hit["n"] if hit else None,
+            "time_to_threshold_s": hit["t"] if hit else None,
+            "final_rms": last["rms"], "elapsed_s": last["t"], "success": hit is not None,
+            "final": {p: last[p] for p in PARAMS},
+            "stderr": dict(sc.state.fits["fm"].stderr),
+            "move_s": float(sum(r["move"] for r in sc.trace)),
+            "trace": sc.trace}
+
+
+def _registry():
+    from ..plugins import default_registry
+    return default_registry()
+
+
+def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
+    reg = _registry()
+    runs, skipped = [], {}
+    for k, name in enumerate(protocol.policies):
+        for seed in seeds:
+            progress(f"{name} seed {seed}")
+            r = run_policy(name, protocol, seed, reg, stream=k)
+            if isinstance(r, str):
+                skipped[name] = r
+                break
+            runs.append(r)
+    notes = [f"threshold RMS(J1,J2,D) <= {protocol.threshold} meV; budget {protocol.budget} incl. "
+             f"{len(protocol.seed_h)} prior-triplet seeds; batch size 1 for every policy; same candidate grid "
+             f"({protocol.n_h}x{protocol.n_e}) and inference engine for every policy",
+             "time = instrument clock (move + count); the paper's 170 s is one searched seed, its five-seed "
+             "median 205 s"]
+    tas = [r for r in runs if r["policy"] == "tasai"]
+    if tas:
+        med_t = _median([r["time_to_threshold_s"] for r in tas])
+        others = {}
+        for name in protocol.policies:
+            if name == "tasai" or name in skipped:
+                continue
+            others[name] = _median([r["time_to_threshold_s"] for r in runs if r["policy"] == name])
+        notes.append("median time to threshold (never = inf): tasai "
+                     + _s(med_t) + "; " + ", ".join(f"{k} {_s(v)}" for k, v in others.items()))
+    from ..noise import describe
+    return BenchOutput(runs=runs, noise_model=describe(_noise(protocol)),
+                       metrics=["measurements_to_threshold", "time_to_threshold_s", "final_rms"],
+                       skipped=skipped, notes=notes)
+
+
+def _noise(proto):
+    from ..config import NoiseConfig
+    return NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)
+
+
+def _median(vals):
+    v = [x if x is not None else math.inf for x in vals]
+    return float(np.median(v)) if v else math.nan
+
+
+def _s(v):
+    return "never" if not math.isfinite(v) else f"{v:.0f} s"
+
+
+def plot(doc: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    colors = {"tasai": "C3", "random": "C0", "grid": "C2", "loggp": "C1"}
+    for r in doc["runs"]:
+        tr = r["trace"]
+        ax[0].semilogy([x["t"] for x in tr], [x["rms"] for x in tr], color=colors.get(r["policy"], "k"), alpha=0.6,
+                       label=r["policy"] if r["seed"] == doc["seeds"][0] else None)
+        if r["policy"] == "tasai" and r["seed"] == doc["seeds"][0]:
+            ax[1].plot([x["H"] for x in tr], [x["E"] for x in tr], "o-", color="C3")
+    thr = doc["config"]["threshold"]
+    ax[0].axhline(thr, color="k", ls="--", lw=1)
+    ax[0].set_xlabel("elapsed time (s)")
+    ax[0].set_ylabel("RMS parameter error (meV)")
+    ax[0].legend()
+    ax[1].set_xlabel("H (r.l.u.)")
+    ax[1].set_ylabel("E (meV)")
+    ax[1].set_title(f"tasai path, seed {doc['seeds'][0]}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
