@@ -351,6 +351,7 @@ class Bus:
         self._closed = False
         self._lock = threading.Lock()
         self._entities: list[Any] = []
+        self._threads: list[threading.Thread] = []
         wait = self.cfg.timeout if connect_timeout is None else connect_timeout
         deadline = time.monotonic() + wait
         pause = threading.Event()
@@ -402,6 +403,12 @@ class Bus:
             self.session.close()
         except Exception:
             pass
+        # let the queryable workers leave zenoh's channel before the interpreter can finalise (a thread
+        # still inside a zenoh recv at exit aborts the process)
+        me = threading.current_thread()
+        for th in self._threads:
+            if th is not me:
+                th.join(2.0)
         _OPEN_BUSES.discard(self)
 
     def _track(self, ent):
@@ -473,7 +480,9 @@ class Bus:
             except Exception:
                 pass  # session closed under us
 
-        threading.Thread(target=loop, name=f"tasai-bus-{name}", daemon=True).start()
+        th = threading.Thread(target=loop, name=f"tasai-bus-{name}", daemon=True)
+        self._threads.append(th)
+        th.start()
 
     def publisher(self, key: str, schema_name: str):
         import zenoh
@@ -570,12 +579,19 @@ _SYNC_SCHEMA = {
 }
 
 
+_VALIDATORS: dict[int, Any] = {}
+
+
 def _check(schema: dict, payload: Any, name: str) -> Any:
-    try:
-        jsonschema.validate(payload, schema)
-    except jsonschema.ValidationError as exc:
-        path = ".".join(str(p) for p in exc.absolute_path) or "(top level)"
-        raise ValidationError(f"{name}: {path}: {exc.message[:300]}") from None
+    v = _VALIDATORS.get(id(schema))
+    if v is None:
+        cls = jsonschema.validators.validator_for(schema, default=jsonschema.Draft202012Validator)
+        cls.check_schema(schema)
+        v = _VALIDATORS[id(schema)] = cls(schema)
+    err = next(iter(v.iter_errors(payload)), None)
+    if err is not None:
+        path = ".".join(str(p) for p in err.absolute_path) or "(top level)"
+        raise ValidationError(f"{name}: {path}: {err.message[:300]}")
     return payload
 
 

@@ -431,6 +431,37 @@ def test_events_and_measurements_reach_a_watcher(hub, planner_bus):
         assert ("instrument", True) in got["alive"]
 
 
+def test_watch_command_shows_posterior_measurements_and_ends_at_run_finished(hub, planner_bus, procs):
+    from conftest import wait_for
+    from tasai.bus import EventPublisher, RemoteInstrument
+    bus, drv, server, ep = hub
+    p = procs.start([sys.executable, "-m", "tasai", "watch", "--connect", ep, "--run-id", "r1", "--plain",
+                     "--timeout", "30"])
+    assert procs.read_ready(p, marker="WATCHING").startswith("WATCHING run=r1")
+    pub = EventPublisher(planner_bus)
+    assert wait_for(lambda: pub._events.matching_status.matching, 10.0)
+    ri = RemoteInstrument(planner_bus, TinyModel())
+    pub.event("run_started", seq=0, t=0.0, run_id="r1", budget=10)
+    pub.event("phase_changed", seq=0, t=0.0, phase="physics")
+    ri.measure(make_request(0, E=10.0))
+    pub.event("batch_planned", seq=1, t=90.0, batch=1, mode="physics", posterior={"M1": 0.25, "M4": 0.75},
+              leader="M4", evidence_ratio=3.0)
+    pub.event("run_finished", seq=1, t=95.0, n_measurements=1)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    assert "event run_started" in out and "phase=physics" in out
+    assert "measured #0 (0.500, 0.000, 0.000) E=10.00" in out
+    assert "leader=M4" in out and "event run_finished" in out
+    from tasai.commands.watch import WatchState
+    from tasai.models import RunEvent
+    st = WatchState("r1")
+    st.update("alive", ("instrument", True))
+    st.update("event", RunEvent(type="batch_planned", seq=5, t=1.0, data={"posterior": {"a": 0.9, "b": 0.1},
+                                                                         "leader": "a", "queue": [{"H": 1.0}]}))
+    view = st.render()
+    assert "instrument:up" in view and "posterior  a=0.9  b=0.1" in view and "queue (1): H=1" in view
+
+
 # ---------------------------------------------------------------------------------------------- script mode
 
 def _serve_main(argv):

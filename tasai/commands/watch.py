@@ -1,0 +1,168 @@
+"""``tasai watch --connect ENDPOINT --run-id ID [--config CONFIG] [--plain] [--follow] [--timeout S]``.
+
+A live terminal view of a distributed run: which hosts are alive, the phase, the queue (planned points, if
+the planner publishes them), the model posterior and evidence ratio, the latest measurements and events.
+It subscribes to ``{prefix}/{run_id}/events`` and ``{prefix}/{run_id}/measurements`` and to the hosts'
+liveliness tokens; it never sends anything to the instrument.  Every payload is schema-validated; an
+invalid one is shown as such.  On a terminal the view is redrawn in place; with ``--plain`` (or when
+stdout is not a terminal) one line per update is printed.  It ends at ``run_finished`` (unless
+``--follow``), after ``--timeout`` seconds without updates, or on Ctrl-C.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+from typing import Any
+
+
+def register(sub) -> None:
+    p = sub.add_parser("watch", help="live view of a distributed run (queue, posterior, latest measurements)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint of the instrument host (the hub), e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--run-id", required=True, help="run id to watch (the planner's default is {run.name}-s{seed})")
+    p.add_argument("--config", help="experiment TOML whose [bus] table gives prefix, credentials and TLS")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    p.add_argument("--plain", action="store_true", help="one line per update (default when not a terminal)")
+    p.add_argument("--follow", action="store_true", help="keep watching after run_finished")
+    p.add_argument("--timeout", type=float, default=None, help="stop after this many seconds without updates")
+    p.set_defaults(func=run)
+
+
+def _fmt_num(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+class WatchState:
+    """What the view shows, updated item by item from a :class:`tasai.bus.Watcher`."""
+
+    def __init__(self, run_id: str, n_meas: int = 8, n_events: int = 8):
+        self.run_id = run_id
+        self.alive: dict[str, bool] = {}
+        self.phase: str | None = None
+        self.batch: int | None = None
+        self.n_measurements = 0
+        self.budget: int | None = None
+        self.mode: str | None = None
+        self.posterior: dict[str, float] = {}
+        self.leader: str | None = None
+        self.ratio: float | None = None
+        self.queue: list[Any] = []
+        self.measurements: deque = deque(maxlen=n_meas)
+        self.events: deque = deque(maxlen=n_events)
+        self.invalid = 0
+        self.finished = False
+
+    def update(self, kind: str, obj: Any) -> str:
+        """Apply one item; return a one-line description of it."""
+        if kind == "alive":
+            comp, up = obj
+            self.alive[comp] = up
+            return f"{comp} {'alive' if up else 'LOST'}"
+        if kind == "invalid":
+            self.invalid += 1
+            return f"invalid payload: {obj}"
+        if kind == "measurement":
+            m = obj
+            self.measurements.append(m)
+            self.n_measurements = max(self.n_measurements, m.seq + 1)
+            return (f"measured #{m.seq} ({m.h:.3f}, {m.k:.3f}, {m.l:.3f}) E={m.E:.2f} meV  "
+                    f"I={m.intensity:.4g}±{m.sigma:.2g}  {m.provenance.phase}")
+        ev = obj
+        d = ev.data or {}
+        self.events.append(ev)
+        self.n_measurements = max(self.n_measurements, ev.seq)
+        if ev.type == "run_started" or ev.type == "run_resumed":
+            self.budget = d.get("budget", self.budget)
+        if ev.type == "phase_changed" and d.get("phase"):
+            self.phase = str(d["phase"])
+        if "batch" in d and isinstance(d["batch"], int):
+            self.batch = d["batch"]
+        if d.get("mode"):
+            self.mode = str(d["mode"])
+        if isinstance(d.get("posterior"), dict) and d["posterior"]:
+            self.posterior = {str(k): float(v) for k, v in d["posterior"].items() if isinstance(v, (int, float))}
+        if d.get("leader"):
+            self.leader = str(d["leader"])
+        if isinstance(d.get("evidence_ratio"), (int, float)):
+            self.ratio = float(d["evidence_ratio"])
+        for key in ("queue", "planned"):
+            if isinstance(d.get(key), list):
+                self.queue = list(d[key])
+        if ev.type == "run_finished":
+            self.finished = True
+        brief = ", ".join(f"{k}={_fmt_num(v)}" for k, v in d.items() if not isinstance(v, (dict, list)))[:160]
+        return f"event {ev.type} at seq {ev.seq} t={ev.t:.0f}s" + (f": {brief}" if brief else "")
+
+    def render(self) -> str:
+        up = "  ".join(f"{c}:{'up' if a else 'DOWN'}" for c, a in sorted(self.alive.items())) or "(no hosts seen)"
+        lines = [f"tasai watch  run {self.run_id}   {up}",
+                 f"phase {self.phase or '?'}   batch {self.batch if self.batch is not None else '?'}   "
+                 f"measurements {self.n_measurements}" + (f"/{self.budget}" if self.budget else "") +
+                 (f"   mode {self.mode}" if self.mode else "")]
+        if self.posterior:
+            top = sorted(self.posterior.items(), key=lambda kv: -kv[1])
+            lines.append("posterior  " + "  ".join(f"{k}={v:.3g}" for k, v in top) +
+                         (f"   leader {self.leader}" if self.leader else "") +
+                         (f"   ratio {self.ratio:.3g}" if self.ratio is not None else ""))
+        if self.queue:
+            lines.append(f"queue ({len(self.queue)}): " + "; ".join(
+                ", ".join(f"{k}={_fmt_num(v)}" for k, v in q.items()) if isinstance(q, dict) else str(q)
+                for q in self.queue[:8]))
+        lines.append("latest measurements:")
+        for m in reversed(self.measurements):
+            lines.append(f"  #{m.seq:<4} H,K,L=({m.h:.3f},{m.k:.3f},{m.l:.3f}) E={m.E:6.2f}  I={m.intensity:9.4g} "
+                         f"± {m.sigma:.2g}  {m.provenance.phase}")
+        lines.append("events:")
+        for e in reversed(self.events):
+            lines.append(f"  {e.type:<14} seq {e.seq:<4} t={e.t:.0f}s")
+        if self.invalid:
+            lines.append(f"({self.invalid} invalid payloads ignored)")
+        return "\n".join(lines)
+
+
+def run(args) -> int:
+    from ..bus import Bus, Watcher
+    from ..config import BusConfig, load_config
+    from ..errors import UsageError
+    if args.config:
+        cfg, _ = load_config(args.config, list(args.set))
+        bus_cfg = cfg.bus
+    else:
+        bus_cfg = BusConfig()
+    if args.connect:
+        bus_cfg = bus_cfg.model_copy(update={"connect": list(args.connect)})
+    if not bus_cfg.connect:
+        raise UsageError("--connect: give the endpoint of the instrument host, e.g. --connect tcp/127.0.0.1:7447")
+    plain = args.plain or not sys.stdout.isatty()
+    state = WatchState(args.run_id)
+    with Bus(bus_cfg, args.run_id, listen=[]) as bus:
+        w = Watcher(bus)
+        print(f"WATCHING run={args.run_id} connect={','.join(bus.connect)}", flush=True)
+        last = time.monotonic()
+        drawn = 0.0
+        try:
+            while True:
+                item = w.get(0.2)
+                now = time.monotonic()
+                if item is not None:
+                    last = now
+                    line = state.update(*item)
+                    if plain:
+                        print(line, flush=True)
+                if not plain and (item is None or now - drawn > 0.2):
+                    sys.stdout.write("\x1b[H\x1b[2J" + state.render() + "\n")
+                    sys.stdout.flush()
+                    drawn = now
+                if state.finished and not args.follow:
+                    break
+                if args.timeout is not None and now - last > args.timeout:
+                    print(f"no update for {args.timeout:g} s; stopping", file=sys.stderr)
+                    break
+        except KeyboardInterrupt:
+            pass
+    if not plain:
+        print(state.render())
+    return 0

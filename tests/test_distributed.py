@@ -1,0 +1,188 @@
+"""Distributed runs: instrument host, auditor host and planner as separate OS processes on loopback.
+
+* kill -9 of the instrument host mid-run and restart: every measurement arrives exactly once and the run
+  is identical to an uninterrupted embedded one (the restarted host gets the planner's view and the
+  simulated instrument's noise comes from (seed, seq));
+* the ``tasai instrument serve`` command: READY line, clean exit on SIGTERM and on stdin EOF;
+* the three-process pilot (instrument, auditor, planner) matches the embedded run with the same seed.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tasai.config import BusConfig, load_config
+from tasai.models import MeasurementRequest, Provenance
+
+pytestmark = pytest.mark.timeout(120)
+
+ROOT = Path(__file__).resolve().parents[1]
+PILOT = ROOT / "tasai" / "configs" / "pilot.toml"
+PY = sys.executable
+
+
+def _shm() -> set[str]:
+    try:
+        return {f for f in os.listdir("/dev/shm") if "zenoh" in f or f.endswith(".zenoh")}
+    except OSError:
+        return set()
+
+
+def _serve_cmd(ep: str, run_id: str, *extra: str) -> list[str]:
+    return [PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", ep, "--run-id", run_id, *extra]
+
+
+def _requests(model, run_id: str, n: int) -> list[MeasurementRequest]:
+    """n reachable points on the pilot cut (H, H, 0), spread in H and E."""
+    H = np.linspace(0.55, 1.65, 4 * n)
+    E = 2.0 + (np.arange(4 * n) * 7.3) % 26.0
+    hkl = np.stack([H, H, np.zeros_like(H)], axis=1)
+    ok = np.asarray(model.reachable(hkl, E).ok)
+    idx = np.flatnonzero(ok)[:: 2][:n]
+    assert len(idx) == n, "not enough reachable pilot points"
+    return [MeasurementRequest(id=f"{run_id}-{i:05d}", seq=i, run_id=run_id, h=float(H[j]), k=float(H[j]), l=0.0,
+                               E=float(E[j]), count_time=60.0, provenance=Provenance(phase="grid", policy="test"))
+            for i, j in enumerate(idx)]
+
+
+def _pilot_driver(seed: int = 0):
+    from tasai.commands.instrument import build_driver
+    cfg, _ = load_config(PILOT, [f"run.seed={seed}"])
+    return build_driver(cfg)
+
+
+def test_instrument_serve_ready_and_clean_exit(procs, tcp_endpoint):
+    shm0 = _shm()
+    p = procs.start(_serve_cmd(tcp_endpoint, "cli-1"))
+    line = procs.read_ready(p)
+    assert line.startswith("READY instrument run=cli-1 listen=" + tcp_endpoint), line
+    p.stdin.close()                         # end of stdin -> clean exit
+    assert p.wait(10) == 0
+    assert "stdin EOF" in p.stderr.read()
+    p = procs.start(_serve_cmd("tcp/127.0.0.1:0", "cli-2"))
+    line = procs.read_ready(p)
+    port = int(line.split("listen=tcp/127.0.0.1:")[1].split()[0])   # port 0 -> the real port is reported
+    assert port > 0
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(10) == 0
+    assert "SIGTERM" in p.stderr.read()
+    # bad input: one line, exit 2
+    r = subprocess.run([PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", "tcp/localhost"],
+                       capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert r.returncode == 2 and "bus.listen[0]" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert _shm() - shm0 == set()
+
+
+def test_kill9_instrument_mid_run_every_measurement_exactly_once(procs, tcp_endpoint):
+    from tasai.bus import Bus, RemoteInstrument, embedded_pair
+    shm0 = _shm()
+    run_id = "kill-1"
+    n, kill_after = 24, 8
+    ref_driver = _pilot_driver(0)
+    reqs = _requests(ref_driver.model, run_id, n)
+    # the reference: the same requests through the embedded bus, no fault
+    emb, close = embedded_pair(ref_driver, run_id=run_id)
+    try:
+        reference = [emb.measure(r) for r in reqs]
+    finally:
+        close()
+
+    cmd = _serve_cmd(tcp_endpoint, run_id)
+    first = procs.start(cmd)
+    procs.read_ready(first)
+    got: list = []
+    events: list[tuple[str, dict]] = []
+    reached = threading.Event()
+    restarted: list = []
+    errors: list = []
+
+    def killer():
+        try:
+            reached.wait(60)
+            first.send_signal(signal.SIGKILL)      # kill -9, whatever it is doing
+            first.wait(10)
+            threading.Event().wait(0.3)            # real outage: the planner must pause, not fail
+            second = procs.start(cmd)
+            restarted.append(second)
+            procs.read_ready(second)
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    th = threading.Thread(target=killer, daemon=True)
+    th.start()
+    with Bus(BusConfig(timeout=10.0, reconnect_timeout=60.0), run_id, connect=[tcp_endpoint]) as bus:
+        ri = RemoteInstrument(bus, ref_driver.model, on_event=lambda k, d: events.append((k, d)))
+        for r in reqs:
+            got.append(ri.measure(r))
+            if len(got) == kill_after:
+                reached.set()
+    th.join(30)
+    assert not errors, errors
+    assert [m.request_id for m in got] == [r.id for r in reqs]          # nothing lost, nothing duplicated
+    assert got == reference                                             # identical to the uninterrupted run
+    kinds = [k for k, _ in events]
+    assert kinds.count("instrument_lost") == 1 and kinds.count("instrument_back") == 1, events
+    assert ri.outages == 1
+    second = restarted[0]
+    second.stdin.close()
+    assert second.wait(10) == 0
+    stats = json.loads(second.stderr.read().strip().splitlines()[-1])
+    # the restarted host counted exactly what the planner had not received before the kill
+    lost_at = next(d["seq"] for k, d in events if k == "instrument_lost")
+    assert stats["counted"] == n - lost_at
+    assert first.returncode == -signal.SIGKILL
+    assert _shm() - shm0 == set()
+
+
+def _run_cli(args, cwd, env=None, timeout=300):
+    e = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    e.update(env or {})
+    return subprocess.run([PY, "-m", "tasai", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          env=e, stdin=subprocess.DEVNULL)
+
+
+def _measurements(folder: Path) -> list[dict]:
+    from tasai.runlog import read_records
+    return [r["data"] for r in read_records(folder) if r["kind"] == "measurement"]
+
+
+SHORT = ["run.budget=30", "discovery.grid_points=10", "discovery.max_points=15", "discovery.min_active=3",
+         "run.batch_size=5", "audit.auditor=\"max_disagreement\""]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_three_processes_short_pilot_matches_embedded(procs, tcp_endpoint, tmp_path):
+    pytest.importorskip("tasai.controller")
+    shm0 = _shm()
+    sets = [a for s in SHORT for a in ("--set", s)]
+    emb = _run_cli(["run", str(PILOT), "--out", str(tmp_path / "emb"), "-q", *sets], cwd=tmp_path)
+    assert emb.returncode == 0, emb.stderr[-3000:]
+    run_id = "pilot-s0"
+    inst = procs.start([PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", tcp_endpoint, *sets])
+    assert f"run={run_id}" in procs.read_ready(inst)
+    aud = procs.start([PY, "-m", "tasai", "auditor", "serve", str(PILOT), "--connect", tcp_endpoint, *sets])
+    assert "READY auditor" in procs.read_ready(aud)
+    dist = _run_cli(["run", str(PILOT), "--out", str(tmp_path / "dist"), "-q", "--connect", tcp_endpoint, *sets],
+                    cwd=tmp_path)
+    assert dist.returncode == 0, dist.stderr[-3000:]
+    a, b = _measurements(tmp_path / "emb"), _measurements(tmp_path / "dist")
+    assert len(a) == 30 and a == b
+    for p in (inst, aud):
+        p.stdin.close()
+        assert p.wait(10) == 0
+    inst_stats = json.loads(inst.stderr.read().strip().splitlines()[-1])
+    assert inst_stats["counted"] == 30
+    aud_stats = json.loads(aud.stderr.read().strip().splitlines()[-1])
+    controller_src = (ROOT / "tasai" / "controller.py").read_text()
+    if "connect_auditor" in controller_src:
+        assert aud_stats["decisions"] > 0
+    assert _shm() - shm0 == set()
