@@ -77,7 +77,8 @@ class ObservationModel:
     def gradient(self, params: Mapping[str, float], hkl, E, sigma_e=None,
                  names: Sequence[str] | None = None, rel_step: float = 1e-4) -> np.ndarray:
         """dI/dp for p in ``names`` at every point: (N, P).  Amplitude and background are exact; physical
-        parameters use vectorised central differences (analytic mode gradients where the backend has them)."""
+        parameters use vectorised central differences of the whole spectrum (two backend calls each; the
+        backend's ``mode_gradients`` is not used here, because widths may depend on parameters too)."""
         p = self.full_params(params)
         names = list(names or self.param_names)
         hkl = as_hkl(hkl)

@@ -321,7 +321,8 @@ class PySpinWOptions(BaseModel):
     lattice: tuple[float, float, float] | None = Field(
         default=None, description="fm_square/afm_square presets: a, b, c (A); default 4, 4, 10")
     q_res: float | None = Field(default=None, gt=0, le=0.5,
-                                description="afm_square and chain presets: Goldstone regularisation radius (r.l.u.), 0.01")
+                                description="afm_square and chain presets: Goldstone regularisation radius "
+                                            "(r.l.u.), default 0.01")
     cache_size: int = Field(default=64, ge=1, le=100000, description="Hamiltonians kept (LRU)")
 
 

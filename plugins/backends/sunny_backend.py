@@ -40,8 +40,8 @@ from tasai import BackendSpec, hookimpl
 from tasai.backend import ForwardModel, Modes, as_hkl
 from tasai.errors import ConfigError, MissingDependencyError
 
-from .pyspinw_backend import (PRESETS, Description, _afm_square_extra, _chain, _chain_floor, _chain_stable, _fm_square_stable,
-                              _square, parse_description)
+from .pyspinw_backend import (PRESETS, Description, _afm_square_extra, _chain, _chain_floor, _chain_stable,
+                              _fm_square_stable, _square, parse_description)
 
 INSTALL_HINT = ("install the extra with `pip install 'tasai[sunny]'` (juliacall), a Julia >= 1.10 that "
                 "juliacall can find (or let juliapkg download one: needs network), and Sunny.jl "
