@@ -15,7 +15,8 @@ Conventions (each model's ``conventions`` string repeats the part that concerns 
 * **Weights.**
   - ``fm_square``: one mode, weight 1 for Q in the HK0 plane (= S_perp / (S/2), the LSWT transverse
     correlation of a moment along c).  With ``lattice=(a, b, c)`` the out-of-plane polarisation factor
-    (1 + Qz^2/Q^2) is included, so the weight is exactly S_perp/(S/2) everywhere.
+    (1 + Qz^2/Q^2) is included, so the weight is exactly S_perp/(S/2) everywhere (at Q = 0 exactly, where
+    the direction of Q is undefined, the factor is taken as 1; pyspinw reports 2 there).
   - ``afm_square``: one (doubly degenerate) mode, weight = LSWT S_perp per spin summed over the E > 0
     modes, (S/2)(A_Q - B_Q)/omega with Q absolute (times (1 + Qz^2/Q^2) when ``lattice`` is given).  This is
     the same number PySpinW returns (``intensity_unit='spin'``) in a commensurate 2x2 supercell.  The paper

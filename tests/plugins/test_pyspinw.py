@@ -202,3 +202,20 @@ def test_bad_models_and_params(reg, afm, tmp_path):
         afm.modes(dict(PILOT, S=-1.0), np.array([[0.3, 0.3, 0.0]]))
     with pytest.raises(ConfigError, match=r"needs parameters \['D'\]"):
         afm.modes(dict(J1=1.0, J2=0.0, S=1.0), np.array([[0.3, 0.3, 0.0]]))
+
+
+def test_pyspinw_is_imported_only_by_the_factory():
+    import subprocess
+    import sys
+    code = ("import sys; from tasai.plugins import Registry; r = Registry(); r.get('backend', 'pyspinw'); "
+            "assert 'pyspinw' not in sys.modules, 'registry build imported pyspinw'")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_missing_pyspinw_is_a_clear_error(reg, monkeypatch):
+    import sys
+    from tasai.errors import MissingDependencyError
+    monkeypatch.setitem(sys.modules, "pyspinw", None)
+    with pytest.raises(MissingDependencyError, match=r"backend 'pyspinw' needs the pyspinw package \(pip install "
+                                                     r"'pyspinw==1.1.0b2'"):
+        reg.create("backend", "pyspinw", "afm_square")
