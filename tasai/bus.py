@@ -288,6 +288,10 @@ def zenoh_config(cfg: BusConfig, *, listen: list[str] | None = None, connect: li
         usrpwd["dictionary_file"] = cfg.users_file
     if usrpwd:
         put("transport/auth/usrpwd", usrpwd)
+    if cfg.instrument_users is not None and listen:
+        acl = instrument_acl(cfg)
+        if acl is not None:
+            put("access_control", acl)
     uses_tls = any(ep.startswith(("tls/", "quic/")) for ep in listen + connect)
     if uses_tls or cfg.tls_root_ca or cfg.tls_cert:
         tls: dict[str, Any] = {}
@@ -314,6 +318,40 @@ def zenoh_config(cfg: BusConfig, *, listen: list[str] | None = None, connect: li
             tls["connect_private_key"] = cfg.tls_key
         put("transport/link/tls", tls)
     return c, mode
+
+
+def _usernames(path: str) -> list[str]:
+    names = []
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            line = line.strip()
+            if line and not line.startswith("#") and ":" in line:
+                names.append(line.split(":", 1)[0])
+    return names
+
+
+def instrument_acl(cfg: BusConfig) -> dict[str, Any] | None:
+    """zenoh access control for an instrument host: users outside ``instrument_users`` may not query
+    ``P/*/instrument/request`` or ``P/*/instrument/sync`` (their queries are dropped at ingress); everything
+    else (state, events, measurements, liveliness, the auditor) stays open to authenticated users."""
+    if not cfg.users_file:
+        raise ConfigError("bus.instrument_users", "restricting who may send requests needs bus.users_file "
+                                                  "(the 'user:password' lines of the listening host)")
+    _check_file(cfg.users_file, "bus.users_file")
+    known = _usernames(cfg.users_file)
+    unknown = [u for u in cfg.instrument_users or [] if u not in known]
+    if unknown:
+        raise ConfigError("bus.instrument_users", f"{unknown} are not in users_file {cfg.users_file!r} "
+                                                  f"(users there: {known})")
+    others = [u for u in known if u not in (cfg.instrument_users or [])]
+    if not others:
+        return None
+    return {"enabled": True, "default_permission": "allow",
+            "rules": [{"id": "no-instrument-requests", "messages": ["query"], "flows": ["ingress"],
+                       "permission": "deny",
+                       "key_exprs": [f"{cfg.prefix}/*/instrument/request", f"{cfg.prefix}/*/instrument/sync"]}],
+            "subjects": [{"id": "watch-only", "usernames": others}],
+            "policies": [{"rules": ["no-instrument-requests"], "subjects": ["watch-only"]}]}
 
 
 # ---------------------------------------------------------------------------------------------- session
@@ -749,6 +787,7 @@ class RemoteInstrument(InstrumentDriver):
         self.live = bus.track_alive("instrument")
         self.done: dict[str, Measurement] = {}
         self.retries = 0          # resends of an in-flight request
+        self.max_silent = 25      # empty replies in a row from a live host before giving up (ACL denial)
         self.outages = 0
         self._pause = threading.Event()
         w = self.timeout if wait is None else wait
@@ -814,6 +853,7 @@ class RemoteInstrument(InstrumentDriver):
         backoff = 0.01
         lost_reported = False
         attempt = 0
+        empties = 0
         while True:
             if not self.live.alive.is_set():
                 if not lost_reported:
@@ -845,6 +885,14 @@ class RemoteInstrument(InstrumentDriver):
                 if getattr(exc, "kind", "") in ("error", "closed"):
                     raise
                 self.retries += 1
+                if exc.kind == "empty" and self.live.alive.is_set():
+                    empties += 1
+                    if empties >= self.max_silent:   # ~10 s of silence from a host that answers state queries
+                        raise BusError(f"bus: the instrument host of run {self.bus.keys.run_id!r} is alive but "
+                                       f"does not answer measurement requests (is user {self.bus.cfg.user!r} "
+                                       f"allowed to send them? see bus.instrument_users)") from None
+                else:
+                    empties = 0
                 if give_up is None:
                     give_up = time.monotonic() + self.reconnect_timeout
                 if time.monotonic() > give_up:

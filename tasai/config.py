@@ -291,6 +291,9 @@ class BusConfig(_Cfg):
     reconnect_timeout: float = Field(
         default=600.0, gt=0, description="s the planner waits for a lost instrument before giving up")
     audit_timeout: float = Field(default=180.0, gt=0, description="s to wait for a remote auditor's decision")
+    instrument_users: list[str] | None = Field(
+        default=None, description="listening side with users_file: only these users may send measurement "
+                                  "requests (others may watch); None = every authenticated user")
 
 
 class RunConfig(_Cfg):

@@ -306,6 +306,31 @@ def test_wrong_password_cannot_make_the_instrument_count(tmp_path, monkeypatch):
         assert drv.counts_made == 1
 
 
+def test_watch_only_user_cannot_make_the_instrument_count(tmp_path, monkeypatch):
+    from tasai.bus import Bus, BusError, InstrumentServer, RemoteInstrument, Watcher
+    users = tmp_path / "users.txt"
+    users.write_text("planner:p-pw\nviewer:v-pw\n")
+    ep = f"unixsock-stream/{tmp_path}/acl.sock"
+    drv = TinyDriver()
+    with pytest.raises(ConfigError, match="bus.instrument_users.*nobody"):
+        Bus(BusConfig(users_file=str(users), instrument_users=["nobody"]), "r1", listen=[ep])
+    host_cfg = BusConfig(users_file=str(users), instrument_users=["planner"])
+    with Bus(host_cfg, "r1", listen=[ep]) as host:
+        InstrumentServer(host, drv)
+        monkeypatch.setenv("VIEW_PW", "v-pw")
+        monkeypatch.setenv("PLAN_PW", "p-pw")
+        with Bus(BusConfig(user="viewer", password_env="VIEW_PW", timeout=5.0), "r1", connect=[ep]) as vb:
+            Watcher(vb)                                   # watching is allowed
+            ri = RemoteInstrument(vb, TinyModel())        # state queries are allowed...
+            ri.max_silent = 4
+            with pytest.raises(BusError, match="instrument_users"):
+                ri.measure(make_request(0))               # ...requests are dropped by the host's ACL
+        assert drv.counts_made == 0
+        with Bus(BusConfig(user="planner", password_env="PLAN_PW", timeout=5.0), "r1", connect=[ep]) as pb:
+            RemoteInstrument(pb, TinyModel()).measure(make_request(0))
+        assert drv.counts_made == 1
+
+
 def _openssl(*args, cwd):
     import subprocess
     subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=30)

@@ -142,6 +142,50 @@ def test_kill9_instrument_mid_run_every_measurement_exactly_once(procs, tcp_endp
     assert _shm() - shm0 == set()
 
 
+def test_hung_instrument_is_seen_through_the_lease_and_resumes(procs, tcp_endpoint):
+    """SIGSTOP (a hung host, socket left open): the planner sees it lost when the lease expires, pauses,
+    and after SIGCONT continues with the same host instance (no resync, nothing counted twice)."""
+    from tasai.bus import Bus, RemoteInstrument
+    run_id = "hang-1"
+    n = 12
+    ref_driver = _pilot_driver(0)
+    reqs = _requests(ref_driver.model, run_id, n)
+    reference = [ref_driver.measure(r) for r in reqs]
+    host = procs.start(_serve_cmd(tcp_endpoint, run_id, "--set", "bus.lease=0.5"))
+    procs.read_ready(host)
+    events: list = []
+    got: list = []
+    reached = threading.Event()
+
+    def hang():
+        reached.wait(60)
+        host.send_signal(signal.SIGSTOP)
+        threading.Event().wait(2.0)       # longer than the 0.5 s lease
+        host.send_signal(signal.SIGCONT)
+
+    th = threading.Thread(target=hang, daemon=True)
+    th.start()
+    try:
+        with Bus(BusConfig(timeout=10.0, lease=0.5, reconnect_timeout=60.0), run_id, connect=[tcp_endpoint]) as bus:
+            ri = RemoteInstrument(bus, ref_driver.model, on_event=lambda k, d: events.append((k, d)))
+            for r in reqs:
+                got.append(ri.measure(r))
+                if len(got) == 4:
+                    reached.set()
+            instance = ri.instance
+    finally:
+        th.join(10)
+        if host.poll() is None:
+            host.send_signal(signal.SIGCONT)
+    assert got == reference
+    assert [k for k, _ in events] == ["instrument_lost", "instrument_back"], events
+    assert events[1][1]["instance"] == instance          # the same process came back: no resync needed
+    host.stdin.close()
+    assert host.wait(10) == 0
+    stats = json.loads(host.stderr.read().strip().splitlines()[-1])
+    assert stats["counted"] == n                          # every request counted exactly once
+
+
 def _run_cli(args, cwd, env=None, timeout=300):
     e = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
     e.update(env or {})
