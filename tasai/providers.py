@@ -159,14 +159,3 @@ def get_key(spec: Any, explicit: str | None = None, keys_file: str | Path | None
     raise ProviderError("missing_key", f"No key found for provider '{name}' - {how} to the keys file "
                         f"({str(path)!r}) under the alias '{alias or name}'", provider=name)
 
-
-def provider_registry_key_summary(spec: Any) -> str:
-    """One line on how ``spec`` finds its key (for ``tasai plugins``-style listings)."""
-    if getattr(spec, "needs_key", None) is None and getattr(spec, "key_env_var", None) is None:
-        return "no key needed"
-    parts = []
-    if getattr(spec, "key_env_var", None):
-        parts.append(f"${spec.key_env_var}")
-    parts.append(f"keys file alias '{getattr(spec, 'needs_key', None) or spec.name}'")
-    opt = "" if getattr(spec, "needs_key", None) else " (optional)"
-    return " or ".join(parts) + opt

@@ -161,6 +161,14 @@ class LLMServer:
             self._queue.extend(behaviours)
         return self
 
+    def reset(self, default: Any = None) -> "LLMServer":
+        """Forget queued behaviours and recorded requests (to reuse one server across tests)."""
+        with self._lock:
+            self._queue.clear()
+            self.requests.clear()
+            self.default = default if default is not None else Status(500, "no behaviour queued")
+        return self
+
     def close(self) -> None:
         self._stop.set()
         self._httpd.shutdown()

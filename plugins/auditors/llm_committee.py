@@ -374,9 +374,13 @@ class LLMCommittee(Auditor):
     def _emit(self, request: AuditRequest, rec: CallRecord, **extra: Any) -> None:
         if self.log is None:
             return
+        reply = rec.reply
+        if reply is not None and len(reply) > self.max_reply_chars:  # keep the run log bounded
+            reply = reply[:self.max_reply_chars] + f"... [truncated; {len(rec.reply)} characters]"
         data = {"auditor": AUDITOR_NAME, "run_id": request.run_id, "batch": request.batch, "role": rec.role,
                 "member": rec.member, "provider": rec.provider, "model": rec.model, "prompt": rec.prompt,
-                "reply": rec.reply, "latency_s": rec.latency_s, "usage": rec.usage, "valid": rec.parsed is not None,
+                "reply": reply, "reply_chars": None if rec.reply is None else len(rec.reply),
+                "latency_s": rec.latency_s, "usage": rec.usage, "valid": rec.parsed is not None,
                 "problem": rec.problem}
         data.update(extra)
         self.log(data)

@@ -148,6 +148,23 @@ def test_sdk_failures_map_to_kinds(registry, srv, clean_env, name, behaviour, ki
     assert time.monotonic() - t0 < 2.5
 
 
+NO_TEXT = {  # valid wire format, but no text to return
+    "anthropic": {"id": "m", "type": "message", "role": "assistant", "model": "m-test", "content": [],
+                  "stop_reason": "end_turn", "stop_sequence": None, "usage": {"input_tokens": 1, "output_tokens": 0}},
+    "openai": {"id": "c", "object": "chat.completion", "created": 1, "model": "m-test", "choices": []},
+    "gemini": {"candidates": [], "promptFeedback": {"blockReason": "SAFETY"}},
+}
+
+
+@pytest.mark.parametrize("name,kind", [("anthropic", "malformed"), ("openai", "malformed"), ("gemini", "refused")])
+def test_reply_without_text(registry, srv, clean_env, name, kind):
+    clean_env.setenv(SDK[name][1], SECRET)
+    srv.enqueue(Raw(json.dumps(NO_TEXT[name]).encode()))
+    with pytest.raises(ProviderError) as ei:
+        make(registry, name, srv).complete("hello")
+    assert ei.value.kind == kind
+
+
 def test_connection_refused(registry, clean_env):
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
