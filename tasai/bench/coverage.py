@@ -1,0 +1,107 @@
+"""``tasai bench coverage``: calibration of the Laplace intervals and of the escalated MCMC posterior
+(paper Supplementary S3.4).
+
+For each seed, the refinement scenario of :mod:`tasai.bench.refinement` is run with the ``tasai`` policy
+to its budget (18 points, fast Laplace loop).  At the end:
+
+* Laplace: the nominal 90 % interval of each parameter is value ± 1.645·stderr from the final fit
+  (a parameter pinned at a bound uses its one-sided curvature, see :mod:`tasai.inference.laplace`);
+* MCMC: the engine's escalation stage (emcee over J1, J2, D inside the bounds, flat prior) is run on the
+  same final data and the interval is the 5-95 % quantile range of the chain.
+
+``coverage_<p>`` = fraction of seeds whose interval contains the true value; ``width_<p>`` = median interval
+width (meV).  One summary row per method (``seed`` = "all"); per-seed intervals are in ``extra``.
+The paper's Laplace coverage: J1 0.30, J2 0.70, D 0.10 (10 seeds).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from . import BenchOutput
+from .refinement import PARAMS, Protocol as RefinementProtocol, Scenario, _chooser
+
+NAME = "coverage"
+
+PAPER = {"laplace": {"coverage_J1": 0.30, "coverage_J2": 0.70, "coverage_D": 0.10,
+                     "width_J1": 0.0171, "width_J2": 0.0277, "width_D": 0.0258}}
+
+
+class Protocol(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    refinement: RefinementProtocol = Field(default_factory=RefinementProtocol)
+    level: float = Field(default=0.90, gt=0, lt=1)
+    mcmc_steps: int = Field(default=1000, ge=50)
+    mcmc_walkers: int = Field(default=32, ge=4)
+    min_seeds: int = Field(default=10, ge=1, description="the paper used 10 seeds; fewer are flagged in the notes")
+
+
+def coverage_of(intervals: list[tuple[float, float]], truth: float) -> float:
+    """Fraction of intervals (lo, hi) containing ``truth``."""
+    if not intervals:
+        return float("nan")
+    return float(np.mean([lo <= truth <= hi for lo, hi in intervals]))
+
+
+def run_seed(proto: Protocol, seed: int, registry) -> dict[str, Any]:
+    rp = proto.refinement
+    sc = Scenario(rp, seed, 0, registry,
+                  inference_overrides={"mcmc_steps": proto.mcmc_steps, "mcmc_walkers": proto.mcmc_walkers})
+    choose = _chooser("tasai", sc, rp)
+    for i in sc.seed_points()[: rp.budget]:
+        sc.measure(i, "seed", "seed")
+    while len(sc.data) < rp.budget:
+        for i in choose(1):
+            sc.measure(i, "physics", "tasai")
+    lap = sc.state.fits["fm"]
+    out: dict[str, Any] = {"seed": seed, "laplace": {}, "mcmc": {}, "at_bounds": list(lap.at_bounds)}
+    for p in PARAMS:
+        out["laplace"][p] = lap.interval(p, proto.level)
+    if abs(proto.level - 0.90) > 1e-12:
+        raise ValueError(f"level: the MCMC interval is the 5-95 % quantile range, so level must be 0.90 (got {proto.level})")
+    from ..errors import MissingDependencyError
+    try:
+        sc.engine.cfg = sc.engine.cfg.model_copy(update={"mcmc": True})
+        mc = sc.engine.escalate(sc.data, np.zeros(len(sc.data)), "fm")
+    except MissingDependencyError as exc:
+        out["mcmc_error"] = str(exc)
+        return out
+    for p in PARAMS:
+        out["mcmc"][p] = mc.interval(p, proto.level)
+    out["mcmc_acceptance"] = mc.mcmc["acceptance"] if mc.mcmc else None
+    return out
+
+
+def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
+    from ..noise import describe
+    from ..plugins import default_registry
+    from .refinement import _noise
+    reg = default_registry()
+    per_seed = []
+    for s in seeds:
+        progress(f"seed {s}")
+        per_seed.append(run_seed(protocol, s, reg))
+    truth = protocol.refinement.truth
+    runs, skipped = [], {}
+    for method in ("laplace", "mcmc"):
+        rows = [r for r in per_seed if r.get(method)]
+        if not rows:
+            skipped[method] = "skipped: " + (per_seed[0].get("mcmc_error", "no intervals") if per_seed else "no seeds")
+            continue
+        row: dict[str, Any] = {"policy": method, "seed": "all", "n_seeds": len(rows)}
+        for p in PARAMS:
+            iv = [tuple(r[method][p]) for r in rows]
+            row[f"coverage_{p}"] = coverage_of(iv, truth[p])
+            row[f"width_{p}"] = float(np.median([hi - lo for lo, hi in iv]))
+        runs.append(row)
+    notes = [f"nominal {protocol.level:.2f} intervals at the end of the refinement run (budget "
+             f"{protocol.refinement.budget}), {len(seeds)} seeds; Laplace = value ± z·stderr, MCMC = 5-95 % "
+             f"chain quantiles ({protocol.mcmc_walkers} walkers x {protocol.mcmc_steps} steps, half burn-in)"]
+    if len(seeds) < protocol.min_seeds:
+        notes.append(f"only {len(seeds)} seeds (< {protocol.min_seeds}): binomial s.e. ~ "
+                     f"{np.sqrt(0.9 * 0.1 / max(len(seeds), 1)):.2f} at 0.9")
+    metrics = [f"coverage_{p}" for p in PARAMS] + [f"width_{p}" for p in PARAMS]
+    return BenchOutput(runs=runs, noise_model=describe(_noise(protocol.refinement)), metrics=metrics,
+                       skipped=skipped, notes=notes, extra={"per_seed": per_seed}, success_key=None)
