@@ -19,6 +19,32 @@ and a ``fallback_reason``.  The committee never emits a point that is not on the
 
 Every call (prompt, reply, provider, model, latency, usage, problem) is handed to the ``log`` callable;
 the decider's record also carries the final decision and whether it was a fallback.
+
+Configuration (the paper's pool: Claude Code, Gemini CLI and Codex CLI; any provider plugin works)::
+
+    [audit]
+    auditor = "llm_committee"
+    scenario = "bilayer"              # prompts/hints/bilayer.j2
+    max_inject = 2
+
+    [audit.committee]
+    timeout = 120                     # seconds per call
+    decider = "rotate"                # or a member index, or a provider name
+    templates = "my_prompts/"         # optional: overrides any of prompts/*.j2
+    keys_file = "~/.config/tasai/keys.json"
+    fallback_rule = "max_disagreement"
+
+    [[audit.committee.members]]
+    provider = "claude_cli"
+    [[audit.committee.members]]
+    provider = "gemini_cli"
+    [[audit.committee.members]]
+    provider = "codex_cli"
+    model = "gpt-5.2-codex"
+
+The factory is ``make_llm_committee(committee, *, log=None, registry=None, fallback=None, providers=None,
+scenario=None, **options)``; ``fallback`` replaces the deterministic rule with any callable
+``AuditRequest -> AuditDecision`` (its ids are still filtered against the menu).
 """
 from __future__ import annotations
 
@@ -260,6 +286,8 @@ class CallRecord:
 
 class LLMCommittee(Auditor):
     name = AUDITOR_NAME
+    #: seconds beyond the timeout before a call that has not returned is abandoned as a timeout
+    grace_s: float = 10.0
 
     def __init__(self, members: list[Provider], *, decider: str = "rotate", labels: list[str] | None = None,
                  timeout: float = 120.0, max_reply_chars: int = 20000, templates: str | None = None,
@@ -351,22 +379,28 @@ class LLMCommittee(Auditor):
             rec.problem = f"{exc.code}: {exc.detail}"
         return rec
 
-    def _propose(self, idx: list[int], prompt: str, system: str, request: AuditRequest,
-                 schema: dict[str, Any]) -> list[CallRecord]:
-        if not idx:
+    def _run(self, calls: list[tuple[int, str, str]], system: str, request: AuditRequest,
+             schema: dict[str, Any]) -> list[CallRecord]:
+        """Run ``(member, role, prompt)`` calls concurrently, each bounded by the committee timeout.
+
+        Providers enforce the timeout themselves (SDK timeouts, CLI process-group kill); the extra
+        deadline here also bounds SDK retries and a provider that ignores its timeout."""
+        if not calls:
             return []
-        pool = cf.ThreadPoolExecutor(max_workers=len(idx), thread_name_prefix="tasai-llm")
+        pool = cf.ThreadPoolExecutor(max_workers=len(calls), thread_name_prefix="tasai-llm")
         try:
-            futs = {i: pool.submit(self._call, i, "proposer", prompt, system, request, schema) for i in idx}
+            futs = [(i, role, prompt, pool.submit(self._call, i, role, prompt, system, request, schema))
+                    for i, role, prompt in calls]
             out = []
-            deadline = time.monotonic() + self.timeout + 10.0  # providers enforce the timeout themselves
-            for i, f in futs.items():
+            deadline = time.monotonic() + self.timeout + self.grace_s
+            for i, role, prompt, f in futs:
                 try:
                     out.append(f.result(timeout=max(0.0, deadline - time.monotonic())))
                 except cf.TimeoutError:
                     p = self.members[i]
-                    out.append(CallRecord("proposer", i, p.name, p.model, prompt, latency_s=self.timeout,
-                                          problem=f"timeout: no reply within {self.timeout:g} s"))
+                    out.append(CallRecord(role, i, p.name, p.model, prompt, latency_s=self.timeout + self.grace_s,
+                                          problem=f"timeout: no reply within the committee deadline "
+                                                  f"({self.timeout:g} s + {self.grace_s:g} s)"))
             return out
         finally:
             pool.shutdown(wait=False, cancel_futures=True)
@@ -395,7 +429,7 @@ class LLMCommittee(Auditor):
         proposals: list[CallRecord] = []
         if prop_idx:
             prompt_p = self.render("proposer.j2", request, schema)
-            proposals = self._propose(prop_idx, prompt_p, system, request, schema)
+            proposals = self._run([(i, "proposer", prompt_p) for i in prop_idx], system, request, schema)
             for rec in proposals:
                 self._emit(request, rec)
             shown = [{"label": chr(ord("A") + k), "member": f"{self.labels[r.member]}",
@@ -405,7 +439,7 @@ class LLMCommittee(Auditor):
             prompt_d = self.render("decider.j2", request, schema, proposals=shown)
         else:
             prompt_d = self.render("proposer.j2", request, schema)
-        drec = self._call(d, "decider", prompt_d, system, request, schema)
+        (drec,) = self._run([(d, "decider", prompt_d)], system, request, schema)
         if drec.parsed is not None:
             self._last_violation = None
             decision = AuditDecision(mode=drec.parsed["mode"], inject_ids=drec.parsed["inject_ids"],

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from tasai.errors import ConfigError
 from tasai.models import AuditDecision, AuditRequest, CandidateMenu, MenuItem, RecentPoint
 from tasai.plugins import Registry, get_plugin_manager
 from tasai.policy import Dataset
+from tasai.providers import Provider
 from tasai_plugins.auditors.llm_committee import (MAX_JSON_STARTS, LLMCommittee, ReplyRejected,
                                                   extract_json_object, find_coordinates, make_llm_committee,
                                                   parse_reply, reply_schema)
@@ -270,6 +272,32 @@ def test_violation_is_echoed_in_the_next_prompt(registry, trio, _providers, keys
     assert "your previous reply was discarded: coordinates" in trio[1].requests[1].body["messages"][-1]["content"]
 
 
+class Stubborn(Provider):
+    """A provider that ignores its timeout (blocks until released): the committee deadline must cut it off."""
+    name = "stubborn"
+
+    def __init__(self):
+        super().__init__("stubborn-1")
+        self.release = threading.Event()
+
+    def _complete(self, prompt, *, system, timeout):
+        self.release.wait(30)
+        return ok(), {}
+
+
+def test_committee_deadline_bounds_a_provider_that_ignores_its_timeout(registry, trio, _providers, keys):
+    stubborn = Stubborn()
+    com = make_llm_committee({"members": [{"provider": "claude_cli"}] * 2, "timeout": 0.3},
+                             providers=[stubborn, _providers[1]], registry=registry)
+    com.grace_s = 0.2
+    trio[1].enqueue(Reply(ok()))
+    t0 = time.monotonic()
+    d = com.decide(request(batch=0))  # the stubborn member decides
+    assert time.monotonic() - t0 < 2.0
+    assert d.fallback and "committee deadline" in d.fallback_reason
+    stubborn.release.set()
+
+
 def test_missing_key_falls_back(registry, trio, keys):
     keys.delenv("ANTHROPIC_API_KEY")
     log = []
@@ -421,6 +449,9 @@ def test_prompt_packet_carries_no_truth(registry):
         forbidden += [repr(v), f"{v:.4g}", f"{v:.3g}", f"{v:.5g}"]
     for word in forbidden:
         assert word not in blob, f"prompt leaks {word!r}"
+    # control: the same check does catch a truth value that is put into the request
+    leaky = req.model_copy(update={"ambiguity": f"hint J1 = {truth.params['J1']}"})
+    assert repr(truth.params["J1"]) in com.render("proposer.j2", leaky, reply_schema(leaky))
     assert "afm_square" not in blob  # no backend model identity either
 
 
@@ -475,6 +506,20 @@ def test_parser_never_lets_an_unvetted_answer_through(text):
     assert len(out["inject_ids"]) == len(set(out["inject_ids"])) <= MENU_REQ.max_inject
     assert isinstance(out["reason"], str) and len(out["reason"]) <= 500
     assert find_coordinates(text) is None
+
+
+_valid = st.fixed_dictionaries({
+    "mode": st.sampled_from(MENU_REQ.allowed_modes),
+    "inject_ids": st.lists(st.sampled_from([it.id for it in MENU_REQ.menu.items]), max_size=2, unique=True),
+    "reason": st.text(alphabet="abcdefghij ,.-", max_size=80)})
+_prose = st.text(alphabet="abcdefghijklmnop ,.!?\n`", max_size=60)
+
+
+@settings(max_examples=150, deadline=None)
+@given(_prose, _valid, _prose)
+def test_parser_accepts_valid_answers_in_prose(before, answer, after):
+    out = parse_reply(before + json.dumps(answer) + after, MENU_REQ, schema=SCHEMA)
+    assert out == answer
 
 
 def test_committee_is_an_auditor(registry):
