@@ -1,0 +1,219 @@
+"""info_rate refinement policy: the InfoGain and contrast formulas on hand-computed cases, the set gain
+(diminishing returns, marginal gains), live-model selection, diagnostic seeds, registration and speed."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from tasai.backend import ForwardModel, Modes
+from tasai.config import InferenceConfig, NoiseConfig, ObservationConfig
+from tasai.errors import ConfigError, UsageError
+from tasai.inference import CandidateModel, FitResult, InferenceEngine, InferenceState
+from tasai.instrument import Position
+from tasai.noise import predict_sigma
+from tasai.observation import ObservationModel
+from tasai.policy import Dataset, LoopContext, Proposal
+from tasai.window import Candidates, Cut
+from tasai_plugins.policies.info_rate import InfoRatePolicy, high_symmetry_h
+
+NOISE = {"kind": "poisson", "counts_per_unit": 20.0, "systematic": 0.03}
+
+
+class Line(ForwardModel):
+    """One mode whose energy depends on H linearly: E0 + slope*H."""
+    name = "line"
+    param_names = ("E0", "slope")
+
+    def modes(self, params, hkl):
+        H = np.asarray(hkl)[:, 0]
+        return Modes(params["E0"] + params["slope"] * H, np.ones(len(H)))
+
+
+OBS = ObservationConfig(amplitude=10.0, background=0.1, linewidth=0.5, resolution="none")
+CUT = Cut(np.zeros(3), np.array([1.0, 1.0, 0.0]), (0.0, 1.0), (0.5, 20.0))
+
+
+def cands(n_h=20, n_e=25, h=(0.0, 1.0)):
+    H = np.repeat(np.linspace(*h, n_h), n_e)
+    E = np.tile(np.linspace(0.5, 20.0, n_e), n_h)
+    return Candidates(H, E, CUT.hkl(H), np.zeros(len(H)))
+
+
+def ctx_for(state, c, data=None, planned=None, t=10.0):
+    return LoopContext(cut=CUT, data=data if data is not None else Dataset.empty(), instrument=None,
+                       position=Position(0, 0, 0, 5), rng=np.random.default_rng(0), candidates=c, count_time=t,
+                       inference=state, planned=planned or [])
+
+
+def state_with(models_fits):
+    models = [m for m, _ in models_fits]
+    return InferenceState({m.name: f for m, f in models_fits}, models)
+
+
+def linear_fit(name="lin", aic=0.0, cov=None, values=None):
+    obs = ObservationModel(Line(), OBS)
+    m = CandidateModel(name, obs, ["amplitude", "background"], {"amplitude": (0, 100), "background": (0, 5)},
+                       {"E0": 5.0, "slope": 4.0})
+    cov = np.array([[0.5, 0.01], [0.01, 0.002]]) if cov is None else cov
+    values = values or {"amplitude": 10.0, "background": 0.1}
+    f = FitResult(values, {k: math.sqrt(cov[i, i]) for i, k in enumerate(values)}, cov, list(values), aic, 10,
+                  1.0, aic, [])
+    return m, f
+
+
+def test_infogain_matches_hand_computation():
+    m, f = linear_fit()
+    st = state_with([(m, f)])
+    c = cands()
+    pool = InfoRatePolicy(noise=NOISE, forced_seeds=False).score(ctx_for(st, c), c)
+    p = m.params(f.values)
+    I = m.obs.intensity(p, c.hkl, c.E)
+    g = np.c_[m.obs.spectrum(p, c.hkl, c.E), np.ones(len(c))]       # dI/d(amplitude), dI/d(background)
+    sig = np.sqrt(np.maximum(I * 20 * 10, 1.0)) / 200.0
+    sig = np.sqrt(sig ** 2 + (0.03 * I) ** 2)
+    expect = 0.5 * np.log(1 + np.einsum("ij,jk,ik->i", g, f.cov, g) / sig ** 2)
+    assert np.allclose(pool.info, expect, rtol=1e-6)
+    assert np.allclose(pool.extra["sigma"], predict_sigma(I, 10.0, NoiseConfig(**NOISE)))
+    assert np.all(pool.count_time == 10.0) and pool.gamma == 0.7
+    # one point: gain_fn equals info; sets have diminishing returns
+    i, j = int(np.argmax(pool.info)), int(np.argsort(-pool.info)[1])
+    assert pool.gain_fn([i]) == pytest.approx(pool.info[i], rel=1e-9)
+    assert pool.gain_fn([]) == 0.0
+    assert pool.gain_fn([i, j]) < pool.info[i] + pool.info[j]
+    assert pool.gain_fn([i, j]) > max(pool.info[i], pool.info[j])
+    assert pool.gain_fn([i, i]) < 2 * pool.info[i]
+    mg = pool.extra["marginal_gain"]([i])
+    assert mg[j] == pytest.approx(pool.gain_fn([i, j]) - pool.gain_fn([i]), rel=1e-9)
+    assert np.allclose(pool.extra["marginal_gain"]([]), pool.info)
+
+
+def test_joint_gain_is_half_logdet():
+    m, f = linear_fit()
+    st = state_with([(m, f)])
+    c = cands()
+    pool = InfoRatePolicy(noise=NOISE, forced_seeds=False).score(ctx_for(st, c), c)
+    S = [3, 60, 200, 201]
+    p = m.params(f.values)
+    g = np.c_[m.obs.spectrum(p, c.hkl[S], c.E[S]), np.ones(len(S))]
+    sig = predict_sigma(m.obs.intensity(p, c.hkl[S], c.E[S]), 10.0, NoiseConfig(**NOISE))
+    L = np.linalg.cholesky(f.cov)
+    M = np.eye(2) + L.T @ (g / sig[:, None] ** 2).T @ g @ L
+    assert pool.gain_fn(S) == pytest.approx(0.5 * np.linalg.slogdet(M)[1], rel=1e-9)
+
+
+def test_contrast_term_between_fixed_models():
+    obs = ObservationModel(Line(), OBS)
+    a = CandidateModel("A", obs, [], {}, {"E0": 5.0, "slope": 4.0}, prior=1.0)
+    b = CandidateModel("B", obs, [], {}, {"E0": 6.0, "slope": 4.0}, prior=1.0)
+    z = np.zeros((0, 0))
+    fa = FitResult({}, {}, z, [], 10.0, 5, 2.0, 10.0, [])
+    fb = FitResult({}, {}, z, [], 12.0, 5, 2.0, 12.0, [])
+    st = InferenceState({"A": fa, "B": fb}, [a, b])
+    c = cands()
+    pool = InfoRatePolicy(noise=NOISE, contrast_weight=1.0, forced_seeds=False).score(ctx_for(st, c), c)
+    IA = obs.intensity(a.params({}), c.hkl, c.E)
+    IB = obs.intensity(b.params({}), c.hkl, c.E)
+    nz = NoiseConfig(**NOISE)
+    var = 0.5 * (predict_sigma(IA, 10.0, nz) ** 2 + predict_sigma(IB, 10.0, nz) ** 2)
+    wB = st.posterior["B"]                                  # 1/(1+e) with AIC difference 2
+    assert wB == pytest.approx(1 / (1 + math.e))
+    assert np.allclose(pool.extra["info_refine"], 0.0)
+    assert np.allclose(pool.info, wB * (IA - IB) ** 2 / (2 * var))
+    assert pool.extra["live"] == ["A", "B"]
+    # weight 0 switches it off
+    p0 = InfoRatePolicy(noise=NOISE, contrast_weight=0.0, forced_seeds=False).score(ctx_for(st, c), c)
+    assert np.allclose(p0.info, 0.0)
+
+
+def test_models_below_live_threshold_are_ignored():
+    m1, f1 = linear_fit("a", aic=0.0)
+    m2, f2 = linear_fit("b", aic=30.0, values={"amplitude": 30.0, "background": 0.5})   # weight ~ e^-15 < 1e-3
+    st = state_with([(m1, f1), (m2, f2)])
+    c = cands()
+    pool = InfoRatePolicy(noise=NOISE, forced_seeds=False).score(ctx_for(st, c), c)
+    solo = InfoRatePolicy(noise=NOISE, forced_seeds=False).score(ctx_for(state_with([(m1, f1)]), c), c)
+    assert pool.extra["live"] == ["a"]
+    assert np.allclose(pool.info, solo.info)
+
+
+def test_high_symmetry_points_and_forced_diagnostic_seeds():
+    cut = Cut(np.zeros(3), np.array([1.0, 1.0, 0.0]), (0.5, 1.7), (0.5, 30.0))
+    assert np.allclose(high_symmetry_h(cut, np.linspace(0.5, 1.7, 25)), [0.5, 1.0, 1.5])
+    assert len(high_symmetry_h(Cut(np.zeros(3), np.array([1.0, 1.0, 0.0]), (0.02, 0.48), (0, 1)),
+                               np.linspace(0.02, 0.48, 10))) == 0
+    assert np.allclose(high_symmetry_h(Cut(np.array([0.0, 0.5, 0]), np.array([1.0, 0, 0]), (0, 1), (0, 1)),
+                                       np.linspace(0, 1, 11)), [0.0, 0.5, 1.0])
+    m, f = linear_fit()
+    st = state_with([(m, f)])
+    c = cands(n_h=21)                                        # H = 0, 0.05, ..., 1: HS points 0, 0.5, 1
+    pol = InfoRatePolicy(noise=NOISE, diagnostic_boost=2.0)
+    base = InfoRatePolicy(noise=NOISE, forced_seeds=False).score(ctx_for(st, c), c).info
+    pool = pol.score(ctx_for(st, c), c)
+    hit = np.flatnonzero(pool.extra["diagnostic"])
+    assert sorted(np.round(c.H[hit], 6).tolist()) == [0.0, 0.5, 1.0]
+    assert np.allclose(pool.extra["diagnostic"][hit], 2.0 * base.max())
+    # each boosted candidate is its column's brightest point (on the predicted branch)
+    I = m.obs.intensity(m.params(f.values), c.hkl, c.E)
+    for i in hit:
+        col = np.flatnonzero(np.isclose(c.H, c.H[i]))
+        assert I[i] == pytest.approx(I[col].max())
+    # a measured (or planned) point near H = 0.5 removes that seed; gain_fn counts a column once
+    d = Dataset.empty()
+    d.append(0.51, CUT.hkl([0.51])[0], 7.0, 1.0, 0.1, 10.0, "physics")
+    pool2 = pol.score(ctx_for(st, c, data=d, planned=[Proposal(H=1.0, E=5.0, hkl=(1.0, 1.0, 0.0))]), c)
+    hit2 = np.flatnonzero(pool2.extra["diagnostic"])
+    assert np.round(c.H[hit2], 6).tolist() == [0.0]
+    i = int(hit2[0])
+    assert pool2.gain_fn([i]) == pytest.approx(pool2.info[i])
+    assert pool2.gain_fn([i, i]) - pool2.gain_fn([i]) < pool2.extra["diagnostic"][i]
+
+
+def test_needs_inference_and_noise():
+    c = cands()
+    with pytest.raises(UsageError, match="ctx.inference"):
+        InfoRatePolicy(noise=NOISE).score(ctx_for(None, c), c)
+    m, f = linear_fit()
+    with pytest.raises(UsageError, match="noise"):
+        InfoRatePolicy().score(ctx_for(state_with([(m, f)]), c), c)
+
+
+def test_registered_with_validated_options():
+    from tasai.plugins import Registry, get_plugin_manager
+    reg = Registry(get_plugin_manager(load_entrypoints=False))
+    spec = reg.get("refinement", "info_rate")
+    assert spec.options is not None and spec.options().gamma == 0.7
+    pol = reg.create("refinement", "info_rate", gamma=0.5, contrast_weight=2.0)
+    assert pol.gamma == 0.5
+    with pytest.raises(ConfigError, match="gamma"):
+        reg.create("refinement", "info_rate", gamma=-1)
+    with pytest.raises(ConfigError, match="unknown key"):
+        reg.create("refinement", "info_rate", gammma=0.5)
+
+
+def test_scoring_1000_candidates_is_fast_with_a_real_fit():
+    obs = ObservationModel(Line(), OBS)
+    m = CandidateModel("lin", obs, ["E0", "slope", "amplitude", "background"],
+                       {"E0": (2, 8), "slope": (0, 10), "amplitude": (1, 50), "background": (0, 2)}, {})
+    rng = np.random.default_rng(0)
+    H = rng.uniform(0, 1, 40)
+    E = 5 + 4 * H + rng.normal(0, 0.7, 40)
+    hkl = CUT.hkl(H)
+    I = obs.intensity({"E0": 5, "slope": 4, "amplitude": 10, "background": 0.1}, hkl, E)
+    d = Dataset.empty()
+    for k in range(40):
+        d.append(H[k], hkl[k], E[k], I[k] + 0.05 * rng.standard_normal(), 0.05 + 0.03 * I[k], 10.0, "physics")
+    st = InferenceEngine([m], InferenceConfig(mcmc=False), rng).update(d, np.zeros(40))
+    c = cands(n_h=40, n_e=25)
+    assert len(c) == 1000
+    pol = InfoRatePolicy(noise=NOISE)
+    ctx = ctx_for(st, c)
+    pol.score(ctx, c)
+    ts = []
+    for _ in range(15):
+        t0 = time.perf_counter()
+        pol.score(ctx, c)
+        ts.append(time.perf_counter() - t0)
+    assert np.median(ts) < 0.05          # generous on a shared machine; `tasai bench latency` reports the figure
