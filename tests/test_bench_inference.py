@@ -1,0 +1,109 @@
+"""Benchmarks of the inference engine: protocol defaults match the spec, metric definitions are pinned on
+the recorded traces, and short runs of each benchmark drive the real components."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("tasai_plugins.backends.analytic")
+
+from tasai.bench import load, make_protocol, summarise  # noqa: E402
+from tasai.plugins import default_registry  # noqa: E402
+
+
+def test_refinement_protocol_matches_spec():
+    mod = load("refinement")
+    p = mod.Protocol()
+    assert p.truth == {"J1": 5.3, "J2": 0.6, "D": 0.28, "S": 1.0}
+    assert (p.count_time, p.v_h, p.v_e, p.overhead, p.threshold, p.budget) == (10.0, 0.01, 0.5, 3.0, 0.05, 18)
+    assert (p.rate, p.background) == (20.0, 0.01)
+    assert p.policies == ["tasai", "random", "grid", "loggp"]
+    assert p.prior_mean != {k: p.truth[k] for k in ("J1", "J2", "D")}        # never started at the truth
+    assert mod.PAPER["tasai"]["time_to_threshold_s"] == 205.0
+    pr = make_protocol(mod, ["budget=6", "policies=[\"tasai\"]"])
+    assert pr.budget == 6 and pr.policies == ["tasai"]
+
+
+def test_seeds_come_from_the_prior_not_the_truth():
+    from tasai.bench.refinement import Protocol, Scenario, omega_fm
+    p = Protocol()
+    sc = Scenario(p, 0, 0, default_registry())
+    idx = sc.seed_points()
+    prior = dict(p.prior_mean, S=1.0)
+    for i, h, de in zip(idx, p.seed_h, p.seed_de):
+        assert sc.cands.H[i] == pytest.approx(h, abs=0.006)
+        assert sc.cands.E[i] == pytest.approx(omega_fm(prior, [h])[0] + de, abs=0.13)
+
+
+def test_refinement_metrics_are_defined_on_the_trace():
+    from tasai.bench.refinement import Protocol, run_policy
+    p = Protocol(budget=9)
+    r = run_policy("tasai", p, 0, default_registry(), stream=0)
+    tr = r["trace"]
+    assert [x["n"] for x in tr] == list(range(1, 10))
+    # rms is RMS over (J1, J2, D) of (fit - truth)
+    x = tr[-1]
+    assert x["rms"] == pytest.approx(math.sqrt(np.mean([(x[k] - p.truth[k]) ** 2 for k in ("J1", "J2", "D")])))
+    # time is the instrument clock: cumulative (move + count)
+    assert tr[-1]["t"] == pytest.approx(sum(y["move"] for y in tr) + 10.0 * len(tr))
+    hits = [y for y in tr if y["n"] >= 4 and y["rms"] <= p.threshold]
+    if hits:
+        assert r["measurements_to_threshold"] == hits[0]["n"] and r["time_to_threshold_s"] == hits[0]["t"]
+        assert r["success"]
+    else:
+        assert r["measurements_to_threshold"] is None and not r["success"]
+    assert r["final_rms"] == tr[-1]["rms"]
+
+
+def test_refinement_baselines_share_the_action_space():
+    from tasai.bench.refinement import Protocol, run_policy
+    p = Protocol(budget=5)
+    for name in ("random", "grid"):
+        r = run_policy(name, p, 1, default_registry(), stream=1)
+        assert len(r["trace"]) == 5
+        assert all(p.h_min - 1e-9 <= y["H"] <= p.h_max + 1e-9 and p.e_min - 1e-9 <= y["E"] <= p.e_max + 1e-9
+                   for y in r["trace"])
+
+
+def test_discrimination_metric_definition():
+    from tasai.bench.discrimination import Protocol, run_policy
+    p = Protocol(budget=8)
+    r = run_policy("tasai", p, 0, default_registry(), stream=0)
+    tr = r["trace"]
+    assert len(tr) == 8 and tr[5]["boundary"]                # the six seeds close one batch
+    first = next((y for y in tr if y["boundary"] and y["leader"] == "J1J2" and y["ratio"] >= 100), None)
+    assert r["measurements_to_decisive"] == (first["n"] if first else None)
+    assert r["success"] == bool(first and first["n"] <= 8)
+    assert r["log10_final_ratio"] == pytest.approx(tr[-1]["ln_ratio"] / math.log(10))
+    # seeds are located from data: on the observed branch, within a scan step of the true peak region
+    from tasai.bench.refinement import omega_fm
+    w = omega_fm(p.truth, p.seed_h)
+    assert np.all(np.abs(np.array(r["seed_E"]) - w) <= 2.0)
+
+
+def test_coverage_fraction_and_rows():
+    from tasai.bench.coverage import coverage_of
+    assert coverage_of([(0, 1), (2, 3), (0.5, 0.6)], 0.55) == pytest.approx(2 / 3)
+    assert math.isnan(coverage_of([], 1.0))
+
+
+@pytest.mark.slow
+def test_coverage_runs_two_seeds():
+    mod = load("coverage")
+    out = mod.run(mod.Protocol(mcmc_steps=200, mcmc_walkers=16), [0, 1], lambda m: None)
+    s = summarise(out)
+    assert set(s) == {"laplace", "mcmc"}
+    for row in out.runs:
+        assert 0 <= row["coverage_J1"] <= 1 and row["n_seeds"] == 2
+
+
+def test_latency_rows_have_the_contract_keys():
+    from tasai.bench.latency_inference import rows
+    rs = rows(repeats=3)
+    names = [r["component"] for r in rs]
+    assert "physics suggestion (1000 candidates)" in names and "local fit" in names
+    for r in rs:
+        assert {"component", "ms", "p90", "goal_ms", "paper_ms"} <= set(r)
+        assert r["ms"] is None or r["ms"] > 0
