@@ -61,7 +61,7 @@ from typing import Any, Callable
 import jsonschema
 
 from tasai import AuditorSpec, hookimpl
-from tasai.config import CommitteeConfig, CommitteeMember
+from tasai.config import CommitteeConfig
 from tasai.errors import ConfigError
 from tasai.models import AuditDecision, AuditRequest
 from tasai.policy import Auditor
@@ -553,5 +553,4 @@ def tasai_auditors():
 
 
 __all__ = ["LLMCommittee", "make_llm_committee", "parse_reply", "reply_schema", "extract_json_object",
-           "find_coordinates", "ReplyRejected", "build_members", "prompt_context", "make_environment",
-           "CommitteeMember"]
+           "find_coordinates", "ReplyRejected", "build_members", "prompt_context", "make_environment"]

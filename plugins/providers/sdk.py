@@ -75,6 +75,7 @@ class _SDKProvider(Provider):
                  max_retries: int, max_tokens: int, temperature: float | None, key: str | None,
                  keys_file: str | None):
         super().__init__(model or DEFAULT_MODELS.get(spec.name, ""), timeout=timeout)
+        _check_installed(SDK_MODULES[spec.name])
         self.name = spec.name
         self.spec = spec
         self.base_url = base_url
@@ -135,6 +136,22 @@ class _SDKProvider(Provider):
                 c.close()
             except Exception:  # noqa: BLE001
                 pass
+
+
+SDK_MODULES = {"anthropic": "anthropic", "openai": "openai", "openai_compatible": "openai", "gemini": "google.genai"}
+SDK_PACKAGES = {"anthropic": "anthropic", "openai": "openai", "google.genai": "google-genai"}
+
+
+def _check_installed(module: str) -> None:
+    """Fail at build time (not mid-run) when the SDK is absent; does not import it."""
+    import importlib.util
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        found = False
+    if not found:
+        raise MissingDependencyError(f"this provider needs the '{module}' package: pip install "
+                                     f"{SDK_PACKAGES.get(module, module)}")
 
 
 def _need(module: str, extra: str):
