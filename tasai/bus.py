@@ -848,7 +848,7 @@ class RemoteInstrument(InstrumentDriver):
     # -- measuring
     def measure(self, request: MeasurementRequest) -> Measurement:
         text = encode("measurement-request", request)
-        timeout = self.timeout + (request.count_time or 0.0)
+        timeout = self.timeout + self._expected_duration(request)
         give_up: float | None = None
         backoff = 0.01
         lost_reported = False
@@ -918,6 +918,21 @@ class RemoteInstrument(InstrumentDriver):
             self._pos = Position(m.h, m.k, m.l, m.E)
             self._clock = float(m.finished_at)
             return m
+
+    def _expected_duration(self, request: MeasurementRequest) -> float:
+        """Seconds a real instrument may need: count time plus the model's move time (0 if unknown).
+        A slower count is still safe: a timed-out query is resent with the same id and the host, which
+        serialises requests, answers it from its table once the count is done."""
+        t = float(request.count_time or 0.0)
+        if self.model is not None:
+            try:
+                import numpy as np
+                mv = self.model.move_time(self._pos, np.array([[request.h, request.k, request.l]]),
+                                          np.array([request.E]))
+                t += float(np.nan_to_num(np.asarray(mv, float)[0], nan=0.0, posinf=0.0))
+            except Exception:
+                pass
+        return t
 
     def _resync_if_new(self) -> bool:
         """After an outage or a failed attempt: if the host is a new instance (restarted, empty table), send

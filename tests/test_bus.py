@@ -1,8 +1,8 @@
 """The zenoh bus: key layout, validated round trips, refusals, idempotency, auth, auditor fallback.
 
 ``TinyDriver`` is a small but honest :class:`InstrumentDriver` (limits, move time, clock, seeded noise from
-(seed, seq)).  Run as a script (``python tests/test_bus.py serve ENDPOINT RUN_ID SEED [USERS_FILE]``) it
-hosts the driver in a separate process for the multi-process tests.
+(seed, seq)), so these tests do not depend on the simulated TAS; the multi-process tests in
+``test_distributed.py`` use the real ``simulated_tas`` through ``tasai instrument serve``.
 """
 from __future__ import annotations
 
@@ -485,24 +485,3 @@ def test_watch_command_shows_posterior_measurements_and_ends_at_run_finished(hub
                                                                          "leader": "a", "queue": [{"H": 1.0}]}))
     view = st.render()
     assert "instrument:up" in view and "posterior  a=0.9  b=0.1" in view and "queue (1): H=1" in view
-
-
-# ---------------------------------------------------------------------------------------------- script mode
-
-def _serve_main(argv):
-    """python tests/test_bus.py serve ENDPOINT RUN_ID SEED [USERS_FILE]"""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from tasai.bus import Bus, InstrumentServer
-    from tasai.commands.instrument import wait_for_shutdown
-    ep, run_id, seed = argv[0], argv[1], int(argv[2])
-    cfg = BusConfig(users_file=argv[3] if len(argv) > 3 else None)
-    with Bus(cfg, run_id, listen=[ep]) as bus:
-        server = InstrumentServer(bus, TinyDriver(seed=seed))
-        print(f"READY instrument run={run_id} listen={bus.listen[0]} instance={server.instance}", flush=True)
-        wait_for_shutdown(True)
-    return 0
-
-
-if __name__ == "__main__":
-    if sys.argv[1:2] == ["serve"]:
-        raise SystemExit(_serve_main(sys.argv[2:]))

@@ -186,6 +186,41 @@ def test_hung_instrument_is_seen_through_the_lease_and_resumes(procs, tcp_endpoi
     assert stats["counted"] == n                          # every request counted exactly once
 
 
+def _audit_request(run_id: str):
+    from tasai.models import AuditRequest, CandidateMenu, MenuItem
+    items = [MenuItem(id=f"D{i:02d}", h=0.8 + 0.1 * i, k=0.8 + 0.1 * i, l=0.0, E=6.0 + 2 * i, family="midzone",
+                      move_time=12.0, G={"M2": 0.5 * i}, score=1.0 + 0.2 * i, sigma=0.4,
+                      predicted={"M4": 3.0, "M2": 2.0}, is_falsification_probe=(i == 2)) for i in range(4)]
+    return AuditRequest(run_id=run_id, batch=3, batch_size=5, n_measurements=40, budget=90, max_inject=2,
+                        allowed_modes=["physics", "loggp_active"], last_mode="physics", points_since_loggp=8,
+                        posterior={"M4": 0.7, "M2": 0.3}, entropy=0.61, margin=0.4, coverage=0.05,
+                        ambiguity="M4 leads M2", window={"H": [0.5, 1.7], "E": [0.5, 30.0]}, recent=[],
+                        menu=CandidateMenu(id="m3", batch=3, leader="M4", competitors=["M2"], items=items))
+
+
+def test_auditor_serve_decides_remotely_and_a_dead_host_falls_back(procs, tcp_endpoint):
+    from tasai.bus import Bus, RemoteAuditor
+    from tasai.plugins import Registry
+    run_id = "aud-1"
+    host = procs.start([PY, "-m", "tasai", "auditor", "serve", str(PILOT), "--listen", tcp_endpoint, "--run-id",
+                        run_id, "--set", 'audit.auditor="max_disagreement"'])
+    assert "auditor=max_disagreement" in procs.read_ready(host)
+    reg = Registry()
+    local = reg.create("auditor", "max_disagreement")
+    fallback = reg.create("auditor", "none")
+    req = _audit_request(run_id)
+    with Bus(BusConfig(timeout=10.0), run_id, connect=[tcp_endpoint]) as bus:
+        ra = RemoteAuditor(bus, fallback, timeout=10.0)
+        d = ra.decide(req)
+        expected = local.decide(req)
+        assert not d.fallback and d == expected and d.inject_ids, d
+        host.send_signal(signal.SIGKILL)
+        host.wait(10)
+        d2 = ra.decide(req)
+        assert d2.fallback and "not alive" in d2.fallback_reason
+        assert d2.model_copy(update={"fallback": False, "fallback_reason": None}) == fallback.decide(req)
+
+
 def _run_cli(args, cwd, env=None, timeout=300):
     e = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
     e.update(env or {})

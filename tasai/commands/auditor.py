@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .instrument import add_bus_args, call_factory, load, wait_for_shutdown
+from .instrument import Shutdown, add_bus_args, call_factory, load
 
 
 def register(sub) -> None:
@@ -33,7 +33,7 @@ def build_auditor(cfg, registry=None, log=None):
     from ..plugins import Registry
     reg = registry or Registry()
     name = cfg.audit.auditor
-    if name == "none":
+    if name == "none" and "none" not in reg.names("auditor"):
         raise ConfigError("audit.auditor", "'none' configures no auditor; there is nothing to serve "
                                            f"(choose one of: {', '.join(reg.names('auditor'))})")
     spec = reg.get("auditor", name)
@@ -47,6 +47,7 @@ def serve(args) -> int:
     from ..bus import AuditorServer, Bus, redact
 
     cfg, buscfg, run_id = load(args, need_listen=False)
+    shutdown = Shutdown(not args.no_stdin)
 
     def log(data):
         try:
@@ -61,7 +62,7 @@ def serve(args) -> int:
             where = (f"listen={','.join(bus.listen)}" if bus.listen else "") + \
                     (f" connect={','.join(bus.connect)}" if bus.connect else "")
             print(f"READY auditor run={run_id} {where.strip()} auditor={cfg.audit.auditor}", flush=True)
-            why = wait_for_shutdown(not args.no_stdin)
+            why = shutdown.wait()
             print(json.dumps({"stopped": why, "decisions": server.decisions}), file=sys.stderr, flush=True)
     finally:
         try:

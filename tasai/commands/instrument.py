@@ -72,33 +72,45 @@ def _stdin_is_null() -> bool:
         return True
 
 
+class Shutdown:
+    """Catches SIGTERM/SIGINT (and, optionally, stdin EOF) from construction on; :meth:`wait` blocks until
+    one of them happened.  Create it *before* announcing READY, so an early signal is never lost."""
+
+    def __init__(self, watch_stdin: bool = True):
+        self.stop = threading.Event()
+        self.why: list[str] = []
+        self._old = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._old[sig] = signal.signal(sig, self._on_signal)
+        if watch_stdin and not _stdin_is_null():
+            threading.Thread(target=self._reader, name="tasai-stdin", daemon=True).start()
+
+    def _on_signal(self, signum, frame):
+        self.why.append(signal.Signals(signum).name)
+        self.stop.set()
+
+    def _reader(self):
+        try:
+            while sys.stdin.readline():
+                pass
+        except Exception:
+            pass
+        self.why.append("stdin EOF")
+        self.stop.set()
+
+    def wait(self) -> str:
+        try:
+            while not self.stop.wait(0.5):
+                pass
+        finally:
+            for sig, h in self._old.items():
+                signal.signal(sig, h)
+        return self.why[0] if self.why else "stop"
+
+
 def wait_for_shutdown(watch_stdin: bool = True) -> str:
     """Block until SIGTERM, SIGINT or stdin EOF; return which one."""
-    stop = threading.Event()
-    why: list[str] = []
-
-    def on_signal(signum, frame):
-        why.append(signal.Signals(signum).name)
-        stop.set()
-
-    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
-    if watch_stdin and not _stdin_is_null():
-        def reader():
-            try:
-                while sys.stdin.readline():
-                    pass
-            except Exception:
-                pass
-            why.append("stdin EOF")
-            stop.set()
-        threading.Thread(target=reader, name="tasai-stdin", daemon=True).start()
-    try:
-        while not stop.wait(0.5):
-            pass
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
-    return why[0] if why else "stop"
+    return Shutdown(watch_stdin).wait()
 
 
 def call_factory(factory: Callable, *args, **maybe) -> Any:
@@ -126,6 +138,7 @@ def build_driver(cfg, registry=None):
 def serve(args) -> int:
     from ..bus import Bus, InstrumentServer
     cfg, buscfg, run_id = load(args, need_listen=True)
+    shutdown = Shutdown(not args.no_stdin)
     driver = build_driver(cfg)
     try:
         with Bus(buscfg, run_id) as bus:
@@ -134,7 +147,7 @@ def serve(args) -> int:
             print(f"READY instrument run={run_id} listen={','.join(bus.listen)} instance={server.instance} "
                   f"driver={cfg.instrument.driver} auth={'usrpwd' if buscfg.users_file else 'none'} "
                   f"tls={'yes' if d['tls'] else 'no'}", flush=True)
-            why = wait_for_shutdown(not args.no_stdin)
+            why = shutdown.wait()
             print(json.dumps({"stopped": why, "counted": server.counted, "refused": server.refused,
                               "table": len(server.table)}), file=sys.stderr, flush=True)
     finally:
