@@ -1,0 +1,213 @@
+"""``tasai bench ghost-optic``: posterior lock-in on a bright branch, weak optic falsifier (paper section 5.3.1,
+Table 4, Supplementary S4-S5 / Table S5).
+
+Every row runs the **real loop** (:func:`tasai.controller.run_experiment`) on ``examples/ghost_optic.toml``:
+the same seed, candidates, refinement policy (pure Laplace refinement), sequencer, menu, batch size and
+budget for every policy.  Policies differ only in the auditor:
+
+* ``none``             no audit: physics refinement of the live models every batch;
+* ``loggp``            ``loggp_only``: every batch is a bare Log-GP (``loggp``) exploration batch;
+* ``max_disagreement`` the deterministic top-two falsification rule (2 menu probes injected per batch);
+* ``llm``              the LLM committee on the same menu - skipped unless ``llm_members`` is given.
+
+Metrics (notes section 7.7, :mod:`tasai.audit`): ``time_to_decisive`` (measurements incl. seeds at the first
+batch end with leader = truth and leader/runner-up >= 100), ``wrong_leader_dwell``, ``falsification_fraction``
+(batches with >= 1 point in the falsification region E >= 11, reached by injection or by exploration),
+``success`` (decisive for the truth at the end).  The summary median of ``time_to_decisive`` is over the
+successful runs (Supplementary S5 convention); ``success`` is k/n.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from . import BenchOutput
+from ..errors import UsageError
+
+NAME = "ghost-optic"
+TRUE_MODEL = "M_B"
+PAPER = {  # Table S5 (five seeds, batch 5, N = 30); the one-seed Table 4 is in the notes
+    "none": {"time_to_decisive": 30, "wrong_leader_dwell": 25, "success": "2/5"},
+    "loggp": {"time_to_decisive": 29, "wrong_leader_dwell": 15, "falsification_fraction": 0.75, "success": "5/5"},
+    "max_disagreement": {"time_to_decisive": 9, "wrong_leader_dwell": 0, "falsification_fraction": 1.0,
+                         "success": "5/5"},
+    "llm": {"time_to_decisive": 9, "wrong_leader_dwell": 0, "falsification_fraction": 1.0, "success": "5/5"},
+}
+AUDITORS = {"none": "none", "loggp": "loggp_only", "max_disagreement": "max_disagreement", "llm": "llm_committee"}
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+class Protocol(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    policies: list[str] = ["none", "loggp", "max_disagreement", "llm"]
+    batch_size: int = Field(default=5, ge=1)
+    budget: int = Field(default=30, ge=1)
+    max_inject: int = Field(default=2, ge=0)
+    decisive_ratio: float = Field(default=100.0, gt=1)
+    falsification_e_min: float = Field(default=11.0, description="falsification region E >= this (meV)")
+    config: str | None = Field(default=None, description="experiment TOML (default examples/ghost_optic.toml)")
+    llm_members: list[dict[str, Any]] = Field(default_factory=list,
+                                              description="audit.committee.members for the llm row (none: skipped)")
+    overrides: list[str] = Field(default_factory=list, description="extra dotted config overrides for every row")
+
+
+# ---------------------------------------------------------------------------------------------- shared runner
+
+
+def load_example(name: str, path: str | None):
+    """Raw TOML mapping of an example config (``path`` overrides the bundled example)."""
+    from ..config import read_toml
+    p = Path(path) if path else EXAMPLES / f"{name}.toml"
+    if not p.is_file():
+        raise UsageError(f"bench config {p} not found (pass --set config=PATH)")
+    return read_toml(p)
+
+
+def llm_skip_reason(members: list[dict[str, Any]]) -> str | None:
+    if not members:
+        return "skipped: no provider configured (pass --set 'llm_members=[{provider=\"anthropic\"}, ...]')"
+    return None
+
+
+def run_rows(raw: dict[str, Any], policy_overrides: dict[str, list[str]], seeds, progress: Callable[[str], None],
+             metrics_fn: Callable[[list[dict], Any], dict[str, Any]], common: list[str],
+             skipped: dict[str, str]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Run every (policy, seed) through the controller; return metric rows and per-run traces."""
+    from ..config import load_config
+    from ..controller import run_experiment
+    rows, traces = [], {}
+    for pol, ov in policy_overrides.items():
+        if pol in skipped:
+            continue
+        for seed in seeds:
+            cfg, _ = load_config(data=raw, overrides=[f"run.seed={seed}", *common, *ov])
+            t0 = time.perf_counter()
+            res = run_experiment(cfg)
+            wall = time.perf_counter() - t0
+            m = metrics_fn(res.history, cfg)
+            row = {"policy": pol, "seed": seed, **m, "wall_s": wall}
+            rows.append(row)
+            traces.setdefault(pol, {})[str(seed)] = [
+                {"n": h["n_measurements"], "leader": h["leader"], "posterior": h["posterior"], "mode": h["mode"],
+                 "injected": h["injected"], "points": [[p["H"], p["E"], p["phase"]] for p in h["points"]]}
+                for h in res.history]
+            ttd = m.get("time_to_decisive")
+            progress(f"{pol} seed {seed}: decisive at {ttd if ttd is not None else 'never'}, dwell "
+                     f"{m.get('wrong_leader_dwell')}, final P(true) {m.get('final_p_true', float('nan')):.3g} "
+                     f"({wall:.1f} s)")
+    return rows, traces
+
+
+def region_flagged(history: list[dict], region) -> list[dict]:
+    """A copy of the history whose points inside ``region(H, E)`` are flagged as falsification probes (the
+    paper counts falsification-region measurements however they were reached)."""
+    out = []
+    for h in history:
+        pts = []
+        for p in h["points"]:
+            inside = bool(region(np.array([p["H"]]), np.array([p["E"]]))[0])
+            pts.append({**p, "is_falsification_probe": bool(p.get("is_falsification_probe")) or inside})
+        out.append({**h, "points": pts})
+    return out
+
+
+def ttd_over_successes(rows: list[dict]) -> None:
+    """Supplementary S5 convention: time to decisive summarised over successful runs only."""
+    for r in rows:
+        if not r.get("success"):
+            r["time_to_decisive"] = None
+
+
+def plot_traces(output: BenchOutput, path: str, truth: str, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    traces = output.extra.get("traces", {})
+    pols = list(traces)
+    if not pols:
+        raise UsageError("nothing to plot: every policy was skipped")
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for k, pol in enumerate(pols):
+        col = f"C{k}"
+        for s, tr in traces[pol].items():
+            n = [t["n"] for t in tr]
+            p = [t["posterior"].get(truth, np.nan) for t in tr]
+            axes[0].plot(n, p, "-o", color=col, ms=3, alpha=0.7, label=pol if s == next(iter(traces[pol])) else None)
+        first = traces[pol][next(iter(traces[pol]))]
+        for t in first:
+            for H, E, ph in t["points"]:
+                axes[1].plot(t["n"], E, "D" if ph == "audit" else "o", color=col, ms=3, alpha=0.6)
+    axes[0].set_xlabel("measurements")
+    axes[0].set_ylabel(f"P({truth})")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[0].legend()
+    axes[1].set_xlabel("measurements (batch end)")
+    axes[1].set_ylabel("E of measured points (meV), first seed")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------- ghost optic
+
+
+def _metrics(protocol: Protocol):
+    from ..audit import audit_metrics, falsification_fraction
+
+    def region(H, E):
+        return np.asarray(E) >= protocol.falsification_e_min
+
+    def fn(history, cfg):
+        m = audit_metrics(history, TRUE_MODEL, protocol.decisive_ratio)
+        m["falsification_fraction"] = falsification_fraction(region_flagged(history, region))
+        m["injected_fraction"] = float(np.mean([bool(h["injected"]) for h in history if h.get("phase") != "seed"]
+                                               or [0.0]))
+        return m
+    return fn
+
+
+def run(protocol: Protocol, seeds, progress) -> BenchOutput:
+    from ..noise import describe
+    from ..config import load_config
+    raw = load_example("ghost_optic", protocol.config)
+    common = [f"run.batch_size={protocol.batch_size}", f"run.budget={protocol.budget}",
+              f"audit.max_inject={protocol.max_inject}", f"stop.decisive_ratio={protocol.decisive_ratio}",
+              *protocol.overrides]
+    skipped: dict[str, str] = {}
+    pov: dict[str, list[str]] = {}
+    for pol in protocol.policies:
+        if pol not in AUDITORS:
+            raise UsageError(f"bench.ghost-optic.policies: unknown policy {pol!r}; choose from {list(AUDITORS)}")
+        pov[pol] = [f"audit.auditor={AUDITORS[pol]}"]
+        if pol == "llm":
+            why = llm_skip_reason(protocol.llm_members)
+            if why:
+                skipped[pol] = why
+            else:
+                raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
+    rows, traces = run_rows(raw, pov, seeds, progress, _metrics(protocol), common, skipped)
+    ttd_over_successes(rows)
+    cfg, _ = load_config(data=raw, overrides=common)
+    notes = [
+        "every row runs tasai.controller.run_experiment on examples/ghost_optic.toml; policies differ only in the "
+        "auditor (same seed points, models, refinement, sequencer, menu, batch size and budget)",
+        "refinement = info_rate with contrast_weight 0 (pure Laplace refinement), so the audit channel is the only "
+        "falsification mechanism compared",
+        f"falsification region E >= {protocol.falsification_e_min:g} meV; time_to_decisive is the median over "
+        "successful runs (Supplementary S5 convention)",
+        "simulated noise uses the true intensity as I_ref; the planner's sigma uses the leader's prediction",
+    ]
+    return BenchOutput(runs=rows, noise_model=describe(cfg.instrument.noise),
+                       metrics=["time_to_decisive", "wrong_leader_dwell", "falsification_fraction", "final_p_true",
+                                "n_measurements"],
+                       skipped=skipped, notes=notes, extra={"traces": traces})
+
+
+def plot(output: BenchOutput, path: str) -> None:
+    plot_traces(output, path, TRUE_MODEL, "ghost-optic ablation: P(M_B) and measured energies")
