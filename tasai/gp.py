@@ -347,7 +347,7 @@ class LogGP:
                     c._rebuild(self)
                 return c
         c = CandidateCache(H, E)
-        self.caches.append(c)
+        self.caches = self.caches[-1:] + [c]   # keep at most two candidate sets alive (memory: N x M each)
         c._rebuild(self)
         return c
 

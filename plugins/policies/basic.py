@@ -62,9 +62,13 @@ def nearest_candidates(ctx: LoopContext, H, E) -> np.ndarray:
     xp = normalised(ctx, H, E)
     out = np.empty(len(xp), int)
     for i in range(0, len(xp), 256):
-        d2 = ((xp[i:i + 256, None, :] - xc[None, :, :]) ** 2).sum(-1)
-        out[i:i + 256] = np.argmin(d2, axis=1)
+        out[i:i + 256] = np.argmin(_d2(xp[i:i + 256], xc), axis=1)
     return out
+
+
+def _d2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared distances between the rows of a (n, 2) and b (m, 2): (n, m)."""
+    return (a[:, None, 0] - b[None, :, 0]) ** 2 + (a[:, None, 1] - b[None, :, 1]) ** 2
 
 
 def boustrophedon_nodes(h_range, e_range, n_h: int, n_e: int, checkerboard: bool, order: str = "e_rows"):
@@ -119,8 +123,7 @@ def maximin_fill(ctx: LoopContext, taken: np.ndarray, n: int) -> list[int]:
     if len(H):
         xp = normalised(ctx, H, E)
         for i in range(0, len(xp), 64):
-            d2 = ((xc[:, None, :] - xp[None, i:i + 64, :]) ** 2).sum(-1)
-            dmin = np.minimum(dmin, d2.min(axis=1))
+            dmin = np.minimum(dmin, _d2(xc, xp[i:i + 64]).min(axis=1))
     out = []
     for _ in range(n):
         score = np.where(free, dmin, -1.0)
@@ -129,7 +132,7 @@ def maximin_fill(ctx: LoopContext, taken: np.ndarray, n: int) -> list[int]:
             break
         out.append(j)
         free[j] = False
-        dmin = np.minimum(dmin, ((xc - xc[j]) ** 2).sum(-1))
+        dmin = np.minimum(dmin, (xc[:, 0] - xc[j, 0]) ** 2 + (xc[:, 1] - xc[j, 1]) ** 2)
     return out
 
 
