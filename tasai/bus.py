@@ -12,6 +12,24 @@ Key-expression layout (``P`` = ``[bus] prefix``, default ``tasai``; ``R`` = the 
     P/alive/auditor/R        liveliness token of the auditor host serving run R
     P/alive/planner/R        liveliness token of the planner running R
 
+Topology: the instrument host is the hub.  It listens (peer mode); the planner, the auditor host and any
+``tasai watch`` connect to it in client mode, and zenoh routes between the clients through the hub
+(peers do not forward for other peers, so the clients must not be peers)::
+
+    tasai instrument serve run.toml --listen tcp/0.0.0.0:7447           # prints READY ...
+    tasai auditor serve run.toml --connect tcp/instr-host:7447
+    tasai run run.toml --connect tcp/instr-host:7447
+    tasai watch --connect tcp/instr-host:7447 --run-id pilot-s0
+
+with, for access control, in the TOML::
+
+    [bus]
+    users_file = "/etc/tasai/users.txt"     # instrument host: 'user:password' lines
+    instrument_users = ["planner"]          # only these may send requests; others may watch
+    user = "planner"                        # connecting sides
+    password_env = "TASAI_BUS_PASSWORD"     # or password_file = "..."
+    tls_root_ca = "ca.pem"                  # with tls/HOST:PORT endpoints; tls_cert/tls_key on the host
+
 Every payload is JSON validated against its schema (:mod:`tasai.schemas`) on *both* sides.  The reply
 encoding names the schema (``application/json;measurement``, ``application/json;refusal``, ...), so a
 reply is decoded with the schema it claims and rejected if it does not match.

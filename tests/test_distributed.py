@@ -186,6 +186,34 @@ def test_hung_instrument_is_seen_through_the_lease_and_resumes(procs, tcp_endpoi
     assert stats["counted"] == n                          # every request counted exactly once
 
 
+def test_authenticated_host_cli_refuses_wrong_password_and_never_prints_secrets(procs, tcp_endpoint, tmp_path):
+    from tasai.bus import Bus, BusError, RemoteInstrument
+    users = tmp_path / "users.txt"
+    users.write_text("planner:Plan-Secret-42\n")
+    host = procs.start(_serve_cmd(tcp_endpoint, "auth-1", "--set", f'bus.users_file="{users}"'))
+    ready = procs.read_ready(host)
+    assert "auth=usrpwd" in ready
+    driver = _pilot_driver(0)
+    req = _requests(driver.model, "auth-1", 1)[0]
+    bad = BusConfig(user="planner", password_env="TASAI_T_PW", timeout=0.5)
+    os.environ["TASAI_T_PW"] = "not-the-password"
+    try:
+        with pytest.raises(BusError, match="could not connect"):
+            Bus(bad, "auth-1", connect=[tcp_endpoint])
+        os.environ["TASAI_T_PW"] = "Plan-Secret-42"
+        with Bus(bad.model_copy(update={"timeout": 10.0}), "auth-1", connect=[tcp_endpoint]) as bus:
+            m = RemoteInstrument(bus, driver.model).measure(req)
+        assert m.request_id == req.id
+    finally:
+        os.environ.pop("TASAI_T_PW", None)
+    host.stdin.close()
+    assert host.wait(10) == 0
+    out, err = host.stdout.read(), host.stderr.read()
+    stats = json.loads(err.strip().splitlines()[-1])
+    assert stats["counted"] == 1
+    assert "Plan-Secret-42" not in ready + out + err
+
+
 def _audit_request(run_id: str):
     from tasai.models import AuditRequest, CandidateMenu, MenuItem
     items = [MenuItem(id=f"D{i:02d}", h=0.8 + 0.1 * i, k=0.8 + 0.1 * i, l=0.0, E=6.0 + 2 * i, family="midzone",
