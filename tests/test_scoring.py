@@ -60,3 +60,39 @@ def test_blind_scorer_binds_truth():
     assert s([], [], []) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="differ in length"):
         s([0.1, 0.2], [1.0], [1.0])
+
+
+# ------------------------------------------------------------------------------------------ blind benchmark
+def test_blind_truths_match_the_reference_formulas():
+    from tasai.bench.blind import Protocol, make_world
+    H = np.linspace(0, 0.5, 7)
+    E = np.linspace(0, 40, 7)
+    L = lambda x, g: g / np.pi / (x ** 2 + g ** 2)
+    w1 = 2 * 5 * (1 - np.cos(2 * np.pi * H))
+    expect = {
+        "single_branch": 0.01 + L(E - w1 - 0.1, 0.5),
+        "two_branches": 0.01 + L(E - w1 - 0.1, 0.5) + 0.5 * L(E - 2 * 3 * (1 - np.cos(2 * np.pi * H)) - 5.1, 0.5),
+        "weak_signal": 0.05 + 0.1 * L(E - w1, 0.5),
+        "sharp_feature": 0.01 + L(E - w1, 0.1),
+        "gap_mode": 0.01 + L(E - np.sqrt(4 + (10 * np.sin(np.pi * H)) ** 2), 0.5),
+    }
+    p = Protocol(n_h=5, n_e=5)
+    for name, ref in expect.items():
+        np.testing.assert_allclose(make_world(name, p).truth(H, E), ref, rtol=1e-10, err_msg=name)
+
+
+def test_blind_benchmark_small_run():
+    from tasai.bench import summarise
+    from tasai.bench.blind import Protocol, run
+    p = Protocol(budget=20, scenarios=["weak_signal", "pyspinw_single"], methods=["grid", "random", "physics"],
+                 n_h=21, n_e=21)
+    out = run(p, [0, 1], lambda m: None)
+    s = summarise(out)
+    assert set(s) >= {"weak_signal/grid", "weak_signal/random", "weak_signal/physics", "pyspinw_single/grid"}
+    assert s["weak_signal/physics"]["skipped"].startswith("skipped:")
+    for r in out.runs:
+        assert r["n_measurements"] == 20 and [k for k, _ in r["errors"]] == [5, 10, 15, 20]
+        assert (r["measurements_to_threshold"] is not None) == r["success"]
+    # random runs with different seeds differ; grid is seed-independent apart from the noise
+    rr = [r for r in out.runs if r["method"] == "random"]
+    assert rr[0]["errors"] != rr[1]["errors"]

@@ -17,6 +17,9 @@ Truth and noise
   ``simulated_tas`` driver: the driver adds nothing for kinematics-free toys but a request round trip).
 * The PySpinW rows need the ``pyspinw`` backend presets ``blind_pyspinw_single`` / ``blind_pyspinw_gapped``
   and Cooper-Nathans broadening; they are reported as "skipped: reason" until those presets exist.
+  Decision for them: the resolution (and the kinematics) use the *same* 3 x 3 x 6 A lattice as the
+  PySpinW spectrum at Q = (H, 0, 0); the reference evaluated the resolution on a 4 x 4 x 10 A lattice
+  while the spectrum used 3 x 3 x 6, i.e. a different sample, which tasai does not repeat.
 
 Methods
 -------
@@ -207,6 +210,8 @@ METHODS: dict[str, Callable[..., Trace]] = {
     "grid": _plugin_method("grid", lambda sc, budget, p: {"n_points": budget}),
     "random": _plugin_method("random", lambda sc, budget, p: {}),
     "enhanced_loggp": _plugin_method("enhanced_loggp", lambda sc, budget, p: dict(p.loggp_options)),
+    # not in the paper's Table 1; an ablation (--set methods='["loggp"]'): the same GP without safeguards
+    "loggp": _plugin_method("loggp", lambda sc, budget, p: {}),
 }
 #: methods registered elsewhere (the controller), with the reason they are not here yet
 UNAVAILABLE: dict[str, str] = {
