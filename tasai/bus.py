@@ -1035,8 +1035,11 @@ class RemoteAuditor(Auditor):
 
     def decide(self, request: AuditRequest) -> AuditDecision:
         text = encode("audit-request", request)
-        if not self.live.alive.is_set() and not self.live.wait_alive(self.grace):
-            return self._fallback(request, "not alive")
+        if not self.live.alive.is_set():
+            # a host seen before may be reconnecting (e.g. the hub restarted): give it a short grace;
+            # one never seen costs nothing
+            if self.live.changes == 0 or not self.live.wait_alive(self.grace):
+                return self._fallback(request, "not alive")
         try:
             enc, reply = self.bus.query(self.bus.keys.decide, text, self.timeout, encoding=_enc("audit-request"))
         except BusError as exc:
@@ -1161,7 +1164,8 @@ def connect_instrument(cfg: BusConfig, run_id: str, model: InstrumentModel | Non
     if not cfg.connect and not cfg.listen:
         raise ConfigError("bus.connect", "a distributed run needs bus.connect (e.g. ['tcp/127.0.0.1:7447']) "
                                          "or bus.listen")
-    bus = Bus(cfg, run_id)
+    # a planner that connects does not also listen (a TOML shared with the host may list bus.listen)
+    bus = Bus(cfg, run_id, listen=[] if cfg.connect else None)
     try:
         return RemoteInstrument(bus, model, on_event=on_event, owns_bus=True)
     except BaseException:
@@ -1174,7 +1178,7 @@ def connect_auditor(cfg: BusConfig, run_id: str, fallback: Auditor, *, bus: Bus 
     if bus is None:
         if not cfg.connect and not cfg.listen:
             raise ConfigError("bus.connect", "a remote auditor needs bus.connect or bus.listen")
-        b = Bus(cfg, run_id)
+        b = Bus(cfg, run_id, listen=[] if cfg.connect else None)
         try:
             return RemoteAuditor(b, fallback, owns_bus=True)
         except BaseException:

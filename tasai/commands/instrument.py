@@ -52,9 +52,15 @@ def load(args, need_listen: bool):
     if getattr(args, "seed", None) is not None:
         overrides.append(f"run.seed={args.seed}")
     cfg, _ = load_config(args.config, overrides)
-    bus = cfg.bus.model_copy(update={
-        "listen": list(args.listen) if args.listen else list(cfg.bus.listen),
-        "connect": list(args.connect) if args.connect else list(cfg.bus.connect)})
+    if args.listen or args.connect:          # the command line says exactly where
+        listen, connect = list(args.listen), list(args.connect)
+    elif need_listen:                        # a hub listens; the TOML's bus.connect is for the planners
+        listen, connect = list(cfg.bus.listen), []
+    elif cfg.bus.connect:                    # a client of the hub
+        listen, connect = [], list(cfg.bus.connect)
+    else:
+        listen, connect = list(cfg.bus.listen), []
+    bus = cfg.bus.model_copy(update={"listen": listen, "connect": connect})
     if need_listen and not bus.listen:
         raise UsageError("--listen: give an endpoint to listen on, e.g. --listen tcp/127.0.0.1:7447")
     if not bus.listen and not bus.connect:
