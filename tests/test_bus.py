@@ -362,6 +362,22 @@ def test_tls_with_a_private_ca(tmp_path, tcp_endpoint):
         with pytest.raises(BusError, match="could not connect"):
             Bus(BusConfig(tls_root_ca=str(d / "other.pem"), timeout=0.5), "r1", connect=[ep_connect])
     assert drv.counts_made == 1
+    # mutual TLS: the host also demands a client certificate signed by the CA
+    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=planner", "-keyout", "pl.key",
+             "-out", "pl.csr", cwd=d)
+    _openssl("x509", "-req", "-in", "pl.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+             "-days", "2", "-extfile", "ext.cnf", "-out", "pl.pem", cwd=d)
+    host_cfg = BusConfig(tls_cert=str(d / "instr.pem"), tls_key=str(d / "instr.key"), tls_root_ca=str(d / "ca.pem"),
+                         tls_mtls=True)
+    with Bus(host_cfg, "r1", listen=[ep_listen]) as host:
+        InstrumentServer(host, drv)
+        with pytest.raises(BusError, match="could not connect"):     # no client certificate
+            Bus(BusConfig(tls_root_ca=str(d / "ca.pem"), timeout=0.5), "r1", connect=[ep_connect])
+        mine = BusConfig(tls_root_ca=str(d / "ca.pem"), tls_cert=str(d / "pl.pem"), tls_key=str(d / "pl.key"),
+                         tls_mtls=True, timeout=5.0)
+        with Bus(mine, "r1", connect=[ep_connect]) as b:
+            RemoteInstrument(b, TinyModel()).measure(make_request(1))
+    assert drv.counts_made == 2
 
 
 # ---------------------------------------------------------------------------------------------- auditor
