@@ -260,17 +260,19 @@ class InferenceConfig(_Cfg):
     mcmc_steps: int = Field(default=600, ge=50)
     mcmc_walkers: int = Field(default=24, ge=4)
     bound_penalty: bool = False
-
-
-class BusConfig(_Cfg):
-    mode: Literal["embedded", "zenoh"] = "embedded"
-    connect: list[str] = Field(default_factory=list)
     multistart_every: int = Field(default=4, ge=1, description="extra multi-starts every N batch-boundary updates")
     multistart_nfev: int = Field(default=80, ge=10, description="function-evaluation cap of one cheap multi-start")
     max_nfev: int = Field(default=400, ge=10, description="function-evaluation cap of a warm / polishing fit")
     bound_tol: float = Field(default=1e-3, gt=0, lt=0.5, description="a parameter within this fraction of its range "
                                                                      "of a bound counts as pinned at the bound")
     mcmc_burn: float = Field(default=0.5, ge=0, lt=1, description="fraction of MCMC steps discarded as burn-in")
+    escalate_min_weight: float = Field(default=1e-3, ge=0, le=1, description="escalate only models whose AIC "
+                                       "weight is at least this (dead models do not steer the planner)")
+
+
+class BusConfig(_Cfg):
+    mode: Literal["embedded", "zenoh"] = "embedded"
+    connect: list[str] = Field(default_factory=list)
     listen: list[str] = Field(default_factory=list)
     user: str | None = None
     password_env: str | None = Field(default=None, description="environment variable holding the password")

@@ -21,7 +21,9 @@ Fitting policy (fast by design):
    starting from the child's parameter values;
 4. covariance: Laplace at the optimum (:mod:`tasai.inference.laplace`, bound handling documented there);
 5. escalation: when reduced chi2 > ``escalate_chi2`` or a parameter sits on a bound (and there are at
-   least p + 2 points), an emcee stage runs at the next batch boundary; its chain covariance replaces the
+   least p + 2 points) for a model whose AIC weight is at least ``escalate_min_weight`` (a dead model does
+   not steer the planner, and sampling it would cost seconds per boundary), an emcee stage runs at the next
+   batch boundary; its chain covariance replaces the
    Laplace one (``method = "mcmc"``; the point estimate stays the best chi2 found, so chi2 and AIC remain
    those of an optimum - a better chain sample triggers a polishing fit) and the event is logged as
    ``log("escalation", {...})``.
@@ -338,10 +340,13 @@ class InferenceEngine:
         for m in self.models:
             self._fits[m.name] = self._fit_model(m, X, batch_boundary)
         self._nested_repair(X)
+        wts = W.model_weights({n: f.aic for n, f in self._fits.items()}, {m.name: m.prior for m in self.models})
         for m in self.models:
             f = self._fits[m.name]
-            if f.needs_escalation:
+            if f.needs_escalation and wts[m.name] >= self.cfg.escalate_min_weight:
                 self._pending.add(m.name)
+            elif not f.needs_escalation:
+                self._pending.discard(m.name)
             if batch_boundary and m.name in self._pending and self.cfg.mcmc:
                 self._fits[m.name] = self._escalate(m, X, f)
                 self._pending.discard(m.name)
