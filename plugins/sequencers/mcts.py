@@ -1,2 +1,283 @@
-"""(under construction)"""
-from tasai import hookimpl  # noqa: F401
+"""``mcts``: Monte Carlo tree search over short measurement sequences (the paper's batch planner, §3.7).
+
+The objective is the batch's **information rate**: ``G(S) / T(S)``, where ``G`` is the joint information of
+the chosen set (``pool.gain_fn``; the sum of ``info`` when the pool has none; ``bonus`` added per point) and
+``T`` the total time, science (``count_time``) plus every move from ``ctx.position`` along the sequence
+(``ctx.instrument.move_time``).  A node of the tree is a partial sequence; its children are the
+``n_candidates`` best next points by the one-step rate ``gain^gamma / (count + move)`` *from that node's
+position* (expanded best first).
+
+One simulation (``n_simulations`` of them) is
+
+1. **select**: from the root, descend by UCB1 ``q + c sqrt(ln N_parent / N_child)`` with ``c =
+   exploration_constant`` while a node is fully expanded; ``q`` is the child's mean value min-max
+   normalised over all values seen so far (information rates have arbitrary units, UCB needs ~[0, 1]);
+2. **expand** the next untried child (nodes exist down to ``max_depth``, default the batch size);
+3. **rollout**: ``rollout_depth`` uniformly random steps (``ctx.rng``) among the ``n_candidates`` best next
+   points, then the one-step greedy default policy until the sequence has the batch size, so every
+   simulation values a complete batch;
+4. **backpropagate** with discount: with per-step information gains ``dG_t`` and times ``dT_t`` (count +
+   move of step t) of the simulated sequence, the node at depth k receives
+   ``R_k = (G_<k + sum_{t>=k} f^(t-k) dG_t) / (T_<k + sum_{t>=k} f^(t-k) dT_t)``, ``f = discount_factor``:
+   its fixed prefix counts fully, steps further below it count less (they are less certain to be taken).
+   With ``f = 1`` every node receives the exact batch rate.
+
+No measurement outcome is simulated and no weights are resampled: within a batch the information of a
+set is the Laplace (Gaussian) information, which does not depend on the outcomes.  With
+``seed_greedy=True`` the greedy sequencer's plan is inserted as the first path (not counted in
+``n_simulations``), so the search starts from, and can only improve on, the greedy batch.  The result is the
+best complete batch seen (``select="best"``, by exact undiscounted rate) or the most-visited path
+completed greedily (``select="visits"``); ``improve=True`` reorders it with the tour improver (the set's
+information does not depend on the order, so this only removes motor time).  ``last_stats`` records
+simulations, random rollout steps, nodes and calls.
+"""
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from tasai import SequencerSpec, hookimpl
+from tasai.policy import LoopContext, ScoredPool, Sequencer
+
+from .basic import GreedySequencer, _Opts, moves_from, pool_arrays, position_of, reorder
+
+__all__ = ["MCTSOptions", "MCTSSequencer"]
+
+
+class MCTSOptions(_Opts):
+    n_simulations: int = Field(default=100, ge=0, le=1_000_000, description="tree simulations per plan")
+    exploration_constant: float = Field(default=1.41, ge=0, description="UCB1 exploration constant c")
+    n_candidates: int = Field(default=20, ge=1, le=100_000, description="children per node (best next points)")
+    rollout_depth: int = Field(default=3, ge=0, le=10_000, description="random steps before the greedy completion")
+    discount_factor: float = Field(default=0.95, gt=0, le=1, description="discount of deeper steps in backprop")
+    max_depth: int | None = Field(default=None, ge=1, description="tree depth; None = the batch size")
+    gamma: float | None = Field(default=None, gt=0, le=2, description="one-step ranking exponent; None = pool gamma")
+    use_gain_fn: bool = Field(default=True, description="value sets with the pool's gain_fn when present")
+    seed_greedy: bool = Field(default=True, description="insert the greedy plan as the first path")
+    select: Literal["best", "visits"] = Field(default="best", description="best batch seen, or most-visited path")
+    improve: bool = Field(default=False, description="reorder the result with the tour improver")
+    tour_restarts: int = Field(default=3, ge=1, le=1000)
+    tour_kicks: int = Field(default=20, ge=0, le=100000)
+
+
+class _Node:
+    __slots__ = ("action", "parent", "depth", "seq", "n", "w", "children", "untried")
+
+    def __init__(self, action: int, parent: "_Node | None", seq: tuple[int, ...]):
+        self.action = action
+        self.parent = parent
+        self.seq = seq
+        self.depth = len(seq)
+        self.n = 0
+        self.w = 0.0
+        self.children: list[_Node] = []
+        self.untried: list[int] | None = None
+
+
+class MCTSSequencer(Sequencer):
+    name = "mcts"
+
+    def __init__(self, n_simulations: int = 100, exploration_constant: float = 1.41, n_candidates: int = 20,
+                 rollout_depth: int = 3, discount_factor: float = 0.95, max_depth: int | None = None,
+                 gamma: float | None = None, use_gain_fn: bool = True, seed_greedy: bool = True,
+                 select: str = "best", improve: bool = False, tour_restarts: int = 3, tour_kicks: int = 20):
+        self.n_simulations = int(n_simulations)
+        self.c = float(exploration_constant)
+        self.n_candidates = int(n_candidates)
+        self.rollout_depth = int(rollout_depth)
+        self.discount = float(discount_factor)
+        self.max_depth = max_depth
+        self.gamma = gamma
+        self.use_gain_fn = use_gain_fn
+        self.seed_greedy = seed_greedy
+        if select not in ("best", "visits"):
+            raise ValueError(f"select must be 'best' or 'visits', got {select!r}")
+        self.select = select
+        self.improve = improve
+        self.tour_restarts = tour_restarts
+        self.tour_kicks = tour_kicks
+        self.last_stats: dict = {}
+        self.last_root: _Node | None = None
+
+    # ------------------------------------------------------------------------------------------ plan
+
+    def plan(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
+        n = max(0, int(n))
+        gain, ct, usable = pool_arrays(ctx, pool)
+        g = float(self.gamma if self.gamma is not None else pool.gamma)
+        gpow = np.maximum(gain, 0.0) ** g
+        bonus = np.zeros(len(gain)) if pool.bonus is None else np.asarray(pool.bonus, float)
+        set_aware = self.use_gain_fn and pool.gain_fn is not None
+        rng = ctx.rng
+        K = self.n_candidates
+        stats = {"simulations": 0, "rollout_steps": 0, "nodes": 1, "gain_fn_calls": 0, "move_time_calls": 0,
+                 "seeded": False}
+        rows: dict[int, np.ndarray] = {}
+
+        def row(i: int) -> np.ndarray:
+            r = rows.get(i)
+            if r is None:
+                r = moves_from(ctx, pool, ctx.position if i < 0 else position_of(pool, i))
+                rows[i] = r
+                stats["move_time_calls"] += 1
+            return r
+
+        def alpha(last: int, seq) -> np.ndarray:
+            a = gpow / (ct + row(last))
+            a = np.where(usable & np.isfinite(a), a, -np.inf)
+            if len(seq):
+                a[list(seq)] = -np.inf
+            return a
+
+        def top(last: int, seq) -> list[int]:
+            a = alpha(last, seq)
+            ok = np.nonzero(np.isfinite(a))[0]
+            if len(ok) > K:
+                ok = ok[np.argpartition(-a[ok], K - 1)[:K]]
+            return [int(i) for i in ok[np.argsort(-a[ok], kind="stable")]]
+
+        L = min(n, int(usable.sum()))
+        if L == 0:
+            self.last_stats = stats
+            return []
+        depth_cap = min(L, self.max_depth if self.max_depth is not None else L)
+
+        set_cache: dict[frozenset, float] = {}
+
+        def set_gain(items) -> float:
+            key = frozenset(items)
+            v = set_cache.get(key)
+            if v is None:
+                v = float(pool.gain_fn(list(items))) if key else float(pool.gain_fn([]))
+                stats["gain_fn_calls"] += 1
+                set_cache[key] = v
+            return v
+
+        def steps(seq: list[int]):
+            idx = np.asarray(seq, int)
+            prev = [-1] + seq[:-1]
+            legs = np.array([row(p)[c] for p, c in zip(prev, seq)])
+            dT = ct[idx] + legs
+            if set_aware:
+                G = np.array([set_gain(seq[:t + 1]) for t in range(len(seq))]) - set_gain(())
+                dG = np.diff(np.concatenate([[0.0], G])) + bonus[idx]
+            else:
+                dG = gain[idx]
+            return dG, dT
+
+        W = np.triu(self.discount ** (np.arange(L)[None, :] - np.arange(L)[:, None]).astype(float))
+        vmin, vmax = math.inf, -math.inf
+        best_seq: list[int] | None = None
+        best_rate = -math.inf
+
+        def backprop(path: list[_Node], seq: list[int]):
+            nonlocal vmin, vmax, best_seq, best_rate
+            dG, dT = steps(seq)
+            m = len(seq)
+            d = len(path)                                    # path[k] has depth k (prefix length k)
+            Gp = np.concatenate([[0.0], np.cumsum(dG)])[:d]
+            Tp = np.concatenate([[0.0], np.cumsum(dT)])[:d]
+            Wk = W[:d, :m]
+            R = (Gp + Wk @ dG) / (Tp + Wk @ dT)
+            for node, r in zip(path, R):
+                node.n += 1
+                node.w += float(r)
+            vmin = min(vmin, float(R.min()))
+            vmax = max(vmax, float(R.max()))
+            rate = float(dG.sum() / dT.sum())
+            if m == L and rate > best_rate:
+                best_rate, best_seq = rate, list(seq)
+
+        def complete(seq: list[int], random_steps: int) -> list[int]:
+            seq = list(seq)
+            for _ in range(min(random_steps, L - len(seq))):
+                acts = top(seq[-1] if seq else -1, seq)
+                if not acts:
+                    break
+                seq.append(acts[int(rng.integers(len(acts)))])
+                stats["rollout_steps"] += 1
+            while len(seq) < L:
+                a = alpha(seq[-1] if seq else -1, seq)
+                j = int(np.argmax(a))
+                if not np.isfinite(a[j]):
+                    break
+                seq.append(j)
+            return seq
+
+        def child(node: _Node, a: int) -> _Node:
+            for ch in node.children:
+                if ch.action == a:
+                    return ch
+            ch = _Node(a, node, node.seq + (a,))
+            node.children.append(ch)
+            stats["nodes"] += 1
+            if node.untried is not None and a in node.untried:
+                node.untried.remove(a)
+            return ch
+
+        root = _Node(-1, None, ())
+
+        if self.seed_greedy:
+            seed = GreedySequencer(gamma=self.gamma, use_gain_fn=self.use_gain_fn, improve=False).greedy_order(ctx, pool, L)
+            if seed:
+                node, path = root, [root]
+                for a in seed[:depth_cap]:
+                    if node.untried is None:
+                        node.untried = top(node.seq[-1] if node.seq else -1, node.seq)
+                    node = child(node, a)
+                    path.append(node)
+                seq = complete(list(seed), 0)
+                backprop(path, seq)
+                stats["seeded"] = True
+
+        for _ in range(self.n_simulations):
+            node, path = root, [root]
+            while node.depth < depth_cap:
+                if node.untried is None:
+                    node.untried = top(node.seq[-1] if node.seq else -1, node.seq)
+                if node.untried:
+                    node = child(node, node.untried[0])
+                    path.append(node)
+                    break
+                if not node.children:
+                    break
+                node = self._ucb(node, vmin, vmax)
+                path.append(node)
+            seq = complete(list(node.seq), self.rollout_depth)
+            backprop(path, seq)
+            stats["simulations"] += 1
+
+        if self.select == "best" and best_seq is not None:
+            out = best_seq
+        else:
+            node = root
+            while node.children:
+                node = max(node.children, key=lambda ch: (ch.n, ch.w / max(ch.n, 1)))
+            out = complete(list(node.seq), 0)
+        if self.improve and len(out) > 2:
+            out = reorder(ctx, pool, out, self.tour_restarts, self.tour_kicks)
+        stats["best_rate"] = best_rate if best_seq is not None else None
+        stats["root_visits"] = root.n
+        self.last_stats = stats
+        self.last_root = root
+        return [int(i) for i in out]
+
+    def _ucb(self, node: _Node, vmin: float, vmax: float) -> _Node:
+        span = vmax - vmin
+        logn = math.log(max(node.n, 1))
+        best, best_u = node.children[0], -math.inf
+        for ch in node.children:
+            q = (ch.w / ch.n - vmin) / span if span > 0 else 0.5
+            u = q + self.c * math.sqrt(logn / ch.n)
+            if u > best_u:
+                best, best_u = ch, u
+        return best
+
+
+@hookimpl
+def tasai_sequencers():
+    yield SequencerSpec(name="mcts", factory=MCTSSequencer, options=MCTSOptions,
+                        summary="MCTS over short sequences maximising batch information per total (count + move) time")
