@@ -214,6 +214,41 @@ def test_authenticated_host_cli_refuses_wrong_password_and_never_prints_secrets(
     assert "Plan-Secret-42" not in ready + out + err
 
 
+def test_simulated_tas_host_refuses_bad_requests_over_the_wire_and_nothing_moves(procs, tcp_endpoint):
+    from tasai.bus import Bus, RemoteInstrument
+    from tasai.errors import RequestRefused
+    run_id = "refuse-1"
+    host = procs.start(_serve_cmd(tcp_endpoint, run_id))
+    procs.read_ready(host)
+    driver = _pilot_driver(0)
+    good = _requests(driver.model, run_id, 2)
+    with Bus(BusConfig(timeout=10.0), run_id, connect=[tcp_endpoint]) as bus:
+        ri = RemoteInstrument(bus, driver.model)
+        ri.measure(good[0])
+        before = json.loads(bus.query(bus.keys.state, None, 5.0)[1])
+        raw = json.loads(good[1].model_dump_json())
+        for text in ("[]", json.dumps({**raw, "E": "NaN"}), json.dumps({**raw, "count_time": 0})):
+            enc, reply = bus.query(bus.keys.request, text, 5.0)
+            assert enc == "refusal" and "measurement-request" in json.loads(reply)["reason"]
+        bad = [good[1].model_copy(update={"E": 500.0}),                               # energy limits
+               good[1].model_copy(update={"h": 1.0, "k": 0.2}),                        # off the (H, H, 0) cut
+               good[1].model_copy(update={"count_time": 99999.0})]                     # count-time bounds
+        bad = [r.model_copy(update={"id": f"{run_id}-bad{i}", "seq": 100 + i}) for i, r in enumerate(bad)]
+        reasons = []
+        for r in bad:
+            with pytest.raises(RequestRefused) as ei:
+                ri.measure(r)
+            reasons.append(ei.value.reason)
+        assert all(reasons), reasons
+        after = json.loads(bus.query(bus.keys.state, None, 5.0)[1])
+        assert after["position"] == before["position"] and after["clock"] == before["clock"]
+        assert ri.measure(good[1]).request_id == good[1].id       # the host still serves good requests
+    host.stdin.close()
+    assert host.wait(10) == 0
+    stats = json.loads(host.stderr.read().strip().splitlines()[-1])
+    assert stats["counted"] == 2 and stats["refused"] == 6
+
+
 def _audit_request(run_id: str):
     from tasai.models import AuditRequest, CandidateMenu, MenuItem
     items = [MenuItem(id=f"D{i:02d}", h=0.8 + 0.1 * i, k=0.8 + 0.1 * i, l=0.0, E=6.0 + 2 * i, family="midzone",

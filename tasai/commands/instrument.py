@@ -137,8 +137,10 @@ def build_driver(cfg, registry=None):
     from ..plugins import Registry
     reg = registry or Registry()
     spec = reg.get("instrument", cfg.instrument.driver)
+    # the same arguments the controller gives an in-process driver, so a hosted instrument behaves exactly
+    # like the embedded one (keep in step with tasai.controller.Controller)
     return call_factory(spec.factory, cfg.instrument, observation=cfg.observation, seed=cfg.run.seed,
-                        registry=reg)
+                        registry=reg, window=cfg.window)
 
 
 def serve(args) -> int:
