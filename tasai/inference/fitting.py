@@ -1,4 +1,4 @@
-"""Weighted least-squares fits with lmfit (Levenberg-Marquardt, bounds by lmfit's MINUIT-style transform).
+"""Weighted least-squares fits with lmfit (trust-region reflective least squares with native bounds).
 
 :func:`fit_from_starts` runs one local fit per start vector and keeps the lowest chi2.  Start vectors are
 made by :func:`draw_starts` from each parameter's prior (N(prior_mean, prior_sigma) clipped into the
@@ -62,10 +62,10 @@ def local_fit(resid: Callable[[np.ndarray], np.ndarray], names: Sequence[str], x
 
     import warnings
     try:
-        # MINPACK LM needs at least as many residuals as parameters; with fewer points (the first fits of a
-        # run) use the trust-region reflective solver, which handles under-determined problems
-        n_res = len(resid(x0))
-        method = "leastsq" if n_res >= len(keys) else "least_squares"
+        # trust-region reflective (scipy least_squares through lmfit): bounds are handled natively, so a
+        # parameter that sits on a bound converges in a few steps (MINPACK LM's sine transform crawls there,
+        # ~400 evaluations), and under-determined fits (fewer points than parameters) are allowed
+        method = "least_squares"
         with warnings.catch_warnings():  # lmfit's own covariance of a degenerate fit warns; we compute ours
             warnings.simplefilter("ignore", RuntimeWarning)
             out = lmfit.minimize(fcn, params, method=method, max_nfev=int(max_nfev), calc_covar=False)
