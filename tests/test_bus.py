@@ -113,6 +113,20 @@ def make_request(seq: int, run_id: str = "r1", h: float = 0.5, E: float = 8.0, *
 
 # ---------------------------------------------------------------------------------------------- fixtures
 
+def _shm_files() -> set[str]:
+    try:
+        return {f for f in os.listdir("/dev/shm") if f.endswith(".zenoh")}
+    except OSError:
+        return set()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_shared_memory_files_left():
+    before = _shm_files()
+    yield
+    assert _shm_files() - before == set(), "a zenoh session left shared-memory files in /dev/shm"
+
+
 @pytest.fixture
 def hub(unix_endpoint):
     """An instrument host (peer, listening on a private unix socket) with a TinyDriver."""
