@@ -7,10 +7,15 @@ model re-checks its reachability, it is not too close to a measured point, and i
 For each probe the menu states the **falsification value** of the current leader against each competitor
 (Supplementary S4.1)::
 
-    G_c = (I_c - I_leader)^2 / (2 sigma^2),      z_c = |I_c - I_leader| / sigma = sqrt(2 G_c)
+    G_c = (I_c - I_leader)^2 / (2 (sigma^2 + v_leader + v_c)),      z_c = sqrt(2 G_c)
 
 with ``sigma`` the measurement uncertainty predicted *under the leader* (the hypothesis the probe tries to
-falsify): ``tasai.noise.predict_sigma(I_leader, count_time, noise_cfg)``.  The row score is
+falsify): ``tasai.noise.predict_sigma(I_leader, count_time, noise_cfg)``, and v_m = g_m^T Sigma_m g_m the
+predictive variance of model m's intensity from its fit covariance (``predictive_variance = true``, the
+default).  The variance terms keep a probe from looking decisive where two fits differ only because their
+parameters are still uncertain (far from the data): there a measurement would refine the parameters, not
+separate the models.  With ``predictive_variance = false`` (or models without free parameters) this is the
+Supplementary S4.1 value dI^2/(2 sigma^2).  The row score is
 ``max_c G_c / (1 + move_weight * move_time)`` (``move_weight`` = 0 by default: score = G, as in the
 reference ablations).
 
@@ -42,6 +47,23 @@ def _predict_sigma(I: np.ndarray, count_time: float, noise_cfg: NoiseConfig | No
     except ImportError:  # pragma: no cover - only until tasai.noise exists
         return np.sqrt(np.maximum(I, 1e-3) / count_time)
     return np.asarray(predict_sigma(I, count_time, noise_cfg if noise_cfg is not None else NoiseConfig()), float)
+
+
+def predictive_variance(state, name: str, hkl, E, sigma_e) -> np.ndarray:
+    """g^T Sigma g: the variance of model ``name``'s predicted intensity from its fit covariance (zeros for
+    a model without free parameters or without a covariance)."""
+    fits = getattr(state, "fits", None)
+    fit = fits.get(name) if isinstance(fits, dict) else None
+    cov = None if fit is None else (getattr(fit, "cov_plan", None) if getattr(fit, "cov_plan", None) is not None
+                                    else getattr(fit, "cov", None))
+    if cov is None or not getattr(fit, "free", None) or not hasattr(state, "gradient"):
+        return np.zeros(len(E))
+    g = np.asarray(state.gradient(name, hkl, E, sigma_e), float)
+    cov = np.asarray(cov, float)
+    if g.ndim != 2 or g.shape[1] != cov.shape[0] or not np.all(np.isfinite(cov)):
+        return np.zeros(len(E))
+    v = np.einsum("ij,jk,ik->i", g, cov, g)
+    return np.where(np.isfinite(v), np.maximum(v, 0.0), 0.0)
 
 
 def competitor_names(state, mode: str, min_posterior: float = 1e-4) -> list[str]:
@@ -123,8 +145,11 @@ def build_menu(state, candidates, data, position, instrument, cfg: MenuConfig, n
     ok &= np.isfinite(sigma)
     if not ok.any():
         return empty
-    H, E, hkl, sigma, pred = H[ok], E[ok], hkl[ok], sigma[ok], pred[:, ok]
-    G = (pred[1:] - pred[0][None, :]) ** 2 / (2.0 * sigma[None, :] ** 2)   # (C, N)
+    H, E, hkl, sig_e, sigma, pred = H[ok], E[ok], hkl[ok], sig_e[ok], sigma[ok], pred[:, ok]
+    var = np.zeros_like(pred)
+    if cfg.predictive_variance:
+        var = np.vstack([predictive_variance(state, n, hkl, E, sig_e) for n in names])
+    G = (pred[1:] - pred[0][None, :]) ** 2 / (2.0 * (sigma[None, :] ** 2 + var[0][None, :] + var[1:]))  # (C, N)
     gmax = G.max(axis=0)
     move = np.asarray(instrument.move_time(position, hkl, E), float)
     score = gmax / (1.0 + cfg.move_weight * move)
