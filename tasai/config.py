@@ -236,6 +236,9 @@ class MenuConfig(_Cfg):
     min_posterior: float = Field(default=1e-4, ge=0, le=1, description="a competitor is live when its posterior >= this")
     competitors: Literal["auto", "runner_up", "all"] = Field(
         default="auto", description="G against the runner-up or every live competitor; auto = the auditor's choice")
+    predictive_variance: bool = Field(
+        default=True, description="G = dI^2 / (2 (sigma^2 + v_leader + v_competitor)), v = the fits' predictive "
+                                  "variance g^T Sigma g; false = the measurement sigma only")
 
 
 class AuditConfig(_Cfg):
