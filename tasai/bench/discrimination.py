@@ -12,6 +12,9 @@ constant-H energy scan (``locate_step`` meV steps, ``locate_time`` s each, not c
 not handed to the fit) gives the energy of the highest observed intensity at each H, and the seed is
 measured there (snapped to the candidate grid).
 
+``end_to_end`` runs the same scenario through the hybrid controller from no data at all (discovery,
+automatic handoff, physics batches) and reports the count at which it becomes decisive.
+
 Then the refinement policy ``info_rate`` (posterior-weighted Laplace information + leader/competitor
 contrast) and the registry sequencer ``greedy`` choose ``batch_size`` points per batch; ``random`` (uniform
 over the candidates) is the baseline.  Metric: ``measurements_to_decisive`` = the measurement count, seeds
@@ -56,7 +59,10 @@ class Protocol(BaseModel):
     batch_size: int = Field(default=1, ge=1)
     decisive_ratio: float = Field(default=100.0, gt=1)
     decisive_within: int = Field(default=8, ge=1)
-    policies: list[str] = Field(default_factory=lambda: ["tasai", "random"])
+    policies: list[str] = Field(default_factory=lambda: ["tasai", "random", "end_to_end"])
+    e2e_budget: int = Field(default=60, ge=1, description="end_to_end: measurement budget of the hybrid run")
+    e2e_batch: int = Field(default=2, ge=1, description="end_to_end: batch size of the hybrid run")
+    e2e_grid_points: int = Field(default=16, ge=0, description="end_to_end: coarse discovery grid points")
     gamma: float = Field(default=0.7, gt=0)
     sequencer: str = "greedy"
     mcmc: bool = False
@@ -148,7 +154,60 @@ class Scenario:
                            options={"noise": self.noise})
 
 
+def end_to_end_config(proto: Protocol, seed: int):
+    """The same scenario as a full hybrid run from nothing: discovery (registry ``enhanced_loggp``), the
+    controller's automatic handoff, then info_rate + greedy batches (``e2e_batch`` points)."""
+    from ..config import validate_config
+    pm = {"J1": 4.0, "J2": 0.0, "D": 0.1}
+    ps = {"J1": 2.0, "J2": 0.5, "D": 0.1}
+    b = {"J1": (2.0, 10.0), "J2": (-0.5, 2.0), "D": (0.0, 1.0)}
+
+    def par(k):
+        return {"min": b[k][0], "max": b[k][1], "prior_mean": pm[k], "prior_sigma": ps[k]}
+    S = proto.truth.get("S", 1.0)
+    data = {
+        "run": {"name": "discrimination-e2e", "seed": seed, "budget": proto.e2e_budget,
+                "batch_size": proto.e2e_batch, "count_time": proto.count_time},
+        "window": {"origin": [0, 0, 0], "direction": [1, 1, 0], "h_min": proto.h_min, "h_max": proto.h_max,
+                   "e_min": proto.e_min, "e_max": proto.e_max, "n_h": proto.n_h, "n_e": proto.n_e},
+        "observation": {"amplitude": proto.amplitude, "background": proto.background,
+                        "temperature": proto.temperature, "linewidth": proto.linewidth, "resolution": "none"},
+        "instrument": {"kinematics": "none", "start": [0.0, 0.0, 0.0, 5.0],
+                       "noise": {"kind": "poisson", "counts_per_unit": proto.rate, "systematic": 0.0},
+                       "truth": {"backend": "analytic", "model": "fm_square", "params": dict(proto.truth)}},
+        "models": [
+            {"name": "NN", "model": "fm_square", "prior": 0.5, "nested_in": ["J1J2"],
+             "params": {"J1": par("J1"), "D": par("D"), "J2": {"value": 0.0, "fixed": True},
+                        "S": {"value": S, "fixed": True}}},
+            {"name": "J1J2", "model": "fm_square", "prior": 0.5,
+             "params": {"J1": par("J1"), "J2": par("J2"), "D": par("D"), "S": {"value": S, "fixed": True}}}],
+        "discovery": {"policy": "enhanced_loggp", "grid_points": proto.e2e_grid_points},
+        "inference": {"mcmc": proto.mcmc},
+        "stop": {"decisive_ratio": proto.decisive_ratio},
+    }
+    return validate_config(data)
+
+
+def run_end_to_end(proto: Protocol, seed: int, registry) -> dict[str, Any] | str:
+    try:
+        from ..controller import run_experiment
+    except ImportError as exc:
+        return f"skipped: the hybrid controller is unavailable ({exc})"
+    cfg = end_to_end_config(proto, seed)
+    res = run_experiment(cfg, registry=registry, progress=None)
+    hist = [h for h in res.history if h.get("posterior")]
+    hit = next((h for h in hist if h.get("leader") == "J1J2" and (h.get("evidence_ratio") or 0) >= proto.decisive_ratio),
+               None)
+    s = res.summary
+    return {"policy": "end_to_end", "seed": seed, "measurements_to_decisive": hit["n_measurements"] if hit else None,
+            "final_p_true": (s.get("models", {}).get("J1J2", {}) or {}).get("posterior"),
+            "n_measurements": s.get("n_measurements"), "success": hit is not None,
+            "phases": [(h.get("n_measurements"), h.get("mode"), h.get("leader")) for h in res.history]}
+
+
 def run_policy(name: str, proto: Protocol, seed: int, registry, stream: int) -> dict[str, Any] | str:
+    if name == "end_to_end":
+        return run_end_to_end(proto, seed, registry)
     sc = Scenario(proto, seed, stream, registry)
     if name == "tasai":
         pol = registry.create("refinement", "info_rate", gamma=proto.gamma)
@@ -185,20 +244,26 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     from ..noise import describe
     from ..plugins import default_registry
     reg = default_registry()
-    runs = []
+    runs, skipped = [], {}
     for k, name in enumerate(protocol.policies):
         for seed in seeds:
             progress(f"{name} seed {seed}")
-            runs.append(run_policy(name, protocol, seed, reg, stream=k))
+            r = run_policy(name, protocol, seed, reg, stream=k)
+            if isinstance(r, str):
+                skipped[name] = r
+                break
+            runs.append(r)
     notes = [f"decisive = leader is J1J2 with evidence ratio >= {protocol.decisive_ratio:g}, checked at batch ends "
              f"(batch {protocol.batch_size}); count includes the {len(protocol.seed_h)} seeds; success = decisive "
              f"within {protocol.decisive_within}",
              "seed energies located by a model-free energy scan (not counted, not fitted), never the truth",
-             "final_evidence_ratio is J1J2 / NN (< 1 when NN leads); not done: end-to-end count with discovery "
-             "from nothing"]
+             "final_evidence_ratio is J1J2 / NN (< 1 when NN leads)",
+             f"end_to_end: the hybrid controller from nothing (enhanced_loggp discovery with "
+             f"{protocol.e2e_grid_points} grid points, automatic handoff, info_rate + greedy, batch "
+             f"{protocol.e2e_batch}, budget {protocol.e2e_budget}); decisive checked at its batch ends"]
     return BenchOutput(runs=runs, noise_model=describe(NoiseConfig_for(protocol)),
                        metrics=["measurements_to_decisive", "final_evidence_ratio", "log10_final_ratio",
-                                "final_p_true"], notes=notes)
+                                "final_p_true"], skipped=skipped, notes=notes)
 
 
 def NoiseConfig_for(proto):
