@@ -198,3 +198,24 @@ def test_decile_clamp():
     bkg, tau = decile_clamp(I)
     assert bkg == pytest.approx(0.01)
     assert 0.01 < tau < 1.0
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_fixed_q_window(reg, name):
+    """A 1-D energy scan (h_min == h_max, as the ghost-optic toy) works for every policy."""
+    cut = Cut(np.zeros(3), np.array([1.0, 0, 0]), (0.3, 0.3), (0.0, 20.0))
+    inst = TASModel(InstrumentConfig(kinematics="none"), cut_direction=cut.direction)
+    cands = grid_candidates(cut, 1, 401, inst)
+    pol = reg.create("discovery", name, **({"n_points": 10} if name == "grid" else {}))
+    rng = np.random.default_rng(0)
+    data = Dataset.empty()
+    seen = []
+    for _ in range(8):
+        ctx = LoopContext(cut=cut, data=data, instrument=inst, position=Position(0.3, 0, 0, 5.0), rng=rng,
+                          candidates=cands, count_time=60.0)
+        for p in pol.suggest(ctx, 2):
+            assert p.H == 0.3 and 0 <= p.E <= 20
+            seen.append(p.E)
+            I = 0.1 + 100 * 0.5 / np.pi / ((p.E - 5) ** 2 + 0.25)
+            data.append(p.H, p.hkl, p.E, I, np.sqrt(I / 60), 60.0, p.phase)
+    assert len(set(seen)) == len(seen) == 16
