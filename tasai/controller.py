@@ -122,12 +122,21 @@ class Controller:
         self._live = False
         self._replaying = bool(self.replay)  # events of the replayed part are already in the log
 
-        # ---- instrument
+        # ---- instrument (in zenoh mode the planner never builds the driver - nor sees a simulated truth)
+        self._publisher = None
         if instrument is None:
-            spec = self.reg.get("instrument", cfg.instrument.driver)
-            driver = _call_factory(spec.factory, cfg.instrument, observation=cfg.observation, seed=cfg.run.seed,
-                                   registry=self.reg, window=cfg.window)
-            instrument = self._wrap_bus(driver)
+            if cfg.bus.mode == "zenoh":
+                from .bus import EventPublisher, connect_instrument
+                from .tas import model_from_config
+                instrument = connect_instrument(cfg.bus, self.run_id, model_from_config(cfg.instrument, cfg.window),
+                                                on_event=self._event)
+                self._closers.append(instrument.close)
+                try:
+                    self._publisher = EventPublisher(instrument.bus)
+                except Exception:  # watchers are optional; the run log is the record
+                    self._publisher = None
+            else:
+                instrument = self._wrap_bus(build_instrument(cfg, self.reg))
         self.instrument = instrument
         self.model = instrument.model
         p = instrument.position()
@@ -158,15 +167,24 @@ class Controller:
         self.sequencer = self.reg.create("sequencer", cfg.sequencer.name, **cfg.sequencer.options)
         self.auditor = auditor
         if self.auditor is None and cfg.audit.auditor != "none":
-            spec = self.reg.get("auditor", cfg.audit.auditor)
-            opts = dict(cfg.audit.options)
-            self.auditor = _call_factory(spec.factory, log=self._llm_log, committee=cfg.audit.committee,
-                                         registry=self.reg, **opts) if not spec.options else \
-                self.reg.create("auditor", cfg.audit.auditor, **opts)
-        elif self.auditor is None and "none" in self.reg.names("auditor"):
-            self.auditor = None
+            self.auditor = self._build_auditor(cfg.audit.auditor)
+            if cfg.bus.mode == "zenoh":
+                # the auditor may live on its own host; the planner falls back to a deterministic rule
+                from .bus import connect_auditor
+                fallback = self.auditor if cfg.audit.auditor != "llm_committee" else \
+                    self._build_auditor(cfg.audit.committee.fallback_rule)
+                self.auditor = connect_auditor(cfg.bus, self.run_id, fallback, bus=self.instrument.bus)
 
     # ------------------------------------------------------------------ helpers
+    def _build_auditor(self, name: str):
+        spec = self.reg.get("auditor", name)
+        opts = dict(self.cfg.audit.options) if name == self.cfg.audit.auditor else {}
+        if spec.options is not None:
+            from .config import validate_options
+            opts = validate_options(spec.options, opts, where=f"audit.{name}")
+        return _call_factory(spec.factory, log=self._llm_log, committee=self.cfg.audit.committee,
+                             registry=self.reg, **opts)
+
     def _accepts(self, name: str, key: str) -> bool:
         spec = self.reg.get("refinement", name)
         if spec.options is not None:
@@ -177,18 +195,9 @@ class Controller:
             return False
 
     def _wrap_bus(self, driver):
-        bus = self.cfg.bus
-        if bus.mode == "zenoh":
-            from .bus import connect_instrument
-            remote = connect_instrument(bus, self.run_id, driver.model if driver is not None else None)
-            self._closers.append(getattr(remote, "close", lambda: None))
-            return remote
-        try:
-            from .bus import embedded_pair
-        except ImportError:
-            return driver
-        remote, closer = embedded_pair(driver, run_id=self.run_id) if "run_id" in inspect.signature(embedded_pair).parameters \
-            else embedded_pair(driver)
+        """The embedded default: the in-process driver behind the same bus code, no network port."""
+        from .bus import embedded_pair
+        remote, closer = embedded_pair(driver, run_id=self.run_id, cfg=self.cfg.bus, on_event=self._event)
         self._closers.append(closer)
         return remote
 
@@ -200,6 +209,11 @@ class Controller:
         self.events.append(rec)
         if self.log is not None and (not self._replaying or type_ == "run_resumed"):
             self.log.append("event", rec)
+        if getattr(self, "_publisher", None) is not None:
+            try:
+                self._publisher.publish(ev)
+            except Exception:
+                pass
 
     def _llm_log(self, data: dict[str, Any]) -> None:
         self._event("llm_call", data)
@@ -606,6 +620,14 @@ class Controller:
             self.instrument.close()
         except Exception:
             pass
+
+
+def build_instrument(cfg: ExperimentConfig, registry: Registry | None = None) -> InstrumentDriver:
+    """Build the configured instrument driver exactly as a run does (the instrument host uses this too)."""
+    reg = registry or default_registry()
+    spec = reg.get("instrument", cfg.instrument.driver)
+    return _call_factory(spec.factory, cfg.instrument, observation=cfg.observation, seed=cfg.run.seed,
+                         registry=reg, window=cfg.window)
 
 
 def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, registry: Registry | None = None,

@@ -134,13 +134,10 @@ def call_factory(factory: Callable, *args, **maybe) -> Any:
 
 
 def build_driver(cfg, registry=None):
+    """The same driver an embedded run builds (one function for both: tasai.controller.build_instrument)."""
+    from ..controller import build_instrument
     from ..plugins import Registry
-    reg = registry or Registry()
-    spec = reg.get("instrument", cfg.instrument.driver)
-    # the same arguments the controller gives an in-process driver, so a hosted instrument behaves exactly
-    # like the embedded one (keep in step with tasai.controller.Controller)
-    return call_factory(spec.factory, cfg.instrument, observation=cfg.observation, seed=cfg.run.seed,
-                        registry=reg, window=cfg.window)
+    return build_instrument(cfg, registry or Registry())
 
 
 def serve(args) -> int:
