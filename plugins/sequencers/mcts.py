@@ -168,7 +168,8 @@ class MCTSSequencer(Sequencer):
                 dG = gain[idx]
             return dG, dT
 
-        W = np.triu(self.discount ** (np.arange(L)[None, :] - np.arange(L)[:, None]).astype(float))
+        kk, tt = np.arange(L + 1)[:, None], np.arange(L)[None, :]
+        W = np.where(tt >= kk, self.discount ** np.maximum(tt - kk, 0).astype(float), 0.0)  # (L+1, L)
         vmin, vmax = math.inf, -math.inf
         best_seq: list[int] | None = None
         best_rate = -math.inf

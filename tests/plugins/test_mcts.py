@@ -1,0 +1,246 @@
+"""The ``mcts`` sequencer: every setting honoured, determinism, quality against greedy and brute force."""
+from __future__ import annotations
+
+import itertools
+import time
+
+import numpy as np
+import pytest
+
+from tasai.instrument import InstrumentModel, Position, Reach, Resolution
+from tasai.plugins import Registry, get_plugin_manager
+from tasai.policy import Dataset, LoopContext, ScoredPool
+from tasai.window import Candidates, Cut
+from tasai_plugins.sequencers.basic import rate_of
+
+
+class HEMotors(InstrumentModel):
+    def __init__(self, v_h=0.01, v_e=0.5, overhead=0.0):
+        self.v_h, self.v_e, self.overhead = v_h, v_e, overhead
+
+    def reachable(self, hkl, E):
+        return Reach(np.ones(len(E), bool), [None] * len(E))
+
+    def angles(self, hkl, E):
+        return {}
+
+    def resolution(self, hkl, E):
+        n = len(E)
+        return Resolution(np.tile(np.eye(4), (n, 1, 1)), ("Qx", "Qy", "E", "Qz"), np.ones(n), np.ones(n))
+
+    def move_time(self, start, hkl, E):
+        hkl = np.asarray(hkl, float).reshape(-1, 3)
+        E = np.asarray(E, float).reshape(-1)
+        return np.maximum(np.abs(hkl[:, 0] - start.h) / self.v_h, np.abs(E - start.E) / self.v_e) + self.overhead
+
+
+@pytest.fixture(scope="module")
+def reg():
+    return Registry(get_plugin_manager(load_entrypoints=False))
+
+
+def laplace(U):
+    U = np.asarray(U, float)
+
+    def g(idx):
+        idx = list(idx)
+        if not idx:
+            return 0.0
+        A = U[idx]
+        return 0.5 * float(np.linalg.slogdet(np.eye(len(idx)) + A @ A.T)[1])
+    return 0.5 * np.log1p((U * U).sum(1)), g
+
+
+def make(H, E, info, count_time=2.0, gain_fn=None, seed=0, overhead=0.0):
+    H = np.asarray(H, float)
+    E = np.asarray(E, float)
+    hkl = np.stack([H, np.zeros_like(H), np.zeros_like(H)], 1)
+    c = Candidates(H, E, hkl, np.ones(len(H)))
+    ctx = LoopContext(cut=Cut(np.zeros(3), np.array([1.0, 0, 0]), (0, 1), (0, 50)), data=Dataset.empty(),
+                      instrument=HEMotors(overhead=overhead), position=Position(0, 0, 0, 5.0),
+                      rng=np.random.default_rng(seed), candidates=c, count_time=count_time)
+    pool = ScoredPool(candidates=c, info=np.asarray(info, float), count_time=np.full(len(H), count_time),
+                      gamma=0.7, gain_fn=gain_fn)
+    return ctx, pool
+
+
+def random_case(seed, n=30, with_gain=True, count_time=5.0):
+    rng = np.random.default_rng(seed)
+    U = rng.normal(size=(n, 4)) * rng.uniform(0.1, 1.5, (n, 1))
+    info, g = laplace(U)
+    return make(rng.uniform(0, 0.5, n), rng.uniform(0, 30, n), info, count_time=count_time,
+                gain_fn=g if with_gain else None, seed=seed, overhead=3.0)
+
+
+def tree_nodes(root):
+    out, stack = [], [root]
+    while stack:
+        nd = stack.pop()
+        out.append(nd)
+        stack.extend(nd.children)
+    return out
+
+
+def test_defaults_are_the_supplementary_ones(reg):
+    s = reg.create("sequencer", "mcts")
+    assert (s.n_simulations, s.c, s.n_candidates, s.rollout_depth, s.discount, s.max_depth) == \
+        (100, 1.41, 20, 3, 0.95, None)
+    with pytest.raises(Exception, match="discount_factor"):
+        reg.create("sequencer", "mcts", discount_factor=0.0)
+    with pytest.raises(Exception, match="select"):
+        reg.create("sequencer", "mcts", select="most")
+
+
+@pytest.mark.parametrize("n_sim", [0, 7, 40])
+def test_n_simulations_is_the_number_of_rollouts(reg, n_sim):
+    ctx, pool = random_case(0)
+    s = reg.create("sequencer", "mcts", n_simulations=n_sim)
+    out = s.plan(ctx, pool, 5)
+    assert len(out) == 5 and len(set(out)) == 5
+    assert s.last_stats["simulations"] == n_sim
+    assert s.last_root.n == n_sim + 1            # + the greedy seed path
+    ctx, pool = random_case(0)
+    s = reg.create("sequencer", "mcts", n_simulations=n_sim, seed_greedy=False)
+    s.plan(ctx, pool, 5)
+    assert s.last_root.n == n_sim
+
+
+def test_rollout_depth_is_honoured(reg):
+    ctx, pool = random_case(1)
+    s = reg.create("sequencer", "mcts", n_simulations=30, rollout_depth=0)
+    s.plan(ctx, pool, 6)
+    assert s.last_stats["rollout_steps"] == 0
+    ctx, pool = random_case(1)
+    s = reg.create("sequencer", "mcts", n_simulations=30, rollout_depth=2)
+    s.plan(ctx, pool, 6)
+    # every simulation of a 6-long batch ends at tree depth <= 4 here (30 sims, 20 children per node)
+    assert s.last_stats["rollout_steps"] == 2 * 30
+
+
+def test_n_candidates_and_max_depth_bound_the_tree(reg):
+    ctx, pool = random_case(2)
+    s = reg.create("sequencer", "mcts", n_simulations=200, n_candidates=4, max_depth=2, seed_greedy=False)
+    out = s.plan(ctx, pool, 5)
+    assert len(out) == 5
+    nodes = tree_nodes(s.last_root)
+    assert max(nd.depth for nd in nodes) == 2
+    assert all(len(nd.children) <= 4 for nd in nodes)
+    assert len(s.last_root.children) == 4
+    ctx, pool = random_case(2)
+    s = reg.create("sequencer", "mcts", n_simulations=200, n_candidates=4, seed_greedy=False)
+    s.plan(ctx, pool, 5)
+    assert max(nd.depth for nd in tree_nodes(s.last_root)) > 2   # default max_depth = batch size
+
+
+def test_exploration_constant_changes_the_search(reg):
+    def root_spread(c):
+        ctx, pool = random_case(3)
+        s = reg.create("sequencer", "mcts", n_simulations=150, exploration_constant=c)
+        s.plan(ctx, pool, 5)
+        v = np.array([ch.n for ch in s.last_root.children], float)
+        return v.max() / v.sum()
+    greedy_search, wide_search = root_spread(0.0), root_spread(20.0)
+    assert greedy_search > 2 * wide_search
+    assert wide_search < 0.08          # c = 20: nearly uniform over the 20 root children
+
+
+def test_discount_is_used_in_backprop(reg):
+    ctx, pool = random_case(4)
+    a = reg.create("sequencer", "mcts", n_simulations=50, discount_factor=1.0)
+    a.plan(ctx, pool, 5)
+    ctx, pool = random_case(4)
+    b = reg.create("sequencer", "mcts", n_simulations=50, discount_factor=0.5)
+    b.plan(ctx, pool, 5)
+    assert a.last_root.w != pytest.approx(b.last_root.w, rel=1e-6)
+    # with discount 1 a node's value is the exact rate of a complete simulated batch: never above the best
+    best = a.last_stats["best_rate"]
+    assert all(nd.w / nd.n <= best + 1e-12 for nd in tree_nodes(a.last_root))
+    # a one-point batch has nothing to discount
+    ctx, pool = random_case(4)
+    c1 = reg.create("sequencer", "mcts", n_simulations=20, discount_factor=1.0)
+    c1.plan(ctx, pool, 1)
+    ctx, pool = random_case(4)
+    c2 = reg.create("sequencer", "mcts", n_simulations=20, discount_factor=0.3)
+    c2.plan(ctx, pool, 1)
+    assert c1.last_root.w == pytest.approx(c2.last_root.w)
+
+
+def test_seeded_rng_is_deterministic(reg):
+    outs = []
+    for _ in range(2):
+        ctx, pool = random_case(5)
+        s = reg.create("sequencer", "mcts", n_simulations=60, select="visits")
+        outs.append((s.plan(ctx, pool, 5), s.last_stats["rollout_steps"], s.last_root.w))
+    assert outs[0] == outs[1]
+    ctx, pool = random_case(5)
+    ctx.rng = np.random.default_rng(999)
+    s = reg.create("sequencer", "mcts", n_simulations=60, select="visits")
+    s.plan(ctx, pool, 5)
+    assert s.last_root.w != outs[0][2]
+
+
+def test_select_best_returns_the_best_batch_seen_and_never_loses_to_greedy(reg):
+    for seed in range(6):
+        ctx, pool = random_case(seed, count_time=2.0)
+        g = reg.create("sequencer", "greedy", improve=False).plan(ctx, pool, 5)
+        ctx2, pool2 = random_case(seed, count_time=2.0)
+        s = reg.create("sequencer", "mcts")
+        m = s.plan(ctx2, pool2, 5)
+        rm, rg = rate_of(ctx2, pool2, m)["rate"], rate_of(ctx, pool, g)["rate"]
+        assert rm == pytest.approx(s.last_stats["best_rate"], rel=1e-9)
+        assert rm >= rg - 1e-12
+
+
+def test_mcts_escapes_the_greedy_trap(reg):
+    """A near, weak point lures greedy away from a far cluster; the best 3-batch skips it."""
+    H = [0.05, 0.50, 0.51, 0.52, 0.30, 0.25]
+    E = [5.0, 5.0, 5.0, 5.0, 20.0, 28.0]
+    info = [1.0, 3.0, 3.0, 3.0, 0.5, 0.5]
+    ctx, pool = make(H, E, info, count_time=2.0)
+    g = reg.create("sequencer", "greedy", improve=False).plan(ctx, pool, 3)
+    assert g[0] == 0
+    best = max(rate_of(ctx, pool, list(o))["rate"] for o in itertools.permutations(range(6), 3))
+    ctx, pool = make(H, E, info, count_time=2.0)
+    m = reg.create("sequencer", "mcts", n_simulations=200).plan(ctx, pool, 3)
+    assert rate_of(ctx, pool, m)["rate"] == pytest.approx(best, rel=1e-12)
+    assert rate_of(ctx, pool, g)["rate"] < 0.9 * best
+    assert sorted(m) == [1, 2, 3]
+
+
+def test_visits_selection_and_improve(reg):
+    ctx, pool = random_case(6, count_time=2.0)
+    s = reg.create("sequencer", "mcts", select="visits")
+    out = s.plan(ctx, pool, 6)
+    node, path = s.last_root, []
+    while node.children:
+        node = max(node.children, key=lambda ch: (ch.n, ch.w / ch.n))
+        path.append(node.action)
+    assert out[:len(path)] == path
+    ctx, pool = random_case(6, count_time=2.0)
+    plain = reg.create("sequencer", "mcts").plan(ctx, pool, 6)
+    ctx2, pool2 = random_case(6, count_time=2.0)
+    tour = reg.create("sequencer", "mcts", improve=True).plan(ctx2, pool2, 6)
+    assert sorted(plain) == sorted(tour)
+    assert rate_of(ctx2, pool2, tour)["rate"] >= rate_of(ctx, pool, plain)["rate"] - 1e-12
+
+
+def test_additive_info_without_gain_fn(reg):
+    ctx, pool = random_case(7, with_gain=False)
+    s = reg.create("sequencer", "mcts", n_simulations=30)
+    out = s.plan(ctx, pool, 4)
+    assert s.last_stats["gain_fn_calls"] == 0 and len(out) == 4
+    r = rate_of(ctx, pool, out)
+    assert r["info"] == pytest.approx(float(np.sum(pool.info[out])))
+
+
+def test_plan_time_batch5_over_20_candidates(reg):
+    ctx, pool = random_case(8, n=20)
+    s = reg.create("sequencer", "mcts")
+    s.plan(ctx, pool, 5)
+    times = []
+    for k in range(5):
+        ctx, pool = random_case(8 + k, n=20)
+        t0 = time.perf_counter()
+        s.plan(ctx, pool, 5)
+        times.append(time.perf_counter() - t0)
+    assert np.median(times) < 0.5      # target ~<100 ms (the benchmark reports the measured value)
