@@ -1,0 +1,108 @@
+"""``tasai bench trap``: the multi-model trap, top-two blindness (Supplementary S5.3).
+
+Three fixed-parameter hypotheses (``examples/trap.toml``): the true M4 (ridge + pocket), the runner-up M2
+(nearly the same ridge, the same pocket) and the lower-ranked M3 (nearly the same ridge, no pocket).  The
+falsifier of M3 is in the pocket, which a leader-vs-runner-up rule does not look at while M2 is the runner-up.
+Every row runs the real loop (4 seeds + 2 batches of 2 = 8 measurements) and differs only in the auditor:
+
+* ``none``                 no audit (physics refinement: the fixed hypotheses carry no parameter information);
+* ``max_disagreement``     top-two falsification (leader vs runner-up menu);
+* ``max_disagreement_all`` leader vs every live competitor (menu with G against all of them);
+* ``llm``                  the LLM committee on the all-competitor menu (skipped unless ``llm_members`` is given).
+
+Metrics: ``final_p_true`` = P(M4) at N = 8, ``pocket_probe_used`` (a measurement with |h - 0.30| <= 0.08 and
+|E - 0.75| <= 0.08), ``pocket_first_batch`` (the first audited batch already probes the pocket: the
+structural top-two blindness shows here), ``p_true_after_first_batch``, ``time_to_decisive`` at ratio 20,
+``wrong_leader_dwell``; ``success`` = decisive for M4 at the end.
+"""
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from . import BenchOutput
+from ..errors import UsageError
+from .ghost_optic import llm_skip_reason, load_example, plot_traces, run_rows
+
+NAME = "trap"
+TRUE_MODEL = "M4"
+PAPER = {  # Supplementary S5.3 (one seed)
+    "none": {"final_p_true": 0.663, "pocket_probe_used": 0.0},
+    "max_disagreement": {"final_p_true": 0.668, "pocket_probe_used": 0.0},
+    "max_disagreement_all": {"final_p_true": 0.843, "pocket_probe_used": 1.0},
+    "llm": {"final_p_true": 0.843, "pocket_probe_used": 1.0},
+}
+AUDITORS = {"none": "none", "max_disagreement": "max_disagreement", "max_disagreement_all": "max_disagreement_all",
+            "llm": "llm_committee"}
+
+
+class Protocol(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    policies: list[str] = ["none", "max_disagreement", "max_disagreement_all", "llm"]
+    batch_size: int = Field(default=2, ge=1)
+    budget: int = Field(default=8, ge=1)
+    max_inject: int = Field(default=2, ge=0)
+    decisive_ratio: float = Field(default=20.0, gt=1)
+    pocket_h: float = 0.30
+    pocket_e: float = 0.75
+    pocket_tol: float = Field(default=0.08, gt=0)
+    config: str | None = Field(default=None, description="experiment TOML (default examples/trap.toml)")
+    llm_members: list[dict] = Field(default_factory=list)
+    overrides: list[str] = Field(default_factory=list)
+
+
+def run(protocol: Protocol, seeds, progress) -> BenchOutput:
+    from ..audit import audit_metrics
+    from ..config import load_config
+    from ..noise import describe
+    raw = load_example("trap", protocol.config)
+    common = [f"run.batch_size={protocol.batch_size}", f"run.budget={protocol.budget}",
+              f"audit.max_inject={protocol.max_inject}", f"stop.decisive_ratio={protocol.decisive_ratio}",
+              *protocol.overrides]
+    skipped: dict[str, str] = {}
+    pov: dict[str, list[str]] = {}
+    for pol in protocol.policies:
+        if pol not in AUDITORS:
+            raise UsageError(f"bench.trap.policies: unknown policy {pol!r}; choose from {list(AUDITORS)}")
+        pov[pol] = [f"audit.auditor={AUDITORS[pol]}"]
+        if pol == "llm":
+            why = llm_skip_reason(protocol.llm_members)
+            if why:
+                skipped[pol] = why
+            else:
+                raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
+
+    def in_pocket(H, E):
+        return (np.abs(np.asarray(H) - protocol.pocket_h) <= protocol.pocket_tol) & \
+               (np.abs(np.asarray(E) - protocol.pocket_e) <= protocol.pocket_tol)
+
+    def metrics(history, cfg):
+        m = audit_metrics(history, TRUE_MODEL, protocol.decisive_ratio)
+        pts = [p for h in history for p in h["points"] if p["phase"] != "seed"]
+        m["pocket_probe_used"] = bool(pts) and bool(np.any(in_pocket([p["H"] for p in pts], [p["E"] for p in pts])))
+        first = [h for h in history if h.get("phase") != "seed"][:1]
+        fp = [p for h in first for p in h["points"]]
+        m["pocket_first_batch"] = bool(fp) and bool(np.any(in_pocket([p["H"] for p in fp], [p["E"] for p in fp])))
+        m["p_true_after_first_batch"] = float(first[0]["posterior"].get(TRUE_MODEL, 0.0)) if first else None
+        post = history[-1]["posterior"] if history else {}
+        for name in ("M2", "M3"):
+            m[f"final_p_{name}"] = float(post.get(name, 0.0))
+        return m
+
+    rows, traces = run_rows(raw, pov, seeds, progress, metrics, common, skipped)
+    cfg0, _ = load_config(data=raw, overrides=common)
+    notes = [
+        "every row runs tasai.controller.run_experiment on examples/trap.toml; rows differ only in the auditor",
+        f"pocket probe: |h - {protocol.pocket_h:g}| <= {protocol.pocket_tol:g} and |E - {protocol.pocket_e:g}| <= "
+        f"{protocol.pocket_tol:g}; decisive ratio {protocol.decisive_ratio:g}",
+        "medians over seeds; the paper's numbers are one seed",
+    ]
+    return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
+                       metrics=["final_p_true", "pocket_probe_used", "pocket_first_batch",
+                                "p_true_after_first_batch", "final_p_M2", "final_p_M3", "time_to_decisive",
+                                "wrong_leader_dwell"],
+                       skipped=skipped, notes=notes, extra={"traces": traces})
+
+
+def plot(output: BenchOutput, path: str) -> None:
+    plot_traces(output, path, TRUE_MODEL, "multi-model trap: P(M4) and measured energies")
