@@ -20,8 +20,8 @@ re-proposing a measured or planned candidate.
    (dH / a_H)^2 + (dE / a_E(c))^2 < 1 with a_E(c) = max(exclusion_e_min, k_sigma * sigma_E(c)), sigma_E(c)
    the candidate's cached projected Cooper-Nathans resolution, and a_H = ``exclusion_h`` (r.l.u.) or by
    default ``exclusion_h_fraction`` of the H range (0.03: 0.015 r.l.u. on a 0.5 r.l.u. window, the
-   reference benchmark value; the candidate set carries only the energy resolution, so the Q half-axis is
-   a configured width).  ``exclusion_e_min`` defaults to ``exclusion_e_fraction`` (0.03) of the E range.
+   reference benchmark value); with ``exclusion_h_mode="resolution"`` a_H(c) is at least k_sigma times the
+   candidate's Cooper-Nathans Q width along the cut (from the instrument model's resolution matrix).  ``exclusion_e_min`` defaults to ``exclusion_e_fraction`` (0.03) of the E range.
    When fewer eligible candidates than needed remain, the ellipses are halved (at most 4 times) and then
    only measured/planned candidates are excluded -- recorded in the proposal score, never silent;
 4. a soft 1-D cosine taper on the outer ``taper_fraction`` (10 %) of the energy window,
@@ -76,6 +76,9 @@ class EnhancedOptions(_GPOptions):
     taper_fraction: float = Field(default=0.1, gt=0, lt=0.5)
     exclusion: bool = True
     exclusion_h: float | None = Field(default=None, gt=0, description="ellipse H half-axis, r.l.u.")
+    exclusion_h_mode: Literal["window", "resolution"] = Field(
+        default="window", description="'window': exclusion_h or a fraction of the H range; 'resolution': "
+                                      "max(that, k_sigma * the Cooper-Nathans Q width along the cut)")
     exclusion_h_fraction: float = Field(default=0.03, gt=0, le=1, description="...default: this fraction of the H range")
     exclusion_e_min: float | None = Field(default=None, ge=0, description="floor of the E half-axis, meV")
     exclusion_e_fraction: float = Field(default=0.03, ge=0, le=1, description="...default: this fraction of the E range")
@@ -263,7 +266,8 @@ class EnhancedLogGPPolicy(LogGPPolicy):
             score = score / (1.0 + self.opt.motion_weight * mt)
         return score
 
-    def half_axes(self, ctx: LoopContext) -> tuple[float, np.ndarray]:
+    def half_axes(self, ctx: LoopContext) -> tuple[np.ndarray, np.ndarray]:
+        """Per-candidate ellipse half-axes (a_H in r.l.u., a_E in meV)."""
         c = ctx.candidates
         h0, h1 = ctx.cut.h_range
         e0, e1 = ctx.cut.e_range
@@ -271,7 +275,47 @@ class EnhancedLogGPPolicy(LogGPPolicy):
         emin = self.opt.exclusion_e_min if self.opt.exclusion_e_min is not None else self.opt.exclusion_e_fraction * (e1 - e0)
         sig = np.nan_to_num(np.asarray(c.sigma_e, float), nan=0.0)
         ae = np.maximum(emin, self.opt.exclusion_k_sigma * sig)
-        return float(ah), np.maximum(ae, 1e-12)
+        ahv = np.full(len(c), float(ah))
+        if self.opt.exclusion_h_mode == "resolution":
+            ahv = np.maximum(ahv, self.opt.exclusion_k_sigma * self.sigma_h(ctx))
+        return np.maximum(ahv, 1e-12), np.maximum(ae, 1e-12)
+
+    def sigma_h(self, ctx: LoopContext) -> np.ndarray:
+        """Gaussian sigma (r.l.u. of the cut coordinate H) of the Cooper-Nathans resolution along the cut,
+        integrated over the other axes: sqrt(u^T C u) / |q_d| with C = M^-1 (Q block), u the unit cut direction
+        in the resolution frame (Q_x along Q, Q_y in plane, Q_z vertical) and |q_d| its length in 1/A.  The
+        Q_x-Q_y correlation is neglected (diagonal of C), which keeps the result independent of the frame's
+        handedness.  Cached per candidate set; needs an instrument model with ``q_sample`` (TASModel)."""
+        c = ctx.candidates
+        key = (len(c), float(c.H.sum()), float(c.E.sum()), tuple(np.asarray(ctx.cut.direction, float)))
+        if getattr(self, "_sig_h_key", None) == key:
+            return self._sig_h
+        inst = ctx.instrument
+        if not hasattr(inst, "q_sample"):
+            from tasai.errors import ConfigError
+            raise ConfigError("discovery.options.exclusion_h_mode",
+                              f"'resolution' needs an instrument model with q_sample (a TAS model); "
+                              f"{type(inst).__name__} has none", value="resolution")
+        res = inst.resolution(c.hkl, c.E)
+        C = np.linalg.inv(np.where(np.isfinite(res.matrix), res.matrix, np.eye(4)))
+        Q = inst.q_sample(c.hkl)
+        qd_vec = inst.q_sample(np.asarray(ctx.cut.direction, float).reshape(1, 3))[0]
+        qd_len = max(float(np.linalg.norm(qd_vec)), 1e-12)
+        qd = qd_vec / qd_len          # unit cut direction (sample frame)
+        qn = np.linalg.norm(Q[:, :2], axis=1)
+        qhat = np.where(qn[:, None] > 0, Q[:, :2] / np.maximum(qn, 1e-12)[:, None], np.array([1.0, 0.0]))
+        ux = qhat @ qd[:2]
+        uy = qhat[:, 0] * qd[1] - qhat[:, 1] * qd[0]
+        var = ux ** 2 * C[:, 0, 0] + uy ** 2 * C[:, 1, 1] + qd[2] ** 2 * C[:, 3, 3]
+        ok = np.all(np.isfinite(res.matrix.reshape(len(c), -1)), axis=1)
+        if not ok.any():
+            from tasai.errors import ConfigError
+            raise ConfigError("discovery.options.exclusion_h_mode",
+                              "'resolution' needs a Cooper-Nathans resolution, but the instrument model gives none "
+                              "(kinematics = 'none'?); use 'window'", value="resolution")
+        sig = np.where(ok, np.sqrt(np.maximum(var, 0.0)) / qd_len, 0.0)
+        self._sig_h_key, self._sig_h = key, sig
+        return sig
 
     def ellipse_dmin(self, ctx: LoopContext) -> np.ndarray:
         """Per candidate: min over measured points of the ellipse distance (< 1 = consumed), incremental."""
@@ -287,7 +331,7 @@ class EnhancedLogGPPolicy(LogGPPolicy):
             ah, ae = self.half_axes(ctx)
             dmin = dmin.copy()
             for i in range(st[1], len(d), 32):
-                dh = (c.H[:, None] - d.H[None, i:i + 32]) / ah
+                dh = (c.H[:, None] - d.H[None, i:i + 32]) / ah[:, None]
                 de = (c.E[:, None] - d.E[None, i:i + 32]) / ae[:, None]
                 dmin = np.minimum(dmin, np.sqrt((dh * dh + de * de).min(axis=1)))
         self._excl = (key, len(d), d.H.copy(), d.E.copy(), dmin)
@@ -302,7 +346,7 @@ class EnhancedLogGPPolicy(LogGPPolicy):
             c = ctx.candidates
             ah, ae = self.half_axes(ctx)
             f = np.asarray(fantasy, int)
-            dh = (c.H[:, None] - c.H[None, f]) / ah
+            dh = (c.H[:, None] - c.H[None, f]) / ah[:, None]
             de = (c.E[:, None] - c.E[None, f]) / ae[:, None]
             dmin = np.minimum(dmin, np.sqrt((dh * dh + de * de).min(axis=1)))
         scale = 1.0

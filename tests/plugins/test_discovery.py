@@ -219,3 +219,27 @@ def test_fixed_q_window(reg, name):
             I = 0.1 + 100 * 0.5 / np.pi / ((p.E - 5) ** 2 + 0.25)
             data.append(p.H, p.hkl, p.E, I, np.sqrt(I / 60), 60.0, p.phase)
     assert len(set(seen)) == len(seen) == 16
+
+
+def test_resolution_derived_h_half_axis():
+    """Along (H,H,0) through the origin Q is parallel to the cut, so sigma_H = sqrt((M^-1)_QxQx) / |q_d|."""
+    from tasai.config import builtin_config, validate_config
+    cfg = validate_config(builtin_config("pilot"))
+    cut = Cut.from_config(cfg.window)
+    tas = TASModel(cfg.instrument, cut_direction=cut.direction)
+    c = grid_candidates(cut, 9, 8, tas)
+    ctx = LoopContext(cut=cut, data=Dataset.empty(), instrument=tas, position=Position(0, 0, 0, 5),
+                      rng=np.random.default_rng(0), candidates=c, count_time=60.0)
+    pol = EnhancedLogGPPolicy(exclusion_h_mode="resolution", exclusion_h=1e-3)
+    s = pol.sigma_h(ctx)
+    C = np.linalg.inv(tas.resolution(c.hkl, c.E).matrix)
+    qd = np.linalg.norm(tas.q_sample(cut.direction.reshape(1, 3))[0])
+    np.testing.assert_allclose(s, np.sqrt(C[:, 0, 0]) / qd, rtol=1e-10)
+    ah, ae = pol.half_axes(ctx)
+    np.testing.assert_allclose(ah, np.maximum(1e-3, 3 * s))
+    np.testing.assert_allclose(ae, np.maximum(0.03 * (30 - 0.5), 3 * c.sigma_e))
+    # a kinematics-free toy has no resolution: a clear error, not a silent fallback
+    toy = TASModel(InstrumentConfig(kinematics="none"), cut_direction=cut.direction)
+    ctx.instrument = toy
+    with pytest.raises(UsageError, match="exclusion_h_mode"):
+        EnhancedLogGPPolicy(exclusion_h_mode="resolution").sigma_h(ctx)
