@@ -100,3 +100,54 @@ def test_make_audit_request_holds_state_only():
     assert audit.data_coverage(d, []) == pytest.approx(0.25)
     assert audit.data_coverage(Dataset.empty(), fams) == 0.0
     assert np.array_equal(audit.in_falsification_region([1, 1], [3, 12], fams), [False, True])
+
+
+# ---------------------------------------------------------------------------------------------- benches
+
+
+def test_examples_validate_and_llm_rows_skip():
+    from tasai.bench import make_protocol
+    from tasai.bench import bilayer, ghost_optic, trap
+    from tasai.config import load_config
+    for mod, name in ((ghost_optic, "ghost_optic"), (bilayer, "bilayer"), (trap, "trap")):
+        raw = ghost_optic.load_example(name, None)
+        cfg, _ = load_config(data=raw)
+        assert cfg.models and cfg.seeds and cfg.discovery.grid_points == 0 and cfg.discovery.max_points == 0
+        assert mod.TRUE_MODEL in [m.name for m in cfg.models]
+        assert set(mod.PAPER) <= set(mod.AUDITORS)
+    p = make_protocol(ghost_optic, ["batch_size=1"])
+    assert p.batch_size == 1 and p.budget == 30
+    with pytest.raises(Exception, match="batch_size"):
+        make_protocol(ghost_optic, ["batch_size=0"])
+    assert ghost_optic.llm_skip_reason([]).startswith("skipped: no provider configured")
+
+
+@pytest.mark.timeout(120)
+def test_trap_top_two_is_blind_in_the_first_audited_batch():
+    """Through the real loop: the all-competitor rule probes the pocket at once, the top-two rule does not."""
+    from tasai.bench import trap
+    out = trap.run(trap.Protocol(policies=["max_disagreement", "max_disagreement_all", "llm"]), [0], lambda m: None)
+    rows = {r["policy"]: r for r in out.runs}
+    assert out.skipped["llm"].startswith("skipped")
+    assert rows["max_disagreement_all"]["pocket_first_batch"] is True
+    assert rows["max_disagreement"]["pocket_first_batch"] is False
+    assert rows["max_disagreement_all"]["final_p_M3"] < 1e-6          # the pocket falsifies M3
+    # every injected probe of the run was a menu row and lies inside the window
+    for pol in ("max_disagreement", "max_disagreement_all"):
+        for h in out.extra["traces"][pol]["0"]:
+            for H, E, phase in h["points"]:
+                assert 0.0 <= H <= 1.0 and 0.13 <= E <= 1.0
+            assert len(h["injected"]) <= 2
+
+
+@pytest.mark.timeout(120)
+def test_ghost_optic_first_batch_falsifies_only_with_the_audit():
+    from tasai.bench import ghost_optic
+    out = ghost_optic.run(ghost_optic.Protocol(policies=["none", "max_disagreement"], budget=9), [0], lambda m: None)
+    rows = {r["policy"]: r for r in out.runs}
+    assert rows["max_disagreement"]["time_to_decisive"] == 9 and rows["max_disagreement"]["wrong_leader_dwell"] == 0
+    assert rows["max_disagreement"]["falsification_fraction"] == 1.0
+    assert rows["none"]["time_to_decisive"] is None and rows["none"]["wrong_leader_dwell"] == 5
+    assert rows["none"]["falsification_fraction"] == 0.0
+    inj = out.extra["traces"]["max_disagreement"]["0"][1]
+    assert len(inj["injected"]) == 2 and all(E >= 11 for _, E, ph in inj["points"] if ph == "audit")
