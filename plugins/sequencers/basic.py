@@ -21,8 +21,9 @@ With ``lazy=True`` marginal gains are evaluated lazily: a candidate's last margi
 evaluated in order of that bound and the search stops once no bound can beat the best exact score.
 This is exact when ``gain_fn([c]) <= info[c]`` (as for the Laplace information) and otherwise a
 heuristic; ``lazy=False`` evaluates every candidate at every step.  With ``improve=True`` (default) the
-chosen set is then reordered by :func:`tasai.tour.improve_tour` (2-opt + Or-opt, from the greedy order,
-``tour_restarts`` starts and ``tour_kicks`` kicks each): the information of a set does not depend on its
+chosen set is then reordered to the shortest open path from the current position: exactly
+(:func:`tasai.tour.held_karp`) for at most 9 points, else by :func:`tasai.tour.improve_tour` (2-opt + Or-opt
+from the greedy order, ``tour_restarts`` starts and ``tour_kicks`` kicks each): the information of a set does not depend on its
 order, so the reordering only removes motor time and never lowers the batch's information rate.
 
 ``nearest`` -- keep the ``top_k`` most informative candidates (gain = info + bonus; default
@@ -135,9 +136,13 @@ def rate_of(ctx: LoopContext, pool: ScoredPool, order, use_gain_fn: bool = True)
     return {"info": info, "science_s": sci, "move_s": mv, "rate": info / (sci + mv) if sci + mv > 0 else 0.0}
 
 
+#: sets of at most this many points are reordered exactly (Held-Karp), larger ones by the tour improver
+EXACT_MAX = 9
+
+
 def reorder(ctx: LoopContext, pool: ScoredPool, order: list[int], restarts: int, kicks: int) -> list[int]:
     """Reorder a chosen set to the shortest open path from ctx.position (never worse than ``order``)."""
-    from tasai.tour import improve_tour, move_time_matrix, path_cost
+    from tasai.tour import held_karp, improve_tour, move_time_matrix, path_cost
     if len(order) < 2:
         return list(order)
     c = pool.candidates
@@ -145,7 +150,10 @@ def reorder(ctx: LoopContext, pool: ScoredPool, order: list[int], restarts: int,
     D0, D = move_time_matrix(ctx.instrument, ctx.position, c.hkl[idx], c.E[idx])
     if not (np.all(np.isfinite(D0)) and np.all(np.isfinite(D))):
         return list(order)
-    res = improve_tour(D0, D, order=np.arange(len(idx)), rng=ctx.rng, restarts=restarts, kicks=kicks)
+    if len(idx) <= EXACT_MAX:
+        res = held_karp(D0, D)
+    else:
+        res = improve_tour(D0, D, order=np.arange(len(idx)), rng=ctx.rng, restarts=restarts, kicks=kicks)
     if res.cost < path_cost(D0, D, np.arange(len(idx))) - 1e-12:
         return [int(x) for x in idx[res.order]]
     return list(order)

@@ -27,8 +27,10 @@ set is the Laplace (Gaussian) information, which does not depend on the outcomes
 ``seed_greedy=True`` the greedy sequencer's plan is inserted as the first path (not counted in
 ``n_simulations``), so the search starts from, and can only improve on, the greedy batch.  The result is the
 best complete batch seen (``select="best"``, by exact undiscounted rate) or the most-visited path
-completed greedily (``select="visits"``); ``improve=True`` reorders it with the tour improver (the set's
-information does not depend on the order, so this only removes motor time).  ``last_stats`` records
+completed greedily (``select="visits"``).  ``improve=True`` uses that the order of a batch is free (the
+set's information does not depend on it): the result, the ``improve_top`` best distinct sets seen and the
+greedy seed's set are each reordered to their shortest path (tour improver, exact up to 9 points) and the
+best rate wins.  ``last_stats`` records
 simulations, random rollout steps, nodes and calls.
 """
 from __future__ import annotations
@@ -58,7 +60,9 @@ class MCTSOptions(_Opts):
     use_gain_fn: bool = Field(default=True, description="value sets with the pool's gain_fn when present")
     seed_greedy: bool = Field(default=True, description="insert the greedy plan as the first path")
     select: Literal["best", "visits"] = Field(default="best", description="best batch seen, or most-visited path")
-    improve: bool = Field(default=False, description="reorder the result with the tour improver")
+    improve: bool = Field(default=False, description="reorder the best batches seen with the tour improver")
+    improve_top: int = Field(default=5, ge=1, le=1000,
+                             description="improve: how many of the best distinct sets seen (plus the greedy seed's) are reordered")
     tour_restarts: int = Field(default=3, ge=1, le=1000)
     tour_kicks: int = Field(default=20, ge=0, le=100000)
 
@@ -83,7 +87,8 @@ class MCTSSequencer(Sequencer):
     def __init__(self, n_simulations: int = 100, exploration_constant: float = 1.41, n_candidates: int = 20,
                  rollout_depth: int = 3, discount_factor: float = 0.95, max_depth: int | None = None,
                  gamma: float | None = None, use_gain_fn: bool = True, seed_greedy: bool = True,
-                 select: str = "best", improve: bool = False, tour_restarts: int = 3, tour_kicks: int = 20):
+                 select: str = "best", improve: bool = False, improve_top: int = 5, tour_restarts: int = 3,
+                 tour_kicks: int = 20):
         self.n_simulations = int(n_simulations)
         self.c = float(exploration_constant)
         self.n_candidates = int(n_candidates)
@@ -97,6 +102,7 @@ class MCTSSequencer(Sequencer):
             raise ValueError(f"select must be 'best' or 'visits', got {select!r}")
         self.select = select
         self.improve = improve
+        self.improve_top = int(improve_top)
         self.tour_restarts = tour_restarts
         self.tour_kicks = tour_kicks
         self.last_stats: dict = {}
@@ -173,6 +179,8 @@ class MCTSSequencer(Sequencer):
         vmin, vmax = math.inf, -math.inf
         best_seq: list[int] | None = None
         best_rate = -math.inf
+        seen: dict[frozenset, tuple[float, list[int]]] = {}
+        seed_seq: list[int] | None = None
 
         def backprop(path: list[_Node], seq: list[int]):
             nonlocal vmin, vmax, best_seq, best_rate
@@ -189,8 +197,12 @@ class MCTSSequencer(Sequencer):
             vmin = min(vmin, float(R.min()))
             vmax = max(vmax, float(R.max()))
             rate = float(dG.sum() / dT.sum())
-            if m == L and rate > best_rate:
-                best_rate, best_seq = rate, list(seq)
+            if m == L:
+                key = frozenset(seq)
+                if rate > seen.get(key, (-math.inf,))[0]:
+                    seen[key] = (rate, list(seq))
+                if rate > best_rate:
+                    best_rate, best_seq = rate, list(seq)
 
         def complete(seq: list[int], random_steps: int) -> list[int]:
             seq = list(seq)
@@ -232,6 +244,7 @@ class MCTSSequencer(Sequencer):
                     path.append(node)
                 seq = complete(list(seed), 0)
                 backprop(path, seq)
+                seed_seq = seq
                 stats["seeded"] = True
 
         for _ in range(self.n_simulations):
@@ -259,7 +272,22 @@ class MCTSSequencer(Sequencer):
                 node = max(node.children, key=lambda ch: (ch.n, ch.w / max(ch.n, 1)))
             out = complete(list(node.seq), 0)
         if self.improve and len(out) > 2:
-            out = reorder(ctx, pool, out, self.tour_restarts, self.tour_kicks)
+            # the order of a set is free: reorder the best sets seen (and the greedy seed's) and keep the best
+            cands = [out] + [v[1] for v in sorted(seen.values(), key=lambda v: -v[0])[:self.improve_top]]
+            if seed_seq is not None and len(seed_seq) == len(out):
+                cands.append(seed_seq)
+            done, best_r = set(), -math.inf
+            for cand in cands:
+                key = frozenset(cand)
+                if key in done:
+                    continue
+                done.add(key)
+                r_seq = reorder(ctx, pool, cand, self.tour_restarts, self.tour_kicks)
+                dG, dT = steps(r_seq)
+                r = float(dG.sum() / dT.sum())
+                if r > best_r:
+                    best_r, out = r, r_seq
+            stats["reordered_sets"] = len(done)
         stats["best_rate"] = best_rate if best_seq is not None else None
         stats["root_visits"] = root.n
         self.last_stats = stats

@@ -244,3 +244,42 @@ def test_plan_time_batch5_over_20_candidates(reg):
         s.plan(ctx, pool, 5)
         times.append(time.perf_counter() - t0)
     assert np.median(times) < 0.5      # target ~<100 ms (the benchmark reports the measured value)
+
+
+def test_gamma_use_gain_fn_and_improve_top_are_honoured(reg):
+    # gamma sets the one-step ranking of children: A info 4 at 40 s, B info 1 at 5 s, count 10 s
+    for gamma, first in ((0.3, 1), (2.0, 0)):
+        ctx, pool = make([0.37, 0.02], [5.0, 5.0], [4.0, 1.0], count_time=10.0, overhead=3.0)
+        s = reg.create("sequencer", "mcts", gamma=gamma, n_simulations=1, seed_greedy=False)
+        s.plan(ctx, pool, 1)
+        assert s.last_root.children[0].action == first
+    ctx, pool = random_case(9)
+    s = reg.create("sequencer", "mcts", use_gain_fn=False, n_simulations=20)
+    s.plan(ctx, pool, 4)
+    assert s.last_stats["gain_fn_calls"] == 0
+    counts = {}
+    for top in (1, 20):
+        ctx, pool = random_case(9, count_time=2.0)
+        s = reg.create("sequencer", "mcts", improve=True, improve_top=top)
+        s.plan(ctx, pool, 5)
+        counts[top] = s.last_stats["reordered_sets"]
+    assert counts[1] <= 3 < counts[20] <= 22
+
+
+def test_tour_settings_reach_the_improver(reg, monkeypatch):
+    import tasai.tour as tour
+    seen = []
+    real = tour.improve_tour
+
+    def spy(*a, **k):
+        seen.append((k["restarts"], k["kicks"]))
+        return real(*a, **k)
+    monkeypatch.setattr(tour, "improve_tour", spy)
+    ctx, pool = random_case(10, n=30, with_gain=False)
+    reg.create("sequencer", "greedy", tour_restarts=2, tour_kicks=7).plan(ctx, pool, 12)
+    ctx, pool = random_case(10, n=30, with_gain=False)
+    reg.create("sequencer", "mcts", improve=True, improve_top=1, tour_restarts=4, tour_kicks=1,
+               n_simulations=5).plan(ctx, pool, 12)
+    ctx, pool = random_case(10, n=30, with_gain=False)
+    reg.create("sequencer", "nearest", improve=True, tour_restarts=5, tour_kicks=3).plan(ctx, pool, 12)
+    assert seen[0] == (2, 7) and (4, 1) in seen and seen[-1] == (5, 3)
