@@ -76,7 +76,10 @@ def test_discrimination_metric_definition():
     first = next((y for y in tr if y["boundary"] and y["leader"] == "J1J2" and y["ratio"] >= 100), None)
     assert r["measurements_to_decisive"] == (first["n"] if first else None)
     assert r["success"] == bool(first and first["n"] <= 8)
-    assert r["log10_final_ratio"] == pytest.approx(tr[-1]["ln_ratio"] / math.log(10))
+    sign = 1 if tr[-1]["leader"] == "J1J2" else -1
+    assert r["log10_final_ratio"] == pytest.approx(sign * tr[-1]["ln_ratio"] / math.log(10))
+    sign8 = 1 if tr[7]["leader"] == "J1J2" else -1
+    assert r["log10_ratio_at_within"] == pytest.approx(sign8 * tr[7]["ln_ratio"] / math.log(10))
     # seeds are located from data: on the observed branch, within a scan step of the true peak region
     from tasai.bench.refinement import omega_fm
     w = omega_fm(p.truth, p.seed_h)

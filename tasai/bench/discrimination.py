@@ -20,7 +20,8 @@ contrast) and the registry sequencer ``greedy`` choose ``batch_size`` points per
 over the candidates) is the baseline.  Metric: ``measurements_to_decisive`` = the measurement count, seeds
 included, at the end of the first batch where the leader is the true family (J1J2) and the evidence ratio
 ≥ ``decisive_ratio`` (100); ``final_evidence_ratio`` at the budget (log10 is also reported);
-``success`` = decisive within ``decisive_within`` (8) measurements.
+``success`` = decisive within ``decisive_within`` (8) measurements; ``log10_ratio_at_within`` = log10 of
+the J1J2/NN evidence ratio after measurement 8 (how strongly the two post-seed points discriminate).
 """
 from __future__ import annotations
 
@@ -237,7 +238,17 @@ def run_policy(name: str, proto: Protocol, seed: int, registry, stream: int) -> 
             "final_evidence_ratio": last["ratio"] if last["leader"] == sc.truth_model else 1.0 / last["ratio"],
             "log10_final_ratio": lr if last["leader"] == sc.truth_model else -lr,
             "final_p_true": last["p_true"], "success": bool(hit and hit["n"] <= proto.decisive_within),
+            "log10_ratio_at_within": _log10_at(sc.trace, proto.decisive_within, sc.truth_model),
             "seed_E": [float(sc.cands.E[i]) for i in seeds], "trace": sc.trace}
+
+
+def _log10_at(trace, n, truth):
+    """log10(w_truth / w_other) after measurement ``n`` (None if the run is shorter)."""
+    r = next((x for x in trace if x["n"] == n), None)
+    if r is None:
+        return None
+    v = r["ln_ratio"] / math.log(10.0)
+    return v if r["leader"] == truth else -v
 
 
 def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
@@ -262,8 +273,8 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
              f"{protocol.e2e_grid_points} grid points, automatic handoff, info_rate + greedy, batch "
              f"{protocol.e2e_batch}, budget {protocol.e2e_budget}); decisive checked at its batch ends"]
     return BenchOutput(runs=runs, noise_model=describe(NoiseConfig_for(protocol)),
-                       metrics=["measurements_to_decisive", "final_evidence_ratio", "log10_final_ratio",
-                                "final_p_true"], skipped=skipped, notes=notes)
+                       metrics=["measurements_to_decisive", "log10_ratio_at_within", "final_evidence_ratio",
+                                "log10_final_ratio", "final_p_true"], skipped=skipped, notes=notes)
 
 
 def NoiseConfig_for(proto):
