@@ -127,5 +127,5 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                        skipped=skipped, notes=notes, extra={"traces": traces})
 
 
-def plot(output: BenchOutput, path: str) -> None:
+def plot(output, path: str) -> None:
     plot_traces(output, path, TRUE_MODEL, "bilayer FM ablation: P(M_B) and measured energies")

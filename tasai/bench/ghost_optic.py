@@ -123,11 +123,12 @@ def ttd_over_successes(rows: list[dict]) -> None:
             r["time_to_decisive"] = None
 
 
-def plot_traces(output: BenchOutput, path: str, truth: str, title: str) -> None:
+def plot_traces(output, path: str, truth: str, title: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    traces = output.extra.get("traces", {})
+    extra = output.get("extra", {}) if isinstance(output, dict) else output.extra   # the JSON doc or a BenchOutput
+    traces = extra.get("traces", {})
     pols = list(traces)
     if not pols:
         raise UsageError("nothing to plot: every policy was skipped")
@@ -209,5 +210,5 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                        skipped=skipped, notes=notes, extra={"traces": traces})
 
 
-def plot(output: BenchOutput, path: str) -> None:
+def plot(output, path: str) -> None:
     plot_traces(output, path, TRUE_MODEL, "ghost-optic ablation: P(M_B) and measured energies")

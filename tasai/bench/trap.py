@@ -104,5 +104,5 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                        skipped=skipped, notes=notes, extra={"traces": traces})
 
 
-def plot(output: BenchOutput, path: str) -> None:
+def plot(output, path: str) -> None:
     plot_traces(output, path, TRUE_MODEL, "multi-model trap: P(M4) and measured energies")
