@@ -14,7 +14,10 @@ For every candidate x and every *live* model m (posterior weight > ``live_thresh
   high-symmetry point of the cut, the best candidate of that column receives ``diagnostic_boost`` x the
   largest information in the pool.  High-symmetry points are, by default, the H values where
   Q = origin + H·direction has every component a multiple of ½ (zone centres and boundaries, e.g. H =
-  0.5, 1.0, 1.5 on the pilot's (H,H,0) cut); ``diagnostic_h`` lists them explicitly instead.  The best
+  0.5, 1.0, 1.5 on the pilot's (H,H,0) cut) inside the candidates' H range, and with ``diagnostic_outside``
+  > 0 also those at most that far outside it (their nearest columns stand in: with 0.03 a window H ∈
+  [0.02, 0.48] gets diagnostic columns near Γ and the zone boundary); ``diagnostic_h`` lists them
+  explicitly instead.  The best
   candidate of a column is the one with the highest posterior-weighted predicted signal-to-noise
   (I - background)/σ, i.e. where the live models put the branch.
 
@@ -55,6 +58,8 @@ class InfoRateOptions(BaseModel):
     diagnostic_h: list[float] | None = Field(default=None, description="explicit high-symmetry H values of the cut")
     diagnostic_radius: float = Field(default=0.03, gt=0, description="a column counts as measured within this |ΔH|")
     diagnostic_boost: float = Field(default=2.0, ge=0, description="diagnostic info = boost x the pool's largest info")
+    diagnostic_outside: float = Field(default=0.0, ge=0, description="also use high-symmetry points up to this far "
+                                      "(r.l.u.) outside the candidates' H range, via their nearest column")
     noise: dict | None = Field(default=None, description="a [instrument.noise] table overriding the instrument's")
 
 
@@ -72,9 +77,10 @@ def _noise_cfg(opt_noise, ctx: LoopContext):
 
 
 def high_symmetry_h(cut, H: np.ndarray, tol: float = 1e-6) -> np.ndarray:
-    """Distinct candidate H values where every component of the cut's Q is a multiple of ½."""
+    """H values where every component of the cut's Q is a multiple of ½, inside the candidates' H range
+    widened by ``tol`` on each side."""
     Hu = np.unique(np.round(H, 9))
-    lo, hi = float(Hu.min()), float(Hu.max())
+    lo, hi = float(Hu.min()) - tol, float(Hu.max()) + tol
     d = np.asarray(cut.direction, float)
     o = np.asarray(cut.origin, float)
     # candidate H values where one component hits a half-integer, then keep those where all do
@@ -88,7 +94,7 @@ def high_symmetry_h(cut, H: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     for k in range(k0, k1 + 1):
         h = (k / 2 - o[j]) / d[j]
         q = o + h * d
-        if np.all(np.abs(2 * q - np.round(2 * q)) < 1e-6) and lo - tol <= h <= hi + tol:
+        if np.all(np.abs(2 * q - np.round(2 * q)) < 1e-6) and lo <= h <= hi:
             out.append(h)
     return np.array(sorted(out))
 
@@ -144,7 +150,7 @@ class InfoRatePolicy(RefinementPolicy):
         column = np.full(N, -1)
         diag_h = np.zeros(0)
         if o.forced_seeds and N:
-            diag_h = np.asarray(o.diagnostic_h, float) if o.diagnostic_h is not None else high_symmetry_h(ctx.cut, c.H)
+            diag_h = np.asarray(o.diagnostic_h, float) if o.diagnostic_h is not None else high_symmetry_h(ctx.cut, c.H, tol=max(o.diagnostic_outside, 1e-6))
             if len(diag_h):
                 bkg = sum(w * st.params(n).get("background", 0.0) for n, w in zip(live, wl))
                 snr = (Ibar - bkg) / sbar

@@ -80,6 +80,8 @@ class Protocol(BaseModel):
     policies: list[str] = Field(default_factory=lambda: ["tasai", "random", "grid", "loggp"])
     gamma: float = Field(default=0.7, gt=0)
     sequencer: str = "greedy"
+    policy_options: dict = Field(default_factory=dict, description="options of the info_rate policy (tasai row)")
+    sequencer_options: dict = Field(default_factory=dict, description="options of the sequencer (tasai row)")
     mcmc: bool = Field(default=False, description="escalate to MCMC inside the loop (off: the paper's fast loop)")
     grid_columns: int = Field(default=60, ge=2)
     batch_size: int = Field(default=1, ge=1, description="points planned per batch (the same for every policy)")
@@ -191,9 +193,9 @@ def _chooser(name: str, sc: Scenario, proto: Protocol):
     """A function () -> candidate index for policy ``name``, or a skip reason (str)."""
     reg = sc.reg
     if name == "tasai":
-        pol = reg.create("refinement", "info_rate", gamma=proto.gamma)
+        pol = reg.create("refinement", "info_rate", **{"gamma": proto.gamma, **proto.policy_options})
         try:
-            seq = reg.create("sequencer", proto.sequencer)
+            seq = reg.create("sequencer", proto.sequencer, **proto.sequencer_options)
         except Exception as exc:  # noqa: BLE001 - reported as a skipped row
             return f"skipped: sequencer {proto.sequencer!r} unavailable ({exc})"
 

@@ -144,6 +144,8 @@ def test_high_symmetry_points_and_forced_diagnostic_seeds():
     assert np.allclose(high_symmetry_h(cut, np.linspace(0.5, 1.7, 25)), [0.5, 1.0, 1.5])
     assert len(high_symmetry_h(Cut(np.zeros(3), np.array([1.0, 1.0, 0.0]), (0.02, 0.48), (0, 1)),
                                np.linspace(0.02, 0.48, 10))) == 0
+    fm = Cut(np.zeros(3), np.array([1.0, 1.0, 0.0]), (0.02, 0.48), (0, 1))
+    assert np.allclose(high_symmetry_h(fm, np.linspace(0.02, 0.48, 10), tol=0.03), [0.0, 0.5])
     assert np.allclose(high_symmetry_h(Cut(np.array([0.0, 0.5, 0]), np.array([1.0, 0, 0]), (0, 1), (0, 1)),
                                        np.linspace(0, 1, 11)), [0.0, 0.5, 1.0])
     m, f = linear_fit()
