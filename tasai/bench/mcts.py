@@ -220,7 +220,8 @@ def plot(output: BenchOutput, path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    table = output.extra["gain_table"]
+    extra = output["extra"] if isinstance(output, dict) else output.extra   # the CLI passes the result doc
+    table = extra["gain_table"]
     fig, ax = plt.subplots(figsize=(6, 4))
     for pol, by_t in table.items():
         for tkey, by_b in by_t.items():

@@ -20,10 +20,11 @@ neighbour in move time), ``tasai`` (the configured sequencer, default ``greedy``
 fixed set the information of every point is the same (``info = 1``), so the information-rate score
 ``info^gamma / (count + move)`` reduces to the move time and the greedy sequencer is nearest neighbour
 followed by its tour post-pass.  Metrics: ``science_min``, ``move_min``, ``total_min``, ``efficiency`` (%,
-science / total) and ``gap_pct`` (total above the best order found by any method for that set).  A
-``tasai`` run succeeds when its gap <= 1 % and, on ``table2`` (the paper's Table 2, 83 % there), its
-efficiency >= 90 %.  On ``scattered`` even the best tour's efficiency is fixed by the angle motor model
-(speeds and settling per moving motor), so only the gap is a goal.
+science / total) and ``gap_pct`` (total above the best order found by any method for that set).  A run
+(``success``, computed for every order; the goal is tasai's) succeeds when its gap <= 1 % and, on
+``table2`` (the paper's Table 2, 83 % there), its efficiency >= 90 %.  On ``scattered`` even the best
+tour's efficiency is fixed by the angle motor model (speeds and settling per moving motor), so only the
+gap is a goal.
 """
 from __future__ import annotations
 
@@ -211,11 +212,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                 row = {"policy": f"{name}/{pol}", "seed": seed, "n_points": n, **r}
                 if pol in ms:
                     row["plan_ms"] = ms[pol]
-                if pol == "tasai":
-                    ok = r["gap_pct"] <= protocol.gap_goal_pct
-                    if name == "table2":
-                        ok = ok and r["efficiency"] >= protocol.efficiency_goal
-                    row["success"] = bool(ok)
+                ok = r["gap_pct"] <= protocol.gap_goal_pct
+                if name == "table2":
+                    ok = ok and r["efficiency"] >= protocol.efficiency_goal
+                row["success"] = bool(ok)
                 runs.append(row)
     notes = [
         "every point carries the same information (info = 1), so the information-rate order reduces to "
@@ -225,7 +225,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         f"= tasai.tour.improve_tour(restarts={protocol.reference_restarts}, kicks={protocol.reference_kicks})",
         "table2: FM toy with kinematics='none' and the simplified (H,E) motors; scattered: pilot TAS "
         "(Ef 14.7 meV, PG(002), a=b=4, c=10 A), reachable points only, angle-space motors",
-        f"success (tasai rows): gap <= {protocol.gap_goal_pct:g} %, and on table2 also efficiency >= "
+        f"success (every order, the goal is tasai's): gap <= {protocol.gap_goal_pct:g} %, and on table2 also efficiency >= "
         f"{protocol.efficiency_goal:g} % (the paper's 83 % row); on 'scattered' the best tour's efficiency is "
         "set by the angle motor model (speeds, settling), so only the gap is a goal there",
         "paper Table 2 used 50 points; the reference script reproduces none of its numbers (notes 4.4)",
@@ -239,12 +239,13 @@ def plot(output: BenchOutput, path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    sets = list(dict.fromkeys(r["policy"].split("/")[0] for r in output.runs))
+    runs = output["runs"] if isinstance(output, dict) else output.runs    # the CLI passes the result doc
+    sets = list(dict.fromkeys(r["policy"].split("/")[0] for r in runs))
     fig, axes = plt.subplots(1, len(sets), figsize=(5 * len(sets), 3.6), squeeze=False)
     for ax, s in zip(axes[0], sets):
-        pols = list(dict.fromkeys(r["policy"].split("/")[1] for r in output.runs if r["policy"].startswith(s + "/")))
-        sci = [np.median([r["science_min"] for r in output.runs if r["policy"] == f"{s}/{p}"]) for p in pols]
-        mv = [np.median([r["move_min"] for r in output.runs if r["policy"] == f"{s}/{p}"]) for p in pols]
+        pols = list(dict.fromkeys(r["policy"].split("/")[1] for r in runs if r["policy"].startswith(s + "/")))
+        sci = [np.median([r["science_min"] for r in runs if r["policy"] == f"{s}/{p}"]) for p in pols]
+        mv = [np.median([r["move_min"] for r in runs if r["policy"] == f"{s}/{p}"]) for p in pols]
         ax.bar(pols, sci, label="science")
         ax.bar(pols, mv, bottom=sci, label="move")
         ax.set_title(f"{s} (median over seeds)")
