@@ -1,4 +1,5 @@
-"""Weighted least-squares fits with lmfit (trust-region reflective least squares with native bounds).
+"""Weighted least-squares fits with lmfit (Levenberg-Marquardt for interior starts, trust-region reflective
+least squares with native bounds for starts near a bound or under-determined problems).
 
 :func:`fit_from_starts` runs one local fit per start vector and keeps the lowest chi2.  Start vectors are
 made by :func:`draw_starts` from each parameter's prior (N(prior_mean, prior_sigma) clipped into the
@@ -62,10 +63,14 @@ def local_fit(resid: Callable[[np.ndarray], np.ndarray], names: Sequence[str], x
 
     import warnings
     try:
-        # trust-region reflective (scipy least_squares through lmfit): bounds are handled natively, so a
-        # parameter that sits on a bound converges in a few steps (MINPACK LM's sine transform crawls there,
-        # ~400 evaluations), and under-determined fits (fewer points than parameters) are allowed
-        method = "least_squares"
+        # MINPACK Levenberg-Marquardt (lmfit's bound transform) is the fastest for interior optima with at
+        # least as many points as parameters; trust-region reflective (scipy least_squares) handles bounds
+        # natively, so a start on or near a bound converges in a few steps (LM's sine transform crawls
+        # there, ~400 evaluations), and it allows under-determined fits
+        n_res = len(resid(x0))
+        span = hi - lo
+        near = np.any((x0 - lo <= 1e-2 * span) | (hi - x0 <= 1e-2 * span))
+        method = "leastsq" if (n_res >= len(keys) and not near) else "least_squares"
         with warnings.catch_warnings():  # lmfit's own covariance of a degenerate fit warns; we compute ours
             warnings.simplefilter("ignore", RuntimeWarning)
             out = lmfit.minimize(fcn, params, method=method, max_nfev=int(max_nfev), calc_covar=False)
