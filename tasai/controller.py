@@ -121,6 +121,7 @@ class Controller:
         self._closers: list[Callable[[], None]] = []
         self._live = False
         self._replaying = bool(self.replay)  # events of the replayed part are already in the log
+        self._menu_pref: str | None = None
 
         # ---- instrument (in zenoh mode the planner never builds the driver - nor sees a simulated truth)
         self._publisher = None
@@ -168,6 +169,7 @@ class Controller:
         self.auditor = auditor
         if self.auditor is None and cfg.audit.auditor != "none":
             self.auditor = self._build_auditor(cfg.audit.auditor)
+            self._menu_pref = getattr(self.auditor, "menu_competitors", None)
             if cfg.bus.mode == "zenoh":
                 # the auditor may live on its own host; the planner falls back to a deterministic rule
                 from .bus import connect_auditor
@@ -176,6 +178,11 @@ class Controller:
                 self.auditor = connect_auditor(cfg.bus, self.run_id, fallback, bus=self.instrument.bus)
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def menu_competitors(self) -> str | None:
+        """The configured auditor's menu preference (kept when the auditor is remote)."""
+        return self._menu_pref
+
     def _build_auditor(self, name: str):
         spec = self.reg.get("auditor", name)
         opts = dict(self.cfg.audit.options) if name == self.cfg.audit.auditor else {}
@@ -521,7 +528,8 @@ class Controller:
         from .menu import build_menu
         st = self.state
         cfg = self.cfg
-        competitors = "all" if cfg.audit.auditor in ("max_disagreement_all", "llm_committee") else "runner_up"
+        from .menu import menu_competitors
+        competitors = menu_competitors(cfg.audit.menu, self)
         menu = _call_factory(build_menu, st, self.candidates, self.data, self.position, self.model, cfg.audit.menu,
                              cfg.instrument.noise, cfg.run.count_time, self.batch, self.run_id,
                              competitors=competitors)

@@ -286,6 +286,8 @@ class CallRecord:
 
 class LLMCommittee(Auditor):
     name = AUDITOR_NAME
+    #: the committee sees the leader against every live competitor (the max-disagreement-all menu)
+    menu_competitors = "all"
     #: seconds beyond the timeout before a call that has not returned is abandoned as a timeout
     grace_s: float = 10.0
 
