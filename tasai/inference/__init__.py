@@ -14,8 +14,9 @@ Fitting policy (fast by design):
    Generator (plus the config ``value`` of a free parameter when one is given, as a user start hint) and
    polishes the best;
 2. later fits start warm from the previous optimum; cheap multi-starts are added only when the warm fit
-   is poor (reduced chi2 > ``escalate_chi2``, failed, or a parameter pinned at a bound) or on a schedule
-   (every ``multistart_every`` batch-boundary updates);
+   is poor (reduced chi2 > ``escalate_chi2``, failed, or a parameter pinned at a bound) - at once when it
+   becomes poor, at batch boundaries while it stays poor - or on a schedule (every ``multistart_every``
+   batch-boundary updates);
 3. nested families (``nested_in``, from the config, never from names): a model can fit at least as well
    as any model nested in it, so when a parent's chi2 is worse than its child's the parent is refitted
    starting from the child's parameter values;
@@ -26,7 +27,9 @@ Fitting policy (fast by design):
    batch boundary; its chain covariance replaces the
    Laplace one (``method = "mcmc"``; the point estimate stays the best chi2 found, so chi2 and AIC remain
    those of an optimum - a better chain sample triggers a polishing fit) and the event is logged as
-   ``log("escalation", {...})``.
+   ``log("escalation", {...})``.  The next update refits with Laplace again (and escalates again at the
+   following boundary if the trigger persists).  ``FitResult.planning_cov()`` is what the refinement
+   policy uses: the MCMC covariance when escalated, else the joint Laplace inverse (see laplace.py).
 """
 from __future__ import annotations
 
