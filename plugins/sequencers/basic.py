@@ -9,7 +9,9 @@ execution order.  Shared rules:
 * The *gain* of a point is ``info`` (one-step expected information, nats) plus ``bonus`` when the pool
   has one.  With a ``gain_fn`` (joint information of a set) the greedy sequencer uses the *marginal*
   gain ``gain_fn(S + [c]) - gain_fn(S)`` instead of ``info`` (the bonus is still added), so points that
-  carry the same information as those already chosen lose value (diminishing returns).
+  carry the same information as those already chosen lose value (diminishing returns).  When the policy
+  also puts a vectorised ``pool.extra["marginal_gain"](S) -> (N,)`` in the pool (the ``info_rate`` policy
+  does), greedy uses it (one call per step, ``use_marginal=True``) instead of per-candidate ``gain_fn`` calls.
 * Move times come from ``ctx.instrument.move_time(position, hkl, E)``, vectorised over candidates; the
   simulated position advances to each chosen point.  ``count_time`` per candidate comes from the pool
   (``ctx.count_time`` when the pool has none).
@@ -57,6 +59,7 @@ class GreedyOptions(_Opts):
                                 description="exponent on the gain; None = the pool's gamma")
     use_gain_fn: bool = Field(default=True, description="use the pool's gain_fn for marginal (set) gains when present")
     lazy: bool = Field(default=True, description="lazy evaluation of marginal gains (submodular bound)")
+    use_marginal: bool = Field(default=True, description="use the pool's vectorised extra['marginal_gain'] when present")
     improve: bool = Field(default=True, description="reorder the chosen set with the tour improver")
     tour_restarts: int = Field(default=3, ge=1, le=1000, description="tour improver: start orders")
     tour_kicks: int = Field(default=20, ge=0, le=100000, description="tour improver: double-bridge kicks per start")
@@ -166,10 +169,11 @@ class GreedySequencer(Sequencer):
     name = "greedy"
 
     def __init__(self, gamma: float | None = None, use_gain_fn: bool = True, lazy: bool = True,
-                 improve: bool = True, tour_restarts: int = 3, tour_kicks: int = 20):
+                 use_marginal: bool = True, improve: bool = True, tour_restarts: int = 3, tour_kicks: int = 20):
         self.gamma = gamma
         self.use_gain_fn = use_gain_fn
         self.lazy = lazy
+        self.use_marginal = use_marginal
         self.improve = improve
         self.tour_restarts = tour_restarts
         self.tour_kicks = tour_kicks
@@ -187,11 +191,14 @@ class GreedySequencer(Sequencer):
         g = float(self.gamma if self.gamma is not None else pool.gamma)
         bonus = np.zeros(len(gain)) if pool.bonus is None else np.asarray(pool.bonus, float)
         set_aware = self.use_gain_fn and pool.gain_fn is not None
-        stats = {"gain_fn_calls": 0, "move_time_calls": 0}
+        marginal = pool.extra.get("marginal_gain") if (set_aware and self.use_marginal) else None
+        if marginal is not None and not callable(marginal):
+            raise ValueError("ScoredPool.extra['marginal_gain'] must be a callable S -> (N,) marginal gains")
+        stats = {"gain_fn_calls": 0, "move_time_calls": 0, "marginal_calls": 0}
         bound = gain.copy()                    # lazy upper bounds of the marginal gain (+ bonus)
         chosen: list[int] = []
         g_cur = 0.0
-        if set_aware:
+        if set_aware and marginal is None:
             g_cur = float(pool.gain_fn([]))
             stats["gain_fn_calls"] += 1
         pos = ctx.position
@@ -206,6 +213,16 @@ class GreedySequencer(Sequencer):
             if not set_aware:
                 alpha = np.where(ok, np.maximum(gain, 0.0) ** g / denom, -np.inf)
                 best = int(np.argmax(alpha))
+            elif marginal is not None:
+                marg = np.asarray(marginal(list(chosen)), float).reshape(-1)
+                stats["marginal_calls"] += 1
+                if len(marg) != len(gain):
+                    raise ValueError(f"ScoredPool.extra['marginal_gain'] returned {len(marg)} values for "
+                                     f"{len(gain)} candidates")
+                alpha = np.where(ok & np.isfinite(marg), np.maximum(marg + bonus, 0.0) ** g / denom, -np.inf)
+                best = int(np.argmax(alpha))
+                if not np.isfinite(alpha[best]):
+                    break
             else:
                 best, best_a = -1, -np.inf
                 ub = np.where(ok, np.maximum(bound, 0.0) ** g / denom, -np.inf)

@@ -5,7 +5,8 @@ the chosen set (``pool.gain_fn``; the sum of ``info`` when the pool has none; ``
 ``T`` the total time, science (``count_time``) plus every move from ``ctx.position`` along the sequence
 (``ctx.instrument.move_time``).  A node of the tree is a partial sequence; its children are the
 ``n_candidates`` best next points by the one-step rate ``gain^gamma / (count + move)`` *from that node's
-position* (expanded best first).
+position* (expanded best first), where ``gain`` is the marginal gain given the node's set when the pool
+provides a vectorised ``extra["marginal_gain"]`` (``use_marginal``), else ``info`` (+ ``bonus``).
 
 One simulation (``n_simulations`` of them) is
 
@@ -58,6 +59,8 @@ class MCTSOptions(_Opts):
     max_depth: int | None = Field(default=None, ge=1, description="tree depth; None = the batch size")
     gamma: float | None = Field(default=None, gt=0, le=2, description="one-step ranking exponent; None = pool gamma")
     use_gain_fn: bool = Field(default=True, description="value sets with the pool's gain_fn when present")
+    use_marginal: bool = Field(default=True, description="rank next points by the pool's vectorised "
+                               "extra['marginal_gain'] (set-aware) when present, else by info")
     seed_greedy: bool = Field(default=True, description="insert the greedy plan as the first path")
     select: Literal["best", "visits"] = Field(default="best", description="best batch seen, or most-visited path")
     improve: bool = Field(default=False, description="reorder the best batches seen with the tour improver")
@@ -86,7 +89,8 @@ class MCTSSequencer(Sequencer):
 
     def __init__(self, n_simulations: int = 100, exploration_constant: float = 1.41, n_candidates: int = 20,
                  rollout_depth: int = 3, discount_factor: float = 0.95, max_depth: int | None = None,
-                 gamma: float | None = None, use_gain_fn: bool = True, seed_greedy: bool = True,
+                 gamma: float | None = None, use_gain_fn: bool = True, use_marginal: bool = True,
+                 seed_greedy: bool = True,
                  select: str = "best", improve: bool = False, improve_top: int = 5, tour_restarts: int = 3,
                  tour_kicks: int = 20):
         self.n_simulations = int(n_simulations)
@@ -97,6 +101,7 @@ class MCTSSequencer(Sequencer):
         self.max_depth = max_depth
         self.gamma = gamma
         self.use_gain_fn = use_gain_fn
+        self.use_marginal = use_marginal
         self.seed_greedy = seed_greedy
         if select not in ("best", "visits"):
             raise ValueError(f"select must be 'best' or 'visits', got {select!r}")
@@ -120,7 +125,7 @@ class MCTSSequencer(Sequencer):
         rng = ctx.rng
         K = self.n_candidates
         stats = {"simulations": 0, "rollout_steps": 0, "nodes": 1, "gain_fn_calls": 0, "move_time_calls": 0,
-                 "seeded": False}
+                 "marginal_calls": 0, "seeded": False}
         rows: dict[int, np.ndarray] = {}
 
         def row(i: int) -> np.ndarray:
@@ -131,8 +136,23 @@ class MCTSSequencer(Sequencer):
                 stats["move_time_calls"] += 1
             return r
 
+        marginal = pool.extra.get("marginal_gain") if (set_aware and self.use_marginal) else None
+        marg_cache: dict[frozenset, np.ndarray] = {}
+
+        def numerator(seq) -> np.ndarray:
+            if marginal is None or not len(seq):
+                return gpow
+            key = frozenset(seq)
+            v = marg_cache.get(key)
+            if v is None:
+                m = np.asarray(marginal(list(seq)), float).reshape(-1)
+                v = np.maximum(np.nan_to_num(m + bonus, nan=0.0), 0.0) ** g
+                marg_cache[key] = v
+                stats["marginal_calls"] += 1
+            return v
+
         def alpha(last: int, seq) -> np.ndarray:
-            a = gpow / (ct + row(last))
+            a = numerator(seq) / (ct + row(last))
             a = np.where(usable & np.isfinite(a), a, -np.inf)
             if len(seq):
                 a[list(seq)] = -np.inf
@@ -234,7 +254,8 @@ class MCTSSequencer(Sequencer):
         root = _Node(-1, None, ())
 
         if self.seed_greedy:
-            seed = GreedySequencer(gamma=self.gamma, use_gain_fn=self.use_gain_fn, improve=False).greedy_order(ctx, pool, L)
+            seed = GreedySequencer(gamma=self.gamma, use_gain_fn=self.use_gain_fn, use_marginal=self.use_marginal,
+                                   improve=False).greedy_order(ctx, pool, L)
             if seed:
                 node, path = root, [root]
                 for a in seed[:depth_cap]:

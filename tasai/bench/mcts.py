@@ -18,9 +18,12 @@ time (600 s: count-dominated ... 2 s: motion-dominated; ``speed_scale`` scales b
 Policies (same pool, same start, same batch): ``greedy`` (one-step information rate, set-aware, no
 reordering: the paper's baseline), ``greedy+tour`` (tasai's default greedy: plus the tour post-pass),
 ``mcts`` (Supplementary defaults: 100 simulations, c = 1.41, 20 candidates, rollout depth 3, discount
-0.95, max depth = batch) and ``mcts+tour``.  Metric ``info_rate`` = gain(batch) / (count + move time) in
+0.95, max depth = batch), ``mcts+tour``, ``mcts(1000)`` (1000 simulations) and, for batches up to
+``exhaustive_max_batch`` (3), ``optimum``: every ordered batch of the pool valued at once (the exact best
+information rate, to show how much any planner can gain over greedy).  Metric ``info_rate`` = gain(batch) / (count + move time) in
 nats/s; ``gain_vs_greedy_pct`` = 100 (rate / rate_greedy - 1) on the same seed, batch and regime;
-``motion_fraction`` = move / total time of the batch; ``plan_ms`` the planning time.
+``pct_of_optimum`` = 100 rate / rate_optimum (small batches); ``motion_fraction`` = move / total time of
+the batch; ``plan_ms`` the planning time.
 """
 from __future__ import annotations
 
@@ -67,8 +70,11 @@ class Protocol(BaseModel):
         "greedy+tour": {"sequencer": "greedy", "improve": True},
         "mcts": {"sequencer": "mcts"},
         "mcts+tour": {"sequencer": "mcts", "improve": True},
+        "mcts(1000)": {"sequencer": "mcts", "n_simulations": 1000},
     })
     baseline: str = "greedy"
+    exhaustive_max_batch: int = Field(default=3, ge=0, le=4, description="also compute the exact optimum "
+                                      "(all ordered batches) for batches up to this size")
 
 
 def laplace_gain(U: np.ndarray) -> tuple[np.ndarray, Callable[[Sequence[int]], float]]:
@@ -85,6 +91,17 @@ def laplace_gain(U: np.ndarray) -> tuple[np.ndarray, Callable[[Sequence[int]], f
         sign, logdet = np.linalg.slogdet(K)
         return 0.5 * float(logdet)
 
+    def marginal_gain(indices: Sequence[int]) -> np.ndarray:
+        """gain(S + {j}) - gain(S) for every j (matrix determinant lemma; 0 for j already in S)."""
+        idx = np.asarray(list(indices), int)
+        A = U[idx]
+        M = np.eye(U.shape[1]) + A.T @ A
+        X = np.linalg.solve(M, U.T)
+        out = 0.5 * np.log1p(np.einsum("ij,ji->i", U, X))
+        out[idx] = 0.0
+        return out
+
+    gain_fn.marginal_gain = marginal_gain
     return info, gain_fn
 
 
@@ -136,7 +153,22 @@ def pool_for(p: Protocol, obs, t, names, hkl, E, cov, noise, count_time: float):
     info, gain_fn = laplace_gain(U)
     cands = Candidates(hkl[:, 0].copy(), E.copy(), hkl.copy(), sig_e)
     return ScoredPool(candidates=cands, info=info, count_time=np.full(len(E), count_time), gamma=0.7,
-                      gain_fn=gain_fn)
+                      gain_fn=gain_fn, extra={"marginal_gain": gain_fn.marginal_gain, "U": U})
+
+
+def exhaustive_best(U: np.ndarray, count_time: float, D0: np.ndarray, D: np.ndarray, b: int):
+    """The exact best ordered batch of size b: every ordered b-tuple, valued at once (vectorised)."""
+    import itertools
+    n = len(D0)
+    perm = np.array(list(itertools.permutations(range(n), b)), int)
+    T = b * count_time + D0[perm[:, 0]]
+    for k in range(1, b):
+        T = T + D[perm[:, k - 1], perm[:, k]]
+    A = U[perm]
+    g = 0.5 * np.linalg.slogdet(np.eye(b)[None] + A @ A.transpose(0, 2, 1))[1]
+    r = g / T
+    j = int(np.argmax(r))
+    return [int(x) for x in perm[j]], float(r[j]), float(g[j]), float(T[j])
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
@@ -144,9 +176,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     from ..instrument import Position
     from ..plugins import default_registry
     from ..policy import Dataset, LoopContext
-    from ..tas import TASModel
-    from ..window import Cut
     from ..noise import describe
+    from ..tas import TASModel
+    from ..tour import move_time_matrix
+    from ..window import Cut
     from tasai_plugins.sequencers.basic import rate_of
     reg = default_registry()
     p = protocol
@@ -181,19 +214,33 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                         raise RuntimeError(f"mcts bench: {pol} returned {order} for batch {b}")
                     r = rate_of(ctx, pool, order)
                     res[pol] = (r, ms)
+                if b <= p.exhaustive_max_batch:
+                    t0 = time.perf_counter()
+                    D0, D = move_time_matrix(model, start, hkl, E)
+                    o, rate, g_, T_ = exhaustive_best(pool.extra["U"], ct, D0, D, b)
+                    ms = 1e3 * (time.perf_counter() - t0)
+                    chk = rate_of(ctx, pool, o)
+                    if abs(chk["rate"] - rate) > 1e-9 * max(rate, 1e-300):
+                        raise RuntimeError("mcts bench: exhaustive optimum disagrees with the sequencer valuation")
+                    res["optimum"] = (chk, ms)
                 base = res[p.baseline][0]["rate"]
+                opt = res["optimum"][0]["rate"] if "optimum" in res else None
                 for pol, (r, ms) in res.items():
                     runs.append({"policy": f"{pol} b={b} t={ct:g}s", "seed": seed, "batch": b, "count_time": ct,
                                  "info_rate": r["rate"], "info_nats": r["info"], "total_s": r["science_s"] + r["move_s"],
                                  "motion_fraction": r["move_s"] / (r["science_s"] + r["move_s"]),
                                  "gain_vs_greedy_pct": 100 * (r["rate"] / base - 1) if base > 0 else None,
+                                 "pct_of_optimum": 100 * r["rate"] / opt if opt else None,
                                  "plan_ms": ms})
     # the computed Fig 8 summary: median gain of each policy over the baseline per batch and regime
     table = {}
-    for pol in p.policies:
+    pols = list(p.policies) + (["optimum"] if any(b <= p.exhaustive_max_batch for b in p.batches) else [])
+    for pol in pols:
         for ct in p.count_times:
             for b in p.batches:
                 rows = [r for r in runs if r["policy"] == f"{pol} b={b} t={ct:g}s"]
+                if not rows:
+                    continue
                 table.setdefault(pol, {}).setdefault(f"t={ct:g}s", {})[f"b={b}"] = {
                     "gain_vs_greedy_pct_median": float(np.median([r["gain_vs_greedy_pct"] for r in rows])),
                     "motion_fraction_median": float(np.median([r["motion_fraction"] for r in rows])),
@@ -202,37 +249,46 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
              "six seed points) over count + move time; motion fraction set by the count time (see rows' t=)",
              "paper Fig 8 numbers are hard-coded in the paper's script (notes 4.5), without unit or regime; shown "
              "beside no row because no regime matches them"]
-    for pol in p.policies:
+    for pol in pols:
         if pol == p.baseline:
             continue
         for ct in p.count_times:
-            cells = "  ".join(f"b={b}: {table[pol][f't={ct:g}s'][f'b={b}']['gain_vs_greedy_pct_median']:+.1f}% "
-                              f"({table[pol][f't={ct:g}s'][f'b={b}']['wins']})" for b in p.batches)
+            row_t = table[pol][f"t={ct:g}s"]
+            cells = "  ".join(f"{bk}: {v['gain_vs_greedy_pct_median']:+.1f}% ({v['wins']})" for bk, v in row_t.items())
             mf = np.median([table[p.baseline][f"t={ct:g}s"][f"b={b}"]["motion_fraction_median"] for b in p.batches])
             notes.append(f"{pol} vs {p.baseline}, t={ct:g}s (greedy motion fraction ~{mf:.2f}): {cells}")
     return BenchOutput(runs=runs, noise_model=f"{noise_desc} (expected sigma only: plans are valued, not measured)",
-                       metrics=["info_rate", "gain_vs_greedy_pct", "motion_fraction", "plan_ms"], notes=notes,
+                       metrics=["info_rate", "gain_vs_greedy_pct", "pct_of_optimum", "motion_fraction", "plan_ms"],
+                       notes=notes,
                        extra={"gain_table": table, "paper_fig8": {"greedy": _PAPER_GREEDY, "mcts": _PAPER_MCTS}},
                        success_key=None)
 
 
-def plot(output: BenchOutput, path: str) -> None:
+def plot(output, path: str) -> None:
+    """One panel per motion regime: median information-rate gain over greedy against batch size."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     extra = output["extra"] if isinstance(output, dict) else output.extra   # the CLI passes the result doc
     table = extra["gain_table"]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for pol, by_t in table.items():
-        for tkey, by_b in by_t.items():
-            if pol == "greedy":
+    regimes = list(next(iter(table.values())))
+    fig, axes = plt.subplots(1, len(regimes), figsize=(3.6 * len(regimes), 3.4), sharey=True, squeeze=False)
+    for ax, tkey in zip(axes[0], regimes):
+        mf = None
+        for pol, by_t in table.items():
+            by_b = by_t.get(tkey, {})
+            if not by_b:
                 continue
             bs = [int(k[2:]) for k in by_b]
-            ax.plot(bs, [v["gain_vs_greedy_pct_median"] for v in by_b.values()], marker="o", label=f"{pol} {tkey}")
-    ax.axhline(0, color="k", lw=0.5)
-    ax.set_xlabel("batch size")
-    ax.set_ylabel("information rate gain over greedy (%)")
-    ax.legend(fontsize=7)
+            ys = [v["gain_vs_greedy_pct_median"] for v in by_b.values()]
+            ax.plot(bs, ys, marker="o" if len(bs) > 1 else "*", ms=6 if len(bs) > 1 else 12, label=pol)
+            if pol == "greedy":
+                mf = np.median([v["motion_fraction_median"] for v in by_b.values()])
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_title(f"count {tkey[2:]}" + (f", motion {mf:.0%}" if mf is not None else ""), fontsize=9)
+        ax.set_xlabel("batch size")
+    axes[0][0].set_ylabel("info-rate gain over greedy (%, median)")
+    axes[0][-1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

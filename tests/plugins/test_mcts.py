@@ -283,3 +283,18 @@ def test_tour_settings_reach_the_improver(reg, monkeypatch):
     ctx, pool = random_case(10, n=30, with_gain=False)
     reg.create("sequencer", "nearest", improve=True, tour_restarts=5, tour_kicks=3).plan(ctx, pool, 12)
     assert seen[0] == (2, 7) and (4, 1) in seen and seen[-1] == (5, 3)
+
+
+def test_mcts_benchmark_small_run_is_consistent():
+    from tasai.bench import mcts as B
+    p = B.Protocol(batches=[3], count_times=[2.0], n_pool=24,
+                   policies={"greedy": {"sequencer": "greedy", "improve": False}, "mcts": {"sequencer": "mcts"}})
+    out = B.run(p, [0, 1], lambda m: None)
+    rows = {(r["policy"].split(" ")[0], r["seed"]): r for r in out.runs}
+    for seed in (0, 1):
+        opt = rows[("optimum", seed)]["info_rate"]
+        assert rows[("greedy", seed)]["info_rate"] <= opt * (1 + 1e-12)
+        assert rows[("greedy", seed)]["info_rate"] <= rows[("mcts", seed)]["info_rate"] * (1 + 1e-12) <= opt * (1 + 1e-9)
+        assert rows[("optimum", seed)]["pct_of_optimum"] == pytest.approx(100.0)
+        assert 0 < rows[("greedy", seed)]["motion_fraction"] < 1
+    assert "optimum" in out.extra["gain_table"]

@@ -320,3 +320,25 @@ def test_scheduling_table2_numbers():
     assert m["efficiency"] == pytest.approx(92.8, abs=0.05)
     sweep = S._metrics(model, hkl, E, list(range(len(E))), p.start, 60.0)
     assert m["total_min"] <= sweep["total_min"] + 1e-9   # as good as the monotone sweep
+
+
+def test_vectorised_marginal_gain_is_used_and_agrees(reg):
+    from tasai.bench.mcts import laplace_gain
+    rng = np.random.default_rng(8)
+    U = rng.normal(size=(60, 4)) * rng.uniform(0.1, 2, (60, 1))
+    info, g = laplace_gain(U)
+    H, E = rng.uniform(0, 0.5, 60), rng.uniform(0, 30, 60)
+    # the bench's marginal agrees with gain_fn differences
+    S = [3, 7, 11]
+    m = g.marginal_gain(S)
+    assert m[20] == pytest.approx(g(S + [20]) - g(S), rel=1e-9) and m[3] == 0.0
+    ctx, pool = make(H, E, info, gain_fn=g, count_time=30)
+    pool.extra["marginal_gain"] = g.marginal_gain
+    vec = reg.create("sequencer", "greedy", improve=False)
+    a = vec.plan(ctx, pool, 8)
+    assert vec.last_stats["marginal_calls"] == 8 and vec.last_stats["gain_fn_calls"] == 0
+    ctx, pool = make(H, E, info, gain_fn=g, count_time=30)
+    pool.extra["marginal_gain"] = g.marginal_gain
+    per = reg.create("sequencer", "greedy", improve=False, use_marginal=False)
+    assert per.plan(ctx, pool, 8) == a
+    assert per.last_stats["marginal_calls"] == 0 and per.last_stats["gain_fn_calls"] > 8
