@@ -96,3 +96,14 @@ def test_blind_benchmark_small_run():
     # random runs with different seeds differ; grid is seed-independent apart from the noise
     rr = [r for r in out.runs if r["method"] == "random"]
     assert rr[0]["errors"] != rr[1]["errors"]
+
+
+def test_pyspinw_blind_world_is_reachable_and_physical():
+    from tasai.bench.blind import Protocol, make_world
+    w = make_world("pyspinw_single", Protocol(n_h=11, n_e=20))
+    assert len(w.candidates) == 11 * 20                       # the whole window is kinematically reachable
+    assert np.all((w.candidates.sigma_e > 0.1) & (w.candidates.sigma_e < 3.0))
+    # S = 1 AFM chain: omega = 2 S J1 |sin(2 pi h)| = 5 meV at h = 1.25 (H = 0.25)
+    E = np.linspace(1, 20, 381)
+    I = w.truth(np.full_like(E, 0.25), E)
+    assert abs(E[np.argmax(I)] - 5.0) < 0.2

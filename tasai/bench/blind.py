@@ -15,11 +15,16 @@ Truth and noise
   reference value: counts ~ Poisson(6000 I), I_obs = counts / 6000, sigma = sqrt(max(counts, 1)) / 6000,
   no systematic floor.  Measurements are simulated directly from the observation model (not through the
   ``simulated_tas`` driver: the driver adds nothing for kinematics-free toys but a request round trip).
-* The PySpinW rows need the ``pyspinw`` backend presets ``blind_pyspinw_single`` / ``blind_pyspinw_gapped``
-  and Cooper-Nathans broadening; they are reported as "skipped: reason" until those presets exist.
-  Decision for them: the resolution (and the kinematics) use the *same* 3 x 3 x 6 A lattice as the
-  PySpinW spectrum at Q = (H, 0, 0); the reference evaluated the resolution on a 4 x 4 x 10 A lattice
-  while the spectrum used 3 x 3 x 6, i.e. a different sample, which tasai does not repeat.
+* The PySpinW rows use the ``pyspinw`` backend presets ``blind_pyspinw_single`` (J1 = 2.5 meV) and
+  ``blind_pyspinw_gapped`` (J1 = 3.5, easy-axis D = 0.3; the reference's SpinW anisotropy diag(0, 0, 0.3)
+  read as a 0.3 meV easy-axis term in the preset's -D (n.S)^2 convention), S = 1 AFM chain, with Gaussian
+  Cooper-Nathans *projected* broadening from :class:`tasai.tas.TASModel` (Ef = 14.7 meV, PG(002), 30'
+  mosaics, 40-40-40-40' / 120' collimation) and real fixed-Ef kinematics.  Decisions: the resolution and
+  the kinematics use the *same* 3 x 3 x 6 A lattice as the spectrum (the reference evaluated the
+  resolution on 4 x 4 x 10 A, a different sample); the cut is Q = (1 + H, 0, 0), H in [0, 0.5], E in
+  [1, 20] meV, because on (H, 0, 0) with H <= 0.5 (|Q| <= 1.05 1/A) almost the whole window is
+  kinematically inaccessible, and below 1 meV the Goldstone intensity at (1.5, 0, 0) dominates the score.  The reference's PySpinW window and intensity scale are not recorded, so these
+  rows are not comparable number-for-number with Table 1.
 
 Methods
 -------
@@ -39,6 +44,7 @@ from typing import Any, Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..errors import MissingDependencyError
 from ..scoring import BlindScorer
 from . import BenchOutput
 
@@ -66,7 +72,32 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("sharp_feature", "blind_sharp_feature", {"J": 5.0, "gamma": 0.1}, 1.0, 0.01, (0.0, 0.5), (0.0, 40.0)),
     Scenario("gap_mode", "blind_gap_mode", {"J": 5.0, "Delta": 2.0, "gamma": 0.5}, 1.0, 0.01, (0.0, 0.5), (0.0, 30.0)),
 )}
-PYSPINW_SCENARIOS = ("pyspinw_single", "pyspinw_gapped")
+
+
+@dataclass(frozen=True)
+class SpinWScenario:
+    """A PySpinW truth on the real Cooper-Nathans instrument (lattice of the spectrum, real kinematics)."""
+    name: str
+    preset: str
+    params: dict
+    origin: tuple[float, float, float]
+    h_range: tuple[float, float]
+    e_range: tuple[float, float]
+    amplitude: float = 1.0
+    background: float = 0.01
+
+
+#: Q = (1 + H, 0, 0), H in [0, 0.5] (|Q| = 2.09-3.14 1/A on the 3 A lattice: every point of the window is
+#: reachable with Ef = 14.7 meV up to E = 20 meV; on the reference's (H, 0, 0) with H in [0, 0.5] almost the
+#: whole window would be kinematically inaccessible).  E starts at 1 meV, a practical thermal-TAS inelastic
+#: limit: from E = 0 the resolution-broadened Goldstone intensity at the magnetic zone centre (1.5, 0, 0)
+#: would give one reference point 85 % of the truth's sum of squares, and the score would measure little else)
+SPINW_SCENARIOS: dict[str, SpinWScenario] = {s.name: s for s in (
+    SpinWScenario("pyspinw_single", "blind_pyspinw_single", {"J1": 2.5}, (1.0, 0.0, 0.0), (0.0, 0.5), (1.0, 20.0)),
+    SpinWScenario("pyspinw_gapped", "blind_pyspinw_gapped", {"J1": 3.5, "D": 0.3}, (1.0, 0.0, 0.0), (0.0, 0.5),
+                  (1.0, 20.0)),
+)}
+PYSPINW_SCENARIOS = tuple(SPINW_SCENARIOS)
 
 
 class Protocol(BaseModel):
@@ -154,6 +185,8 @@ def make_world(name: str, protocol: Protocol) -> World:
     from ..tas import TASModel
     from ..window import Cut, grid_candidates
 
+    if name in SPINW_SCENARIOS:
+        return _spinw_world(SPINW_SCENARIOS[name], protocol)
     sc = SCENARIOS[name]
     model = _registry().create("backend", "analytic", sc.model)
     obs = ObservationModel(model, ObservationConfig(amplitude=sc.amplitude, background=sc.background,
@@ -165,6 +198,39 @@ def make_world(name: str, protocol: Protocol) -> World:
         return obs.intensity(params, cut.hkl(H), np.asarray(E, float))
 
     inst = TASModel(InstrumentConfig(kinematics="none", start=(0.0, 0.0, 0.0, 5.0)), cut_direction=cut.direction)
+    cands = grid_candidates(cut, protocol.n_h, protocol.n_e, inst)
+    return World(sc, protocol, truth, cut, cands, inst)
+
+
+def _spinw_world(sc: SpinWScenario, protocol: Protocol) -> World:
+    from ..config import InstrumentConfig, ObservationConfig
+    from ..errors import MissingDependencyError
+    from ..observation import ObservationModel
+    from ..tas import TASModel
+    from ..window import Cut, grid_candidates
+
+    try:
+        model = _registry().create("backend", "pyspinw", sc.preset)
+    except MissingDependencyError:
+        raise
+    obs = ObservationModel(model, ObservationConfig(amplitude=sc.amplitude, background=sc.background,
+                                                    resolution="instrument", lineshape="gaussian"))
+    cut = Cut(np.asarray(sc.origin, float), np.array([1.0, 0.0, 0.0]), sc.h_range, sc.e_range)
+    # the reference benchmark's spectrometer: Ef 14.7 meV, PG(002), 30' mosaics, 40-40-40-40' horizontal and
+    # 120' vertical collimation; the lattice is the spectrum's (3 x 3 x 6 A), not the reference's 4 x 4 x 10
+    inst = TASModel(InstrumentConfig(lattice=(3.0, 3.0, 6.0, 90.0, 90.0, 90.0), hcol=(40.0, 40.0, 40.0, 40.0),
+                                     start=(sc.origin[0], 0.0, 0.0, 5.0)), cut_direction=cut.direction)
+    params = dict(sc.params)
+
+    def truth(H, E):
+        hkl = cut.hkl(H)
+        E = np.asarray(E, float).reshape(-1)
+        sig = inst.sigma_e(hkl, E)
+        if np.any(~np.isfinite(sig)):
+            bad = int(np.flatnonzero(~np.isfinite(sig))[0])
+            raise ValueError(f"{sc.name}: point H={float(np.asarray(H).reshape(-1)[bad])}, E={E[bad]} is not reachable")
+        return obs.intensity(params, hkl, E, sig)
+
     cands = grid_candidates(cut, protocol.n_h, protocol.n_e, inst)
     return World(sc, protocol, truth, cut, cands, inst)
 
@@ -252,18 +318,22 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
         "scorer: 30x30 reference grid, IDW k=8 p=2 d^2=dH^2+dE^2/100; success = error < threshold at a check "
         f"(every {protocol.check_every} measurements and at the end)",
         "paper final_error is the mean over seeds; tasai's column is the median [IQR]",
+        "pyspinw rows: pyspinw presets (J1=2.5; J1=3.5, D=0.3 easy axis), Gaussian Cooper-Nathans projected "
+        "broadening from the 3x3x6 A lattice of the spectrum, 40-40-40-40' collimation, real fixed-Ef kinematics, "
+        "cut Q=(1+H,0,0), H in [0,0.5], E in [1,20] meV (the reference's window and normalisation are not "
+        "recorded; these rows are not comparable number-for-number)",
     ]
     for sc in protocol.scenarios:
-        if sc in PYSPINW_SCENARIOS:
-            for m in protocol.methods:
-                skipped[f"{sc}/{m}"] = ("skipped: the pyspinw backend presets blind_pyspinw_single/blind_pyspinw_gapped "
-                                        "with Cooper-Nathans broadening are not available yet")
-            continue
-        if sc not in SCENARIOS:
+        if sc not in SCENARIOS and sc not in SPINW_SCENARIOS:
             from ..errors import ConfigError
             raise ConfigError("bench.blind.scenarios", f"unknown scenario {sc!r}; choose from "
                                                        f"{list(SCENARIOS) + list(PYSPINW_SCENARIOS)}")
-        world = make_world(sc, protocol)
+        try:
+            world = make_world(sc, protocol)
+        except MissingDependencyError as exc:
+            for m in protocol.methods:
+                skipped[f"{sc}/{m}"] = f"skipped: {exc}"
+            continue
         for m in protocol.methods:
             if m not in METHODS:
                 if m in UNAVAILABLE:
