@@ -9,7 +9,8 @@ Rows ``{"component", "ms" (median), "p90", "goal_ms", "paper_ms", "repeats"}``:
 * ``physics suggestion (1000 candidates)`` - ``info_rate.score`` over 1000 candidates plus the registry
   ``greedy`` sequencer choosing one point, at the state after the fits (goal 2 ms for the scoring part is
   reported separately as ``info_rate score (1000 candidates)``; paper 16 ms);
-* ``info_rate score, 2 live models`` - the same with equal priors so that two models stay live;
+* ``info_rate score, k live models`` - the same with equal priors at the first data prefix where at least
+  two models are live (posterior > 1e-3), so the contrast term and two gradient sets are computed;
 * ``local fit`` - one warm M4 fit after a new point arrives (~50 points), i.e. the per-update cost of the
   leading model (goal 20 ms; paper ~100 ms);
 * ``inference update (4 models)`` - a full mid-batch update of M1-M4 after a new point.
@@ -137,8 +138,12 @@ def rows(repeats: int = 30) -> list[dict]:
     # ---- two live models
     cfg2, reg2, models2, inst2, cut2, cands2, data2, se2, rng2 = _setup(equal_priors=True)
     eng = InferenceEngine(models2, icfg, np.random.default_rng(3))
-    st2 = eng.update(_slice(data2, 8), se2[:8])
-    ctx2 = LoopContext(cut=cut2, data=_slice(data2, 8), instrument=inst2, position=Position(1.0, 1.0, 0.0, 5.0),
+    k2 = 4
+    for k2 in range(4, len(data2) + 1):           # the first data prefix with at least two live models
+        st2 = eng.update(_slice(data2, k2), se2[:k2])
+        if sum(w > 1e-3 for w in st2.posterior.values()) >= 2:
+            break
+    ctx2 = LoopContext(cut=cut2, data=_slice(data2, k2), instrument=inst2, position=Position(1.0, 1.0, 0.0, 5.0),
                        rng=rng2, candidates=cands2, count_time=cfg2.run.count_time, inference=st2)
     ts = []
     for _ in range(repeats):
