@@ -344,3 +344,14 @@ def test_build_candidates_from_config():
     d = synth(n=20, seed=8)
     st = InferenceEngine(ms, InferenceConfig(mcmc=False), np.random.default_rng(0)).update(d, np.zeros(20))
     assert st.leader == "J1J2"
+
+
+def test_bound_penalty_option_costs_two_in_log_weight():
+    obs = ObservationModel(Flat(), ObservationConfig(linewidth=0.5, resolution="none"))
+    models = [CandidateModel("a", obs, [], {}, {"E0": 5.0}), CandidateModel("b", obs, [], {}, {"E0": 6.0})]
+    z = np.zeros((0, 0))
+    fits = {"a": FitResult({}, {}, z, [], 10.0, 5, 2.0, 10.0, ["x"]), "b": FitResult({}, {}, z, [], 10.0, 5, 2.0, 10.0, [])}
+    assert InferenceState(fits, models).posterior["a"] == pytest.approx(0.5)
+    st = InferenceState(fits, models, bound_penalty=True)
+    assert st.posterior["a"] == pytest.approx(math.exp(-2) / (1 + math.exp(-2)))
+    assert st.aic["a"] == 10.0 and st.leader == "b"

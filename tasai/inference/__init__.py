@@ -216,6 +216,10 @@ class FitResult:
                              if d.get("cov_plan") is not None else None))
 
 
+#: AIC units added in the weights of a model with a parameter at a bound when inference.bound_penalty is on
+BOUND_PENALTY = 4.0
+
+
 def _fin(x: float):
     return float(x) if math.isfinite(x) else None
 
@@ -223,17 +227,21 @@ def _fin(x: float):
 class InferenceState:
     """A snapshot of the inference after an update (what policies, auditors and stop rules read)."""
 
-    def __init__(self, fits: dict[str, FitResult], models: list[CandidateModel]):
+    def __init__(self, fits: dict[str, FitResult], models: list[CandidateModel], bound_penalty: bool = False):
         self.fits = fits
         self._models = {m.name: m for m in models}
         self.priors = {m.name: m.prior for m in models}
         self.aic = {n: f.aic for n, f in fits.items()}
-        self.posterior = W.model_weights(self.aic, self.priors)
+        # inference.bound_penalty (the reference code's rule, off by default): a model with a parameter pinned
+        # at a bound loses 2 in log weight, i.e. its AIC counts 4 more in the weights (``aic`` stays chi2 + 2p)
+        score = {n: a + (BOUND_PENALTY if bound_penalty and fits[n].at_bounds else 0.0) for n, a in self.aic.items()}
+        self.bound_penalty = bool(bound_penalty)
+        self.posterior = W.model_weights(score, self.priors)
         order = W.rank(self.posterior)
         self.leader = order[0]
         self.runner_up = order[1] if len(order) > 1 else None
-        self.evidence_ratio = W.evidence_ratio(self.aic, self.priors, self.leader, self.runner_up)
-        self.log_evidence_ratio = W.log_evidence_ratio(self.aic, self.priors, self.leader, self.runner_up)
+        self.evidence_ratio = W.evidence_ratio(score, self.priors, self.leader, self.runner_up)
+        self.log_evidence_ratio = W.log_evidence_ratio(score, self.priors, self.leader, self.runner_up)
         self.entropy = W.entropy(self.posterior)
         self.margin = W.margin(self.posterior)
         self.n = max((f.n for f in fits.values()), default=0)
@@ -353,7 +361,7 @@ class InferenceEngine:
             if batch_boundary and m.name in self._pending and self.cfg.mcmc:
                 self._fits[m.name] = self._escalate(m, X, f)
                 self._pending.discard(m.name)
-        self.state = InferenceState(dict(self._fits), self.models)
+        self.state = InferenceState(dict(self._fits), self.models, self.cfg.bound_penalty)
         return self.state
 
     def escalate(self, data, sigma_e, name: str) -> FitResult:
@@ -365,7 +373,7 @@ class InferenceEngine:
         X = (as_hkl(data.hkl), np.asarray(data.E, float), np.asarray(data.I, float), np.asarray(data.sigma, float), sig_e)
         m = self._by_name[name]
         self._fits[name] = self._escalate(m, X, self._fits[name], reason="requested")
-        self.state = InferenceState(dict(self._fits), self.models)
+        self.state = InferenceState(dict(self._fits), self.models, self.cfg.bound_penalty)
         return self._fits[name]
 
     def state_dict(self) -> dict[str, Any]:
@@ -379,7 +387,7 @@ class InferenceEngine:
         self._pending = set(d.get("pending", ())) & set(self._by_name)
         self._n_boundary = int(d.get("n_boundary", 0))
         if len(self._fits) == len(self.models):
-            self.state = InferenceState(dict(self._fits), self.models)
+            self.state = InferenceState(dict(self._fits), self.models, self.cfg.bound_penalty)
 
     # ------------------------------------------------------------------------------------- internals
 
