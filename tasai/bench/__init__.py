@@ -109,8 +109,10 @@ def summarise(out: BenchOutput) -> dict[str, Any]:
             else:
                 s[m] = {"median": None, "q1": None, "q3": None, "n": 0}
         if out.success_key:
-            k = sum(1 for r in rows if r.get(out.success_key))
-            s["success"] = f"{k}/{len(rows)}"
+            judged = [r for r in rows if r.get(out.success_key) is not None]
+            if judged:
+                k = sum(1 for r in judged if r.get(out.success_key))
+                s["success"] = f"{k}/{len(judged)}"
         summary[pol] = s
     for pol, why in out.skipped.items():
         summary[pol] = {"skipped": why}
