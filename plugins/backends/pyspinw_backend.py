@@ -10,7 +10,7 @@
   blind-benchmark truths: lattice 3 x 3 x 6 A, S = 1, k = (1/2, 0, 0) AFM chain along a; parameters J1,
   and J1, D).
 
-The description (see :class:`Description`; ``examples/pyspinw_afm.toml`` is a worked example)::
+The description (see :class:`Description`; ``examples/descriptions/pyspinw_afm.toml`` is a worked example)::
 
     lattice = [4.0, 4.0, 10.0]            # a, b, c (A) [, alpha, beta, gamma (deg)]
     params = ["J1", "J2", "D", "S"]       # the model's parameters, in this order

@@ -126,7 +126,7 @@ def test_blind_chain_presets(reg, model, p):
 def test_description_file_and_table_equal_preset(reg, afm, points):
     q = points["general"]
     ref = afm.modes(PILOT, q)
-    path = ROOT / "examples" / "pyspinw_afm.toml"
+    path = ROOT / "examples" / "descriptions" / "pyspinw_afm.toml"
     from_file = reg.create("backend", "pyspinw", "custom", description=str(path))
     assert from_file.param_names == ("J1", "J2", "D", "S")
     np.testing.assert_allclose(from_file.modes(PILOT, q).energies, ref.energies, atol=1e-10)

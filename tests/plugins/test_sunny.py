@@ -118,5 +118,5 @@ def test_sunny_matches_pyspinw_and_analytic():
     on = np.abs(s.energies - a.energies) < 1e-7
     assert on.any(1).all()
     np.testing.assert_allclose((s.weights * on).sum(1), a.weights[:, 0], rtol=1e-6)
-    f = reg.create("backend", "sunny", "custom", description=str(ROOT / "examples" / "pyspinw_afm.toml"))
+    f = reg.create("backend", "sunny", "custom", description=str(ROOT / "examples" / "descriptions" / "pyspinw_afm.toml"))
     np.testing.assert_allclose(np.sort(f.modes(PILOT, q).energies, 1), np.sort(s.energies, 1), atol=1e-9)
