@@ -268,3 +268,15 @@ def test_cli_plugins_shows_third_party_distribution():
     rows = {row["name"]: row for row in json.loads(r.stdout)}
     assert rows["fake_flat"]["distribution"] == "tasai-fake-plugin"
     assert "broken" in r.stderr  # the broken plugin is named in a warning
+
+
+def test_third_party_plugin_selectable_in_a_config(tmp_path):
+    """A policy from an installed third-party distribution (no change to tasai) runs a real experiment."""
+    out = tmp_path / "run"
+    r = _cli("run", "--out", str(out), "-q", "--set", 'discovery.policy="centre_first"', "--set", "run.budget=10",
+             "--set", "discovery.grid_points=0", "--set", "discovery.max_points=10", "--set", "window.n_h=21",
+             "--set", "window.n_e=20", env_extra={"PYTHONPATH": str(DATA)})
+    assert r.returncode == 0, r.stderr[-2000:]
+    recs = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    pols = {rec["data"]["provenance"]["policy"] for rec in recs if rec["kind"] == "measurement"}
+    assert pols == {"centre_first"}
