@@ -41,7 +41,7 @@ from .config import ExperimentConfig
 from .errors import RequestRefused, TasaiError, UsageError
 from .instrument import InstrumentDriver, Position
 from .models import AuditDecision, Measurement, MeasurementRequest, Provenance, RecentPoint, RunEvent
-from .plugins import Registry, default_registry
+from .plugins import Registry, call_factory as _call_factory, default_registry
 from .policy import Dataset, LoopContext, Proposal
 from .runlog import RunLog, read_records
 from .window import Cut, grid_candidates
@@ -68,20 +68,6 @@ class _Replay:
 
     def __bool__(self) -> bool:
         return bool(self.requests)
-
-
-def _call_factory(factory: Callable, *args, **maybe) -> Any:
-    """Call a plugin factory passing only the keyword arguments it accepts."""
-    try:
-        sig = inspect.signature(factory)
-        params = sig.parameters
-        if any(p.kind == p.VAR_KEYWORD for p in params.values()):
-            kw = maybe
-        else:
-            kw = {k: v for k, v in maybe.items() if k in params}
-    except (TypeError, ValueError):
-        kw = {}
-    return factory(*args, **kw)
 
 
 def _entropy(post: dict[str, float]) -> float:

@@ -13,6 +13,7 @@ Environment switches:
 from __future__ import annotations
 
 import importlib
+import inspect
 import importlib.metadata as md
 import os
 import warnings
@@ -223,6 +224,20 @@ class Registry:
                 row["key_env_var"] = getattr(e.spec, "key_env_var", None)
             out.append(row)
         return out
+
+
+def call_factory(factory: Callable, *args, **maybe) -> Any:
+    """Call a plugin factory passing only the keyword arguments it accepts."""
+    try:
+        sig = inspect.signature(factory)
+        params = sig.parameters
+        if any(p.kind == p.VAR_KEYWORD for p in params.values()):
+            kw = maybe
+        else:
+            kw = {k: v for k, v in maybe.items() if k in params}
+    except (TypeError, ValueError):
+        kw = {}
+    return factory(*args, **kw)
 
 
 _DEFAULT: Registry | None = None

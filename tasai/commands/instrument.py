@@ -119,18 +119,7 @@ def wait_for_shutdown(watch_stdin: bool = True) -> str:
     return Shutdown(watch_stdin).wait()
 
 
-def call_factory(factory: Callable, *args, **maybe) -> Any:
-    """Call a plugin factory with only the keyword arguments it accepts."""
-    import inspect
-    try:
-        params = inspect.signature(factory).parameters
-        if any(p.kind == p.VAR_KEYWORD for p in params.values()):
-            kw = maybe
-        else:
-            kw = {k: v for k, v in maybe.items() if k in params}
-    except (TypeError, ValueError):
-        kw = {}
-    return factory(*args, **kw)
+from ..plugins import call_factory  # noqa: E402,F401  (re-exported for the auditor host)
 
 
 def build_driver(cfg, registry=None):

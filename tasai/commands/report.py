@@ -45,9 +45,8 @@ def _truth_map(raw: dict, summary: dict | None):
     E = np.linspace(*cut.e_range, max(cfg.window.n_e, 2))
     HH, EE = np.meshgrid(H, E, indexing="ij")
     hkl = cut.hkl(HH.ravel())
-    spec = reg.get("instrument", cfg.instrument.driver)
-    from ..controller import _call_factory
-    drv = _call_factory(spec.factory, cfg.instrument, observation=cfg.observation, seed=cfg.run.seed, registry=reg)
+    from ..controller import build_instrument
+    drv = build_instrument(cfg, reg)
     model = drv.model
     ok = model.reachable(hkl, EE.ravel()).ok
     sig = np.nan_to_num(model.sigma_e(hkl, EE.ravel()), nan=0.0)
