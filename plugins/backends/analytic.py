@@ -57,6 +57,8 @@ parameter's domain (S <= 0, negative widths or amplitudes) always raise.
 """
 from __future__ import annotations
 
+from abc import abstractmethod
+
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -145,8 +147,9 @@ class AnalyticModel(ForwardModel):
     def modes(self, params: Mapping[str, float], hkl) -> Modes:
         return self._modes(self._values(params), as_hkl(hkl))
 
-    def _modes(self, p: dict[str, float], hkl: np.ndarray) -> Modes:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _modes(self, p: dict[str, float], hkl: np.ndarray) -> Modes:
+        """Modes for validated parameter values ``p`` at points ``hkl`` (each model implements it)."""
 
 
 _POS = (lambda v: v > 0, "> 0")

@@ -13,6 +13,8 @@ and ``keys_file``.  SDKs are imported inside the factories.  SDK exceptions are 
 """
 from __future__ import annotations
 
+from abc import abstractmethod
+
 import json
 from typing import Any, Literal
 
@@ -96,8 +98,9 @@ class _SDKProvider(Provider):
             self._key_for_redaction = key
         return self._client
 
-    def _make_client(self, key: str | None):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _make_client(self, key: str | None):
+        """Build the SDK client (each provider implements it)."""
 
     def _complete(self, prompt, *, system, timeout):
         client = self.client()
@@ -108,8 +111,9 @@ class _SDKProvider(Provider):
         except Exception as exc:  # noqa: BLE001 - mapped onto kinds below
             raise self._map(exc) from None
 
-    def _call(self, client, prompt, system, timeout):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _call(self, client, prompt, system, timeout):
+        """One SDK request returning a ProviderReply (each provider implements it)."""
 
     def _map(self, exc: Exception) -> ProviderError:
         key = getattr(self, "_key_for_redaction", None)
