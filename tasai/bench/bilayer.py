@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
 from ..errors import UsageError
-from .ghost_optic import llm_skip_reason, load_example, plot_traces, region_flagged, run_rows, ttd_over_successes
+from .ghost_optic import load_example, plot_traces, policy_setup, region_flagged, run_rows, ttd_over_successes
 
 NAME = "bilayer"
 TRUE_MODEL = "M_B"
@@ -80,28 +80,13 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     if protocol.md_mode_rule not in ("hybrid_router", "physics"):
         raise UsageError(f"bench.bilayer.md_mode_rule: {protocol.md_mode_rule!r}; use hybrid_router or physics")
     raw = load_example("bilayer", protocol.config)
-    common = [f"run.batch_size={protocol.batch_size}", f"run.budget={protocol.budget}",
-              f"audit.max_inject={protocol.max_inject}", f"stop.decisive_ratio={protocol.decisive_ratio}",
-              *protocol.overrides]
+    common, pov, skipped = policy_setup("bilayer", protocol, raw, AUDITORS)
+    for pol, opt in (("max_disagreement", protocol.md_mode_rule), ("max_disagreement_router", "hybrid_router")):
+        if pol in pov:
+            pov[pol].append(f'audit.options.mode_rule="{opt}"')
     cfg0, _ = load_config(data=raw, overrides=common)
     region = optic_region(cfg0.instrument.truth.params, Cut.from_config(cfg0.window), protocol.optic_e_min,
                           protocol.optic_tol)
-    skipped: dict[str, str] = {}
-    pov: dict[str, list[str]] = {}
-    for pol in protocol.policies:
-        if pol not in AUDITORS:
-            raise UsageError(f"bench.bilayer.policies: unknown policy {pol!r}; choose from {list(AUDITORS)}")
-        pov[pol] = [f"audit.auditor={AUDITORS[pol]}"]
-        if pol == "max_disagreement":
-            pov[pol].append(f'audit.options.mode_rule="{protocol.md_mode_rule}"')
-        if pol == "max_disagreement_router":
-            pov[pol].append('audit.options.mode_rule="hybrid_router"')
-        if pol == "llm":
-            why = llm_skip_reason(protocol.llm_members)
-            if why:
-                skipped[pol] = why
-            else:
-                raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
 
     def metrics(history, cfg):
         m = audit_metrics(history, TRUE_MODEL, protocol.decisive_ratio)

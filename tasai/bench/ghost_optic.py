@@ -74,6 +74,28 @@ def llm_skip_reason(members: list[dict[str, Any]]) -> str | None:
     return None
 
 
+def policy_setup(bench: str, protocol, raw: dict[str, Any], auditors: dict[str, str]
+                 ) -> tuple[list[str], dict[str, list[str]], dict[str, str]]:
+    """The overrides every row shares, the per-policy auditor overrides, and the skipped rows (an LLM row
+    without configured members).  Configured LLM members are written into ``raw``'s committee."""
+    common = [f"run.batch_size={protocol.batch_size}", f"run.budget={protocol.budget}",
+              f"audit.max_inject={protocol.max_inject}", f"stop.decisive_ratio={protocol.decisive_ratio}",
+              *protocol.overrides]
+    skipped: dict[str, str] = {}
+    pov: dict[str, list[str]] = {}
+    for pol in protocol.policies:
+        if pol not in auditors:
+            raise UsageError(f"bench.{bench}.policies: unknown policy {pol!r}; choose from {list(auditors)}")
+        pov[pol] = [f"audit.auditor={auditors[pol]}"]
+        if pol == "llm":
+            why = llm_skip_reason(protocol.llm_members)
+            if why:
+                skipped[pol] = why
+            else:
+                raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
+    return common, pov, skipped
+
+
 def run_rows(raw: dict[str, Any], policy_overrides: dict[str, list[str]], seeds, progress: Callable[[str], None],
              metrics_fn: Callable[[list[dict], Any], dict[str, Any]], common: list[str],
              skipped: dict[str, str]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
@@ -177,21 +199,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     from ..noise import describe
     from ..config import load_config
     raw = load_example("ghost_optic", protocol.config)
-    common = [f"run.batch_size={protocol.batch_size}", f"run.budget={protocol.budget}",
-              f"audit.max_inject={protocol.max_inject}", f"stop.decisive_ratio={protocol.decisive_ratio}",
-              *protocol.overrides]
-    skipped: dict[str, str] = {}
-    pov: dict[str, list[str]] = {}
-    for pol in protocol.policies:
-        if pol not in AUDITORS:
-            raise UsageError(f"bench.ghost-optic.policies: unknown policy {pol!r}; choose from {list(AUDITORS)}")
-        pov[pol] = [f"audit.auditor={AUDITORS[pol]}"]
-        if pol == "llm":
-            why = llm_skip_reason(protocol.llm_members)
-            if why:
-                skipped[pol] = why
-            else:
-                raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
+    common, pov, skipped = policy_setup("ghost-optic", protocol, raw, AUDITORS)
     rows, traces = run_rows(raw, pov, seeds, progress, _metrics(protocol), common, skipped)
     ttd_over_successes(rows)
     cfg, _ = load_config(data=raw, overrides=common)

@@ -21,8 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
-from ..errors import UsageError
-from .ghost_optic import llm_skip_reason, load_example, plot_traces, run_rows
+from .ghost_optic import load_example, plot_traces, policy_setup, run_rows
 
 NAME = "trap"
 TRUE_MODEL = "M4"
@@ -56,21 +55,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     from ..config import load_config
     from ..noise import describe
     raw = load_example("trap", protocol.config)
-    common = [f"run.batch_size={protocol.batch_size}", f"run.budget={protocol.budget}",
-              f"audit.max_inject={protocol.max_inject}", f"stop.decisive_ratio={protocol.decisive_ratio}",
-              *protocol.overrides]
-    skipped: dict[str, str] = {}
-    pov: dict[str, list[str]] = {}
-    for pol in protocol.policies:
-        if pol not in AUDITORS:
-            raise UsageError(f"bench.trap.policies: unknown policy {pol!r}; choose from {list(AUDITORS)}")
-        pov[pol] = [f"audit.auditor={AUDITORS[pol]}"]
-        if pol == "llm":
-            why = llm_skip_reason(protocol.llm_members)
-            if why:
-                skipped[pol] = why
-            else:
-                raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
+    common, pov, skipped = policy_setup("trap", protocol, raw, AUDITORS)
 
     def in_pocket(H, E):
         return (np.abs(np.asarray(H) - protocol.pocket_h) <= protocol.pocket_tol) & \
