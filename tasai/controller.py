@@ -33,18 +33,22 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, get_args
 
 import numpy as np
 
 from .config import ExperimentConfig
 from .errors import RequestRefused, TasaiError, UsageError
 from .instrument import InstrumentDriver, Position
-from .models import AuditDecision, Measurement, MeasurementRequest, Provenance, RecentPoint, RunEvent
+from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
+                     RunEvent)
 from .plugins import Registry, call_factory as _call_factory, default_registry
 from .policy import Dataset, LoopContext, Proposal
 from .runlog import RunLog, read_records
 from .window import Cut, grid_candidates
+
+
+EVENT_TYPES = frozenset(get_args(EventType))
 
 
 @dataclass
@@ -101,7 +105,6 @@ class Controller:
         self.state = None
         self.last_mode: str | None = None
         self.last_reason: str | None = None
-        self.mode_run_len = 0
         self.points_since_loggp = 0
         self.frozen: dict[str, float] = {}
         self._closers: list[Callable[[], None]] = []
@@ -195,14 +198,14 @@ class Controller:
         return remote
 
     def _event(self, type_: str, data: dict[str, Any]) -> None:
-        ev = RunEvent(type=type_ if type_ in RunEvent.model_fields["type"].annotation.__args__ else "warning",
-                      seq=len(self.measurements), t=self.clock, data={"event": type_, **data} if type_ not in
-                      RunEvent.model_fields["type"].annotation.__args__ else data)
+        if type_ not in EVENT_TYPES:  # a plugin's own event kind is kept, as a warning naming it
+            type_, data = "warning", {"event": type_, **data}
+        ev = RunEvent(type=type_, seq=len(self.measurements), t=self.clock, data=data)
         rec = ev.model_dump(mode="json")
         self.events.append(rec)
         if self.log is not None and (not self._replaying or type_ == "run_resumed"):
             self.log.append("event", rec)
-        if getattr(self, "_publisher", None) is not None:
+        if self._publisher is not None:
             try:
                 self._publisher.publish(ev)
             except Exception:
@@ -215,7 +218,8 @@ class Controller:
         return LoopContext(cut=self.cut, data=self.data, instrument=self.model, position=self.position,
                            rng=self.rng, candidates=self.candidates, count_time=self.cfg.run.count_time,
                            batch=self.batch, budget_left=self.cfg.run.budget - len(self.measurements),
-                           inference=self.state, planned=list(planned or []))
+                           inference=self.state, planned=list(planned or []),
+                           options={"noise": self.cfg.instrument.noise})
 
     def _set_phase(self, phase: str) -> None:
         if self.phases and self.phases[-1]["phase"] == phase:
@@ -486,10 +490,6 @@ class Controller:
                                                policy=self.cfg.audit.auditor, menu_id=mid,
                                                auditor=decision.auditor,
                                                is_falsification_probe=it.is_falsification_probe))
-            if mode == self.last_mode:
-                self.mode_run_len += n
-            else:
-                self.mode_run_len = n
             self.last_mode, self.last_reason = mode, decision.reason
         rest = max(0, n - len(injected_props))
         props = list(injected_props)
