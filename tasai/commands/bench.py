@@ -6,7 +6,7 @@ import sys
 
 def register(sub) -> None:
     from ..bench import BENCHMARKS
-    p = sub.add_parser("bench", help="run a benchmark of ../shared/spec/benchmarks.md, paper numbers beside")
+    p = sub.add_parser("bench", help="run one of the paper's benchmarks, the paper's numbers beside")
     p.add_argument("name", choices=list(BENCHMARKS), metavar="NAME", help=", ".join(BENCHMARKS))
     p.add_argument("--seeds", default="0-4", help="seed list, e.g. 0-4 or 0,3 (default 0-4)")
     p.add_argument("--json", metavar="FILE", help="write the full result JSON")
