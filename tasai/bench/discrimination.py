@@ -32,6 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
+from .fm_scenario import FMScenario, noise_config, physics_chooser, run_policies
 
 NAME = "discrimination"
 
@@ -69,90 +70,46 @@ class Protocol(BaseModel):
     mcmc: bool = False
 
 
-class Scenario:
-    def __init__(self, proto: Protocol, seed: int, stream: int, registry):
-        from ..config import (InferenceConfig, InstrumentConfig, MotorConfig, NoiseConfig, ObservationConfig,
-                              TruthConfig, WindowConfig)
-        from ..inference import CandidateModel, InferenceEngine
-        from ..observation import ObservationModel
-        from ..policy import Dataset
-        from ..window import Cut, grid_candidates
-        self.proto = proto
-        self.reg = registry
-        self.rng = np.random.default_rng([seed, stream, 7])
-        self.obs_cfg = ObservationConfig(amplitude=proto.amplitude, background=proto.background,
-                                         temperature=proto.temperature, linewidth=proto.linewidth,
-                                         lineshape="lorentzian", resolution="none")
-        self.window = WindowConfig(origin=(0, 0, 0), direction=(1, 1, 0), h_min=proto.h_min, h_max=proto.h_max,
-                                   e_min=proto.e_min, e_max=proto.e_max, n_h=proto.n_h, n_e=proto.n_e)
-        self.noise = NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)
-        icfg = InstrumentConfig(kinematics="none", motors=MotorConfig(model="simple"), noise=self.noise,
-                                start=(0.0, 0.0, 0.0, 5.0),
-                                truth=TruthConfig(backend="analytic", model="fm_square", params=dict(proto.truth)))
-        self.driver = registry.get("instrument", "simulated_tas").factory(
-            icfg, observation=self.obs_cfg, seed=seed, registry=registry, window=self.window)
-        self.cut = Cut.from_config(self.window)
-        self.cands = grid_candidates(self.cut, proto.n_h, proto.n_e, self.driver.model)
-        fwd = registry.create("backend", "analytic", "fm_square")
-        obs = ObservationModel(fwd, self.obs_cfg)
-        S = proto.truth.get("S", 1.0)
-        pm = {"J1": 4.0, "J2": 0.0, "D": 0.1}
-        ps = {"J1": 2.0, "J2": 0.5, "D": 0.1}
-        b = {"J1": (2.0, 10.0), "J2": (-0.5, 2.0), "D": (0.0, 1.0)}
-        nn = CandidateModel(name="NN", obs=obs, free=["J1", "D"], bounds={k: b[k] for k in ("J1", "D")},
-                            fixed={"S": S, "J2": 0.0}, prior=0.5, nested_in=["J1J2"],
-                            prior_mean={k: pm[k] for k in ("J1", "D")}, prior_sigma={k: ps[k] for k in ("J1", "D")})
-        full = CandidateModel(name="J1J2", obs=obs, free=["J1", "J2", "D"], bounds=dict(b), fixed={"S": S},
-                              prior=0.5, prior_mean=dict(pm), prior_sigma=dict(ps))
-        self.truth_model = "J1J2"
-        self.engine = InferenceEngine([nn, full], InferenceConfig(mcmc=proto.mcmc), self.rng)
-        self.data = Dataset.empty()
-        self.state = None
-        self.trace: list[dict[str, Any]] = []
-        self.run_id = f"bench-{NAME}-{seed}-{stream}"
-        self._seq = 0
+class Scenario(FMScenario):
+    """One seeded run: the FM toy of :mod:`tasai.bench.fm_scenario` with the default simple motors and the
+    NN / J1J2 candidates (equal priors, started from their priors)."""
 
-    def _request(self, hkl, E, t, phase, policy):
-        from ..models import MeasurementRequest, Provenance
-        req = MeasurementRequest(id=f"{self.run_id}-{self._seq}", seq=self._seq, run_id=self.run_id,
-                                 h=float(hkl[0]), k=float(hkl[1]), l=float(hkl[2]), E=float(E), count_time=t,
-                                 provenance=Provenance(phase=phase, policy=policy))
-        self._seq += 1
-        return self.driver.measure(req)
+    def __init__(self, proto: Protocol, seed: int, stream: int, registry):
+        from ..config import InferenceConfig, MotorConfig
+        from ..inference import CandidateModel
+        S = proto.truth.get("S", 1.0)
+
+        def models(obs):
+            pm = {"J1": 4.0, "J2": 0.0, "D": 0.1}
+            ps = {"J1": 2.0, "J2": 0.5, "D": 0.1}
+            b = {"J1": (2.0, 10.0), "J2": (-0.5, 2.0), "D": (0.0, 1.0)}
+            nn = CandidateModel(name="NN", obs=obs, free=["J1", "D"], bounds={k: b[k] for k in ("J1", "D")},
+                                fixed={"S": S, "J2": 0.0}, prior=0.5, nested_in=["J1J2"],
+                                prior_mean={k: pm[k] for k in ("J1", "D")},
+                                prior_sigma={k: ps[k] for k in ("J1", "D")})
+            full = CandidateModel(name="J1J2", obs=obs, free=["J1", "J2", "D"], bounds=dict(b), fixed={"S": S},
+                                  prior=0.5, prior_mean=dict(pm), prior_sigma=dict(ps))
+            return [nn, full]
+        super().__init__(proto, seed, registry, rng_key=[seed, stream, 7], run_id=f"bench-{NAME}-{seed}-{stream}",
+                         motors=MotorConfig(model="simple"), start=(0.0, 0.0, 0.0, 5.0), models=models,
+                         inference=InferenceConfig(mcmc=proto.mcmc), log=None)
+        self.truth_model = "J1J2"
 
     def locate_branch(self, h: float) -> float:
         """Energy of the highest observed intensity in a model-free constant-H scan (discovery stand-in)."""
         p = self.proto
         Es = np.arange(p.e_min, p.e_max + 1e-9, p.locate_step)
         hkl = self.cut.hkl([h])[0]
-        I = [self._request(hkl, e, p.locate_time, "discovery", "locate").intensity for e in Es]
+        I = [self.request(hkl, e, p.locate_time, "discovery", "locate").intensity for e in Es]
         return float(Es[int(np.argmax(I))])
 
-    def nearest(self, H: float, E: float) -> int:
-        c = self.cands
-        dh = (self.proto.h_max - self.proto.h_min) / max(self.proto.n_h - 1, 1)
-        de = (self.proto.e_max - self.proto.e_min) / max(self.proto.n_e - 1, 1)
-        return int(np.argmin(((c.H - H) / dh) ** 2 + ((c.E - E) / de) ** 2))
-
     def measure(self, i: int, phase: str, policy: str, boundary: bool) -> None:
+        super().measure(i, phase, policy, boundary=boundary)
         c = self.cands
-        m = self._request(c.hkl[i], c.E[i], self.proto.count_time, phase, policy)
-        self.data.append(float(c.H[i]), (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, phase)
-        self.state = self.engine.update(self.data, np.zeros(len(self.data)), batch_boundary=boundary)
         st = self.state
         self.trace.append({"n": len(self.data), "H": float(c.H[i]), "E": float(c.E[i]), "leader": st.leader,
-                           "ratio": float(st.evidence_ratio), "ln_ratio": float(st.log_evidence_ratio), "p_true": float(st.posterior[self.truth_model]),
-                           "boundary": boundary})
-
-    def ctx(self):
-        from ..instrument import Position
-        from ..policy import LoopContext
-        p = self.driver.position()
-        return LoopContext(cut=self.cut, data=self.data, instrument=self.driver.model,
-                           position=Position(p.h, p.k, p.l, p.E), rng=self.rng, candidates=self.cands,
-                           count_time=self.proto.count_time, batch=len(self.data),
-                           budget_left=self.proto.budget - len(self.data), inference=self.state,
-                           options={"noise": self.noise})
+                           "ratio": float(st.evidence_ratio), "ln_ratio": float(st.log_evidence_ratio),
+                           "p_true": float(st.posterior[self.truth_model]), "boundary": boundary})
 
 
 def end_to_end_config(proto: Protocol, seed: int):
@@ -211,12 +168,8 @@ def run_policy(name: str, proto: Protocol, seed: int, registry, stream: int) -> 
         return run_end_to_end(proto, seed, registry)
     sc = Scenario(proto, seed, stream, registry)
     if name == "tasai":
-        pol = registry.create("refinement", "info_rate", gamma=proto.gamma)
-        seq = registry.create("sequencer", proto.sequencer)
-
-        def choose(n):
-            ctx = sc.ctx()
-            return [int(i) for i in seq.plan(ctx, pol.score(ctx, sc.cands), n)]
+        choose = physics_chooser(sc, registry.create("refinement", "info_rate", gamma=proto.gamma),
+                                 registry.create("sequencer", proto.sequencer))
     elif name == "random":
         def choose(n):
             return [int(i) for i in sc.rng.choice(len(sc.cands), size=n, replace=False)]
@@ -255,15 +208,8 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     from ..noise import describe
     from ..plugins import default_registry
     reg = default_registry()
-    runs, skipped = [], {}
-    for k, name in enumerate(protocol.policies):
-        for seed in seeds:
-            progress(f"{name} seed {seed}")
-            r = run_policy(name, protocol, seed, reg, stream=k)
-            if isinstance(r, str):
-                skipped[name] = r
-                break
-            runs.append(r)
+    runs, skipped = run_policies(protocol.policies, seeds, progress,
+                                 lambda name, seed, k: run_policy(name, protocol, seed, reg, stream=k))
     notes = [f"decisive = leader is J1J2 with evidence ratio >= {protocol.decisive_ratio:g}, checked at batch ends "
              f"(batch {protocol.batch_size}); count includes the {len(protocol.seed_h)} seeds; success = decisive "
              f"within {protocol.decisive_within}",
@@ -278,5 +224,4 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
 
 
 def NoiseConfig_for(proto):
-    from ..config import NoiseConfig
-    return NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)
+    return noise_config(proto)

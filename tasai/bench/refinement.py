@@ -36,6 +36,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
+from .fm_scenario import FMScenario, noise_config, physics_chooser, run_policies
 
 NAME = "refinement"
 
@@ -100,71 +101,31 @@ def omega_fm(p: dict[str, float], H: np.ndarray) -> np.ndarray:
     return 2 * S * (2 * p["J1"] * (1 - c) + 2 * p["J2"] * (1 - c * c)) + p["D"] * (2 * S - 1)
 
 
-class Scenario:
-    """One seeded run's instrument, candidates, engine and bookkeeping (shared by refinement and coverage)."""
+class Scenario(FMScenario):
+    """One seeded run of the refinement scenario (shared by refinement and coverage): the FM toy of
+    :mod:`tasai.bench.fm_scenario` with the simplified motors and the one-model (J1, J2, D) engine."""
 
     def __init__(self, proto: Protocol, seed: int, stream: int, registry, inference_overrides=None):
-        from ..config import (InferenceConfig, InstrumentConfig, MotorConfig, NoiseConfig, ObservationConfig,
-                              TruthConfig, WindowConfig)
-        from ..inference import CandidateModel, InferenceEngine
-        from ..observation import ObservationModel
-        from ..policy import Dataset
-        from ..window import Cut, grid_candidates
+        from ..config import InferenceConfig, MotorConfig
+        from ..inference import CandidateModel
 
-        self.proto = proto
-        self.reg = registry
-        self.rng = np.random.default_rng([seed, stream])
-        self.obs_cfg = ObservationConfig(amplitude=proto.amplitude, background=proto.background,
-                                         temperature=proto.temperature, linewidth=proto.linewidth,
-                                         lineshape="lorentzian", resolution="none")
-        self.window = WindowConfig(origin=(0, 0, 0), direction=(1, 1, 0), h_min=proto.h_min, h_max=proto.h_max,
-                                   e_min=proto.e_min, e_max=proto.e_max, n_h=proto.n_h, n_e=proto.n_e)
-        self.noise = NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)
-        icfg = InstrumentConfig(kinematics="none", motors=MotorConfig(model="simple", v_h=proto.v_h, v_e=proto.v_e,
-                                                                      overhead=proto.overhead),
-                                noise=self.noise, start=proto.start,
-                                truth=TruthConfig(backend="analytic", model="fm_square", params=dict(proto.truth)))
-        spec = registry.get("instrument", "simulated_tas")
-        self.driver = spec.factory(icfg, observation=self.obs_cfg, seed=seed, registry=registry, window=self.window)
-        self.cut = Cut.from_config(self.window)
-        self.cands = grid_candidates(self.cut, proto.n_h, proto.n_e, self.driver.model)
-        fwd = registry.create("backend", "analytic", "fm_square")
-        self.fwd = fwd
-        obs = ObservationModel(fwd, self.obs_cfg)
-        self.model = CandidateModel(name="fm", obs=obs, free=list(PARAMS), bounds=dict(proto.bounds),
-                                    fixed={"S": proto.truth.get("S", 1.0)}, prior_mean=dict(proto.prior_mean),
-                                    prior_sigma=dict(proto.prior_sigma))
-        icfg_inf = InferenceConfig(mcmc=proto.mcmc, **(inference_overrides or {}))
-        self.events: list[tuple[str, dict]] = []
-        self.engine = InferenceEngine([self.model], icfg_inf, self.rng, log=lambda t, d: self.events.append((t, d)))
-        self.data = Dataset.empty()
-        self.state = None
-        self.trace: list[dict[str, Any]] = []
-        self.run_id = f"bench-{NAME}-{seed}-{stream}"
-
-    # ------------------------------------------------------------------------------------------ loop
+        def models(obs):
+            return [CandidateModel(name="fm", obs=obs, free=list(PARAMS), bounds=dict(proto.bounds),
+                                   fixed={"S": proto.truth.get("S", 1.0)}, prior_mean=dict(proto.prior_mean),
+                                   prior_sigma=dict(proto.prior_sigma))]
+        super().__init__(proto, seed, registry, rng_key=[seed, stream], run_id=f"bench-{NAME}-{seed}-{stream}",
+                         motors=MotorConfig(model="simple", v_h=proto.v_h, v_e=proto.v_e, overhead=proto.overhead),
+                         start=proto.start, models=models,
+                         inference=InferenceConfig(mcmc=proto.mcmc, **(inference_overrides or {})))
+        self.model = self.models[0]
 
     def measure(self, i: int, phase: str, policy: str) -> None:
-        from ..models import MeasurementRequest, Provenance
-        c = self.cands
-        h, k, l = (float(x) for x in c.hkl[i])
-        req = MeasurementRequest(id=f"{self.run_id}-{len(self.data)}", seq=len(self.data), run_id=self.run_id,
-                                 h=h, k=k, l=l, E=float(c.E[i]), count_time=self.proto.count_time,
-                                 provenance=Provenance(phase=phase, policy=policy))
-        m = self.driver.measure(req)
-        self.data.append(float(c.H[i]), (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, phase)
-        self.state = self.engine.update(self.data, np.zeros(len(self.data)), batch_boundary=True)
+        m = super().measure(i, phase, policy, boundary=True)
         f = self.state.fits["fm"]
         err = np.array([f.values[p] - self.proto.truth[p] for p in PARAMS])
-        self.trace.append({"n": len(self.data), "t": self.driver.clock(), "H": float(c.H[i]), "E": float(c.E[i]),
-                           "rms": float(np.sqrt(np.mean(err ** 2))), "move": m.move_time,
-                           **{p: f.values[p] for p in PARAMS}})
-
-    def nearest(self, H: float, E: float) -> int:
-        c = self.cands
-        dh = (self.proto.h_max - self.proto.h_min) / max(self.proto.n_h - 1, 1)
-        de = (self.proto.e_max - self.proto.e_min) / max(self.proto.n_e - 1, 1)
-        return int(np.argmin(((c.H - H) / dh) ** 2 + ((c.E - E) / de) ** 2))
+        self.trace.append({"n": len(self.data), "t": self.driver.clock(), "H": float(self.cands.H[i]),
+                           "E": float(self.cands.E[i]), "rms": float(np.sqrt(np.mean(err ** 2))),
+                           "move": m.move_time, **{p: f.values[p] for p in PARAMS}})
 
     def seed_points(self) -> list[int]:
         pm = dict(self.proto.prior_mean, S=self.proto.truth.get("S", 1.0))
@@ -173,16 +134,6 @@ class Scenario:
             e = float(np.clip(omega_fm(pm, np.array([h]))[0] + de, self.proto.e_min, self.proto.e_max))
             out.append(self.nearest(h, e))
         return out
-
-    def ctx(self):
-        from ..instrument import Position
-        from ..policy import LoopContext
-        p = self.driver.position()
-        return LoopContext(cut=self.cut, data=self.data, instrument=self.driver.model,
-                           position=Position(p.h, p.k, p.l, p.E), rng=self.rng, candidates=self.cands,
-                           count_time=self.proto.count_time, batch=len(self.data),
-                           budget_left=self.proto.budget - len(self.data), inference=self.state,
-                           options={"noise": self.noise})
 
     def omega_fit(self, H) -> np.ndarray:
         p = self.state.params("fm")
@@ -198,12 +149,7 @@ def _chooser(name: str, sc: Scenario, proto: Protocol):
             seq = reg.create("sequencer", proto.sequencer, **proto.sequencer_options)
         except Exception as exc:  # noqa: BLE001 - reported as a skipped row
             return f"skipped: sequencer {proto.sequencer!r} unavailable ({exc})"
-
-        def choose(n=1):
-            ctx = sc.ctx()
-            pool = pol.score(ctx, sc.cands)
-            return [int(i) for i in seq.plan(ctx, pool, n)]
-        return choose
+        return physics_chooser(sc, pol, seq)
     if name == "random":
         @_batched
         def choose():
@@ -274,15 +220,8 @@ def _registry():
 
 def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     reg = _registry()
-    runs, skipped = [], {}
-    for k, name in enumerate(protocol.policies):
-        for seed in seeds:
-            progress(f"{name} seed {seed}")
-            r = run_policy(name, protocol, seed, reg, stream=k)
-            if isinstance(r, str):
-                skipped[name] = r
-                break
-            runs.append(r)
+    runs, skipped = run_policies(protocol.policies, seeds, progress,
+                                 lambda name, seed, k: run_policy(name, protocol, seed, reg, stream=k))
     notes = [f"threshold RMS(J1,J2,D) <= {protocol.threshold} meV; budget {protocol.budget} incl. "
              f"{len(protocol.seed_h)} prior-triplet seeds; batch size 1 for every policy; same candidate grid "
              f"({protocol.n_h}x{protocol.n_e}) and inference engine for every policy",
@@ -305,8 +244,7 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
 
 
 def _noise(proto):
-    from ..config import NoiseConfig
-    return NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)
+    return noise_config(proto)
 
 
 def _median(vals):
