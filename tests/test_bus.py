@@ -507,6 +507,7 @@ def test_watch_command_shows_posterior_measurements_and_ends_at_run_finished(hub
     assert "event run_started" in out and "phase=physics" in out
     assert "measured #0 (0.500, 0.000, 0.000) E=10.00" in out
     assert "leader=M4" in out and "event run_finished" in out
+    assert "posterior M4=0.75 M1=0.25" in out                  # the plain line carries the posterior too
     from tasai.commands.watch import WatchState
     from tasai.models import RunEvent
     st = WatchState("r1")

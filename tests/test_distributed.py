@@ -4,16 +4,24 @@
   is identical to an uninterrupted embedded one (the restarted host gets the planner's view and the
   simulated instrument's noise comes from (seed, seq));
 * the ``tasai instrument serve`` command: READY line, clean exit on SIGTERM and on stdin EOF;
-* the three-process pilot (instrument, auditor, planner) matches the embedded run with the same seed.
+* the three-process pilot (instrument, auditor, planner) matches the embedded run with the same seed, and a
+  ``tasai watch --plain`` attached to the hub shows the phases, batches, posterior/leader and measurements;
+* kill -9 of the auditor host mid-run and restart: the decisions while it is dead are the planner's
+  deterministic fallback (recorded ``fallback=True``), the restarted host decides the rest, every
+  measurement is logged exactly once and the measurements equal the embedded run.
+
+The short pilot (budget 40, shortened discovery) keeps the default suite fast; the full pilot is ``slow``.
 """
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -291,40 +299,182 @@ def _run_cli(args, cwd, env=None, timeout=300):
                           env=e, stdin=subprocess.DEVNULL)
 
 
-def _measurements(folder: Path) -> list[dict]:
-    from tasai.runlog import read_records
-    return [r["data"] for r in read_records(folder) if r["kind"] == "measurement"]
-
-
-SHORT = ["run.budget=30", "discovery.grid_points=10", "discovery.max_points=15", "discovery.min_active=3",
+SHORT = ["run.budget=40", "discovery.grid_points=10", "discovery.max_points=15", "discovery.min_active=3",
          "run.batch_size=5", "audit.auditor=\"max_disagreement\""]
+SHORT_BUDGET = 40
+FULL = ["audit.auditor=\"max_disagreement\""]     # the pilot as shipped (budget 90), with a deterministic auditor
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(600)
-def test_three_processes_short_pilot_matches_embedded(procs, tcp_endpoint, tmp_path):
-    pytest.importorskip("tasai.controller")
+def _sets(overrides: list[str]) -> list[str]:
+    return [a for s in overrides for a in ("--set", s)]
+
+
+def _records(folder: Path, kind: str) -> list[dict]:
+    from tasai.runlog import read_records
+    return [r["data"] for r in read_records(folder) if r["kind"] == kind]
+
+
+@pytest.fixture(scope="module")
+def embedded_run(tmp_path_factory):
+    """``embedded_run(overrides)`` -> the folder of the embedded (one-process) run, made once per module."""
+    made: dict[tuple[str, ...], Path] = {}
+
+    def get(overrides: list[str]) -> Path:
+        key = tuple(overrides)
+        if key not in made:
+            out = tmp_path_factory.mktemp("embedded") / "run"
+            r = _run_cli(["run", str(PILOT), "--out", str(out), "-q", *_sets(overrides)], cwd=out.parent)
+            assert r.returncode == 0, r.stderr[-3000:]
+            made[key] = out
+        return made[key]
+    return get
+
+
+def _stats_line(p) -> dict:
+    """The JSON stats line a host prints on stderr at a clean exit (stdin EOF)."""
+    p.stdin.close()
+    assert p.wait(15) == 0
+    return json.loads(p.stderr.read().strip().splitlines()[-1])
+
+
+def _check_exactly_once(meas: list[dict], budget: int) -> None:
+    assert len(meas) == budget
+    assert [m["seq"] for m in meas] == list(range(budget))
+    assert len({m["request_id"] for m in meas}) == budget
+
+
+def _three_process_pilot(procs, tcp_endpoint, tmp_path, embedded_run, overrides: list[str], budget: int) -> None:
     shm0 = _shm()
-    sets = [a for s in SHORT for a in ("--set", s)]
-    emb = _run_cli(["run", str(PILOT), "--out", str(tmp_path / "emb"), "-q", *sets], cwd=tmp_path)
-    assert emb.returncode == 0, emb.stderr[-3000:]
+    ref = embedded_run(overrides)
+    sets = _sets(overrides)
     run_id = "pilot-s0"
     inst = procs.start([PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", tcp_endpoint, *sets])
     assert f"run={run_id}" in procs.read_ready(inst)
     aud = procs.start([PY, "-m", "tasai", "auditor", "serve", str(PILOT), "--connect", tcp_endpoint, *sets])
     assert "READY auditor" in procs.read_ready(aud)
+    watch = procs.start([PY, "-m", "tasai", "watch", "--connect", tcp_endpoint, "--run-id", run_id, "--plain",
+                         "--timeout", "20"])
+    assert procs.read_ready(watch, marker="WATCHING").startswith(f"WATCHING run={run_id}")
     dist = _run_cli(["run", str(PILOT), "--out", str(tmp_path / "dist"), "-q", "--connect", tcp_endpoint, *sets],
                     cwd=tmp_path)
     assert dist.returncode == 0, dist.stderr[-3000:]
-    a, b = _measurements(tmp_path / "emb"), _measurements(tmp_path / "dist")
-    assert len(a) == 30 and a == b
-    for p in (inst, aud):
-        p.stdin.close()
-        assert p.wait(10) == 0
-    inst_stats = json.loads(inst.stderr.read().strip().splitlines()[-1])
-    assert inst_stats["counted"] == 30
-    aud_stats = json.loads(aud.stderr.read().strip().splitlines()[-1])
-    controller_src = (ROOT / "tasai" / "controller.py").read_text()
-    if "connect_auditor" in controller_src:
-        assert aud_stats["decisions"] > 0
+    a, b = _records(ref, "measurement"), _records(tmp_path / "dist", "measurement")
+    _check_exactly_once(b, budget)
+    assert a == b                                       # the same result as the embedded run, seed for seed
+    audits = _records(tmp_path / "dist", "audit")
+    assert audits and not any(r["decision"]["fallback"] for r in audits)     # every decision came from the host
+    assert [r["decision"] for r in audits] == [r["decision"] for r in _records(ref, "audit")]
+    inst_stats, aud_stats = _stats_line(inst), _stats_line(aud)
+    assert inst_stats["counted"] == budget
+    assert aud_stats["decisions"] == len(audits)
+    # the operator's view: phases, batches with posterior and leader, the measurements as they arrive
+    out, err = watch.communicate(timeout=30)
+    assert watch.returncode == 0, err[-2000:]
+    lines = out.splitlines()
+    planned = [ln for ln in lines if ln.startswith("event batch_planned")]
+    last = [e for e in _records(tmp_path / "dist", "event") if e["type"] == "batch_planned"][-1]["data"]
+    assert planned and f"leader={last['leader']}" in planned[-1] and "posterior " + last["leader"] in planned[-1]
+    assert f"batch={last['batch']}" in planned[-1]
+    assert any(ln.startswith("event phase_changed") and "phase=physics" in ln for ln in lines)
+    assert sum(ln.startswith("measured #") for ln in lines) == budget
+    assert any(ln.startswith(f"measured #{budget - 1} ") for ln in lines)
+    assert any(ln.startswith("event run_finished") for ln in lines)
+    assert _shm() - shm0 == set()
+
+
+@pytest.mark.timeout(180)
+def test_three_processes_short_pilot_matches_embedded_and_watch_sees_it(procs, tcp_endpoint, tmp_path,
+                                                                        embedded_run):
+    _three_process_pilot(procs, tcp_endpoint, tmp_path, embedded_run, SHORT, SHORT_BUDGET)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_three_processes_full_pilot_matches_embedded(procs, tcp_endpoint, tmp_path, embedded_run):
+    _three_process_pilot(procs, tcp_endpoint, tmp_path, embedded_run, FULL, 90)
+
+
+@pytest.mark.timeout(180)
+def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(procs, tcp_endpoint, tmp_path,
+                                                                           embedded_run):
+    from tasai.bus import Bus, Watcher
+    from tasai.commands.watch import WatchState
+    shm0 = _shm()
+    ref = embedded_run(SHORT)
+    sets = _sets(SHORT)
+    run_id = "pilot-s0"
+    inst = procs.start([PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", tcp_endpoint, *sets])
+    procs.read_ready(inst)
+    aud_cmd = [PY, "-m", "tasai", "auditor", "serve", str(PILOT), "--connect", tcp_endpoint, *sets]
+    first = procs.start(aud_cmd)
+    procs.read_ready(first)
+    seen: list[tuple[str, dict]] = []       # (stage when the test received it, audit event data)
+    second = None
+    with Bus(BusConfig(timeout=10.0), run_id, connect=[tcp_endpoint]) as wbus:
+        w = Watcher(wbus)
+        out_dir = tmp_path / "dist"
+        with open(tmp_path / "planner.out", "w") as fo, open(tmp_path / "planner.err", "w") as fe:
+            planner = subprocess.Popen([PY, "-m", "tasai", "run", str(PILOT), "--out", str(out_dir), "-q",
+                                        "--connect", tcp_endpoint, *sets], cwd=tmp_path, stdin=subprocess.DEVNULL,
+                                       stdout=fo, stderr=fe,
+                                       env=dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1"))
+        procs.items.append(planner)              # killed at teardown if the test fails
+        stage = "alive"
+        view = WatchState(run_id)
+        deadline = time.monotonic() + 150
+        finished = False
+        while not finished and time.monotonic() < deadline:
+            item = w.get(0.2)
+            if item is None:
+                if planner.poll() is not None and w.queue.empty():
+                    break
+                continue
+            view.update(*item)                             # the terminal view of `tasai watch`
+            kind, obj = item
+            if kind != "event":
+                continue
+            if obj.type == "run_finished":
+                finished = True
+            if obj.type != "audit":
+                continue
+            seen.append((stage, obj.data))
+            if stage == "alive" and not obj.data["fallback"]:
+                first.send_signal(signal.SIGKILL)          # kill -9 the auditor host mid-run
+                first.wait(10)
+                stage = "dead"
+            elif stage == "dead" and obj.data["fallback"]:
+                second = procs.start(aud_cmd)              # restart it once the planner has fallen back
+                procs.read_ready(second)
+                stage = "restarted"
+        rc = planner.wait(60)
+    assert rc == 0, (tmp_path / "planner.err").read_text()[-3000:]
+    assert first.returncode == -signal.SIGKILL
+    assert second is not None, f"the planner never fell back after the kill: {seen}"
+    # the planner's log: every measurement exactly once, and the same measurements as the embedded run
+    meas = _records(out_dir, "measurement")
+    _check_exactly_once(meas, SHORT_BUDGET)
+    assert len({r["id"] for r in _records(out_dir, "request")}) == SHORT_BUDGET
+    assert meas == _records(ref, "measurement")
+    # the audit records: remote decisions, then the fallback while the host was dead, then the new host
+    audits = _records(out_dir, "audit")
+    flags = "".join("F" if r["decision"]["fallback"] else "R" for r in audits)
+    assert re.fullmatch(r"R+F+R+", flags), flags
+    for r in audits:
+        if r["decision"]["fallback"]:
+            assert r["decision"]["fallback_reason"].startswith("remote auditor: "), r["decision"]
+    # the fallback is the same deterministic rule: the decisions are those of the embedded run
+    strip = {"fallback": False, "fallback_reason": None}
+    assert [{**r["decision"], **strip} for r in audits] == [r["decision"] for r in _records(ref, "audit")]
+    # what the operator saw over the bus agrees with the log (BLOCK delivery: no audit event lost)
+    assert [(d["batch"], d["fallback"]) for _, d in seen] == [(r["batch"], r["decision"]["fallback"]) for r in audits]
+    # the operator's terminal view at the end: phase, batch, posterior with the leader, latest measurements
+    last = [e for e in _records(out_dir, "event") if e["type"] == "batch_planned"][-1]["data"]
+    screen = view.render()
+    assert f"phase physics   batch {last['batch']}   measurements {SHORT_BUDGET}/{SHORT_BUDGET}" in screen, screen
+    assert f"posterior  {last['leader']}=" in screen and f"leader {last['leader']}" in screen, screen
+    assert f"  #{SHORT_BUDGET - 1:<4} H,K,L=" in screen and "planner:" in screen, screen
+    # the restarted host decided exactly the trailing remote decisions; the instrument counted each point once
+    trailing = len(flags) - flags.rindex("F") - 1
+    assert _stats_line(second)["decisions"] == trailing
+    assert _stats_line(inst)["counted"] == SHORT_BUDGET
     assert _shm() - shm0 == set()

@@ -94,6 +94,12 @@ class WatchState:
         if ev.type == "run_finished":
             self.finished = True
         brief = ", ".join(f"{k}={_fmt_num(v)}" for k, v in d.items() if not isinstance(v, (dict, list)))[:160]
+        post = d.get("posterior")
+        if isinstance(post, dict) and post:
+            top = sorted(((str(k), v) for k, v in post.items() if isinstance(v, (int, float))), key=lambda kv: -kv[1])
+            brief = (brief + "; " if brief else "") + "posterior " + " ".join(f"{k}={v:.3g}" for k, v in top[:4])
+        if isinstance(d.get("injected"), list) and d["injected"]:
+            brief += f"; injected {len(d['injected'])}"
         return f"event {ev.type} at seq {ev.seq} t={ev.t:.0f}s" + (f": {brief}" if brief else "")
 
     def render(self) -> str:
