@@ -89,7 +89,7 @@ def test_blind_benchmark_small_run():
     out = run(p, [0, 1], lambda m: None)
     s = summarise(out)
     assert set(s) >= {"weak_signal/grid", "weak_signal/random", "weak_signal/physics", "pyspinw_single/grid"}
-    assert s["weak_signal/physics"]["skipped"].startswith("skipped:")
+    assert s["pyspinw_single/physics"]["skipped"].startswith("skipped:")  # no PySpinW candidates configured
     for r in out.runs:
         assert r["n_measurements"] == 20 and [k for k, _ in r["errors"]] == [5, 10, 15, 20]
         assert (r["measurements_to_threshold"] is not None) == r["success"]

@@ -30,21 +30,40 @@ Methods
 -------
 ``METHODS`` maps a name to ``fn(scenario, seed, rng, budget) -> list[(H, E, I, sigma)]`` (a
 :class:`Trace`, a list that also carries the per-suggestion planner times).  grid, random and
-enhanced Log-GP are the discovery plugins of this package; physics-only and hybrid are added by the
-controller (rows are "skipped" until then).  Each run uses ``rng = numpy.random.default_rng(seed)`` for
-both the method and the noise.
+enhanced Log-GP are the discovery plugins of this package.  Each run uses ``rng =
+numpy.random.default_rng(seed)`` for both the method and the noise.
+
+``physics`` and ``hybrid`` run the real controller (:func:`tasai.controller.run_experiment`) with the
+benchmark's world behind the instrument interface (:class:`WorldDriver`: the same truth, the same noise
+from the same ``rng``; the config holds no truth), in batches of ``controller_batch`` (5) with 60 s counts:
+
+* candidates (``candidates = "own"``): the scenario's Hamiltonian class (``blind_*``), every parameter
+  (incl. amplitude and background) free over the broad bounds of :data:`CANDIDATE_PRIORS`, the same for
+  every scenario, fits started from the prior means and random draws - never the truth.  ``"family"`` uses
+  the three classes of :data:`FAMILY` at once (the posterior selects).  The physics-only column thus
+  knows the Hamiltonian class, as the reference's TAS-AI column did (it assumed a square-lattice FM);
+* ``physics``: ``physics_seeds`` (8) uninformed space-filling Halton seed points (snapped to the candidate
+  grid), discovery off (``grid_points = max_points = 0``), then info_rate + greedy to the budget;
+* ``hybrid``: the full loop - enhanced Log-GP coarse grid and active discovery, the automatic handoff
+  (background frozen at the discovery estimate), then info_rate + greedy to the budget.
+
+They are scored by the same scorer from their raw measurements (``final_error``).  ``model_error`` is an
+extra: the same error formula with the leader's fitted model map in place of the IDW estimate.  The
+PySpinW rows of these two columns are skipped (no PySpinW candidates are configured).
 """
 from __future__ import annotations
 
 import inspect
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..errors import MissingDependencyError
+from ..errors import MissingDependencyError, RequestRefused
+from ..instrument import InstrumentDriver, Position
+from ..models import Measurement, MeasurementRequest
 from ..scoring import BlindScorer
 from . import BenchOutput
 
@@ -112,6 +131,14 @@ class Protocol(BaseModel):
     batch_size: int = Field(default=1, ge=1, le=50, description="points per suggestion, the same for all methods")
     reference_n: int = Field(default=30, ge=2, le=500, description="reference grid n x n of the scorer")
     loggp_options: dict[str, Any] = Field(default_factory=dict, description="options of enhanced_loggp")
+    # physics-only and hybrid (the controller)
+    controller_batch: int = Field(default=5, ge=1, le=50, description="controller batch size (physics, hybrid)")
+    physics_seeds: int = Field(default=8, ge=0, le=100, description="physics-only: uninformed Halton seed points")
+    candidates: Literal["own", "family"] = Field(
+        default="own", description="controller candidates: the scenario's Hamiltonian class, or all of FAMILY")
+    controller_mcmc: bool = Field(default=False, description="inference.mcmc of the controller runs")
+    physics_set: list[str] = Field(default_factory=list, description="dotted overrides of the physics-only config")
+    hybrid_set: list[str] = Field(default_factory=list, description="dotted overrides of the hybrid config")
 
 
 # paper Table 1 (success, median measurements-to-threshold, *mean* final error) and Table S1 (ms)
@@ -270,6 +297,203 @@ def _plugin_method(name: str, options_fn: Callable[[Scenario, int], dict]):
     return method
 
 
+# --------------------------------------------------------------------------- physics-only and hybrid columns
+#: broad priors of the candidate parameters, the same for every scenario (chemical-scale guesses, never the
+#: truth: the truths are J = 5 (J1 = 5, J2 = 3), D = 0.1, Delta = 2, gamma = 0.5 / 0.1, A2 = 0.5, amplitude
+#: 1 / 0.1, background 0.01 / 0.05).  Fits start from the prior means and from draws over the bounds.
+CANDIDATE_PRIORS: dict[str, dict[str, float]] = {
+    "J": {"min": 0.5, "max": 15.0, "prior_mean": 3.0, "prior_sigma": 4.0},
+    "J1": {"min": 0.5, "max": 15.0, "prior_mean": 3.0, "prior_sigma": 4.0},
+    "J2": {"min": 0.5, "max": 15.0, "prior_mean": 2.0, "prior_sigma": 4.0},
+    "D": {"min": 0.0, "max": 5.0, "prior_mean": 0.5, "prior_sigma": 2.0},
+    "Delta": {"min": 0.0, "max": 10.0, "prior_mean": 1.0, "prior_sigma": 4.0},
+    "A2": {"min": 0.0, "max": 3.0, "prior_mean": 1.0, "prior_sigma": 1.0},
+    "gamma": {"min": 0.02, "max": 5.0, "prior_mean": 1.0, "prior_sigma": 2.0},
+    "amplitude": {"min": 0.001, "max": 20.0, "prior_mean": 0.5, "prior_sigma": 5.0},
+    "background": {"min": 0.0, "max": 1.0, "prior_mean": 0.1, "prior_sigma": 0.5},
+}
+#: the distinct Hamiltonian classes of the analytic scenarios (weak_signal and sharp_feature are the
+#: single-branch class with D = 0, which its bounds include)
+FAMILY = ("blind_single_branch", "blind_two_branches", "blind_gap_mode")
+
+
+def halton(n: int, skip: int = 1) -> np.ndarray:
+    """The first ``n`` points (after ``skip``) of the 2-D Halton sequence (bases 2 and 3) in [0, 1)^2."""
+    out = np.empty((n, 2))
+    for j, base in enumerate((2, 3)):
+        for i in range(n):
+            k, f, x = i + skip, 1.0, 0.0
+            while k > 0:
+                f /= base
+                x += f * (k % base)
+                k //= base
+            out[i, j] = x
+    return out
+
+
+def seed_points(world: World, n: int) -> list[tuple[float, float]]:
+    """``n`` uninformed space-filling (H, E) seed points over the window (Halton, no knowledge of the truth),
+    each snapped to the nearest reachable candidate."""
+    if n <= 0:
+        return []
+    u = halton(n)
+    (h0, h1), (e0, e1) = world.scenario.h_range, world.scenario.e_range
+    c = world.candidates
+    out: list[tuple[float, float]] = []
+    for a, b in u:
+        H, E = h0 + a * (h1 - h0), e0 + b * (e1 - e0)
+        d2 = ((c.H - H) / max(h1 - h0, 1e-12)) ** 2 + ((c.E - E) / (e1 - e0)) ** 2
+        i = int(np.argmin(d2))
+        out.append((float(c.H[i]), float(c.E[i])))
+    return list(dict.fromkeys(out))
+
+
+def candidate_models(world: World, which: str) -> list[dict[str, Any]]:
+    """Candidate model tables: ``own`` = the scenario's Hamiltonian class only (its parameters unknown, free
+    over the broad :data:`CANDIDATE_PRIORS`), ``family`` = every class of :data:`FAMILY` with equal priors."""
+    names = [world.scenario.model] if which == "own" else list(FAMILY)
+    out = []
+    for name in names:
+        fm = _registry().create("backend", "analytic", name)
+        params = {k: dict(CANDIDATE_PRIORS[k]) for k in (*fm.param_names, "amplitude", "background")}
+        out.append({"name": name.removeprefix("blind_"), "backend": "analytic", "model": name, "prior": 1.0,
+                    "params": params, "frozen_after_discovery": ["background"]})
+    return out
+
+
+def controller_config(world: World, method: str, seed: int, budget: int, protocol: Protocol):
+    """The experiment config of a physics-only or hybrid run on ``world`` (no truth in it: the instrument is
+    the benchmark's :class:`WorldDriver`)."""
+    from ..config import apply_overrides, validate_config
+    sc = world.scenario
+    raw: dict[str, Any] = {
+        "run": {"name": f"blind-{sc.name}-{method}", "seed": seed, "budget": budget,
+                "batch_size": protocol.controller_batch, "count_time": 60.0},
+        "window": {"origin": [float(x) for x in world.cut.origin], "direction": [1.0, 0.0, 0.0],
+                   "h_min": sc.h_range[0], "h_max": sc.h_range[1], "e_min": sc.e_range[0], "e_max": sc.e_range[1],
+                   "n_h": protocol.n_h, "n_e": protocol.n_e},
+        "observation": {"resolution": "none", "lineshape": "lorentzian"},
+        # the planner's noise model = the benchmark's: Poisson, 100 counts/s per unit x 60 s = 6000 per unit
+        "instrument": {"kinematics": "none", "start": [0.0, 0.0, 0.0, 5.0],
+                       "noise": {"kind": "poisson", "counts_per_unit": COUNTS_PER_UNIT / 60.0, "systematic": 0.0}},
+        "models": candidate_models(world, protocol.candidates),
+        "refinement": {"policy": "info_rate"},
+        "sequencer": {"name": "greedy"},
+        "inference": {"mcmc": protocol.controller_mcmc},
+    }
+    if method == "physics":
+        raw["discovery"] = {"grid_points": 0, "max_points": 0}
+        raw["seeds"] = [list(p) for p in seed_points(world, protocol.physics_seeds)]
+        raw = apply_overrides(raw, protocol.physics_set)
+    elif method == "hybrid":
+        raw["discovery"] = {"policy": "enhanced_loggp", "handoff": "auto", "options": dict(protocol.loggp_options)}
+        raw = apply_overrides(raw, protocol.hybrid_set)
+    else:
+        raise ValueError(f"unknown controller method {method!r}")
+    return validate_config(raw), raw
+
+
+class WorldDriver(InstrumentDriver):
+    """The benchmark's world behind the controller's instrument interface: the same truth and the same
+    noise (:meth:`World.measure`, from the run's ``rng``) as every other column; the virtual clock uses the
+    scenario instrument's motor model.  It also records when each request arrived and returned, so the
+    planner's time per batch can be told from the (instantaneous) simulated counting."""
+    name = "blind_world"
+
+    def __init__(self, world: World, rng: np.random.Generator):
+        self.world, self.rng = world, rng
+        self.model = world.instrument
+        self._pos = Position(0.0, 0.0, 0.0, 5.0)
+        self._clock = 0.0
+        self._done: dict[str, Measurement] = {}
+        self.stamps: list[tuple[int, float, float]] = []   # (batch, arrived, returned) perf_counter seconds
+
+    def measure(self, request: MeasurementRequest) -> Measurement:
+        t_in = time.perf_counter()
+        req = request
+        if req.id in self._done:
+            return self._done[req.id]
+        if req.count_time is None or abs(req.count_time - 60.0) > 1e-9:
+            raise RequestRefused(f"blind benchmark counts 60 s per point (got count_time={req.count_time})", req.id)
+        hkl = np.array([[req.h, req.k, req.l]], float)
+        H = float(self.world.cut.H_of(hkl)[0])
+        (h0, h1), (e0, e1) = self.world.scenario.h_range, self.world.scenario.e_range
+        if not (h0 - 1e-9 <= H <= h1 + 1e-9 and e0 - 1e-9 <= req.E <= e1 + 1e-9):
+            raise RequestRefused(f"H={H:.4g}, E={req.E:.4g} outside the scenario window", req.id)
+        if not self.model.reachable(hkl, np.array([req.E])).ok[0]:
+            raise RequestRefused("point not reachable", req.id)
+        move = float(self.model.move_time(self._pos, hkl, np.array([req.E]))[0])
+        I, s = self.world.measure(H, float(req.E), self.rng)
+        start = self._clock
+        self._clock = start + move + 60.0
+        self._pos = Position(req.h, req.k, req.l, float(req.E))
+        m = Measurement(request_id=req.id, seq=req.seq, run_id=req.run_id, h=req.h, k=req.k, l=req.l, E=req.E,
+                        counts=float(round(I * COUNTS_PER_UNIT)), count_time=60.0, intensity=I, sigma=s,
+                        move_time=move, started_at=start, finished_at=self._clock, instrument=self.name,
+                        provenance=req.provenance)
+        self._done[req.id] = m
+        self.stamps.append((req.provenance.batch, t_in, time.perf_counter()))
+        return m
+
+    def position(self) -> Position:
+        return Position(self._pos.h, self._pos.k, self._pos.l, self._pos.E)
+
+    def clock(self) -> float:
+        return self._clock
+
+    def planner_ms(self) -> list[float]:
+        """Planner time of each batch after the first (ms): the gaps between a request's return and the next
+        request's arrival, summed per batch (inference update + scoring + sequencing).  The first batch's
+        gap would include building the controller, so it is left out."""
+        out: dict[int, float] = {}
+        for (b0, _, r0), (b1, a1, _) in zip(self.stamps, self.stamps[1:]):
+            out[b1] = out.get(b1, 0.0) + 1e3 * (a1 - r0)
+        return [v for k, v in sorted(out.items()) if k != (self.stamps[0][0] if self.stamps else None)]
+
+
+def model_error(world: World, cfg, summary: dict[str, Any], protocol: Protocol) -> float | None:
+    """The scorer's error formula with the leader's *fitted model map* in place of the inverse-distance
+    estimate from the raw data: err = sum |I_fit - I| I / sum I^2 on the same reference grid.  An extra metric
+    (the physics columns reconstruct the map through their model); ``final_error`` is the common one."""
+    from ..inference import build_candidates
+    from ..scoring import reference_grid
+    lead = summary.get("leader")
+    if lead is None:
+        return None
+    cand = next(c for c in build_candidates(cfg, _registry()) if c.name == lead)
+    p = dict(cand.fixed)
+    p.update(summary.get("frozen") or {})
+    p.update({k: v["value"] for k, v in summary["models"][lead]["params"].items()})
+    Hr, Er = reference_grid(world.scenario.h_range, world.scenario.e_range, protocol.reference_n)
+    est = np.maximum(np.asarray(cand.obs.intensity(p, world.cut.hkl(Hr), Er), float).reshape(-1), 0.0)
+    tru = np.maximum(np.asarray(world.truth(Hr, Er), float).reshape(-1), 0.0)
+    return float(np.sum(np.abs(est - tru) * tru) / (np.sum(tru * tru) + 1e-12))
+
+
+def _controller_method(method: str):
+    def fn(scenario: str, seed: int, rng: np.random.Generator, budget: int, *, world: World | None = None,
+           protocol: Protocol | None = None) -> Trace:
+        from ..controller import run_experiment
+        protocol = protocol or Protocol()
+        world = world or make_world(scenario, protocol)
+        cfg, _ = controller_config(world, method, seed, budget, protocol)
+        drv = WorldDriver(world, rng)
+        res = run_experiment(cfg, instrument=drv)
+        trace = Trace()
+        for m in res.measurements:
+            H = float(world.cut.H_of(np.array([[m.h, m.k, m.l]]))[0])
+            trace.append((H, float(m.E), float(m.intensity), float(m.sigma)))
+        trace.suggest_ms = drv.planner_ms()
+        trace.summary = res.summary
+        trace.model_error = model_error(world, cfg, res.summary, protocol)
+        return trace
+    fn.__name__ = f"method_{method}"
+    fn.unsupported = lambda sc: (None if sc in SCENARIOS else
+                                 "skipped: the physics-only and hybrid columns are implemented for the analytic "
+                                 "scenarios only (their candidates are the analytic blind family; PySpinW "
+                                 "candidates were not run)")
+    return fn
+
 #: method name -> fn(scenario, seed, rng, budget) -> Trace of (H, E, I, sigma)
 METHODS: dict[str, Callable[..., Trace]] = {
     # grid sized to the budget: round(sqrt(N))^2 nodes (17 x 17 = 289 at N = 300, as the reference)
@@ -279,17 +503,21 @@ METHODS: dict[str, Callable[..., Trace]] = {
     # not in the paper's Table 1; an ablation (--set methods='["loggp"]'): the same GP without safeguards
     "loggp": _plugin_method("loggp", lambda sc, budget, p: {}),
 }
-#: methods registered elsewhere (the controller), with the reason they are not here yet
-UNAVAILABLE: dict[str, str] = {
-    "physics": "physics-only TAS-AI runs through the controller (not registered in blind.METHODS yet)",
-    "hybrid": "the hybrid loop runs through the controller (not registered in blind.METHODS yet)",
-}
+#: methods that cannot run here, with the reason (a plugin may register them with :func:`register_method`)
+UNAVAILABLE: dict[str, str] = {}
 
 
 def register_method(name: str, fn: Callable[..., Trace]) -> None:
-    """Add a method (e.g. the controller's physics-only and hybrid loops)."""
+    """Add a method ``fn(scenario, seed, rng, budget, *, world=..., batch=..., protocol=...)`` (the keyword
+    arguments are passed when ``fn`` accepts them).  ``fn.unsupported(scenario)``, if present, returns the
+    "skipped: ..." reason for scenarios it cannot run, else None."""
     METHODS[name] = fn
     UNAVAILABLE.pop(name, None)
+
+
+# the controller's columns (paper Table 1 "TAS-AI (physics)" and the hybrid as an extra column)
+register_method("physics", _controller_method("physics"))
+register_method("hybrid", _controller_method("hybrid"))
 
 
 def score_trace(world: World, trace: Trace, protocol: Protocol) -> dict[str, Any]:
@@ -322,6 +550,13 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
         "broadening from the 3x3x6 A lattice of the spectrum, 40-40-40-40' collimation, real fixed-Ef kinematics, "
         "cut Q=(1+H,0,0), H in [0,0.5], E in [1,20] meV (the reference's window and normalisation are not "
         "recorded; these rows are not comparable number-for-number)",
+        f"physics / hybrid: tasai.controller.run_experiment on the same truth and noise (WorldDriver), batches of "
+        f"{protocol.controller_batch}, 60 s counts, candidates '{protocol.candidates}' (broad priors, never the "
+        f"truth), info_rate + greedy; physics = {protocol.physics_seeds} uninformed Halton seed points then "
+        "physics (discovery off); hybrid = enhanced_loggp grid + active discovery, automatic handoff, then "
+        "physics; ms_per_suggestion of these columns is the planner time per batch (inference update + "
+        "scoring + sequencing); model_error = the same error formula with the leader's fitted map in place "
+        "of the IDW estimate (extra, not in the paper)",
     ]
     for sc in protocol.scenarios:
         if sc not in SCENARIOS and sc not in SPINW_SCENARIOS:
@@ -335,6 +570,10 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                 skipped[f"{sc}/{m}"] = f"skipped: {exc}"
             continue
         for m in protocol.methods:
+            why = getattr(METHODS.get(m), "unsupported", lambda _sc: None)(sc)
+            if why:
+                skipped[f"{sc}/{m}"] = why
+                continue
             if m not in METHODS:
                 if m in UNAVAILABLE:
                     skipped[f"{sc}/{m}"] = f"skipped: {UNAVAILABLE[m]}"
@@ -347,17 +586,28 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                 t0 = time.perf_counter()
                 fn = METHODS[m]
                 kw = inspect.signature(fn).parameters
-                extra = {k: v for k, v in (("world", world), ("batch", protocol.batch_size)) if k in kw}
+                extra = {k: v for k, v in (("world", world), ("batch", protocol.batch_size), ("protocol", protocol))
+                         if k in kw}
                 trace = fn(sc, seed, rng, protocol.budget, **extra)
                 row = {"policy": f"{sc}/{m}", "scenario": sc, "method": m, "seed": seed}
                 row.update(score_trace(world, trace, protocol))
+                row["wall_s"] = round(time.perf_counter() - t0, 3)
+                if getattr(trace, "model_error", None) is not None:
+                    row["model_error"] = trace.model_error
+                summ = getattr(trace, "summary", None)
+                if summ is not None:  # controller runs: phases and the inference at the end
+                    row["phase_counts"] = summ.get("phase_counts")
+                    row["leader"] = summ.get("leader")
+                    lead = (summ.get("models") or {}).get(summ.get("leader")) or {}
+                    row["leader_params"] = {k: v["value"] for k, v in (lead.get("params") or {}).items()}
                 runs.append(row)
                 progress(f"{sc}/{m} seed {seed}: final error {row['final_error']:.3f}, to threshold "
                          f"{row['measurements_to_threshold']}, {row['ms_per_suggestion']:.2f} ms/suggestion, "
                          f"{time.perf_counter() - t0:.1f} s")
     return BenchOutput(runs=runs, noise_model="poisson: counts ~ Poisson(6000 I); I = counts/6000; sigma = "
                                               "sqrt(max(counts,1))/6000; no systematic floor",
-                       metrics=["measurements_to_threshold", "final_error", "ms_per_suggestion"],
+                       metrics=["measurements_to_threshold", "final_error", "ms_per_suggestion", "model_error",
+                                "wall_s"],
                        skipped=skipped, notes=notes)
 
 

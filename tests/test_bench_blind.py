@@ -1,0 +1,122 @@
+"""The blind benchmark's controller columns (physics-only and hybrid) on tiny budgets."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tasai.bench.blind import (CANDIDATE_PRIORS, METHODS, SCENARIOS, Protocol, controller_config, make_world,
+                               score_trace, seed_points)
+
+SMALL = dict(n_h=21, n_e=21)
+
+
+def _run(method, scenario, seed, protocol):
+    world = make_world(scenario, protocol)
+    trace = METHODS[method](scenario, seed, np.random.default_rng(seed), protocol.budget, world=world,
+                            protocol=protocol)
+    return world, trace
+
+
+def _on_grid(world, trace):
+    c = world.candidates
+    for H, E, _, _ in trace:
+        assert np.min(np.abs(c.H - H) + np.abs(c.E - E)) < 1e-9, (H, E)
+
+
+def test_configs_hold_no_truth():
+    p = Protocol()
+    for name, sc in SCENARIOS.items():
+        world = make_world(name, Protocol(**SMALL))
+        for method in ("physics", "hybrid"):
+            cfg, raw = controller_config(world, method, 0, 300, p)
+            assert "truth" not in raw and cfg.instrument.truth is None
+            dump = json.dumps(raw)
+            assert "truth" not in dump
+            for m in cfg.models:
+                assert m.backend == "analytic" and m.model.startswith("blind_")
+                for k, pc in m.params.items():
+                    assert not pc.fixed and (pc.min, pc.max) == (CANDIDATE_PRIORS[k]["min"], CANDIDATE_PRIORS[k]["max"])
+                    truth = {**sc.params, "amplitude": sc.amplitude, "background": sc.background}.get(k)
+                    if truth is not None:  # broad bounds around, never a start at, the truth
+                        assert pc.prior_mean != truth and pc.min < truth < pc.max
+                        assert pc.max - pc.min >= 2 * abs(truth)
+        # physics seeds are the same space-filling set for every scenario (scaled to its window)
+        s = np.array(seed_points(world, 8))
+        assert len(s) == 8 and len(np.unique(s[:, 0])) >= 6
+
+
+def test_physics_only_column_runs_through_the_controller():
+    p = Protocol(budget=20, **SMALL)
+    world, trace = _run("physics", "single_branch", 0, p)
+    assert len(trace) == 20
+    _on_grid(world, trace)
+    assert trace.summary["phase_counts"] == {"seed": 8, "physics": 12}
+    assert [tuple(t[:2]) for t in trace[:8]] == seed_points(world, 8)
+    assert trace.summary["leader"] == "single_branch"
+    # the counts are the benchmark's own noise stream: replaying the rng over the same points reproduces them
+    rng = np.random.default_rng(0)
+    for H, E, I, s in trace:
+        assert world.measure(H, E, rng) == (I, s)
+    r = score_trace(world, trace, p)
+    assert [k for k, _ in r["errors"]] == [5, 10, 15, 20] and 0 < r["final_error"] < 2
+    assert trace.model_error is not None and np.isfinite(trace.model_error)
+    assert len(trace.suggest_ms) >= 2 and all(ms >= 0 for ms in trace.suggest_ms)
+
+
+def test_hybrid_column_discovers_then_hands_off():
+    p = Protocol(budget=40, hybrid_set=["discovery.grid_points=10", "discovery.options.grid_points=10",
+                                        "discovery.max_points=20"], **SMALL)
+    world, trace = _run("hybrid", "single_branch", 1, p)
+    assert len(trace) == 40
+    _on_grid(world, trace)
+    pc = trace.summary["phase_counts"]
+    assert pc["grid"] == 10 and 5 <= pc.get("discovery", 0) <= 10 and pc["physics"] == 40 - 10 - pc["discovery"]
+    assert "seed" not in pc
+    assert set(trace.summary["frozen"]) == {"background"}
+    # with 40 points on a bright branch the fitted exchange is close (truth J = 5, prior mean 3, bounds 0.5-15)
+    J = trace.summary["models"]["single_branch"]["params"]["J"]["value"]
+    assert abs(J - 5.0) < 0.25
+    assert trace.model_error < 0.3
+
+
+def test_harness_rows_and_skips():
+    from tasai.bench import summarise
+    from tasai.bench.blind import run
+    p = Protocol(budget=15, scenarios=["weak_signal"], methods=["physics", "hybrid"], **SMALL)
+    out = run(p, [0], lambda m: None)
+    s = summarise(out)
+    for m in ("physics", "hybrid"):   # the PySpinW rows of these columns are skipped with a reason
+        assert METHODS[m].unsupported("pyspinw_single").startswith("skipped:")
+        assert METHODS[m].unsupported("weak_signal") is None
+    rows = {r["method"]: r for r in out.runs}
+    assert set(rows) == {"physics", "hybrid"}
+    for r in rows.values():
+        assert r["n_measurements"] == 15 and [k for k, _ in r["errors"]] == [5, 10, 15]
+        assert r["wall_s"] > 0 and r["model_error"] is not None and r["phase_counts"]
+    assert rows["hybrid"]["phase_counts"] == {"grid": 15}     # the coarse grid (25) is not done at N = 15
+    assert s["weak_signal/physics"]["final_error"]["n"] == 1
+
+
+def test_driver_counts_like_the_world_and_refuses_other_count_times():
+    from tasai.bench.blind import COUNTS_PER_UNIT, WorldDriver
+    from tasai.errors import RequestRefused
+    from tasai.models import MeasurementRequest, Provenance
+    world = make_world("gap_mode", Protocol(**SMALL))
+
+    def req(i, E, t=60.0, H=0.25):
+        return MeasurementRequest(id=f"r{i}", seq=i, run_id="t", h=H, k=0.0, l=0.0, E=E, count_time=t,
+                                  provenance=Provenance(phase="physics", policy="test", batch=0))
+    drv = WorldDriver(world, np.random.default_rng(3))
+    m = drv.measure(req(0, 4.5))
+    assert drv.measure(req(0, 4.5)) is m                      # idempotent by id, no new count
+    I, s = world.measure(0.25, 4.5, np.random.default_rng(3))
+    assert (m.intensity, m.sigma, m.counts) == (I, s, round(I * COUNTS_PER_UNIT))
+    assert m.finished_at == m.move_time + 60.0
+    with pytest.raises(RequestRefused):
+        drv.measure(req(1, 4.5, t=30.0))
+    with pytest.raises(RequestRefused):
+        drv.measure(req(2, 31.0))                             # gap_mode window is E in [0, 30]
+    with pytest.raises(RequestRefused):
+        drv.measure(req(3, 4.0, H=0.6))
