@@ -47,6 +47,21 @@ def test_configs_hold_no_truth():
         assert len(s) == 8 and len(np.unique(s[:, 0])) >= 6
 
 
+def test_example_config_is_the_bench_hybrid():
+    from pathlib import Path
+    from tasai.config import load_config
+    cfg, _ = load_config(Path(__file__).parent.parent / "examples" / "blind_hybrid.toml")
+    world = make_world("single_branch", Protocol())
+    ref, _ = controller_config(world, "hybrid", 0, 300, Protocol())
+    assert [m.model_dump() for m in cfg.models] == [m.model_dump() for m in ref.models]
+    for key in ("window", "observation", "discovery", "refinement", "sequencer", "inference", "run"):
+        assert getattr(cfg, key) == getattr(ref, key), key
+    assert cfg.instrument.noise == ref.instrument.noise and cfg.instrument.kinematics == "none"
+    sc = SCENARIOS["single_branch"]
+    assert cfg.instrument.truth.model == sc.model
+    assert cfg.instrument.truth.params == {**sc.params, "amplitude": sc.amplitude, "background": sc.background}
+
+
 def test_physics_only_column_runs_through_the_controller():
     p = Protocol(budget=20, **SMALL)
     world, trace = _run("physics", "single_branch", 0, p)
