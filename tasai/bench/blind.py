@@ -40,8 +40,9 @@ from the same ``rng``; the config holds no truth), in batches of ``controller_ba
 * candidates (``candidates = "own"``): the scenario's Hamiltonian class (``blind_*``), every parameter
   (incl. amplitude and background) free over the broad bounds of :data:`CANDIDATE_PRIORS`, the same for
   every scenario, fits started from the prior means and random draws - never the truth.  ``"family"`` uses
-  the three classes of :data:`FAMILY` at once (the posterior selects).  The physics-only column thus
-  knows the Hamiltonian class, as the reference's TAS-AI column did (it assumed a square-lattice FM);
+  the three classes of :data:`FAMILY` at once (the posterior selects).  With ``own`` the physics columns
+  know the Hamiltonian class but none of its parameters (the reference's TAS-AI column instead fitted one
+  fixed square-lattice FM model, with a different dispersion, to every scenario);
 * ``physics``: ``physics_seeds`` (8) uninformed space-filling Halton seed points (snapped to the candidate
   grid), discovery off (``grid_points = max_points = 0``), then info_rate + greedy to the budget;
 * ``hybrid``: the full loop - enhanced Log-GP coarse grid and active discovery, the automatic handoff
