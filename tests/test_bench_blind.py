@@ -102,9 +102,10 @@ def test_harness_rows_and_skips():
     p = Protocol(budget=15, scenarios=["weak_signal"], methods=["physics", "hybrid"], **SMALL)
     out = run(p, [0], lambda m: None)
     s = summarise(out)
-    for m in ("physics", "hybrid"):   # the PySpinW rows of these columns are skipped with a reason
-        assert METHODS[m].unsupported("pyspinw_single").startswith("skipped:")
-        assert METHODS[m].unsupported("weak_signal") is None
+    off = Protocol(controller_pyspinw=False)
+    for m in ("physics", "hybrid"):   # the slow PySpinW rows of these columns can be skipped, with a reason
+        assert METHODS[m].unsupported("pyspinw_single", off).startswith("skipped:")
+        assert METHODS[m].unsupported("pyspinw_single", p) is None and METHODS[m].unsupported("weak_signal", off) is None
     rows = {r["method"]: r for r in out.runs}
     assert set(rows) == {"physics", "hybrid"}
     for r in rows.values():
@@ -135,3 +136,14 @@ def test_driver_counts_like_the_world_and_refuses_other_count_times():
         drv.measure(req(2, 31.0))                             # gap_mode window is E in [0, 30]
     with pytest.raises(RequestRefused):
         drv.measure(req(3, 4.0, H=0.6))
+
+
+@pytest.mark.slow
+def test_pyspinw_physics_column_fits_the_chain():
+    p = Protocol(budget=20, n_h=11, n_e=20)
+    world, trace = _run("physics", "pyspinw_single", 0, p)
+    assert len(trace) == 20
+    _on_grid(world, trace)
+    assert trace.summary["phase_counts"] == {"seed": 8, "physics": 12}
+    fit = trace.summary["models"]["pyspinw_single"]["params"]["J1"]   # truth 2.5, prior mean 3, bounds 0.5-15
+    assert abs(fit["value"] - 2.5) < 0.1

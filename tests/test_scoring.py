@@ -85,11 +85,11 @@ def test_blind_benchmark_small_run():
     from tasai.bench import summarise
     from tasai.bench.blind import Protocol, run
     p = Protocol(budget=20, scenarios=["weak_signal", "pyspinw_single"], methods=["grid", "random", "physics"],
-                 n_h=21, n_e=21)
+                 n_h=21, n_e=21, controller_pyspinw=False)
     out = run(p, [0, 1], lambda m: None)
     s = summarise(out)
     assert set(s) >= {"weak_signal/grid", "weak_signal/random", "weak_signal/physics", "pyspinw_single/grid"}
-    assert s["pyspinw_single/physics"]["skipped"].startswith("skipped:")  # no PySpinW candidates configured
+    assert s["pyspinw_single/physics"]["skipped"].startswith("skipped:")  # controller_pyspinw=False
     for r in out.runs:
         assert r["n_measurements"] == 20 and [k for k, _ in r["errors"]] == [5, 10, 15, 20]
         assert (r["measurements_to_threshold"] is not None) == r["success"]

@@ -48,9 +48,12 @@ from the same ``rng``; the config holds no truth), in batches of ``controller_ba
 * ``hybrid``: the full loop - enhanced Log-GP coarse grid and active discovery, the automatic handoff
   (background frozen at the discovery estimate), then info_rate + greedy to the budget.
 
+On the PySpinW rows the candidate is the scenario's PySpinW preset (S = 1 AFM chain) with J1 (and D), the
+amplitude and the background free over the same broad bounds, seen through the same Cooper-Nathans
+instrument model and kinematics as the truth (``controller_pyspinw = false`` skips these slow rows).
+
 They are scored by the same scorer from their raw measurements (``final_error``).  ``model_error`` is an
-extra: the same error formula with the leader's fitted model map in place of the IDW estimate.  The
-PySpinW rows of these two columns are skipped (no PySpinW candidates are configured).
+extra: the same error formula with the leader's fitted model map in place of the IDW estimate.
 """
 from __future__ import annotations
 
@@ -138,6 +141,8 @@ class Protocol(BaseModel):
     candidates: Literal["own", "family"] = Field(
         default="own", description="controller candidates: the scenario's Hamiltonian class, or all of FAMILY")
     controller_mcmc: bool = Field(default=False, description="inference.mcmc of the controller runs")
+    controller_pyspinw: bool = Field(default=True, description="run physics / hybrid on the PySpinW rows too "
+                                     "(PySpinW candidates; about 1-2 min per run at N = 300)")
     physics_set: list[str] = Field(default_factory=list, description="dotted overrides of the physics-only config")
     hybrid_set: list[str] = Field(default_factory=list, description="dotted overrides of the hybrid config")
 
@@ -354,12 +359,15 @@ def seed_points(world: World, n: int) -> list[tuple[float, float]]:
 def candidate_models(world: World, which: str) -> list[dict[str, Any]]:
     """Candidate model tables: ``own`` = the scenario's Hamiltonian class only (its parameters unknown, free
     over the broad :data:`CANDIDATE_PRIORS`), ``family`` = every class of :data:`FAMILY` with equal priors."""
-    names = [world.scenario.model] if which == "own" else list(FAMILY)
+    if isinstance(world.scenario, SpinWScenario):  # the preset's S = 1 AFM chain, its couplings unknown
+        backend, names = "pyspinw", [world.scenario.preset]
+    else:
+        backend, names = "analytic", [world.scenario.model] if which == "own" else list(FAMILY)
     out = []
     for name in names:
-        fm = _registry().create("backend", "analytic", name)
+        fm = _registry().create("backend", backend, name)
         params = {k: dict(CANDIDATE_PRIORS[k]) for k in (*fm.param_names, "amplitude", "background")}
-        out.append({"name": name.removeprefix("blind_"), "backend": "analytic", "model": name, "prior": 1.0,
+        out.append({"name": name.removeprefix("blind_"), "backend": backend, "model": name, "prior": 1.0,
                     "params": params, "frozen_after_discovery": ["background"]})
     return out
 
@@ -384,6 +392,10 @@ def controller_config(world: World, method: str, seed: int, budget: int, protoco
         "sequencer": {"name": "greedy"},
         "inference": {"mcmc": protocol.controller_mcmc},
     }
+    if isinstance(sc, SpinWScenario):  # real kinematics and Cooper-Nathans broadening (the world's TASModel)
+        raw["observation"] = {"resolution": "instrument", "lineshape": "gaussian"}
+        raw["instrument"].update({"kinematics": "tas", "lattice": [3.0, 3.0, 6.0, 90.0, 90.0, 90.0],
+                                  "hcol": [40.0, 40.0, 40.0, 40.0], "start": [sc.origin[0], 0.0, 0.0, 5.0]})
     if method == "physics":
         raw["discovery"] = {"grid_points": 0, "max_points": 0}
         raw["seeds"] = [list(p) for p in seed_points(world, protocol.physics_seeds)]
@@ -406,7 +418,7 @@ class WorldDriver(InstrumentDriver):
     def __init__(self, world: World, rng: np.random.Generator):
         self.world, self.rng = world, rng
         self.model = world.instrument
-        self._pos = Position(0.0, 0.0, 0.0, 5.0)
+        self._pos = Position(*(float(x) for x in world.cut.origin), 5.0)
         self._clock = 0.0
         self._done: dict[str, Measurement] = {}
         self.stamps: list[tuple[int, float, float]] = []   # (batch, arrived, returned) perf_counter seconds
@@ -491,10 +503,9 @@ def _controller_method(method: str):
         trace.model_error = model_error(world, cfg, res.summary, protocol)
         return trace
     fn.__name__ = f"method_{method}"
-    fn.unsupported = lambda sc: (None if sc in SCENARIOS else
-                                 "skipped: the physics-only and hybrid columns are implemented for the analytic "
-                                 "scenarios only (their candidates are the analytic blind family; PySpinW "
-                                 "candidates were not run)")
+    fn.unsupported = lambda sc, protocol: (
+        "skipped: controller_pyspinw = false (the PySpinW candidates cost about 1-2 min per run)"
+        if sc in SPINW_SCENARIOS and not protocol.controller_pyspinw else None)
     return fn
 
 #: method name -> fn(scenario, seed, rng, budget) -> Trace of (H, E, I, sigma)
@@ -512,7 +523,7 @@ UNAVAILABLE: dict[str, str] = {}
 
 def register_method(name: str, fn: Callable[..., Trace]) -> None:
     """Add a method ``fn(scenario, seed, rng, budget, *, world=..., batch=..., protocol=...)`` (the keyword
-    arguments are passed when ``fn`` accepts them).  ``fn.unsupported(scenario)``, if present, returns the
+    arguments are passed when ``fn`` accepts them).  ``fn.unsupported(scenario, protocol)``, if present, returns the
     "skipped: ..." reason for scenarios it cannot run, else None."""
     METHODS[name] = fn
     UNAVAILABLE.pop(name, None)
@@ -573,7 +584,7 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                 skipped[f"{sc}/{m}"] = f"skipped: {exc}"
             continue
         for m in protocol.methods:
-            why = getattr(METHODS.get(m), "unsupported", lambda _sc: None)(sc)
+            why = getattr(METHODS.get(m), "unsupported", lambda _sc, _p: None)(sc, protocol)
             if why:
                 skipped[f"{sc}/{m}"] = why
                 continue
