@@ -26,6 +26,9 @@ its family has ``falsification = true`` and ``max_c z_c >= falsify_z``.  With no
 whole window is one falsification family named ``window`` (then a falsification probe is simply a row
 predicted to refute the leader at ``falsify_z`` sigma).
 
+:func:`contrast` evaluates the same G at arbitrary points (the bare Log-GP uses it to label its picks for the
+router's falsification coverage).
+
 Competitors: ``"runner_up"`` (the top-two menu of ``max_disagreement``) or ``"all"`` (every live model
 with posterior >= ``min_posterior``, the menu of ``max_disagreement_all`` and of the trap's LLM).
 """
@@ -64,6 +67,25 @@ def predictive_variance(state, name: str, hkl, E, sigma_e) -> np.ndarray:
         return np.zeros(len(E))
     v = np.einsum("ij,jk,ik->i", g, cov, g)
     return np.where(np.isfinite(v), np.maximum(v, 0.0), 0.0)
+
+
+def contrast_g(pred: np.ndarray, sigma: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """G_c = (I_c - I_leader)^2 / (2 (sigma^2 + v_leader + v_c)) for rows 1.. of ``pred`` (row 0 = leader)."""
+    return (pred[1:] - pred[0][None, :]) ** 2 / (2.0 * (sigma[None, :] ** 2 + var[0][None, :] + var[1:]))
+
+
+def contrast(state, names: Sequence[str], hkl, E, sigma_e, noise_cfg: NoiseConfig | None, count_time: float,
+             use_predictive_variance: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(G, predictions, sigma) of the leader ``names[0]`` against each of ``names[1:]`` at the points: G is
+    (len(names) - 1, N), with the menu's formula (module docstring) and sigma under the leader."""
+    hkl = np.asarray(hkl, float)
+    E = np.asarray(E, float)
+    pred = np.vstack([np.asarray(state.predict(n, hkl, E, sigma_e), float).reshape(-1) for n in names])
+    sigma = np.maximum(_predict_sigma(np.maximum(pred[0], 0.0), count_time, noise_cfg), 1e-12)
+    var = np.zeros_like(pred)
+    if use_predictive_variance:
+        var = np.vstack([predictive_variance(state, n, hkl, E, sigma_e) for n in names])
+    return contrast_g(pred, sigma, var), pred, sigma
 
 
 def competitor_names(state, mode: str, min_posterior: float = 1e-4) -> list[str]:
@@ -149,7 +171,7 @@ def build_menu(state, candidates, data, position, instrument, cfg: MenuConfig, n
     var = np.zeros_like(pred)
     if cfg.predictive_variance:
         var = np.vstack([predictive_variance(state, n, hkl, E, sig_e) for n in names])
-    G = (pred[1:] - pred[0][None, :]) ** 2 / (2.0 * (sigma[None, :] ** 2 + var[0][None, :] + var[1:]))  # (C, N)
+    G = contrast_g(pred, sigma, var)  # (C, N)
     gmax = G.max(axis=0)
     move = np.asarray(instrument.move_time(position, hkl, E), float)
     score = gmax / (1.0 + cfg.move_weight * move)

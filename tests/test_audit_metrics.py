@@ -132,6 +132,10 @@ def test_trap_top_two_is_blind_in_the_first_audited_batch():
     assert rows["max_disagreement_all"]["pocket_first_batch"] is True
     assert rows["max_disagreement"]["pocket_first_batch"] is False
     assert rows["max_disagreement_all"]["final_p_M3"] < 1e-6          # the pocket falsifies M3
+    # why the top-two rule still reaches the pocket by N = 8: its ridge batch demotes M2 below M3, so the
+    # runner-up of the second audited batch is M3 and that batch probes the pocket
+    assert rows["max_disagreement_all"]["pocket_batch"] == 1 and rows["max_disagreement"]["pocket_batch"] == 2
+    assert rows["max_disagreement"]["p_M3_after_first_batch"] > rows["max_disagreement"]["p_M2_after_first_batch"]
     # every injected probe of the run was a menu row and lies inside the window
     for pol in ("max_disagreement", "max_disagreement_all"):
         for h in out.extra["traces"][pol]["0"]:
@@ -151,3 +155,25 @@ def test_ghost_optic_first_batch_falsifies_only_with_the_audit():
     assert rows["none"]["falsification_fraction"] == 0.0
     inj = out.extra["traces"]["max_disagreement"]["0"][1]
     assert len(inj["injected"]) == 2 and all(E >= 11 for _, E, ph in inj["points"] if ph == "audit")
+
+
+@pytest.mark.timeout(120)
+def test_bilayer_hybrid_explores_with_the_reference_bilayer_explorer():
+    """The hybrid row's first batch is bare Log-GP with the example's options: taper (never an E edge),
+    box exclusions from the seed (0.03, 0.4) and within the batch (0.03, 0.5), and a motion term that keeps
+    it near the seed instead of the window corners; labels only where the hypotheses differ (z >= 0.316)."""
+    from tasai.bench import bilayer
+    out = bilayer.run(bilayer.Protocol(policies=["hybrid"], budget=8), [0], lambda m: None)
+    tr = out.extra["traces"]["hybrid"]["0"]
+    seeds = np.array([[H, E] for H, E, _ in tr[0]["points"]])
+    first = tr[1]
+    assert first["mode"] == "loggp_active" and not first["injected"]
+    pts = np.array([[H, E] for H, E, _ in first["points"]])
+    assert len(pts) == 5
+    assert np.all((pts[:, 1] > 0.0) & (pts[:, 1] < 22.0))
+    for H, E in pts:
+        assert not np.any((np.abs(seeds[:, 0] - H) < 0.03) & (np.abs(seeds[:, 1] - E) < 0.4))
+    for a in range(5):
+        for b in range(a + 1, 5):
+            assert not (abs(pts[a, 0] - pts[b, 0]) < 0.03 and abs(pts[a, 1] - pts[b, 1]) < 0.5)
+    assert np.all(np.abs(pts[:, 0] - 0.24) <= 0.1) and np.all(np.abs(pts[:, 1] - 7.6) <= 3.0)

@@ -206,3 +206,23 @@ def test_menu_is_vectorised_fast():
     dt = time.perf_counter() - t0
     assert len(m.items) == 12
     assert dt < 0.5, dt
+
+
+def test_contrast_is_the_menu_formula():
+    """tasai.menu.contrast (also used to label exploration picks) gives each menu row's G, prediction and sigma."""
+    from tasai.menu import contrast
+    cut, inst, cands, data = setup()
+    st = FakeState({"A": 0.6, "B": 0.3, "C": 0.1})
+    m = build_menu(st, cands, data, Position(1, 0, 0, 5), inst, MenuConfig(n_items=6, exclusion_e=0.35,
+                                                                          competitors="all"),
+                   NOISE, 60.0, 0, "r", competitors="all")
+    hkl = np.array([[it.h, it.k, it.l] for it in m.items])
+    E = np.array([it.E for it in m.items])
+    G, pred, sigma = contrast(st, ["A", "B", "C"], hkl, E, np.zeros(len(E)), NOISE, 60.0)
+    assert G.shape == (2, len(E)) and pred.shape == (3, len(E))
+    for i, it in enumerate(m.items):
+        assert G[0, i] == pytest.approx(it.G["B"], rel=1e-12) and G[1, i] == pytest.approx(it.G["C"], rel=1e-12)
+        assert sigma[i] == pytest.approx(it.sigma, rel=1e-12)
+        assert pred[0, i] == pytest.approx(it.predicted["A"], rel=1e-12)
+    dI = pred[1] - pred[0]
+    assert np.allclose(G[0], dI ** 2 / (2 * sigma ** 2))          # no fits: no predictive variance

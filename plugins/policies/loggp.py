@@ -6,8 +6,12 @@ reachable ``ctx.candidates``.  A batch of n picks is chosen sequentially; after 
 variance is conditioned on the picked points (and on ``ctx.planned``) -- the exact posterior variance of
 the batch, since a GP's variance does not depend on the unseen values -- so picks spread out.
 
-``loggp`` (bare): score = latent log-space variance; no grid, taper, clamp or exclusion beyond never
-re-proposing a measured or planned candidate.
+``loggp`` (bare): by default score = latent log-space variance; no grid, taper, clamp or exclusion beyond
+never re-proposing a measured or planned candidate (the ghost-optic ablation's explorer).  Options give the
+reference's 2-D bilayer explorer (notes section 5.4): ``score="delta_variance"`` (the linearised
+sigma_I^2 = s^2 (I + eps)^2), the energy ``taper``, a ``motion_weight`` term and box exclusions from
+measured points (``exclusion_h``/``exclusion_e``) and within the batch (``batch_exclusion_h``/``_e``);
+``falsify_z`` only annotates picks (never changes them) for the falsification coverage.
 
 ``enhanced_loggp``, what is adopted:
 
@@ -48,6 +52,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from tasai import DiscoveryPolicySpec, hookimpl
 from tasai.gp import LogGP, last_refit
 from tasai.instrument import Position
+from tasai.menu import near_measured
 from tasai.policy import DiscoveryPolicy, LoopContext, Proposal
 
 from .basic import boustrophedon_nodes, grid_shape, nearest_candidates, proposal, snapped_sequence, taken_mask
@@ -65,7 +70,28 @@ class _GPOptions(BaseModel):
 
 
 class BareOptions(_GPOptions):
-    pass
+    """The bare explorer scores the latent log-space variance and only skips measured/planned candidates by
+    default (the ghost-optic ablation's explorer).  The options below reproduce the reference's 2-D bilayer
+    explorer (notes section 5.4: sigma_I^2 * w_E / (1 + MoveTime), box exclusions (0.03, 0.4) from measured
+    points and (0.03, 0.5) within a batch); every one of them is off by default."""
+    score: Literal["log_variance", "delta_variance"] = Field(
+        default="log_variance", description="'log_variance': s^2 of z = ln(I + eps); 'delta_variance': the "
+                                            "linearised sigma_I^2 = s^2 (I + eps)^2 = s^2 e^(2 mu)")
+    taper: Literal["none", "energy", "energy_h"] = Field(
+        default="none", description="soft cosine taper on the outer taper_fraction of the E (and H) window")
+    taper_fraction: float = Field(default=0.1, gt=0, lt=0.5)
+    motion_weight: float = Field(default=0.0, ge=0, description="s in score / (1 + s * MoveTime[s])")
+    exclusion_h: float = Field(default=0.0, ge=0, description="skip candidates with |dH| < this ...")
+    exclusion_e: float = Field(default=0.0, ge=0, description="... and |dE| < this of a measured point (box; "
+                                                            "active when both are > 0)")
+    batch_exclusion_h: float = Field(default=0.0, ge=0, description="the same box around the batch's own picks "
+                                                                  "and planned points ...")
+    batch_exclusion_e: float = Field(default=0.0, ge=0, description="... (active when both are > 0)")
+    falsify_z: float | None = Field(
+        default=None, gt=0, description="annotation only (the choice stays model-agnostic): flag a pick as a "
+                                        "falsification probe when the leader-vs-runner-up contrast there, by the "
+                                        "menu's formula (tasai.menu.contrast), reaches z >= this; needs the "
+                                        "inference state, so discovery-phase picks are never flagged")
 
 
 class EnhancedOptions(_GPOptions):
@@ -95,6 +121,19 @@ def taper_weight(u: np.ndarray, frac: float = 0.1) -> np.ndarray:
     hi = u > 1.0 - frac
     w[lo] = 0.5 * (1.0 - np.cos(np.pi * u[lo] / frac))
     w[hi] = 0.5 * (1.0 - np.cos(np.pi * (1.0 - u[hi]) / frac))
+    return w
+
+
+def window_taper(ctx: LoopContext, mode: str, frac: float) -> np.ndarray:
+    """Per-candidate taper weight: ``energy`` tapers the outer ``frac`` of the E window, ``energy_h`` also H."""
+    c = ctx.candidates
+    if mode == "none":
+        return np.ones(len(c))
+    e0, e1 = ctx.cut.e_range
+    w = taper_weight((c.E - e0) / ((e1 - e0) or 1.0), frac)
+    if mode == "energy_h":
+        h0, h1 = ctx.cut.h_range
+        w = w * taper_weight((c.H - h0) / ((h1 - h0) or 1.0), frac)
     return w
 
 
@@ -145,10 +184,31 @@ class LogGPPolicy(DiscoveryPolicy):
 
     # ------------------------------------------------------------------------------------------ scoring
     def base_score(self, ctx: LoopContext, cache, var: np.ndarray) -> np.ndarray:
+        if self.opt.score == "delta_variance":
+            return var * np.exp(2.0 * cache.mu)
         return var
 
     def eligible(self, ctx: LoopContext, taken: np.ndarray, chosen: list[int], need: int):
-        return ~taken, "measured/planned excluded"
+        """Bare: measured/planned candidates are never re-proposed; with the box options also those near a
+        measured point or near this batch's picks/planned points.  If the boxes leave nothing, only
+        measured/planned candidates are excluded (recorded in ``last_info``)."""
+        free = ~taken
+        o = self.opt
+        ok = free.copy()
+        boxes = []
+        c = ctx.candidates
+        if o.exclusion_h > 0 and o.exclusion_e > 0 and len(ctx.data):
+            ok &= ~near_measured(c.H, c.E, ctx.data.H, ctx.data.E, o.exclusion_h, o.exclusion_e)
+            boxes.append("measured box")
+        if o.batch_exclusion_h > 0 and o.batch_exclusion_e > 0 and chosen:
+            f = np.asarray(chosen, int)
+            ok &= ~near_measured(c.H, c.E, c.H[f], c.E[f], o.batch_exclusion_h, o.batch_exclusion_e)
+            boxes.append("batch box")
+        if not boxes:
+            return free, "measured/planned excluded"
+        if ok.any():
+            return ok, " + ".join(boxes)
+        return free, f"{' + '.join(boxes)} exhausted: measured/planned excluded"
 
     def active(self, ctx: LoopContext, n: int, taken: np.ndarray, phase_out: list[Proposal]) -> list[Proposal]:
         if n <= 0:
@@ -182,13 +242,41 @@ class LogGPPolicy(DiscoveryPolicy):
         return out
 
     def modulate(self, ctx: LoopContext, score: np.ndarray, pos: Position) -> np.ndarray:
+        o = self.opt
+        c = ctx.candidates
+        if o.taper != "none":
+            score = score * window_taper(ctx, o.taper, o.taper_fraction)
+        if o.motion_weight > 0:
+            mt = np.asarray(ctx.instrument.move_time(pos, c.hkl, c.E), float)
+            score = score / (1.0 + o.motion_weight * mt)
         return score
 
     def suggest(self, ctx: LoopContext, n: int) -> list[Proposal]:
         if n <= 0 or len(ctx.candidates) == 0:
             return []
         taken = taken_mask(ctx)
-        return self.active(ctx, n, taken, [])
+        out = self.active(ctx, n, taken, [])
+        if self.opt.falsify_z is not None and out:
+            self.flag_falsifiers(ctx, out, self.opt.falsify_z)
+        return out
+
+    @staticmethod
+    def flag_falsifiers(ctx: LoopContext, props: list[Proposal], z_min: float) -> None:
+        """Mark the proposals where the current leader and runner-up differ by z >= ``z_min`` (the menu's
+        contrast, sigma from the run's noise model): what the falsification coverage counts."""
+        st = ctx.inference
+        if st is None or getattr(st, "runner_up", None) is None or st.runner_up == st.leader:
+            return
+        from tasai.menu import contrast
+        hkl = np.asarray([p.hkl for p in props], float)
+        E = np.asarray([p.E for p in props], float)
+        c = ctx.candidates
+        idx = nearest_candidates(ctx, [p.H for p in props], E)
+        G, _, _ = contrast(st, [st.leader, st.runner_up], hkl, E, np.asarray(c.sigma_e, float)[idx],
+                           ctx.options.get("noise"), ctx.count_time)
+        z = np.sqrt(2.0 * G[0])
+        for p, zi in zip(props, z):
+            p.is_falsification_probe = bool(np.isfinite(zi) and zi >= z_min)
 
     # ------------------------------------------------------------------------------------------ state
     def state_dict(self) -> dict:
@@ -248,15 +336,7 @@ class EnhancedLogGPPolicy(LogGPPolicy):
         return s
 
     def taper(self, ctx: LoopContext) -> np.ndarray:
-        c = ctx.candidates
-        if self.opt.taper == "none":
-            return np.ones(len(c))
-        e0, e1 = ctx.cut.e_range
-        w = taper_weight((c.E - e0) / ((e1 - e0) or 1.0), self.opt.taper_fraction)
-        if self.opt.taper == "energy_h":
-            h0, h1 = ctx.cut.h_range
-            w = w * taper_weight((c.H - h0) / ((h1 - h0) or 1.0), self.opt.taper_fraction)
-        return w
+        return window_taper(ctx, self.opt.taper, self.opt.taper_fraction)
 
     def modulate(self, ctx, score, pos):
         score = score * self.taper(ctx)
@@ -375,7 +455,8 @@ class EnhancedLogGPPolicy(LogGPPolicy):
 @hookimpl
 def tasai_discovery_policies():
     yield DiscoveryPolicySpec(name="loggp", factory=LogGPPolicy, options=BareOptions,
-                              summary="Bare Log-GP: maximum log-space GP variance, no taper/clamp/exclusion")
+                              summary="Bare Log-GP: maximum GP variance; optional taper, motion term and box "
+                                      "exclusions (off by default), no grid or clamp")
     yield DiscoveryPolicySpec(name="enhanced_loggp", factory=EnhancedLogGPPolicy, options=EnhancedOptions,
                               summary="Enhanced Log-GP: coarse grid, linear-intensity variance, resolution "
                                       "ellipse exclusion, energy taper, optional motion term and clamp")

@@ -5,7 +5,10 @@ Every row runs the real loop on ``examples/bilayer.toml``; every controller choo
 Log-GP remapping (``loggp_active``) and ``physics`` refinement, with the same menu, batch size and budget:
 
 * ``none``             no audit: physics every batch;
-* ``hybrid``           the deterministic ``hybrid_router`` (mode only, no injections);
+* ``hybrid``           the deterministic ``hybrid_router`` (mode only, no injections); its ``loggp_active``
+                       batches use the bare Log-GP with the reference's bilayer options (the example's
+                       ``[discovery.options]``: sigma_I^2 x energy taper / (1 + MoveTime), box exclusions),
+                       which also labels its picks for the router's falsification coverage;
 * ``max_disagreement`` top-two max-disagreement injections (2 per batch) with ``physics`` filling the batch
                        (``md_mode_rule = "physics"``, what the reference runner actually did);
 * ``max_disagreement_router`` the same injections with the hybrid router choosing the mode (the paper's
@@ -13,9 +16,9 @@ Log-GP remapping (``loggp_active``) and ``physics`` refinement, with the same me
 * ``llm``              the LLM committee (skipped unless ``llm_members`` is given).
 
 Metrics (notes section 7.7): ``time_to_decisive``, ``wrong_leader_dwell``, ``falsification_fraction`` (batches
-with >= 1 falsification-probe measurement: a menu probe flagged by the planner, or any point inside the optic
-region), ``optic_hit_fraction`` (batches with >= 1 point at E >= 6 meV within 0.35 meV of the true optic
-branch), ``success``.
+with >= 1 falsification-probe measurement: an injected menu probe flagged by the planner, or any point inside
+the optic region; the Log-GP's coverage labels do not count by themselves), ``optic_hit_fraction`` (batches
+with >= 1 point at E >= 6 meV within 0.35 meV of the true optic branch), ``success``.
 """
 from __future__ import annotations
 
@@ -90,7 +93,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
 
     def metrics(history, cfg):
         m = audit_metrics(history, TRUE_MODEL, protocol.decisive_ratio)
-        m["falsification_fraction"] = falsification_fraction(region_flagged(history, region))
+        m["falsification_fraction"] = falsification_fraction(region_flagged(history, region, menu_flags_only=True))
         m["optic_hit_fraction"] = region_hit_fraction(history, region)
         m["loggp_fraction"] = float(np.mean([h["mode"] == "loggp_active" for h in history if h.get("phase") != "seed"]
                                             or [0.0]))
@@ -105,6 +108,8 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         f"optic hit: E >= {protocol.optic_e_min:g} meV and |E - omega_op(H)| <= {protocol.optic_tol:g} meV of the "
         "true optic branch (metric only)",
         "time_to_decisive is the median over successful runs (Supplementary S5 convention)",
+        "loggp_active batches: bare Log-GP with the reference's bilayer options (examples/bilayer.toml "
+        "[discovery.options]); its coverage labels (leader-vs-runner-up z >= falsify_z) feed the router only",
     ]
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
                        metrics=["time_to_decisive", "wrong_leader_dwell", "falsification_fraction",

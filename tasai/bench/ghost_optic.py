@@ -125,15 +125,18 @@ def run_rows(raw: dict[str, Any], policy_overrides: dict[str, list[str]], seeds,
     return rows, traces
 
 
-def region_flagged(history: list[dict], region) -> list[dict]:
+def region_flagged(history: list[dict], region, menu_flags_only: bool = False) -> list[dict]:
     """A copy of the history whose points inside ``region(H, E)`` are flagged as falsification probes (the
-    paper counts falsification-region measurements however they were reached)."""
+    paper counts falsification-region measurements however they were reached).  With ``menu_flags_only``
+    a planner flag counts only on an injected menu probe (``phase == "audit"``): an exploration pick the
+    planner labelled for the router's coverage counts only if it is inside ``region``."""
     out = []
     for h in history:
         pts = []
         for p in h["points"]:
             inside = bool(region(np.array([p["H"]]), np.array([p["E"]]))[0])
-            pts.append({**p, "is_falsification_probe": bool(p.get("is_falsification_probe")) or inside})
+            flag = bool(p.get("is_falsification_probe")) and (not menu_flags_only or p.get("phase") == "audit")
+            pts.append({**p, "is_falsification_probe": flag or inside})
         out.append({**h, "points": pts})
     return out
 

@@ -12,8 +12,14 @@ Every row runs the real loop (4 seeds + 2 batches of 2 = 8 measurements) and dif
 
 Metrics: ``final_p_true`` = P(M4) at N = 8, ``pocket_probe_used`` (a measurement with |h - 0.30| <= 0.08 and
 |E - 0.75| <= 0.08), ``pocket_first_batch`` (the first audited batch already probes the pocket: the
-structural top-two blindness shows here), ``p_true_after_first_batch``, ``time_to_decisive`` at ratio 20,
-``wrong_leader_dwell``; ``success`` = decisive for M4 at the end.
+structural top-two blindness shows here), ``pocket_batch`` (the first audited batch, 1-based, with a pocket
+probe), ``p_true_after_first_batch`` and ``p_M2/p_M3_after_first_batch`` (who the runner-up of the second
+batch is), ``time_to_decisive`` at ratio 20, ``wrong_leader_dwell``; ``success`` = decisive for M4 at the end.
+
+Why top-two still uses the pocket by N = 8: its first batch takes the two best M4-vs-M2 ridge rows (G = 0.75
+each with sigma = 1.5), which in expectation take M2 from 0.405 to 0.14, below M3 (0.17).  The second batch's
+runner-up is then M3, and the same rule probes the pocket.  Both rules measure the same four points in the
+opposite order, so their expected P(M4) at N = 8 is the same (0.83); the blindness lasts one batch.
 """
 from __future__ import annotations
 
@@ -69,9 +75,14 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         fp = [p for h in first for p in h["points"]]
         m["pocket_first_batch"] = bool(fp) and bool(np.any(in_pocket([p["H"] for p in fp], [p["E"] for p in fp])))
         m["p_true_after_first_batch"] = float(first[0]["posterior"].get(TRUE_MODEL, 0.0)) if first else None
+        audited = [h for h in history if h.get("phase") != "seed"]
+        hit = [k + 1 for k, h in enumerate(audited)
+               if h["points"] and np.any(in_pocket([p["H"] for p in h["points"]], [p["E"] for p in h["points"]]))]
+        m["pocket_batch"] = hit[0] if hit else None
         post = history[-1]["posterior"] if history else {}
         for name in ("M2", "M3"):
             m[f"final_p_{name}"] = float(post.get(name, 0.0))
+            m[f"p_{name}_after_first_batch"] = float(first[0]["posterior"].get(name, 0.0)) if first else None
         return m
 
     rows, traces = run_rows(raw, pov, seeds, progress, metrics, common, skipped)
@@ -81,11 +92,13 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         f"pocket probe: |h - {protocol.pocket_h:g}| <= {protocol.pocket_tol:g} and |E - {protocol.pocket_e:g}| <= "
         f"{protocol.pocket_tol:g}; decisive ratio {protocol.decisive_ratio:g}",
         "medians over seeds; the paper's numbers are one seed",
+        "top-two's ridge batch demotes M2 below M3 (p_M2/p_M3_after_first_batch), so its second batch probes the "
+        "pocket (pocket_batch = 2); at N = 8 both rules have measured the same four points",
     ]
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
-                       metrics=["final_p_true", "pocket_probe_used", "pocket_first_batch",
-                                "p_true_after_first_batch", "final_p_M2", "final_p_M3", "time_to_decisive",
-                                "wrong_leader_dwell"],
+                       metrics=["final_p_true", "pocket_probe_used", "pocket_first_batch", "pocket_batch",
+                                "p_true_after_first_batch", "p_M2_after_first_batch", "p_M3_after_first_batch",
+                                "final_p_M2", "final_p_M3", "time_to_decisive", "wrong_leader_dwell"],
                        skipped=skipped, notes=notes, extra={"traces": traces})
 
 

@@ -63,8 +63,15 @@ def test_registered_with_options(reg):
         reg.create("discovery", "enhanced_loggp", taper="sideways")
     with pytest.raises(UsageError, match="grid_points"):
         reg.create("discovery", "enhanced_loggp", grid_points=-1)
+    # the bare variant's taper is an option (the reference's bilayer explorer), off by default; a bad value
+    # and an unknown option are still refused
+    assert reg.create("discovery", "loggp").opt.taper == "none"
+    with pytest.raises(UsageError, match="taper"):
+        reg.create("discovery", "loggp", taper="sideways")
     with pytest.raises(UsageError):
-        reg.create("discovery", "loggp", taper="energy")   # the bare variant has no taper option
+        reg.create("discovery", "loggp", clamp="decile")     # the bare variant has no clamp
+    with pytest.raises(UsageError):
+        reg.create("discovery", "loggp", grid_points=5)      # ... and no grid
 
 
 @pytest.mark.parametrize("name", POLICIES)
@@ -243,3 +250,105 @@ def test_resolution_derived_h_half_axis():
     ctx.instrument = toy
     with pytest.raises(UsageError, match="exclusion_h_mode"):
         EnhancedLogGPPolicy(exclusion_h_mode="resolution").sigma_h(ctx)
+
+
+# ------------------------------------------------------------------------------------ bare Log-GP options
+
+
+def interior_data(world):
+    cut = world[0]
+    data = Dataset.empty()
+    for h in (0.15, 0.25, 0.35):
+        for e in (10.0, 20.0, 30.0):
+            data.append(h, cut.hkl([h])[0], e, 0.05, 0.005, 60.0, "grid")
+    return data
+
+
+def test_bare_taper_keeps_picks_off_the_energy_edges(reg, world):
+    """The same data that sends the plain bare explorer to an edge (test above): with the energy taper the
+    pick is inside the untapered E range's support (weight 0 at E = 0 and 40)."""
+    pol = reg.create("discovery", "loggp", taper="energy")
+    p = pol.suggest(ctx_for(world, interior_data(world), np.random.default_rng(0)), 1)[0]
+    assert 0.0 < p.E < 40.0
+
+
+def test_bare_delta_variance_score(reg, world):
+    """score = "delta_variance": the pick maximises s^2 e^(2 mu) (the linearised sigma_I^2) and reports it."""
+    pol = reg.create("discovery", "loggp", score="delta_variance", epsilon=0.1)
+    data, _ = drive(world, reg.create("discovery", "grid", n_points=16), 16, seed=0)
+    ctx = ctx_for(world, data, np.random.default_rng(0))
+    p = pol.suggest(ctx, 1)[0]
+    _, cache = pol.fitted_cache(ctx)
+    mu, var = cache.latent()
+    s = np.where(taken_mask_for(ctx), -np.inf, var * np.exp(2 * mu))
+    j = int(np.argmax(s))
+    assert (p.H, p.E) == (ctx.candidates.H[j], ctx.candidates.E[j])
+    assert p.score == pytest.approx(s[j], rel=1e-9)
+    plain = reg.create("discovery", "loggp", epsilon=0.1).suggest(ctx, 1)[0]
+    assert plain.score == pytest.approx(var[np.flatnonzero((ctx.candidates.H == plain.H)
+                                                           & (ctx.candidates.E == plain.E))[0]], rel=1e-9)
+
+
+def taken_mask_for(ctx):
+    from tasai_plugins.policies.basic import taken_mask
+    return taken_mask(ctx)
+
+
+def test_bare_motion_term_prefers_nearby(reg, world):
+    data, _ = drive(world, reg.create("discovery", "grid", n_points=16), 16, seed=0)
+    ctx = ctx_for(world, data, np.random.default_rng(0))
+    ctx.position = Position(0.5, 0, 0, 38.0)
+    pf = reg.create("discovery", "loggp").suggest(ctx, 1)[0]
+    pn = reg.create("discovery", "loggp", motion_weight=5.0).suggest(ctx, 1)[0]
+    mt = lambda p: world[1].move_time(ctx.position, np.array([p.hkl]), np.array([p.E]))[0]
+    assert mt(pn) < mt(pf)
+
+
+def test_bare_box_exclusions(reg, world):
+    """No pick inside the (0.03, 4) box of a measured point, no two picks of a batch (or a pick and a planned
+    point) inside the (0.05, 6) batch box; without the boxes the same data gives picks inside them."""
+    data = interior_data(world)
+    cut = world[0]
+    planned = [Proposal(H=0.45, E=5.0, hkl=tuple(cut.hkl([0.45])[0]), phase="audit")]
+    ctx = ctx_for(world, data, np.random.default_rng(0), planned=planned)
+    boxed = reg.create("discovery", "loggp", exclusion_h=0.03, exclusion_e=4.0, batch_exclusion_h=0.05,
+                       batch_exclusion_e=6.0).suggest(ctx, 6)
+    assert len(boxed) == 6
+    for p in boxed:
+        assert not np.any((np.abs(data.H - p.H) < 0.03) & (np.abs(data.E - p.E) < 4.0))
+    pts = [(p.H, p.E) for p in boxed] + [(0.45, 5.0)]
+    for a in range(len(pts)):
+        for b in range(a + 1, len(pts)):
+            assert not (abs(pts[a][0] - pts[b][0]) < 0.05 and abs(pts[a][1] - pts[b][1]) < 6.0)
+    plain = reg.create("discovery", "loggp").suggest(ctx, 6)
+    close = [(a, b) for i, a in enumerate(plain) for b in plain[i + 1:]
+             if abs(a.H - b.H) < 0.05 and abs(a.E - b.E) < 6.0]
+    near = [p for p in plain if np.any((np.abs(data.H - p.H) < 0.03) & (np.abs(data.E - p.E) < 4.0))]
+    assert close or near
+
+
+class TwoModelState:
+    """Leader A (flat 1.0) and runner-up B (flat 1.0 plus a bump of height 3 at E = 20): the contrast is large
+    only near E = 20 (no fits, so no predictive variance)."""
+    posterior = {"A": 0.9, "B": 0.1}
+    leader, runner_up = "A", "B"
+    fits: dict = {}
+
+    def predict(self, name, hkl, E, sigma_e):
+        E = np.asarray(E, float)
+        return 1.0 + (3.0 * np.exp(-0.5 * ((E - 20.0) / 2.0) ** 2) if name == "B" else np.zeros_like(E))
+
+
+def test_bare_falsify_z_labels_without_moving_picks(reg, world):
+    from tasai.config import NoiseConfig
+    data, _ = drive(world, reg.create("discovery", "grid", n_points=16), 16, seed=0)
+    ctx = ctx_for(world, data, np.random.default_rng(0))
+    ctx.options = {"noise": NoiseConfig(kind="gaussian", gaussian_sigma=0.5)}
+    plain = reg.create("discovery", "loggp").suggest(ctx, 12)
+    assert not any(p.is_falsification_probe for p in plain)          # no state: nothing is labelled
+    ctx.inference = TwoModelState()
+    labelled = reg.create("discovery", "loggp", falsify_z=2.0).suggest(ctx, 12)
+    assert [(p.H, p.E) for p in labelled] == [(p.H, p.E) for p in plain]   # annotation only
+    for p in labelled:
+        z = 3.0 * np.exp(-0.5 * ((p.E - 20.0) / 2.0) ** 2) / 0.5       # |dI| / sigma = sqrt(2 G)
+        assert p.is_falsification_probe == (z >= 2.0)
