@@ -355,3 +355,61 @@ def test_bound_penalty_option_costs_two_in_log_weight():
     st = InferenceState(fits, models, bound_penalty=True)
     assert st.posterior["a"] == pytest.approx(math.exp(-2) / (1 + math.exp(-2)))
     assert st.aic["a"] == 10.0 and st.leader == "b"
+
+
+# ---------------------------------------------------------------------------------------------- batched MCMC
+
+
+class TwoModeToy(ForwardModel):
+    """Two modes with widths, and a third mode above J1 = 6 (so walker mode sets differ in shape)."""
+    name = "two_mode_toy"
+    param_names = ("J1", "J2", "D", "S")
+
+    def modes(self, params, hkl):
+        c = np.cos(2 * np.pi * np.asarray(hkl)[:, 0])
+        w = 2 * params["S"] * 2 * params["J1"] * (1 - c) + params["D"]
+        e = [w, w + 4 * params["J2"]]
+        if params["J1"] > 6.0:
+            e.append(w + 1.0)
+        E = np.stack(e, axis=1)
+        return Modes(E, np.full(E.shape, 0.5), widths=np.full(E.shape, 0.3 + 0.1 * params["D"]))
+
+
+def test_walker_chi2_equals_per_vector_residuals():
+    from tasai.backend import as_hkl
+    from tasai.inference import walker_chi2
+    for fwd in (FMToy(), TwoModeToy()):
+        obs = ObservationModel(fwd, OBS)
+        d = synth(n=20, seed=2, obs=obs)
+        m = fm_model(obs=obs, free=["J1", "J2", "D", "amplitude"], bounds={**BOUNDS, "amplitude": (0.5, 2.0)})
+        X = (as_hkl(d.hkl), np.asarray(d.E, float), np.asarray(d.I, float), np.asarray(d.sigma, float),
+             np.linspace(0.0, 0.4, len(d)))
+        resid = engine([m])._resid(m, X)
+        lo, hi, _, _ = m.arrays()
+        th = lo + np.random.default_rng(3).random((13, 4)) * (hi - lo)
+        ref = np.array([float(resid(t) @ resid(t)) for t in th])
+        got = walker_chi2(m, X)(th)
+        assert got.shape == (13,)
+        assert np.allclose(got, ref, rtol=1e-12, atol=0)
+        assert np.ptp(ref) > 1.0  # the values differ between walkers, so the check is not vacuous
+
+
+def test_vectorized_mcmc_gives_the_same_chain_as_per_walker():
+    pytest.importorskip("emcee")
+    from tasai.backend import as_hkl
+    from tasai.inference import walker_chi2
+    from tasai.inference.mcmc import run_mcmc
+    d = synth(n=24, seed=1)
+    m = fm_model()
+    X = (as_hkl(d.hkl), np.asarray(d.E, float), np.asarray(d.I, float), np.asarray(d.sigma, float),
+         np.zeros(len(d)))
+    eng = engine([m])
+    f = eng.update(d, np.zeros(len(d))).fits["fm"]
+    resid = eng._resid(m, X)
+    lo, hi, _, _ = m.arrays()
+    x = np.array([f.values[k] for k in m.free])
+    one = run_mcmc(lambda t: float(resid(t) @ resid(t)), x, f.cov, lo, hi, np.random.default_rng(4), 12, 120)
+    vec = run_mcmc(walker_chi2(m, X), x, f.cov, lo, hi, np.random.default_rng(4), 12, 120, vectorized=True)
+    for k in ("mean", "q05", "q95", "cov"):
+        assert np.allclose(one[k], vec[k], rtol=1e-9, atol=1e-12), k
+    assert one["acceptance"] == vec["acceptance"] and 0.05 < vec["acceptance"] < 0.95

@@ -40,7 +40,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ..backend import as_hkl
+from ..backend import Modes, as_hkl
 from ..errors import ConfigError
 from ..observation import NUISANCE, ObservationModel
 from . import weights as W
@@ -509,14 +509,10 @@ class InferenceEngine:
         lo, hi, _, _ = m.arrays()
         resid = self._resid(m, X)
 
-        def chi2_fn(theta):
-            r = resid(theta)
-            return float(r @ r)
-
         x = np.array([f.values[k] for k in m.free])
         why = reason or ("high reduced chi2" if f.redchi > self.cfg.escalate_chi2 else "parameters at bounds")
-        res = run_mcmc(chi2_fn, x, np.asarray(f.cov, float), lo, hi, self.rng, self.cfg.mcmc_walkers,
-                       self.cfg.mcmc_steps, self.cfg.mcmc_burn)
+        res = run_mcmc(walker_chi2(m, X), x, np.asarray(f.cov, float), lo, hi, self.rng, self.cfg.mcmc_walkers,
+                       self.cfg.mcmc_steps, self.cfg.mcmc_burn, vectorized=True)
         chi2, success, nfev = f.chi2, f.success, f.nfev + res["n_walkers"] * res["n_steps"]
         if res["best_chi2"] < f.chi2 - 1e-9:  # the chain found a better basin: polish there
             pol = local_fit(resid, m.free, res["best"], lo, hi, self.cfg.max_nfev)
@@ -532,3 +528,63 @@ class InferenceEngine:
                                     "acceptance": res["acceptance"], "n_samples": res["n_samples"],
                                     "ms": out.ms})
         return out
+
+
+def _stack_modes(modes: list) -> Modes | None:
+    """Concatenate per-walker :class:`tasai.backend.Modes` along the point axis, or None when they cannot
+    share one observation-model call (different mode counts, line shapes, or widths given for some only)."""
+    m0 = modes[0]
+    shape, shape_kind, has_w = m0.energies.shape, m0.lineshape, m0.widths is not None
+    for m in modes[1:]:
+        if m.energies.shape != shape or m.lineshape != shape_kind or (m.widths is not None) != has_w:
+            return None
+    widths = None
+    if has_w:
+        widths = np.concatenate([np.broadcast_to(m.widths, m.energies.shape) for m in modes], axis=0)
+    return Modes(np.concatenate([m.energies for m in modes], axis=0),
+                 np.concatenate([m.weights for m in modes], axis=0), widths, shape_kind)
+
+
+def walker_chi2(m: CandidateModel, X):
+    """χ²(θ) of model ``m`` on data ``X`` for a whole set of parameter vectors θ (W, p) -> (W,).
+
+    The backend is asked for the modes once per parameter vector (any :class:`tasai.backend.ForwardModel`
+    takes scalar parameters); the line shapes, thermal and form factors, amplitude, background and χ² of all
+    W vectors are then one :meth:`tasai.observation.ObservationModel.spectrum` call on the data tiled W
+    times (the observation model is evaluated point by point, so this equals W separate
+    ``intensity`` calls).  Mode sets that cannot be stacked (different mode counts or line shapes between
+    walkers) are evaluated with one ``spectrum`` call each - the same numbers, only slower."""
+    hkl, E, I, sigma, sig_e = X
+    hkl = as_hkl(hkl)
+    E = np.asarray(E, float).reshape(-1)
+    I = np.asarray(I, float).reshape(-1)
+    sigma = np.asarray(sigma, float).reshape(-1)
+    n = len(E)
+    obs = m.obs
+    names = list(obs.model.param_names)
+    base = dict(m.fixed)
+    free = list(m.free)
+    sig_t_cache: dict[int, Any] = {}
+
+    def chi2(thetas: np.ndarray) -> np.ndarray:
+        thetas = np.atleast_2d(np.asarray(thetas, float))
+        W = len(thetas)
+        ps = []
+        for t in thetas:
+            p = dict(base)
+            p.update(zip(free, map(float, t)))
+            ps.append(obs.full_params(p))
+        modes = [obs.model.modes({k: p[k] for k in names}, hkl) for p in ps]
+        stacked = _stack_modes(modes)
+        if stacked is None:
+            pred = np.stack([obs.spectrum(p, hkl, E, sig_e, modes=md) for p, md in zip(ps, modes)])
+        else:
+            if W not in sig_t_cache:
+                sig_t_cache[W] = None if sig_e is None else np.tile(np.asarray(sig_e, float).reshape(-1), W)
+            pred = obs.spectrum(ps[0], np.tile(hkl, (W, 1)), np.tile(E, W), sig_t_cache[W],
+                                modes=stacked).reshape(W, n)
+        amp = np.array([p["amplitude"] for p in ps])
+        bkg = np.array([p["background"] for p in ps])
+        r = (I[None, :] - (bkg[:, None] + amp[:, None] * pred)) / sigma[None, :]
+        return np.einsum("ij,ij->i", r, r)
+    return chi2

@@ -3,7 +3,9 @@
 The target is exp(-chi2(θ)/2) inside the bounds (flat prior on the box, zero outside).  Walkers start in
 a Gaussian ball from the Laplace fit (covariance-shaped, reflected into the bounds), the first
 ``burn`` fraction of steps is discarded, and the chain summary (mean, std, covariance, 5/95 % quantiles,
-acceptance, best sample) replaces the Laplace covariance.  emcee is the ``mcmc`` extra: if it is missing
+acceptance, best sample) replaces the Laplace covariance.  With ``vectorized=True`` the χ² function takes
+the whole walker set (W, p) and returns (W,), and emcee calls it once per half-ensemble update
+(``vectorize=True``) instead of once per walker; the proposals and the chain are the same either way.  emcee is the ``mcmc`` extra: if it is missing
 while escalation is enabled, :func:`require_emcee` raises :class:`tasai.errors.MissingDependencyError`.
 """
 from __future__ import annotations
@@ -32,9 +34,11 @@ def _reflect(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return lo + np.clip(y, 1e-9 * span, span * (1 - 1e-9))
 
 
-def run_mcmc(chi2_fn: Callable[[np.ndarray], float], x0: np.ndarray, cov0: np.ndarray, lo: np.ndarray,
-             hi: np.ndarray, rng: np.random.Generator, n_walkers: int, n_steps: int,
-             burn: float = 0.5) -> dict:
+def run_mcmc(chi2_fn: Callable[[np.ndarray], float | np.ndarray], x0: np.ndarray, cov0: np.ndarray,
+             lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator, n_walkers: int, n_steps: int,
+             burn: float = 0.5, vectorized: bool = False) -> dict:
+    """Sample exp(-chi2/2) on the open box (lo, hi).  ``chi2_fn(theta)`` takes one parameter vector (p,), or
+    with ``vectorized=True`` a walker set (W, p) and returns (W,) values (non-finite = rejected)."""
     emcee = require_emcee()
     p = len(x0)
     n_walkers = max(int(n_walkers), 2 * p + 2)
@@ -54,9 +58,23 @@ def run_mcmc(chi2_fn: Callable[[np.ndarray], float], x0: np.ndarray, cov0: np.nd
         c = chi2_fn(theta)
         return -0.5 * c if np.isfinite(c) else -np.inf
 
+    def logp_set(thetas):
+        thetas = np.atleast_2d(np.asarray(thetas, float))
+        inside = np.all((thetas > lo) & (thetas < hi), axis=1)
+        out = np.full(len(thetas), -np.inf)
+        if inside.any():
+            c = np.asarray(chi2_fn(thetas[inside]), float).reshape(-1)
+            if len(c) != int(inside.sum()):
+                raise ValueError(f"vectorized chi2_fn returned {len(c)} values for {int(inside.sum())} walkers")
+            out[inside] = np.where(np.isfinite(c), -0.5 * c, -np.inf)
+        return out
+
     seed = int(rng.integers(0, 2 ** 31 - 1))
     state = np.random.RandomState(seed)  # emcee's own stream, seeded from the run's Generator
-    sampler = emcee.EnsembleSampler(n_walkers, p, logp)
+    if vectorized:
+        sampler = emcee.EnsembleSampler(n_walkers, p, logp_set, vectorize=True)
+    else:
+        sampler = emcee.EnsembleSampler(n_walkers, p, logp)
     sampler.random_state = state.get_state()
     sampler.run_mcmc(start, int(n_steps), progress=False)
     nb = int(burn * n_steps)
