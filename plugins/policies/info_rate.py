@@ -26,6 +26,10 @@ The one-step information handed to the sequencer is
     info(x) = Σ_m w_m R_m(x) + contrast_weight · Σ_{c≠L} w_c G_c(x) + diagnostic(x)
 
 (weights w renormalised over the live models), and the sequencer ranks by α = info^γ / (count + move).
+With ``criterion = "a_optimal"`` the refinement part R_m is instead the fraction of the trace of Σ_m that
+the point removes, (|Σ_m g|²/(σ² + gᵀΣ_m g))/tr Σ_m (and for a set S, 1 - tr Σ_{m,S}/tr Σ_m with Σ_{m,S} the
+Laplace posterior after S): it targets the summed parameter variances (the RMS error) instead of the
+volume of the credible region, which the log det can shrink by refining parameters already well known.
 ``pool.gain_fn(S)`` is the joint information of a set S,
 
     Σ_m w_m ½ log det(I + Σ_m^{½} G_Sᵀ W_S G_S Σ_m^{½}) + contrast_weight · Σ_{i∈S} C(i) + diagnostic bonus
@@ -39,7 +43,7 @@ p x p solve per model), for greedy set builders.  Components are in ``pool.extra
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -61,6 +65,9 @@ class InfoRateOptions(BaseModel):
     diagnostic_outside: float = Field(default=0.0, ge=0, description="also use high-symmetry points up to this far "
                                       "(r.l.u.) outside the candidates' H range, via their nearest column")
     noise: dict | None = Field(default=None, description="a [instrument.noise] table overriding the instrument's")
+    criterion: Literal["d_optimal", "a_optimal"] = Field(
+        default="d_optimal", description="refinement information: 'd_optimal' = ½ log det gain (the paper's "
+        "InfoGain, nats); 'a_optimal' = fraction of the posterior variance trace tr(Σ) a point or set removes")
 
 
 def _noise_cfg(opt_noise, ctx: LoopContext):
@@ -122,7 +129,7 @@ class InfoRatePolicy(RefinementPolicy):
         wl = np.array([post[n] for n in live])
         wl = wl / wl.sum()
         leader = live[0] if st.leader not in live else st.leader
-        preds, sigs, As = {}, {}, {}
+        preds, sigs, As, Ls = {}, {}, {}, {}
         refine = np.zeros(N)
         for n, w in zip(live, wl):
             I = st.predict(n, c.hkl, c.E, c.sigma_e)
@@ -134,7 +141,11 @@ class InfoRatePolicy(RefinementPolicy):
                 Lc = _sqrt_psd(f.planning_cov() if hasattr(f, "planning_cov") else np.asarray(f.cov, float))
                 A = (G @ Lc) / s[:, None]
                 As[n] = A
-                refine += w * 0.5 * np.log1p(np.einsum("ij,ij->i", A, A))
+                Ls[n] = Lc
+                if o.criterion == "a_optimal":
+                    refine += w * _a_gain(A, Lc, np.eye(A.shape[1]))
+                else:
+                    refine += w * 0.5 * np.log1p(np.einsum("ij,ij->i", A, A))
         contrast = np.zeros(N)
         if o.contrast_weight > 0:
             IL, sL = preds[leader], sigs[leader]
@@ -171,6 +182,7 @@ class InfoRatePolicy(RefinementPolicy):
         info = info + diag
         bonus_of = diag.copy()
         cw = o.contrast_weight
+        a_opt = o.criterion == "a_optimal"
         weights = {n: w for n, w in zip(live, wl)}
 
         def gain_fn(indices: Sequence[int]) -> float:
@@ -181,7 +193,12 @@ class InfoRatePolicy(RefinementPolicy):
             for n, A in As.items():
                 As_ = A[idx]
                 M = np.eye(A.shape[1]) + As_.T @ As_
-                g += weights[n] * 0.5 * np.linalg.slogdet(M)[1]
+                if a_opt:
+                    Lc = Ls[n]
+                    tr = float(np.sum(Lc * Lc))
+                    g += weights[n] * (1.0 - float(np.trace(Lc @ np.linalg.solve(M, Lc.T))) / tr if tr > 0 else 0.0)
+                else:
+                    g += weights[n] * 0.5 * np.linalg.slogdet(M)[1]
             g += cw * float(contrast[idx].sum())
             if diag.any():
                 seen = {}
@@ -197,6 +214,9 @@ class InfoRatePolicy(RefinementPolicy):
             for n, A in As.items():
                 p = A.shape[1]
                 M = np.eye(p) + (A[idx].T @ A[idx] if idx.size else 0.0)
+                if a_opt:
+                    out += weights[n] * _a_gain(A, Ls[n], M)
+                    continue
                 X = np.linalg.solve(M, A.T)
                 out += weights[n] * 0.5 * np.log1p(np.einsum("ij,ji->i", A, X))
             if diag.any():
@@ -212,6 +232,19 @@ class InfoRatePolicy(RefinementPolicy):
                  "marginal_gain": marginal_gain}
         return ScoredPool(candidates=c, info=info, count_time=t, gamma=o.gamma, bonus=None, gain_fn=gain_fn,
                           extra=extra)
+
+
+def _a_gain(A: np.ndarray, L: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """A-optimal marginal gain of each row a_j of ``A`` (= g_jᵀL/σ_j) given the information M = I + A_SᵀA_S
+    of a set S already chosen: the posterior covariance is Σ_S = L M⁻¹ Lᵀ, adding j removes
+    |L M⁻¹ a_j|² / (1 + a_jᵀ M⁻¹ a_j) from its trace (Sherman-Morrison); returned as a fraction of tr(Σ)."""
+    tr = float(np.sum(L * L))
+    if tr <= 0 or A.size == 0:
+        return np.zeros(len(A))
+    X = np.linalg.solve(M, A.T)                       # (p, N)
+    num = np.sum((L @ X) ** 2, axis=0)
+    den = 1.0 + np.einsum("ij,ji->i", A, X)
+    return num / den / tr
 
 
 def _sqrt_psd(S: np.ndarray) -> np.ndarray:

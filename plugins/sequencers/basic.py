@@ -27,6 +27,8 @@ chosen set is then reordered to the shortest open path from the current position
 (:func:`tasai.tour.held_karp`) for at most 9 points, else by :func:`tasai.tour.improve_tour` (2-opt + Or-opt
 from the greedy order, ``tour_restarts`` starts and ``tour_kicks`` kicks each): the information of a set does not depend on its
 order, so the reordering only removes motor time and never lowers the batch's information rate.
+With ``horizon = h`` the sequencer plans ``max(n, min(h, budget_left))`` points and returns the first ``n``
+of that plan (receding horizon: the rest is re-planned after the data come in).
 
 ``nearest`` -- keep the ``top_k`` most informative candidates (gain = info + bonus; default
 ``top_k = 2 n``, at least ``n``), then visit ``n`` of them by nearest neighbour in move time from the
@@ -47,7 +49,7 @@ from tasai.instrument import Position
 from tasai.policy import LoopContext, ScoredPool, Sequencer
 
 __all__ = ["GreedyOptions", "NearestOptions", "AsGivenOptions", "GreedySequencer", "NearestSequencer",
-           "AsGivenSequencer", "pool_arrays", "rate_of", "reorder"]
+           "AsGivenSequencer", "pool_arrays", "planning_length", "rate_of", "reorder"]
 
 
 class _Opts(BaseModel):
@@ -63,6 +65,9 @@ class GreedyOptions(_Opts):
     improve: bool = Field(default=True, description="reorder the chosen set with the tour improver")
     tour_restarts: int = Field(default=3, ge=1, le=1000, description="tour improver: start orders")
     tour_kicks: int = Field(default=20, ge=0, le=100000, description="tour improver: double-bridge kicks per start")
+    horizon: int | None = Field(default=None, ge=1, le=10_000, description="receding horizon: plan this many "
+                                "points (at most the budget left, at least n) and return the first n of the "
+                                "planned order; None = plan exactly n")
 
 
 class NearestOptions(_Opts):
@@ -139,6 +144,18 @@ def rate_of(ctx: LoopContext, pool: ScoredPool, order, use_gain_fn: bool = True)
     return {"info": info, "science_s": sci, "move_s": mv, "rate": info / (sci + mv) if sci + mv > 0 else 0.0}
 
 
+def planning_length(ctx: LoopContext, n: int, horizon: int | None) -> int:
+    """How many points to plan for a request of ``n``: ``n`` without a horizon, else ``max(n, min(horizon,
+    budget_left))`` (``ctx.budget_left`` <= 0 means unknown: the horizon alone)."""
+    n = max(0, int(n))
+    if horizon is None or n == 0:
+        return n
+    h = int(horizon)
+    if ctx.budget_left and ctx.budget_left > 0:
+        h = min(h, int(ctx.budget_left))
+    return max(n, h)
+
+
 #: sets of at most this many points are reordered exactly (Held-Karp), larger ones by the tour improver
 EXACT_MAX = 9
 
@@ -169,8 +186,10 @@ class GreedySequencer(Sequencer):
     name = "greedy"
 
     def __init__(self, gamma: float | None = None, use_gain_fn: bool = True, lazy: bool = True,
-                 use_marginal: bool = True, improve: bool = True, tour_restarts: int = 3, tour_kicks: int = 20):
+                 use_marginal: bool = True, improve: bool = True, tour_restarts: int = 3, tour_kicks: int = 20,
+                 horizon: int | None = None):
         self.gamma = gamma
+        self.horizon = horizon
         self.use_gain_fn = use_gain_fn
         self.lazy = lazy
         self.use_marginal = use_marginal
@@ -180,10 +199,11 @@ class GreedySequencer(Sequencer):
         self.last_stats: dict[str, int] = {}
 
     def plan(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
-        order = self.greedy_order(ctx, pool, n)
+        n = max(0, int(n))
+        order = self.greedy_order(ctx, pool, planning_length(ctx, n, self.horizon))
         if self.improve and len(order) > 2:
             order = reorder(ctx, pool, order, self.tour_restarts, self.tour_kicks)
-        return order
+        return order[:n]
 
     def greedy_order(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
         """The one-step greedy order (no reordering)."""

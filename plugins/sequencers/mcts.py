@@ -5,7 +5,8 @@ the chosen set (``pool.gain_fn``; the sum of ``info`` when the pool has none; ``
 ``T`` the total time, science (``count_time``) plus every move from ``ctx.position`` along the sequence
 (``ctx.instrument.move_time``).  A node of the tree is a partial sequence; its children are the
 ``n_candidates`` best next points by the one-step rate ``gain^gamma / (count + move)`` *from that node's
-position* (expanded best first), where ``gain`` is the marginal gain given the node's set when the pool
+position* (expanded best first), followed by the ``n_informative`` (default 0) most informative remaining
+points whatever their move time, where ``gain`` is the marginal gain given the node's set when the pool
 provides a vectorised ``extra["marginal_gain"]`` (``use_marginal``), else ``info`` (+ ``bonus``).
 
 One simulation (``n_simulations`` of them) is
@@ -31,7 +32,10 @@ best complete batch seen (``select="best"``, by exact undiscounted rate) or the 
 completed greedily (``select="visits"``).  ``improve=True`` uses that the order of a batch is free (the
 set's information does not depend on it): the result, the ``improve_top`` best distinct sets seen and the
 greedy seed's set are each reordered to their shortest path (tour improver, exact up to 9 points) and the
-best rate wins.  ``last_stats`` records
+best rate wins.  With ``horizon = h`` the search runs over sequences of ``max(n, min(h, budget_left))``
+points (max depth = that length unless ``max_depth`` is set) and the first ``n`` of the best are returned
+(receding horizon: a move is valued by the information of the sequence it opens up, and the rest is
+re-planned once the data come in).  ``last_stats`` records
 simulations, random rollout steps, nodes and calls.
 """
 from __future__ import annotations
@@ -45,7 +49,7 @@ from pydantic import Field
 from tasai import SequencerSpec, hookimpl
 from tasai.policy import LoopContext, ScoredPool, Sequencer
 
-from .basic import GreedySequencer, _Opts, moves_from, pool_arrays, position_of, reorder
+from .basic import GreedySequencer, _Opts, moves_from, planning_length, pool_arrays, position_of, reorder
 
 __all__ = ["MCTSOptions", "MCTSSequencer"]
 
@@ -68,6 +72,12 @@ class MCTSOptions(_Opts):
                              description="improve: how many of the best distinct sets seen (plus the greedy seed's) are reordered")
     tour_restarts: int = Field(default=3, ge=1, le=1000)
     tour_kicks: int = Field(default=20, ge=0, le=100000)
+    n_informative: int = Field(default=0, ge=0, le=100_000, description="children per node also include this "
+                               "many most informative next points regardless of their move time (so a long "
+                               "move to an informative region is a branch of the tree); 0 = rate-ranked only")
+    horizon: int | None = Field(default=None, ge=1, le=10_000, description="receding horizon: search sequences "
+                                "of this many points (at most the budget left, at least n) and return the "
+                                "first n of the best; None = sequences of exactly n")
 
 
 class _Node:
@@ -92,7 +102,9 @@ class MCTSSequencer(Sequencer):
                  gamma: float | None = None, use_gain_fn: bool = True, use_marginal: bool = True,
                  seed_greedy: bool = True,
                  select: str = "best", improve: bool = False, improve_top: int = 5, tour_restarts: int = 3,
-                 tour_kicks: int = 20):
+                 tour_kicks: int = 20, horizon: int | None = None, n_informative: int = 0):
+        self.horizon = horizon
+        self.n_informative = int(n_informative)
         self.n_simulations = int(n_simulations)
         self.c = float(exploration_constant)
         self.n_candidates = int(n_candidates)
@@ -117,6 +129,9 @@ class MCTSSequencer(Sequencer):
 
     def plan(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
         n = max(0, int(n))
+        return self._plan(ctx, pool, planning_length(ctx, n, self.horizon))[:n]
+
+    def _plan(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
         gain, ct, usable = pool_arrays(ctx, pool)
         g = float(self.gamma if self.gamma is not None else pool.gamma)
         gpow = np.maximum(gain, 0.0) ** g
@@ -158,12 +173,21 @@ class MCTSSequencer(Sequencer):
                 a[list(seq)] = -np.inf
             return a
 
+        KI = self.n_informative
+
         def top(last: int, seq) -> list[int]:
             a = alpha(last, seq)
-            ok = np.nonzero(np.isfinite(a))[0]
+            fin = np.nonzero(np.isfinite(a))[0]
+            ok = fin
             if len(ok) > K:
                 ok = ok[np.argpartition(-a[ok], K - 1)[:K]]
-            return [int(i) for i in ok[np.argsort(-a[ok], kind="stable")]]
+            out = [int(i) for i in ok[np.argsort(-a[ok], kind="stable")]]
+            if KI and len(fin) > len(out):
+                num = numerator(seq)[fin]
+                rest = fin[np.argsort(-num, kind="stable")]
+                have = set(out)
+                out += [int(i) for i in rest if int(i) not in have][:KI]
+            return out
 
         L = min(n, int(usable.sum()))
         if L == 0:

@@ -17,6 +17,12 @@ instrument (registry driver ``simulated_tas`` with ``kinematics = "none"``) and 
 
 * ``tasai``: registry refinement policy ``info_rate`` + registry sequencer ``greedy`` (α = InfoGain^γ /
   (count + move), γ = 0.7);
+* ``tasai_lookahead`` (opt-in, add it to ``policies``): the non-myopic variant - ``info_rate`` with the
+  A-optimal criterion (the share of tr Σ a point removes: the RMS target) and the ``mcts`` sequencer as a
+  receding-horizon planner (``horizon`` = 8 points, ``n_informative`` = 5 far-away informative children per
+  node), executing the first point of the best 8-point sequence; options ``lookahead_policy_options`` /
+  ``lookahead_sequencer_options``; it uses the ``tasai`` row's random stream (a paired comparison).  Not the default: on seeds 0-4 it is faster on every seed (median
+  144 s vs 200 s, 5/5 vs 3/5) but on seeds 5-9 slower (median 208 s vs 170 s, 5/5 vs 4/5);
 * ``random``: H uniform in the window, E = ω_fit(H) + U(-2, 2), snapped to the nearest candidate
   (the reference baseline);
 * ``grid``: 60 H values across the window visited in order, E = ω_fit(H), snapped;
@@ -83,6 +89,11 @@ class Protocol(BaseModel):
     sequencer: str = "greedy"
     policy_options: dict = Field(default_factory=dict, description="options of the info_rate policy (tasai row)")
     sequencer_options: dict = Field(default_factory=dict, description="options of the sequencer (tasai row)")
+    lookahead_policy_options: dict = Field(default_factory=lambda: {"criterion": "a_optimal"},
+                                           description="info_rate options of the tasai_lookahead row")
+    lookahead_sequencer: str = "mcts"
+    lookahead_sequencer_options: dict = Field(default_factory=lambda: {"horizon": 8, "n_informative": 5},
+                                              description="sequencer options of the tasai_lookahead row")
     mcmc: bool = Field(default=False, description="escalate to MCMC inside the loop (off: the paper's fast loop)")
     grid_columns: int = Field(default=60, ge=2)
     batch_size: int = Field(default=1, ge=1, description="points planned per batch (the same for every policy)")
@@ -150,6 +161,13 @@ def _chooser(name: str, sc: Scenario, proto: Protocol):
         except Exception as exc:  # noqa: BLE001 - reported as a skipped row
             return f"skipped: sequencer {proto.sequencer!r} unavailable ({exc})"
         return physics_chooser(sc, pol, seq)
+    if name == "tasai_lookahead":
+        pol = reg.create("refinement", "info_rate", **{"gamma": proto.gamma, **proto.lookahead_policy_options})
+        try:
+            seq = reg.create("sequencer", proto.lookahead_sequencer, **proto.lookahead_sequencer_options)
+        except Exception as exc:  # noqa: BLE001 - reported as a skipped row
+            return f"skipped: sequencer {proto.lookahead_sequencer!r} unavailable ({exc})"
+        return physics_chooser(sc, pol, seq)
     if name == "random":
         @_batched
         def choose():
@@ -177,7 +195,7 @@ def _chooser(name: str, sc: Scenario, proto: Protocol):
         def choose(n=1):
             return [sc.nearest(p.H, p.E) for p in pol.suggest(sc.ctx(), n)]
         return choose
-    raise ValueError(f"policies: unknown policy {name!r}; choose from tasai, random, grid, loggp")
+    raise ValueError(f"policies: unknown policy {name!r}; choose from tasai, tasai_lookahead, random, grid, loggp")
 
 
 def _batched(fn):
@@ -220,8 +238,11 @@ def _registry():
 
 def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     reg = _registry()
-    runs, skipped = run_policies(protocol.policies, seeds, progress,
-                                 lambda name, seed, k: run_policy(name, protocol, seed, reg, stream=k))
+    def one(name, seed, k):
+        if name == "tasai_lookahead":  # paired with the tasai row: the same random stream
+            k = protocol.policies.index("tasai") if "tasai" in protocol.policies else 0
+        return run_policy(name, protocol, seed, reg, stream=k)
+    runs, skipped = run_policies(protocol.policies, seeds, progress, one)
     notes = [f"threshold RMS(J1,J2,D) <= {protocol.threshold} meV; budget {protocol.budget} incl. "
              f"{len(protocol.seed_h)} prior-triplet seeds; batch size 1 for every policy; same candidate grid "
              f"({protocol.n_h}x{protocol.n_e}) and inference engine for every policy",
@@ -232,11 +253,13 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
         med_t = _median([r["time_to_threshold_s"] for r in tas])
         others = {}
         for name in protocol.policies:
-            if name == "tasai" or name in skipped:
+            if name in ("tasai", "tasai_lookahead") or name in skipped:
                 continue
             others[name] = _median([r["time_to_threshold_s"] for r in runs if r["policy"] == name])
+        look = [r for r in runs if r["policy"] == "tasai_lookahead"]
+        extra = f" (tasai_lookahead {_s(_median([r['time_to_threshold_s'] for r in look]))})" if look else ""
         notes.append("median time to threshold (never = inf): tasai "
-                     + _s(med_t) + "; " + ", ".join(f"{k} {_s(v)}" for k, v in others.items()))
+                     + _s(med_t) + extra + "; " + ", ".join(f"{k} {_s(v)}" for k, v in others.items()))
     from ..noise import describe
     return BenchOutput(runs=runs, noise_model=describe(_noise(protocol)),
                        metrics=["measurements_to_threshold", "time_to_threshold_s", "final_rms"],
@@ -261,7 +284,7 @@ def plot(doc: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    colors = {"tasai": "C3", "random": "C0", "grid": "C2", "loggp": "C1"}
+    colors = {"tasai": "C3", "tasai_lookahead": "C4", "random": "C0", "grid": "C2", "loggp": "C1"}
     for r in doc["runs"]:
         tr = r["trace"]
         ax[0].semilogy([x["t"] for x in tr], [x["rms"] for x in tr], color=colors.get(r["policy"], "k"), alpha=0.6,

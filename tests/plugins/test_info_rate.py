@@ -219,3 +219,32 @@ def test_scoring_1000_candidates_is_fast_with_a_real_fit():
         pol.score(ctx, c)
         ts.append(time.perf_counter() - t0)
     assert np.median(ts) < 0.05          # generous on a shared machine; `tasai bench latency` reports the figure
+
+
+def test_a_optimal_criterion_hand_computed():
+    """a_optimal: a point removes |Σg|²/(σ²+gᵀΣg) of tr Σ (as a fraction of tr Σ); a set S leaves the Laplace
+    posterior (Σ⁻¹ + Gᵀ W G)⁻¹; marginal gains agree with gain_fn differences."""
+    m, f = linear_fit()
+    st = state_with([(m, f)])
+    c = cands()
+    pool = InfoRatePolicy(noise=NOISE, forced_seeds=False, criterion="a_optimal").score(ctx_for(st, c), c)
+    p = m.params(f.values)
+    I = m.obs.intensity(p, c.hkl, c.E)
+    g = np.c_[m.obs.spectrum(p, c.hkl, c.E), np.ones(len(c))]
+    sig = predict_sigma(I, 10.0, NoiseConfig(**NOISE))
+    S = f.cov
+    Sg = g @ S
+    expect = np.sum(Sg * Sg, 1) / (sig ** 2 + np.einsum("ij,ij->i", Sg, g)) / np.trace(S)
+    assert np.allclose(pool.info, expect, rtol=1e-9)
+    idx = [3, 60, 200, 201]
+    post = np.linalg.inv(np.linalg.inv(S) + (g[idx] / sig[idx, None] ** 2).T @ g[idx])
+    assert pool.gain_fn(idx) == pytest.approx(1.0 - np.trace(post) / np.trace(S), rel=1e-9)
+    mg = pool.extra["marginal_gain"](idx[:2])
+    for j in (0, 77, 300):
+        assert mg[j] == pytest.approx(pool.gain_fn(idx[:2] + [j]) - pool.gain_fn(idx[:2]), rel=1e-8, abs=1e-14)
+    assert 0 < pool.gain_fn(idx) < 1
+    # the criteria rank differently (not the same number under another name)
+    d = InfoRatePolicy(noise=NOISE, forced_seeds=False).score(ctx_for(st, c), c)
+    assert not np.allclose(d.info / d.info.max(), pool.info / pool.info.max())
+    with pytest.raises(Exception):
+        InfoRatePolicy(criterion="e_optimal")

@@ -298,3 +298,23 @@ def test_mcts_benchmark_small_run_is_consistent():
         assert rows[("optimum", seed)]["pct_of_optimum"] == pytest.approx(100.0)
         assert 0 < rows[("greedy", seed)]["motion_fraction"] < 1
     assert "optimum" in out.extra["gain_table"]
+
+
+def test_horizon_and_n_informative(reg):
+    """horizon: the search runs over longer sequences and the first n are returned; n_informative adds the
+    most informative far-away points as children, so a long move to a rich region can be found."""
+    # a cheap, poor cluster next to the start and a rich one far away (long move)
+    H = np.r_[np.full(10, 0.01), np.full(10, 0.45)]
+    E = np.r_[np.linspace(5, 6, 10), np.linspace(40, 41, 10)]
+    U = np.r_[np.eye(10)[:, :10] * 0.3, np.eye(10) * 3.0]
+    info, g = laplace(U)
+    ctx, pool = make(H, E, info, count_time=2.0, gain_fn=g, overhead=1.0)
+    myopic = reg.create("sequencer", "mcts", n_candidates=3, n_simulations=60)
+    assert myopic.plan(ctx, pool, 1)[0] < 10          # one step: the nearby point has the better rate
+    far = reg.create("sequencer", "mcts", n_candidates=3, n_simulations=60, horizon=8, n_informative=3)
+    out = far.plan(ctx, pool, 1)
+    assert len(out) == 1 and out[0] >= 10              # over 8 steps the trip to the rich cluster pays
+    assert far.last_root is not None and max(nd.depth for nd in tree_nodes(far.last_root)) <= 8
+    near_only = reg.create("sequencer", "mcts", n_candidates=3, n_simulations=60, horizon=8, n_informative=0,
+                           seed_greedy=True)
+    assert len(near_only.plan(ctx, pool, 2)) == 2

@@ -342,3 +342,18 @@ def test_vectorised_marginal_gain_is_used_and_agrees(reg):
     per = reg.create("sequencer", "greedy", improve=False, use_marginal=False)
     assert per.plan(ctx, pool, 8) == a
     assert per.last_stats["marginal_calls"] == 0 and per.last_stats["gain_fn_calls"] > 8
+
+
+def test_greedy_horizon_plans_ahead_and_returns_n(reg):
+    from tasai_plugins.sequencers.basic import planning_length
+    rng = np.random.default_rng(2)
+    U = rng.normal(size=(25, 3))
+    info, g = laplace(U)
+    ctx, pool = make(rng.uniform(0, 0.5, 25), rng.uniform(0, 30, 25), info, gain_fn=g)
+    full = reg.create("sequencer", "greedy", horizon=6).greedy_order(ctx, pool, 6)
+    seq = reg.create("sequencer", "greedy", horizon=6, improve=False)
+    assert seq.plan(ctx, pool, 2) == full[:2]
+    assert len(reg.create("sequencer", "greedy", horizon=6).plan(ctx, pool, 1)) == 1
+    assert planning_length(ctx, 2, None) == 2 and planning_length(ctx, 2, 6) == 6
+    ctx.budget_left = 4
+    assert planning_length(ctx, 2, 6) == 4 and planning_length(ctx, 5, 6) == 5
