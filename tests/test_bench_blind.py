@@ -62,6 +62,23 @@ def test_example_config_is_the_bench_hybrid():
     assert cfg.instrument.truth.params == {**sc.params, "amplitude": sc.amplitude, "background": sc.background}
 
 
+def _truth_summary(world, name):
+    sc = world.scenario
+    vals = {**sc.params, "amplitude": sc.amplitude, "background": sc.background}
+    return {"leader": name, "frozen": {}, "models": {name: {"params": {k: {"value": v} for k, v in vals.items()}}}}
+
+
+def test_model_error_is_zero_at_the_truth_and_not_elsewhere():
+    from tasai.bench.blind import model_error
+    p = Protocol(**SMALL)
+    world = make_world("gap_mode", p)
+    cfg, _ = controller_config(world, "physics", 0, 300, p)
+    summ = _truth_summary(world, "gap_mode")
+    assert model_error(world, cfg, summ, p) < 1e-12
+    summ["models"]["gap_mode"]["params"]["J"]["value"] = 4.0
+    assert model_error(world, cfg, summ, p) > 0.3
+
+
 def test_physics_only_column_runs_through_the_controller():
     p = Protocol(budget=20, **SMALL)
     world, trace = _run("physics", "single_branch", 0, p)
@@ -147,3 +164,7 @@ def test_pyspinw_physics_column_fits_the_chain():
     assert trace.summary["phase_counts"] == {"seed": 8, "physics": 12}
     fit = trace.summary["models"]["pyspinw_single"]["params"]["J1"]   # truth 2.5, prior mean 3, bounds 0.5-15
     assert abs(fit["value"] - 2.5) < 0.1
+    from tasai.bench.blind import model_error                         # resolution-broadened fitted map
+    cfg, _ = controller_config(world, "physics", 0, 20, p)
+    assert model_error(world, cfg, _truth_summary(world, "pyspinw_single"), p) < 1e-9
+    assert trace.model_error < 0.2

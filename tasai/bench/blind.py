@@ -480,7 +480,9 @@ def model_error(world: World, cfg, summary: dict[str, Any], protocol: Protocol) 
     p.update(summary.get("frozen") or {})
     p.update({k: v["value"] for k, v in summary["models"][lead]["params"].items()})
     Hr, Er = reference_grid(world.scenario.h_range, world.scenario.e_range, protocol.reference_n)
-    est = np.maximum(np.asarray(cand.obs.intensity(p, world.cut.hkl(Hr), Er), float).reshape(-1), 0.0)
+    hkl = world.cut.hkl(Hr)
+    sig = world.instrument.sigma_e(hkl, Er) if cand.obs.obs.resolution == "instrument" else None
+    est = np.maximum(np.asarray(cand.obs.intensity(p, hkl, Er, sig), float).reshape(-1), 0.0)
     tru = np.maximum(np.asarray(world.truth(Hr, Er), float).reshape(-1), 0.0)
     return float(np.sum(np.abs(est - tru) * tru) / (np.sum(tru * tru) + 1e-12))
 
@@ -614,6 +616,7 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                     row["leader"] = summ.get("leader")
                     lead = (summ.get("models") or {}).get(summ.get("leader")) or {}
                     row["leader_params"] = {k: v["value"] for k, v in (lead.get("params") or {}).items()}
+                    row["frozen"] = summ.get("frozen") or {}
                 runs.append(row)
                 progress(f"{sc}/{m} seed {seed}: final error {row['final_error']:.3f}, to threshold "
                          f"{row['measurements_to_threshold']}, {row['ms_per_suggestion']:.2f} ms/suggestion, "
