@@ -75,9 +75,11 @@ class ObservationModel:
         return p["background"] + p["amplitude"] * self.spectrum(p, hkl, E, sigma_e)
 
     def gradient(self, params: Mapping[str, float], hkl, E, sigma_e=None,
-                 names: Sequence[str] | None = None, rel_step: float = 1e-4) -> np.ndarray:
+                 names: Sequence[str] | None = None, rel_step: float = 1e-4,
+                 bounds: Mapping[str, tuple[float, float]] | None = None) -> np.ndarray:
         """dI/dp for p in ``names`` at every point: (N, P).  Amplitude and background are exact; physical
-        parameters use vectorised central differences of the whole spectrum (two backend calls each; the
+        parameters use vectorised central differences (one-sided at a ``bounds`` edge, so a parameter sitting on
+        its bound is never evaluated outside its domain) of the whole spectrum (two backend calls each; the
         backend's ``mode_gradients`` is not used here, because widths may depend on parameters too)."""
         p = self.full_params(params)
         names = list(names or self.param_names)
@@ -94,8 +96,12 @@ class ObservationModel:
                 out[:, j] = spec
             else:
                 h = rel_step * max(abs(p[n]), 1e-2)
+                lo, hi = (bounds or {}).get(n, (-np.inf, np.inf))
+                a, b = max(p[n] - h, lo), min(p[n] + h, hi)  # stay inside the parameter's domain
+                if b <= a:
+                    out[:, j] = 0.0
+                    continue
                 up, dn = dict(p), dict(p)
-                up[n] += h
-                dn[n] -= h
-                out[:, j] = p["amplitude"] * (self.spectrum(up, hkl, E, sigma_e) - self.spectrum(dn, hkl, E, sigma_e)) / (2 * h)
+                up[n], dn[n] = b, a
+                out[:, j] = p["amplitude"] * (self.spectrum(up, hkl, E, sigma_e) - self.spectrum(dn, hkl, E, sigma_e)) / (b - a)
         return out

@@ -127,3 +127,36 @@ def test_intensity_and_gradients():
     h = 1e-6
     fd = (m.intensity(dict(P, E0=5 + h), q, E, sig) - m.intensity(dict(P, E0=5 - h), q, E, sig)) / (2 * h)
     np.testing.assert_allclose(g[:, 0], fd, rtol=1e-5, atol=1e-6)
+
+
+def test_gradient_stays_inside_bounds_at_an_edge():
+    """At a parameter's bound the finite difference is one-sided: the backend never sees a value outside."""
+    from tasai.backend import ForwardModel, Modes
+    from tasai.config import ObservationConfig
+    from tasai.observation import ObservationModel
+
+    seen = []
+
+    class Ramp(ForwardModel):
+        name = "ramp"
+        param_names = ("w",)
+
+        def modes(self, params, hkl):
+            w = float(params["w"])
+            seen.append(w)
+            if w < 0:
+                raise ValueError("w outside its domain")
+            n = len(hkl)
+            return Modes(np.full((n, 1), 5.0), np.full((n, 1), w))
+
+    obs = ObservationModel(Ramp(), ObservationConfig(amplitude=2.0, linewidth=0.5))
+    hkl = np.zeros((3, 3))
+    E = np.array([4.0, 5.0, 6.0])
+    g = obs.gradient({"w": 0.0}, hkl, E, names=["w"], bounds={"w": (0.0, 1.0)})
+    assert min(seen) >= 0.0
+    expect = 2.0 * obs.spectrum({"w": 1.0, "amplitude": 2.0, "background": 0.0}, hkl, E)  # I = A w L
+    np.testing.assert_allclose(g[:, 0], expect, rtol=1e-6)
+    seen.clear()
+    g2 = obs.gradient({"w": 0.3}, hkl, E, names=["w"])  # interior: central difference, unchanged
+    assert min(seen) < 0.3 < max(seen)
+    np.testing.assert_allclose(g2[:, 0], expect, rtol=1e-6)

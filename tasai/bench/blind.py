@@ -313,9 +313,7 @@ CANDIDATE_PRIORS: dict[str, dict[str, float]] = {
     "J2": {"min": 0.5, "max": 15.0, "prior_mean": 2.0, "prior_sigma": 4.0},
     "D": {"min": 0.0, "max": 5.0, "prior_mean": 0.5, "prior_sigma": 2.0},
     "Delta": {"min": 0.0, "max": 10.0, "prior_mean": 1.0, "prior_sigma": 4.0},
-    # A2 >= 0.01, not 0: the central-difference gradient of the fit (observation.gradient) steps 1e-6 below a
-    # parameter sitting at its bound, and A2 < 0 is outside the model's domain
-    "A2": {"min": 0.01, "max": 3.0, "prior_mean": 1.0, "prior_sigma": 1.0},
+    "A2": {"min": 0.0, "max": 3.0, "prior_mean": 1.0, "prior_sigma": 1.0},
     "gamma": {"min": 0.02, "max": 5.0, "prior_mean": 1.0, "prior_sigma": 2.0},
     "amplitude": {"min": 0.001, "max": 20.0, "prior_mean": 0.5, "prior_sigma": 5.0},
     "background": {"min": 0.0, "max": 1.0, "prior_mean": 0.1, "prior_sigma": 0.5},

@@ -270,7 +270,7 @@ class InferenceState:
         E = np.asarray(E, float).reshape(-1)
         if not m.free:
             return np.zeros((len(E), 0))
-        return m.obs.gradient(self.params(name), as_hkl(hkl), E, sigma_e, names=m.free)
+        return m.obs.gradient(self.params(name), as_hkl(hkl), E, sigma_e, names=m.free, bounds=m.bounds)
 
     def to_dict(self) -> dict[str, Any]:
         return {"fits": {n: f.to_dict() for n, f in self.fits.items()}, "posterior": dict(self.posterior),
@@ -464,7 +464,7 @@ class InferenceEngine:
         n = len(I)
         lo, hi, pm, ps = m.arrays()
         values = dict(zip(m.free, map(float, x)))
-        G = m.obs.gradient(m.params(values), hkl, E, sig_e, names=m.free)
+        G = m.obs.gradient(m.params(values), hkl, E, sig_e, names=m.free, bounds=m.bounds)
         lcov, pin, jcov = laplace_cov(G, sigma, np.asarray(x, float), lo, hi, self.cfg.bound_tol, ps, joint=True)
         if cov is None:
             cov = lcov
