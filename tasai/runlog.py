@@ -89,7 +89,8 @@ class RunLog:
                                  f"(use `tasai resume {folder}` to continue it, or choose another folder)")
         folder.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=str(folder.parent)))
-        atomic_write(tmp / CONFIG, json.dumps(config, indent=2, sort_keys=True, default=str))
+        # key order is meaningful (e.g. the order of a model's parameters): never sort the config's keys
+        atomic_write(tmp / CONFIG, json.dumps(config, indent=2, default=_json_default))
         if config_text is not None:
             atomic_write(tmp / "config.toml", config_text)
         (tmp / LOG).touch()

@@ -76,3 +76,14 @@ def test_runlog_checkpoint_and_summary(tmp_path):
     log.write_summary({"n_measurements": 0})
     assert json.loads(p.read_text()) == {"n": 1}
     assert json.loads((tmp_path / "r" / "summary.json").read_text())["n_measurements"] == 0
+
+
+def test_config_key_order_survives_the_run_folder(tmp_path):
+    """A resumed run rebuilds its config from config.json: key order (a model's parameter order) must survive."""
+    from tasai.config import builtin_config
+    raw = builtin_config("pilot")
+    log = RunLog.create(tmp_path / "r", raw)
+    back = log.config()
+    assert list(back["models"][3]["params"]) == list(raw["models"][3]["params"]) == \
+        ["J1", "J2", "D", "S", "amplitude", "background"]
+    assert back == raw
