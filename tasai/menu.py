@@ -180,7 +180,7 @@ def build_menu(state, candidates, data, position, instrument, cfg: MenuConfig, n
     div_e = cfg.exclusion_e if cfg.diversity_e is None else cfg.diversity_e
     avail = np.ones(len(E), bool)
     order: list[int] = []
-    s = np.where(np.isfinite(score), score, -np.inf)
+    s = stable_scores(score)
     for _ in range(cfg.n_items):
         if not avail.any():
             break
@@ -202,6 +202,19 @@ def build_menu(state, candidates, data, position, instrument, cfg: MenuConfig, n
             predicted={n: float(pred[ni, j]) for ni, n in enumerate(names)}, sigma=float(sigma[j]),
             is_falsification_probe=bool(fam_fals[r] and zmax[r] >= cfg.falsify_z)))
     return CandidateMenu(id=menu_id, batch=batch, leader=leader, competitors=comps, items=items)
+
+
+def stable_scores(score: np.ndarray, rel: float = 1e-9, floor: float = 1e-9) -> np.ndarray:
+    """Scores on a grid no numerical noise can flip: steps of ``rel`` x the best score (at least ``floor``,
+    a falsification value of 1e-9 nats carries no information).  Last-bit differences between runs (e.g.
+    summation order) would otherwise reorder near-ties and a replayed (resumed) run would diverge from its
+    log; exact ties then go to the lowest candidate index.  Non-finite scores rank last."""
+    x = np.asarray(score, float)
+    fin = np.isfinite(x)
+    if not fin.any():
+        return np.full(x.shape, -np.inf)
+    step = max(float(np.max(x[fin])) * rel, floor)
+    return np.where(fin, np.floor(np.where(fin, x, 0.0) / step), -np.inf)
 
 
 def menu_point(menu: CandidateMenu, item_id: str, cut) -> tuple[float, float, tuple[float, float, float]]:
