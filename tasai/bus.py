@@ -709,6 +709,12 @@ class InstrumentServer:
         if have is not None:
             if have[0] is not None and have[0] != canon:
                 return self._refuse(req.id, f"id: request id {req.id!r} was already used for a different request")
+            if have[1] == "measurement":
+                # answering a resent id: the instrument stands where that count left it (a planner that
+                # re-attached after a restart synced us back to its last *logged* point, before this one)
+                m = Measurement.model_validate_json(have[2])
+                if m.finished_at > float(self.driver.clock()):
+                    self.driver.sync(Position(m.h, m.k, m.l, m.E), m.finished_at, None)
             return have[1], have[2]
         if req.run_id != self.bus.keys.run_id:
             return self._refuse(req.id, f"run_id: request is for run {req.run_id!r}; this instrument serves run "

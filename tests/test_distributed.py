@@ -478,3 +478,46 @@ def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(proc
     assert _stats_line(second)["decisions"] == trailing
     assert _stats_line(inst)["counted"] == SHORT_BUDGET
     assert _shm() - shm0 == set()
+
+
+@pytest.mark.timeout(180)
+def test_planner_killed_and_resumed_reattaches_to_the_running_instrument(procs, tcp_endpoint, tmp_path,
+                                                                         embedded_run):
+    """kill -9 of the *planner* mid-run; `tasai resume DIR` re-attaches to the same (still running) instrument
+    host: nothing is lost or measured twice and the run equals the embedded one."""
+    shm0 = _shm()
+    ref = embedded_run(SHORT)
+    sets = _sets(SHORT)
+    inst = procs.start([PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", tcp_endpoint, *sets])
+    assert "run=pilot-s0" in procs.read_ready(inst)
+    out = tmp_path / "dist"
+    e = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    planner = subprocess.Popen([PY, "-m", "tasai", "run", str(PILOT), "--out", str(out), "-q", "--connect",
+                                tcp_endpoint, *sets], cwd=tmp_path, env=e, stdin=subprocess.DEVNULL,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.time()
+        while time.time() - t0 < 120:
+            if (out / "log.jsonl").exists() and len(_records(out, "measurement")) >= 17:
+                break
+            assert planner.poll() is None, "planner ended before it could be killed"
+            time.sleep(0.02)
+        os.kill(planner.pid, signal.SIGKILL)
+        planner.wait(10)
+    finally:
+        if planner.poll() is None:
+            planner.kill()
+            planner.wait()
+    n_before = len(_records(out, "measurement"))
+    assert 0 < n_before < SHORT_BUDGET
+    r = _run_cli(["resume", str(out), "-q"], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = _records(out, "measurement")
+    _check_exactly_once(got, SHORT_BUDGET)
+    want = _records(ref, "measurement")
+    bad = [(i, {k: (g[k], w[k]) for k in g if g[k] != w[k]}) for i, (g, w) in enumerate(zip(got, want)) if g != w]
+    assert not bad, bad[:2]
+    stats = _stats_line(inst)
+    # the host counted each request once: any in-flight request at the kill was answered from its table
+    assert stats["counted"] == SHORT_BUDGET
+    assert _shm() - shm0 == set()
