@@ -250,6 +250,19 @@ class AuditConfig(_Cfg):
     committee: CommitteeConfig = Field(default_factory=CommitteeConfig)
 
 
+class MappingConfig(_Cfg):
+    """The optional ``mapping`` phase (:mod:`tasai.mapping`): once the fitted model is decisive, fits the data
+    and predicts its map precisely, the rest of the budget goes to the map-aware policy ``policy``."""
+    policy: str | None = Field(default=None, description="refinement-kind plugin of the mapping phase (e.g. "
+                               "'map_idw'); None = no mapping phase")
+    options: dict[str, Any] = Field(default_factory=dict)
+    map_error: float = Field(default=0.02, gt=0, lt=1, description="start once the fitted map's expected error "
+                             "(Laplace propagation, truth-weighted as the blind scorer) is at most this")
+    max_redchi: float = Field(default=3.0, gt=0, description="...and the leader's reduced chi^2 is at most this")
+    min_physics: int = Field(default=0, ge=0, description="...and at least this many physics-phase points were measured")
+    n_ref: int = Field(default=30, ge=2, le=200, description="reference grid (n_ref x n_ref) of the map-error check")
+
+
 class StopConfig(_Cfg):
     decisive_ratio: float = Field(default=100.0, gt=1)
     max_rel_stderr: float | None = Field(default=None, gt=0, description="stop when every free parameter is this precise")
@@ -320,6 +333,7 @@ class ExperimentConfig(_Cfg):
     sequencer: SequencerConfig = Field(default_factory=SequencerConfig)
     audit: AuditConfig = Field(default_factory=AuditConfig)
     stop: StopConfig = Field(default_factory=StopConfig)
+    mapping: MappingConfig = Field(default_factory=MappingConfig)
     inference: InferenceConfig = Field(default_factory=InferenceConfig)
     bus: BusConfig = Field(default_factory=BusConfig)
     seeds: list[tuple[float, float]] = Field(default_factory=list, description="(H, E) points measured first")

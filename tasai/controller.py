@@ -7,7 +7,10 @@ Phases (each measurement's phase is in the run log):
 3. ``discovery``  active model-agnostic discovery (e.g. enhanced Log-GP) until the handoff rule fires;
 4. ``physics``    batches chosen by the refinement policy and the sequencer, with an optional auditor
                   choosing the mode (``physics`` or ``loggp_active``) and injecting vetted menu probes
-                  (phase ``audit``) at every batch boundary.
+                  (phase ``audit``) at every batch boundary;
+5. ``mapping``    optional (``[mapping] policy = "map_idw"``): once the leader is decisive, fits and predicts
+                  its map precisely (:meth:`Controller._map_ready`), the rest of the budget goes to the map-aware
+                  policy (:mod:`tasai.mapping`); back to physics whenever the rule stops holding.
 
 **Handoff rule** (``discovery.handoff = "auto"``): after each discovery batch, once the coarse grid is
 done and at least ``min_active`` active points were measured, estimate the background b as the median
@@ -155,6 +158,13 @@ class Controller:
                 if self._accepts(cfg.refinement.policy, "gamma") else \
                 self.reg.create("refinement", cfg.refinement.policy, **cfg.refinement.options)
         self.sequencer = self.reg.create("sequencer", cfg.sequencer.name, **cfg.sequencer.options)
+        self.mapper = None
+        self.map_error: float | None = None
+        if cfg.mapping.policy is not None:
+            if self.engine is None:
+                raise UsageError("mapping.policy: the mapping phase maps with a fitted model - add candidate "
+                                 "[[models]] or remove mapping.policy")
+            self.mapper = self.reg.create("refinement", cfg.mapping.policy, **cfg.mapping.options)
         self.auditor = auditor
         if self.auditor is None and cfg.audit.auditor != "none":
             self.auditor = self._build_auditor(cfg.audit.auditor)
@@ -339,6 +349,7 @@ class Controller:
                  "leader": st.leader if st is not None else None,
                  "runner_up": st.runner_up if st is not None else None,
                  "evidence_ratio": float(st.evidence_ratio) if st is not None else None,
+                 "map_error": self.map_error,
                  "points": [{"H": float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0]), "E": m.E,
                              "I": m.intensity, "sigma": m.sigma, "phase": m.provenance.phase,
                              "menu_id": m.provenance.menu_id,
@@ -432,14 +443,19 @@ class Controller:
                     self._event("phase_changed", {"phase": "handoff", "background": b,
                                                   "n_discovery": n_grid + n_active})
                     self._update_inference()
-            # 4. physics
+            # 4. physics (5. mapping, when configured and the model is ready for it)
             if self.engine is not None:
                 while len(self.measurements) < cfg.run.budget:
+                    n = min(bs, cfg.run.budget - len(self.measurements))
+                    if self.mapper is not None and self._map_ready():
+                        self._set_phase("mapping")
+                        self._mapping_batch(n)
+                        continue
                     if self._should_stop():
                         self._event("stopped", {"reason": "decisive and precise"})
                         break
                     self._set_phase("physics")
-                    self._physics_batch(min(bs, cfg.run.budget - len(self.measurements)))
+                    self._physics_batch(n)
             elif not self.discovery_enabled:
                 raise UsageError("models: no candidate models and discovery disabled: nothing to do")
             else:
@@ -472,6 +488,36 @@ class Controller:
             if not (math.isfinite(e) and abs(e) <= s.max_rel_stderr * max(abs(v), 1e-12)):
                 return False
         return True
+
+    def _map_ready(self) -> bool:
+        """The mapping rule: the leader is decisive (``stop.decisive_ratio``), fits (reduced chi^2 <=
+        ``mapping.max_redchi``) and predicts its map precisely (expected map error <= ``mapping.map_error``),
+        after at least ``mapping.min_physics`` physics points.  Evaluated before every batch of the physics
+        loop, so a model that stops qualifying (a new leader, a worse fit) hands the batch back to physics."""
+        st, mc = self.state, self.cfg.mapping
+        if st is None or not st.decisive(self.cfg.stop.decisive_ratio):
+            return False
+        if sum(ph in ("physics", "audit") for ph in self.data.phase) < mc.min_physics:
+            return False
+        fit = st.fits[st.leader]
+        if not (math.isfinite(fit.redchi) and fit.redchi <= mc.max_redchi):
+            return False
+        from .mapping import expected_model_map_error
+        self.map_error = expected_model_map_error(st, st.leader, self.cut, self.model, mc.n_ref)
+        return self.map_error <= mc.map_error
+
+    def _mapping_batch(self, n: int) -> None:
+        ctx = self._ctx()
+        pool = self.mapper.score(ctx, self.candidates)
+        idx = self.sequencer.plan(ctx, pool, n)
+        c = pool.candidates
+        props = [Proposal(H=float(c.H[i]), E=float(c.E[i]), hkl=tuple(c.hkl[i]), score=float(pool.info[i]),
+                          phase="mapping", policy=f"{self.cfg.mapping.policy}+{self.cfg.sequencer.name}",
+                          count_time=float(pool.count_time[i]) if pool.count_time is not None else None)
+                 for i in idx]
+        if not props:
+            raise TasaiError(f"mapping.policy {self.cfg.mapping.policy!r} proposed no point with budget left")
+        self._run_batch(props, "mapping", [])
 
     # ------------------------------------------------------------------ physics + audit
     def _physics_batch(self, n: int) -> None:

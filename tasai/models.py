@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-Phase = Literal["seed", "grid", "discovery", "physics", "audit", "refinement"]
+Phase = Literal["seed", "grid", "discovery", "physics", "audit", "refinement", "mapping"]
 Mode = Literal["loggp_active", "physics"]
 
 

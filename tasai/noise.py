@@ -97,3 +97,21 @@ def describe(cfg: NoiseConfig) -> str:
         return f"gaussian: I_obs ~ N(I, sigma_G^2), {core}, independent of count time{s}{fl}"
     return (f"none: I_obs = I (no noise); sigma reported as the Poisson expectation "
             f"sqrt(max(I*{cfg.counts_per_unit:g}*t,1))/({cfg.counts_per_unit:g}*t){s}{fl}")
+
+
+def noise_from_context(ctx, override: dict | None = None, field: str = "options.noise") -> NoiseConfig:
+    """The noise model a planning plugin predicts σ with: ``override`` (a ``[instrument.noise]`` table from the
+    plugin's options) if given, else the run's (``ctx.options["noise"]``, set by the controller), else the
+    instrument model's ``config.noise``.  Raises a :class:`tasai.errors.UsageError` naming ``field`` when none
+    is known (never a silently assumed noise model)."""
+    from .errors import UsageError
+    if override is not None:
+        return NoiseConfig.model_validate(override)
+    opt = getattr(ctx, "options", {}) or {}
+    if isinstance(opt.get("noise"), NoiseConfig):
+        return opt["noise"]
+    cfg = getattr(getattr(ctx, "instrument", None), "config", None)
+    if cfg is not None and getattr(cfg, "noise", None) is not None:
+        return cfg.noise
+    raise UsageError(f"{field}: this policy needs the noise model to predict σ and the run gives none - pass "
+                     f"a [instrument.noise] table as {field}")

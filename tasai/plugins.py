@@ -38,6 +38,7 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "discovery_basic": "tasai_plugins.policies.basic",
     "loggp": "tasai_plugins.policies.loggp",
     "info_rate": "tasai_plugins.policies.info_rate",
+    "map_idw": "tasai_plugins.policies.mapping",
     "sequencers": "tasai_plugins.sequencers.basic",
     "mcts": "tasai_plugins.sequencers.mcts",
     "max_disagreement": "tasai_plugins.auditors.max_disagreement",

@@ -54,7 +54,7 @@ def test_example_config_is_the_bench_hybrid():
     world = make_world("single_branch", Protocol())
     ref, _ = controller_config(world, "hybrid", 0, 300, Protocol())
     assert [m.model_dump() for m in cfg.models] == [m.model_dump() for m in ref.models]
-    for key in ("window", "observation", "discovery", "refinement", "sequencer", "inference", "run"):
+    for key in ("window", "observation", "discovery", "refinement", "sequencer", "inference", "run", "mapping"):
         assert getattr(cfg, key) == getattr(ref, key), key
     assert cfg.instrument.noise == ref.instrument.noise and cfg.instrument.kinematics == "none"
     sc = SCENARIOS["single_branch"]
@@ -104,7 +104,11 @@ def test_hybrid_column_discovers_then_hands_off():
     assert len(trace) == 40
     _on_grid(world, trace)
     pc = trace.summary["phase_counts"]
-    assert pc["grid"] == 10 and 5 <= pc.get("discovery", 0) <= 10 and pc["physics"] == 40 - 10 - pc["discovery"]
+    assert pc["grid"] == 10 and 5 <= pc.get("discovery", 0) <= 10
+    # after the handoff: physics, then (the model decisive and precise) the mapping phase to the budget
+    assert pc["physics"] >= 1 and pc["physics"] + pc.get("mapping", 0) == 40 - 10 - pc["discovery"]
+    phases = [ph["phase"] for ph in trace.summary["phases"]]
+    assert phases[-1] == "mapping" and phases.index("physics") < phases.index("mapping")
     assert "seed" not in pc
     assert set(trace.summary["frozen"]) == {"background"}
     # with 40 points on a bright branch the fitted exchange is close (truth J = 5, prior mean 3, bounds 0.5-15)

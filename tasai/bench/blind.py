@@ -145,6 +145,8 @@ class Protocol(BaseModel):
                                      "(PySpinW candidates; about 1-2 min per run at N = 300)")
     physics_set: list[str] = Field(default_factory=list, description="dotted overrides of the physics-only config")
     hybrid_set: list[str] = Field(default_factory=list, description="dotted overrides of the hybrid config")
+    hybrid_mapping: bool = Field(default=True, description="the hybrid ends with the mapping phase (map_idw with "
+                                 "the scorer's interpolation settings) once its model is ready; false = without")
 
 
 # paper Table 1 (success, median measurements-to-threshold, *mean* final error) and Table S1 (ms)
@@ -400,6 +402,8 @@ def controller_config(world: World, method: str, seed: int, budget: int, protoco
         raw = apply_overrides(raw, protocol.physics_set)
     elif method == "hybrid":
         raw["discovery"] = {"policy": "enhanced_loggp", "handoff": "auto", "options": dict(protocol.loggp_options)}
+        if protocol.hybrid_mapping:
+            raw["mapping"] = {"policy": "map_idw", "options": {"n_ref": protocol.reference_n}}
         raw = apply_overrides(raw, protocol.hybrid_set)
     else:
         raise ValueError(f"unknown controller method {method!r}")

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 PHASE_COLOURS = {"seed": "black", "grid": "tab:blue", "discovery": "tab:cyan", "physics": "tab:red",
-                 "audit": "tab:purple", "refinement": "tab:orange"}
+                 "audit": "tab:purple", "refinement": "tab:orange",
+                 "mapping": "tab:green"}
 
 
 def register(sub) -> None:

@@ -1,0 +1,229 @@
+"""The map-aware planning of the ``mapping`` phase (tasai.mapping, the ``map_idw`` policy, the controller rule)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import integrate, stats
+
+from tasai.config import load_config
+from tasai.controller import Controller, resume_experiment, run_experiment
+from tasai.errors import UsageError
+from tasai.mapping import IDWMapState, expected_abs, expected_model_map_error, map_reference
+from tasai.runlog import read_records
+from tasai.scoring import reconstruction_error
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "blind_hybrid.toml"
+# the blind hybrid example, shortened: coarse grid (25) -> discovery -> physics -> mapping, budget 60
+SHORT = ["run.budget=60", "window.n_h=51", "window.n_e=51"]
+
+
+def _without_mapping(cfg):
+    from tasai.config import MappingConfig
+    return cfg.model_copy(update={"mapping": MappingConfig()})
+
+
+def _grid(n=12):
+    Hs, Es = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 20, n), indexing="ij")
+    return Hs.ravel(), Es.ravel()
+
+
+def test_expected_abs_matches_quadrature():
+    for m, v in [(0.0, 1.0), (0.7, 0.25), (-2.0, 0.5), (3.0, 1e-6), (1.5, 0.0)]:
+        if v == 0:
+            want = abs(m)
+        else:
+            s = math.sqrt(v)
+            want = integrate.quad(lambda x: abs(x) * stats.norm.pdf(x, m, s), m - 12 * s, m + 12 * s,
+                                  points=[0.0] if abs(m) < 12 * s else None)[0]
+        assert expected_abs(np.array([m]), np.array([v]))[0] == pytest.approx(want, rel=1e-7, abs=1e-12)
+    # m = 0: s sqrt(2/pi)
+    assert expected_abs(np.zeros(1), np.full(1, 4.0))[0] == pytest.approx(2 * math.sqrt(2 / math.pi))
+
+
+def test_state_error_equals_the_blind_scorer_without_noise():
+    rng = np.random.default_rng(3)
+    Hr, Er = _grid(15)
+    T = rng.random(len(Hr))
+    for n in (3, 8, 40):     # fewer than k, exactly k, more than k points
+        H, E, y = rng.random(n), 20 * rng.random(n), rng.random(n)
+        st = IDWMapState.build(Hr, Er, T, H, E, y, np.zeros(n), k=8, power=2.0, e_scale=100.0)
+        # the independent scorer (tasai.scoring: argpartition, no state)
+        assert st.error() == pytest.approx(reconstruction_error(H, E, y, T, Hr, Er, k=8, power=2.0, e_scale=100.0),
+                                           rel=1e-10)
+
+
+def test_gains_equal_brute_force_recomputation():
+    rng = np.random.default_rng(4)
+    Hr, Er = _grid(10)
+    T = 2 * rng.random(len(Hr))
+    for n in (0, 5, 30):
+        H, E, y = rng.random(n), 20 * rng.random(n), rng.random(n)
+        v = np.where(rng.random(n) < 0.5, 0.0, 0.01 * rng.random(n))   # measured and planned points
+        st = IDWMapState.build(Hr, Er, T, H, E, y, v, k=4, power=2.0, e_scale=100.0)
+        cH, cE, cy = rng.random(60), 20 * rng.random(60), rng.random(60)
+        cv = 0.02 * rng.random(60)
+        g = st.gains(cH, cE, cy, cv, chunk=7)     # several chunks
+        brute = np.array([st.error() - st.extended(cH[i:i + 1], cE[i:i + 1], cy[i:i + 1], cv[i:i + 1]).error()
+                          for i in range(60)])
+        np.testing.assert_allclose(g, brute, rtol=1e-9, atol=1e-14)
+        # a point whose predicted value is the truth at a node it sits on removes that node's error
+        j = 17
+        st2 = IDWMapState.build(Hr, Er, T, H, E, y, v, k=4)
+        after = st2.extended(Hr[j:j + 1], Er[j:j + 1], T[j:j + 1], np.zeros(1))
+        assert after.node_error()[j] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_other_power_and_metric_match_the_scorer():
+    rng = np.random.default_rng(5)
+    Hr, Er = _grid(9)
+    T = rng.random(len(Hr))
+    H, E, y = rng.random(20), 20 * rng.random(20), rng.random(20)
+    st = IDWMapState.build(Hr, Er, T, H, E, y, np.zeros(20), k=5, power=3.0, e_scale=25.0)
+    assert st.error() == pytest.approx(reconstruction_error(H, E, y, T, Hr, Er, k=5, power=3.0, e_scale=25.0))
+
+
+# ------------------------------------------------------------------------------------------ controller
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    cfg, _ = load_config(str(EXAMPLE), ["mapping.policy=map_idw", *SHORT])
+    out = tmp_path_factory.mktemp("map") / "run"
+    res = run_experiment(cfg, out=out)
+    return cfg, res, out
+
+
+def test_mapping_phase_follows_physics_and_is_logged(short_run):
+    cfg, res, out = short_run
+    phases = [p["phase"] for p in res.summary["phases"]]
+    assert "mapping" in phases, res.summary["phases"]
+    assert phases.index("mapping") > phases.index("grid")
+    ms = [r["data"] for r in read_records(out) if r["kind"] == "measurement"]
+    mapped = [m for m in ms if m["provenance"]["phase"] == "mapping"]
+    assert mapped and all(m["provenance"]["policy"] == "map_idw+greedy" for m in mapped)
+    assert len(ms) == cfg.run.budget
+    # every mapping batch recorded the fitted map's expected error that let it start
+    for h in res.history:
+        if h["phase"] == "mapping":
+            assert h["map_error"] is not None and h["map_error"] <= cfg.mapping.map_error
+    assert (out / "checkpoints").is_dir() and any(p.name.endswith("-mapping.json")
+                                                  for p in (out / "checkpoints").iterdir())
+
+
+def test_mapping_lowers_the_true_reconstruction_error(short_run):
+    """Scored against the hidden truth by the blind scorer (which the planner never sees), the same run with
+    the mapping phase reconstructs the map better than the run that keeps refining to the budget."""
+    from tasai.bench.blind import Protocol, make_world
+    from tasai.scoring import BlindScorer
+    cfg, res, out = short_run
+    world = make_world("single_branch", Protocol())
+    assert cfg.instrument.truth.model == "blind_single_branch"
+    assert cfg.instrument.truth.params == pytest.approx(dict(J=5.0, D=0.1, gamma=0.5, amplitude=1.0, background=0.01))
+    scorer = BlindScorer(world.truth, world.scenario.h_range, world.scenario.e_range, n=30)
+    cfg0 = _without_mapping(load_config(str(EXAMPLE), SHORT)[0])
+    res0 = run_experiment(cfg0)
+    assert "mapping" not in [p["phase"] for p in res0.summary["phases"]]
+
+    def err(r):
+        a = np.array([(m.h, m.E, m.intensity) for m in r.measurements])
+        return scorer(a[:, 0], a[:, 1], a[:, 2])
+    e_map, e_phys = err(res), err(res0)
+    assert e_map < 0.75 * e_phys, (e_map, e_phys)
+
+
+def test_expected_model_map_error_matches_sampling(short_run):
+    """The Laplace-propagated map error agrees with sampling the parameters from the same covariance."""
+    cfg, res, out = short_run
+    ctl = Controller(cfg)
+    try:
+        for m in res.measurements:
+            ctl.data.append(m.h, (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, m.provenance.phase)
+        ctl._update_inference()
+        st = ctl.state
+        lead = st.leader
+        est = expected_model_map_error(st, lead, ctl.cut, ctl.model, 20)
+        fit = st.fits[lead]
+        H, E = map_reference(ctl.cut, 20)
+        hkl = ctl.cut.hkl(H)
+        cand = st.model(lead)
+        base = st.params(lead)
+        T = np.maximum(cand.obs.intensity(base, hkl, E, None), 0.0)
+        rng = np.random.default_rng(0)
+        draws = rng.multivariate_normal([fit.values[p] for p in fit.free], fit.planning_cov(), size=400)
+        errs = []
+        for d in draws:
+            p = dict(base)
+            p.update(dict(zip(fit.free, d)))
+            I = cand.obs.intensity(p, hkl, E, None)
+            errs.append(np.sum(np.abs(I - T) * T) / np.sum(T * T))
+        assert est == pytest.approx(float(np.mean(errs)), rel=0.2)
+        assert est > 0
+    finally:
+        ctl.close()
+
+
+def test_mapping_needs_models_and_a_known_policy():
+    with pytest.raises(UsageError, match="mapping.policy"):
+        Controller(load_config(str(EXAMPLE), ["mapping.policy=map_idw", "models=[]", *SHORT])[0])
+    with pytest.raises(Exception, match="no_such_mapper"):
+        Controller(load_config(str(EXAMPLE), ["mapping.policy=no_such_mapper", *SHORT])[0])
+
+
+def test_cli_rejects_bad_mapping_values(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "tasai", "run", str(EXAMPLE), "--out", str(tmp_path / "x"), "-q",
+                        "--set", "mapping.policy=map_idw", "--set", "mapping.options.k=0"],
+                       capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and "k" in r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_kill_in_mapping_phase_and_resume_equals_uninterrupted(short_run, tmp_path):
+    cfg, res, ref = short_run
+    start = next(p["start"] for p in res.summary["phases"] if p["phase"] == "mapping")
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "tasai", "run", str(EXAMPLE), "--out", str(out), "-q"]
+    for s in ["mapping.policy=map_idw", *SHORT]:
+        args += ["--set", s]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    p = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        t0 = time.time()
+        while True:   # kill a few measurements into the mapping phase
+            n = sum(1 for r in read_records(out) if r["kind"] == "measurement") if (out / "log.jsonl").exists() else 0
+            if n >= start + 3:
+                os.kill(p.pid, signal.SIGKILL)
+                p.wait(10)
+                break
+            if p.poll() is not None:
+                pytest.fail(f"run ended before the kill: {p.stderr.read().decode()[-2000:]}")
+            if time.time() - t0 > 180:
+                pytest.fail("mapping phase not reached within 180 s")
+            time.sleep(0.005)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        p.stderr.close()
+    killed_at = sum(1 for r in read_records(out) if r["kind"] == "measurement")
+    assert start < killed_at < cfg.run.budget
+    r = subprocess.run([sys.executable, "-m", "tasai", "resume", str(out), "-q"], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+    def meas(folder):
+        return [(m["h"], m["E"], m["counts"], m["provenance"]["phase"]) for m in
+                (r["data"] for r in read_records(folder) if r["kind"] == "measurement")]
+    assert meas(out) == meas(ref)
+    assert json.loads((out / "summary.json").read_text())["phases"] == \
+        json.loads((ref / "summary.json").read_text())["phases"]
