@@ -84,7 +84,8 @@ def tasai_discovery_policies() -> Iterable[DiscoveryPolicySpec]:
 def tasai_refinement_policies() -> Iterable[RefinementPolicySpec]:
     """Register physics-informed refinement policies that score candidates using the live models.
 
-    ``factory(**options)`` returns a :class:`tasai.policy.RefinementPolicy`.
+    ``factory(**options)`` returns a :class:`tasai.policy.RefinementPolicy`.  The same kind serves the optional
+    ``mapping`` phase (``[mapping] policy = NAME``; the built-in is ``map_idw``, :mod:`tasai.mapping`).
 
     :return: An iterable of :class:`tasai.types.RefinementPolicySpec`.
 
