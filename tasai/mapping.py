@@ -122,9 +122,14 @@ class IDWMapState:
         """The expected map error Σ E|Î - T| T / Σ T²."""
         return float(np.sum(self.node_error() * self.T) / (np.sum(self.T ** 2) + 1e-12))
 
-    def gains(self, H, E, y, var, chunk: int = 1024) -> np.ndarray:
+    def distances(self, H, E) -> np.ndarray:
+        """(G, C) squared distances of the reference nodes to points (H, E), for :meth:`gains` ``d2=``."""
+        return self._dist2(np.asarray(H, float).reshape(-1), np.asarray(E, float).reshape(-1))
+
+    def gains(self, H, E, y, var, chunk: int = 1024, d2: np.ndarray | None = None) -> np.ndarray:
         """Expected decrease of :meth:`error` when each candidate point (H, E) with predicted value y and
-        variance var joins the data on its own (vectorised; ``chunk`` candidates at a time)."""
+        variance var joins the data on its own (vectorised; ``chunk`` candidates at a time).  ``d2`` may be
+        the candidates' :meth:`distances`, computed once and reused while the data grow."""
         H = np.asarray(H, float).reshape(-1)
         E = np.asarray(E, float).reshape(-1)
         y = np.asarray(y, float).reshape(-1)
@@ -141,12 +146,12 @@ class IDWMapState:
         out = np.zeros(len(H))
         for a in range(0, len(H), chunk):
             sl = slice(a, min(a + chunk, len(H)))
-            d2 = self._dist2(H[sl], E[sl])                       # (G, c)
-            gi, ci = np.nonzero(d2 < dk[:, None])                # only nodes a candidate would join
+            dd = self._dist2(H[sl], E[sl]) if d2 is None else d2[:, sl]   # (G, c)
+            gi, ci = np.nonzero(dd < dk[:, None])                # only nodes a candidate would join
             if gi.size == 0:
                 continue
             cj = ci + a
-            wc = self._weight(d2[gi, ci])
+            wc = self._weight(dd[gi, ci])
             den1 = den0[gi] + wc
             mu1 = (num0[gi] + wc * y[cj]) / den1
             v1 = (vnum0[gi] + wc ** 2 * var[cj]) / den1 ** 2

@@ -68,9 +68,9 @@ class MapIDWPolicy(RefinementPolicy):
         c = candidates
         N = len(c)
         if N > o.max_candidates:
-            hs = max(float(np.ptp(c.H)), 1e-12)
-            d2 = ((Hr[:, None] - c.H[None, :]) / hs) ** 2 + ((Er[:, None] - c.E[None, :]) / max(float(np.ptp(c.E)), 1e-12)) ** 2
-            near = np.unique(np.argmin(d2, axis=1))
+            from scipy.spatial import cKDTree
+            sh, se = max(float(np.ptp(c.H)), 1e-12), max(float(np.ptp(c.E)), 1e-12)
+            near = np.unique(cKDTree(np.c_[c.H / sh, c.E / se]).query(np.c_[Hr / sh, Er / se])[1])
             rest = np.setdiff1d(np.arange(N), near)
             fill = ctx.rng.choice(rest, size=max(0, min(len(rest), o.max_candidates - len(near))), replace=False)
             c = c.subset(np.sort(np.concatenate([near, fill])))
@@ -88,7 +88,8 @@ class MapIDWPolicy(RefinementPolicy):
             pv = predict_sigma(py, float(ctx.count_time), noise) ** 2
             H, E, y, v = np.r_[H, ph], np.r_[E, pe], np.r_[y, py], np.r_[v, pv]
         state = IDWMapState.build(Hr, Er, T, H, E, y, v, k=o.k, power=o.power, e_scale=o.e_scale)
-        info = np.maximum(state.gains(c.H, c.E, yc, vc), 0.0)
+        D = state.distances(c.H, c.E)          # reused by every marginal_gain call of this batch
+        info = np.maximum(state.gains(c.H, c.E, yc, vc, d2=D), 0.0)
 
         def _with(indices: Sequence[int]) -> IDWMapState:
             idx = np.asarray(list(indices), int)
@@ -98,7 +99,7 @@ class MapIDWPolicy(RefinementPolicy):
             return float(state.error() - _with(indices).error())
 
         def marginal_gain(indices: Sequence[int]) -> np.ndarray:
-            return np.maximum(_with(indices).gains(c.H, c.E, yc, vc), 0.0)
+            return np.maximum(_with(indices).gains(c.H, c.E, yc, vc, d2=D), 0.0)
 
         extra = {"predicted": yc, "sigma": np.sqrt(vc), "live": list(live), "leader": st.leader,
                  "map_error": state.error(), "marginal_gain": marginal_gain}
