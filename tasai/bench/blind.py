@@ -46,7 +46,11 @@ from the same ``rng``; the config holds no truth), in batches of ``controller_ba
 * ``physics``: ``physics_seeds`` (8) uninformed space-filling Halton seed points (snapped to the candidate
   grid), discovery off (``grid_points = max_points = 0``), then info_rate + greedy to the budget;
 * ``hybrid``: the full loop - enhanced Log-GP coarse grid and active discovery, the automatic handoff
-  (background frozen at the discovery estimate), then info_rate + greedy to the budget.
+  (background frozen at the discovery estimate), then info_rate + greedy, and - once the fitted model is
+  decisive, fits (reduced chi^2 <= 3) and predicts its map to an expected error of 2 % - the ``mapping``
+  phase to the budget (:mod:`tasai.mapping`, policy ``map_idw`` with the scorer's interpolation settings:
+  the fitted map decides *where* to count, the score is still computed from the raw data).
+  ``hybrid_mapping = false`` keeps info_rate + greedy to the budget (the previous hybrid column).
 
 On the PySpinW rows the candidate is the scenario's PySpinW preset (S = 1 AFM chain) with J1 (and D), the
 amplitude and the background free over the same broad bounds, seen through the same Cooper-Nathans
@@ -572,7 +576,11 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
         f"{protocol.controller_batch}, 60 s counts, candidates '{protocol.candidates}' (broad priors, never the "
         f"truth), info_rate + greedy; physics = {protocol.physics_seeds} uninformed Halton seed points then "
         "physics (discovery off); hybrid = enhanced_loggp grid + active discovery, automatic handoff, then "
-        "physics; ms_per_suggestion of these columns is the planner time per batch (inference update + "
+        "physics" + ("; then, once the fitted model is decisive, fits and predicts its map to 2 %, the mapping "
+                     "phase (map_idw: points where an IDW interpolation of the raw data best reproduces the "
+                     "fitted map, with the scorer's k, power, metric and grid; the fitted map only decides where "
+                     "to count, the score is still the raw data's)" if protocol.hybrid_mapping else
+                     " to the budget (hybrid_mapping = false)") + "; ms_per_suggestion of these columns is the planner time per batch (inference update + "
         "scoring + sequencing); model_error = the same error formula with the leader's fitted map in place "
         "of the IDW estimate (extra, not in the paper)",
     ]
