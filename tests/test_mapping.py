@@ -4,19 +4,17 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from killing import kill_when
 from scipy import integrate, stats
 
 from tasai.config import load_config
-from tasai.controller import Controller, resume_experiment, run_experiment
+from tasai.controller import Controller, run_experiment
 from tasai.errors import UsageError
 from tasai.mapping import IDWMapState, expected_abs, expected_model_map_error, map_reference
 from tasai.runlog import read_records
@@ -196,25 +194,9 @@ def test_kill_in_mapping_phase_and_resume_equals_uninterrupted(short_run, tmp_pa
     for s in ["mapping.policy=map_idw", *SHORT]:
         args += ["--set", s]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    p = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        t0 = time.time()
-        while True:   # kill a few measurements into the mapping phase
-            n = sum(1 for r in read_records(out) if r["kind"] == "measurement") if (out / "log.jsonl").exists() else 0
-            if n >= start + 3:
-                os.kill(p.pid, signal.SIGKILL)
-                p.wait(10)
-                break
-            if p.poll() is not None:
-                pytest.fail(f"run ended before the kill: {p.stderr.read().decode()[-2000:]}")
-            if time.time() - t0 > 180:
-                pytest.fail("mapping phase not reached within 180 s")
-            time.sleep(0.005)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-        p.stderr.close()
+    kill_when(args, env, lambda: (out / "log.jsonl").exists() and
+              sum(1 for r in read_records(out) if r["kind"] == "measurement") >= start + 3,   # a few points in
+              "the mapping phase", timeout=180)
     killed_at = sum(1 for r in read_records(out) if r["kind"] == "measurement")
     assert start < killed_at < cfg.run.budget
     r = subprocess.run([sys.executable, "-m", "tasai", "resume", str(out), "-q"], env=env, capture_output=True,

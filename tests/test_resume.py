@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from killing import kill_when
 
 from tasai.runlog import read_records
 
@@ -33,23 +32,9 @@ def _measurements(folder: Path):
 
 
 def _kill_after(out: Path, n: int):
-    p = subprocess.Popen([sys.executable, "-m", "tasai", "run", "--out", str(out), "-q", *SHORT], env=_env(),
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        t0 = time.time()
-        while time.time() - t0 < 240:
-            if (out / "log.jsonl").exists() and len(_measurements(out)) >= n:
-                break
-            if p.poll() is not None:
-                pytest.fail(f"run ended before it could be killed: {p.stderr.read().decode()[-2000:]}")
-            time.sleep(0.02)
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait(10)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-        p.stderr.close()
+    kill_when([sys.executable, "-m", "tasai", "run", "--out", str(out), "-q", *SHORT], _env(),
+              lambda: (out / "log.jsonl").exists() and len(_measurements(out)) >= n, f"measurement {n}",
+              poll=0.02)
 
 
 @pytest.fixture(scope="module")

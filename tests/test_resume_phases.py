@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from killing import kill_when
 
 from tasai.runlog import read_records
 
@@ -37,27 +36,11 @@ def _checkpoints(folder: Path) -> list[str]:
 
 def _kill_at_checkpoint(out: Path, phase: str) -> dict:
     """Start the run, SIGKILL it as soon as the checkpoint of ``phase`` is on disk; return that checkpoint."""
-    p = subprocess.Popen([sys.executable, "-m", "tasai", "run", "--out", str(out), "-q", *SHORT], env=_env(),
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        t0 = time.time()
-        while True:
-            names = [n for n in _checkpoints(out) if n.endswith(f"-{phase}.json")]
-            if names:
-                os.kill(p.pid, signal.SIGKILL)
-                p.wait(10)
-                break
-            if p.poll() is not None:
-                pytest.fail(f"run ended before its {phase} checkpoint: {p.stderr.read().decode()[-2000:]}")
-            if time.time() - t0 > 120:
-                pytest.fail(f"no {phase} checkpoint within 120 s")
-            time.sleep(0.005)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-        p.stderr.close()
-    return json.loads((out / "checkpoints" / names[0]).read_text())
+    def names():
+        return [n for n in _checkpoints(out) if n.endswith(f"-{phase}.json")]
+    kill_when([sys.executable, "-m", "tasai", "run", "--out", str(out), "-q", *SHORT], _env(), lambda: bool(names()),
+              f"its {phase} checkpoint", timeout=120)
+    return json.loads((out / "checkpoints" / names()[0]).read_text())
 
 
 @pytest.fixture(scope="module")
