@@ -495,6 +495,7 @@ class Controller:
         after at least ``mapping.min_physics`` physics points.  Evaluated before every batch of the physics
         loop, so a model that stops qualifying (a new leader, a worse fit) hands the batch back to physics."""
         st, mc = self.state, self.cfg.mapping
+        self.map_error = None       # recorded with the batch: None = not evaluated (an earlier condition failed)
         if st is None or not st.decisive(self.cfg.stop.decisive_ratio):
             return False
         if sum(ph in ("physics", "audit") for ph in self.data.phase) < mc.min_physics:
