@@ -19,7 +19,7 @@ def test_refinement_protocol_matches_spec():
     assert p.truth == {"J1": 5.3, "J2": 0.6, "D": 0.28, "S": 1.0}
     assert (p.count_time, p.v_h, p.v_e, p.overhead, p.threshold, p.budget) == (10.0, 0.01, 0.5, 3.0, 0.05, 18)
     assert (p.rate, p.background) == (20.0, 0.01)
-    assert p.policies == ["tasai", "random", "grid", "loggp"]
+    assert p.policies == ["tasai", "random", "grid", "loggp", "tasai_adaptive"]
     assert p.prior_mean != {k: p.truth[k] for k in ("J1", "J2", "D")}        # never started at the truth
     assert mod.PAPER["tasai"]["time_to_threshold_s"] == 205.0
     pr = make_protocol(mod, ["budget=6", "policies=[\"tasai\"]"])
@@ -55,6 +55,21 @@ def test_refinement_metrics_are_defined_on_the_trace():
     else:
         assert r["measurements_to_threshold"] is None and not r["success"]
     assert r["final_rms"] == tr[-1]["rms"]
+
+
+def test_refinement_adaptive_row_counts_for_the_policy_chosen_times():
+    """tasai_adaptive: every physics point is counted for a time from the info_rate menu (the seeds for the
+    protocol's 10 s), and the clock is still the sum of moves and the times actually counted."""
+    from tasai.bench.refinement import Protocol, run_policy
+    p = Protocol(budget=8, adaptive_policy_options={"count_times": [4.0, 10.0, 30.0]})
+    r = run_policy("tasai_adaptive", p, 0, default_registry(), stream=0)
+    tr = r["trace"]
+    assert [y["count"] for y in tr[:3]] == [10.0, 10.0, 10.0]
+    assert all(y["count"] in (4.0, 10.0, 30.0) for y in tr[3:])
+    assert any(y["count"] != 10.0 for y in tr[3:])          # the menu is used, not the fixed time
+    assert tr[-1]["t"] == pytest.approx(sum(y["move"] + y["count"] for y in tr))
+    fixed = run_policy("tasai", p, 0, default_registry(), stream=0)
+    assert all(y["count"] == 10.0 for y in fixed["trace"])
 
 
 def test_refinement_baselines_share_the_action_space():

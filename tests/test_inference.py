@@ -413,3 +413,40 @@ def test_vectorized_mcmc_gives_the_same_chain_as_per_walker():
     for k in ("mean", "q05", "q95", "cov"):
         assert np.allclose(one[k], vec[k], rtol=1e-9, atol=1e-12), k
     assert one["acceptance"] == vec["acceptance"] and 0.05 < vec["acceptance"] < 0.95
+
+
+def test_global_exploration_escapes_a_wrong_basin_and_records_the_others():
+    """InferenceEngine(explore=N): the vectorised global scoring + polishing finds the best chi2 basin from a
+    start hint in a wrong corner (a single local start can stay there), and other basins within basin_dchi2
+    are recorded (distinct, worse, sorted) and survive the state round trip; explore=0 records none."""
+    d = synth(n=10, seed=3)
+    hint = {"J1": 3.1, "J2": 1.15, "D": 0.95}
+    plain, explored = [], []
+    for s in range(4):
+        for ex, out in ((0, plain), (400, explored)):
+            m = fm_model(start=dict(hint), prior_mean={}, prior_sigma={})
+            eng = InferenceEngine([m], InferenceConfig(mcmc=False, n_starts=1), np.random.default_rng(s), explore=ex)
+            out.append(eng.update(d, None).fits["fm"])
+    best = min(f.chi2 for f in plain + explored)
+    assert max(f.chi2 for f in plain) > best + 10            # one local start can stay in the wrong basin
+    assert all(f.chi2 == pytest.approx(best, abs=1e-3) for f in explored)
+    assert all(f.basins == [] for f in plain)
+    found = []
+    for n, sd in ((4, 0), (6, 0), (6, 2)):
+        m = fm_model()
+        eng = InferenceEngine([m], InferenceConfig(mcmc=False), np.random.default_rng(0), explore=300,
+                              basin_dchi2=9.0, basin_sep=0.02)
+        st = eng.update(synth(n=n, seed=sd), None)
+        f = st.fits["fm"]
+        span = np.array([b - a for a, b in BOUNDS.values()])
+        x0 = np.array([f.values[k] for k in m.free])
+        c2 = [b["chi2"] for b in f.basins]
+        assert c2 == sorted(c2) and all(f.chi2 <= c <= f.chi2 + 9.0 for c in c2)
+        for b in f.basins:
+            assert np.max(np.abs(np.array([b["values"][k] for k in m.free]) - x0) / span) > 0.02
+        found += f.basins
+        back = FitResult.from_dict(json.loads(json.dumps(f.to_dict())))
+        assert back.basins == f.basins
+    assert found                                              # few points: the likelihood is multimodal
+    with pytest.raises(ValueError):
+        InferenceEngine([fm_model()], InferenceConfig(mcmc=False), np.random.default_rng(0), explore=-1)

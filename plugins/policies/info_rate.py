@@ -43,10 +43,11 @@ p x p solve per model), for greedy set builders.  Components are in ``pool.extra
 """
 from __future__ import annotations
 
+import math
 from typing import Literal, Sequence
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from tasai import RefinementPolicySpec, hookimpl
 from tasai.errors import UsageError
@@ -68,6 +69,22 @@ class InfoRateOptions(BaseModel):
     criterion: Literal["d_optimal", "a_optimal"] = Field(
         default="d_optimal", description="refinement information: 'd_optimal' = ½ log det gain (the paper's "
         "InfoGain, nats); 'a_optimal' = fraction of the posterior variance trace tr(Σ) a point or set removes")
+    basin_contrast: bool = Field(default=True, description="treat the other chi2 basins a fit reports "
+                                 "(FitResult.basins, from the engine's global exploration) as competitors of the "
+                                 "best fit: contrast term weighted by each basin's likelihood ratio")
+    count_times: list[float] | None = Field(
+        default=None, description="adaptive count time: a menu of count times (s); each candidate gets the one "
+        "that maximises its information rate info(t)^γ / (t + move from the current position).  None = the "
+        "run's fixed count time (the paper)")
+
+    @field_validator("count_times")
+    @classmethod
+    def _menu(cls, v):
+        if v is None:
+            return v
+        if not v or any(not (math.isfinite(t) and t > 0) for t in v):
+            raise ValueError("count_times must be a non-empty list of finite times > 0 s")
+        return sorted(set(float(t) for t in v))
 
 
 def _noise_cfg(opt_noise, ctx: LoopContext):
@@ -129,31 +146,68 @@ class InfoRatePolicy(RefinementPolicy):
         wl = np.array([post[n] for n in live])
         wl = wl / wl.sum()
         leader = live[0] if st.leader not in live else st.leader
-        preds, sigs, As, Ls = {}, {}, {}, {}
-        refine = np.zeros(N)
-        for n, w in zip(live, wl):
-            I = st.predict(n, c.hkl, c.E, c.sigma_e)
-            s = predict_sigma(I, t, noise)
-            preds[n], sigs[n] = I, s
+        preds, grads, Ls = {}, {}, {}
+        for n in live:
+            preds[n] = st.predict(n, c.hkl, c.E, c.sigma_e)
             f = st.fits[n]
             if f.free:
-                G = st.gradient(n, c.hkl, c.E, c.sigma_e)
-                Lc = _sqrt_psd(f.planning_cov() if hasattr(f, "planning_cov") else np.asarray(f.cov, float))
-                A = (G @ Lc) / s[:, None]
-                As[n] = A
-                Ls[n] = Lc
-                if o.criterion == "a_optimal":
-                    refine += w * _a_gain(A, Lc, np.eye(A.shape[1]))
-                else:
-                    refine += w * 0.5 * np.log1p(np.einsum("ij,ij->i", A, A))
-        contrast = np.zeros(N)
-        if o.contrast_weight > 0:
-            IL, sL = preds[leader], sigs[leader]
+                grads[n] = st.gradient(n, c.hkl, c.E, c.sigma_e)
+                Ls[n] = _sqrt_psd(f.planning_cov() if hasattr(f, "planning_cov") else np.asarray(f.cov, float))
+
+        basins = []  # (weight, model, predicted intensity) of other chi2 basins of the live fits
+        if o.basin_contrast and o.contrast_weight > 0:
+            from tasai.backend import as_hkl
             for n, w in zip(live, wl):
-                if n == leader:
+                f = st.fits[n]
+                bs = getattr(f, "basins", None) or []
+                if not bs:
                     continue
-                var = 0.5 * (sL ** 2 + sigs[n] ** 2)
-                contrast += w * (IL - preds[n]) ** 2 / (2 * var)
+                lr = np.exp(-0.5 * np.maximum(np.array([b["chi2"] for b in bs]) - f.chi2, 0.0))
+                vb = lr / (1.0 + lr.sum())
+                mdl = st.model(n)
+                for b, v in zip(bs, vb):
+                    Ib = mdl.obs.intensity(mdl.params(b["values"]), as_hkl(c.hkl), np.asarray(c.E, float), c.sigma_e)
+                    basins.append((w * v, n, Ib))
+
+        def components(tv: np.ndarray):
+            """(refine, contrast, {model: A}, {model: sigma}) at per-candidate count times ``tv``."""
+            sg = {n: predict_sigma(preds[n], tv, noise) for n in live}
+            A_ = {n: (grads[n] @ Ls[n]) / sg[n][:, None] for n in grads}
+            ref = np.zeros(N)
+            for n, w in zip(live, wl):
+                if n not in A_:
+                    continue
+                if o.criterion == "a_optimal":
+                    ref += w * _a_gain(A_[n], Ls[n], np.eye(A_[n].shape[1]))
+                else:
+                    ref += w * 0.5 * np.log1p(np.einsum("ij,ij->i", A_[n], A_[n]))
+            con = np.zeros(N)
+            if o.contrast_weight > 0:
+                IL, sL = preds[leader], sg[leader]
+                for n, w in zip(live, wl):
+                    if n == leader:
+                        continue
+                    var = 0.5 * (sL ** 2 + sg[n] ** 2)
+                    con += w * (IL - preds[n]) ** 2 / (2 * var)
+                for v, n, Ib in basins:
+                    sb = predict_sigma(Ib, tv, noise)
+                    con += v * (preds[n] - Ib) ** 2 / (sg[n] ** 2 + sb ** 2)
+            return ref, con, A_, sg
+
+        menu = None
+        if o.count_times is not None and N:
+            # adaptive count time: per candidate, the menu time with the best one-step information rate from
+            # the current position (for a batch the later points' moves are not known here: this is exact
+            # for batch size 1 and a one-step approximation otherwise)
+            menu = np.asarray(o.count_times, float)
+            mt = np.asarray(ctx.instrument.move_time(ctx.position, c.hkl, c.E), float).reshape(N)
+            mt = np.where(np.isfinite(mt), mt, 0.0)
+            rates = np.empty((len(menu), N))
+            for k, tk in enumerate(menu):
+                r_k, c_k, _, _ = components(np.full(N, tk))
+                rates[k] = np.maximum(r_k + o.contrast_weight * c_k, 0.0) ** o.gamma / (tk + mt)
+            t = menu[np.argmax(rates, axis=0)]
+        refine, contrast, As, sigs = components(t)
         info = refine + o.contrast_weight * contrast
         Ibar = sum(w * preds[n] for n, w in zip(live, wl))
         sbar = np.sqrt(sum(w * sigs[n] ** 2 for n, w in zip(live, wl)))
@@ -229,7 +283,7 @@ class InfoRatePolicy(RefinementPolicy):
 
         extra = {"info_refine": refine, "contrast": contrast, "diagnostic": diag, "predicted": Ibar,
                  "sigma": sbar, "live": list(live), "leader": leader, "diagnostic_h": diag_h,
-                 "marginal_gain": marginal_gain}
+                 "marginal_gain": marginal_gain, "count_time_menu": menu}
         return ScoredPool(candidates=c, info=info, count_time=t, gamma=o.gamma, bonus=None, gain_fn=gain_fn,
                           extra=extra)
 

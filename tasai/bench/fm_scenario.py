@@ -23,9 +23,10 @@ class FMScenario:
 
     def __init__(self, proto, seed: int, registry, *, rng_key: list[int], run_id: str, motors,
                  start: tuple[float, float, float, float], models: Callable[[Any], list], inference,
-                 log: Callable[[str, dict], None] | None = None):
+                 log: Callable[[str, dict], None] | None = None, engine_options: dict | None = None):
         """``models(obs) -> [CandidateModel, ...]`` builds the candidates on the scenario's observation
-        model; ``inference`` is an :class:`tasai.config.InferenceConfig`; ``motors`` a ``MotorConfig``."""
+        model; ``inference`` is an :class:`tasai.config.InferenceConfig`; ``motors`` a ``MotorConfig``;
+        ``engine_options`` are keyword options of :class:`tasai.inference.InferenceEngine` (e.g. ``explore``)."""
         from ..config import InstrumentConfig, NoiseConfig, ObservationConfig, TruthConfig, WindowConfig
         from ..inference import InferenceEngine
         from ..observation import ObservationModel
@@ -52,12 +53,16 @@ class FMScenario:
         self.models = list(models(self.obs))
         self.events: list[tuple[str, dict]] = []
         self.engine = InferenceEngine(self.models, inference, self.rng,
-                                      log=log if log is not None else (lambda t, d: self.events.append((t, d))))
+                                      log=log if log is not None else (lambda t, d: self.events.append((t, d))),
+                                      **(engine_options or {}))
         self.data = Dataset.empty()
         self.state = None
         self.trace: list[dict[str, Any]] = []
         self.run_id = run_id
         self._seq = 0
+        #: count time per planned candidate index when a policy chose it (adaptive count time), else the
+        #: protocol's ``count_time``
+        self.count_times: dict[int, float] = {}
 
     # ------------------------------------------------------------------------------------------ loop
 
@@ -71,10 +76,11 @@ class FMScenario:
         return self.driver.measure(req)
 
     def measure(self, i: int, phase: str, policy: str, boundary: bool = True):
-        """Measure candidate ``i`` for the protocol's count time, add it to the data and update the fits;
+        """Measure candidate ``i`` for its planned count time (the protocol's unless a policy chose one), add it to the data and update the fits;
         returns the measurement (the caller appends its own trace row)."""
         c = self.cands
-        m = self.request(c.hkl[i], c.E[i], self.proto.count_time, phase, policy)
+        t = self.count_times.pop(int(i), self.proto.count_time)
+        m = self.request(c.hkl[i], c.E[i], t, phase, policy)
         self.data.append(float(c.H[i]), (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, phase)
         self.state = self.engine.update(self.data, np.zeros(len(self.data)), batch_boundary=boundary)
         return m
@@ -103,7 +109,12 @@ def physics_chooser(sc: FMScenario, policy, sequencer):
     rows use the registry's ``info_rate``) and plan ``n`` points with ``sequencer``."""
     def choose(n=1):
         ctx = sc.ctx()
-        return [int(i) for i in sequencer.plan(ctx, policy.score(ctx, sc.cands), n)]
+        pool = policy.score(ctx, sc.cands)
+        idx = [int(i) for i in sequencer.plan(ctx, pool, n)]
+        if pool.count_time is not None:  # the policy's count time per point (adaptive count time)
+            ct = np.broadcast_to(np.asarray(pool.count_time, float).reshape(-1), (len(sc.cands),))
+            sc.count_times.update({i: float(ct[i]) for i in idx})
+        return idx
     return choose
 
 

@@ -13,7 +13,8 @@ seeds at H = 0.07, 0.18, 0.30 with E = ω_prior(H) + {0, +0.35, -0.35} (ω_prior
 Every policy uses the same action space (the reachable 47 x 199 candidate grid of the window H ∈ [0.02,
 0.48], E ∈ [0.5, 50]), the same batch size (1: re-planned after every point), the same simulated
 instrument (registry driver ``simulated_tas`` with ``kinematics = "none"``) and the same inference engine
-(fits of J1, J2, D after every point; amplitude and background known).  Policies:
+(fits of J1, J2, D after every point; amplitude and background known; ``explore`` > 0 adds the engine's
+global chi2 exploration, off by default: it did not change the medians, see ``InferenceEngine``).  Policies:
 
 * ``tasai``: registry refinement policy ``info_rate`` + registry sequencer ``greedy`` (α = InfoGain^γ /
   (count + move), γ = 0.7);
@@ -23,6 +24,11 @@ instrument (registry driver ``simulated_tas`` with ``kinematics = "none"``) and 
   node), executing the first point of the best 8-point sequence; options ``lookahead_policy_options`` /
   ``lookahead_sequencer_options``; it uses the ``tasai`` row's random stream (a paired comparison).  Not the default: on seeds 0-4 it is faster on every seed (median
   144 s vs 200 s, 5/5 vs 3/5) but on seeds 5-9 slower (median 208 s vs 170 s, 5/5 vs 4/5);
+* ``tasai_adaptive`` (a default row): the adaptive-count-time variant - ``info_rate`` with a menu of count
+  times (``count_times`` = 5, 10, 20, 40 s: each candidate gets the time with the best information rate
+  info(t)^γ/(t + move) from the current position, and the instrument counts for it) and the A-optimal
+  criterion, same greedy sequencer; options ``adaptive_policy_options``; paired with the ``tasai`` row's
+  random stream.  The ``tasai`` row keeps the protocol's fixed 10 s (the paper's setting);
 * ``random``: H uniform in the window, E = ω_fit(H) + U(-2, 2), snapped to the nearest candidate
   (the reference baseline);
 * ``grid``: 60 H values across the window visited in order, E = ω_fit(H), snapped;
@@ -84,17 +90,23 @@ class Protocol(BaseModel):
     seed_de: list[float] = Field(default_factory=lambda: [0.0, 0.35, -0.35])
     budget: int = Field(default=18, ge=1)
     threshold: float = Field(default=0.05, gt=0)
-    policies: list[str] = Field(default_factory=lambda: ["tasai", "random", "grid", "loggp"])
+    policies: list[str] = Field(default_factory=lambda: ["tasai", "random", "grid", "loggp", "tasai_adaptive"])
     gamma: float = Field(default=0.7, gt=0)
     sequencer: str = "greedy"
     policy_options: dict = Field(default_factory=dict, description="options of the info_rate policy (tasai row)")
     sequencer_options: dict = Field(default_factory=dict, description="options of the sequencer (tasai row)")
     lookahead_policy_options: dict = Field(default_factory=lambda: {"criterion": "a_optimal"},
                                            description="info_rate options of the tasai_lookahead row")
+    adaptive_policy_options: dict = Field(
+        default_factory=lambda: {"count_times": [5.0, 10.0, 20.0, 40.0], "criterion": "a_optimal"},
+        description="info_rate options of the tasai_adaptive row (on top of policy_options): adaptive count time")
     lookahead_sequencer: str = "mcts"
     lookahead_sequencer_options: dict = Field(default_factory=lambda: {"horizon": 8, "n_informative": 5},
                                               description="sequencer options of the tasai_lookahead row")
     mcmc: bool = Field(default=False, description="escalate to MCMC inside the loop (off: the paper's fast loop)")
+    explore: int = Field(default=0, ge=0, le=100_000, description="global chi2 exploration of the inference "
+                         "engine: parameter vectors scored per fit (InferenceEngine(explore=...)); 0 = off")
+    explore_polish: int = Field(default=6, ge=1, le=100, description="distinct best explored vectors polished")
     grid_columns: int = Field(default=60, ge=2)
     batch_size: int = Field(default=1, ge=1, description="points planned per batch (the same for every policy)")
     min_points: int = Field(default=4, ge=1, description="the threshold counts only once the fit has this many "
@@ -127,7 +139,8 @@ class Scenario(FMScenario):
         super().__init__(proto, seed, registry, rng_key=[seed, stream], run_id=f"bench-{NAME}-{seed}-{stream}",
                          motors=MotorConfig(model="simple", v_h=proto.v_h, v_e=proto.v_e, overhead=proto.overhead),
                          start=proto.start, models=models,
-                         inference=InferenceConfig(mcmc=proto.mcmc, **(inference_overrides or {})))
+                         inference=InferenceConfig(mcmc=proto.mcmc, **(inference_overrides or {})),
+                         engine_options={"explore": proto.explore, "explore_polish": proto.explore_polish})
         self.model = self.models[0]
 
     def measure(self, i: int, phase: str, policy: str) -> None:
@@ -136,7 +149,7 @@ class Scenario(FMScenario):
         err = np.array([f.values[p] - self.proto.truth[p] for p in PARAMS])
         self.trace.append({"n": len(self.data), "t": self.driver.clock(), "H": float(self.cands.H[i]),
                            "E": float(self.cands.E[i]), "rms": float(np.sqrt(np.mean(err ** 2))),
-                           "move": m.move_time, **{p: f.values[p] for p in PARAMS}})
+                           "move": m.move_time, "count": m.count_time, **{p: f.values[p] for p in PARAMS}})
 
     def seed_points(self) -> list[int]:
         pm = dict(self.proto.prior_mean, S=self.proto.truth.get("S", 1.0))
@@ -156,6 +169,14 @@ def _chooser(name: str, sc: Scenario, proto: Protocol):
     reg = sc.reg
     if name == "tasai":
         pol = reg.create("refinement", "info_rate", **{"gamma": proto.gamma, **proto.policy_options})
+        try:
+            seq = reg.create("sequencer", proto.sequencer, **proto.sequencer_options)
+        except Exception as exc:  # noqa: BLE001 - reported as a skipped row
+            return f"skipped: sequencer {proto.sequencer!r} unavailable ({exc})"
+        return physics_chooser(sc, pol, seq)
+    if name == "tasai_adaptive":
+        pol = reg.create("refinement", "info_rate",
+                         **{"gamma": proto.gamma, **proto.policy_options, **proto.adaptive_policy_options})
         try:
             seq = reg.create("sequencer", proto.sequencer, **proto.sequencer_options)
         except Exception as exc:  # noqa: BLE001 - reported as a skipped row
@@ -195,7 +216,8 @@ def _chooser(name: str, sc: Scenario, proto: Protocol):
         def choose(n=1):
             return [sc.nearest(p.H, p.E) for p in pol.suggest(sc.ctx(), n)]
         return choose
-    raise ValueError(f"policies: unknown policy {name!r}; choose from tasai, tasai_lookahead, random, grid, loggp")
+    raise ValueError(f"policies: unknown policy {name!r}; choose from tasai, tasai_adaptive, tasai_lookahead, "
+                     "random, grid, loggp")
 
 
 def _batched(fn):
@@ -239,7 +261,7 @@ def _registry():
 def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     reg = _registry()
     def one(name, seed, k):
-        if name == "tasai_lookahead":  # paired with the tasai row: the same random stream
+        if name in ("tasai_lookahead", "tasai_adaptive"):  # paired with the tasai row: the same random stream
             k = protocol.policies.index("tasai") if "tasai" in protocol.policies else 0
         return run_policy(name, protocol, seed, reg, stream=k)
     runs, skipped = run_policies(protocol.policies, seeds, progress, one)
@@ -253,11 +275,14 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
         med_t = _median([r["time_to_threshold_s"] for r in tas])
         others = {}
         for name in protocol.policies:
-            if name in ("tasai", "tasai_lookahead") or name in skipped:
+            if name in ("tasai", "tasai_lookahead", "tasai_adaptive") or name in skipped:
                 continue
             others[name] = _median([r["time_to_threshold_s"] for r in runs if r["policy"] == name])
-        look = [r for r in runs if r["policy"] == "tasai_lookahead"]
-        extra = f" (tasai_lookahead {_s(_median([r['time_to_threshold_s'] for r in look]))})" if look else ""
+        extra = ""
+        for row in ("tasai_adaptive", "tasai_lookahead"):
+            rr = [r for r in runs if r["policy"] == row]
+            if rr:
+                extra += f" ({row} {_s(_median([r['time_to_threshold_s'] for r in rr]))})"
         notes.append("median time to threshold (never = inf): tasai "
                      + _s(med_t) + extra + "; " + ", ".join(f"{k} {_s(v)}" for k, v in others.items()))
     from ..noise import describe
@@ -284,7 +309,7 @@ def plot(doc: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    colors = {"tasai": "C3", "tasai_lookahead": "C4", "random": "C0", "grid": "C2", "loggp": "C1"}
+    colors = {"tasai": "C3", "tasai_lookahead": "C4", "tasai_adaptive": "C5", "random": "C0", "grid": "C2", "loggp": "C1"}
     for r in doc["runs"]:
         tr = r["trace"]
         ax[0].semilogy([x["t"] for x in tr], [x["rms"] for x in tr], color=colors.get(r["policy"], "k"), alpha=0.6,

@@ -172,6 +172,11 @@ class FitResult:
     #: covariance for planning: the MCMC covariance when escalated, else the joint Laplace inverse that keeps
     #: pinned parameters' correlated width (``cov`` itself excludes them, see :mod:`tasai.inference.laplace`)
     cov_plan: np.ndarray | None = None
+    #: other local optima of chi2 found by the global exploration (``InferenceEngine(explore=...)``), each
+    #: ``{"values": {...}, "chi2": float}`` with chi2 within ``basin_dchi2`` of this fit's (best first); empty
+    #: without exploration.  Planners use them as within-model competitors (the likelihood is multimodal
+    #: while few points are measured).
+    basins: list[dict[str, Any]] = field(default_factory=list)
 
     def planning_cov(self) -> np.ndarray:
         return np.asarray(self.cov if self.cov_plan is None else self.cov_plan, float)
@@ -194,6 +199,8 @@ class FitResult:
              "ms": float(self.ms)}
         if self.cov_plan is not None:
             d["cov_plan"] = np.asarray(self.cov_plan).tolist()
+        if self.basins:
+            d["basins"] = [{"values": dict(b["values"]), "chi2": float(b["chi2"])} for b in self.basins]
         if self.mcmc is not None:
             d["mcmc"] = {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v) for k, v in self.mcmc.items()}
         return d
@@ -213,7 +220,9 @@ class FitResult:
                    success=bool(d.get("success", True)), nfev=int(d.get("nfev", 0)),
                    needs_escalation=bool(d.get("needs_escalation", False)), mcmc=mc, ms=float(d.get("ms", 0.0)),
                    cov_plan=(np.asarray(d["cov_plan"], float).reshape(len(free), len(free))
-                             if d.get("cov_plan") is not None else None))
+                             if d.get("cov_plan") is not None else None),
+                   basins=[{"values": {k: float(v) for k, v in b["values"].items()}, "chi2": float(b["chi2"])}
+                           for b in d.get("basins", [])])
 
 
 #: AIC units added in the weights of a model with a parameter at a bound when inference.bound_penalty is on
@@ -284,8 +293,18 @@ class InferenceState:
 
 
 class InferenceEngine:
+    """Fits every candidate model after each update (see the module docstring).
+
+    ``explore`` > 0 switches on a global exploration at every update: ``explore`` parameter vectors drawn
+    uniformly in the bounds (plus as many from the priors) are scored in one vectorised chi2 call
+    (:func:`walker_chi2`), the ``explore_polish`` best distinct ones are polished by local fits
+    (``multistart_nfev``), a better optimum replaces the warm fit, and the distinct optima within
+    ``basin_dchi2`` of the best are kept as ``FitResult.basins`` (the other basins of a multimodal
+    likelihood, which the ``info_rate`` policy treats as competitors to discriminate).  Off by default."""
+
     def __init__(self, models: list[CandidateModel], cfg, rng: np.random.Generator,
-                 log: Callable[[str, dict], None] | None = None):
+                 log: Callable[[str, dict], None] | None = None, *, explore: int = 0, explore_polish: int = 6,
+                 basin_dchi2: float = 9.0, basin_sep: float = 0.02):
         if not models:
             raise ConfigError("models", "the inference engine needs at least one candidate model")
         names = [m.name for m in models]
@@ -300,6 +319,12 @@ class InferenceEngine:
         if cfg.mcmc:
             from .mcmc import require_emcee
             require_emcee()
+        if explore < 0 or explore_polish < 1 or not basin_dchi2 > 0 or not basin_sep > 0:
+            raise ValueError("explore >= 0, explore_polish >= 1, basin_dchi2 > 0 and basin_sep > 0 are required")
+        self.explore = int(explore)
+        self.explore_polish = int(explore_polish)
+        self.basin_dchi2 = float(basin_dchi2)
+        self.basin_sep = float(basin_sep)
         self.models = list(models)
         self._by_name = {m.name: m for m in self.models}
         self.cfg = cfg
@@ -443,7 +468,50 @@ class InferenceEngine:
                     pol = local_fit(resid, m.free, alt.x, lo, hi, cfg.max_nfev)
                     nfev += pol.nfev
                     best = pol if pol.chi2 <= alt.chi2 else alt
-        return self._result(m, X, best.x, best.chi2, best.success, nfev, t0)
+        basins: list[dict[str, Any]] = []
+        if self.explore and n > m.p:
+            best, basins, k = self._explore(m, X, resid, best, lo, hi, pm, ps)
+            nfev += k
+        out = self._result(m, X, best.x, best.chi2, best.success, nfev, t0)
+        out.basins = basins
+        return out
+
+    def _explore(self, m: CandidateModel, X, resid, best, lo, hi, pm, ps):
+        """Global exploration of chi2 (see the class docstring): returns (best fit, basins, nfev)."""
+        span = hi - lo
+        U = lo + span * self.rng.uniform(0.0, 1.0, size=(self.explore, m.p))
+        P = draw_starts(self.rng, self.explore, lo, hi, pm, ps)
+        Z = np.vstack([U, P])
+        c2 = walker_chi2(m, X)(Z)
+        c2 = np.where(np.isfinite(c2), c2, np.inf)
+        starts: list[np.ndarray] = []
+        for j in np.argsort(c2, kind="stable"):
+            if not np.isfinite(c2[j]) or len(starts) >= self.explore_polish:
+                break
+            if all(np.max(np.abs(Z[j] - z) / span) > 4 * self.basin_sep for z in starts):
+                starts.append(Z[j])
+        opts = [best]
+        nfev = 0
+        for z in starts:
+            f = local_fit(resid, m.free, z, lo, hi, self.cfg.multistart_nfev)
+            nfev += f.nfev
+            if np.isfinite(f.chi2):
+                opts.append(f)
+        opts.sort(key=lambda f: f.chi2)
+        top = opts[0]
+        if top is not best:  # a better basin than the warm fit: polish it
+            pol = local_fit(resid, m.free, top.x, lo, hi, self.cfg.max_nfev)
+            nfev += pol.nfev
+            top = pol if pol.chi2 <= top.chi2 else top
+            opts[0] = top
+        kept = [top]
+        for f in opts[1:]:
+            if f.chi2 - top.chi2 > self.basin_dchi2:
+                break
+            if all(np.max(np.abs(f.x - g.x) / span) > self.basin_sep for g in kept):
+                kept.append(f)
+        basins = [{"values": dict(zip(m.free, map(float, f.x))), "chi2": float(f.chi2)} for f in kept[1:]]
+        return top, basins, nfev
 
     def _hint(self, m, prev, lo, hi) -> np.ndarray:
         out = []

@@ -248,3 +248,79 @@ def test_a_optimal_criterion_hand_computed():
     assert not np.allclose(d.info / d.info.max(), pool.info / pool.info.max())
     with pytest.raises(Exception):
         InfoRatePolicy(criterion="e_optimal")
+
+
+class _Motors:
+    """Duck-typed motors (the policy only asks for move times): the slower axis plus a 3 s overhead."""
+
+    def move_time(self, start, hkl, E):
+        hkl = np.asarray(hkl, float).reshape(-1, 3)
+        E = np.asarray(E, float).reshape(-1)
+        return np.maximum(np.abs(hkl[:, 0] - start.h) / 0.01, np.abs(E - start.E) / 0.5) + 3.0
+
+
+def test_adaptive_count_time_picks_the_best_rate_per_candidate():
+    """count_times: each candidate gets the menu time t maximising info(t)^γ/(t + move from the current
+    position), and its info, set gain and marginal gains are those of a point counted for its own t."""
+    m, f = linear_fit()
+    st = state_with([(m, f)])
+    c = cands()
+    menu = [2.0, 10.0, 60.0]
+    ctx = ctx_for(st, c)
+    ctx.instrument = _Motors()
+    pool = InfoRatePolicy(noise=NOISE, forced_seeds=False, count_times=menu).score(ctx, c)
+    mt = _Motors().move_time(ctx.position, c.hkl, c.E)
+    fixed = {t: InfoRatePolicy(noise=NOISE, forced_seeds=False).score(ctx_for(st, c, t=t), c) for t in menu}
+    rates = np.array([np.maximum(fixed[t].info, 0.0) ** 0.7 / (t + mt) for t in menu])
+    k = np.argmax(rates, axis=0)
+    assert np.array_equal(pool.count_time, np.asarray(menu)[k])
+    assert len(set(pool.count_time.tolist())) >= 2          # the menu is used, not one time for all
+    want = np.array([fixed[menu[kj]].info[j] for j, kj in enumerate(k)])
+    assert np.allclose(pool.info, want, rtol=1e-12)
+    # joint information of a set: ½ log det(I + Σ Gᵀ W G) with each point's σ at its own count time
+    idx = [int(np.flatnonzero(k == 0)[0]), int(np.flatnonzero(k == 2)[0]), 200]
+    p = m.params(f.values)
+    g = np.c_[m.obs.spectrum(p, c.hkl, c.E), np.ones(len(c))][idx]
+    I = m.obs.intensity(p, c.hkl, c.E)[idx]
+    sig = predict_sigma(I, pool.count_time[idx], NoiseConfig(**NOISE))
+    M = np.eye(2) + f.cov @ (g / sig[:, None] ** 2).T @ g
+    assert pool.gain_fn(idx) == pytest.approx(0.5 * np.linalg.slogdet(M)[1], rel=1e-9)
+    mg = pool.extra["marginal_gain"](idx[:2])
+    assert mg[200] == pytest.approx(pool.gain_fn(idx) - pool.gain_fn(idx[:2]), rel=1e-8)
+    # a longer move never gets a shorter count time for the same information curve: the same column's
+    # candidates seen from two positions
+    far = ctx_for(st, c)
+    far.instrument = _Motors()
+    far.position = Position(1.0, 1.0, 0, 20.0)
+    pf = InfoRatePolicy(noise=NOISE, forced_seeds=False, count_times=menu).score(far, c)
+    mf = _Motors().move_time(far.position, c.hkl, c.E)
+    longer = mf > mt + 1.0
+    assert np.all(pf.count_time[longer] >= pool.count_time[longer])
+    with pytest.raises(Exception):
+        InfoRatePolicy(count_times=[])
+    with pytest.raises(Exception):
+        InfoRatePolicy(count_times=[10.0, -1.0])
+
+
+def test_basin_contrast_hand_computed():
+    """Other chi2 basins of a fit (FitResult.basins) are competitors of the best fit: contrast v_b (I - I_b)² /
+    (σ² + σ_b²) with v_b = exp(-Δχ²_b/2) / (1 + Σ exp(-Δχ²/2)); off with basin_contrast=False."""
+    m, f = linear_fit()
+    f.basins = [{"values": {"amplitude": 6.0, "background": 0.1}, "chi2": f.chi2 + 2.0},
+                {"values": {"amplitude": 10.0, "background": 1.5}, "chi2": f.chi2 + 5.0}]
+    st = state_with([(m, f)])
+    c = cands()
+    pool = InfoRatePolicy(noise=NOISE, forced_seeds=False).score(ctx_for(st, c), c)
+    noise = NoiseConfig(**NOISE)
+    I = m.obs.intensity(m.params(f.values), c.hkl, c.E)
+    s = predict_sigma(I, 10.0, noise)
+    lr = np.exp(-0.5 * np.array([2.0, 5.0]))
+    want = np.zeros(len(c))
+    for b, v in zip(f.basins, lr / (1 + lr.sum())):
+        Ib = m.obs.intensity(m.params(b["values"]), c.hkl, c.E)
+        want += v * (I - Ib) ** 2 / (s ** 2 + predict_sigma(Ib, 10.0, noise) ** 2)
+    assert np.allclose(pool.extra["contrast"], want, rtol=1e-12)
+    assert np.allclose(pool.info, pool.extra["info_refine"] + want)
+    off = InfoRatePolicy(noise=NOISE, forced_seeds=False, basin_contrast=False).score(ctx_for(st, c), c)
+    assert np.all(off.extra["contrast"] == 0.0)
+    assert np.allclose(off.info, pool.extra["info_refine"])
