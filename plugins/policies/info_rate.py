@@ -30,6 +30,17 @@ With ``criterion = "a_optimal"`` the refinement part R_m is instead the fraction
 the point removes, (|Σ_m g|²/(σ² + gᵀΣ_m g))/tr Σ_m (and for a set S, 1 - tr Σ_{m,S}/tr Σ_m with Σ_{m,S} the
 Laplace posterior after S): it targets the summed parameter variances (the RMS error) instead of the
 volume of the credible region, which the log det can shrink by refining parameters already well known.
+Other chi2 basins of a fit (``FitResult.basins``, reported when the inference engine runs its global
+exploration) are competitors of that fit: with ``basin_contrast`` (default) each adds
+v_b (I - I_b)² / (σ² + σ_b²) to the contrast term, v_b = w_m exp(-Δχ²_b/2) / (1 + Σ_b' exp(-Δχ²_b'/2)), so
+points that tell the basins apart gain value (fits without basins are unaffected).
+
+Adaptive count time (``count_times``, a menu in seconds; off by default = the run's fixed count time):
+every candidate gets the menu time t maximising its one-step rate info(t)^γ / (t + move) with the move
+from the current position; info, the set gain and the marginal gains are then those of the point counted
+for its t (σ from the noise model at t), and ``pool.count_time`` carries the times to the sequencer and the
+instrument.  Exact for batch size 1; in a batch the later points' moves are not known to the policy.
+
 ``pool.gain_fn(S)`` is the joint information of a set S,
 
     Σ_m w_m ½ log det(I + Σ_m^{½} G_Sᵀ W_S G_S Σ_m^{½}) + contrast_weight · Σ_{i∈S} C(i) + diagnostic bonus

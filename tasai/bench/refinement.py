@@ -28,7 +28,9 @@ global chi2 exploration, off by default: it did not change the medians, see ``In
   times (``count_times`` = 5, 10, 20, 40 s: each candidate gets the time with the best information rate
   info(t)^γ/(t + move) from the current position, and the instrument counts for it) and the A-optimal
   criterion, same greedy sequencer; options ``adaptive_policy_options``; paired with the ``tasai`` row's
-  random stream.  The ``tasai`` row keeps the protocol's fixed 10 s (the paper's setting);
+  random stream.  The ``tasai`` row keeps the protocol's fixed 10 s (the paper's setting).  Measured
+  (median time to threshold, never = inf, successes): seeds 0-4 233 s 5/5 (tasai 200 s 3/5), seeds 5-9
+  154 s 5/5 (tasai 170 s 4/5), seeds 0-79 196 s 79/80 (tasai 202 s 51/80);
 * ``random``: H uniform in the window, E = ω_fit(H) + U(-2, 2), snapped to the nearest candidate
   (the reference baseline);
 * ``grid``: 60 H values across the window visited in order, E = ω_fit(H), snapped;
