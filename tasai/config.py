@@ -284,6 +284,11 @@ class InferenceConfig(_Cfg):
     mcmc_burn: float = Field(default=0.5, ge=0, lt=1, description="fraction of MCMC steps discarded as burn-in")
     escalate_min_weight: float = Field(default=1e-3, ge=0, le=1, description="escalate only models whose AIC "
                                        "weight is at least this (dead models do not steer the planner)")
+    explore: int = Field(default=0, ge=0, le=100_000, description="global chi2 exploration at every update: "
+                         "this many parameter vectors (uniform in the bounds, as many from the priors) scored at "
+                         "once, the best distinct ones polished; other optima kept as FitResult.basins; 0 = off")
+    explore_polish: int = Field(default=6, ge=1, le=1000, description="exploration: distinct vectors polished")
+    basin_dchi2: float = Field(default=9.0, gt=0, description="exploration: keep optima within this chi2 of the best")
 
 
 class BusConfig(_Cfg):

@@ -145,8 +145,10 @@ class Controller:
         if cfg.models:
             from .inference import InferenceEngine, build_candidates
             self.models = build_candidates(cfg, self.reg)
-            self.engine = InferenceEngine(self.models, cfg.inference, np.random.default_rng([cfg.run.seed, 1]),
-                                          log=self._event)
+            ic = cfg.inference
+            self.engine = InferenceEngine(self.models, ic, np.random.default_rng([cfg.run.seed, 1]),
+                                          log=self._event, explore=ic.explore, explore_polish=ic.explore_polish,
+                                          basin_dchi2=ic.basin_dchi2)
         # ---- policies
         d = cfg.discovery
         self.discovery_enabled = (d.grid_points > 0 or d.max_points > 0)

@@ -107,3 +107,25 @@ def test_schema_command(capsys):
     assert s["title"] == "MeasurementRequest" and "provenance" in s["properties"]
     rc, _, err = _run_cli(capsys, "schema", "nope")
     assert rc == 2 and "Choose one of" in err
+
+
+def test_inference_exploration_is_configurable_and_reaches_the_engine(tmp_path):
+    import subprocess
+    import sys
+    from tasai.config import load_config
+    from tasai.controller import Controller
+    cfg, _ = load_config(None, ["inference.explore=40", "inference.explore_polish=3", "inference.basin_dchi2=4"])
+    ctl = Controller(cfg)
+    try:
+        assert (ctl.engine.explore, ctl.engine.explore_polish, ctl.engine.basin_dchi2) == (40, 3, 4.0)
+    finally:
+        ctl.close()
+    ctl = Controller(load_config(None, [])[0])
+    try:
+        assert ctl.engine.explore == 0          # off by default
+    finally:
+        ctl.close()
+    r = subprocess.run([sys.executable, "-m", "tasai", "run", "--out", str(tmp_path / "x"), "-q",
+                        "--set", "inference.explore=-1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "inference.explore" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "x").exists()
