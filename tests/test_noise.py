@@ -84,3 +84,23 @@ def test_none_and_describe_and_errors():
         noise.sample(np.array([1.0]), 0.0, NoiseConfig(), np.random.default_rng(0))
     with pytest.raises(ConfigError, match="finite"):
         noise.sample(np.array([np.nan]), 1.0, NoiseConfig(), np.random.default_rng(0))
+
+
+def test_noise_from_context_order_and_error():
+    from types import SimpleNamespace
+
+    import pytest
+
+    from tasai.config import NoiseConfig
+    from tasai.errors import UsageError
+    from tasai.noise import noise_from_context
+    run = NoiseConfig(kind="poisson", counts_per_unit=7.0)
+    inst = SimpleNamespace(config=SimpleNamespace(noise=NoiseConfig(kind="gaussian", gaussian_sigma=2.0)))
+    ctx = SimpleNamespace(options={"noise": run}, instrument=inst)
+    assert noise_from_context(ctx, {"kind": "none"}).kind == "none"          # the plugin's override first
+    assert noise_from_context(ctx) is run                                       # then the run's
+    assert noise_from_context(SimpleNamespace(options={}, instrument=inst)).kind == "gaussian"  # then the model's
+    with pytest.raises(UsageError, match=r"^refinement\.options\.noise: .*needs the noise model"):
+        noise_from_context(SimpleNamespace(options={}, instrument=SimpleNamespace()), None, "refinement.options.noise")
+    with pytest.raises(Exception, match="kind"):
+        noise_from_context(ctx, {"kind": "laplace"})

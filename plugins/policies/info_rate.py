@@ -98,19 +98,6 @@ class InfoRateOptions(BaseModel):
         return sorted(set(float(t) for t in v))
 
 
-def _noise_cfg(opt_noise, ctx: LoopContext):
-    from tasai.config import NoiseConfig
-    if opt_noise is not None:
-        return NoiseConfig.model_validate(opt_noise)
-    if isinstance(ctx.options.get("noise"), NoiseConfig):
-        return ctx.options["noise"]
-    cfg = getattr(ctx.instrument, "config", None)
-    if cfg is not None and getattr(cfg, "noise", None) is not None:
-        return cfg.noise
-    raise UsageError("refinement.options.noise: the info_rate policy needs the noise model to predict σ; the "
-                     "instrument model has no config.noise - pass it as refinement.options.noise")
-
-
 def high_symmetry_h(cut, H: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     """H values where every component of the cut's Q is a multiple of ½, inside the candidates' H range
     widened by ``tol`` on each side."""
@@ -146,8 +133,8 @@ class InfoRatePolicy(RefinementPolicy):
         if st is None:
             raise UsageError("the info_rate refinement policy needs ctx.inference (an InferenceState): "
                              "run it in the physics phase after at least one inference update")
-        from tasai.noise import predict_sigma
-        noise = _noise_cfg(self.opt.noise, ctx)
+        from tasai.noise import noise_from_context, predict_sigma
+        noise = noise_from_context(ctx, self.opt.noise, "refinement.options.noise")
         o = self.opt
         c = candidates
         N = len(c)
