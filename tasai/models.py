@@ -148,7 +148,7 @@ class AuditDecision(_Msg):
     fallback_reason: str | None = None
 
 
-EventType = Literal["run_started", "run_resumed", "phase_changed", "batch_planned", "fit", "escalation",
+EventType = Literal["run_started", "run_resumed", "phase_changed", "batch_queued", "batch_planned", "fit", "escalation",
                     "audit", "llm_call", "checkpoint", "instrument_lost", "instrument_back", "refused",
                     "stopped", "run_finished", "warning"]
 

@@ -375,6 +375,9 @@ def _three_process_pilot(procs, tcp_endpoint, tmp_path, embedded_run, overrides:
     last = [e for e in _records(tmp_path / "dist", "event") if e["type"] == "batch_planned"][-1]["data"]
     assert planned and f"leader={last['leader']}" in planned[-1] and "posterior " + last["leader"] in planned[-1]
     assert f"batch={last['batch']}" in planned[-1]
+    # every batch was queued (its planned points) before it was measured
+    queued = [ln for ln in lines if ln.startswith("event batch_queued")]
+    assert len(queued) == len(planned) and all("; queued " in ln for ln in queued)
     assert any(ln.startswith("event phase_changed") and "phase=physics" in ln for ln in lines)
     assert sum(ln.startswith("measured #") for ln in lines) == budget
     assert any(ln.startswith(f"measured #{budget - 1} ") for ln in lines)

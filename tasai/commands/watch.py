@@ -1,7 +1,7 @@
 """``tasai watch --connect ENDPOINT --run-id ID [--config CONFIG] [--plain] [--follow] [--timeout S]``.
 
-A live terminal view of a distributed run: which hosts are alive, the phase, the queue (planned points, if
-the planner publishes them), the model posterior and evidence ratio, the latest measurements and events.
+A live terminal view of a distributed run: which hosts are alive, the phase, the queue (the batch the
+planner queued - its ``batch_queued`` event - minus the points measured since), the model posterior and evidence ratio, the latest measurements and events.
 It subscribes to ``{prefix}/{run_id}/events`` and ``{prefix}/{run_id}/measurements`` and to the hosts'
 liveliness tokens; it never sends anything to the instrument.  Every payload is schema-validated; an
 invalid one is shown as such.  On a terminal the view is redrawn in place; with ``--plain`` (or when
@@ -33,6 +33,16 @@ def _fmt_num(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     return str(v)
+
+
+def _fmt_point(q: Any) -> str:
+    """A queued point: ``(h,k,l) E=.. phase [menu id]`` when it has h, k, l and E, else its key=value pairs."""
+    if not isinstance(q, dict):
+        return str(q)
+    if all(isinstance(q.get(k), (int, float)) for k in ("h", "k", "l", "E")):
+        extra = " ".join(str(q[k]) for k in ("phase", "menu_id") if q.get(k))
+        return f"({q['h']:.3f},{q['k']:.3f},{q['l']:.3f}) E={q['E']:.2f}" + (f" {extra}" if extra else "")
+    return ", ".join(f"{k}={_fmt_num(v)}" for k, v in q.items())
 
 
 class WatchState:
@@ -67,6 +77,11 @@ class WatchState:
         if kind == "measurement":
             m = obj
             self.measurements.append(m)
+            for i, q in enumerate(self.queue):     # a queued point, once measured, leaves the queue
+                if isinstance(q, dict) and all(isinstance(q.get(k), (int, float)) and abs(q[k] - v) < 1e-6
+                                               for k, v in (("h", m.h), ("k", m.k), ("l", m.l), ("E", m.E))):
+                    del self.queue[i]
+                    break
             self.n_measurements = max(self.n_measurements, m.seq + 1)
             return (f"measured #{m.seq} ({m.h:.3f}, {m.k:.3f}, {m.l:.3f}) E={m.E:.2f} meV  "
                     f"I={m.intensity:.4g}±{m.sigma:.2g}  {m.provenance.phase}")
@@ -100,6 +115,8 @@ class WatchState:
             brief = (brief + "; " if brief else "") + "posterior " + " ".join(f"{k}={v:.3g}" for k, v in top[:4])
         if isinstance(d.get("injected"), list) and d["injected"]:
             brief += f"; injected {len(d['injected'])}"
+        if ev.type == "batch_queued" and isinstance(d.get("planned"), list):
+            brief += f"; queued {len(d['planned'])}: " + "; ".join(_fmt_point(q) for q in d["planned"][:8])
         return f"event {ev.type} at seq {ev.seq} t={ev.t:.0f}s" + (f": {brief}" if brief else "")
 
     def render(self) -> str:
@@ -114,9 +131,7 @@ class WatchState:
                          (f"   leader {self.leader}" if self.leader else "") +
                          (f"   ratio {self.ratio:.3g}" if self.ratio is not None else ""))
         if self.queue:
-            lines.append(f"queue ({len(self.queue)}): " + "; ".join(
-                ", ".join(f"{k}={_fmt_num(v)}" for k, v in q.items()) if isinstance(q, dict) else str(q)
-                for q in self.queue[:8]))
+            lines.append(f"queue ({len(self.queue)}): " + "; ".join(_fmt_point(q) for q in self.queue[:8]))
         lines.append("latest measurements:")
         for m in reversed(self.measurements):
             lines.append(f"  #{m.seq:<4} H,K,L=({m.h:.3f},{m.k:.3f},{m.l:.3f}) E={m.E:6.2f}  I={m.intensity:9.4g} "
