@@ -252,7 +252,8 @@ class AuditConfig(_Cfg):
 
 class MappingConfig(_Cfg):
     """The optional ``mapping`` phase (:mod:`tasai.mapping`): once the fitted model is decisive, fits the data
-    and predicts its map precisely, the rest of the budget goes to the map-aware policy ``policy``."""
+    and predicts its map precisely (and, with ``stop.max_rel_stderr`` set, has that parameter precision), the
+    rest of the budget goes to the map-aware policy ``policy`` instead of stopping."""
     policy: str | None = Field(default=None, description="refinement-kind plugin of the mapping phase (e.g. "
                                "'map_idw'); None = no mapping phase")
     options: dict[str, Any] = Field(default_factory=dict)

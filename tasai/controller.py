@@ -490,17 +490,22 @@ class Controller:
             return False
         if not st.decisive(s.decisive_ratio):
             return False
-        fit = st.fits[st.leader]
+        return self._leader_precise(s.max_rel_stderr)
+
+    def _leader_precise(self, rel: float) -> bool:
+        """Every free parameter of the leader's fit has a finite stderr <= ``rel`` x |value|."""
+        fit = self.state.fits[self.state.leader]
         for p in fit.free:
             v, e = fit.values.get(p, 0.0), fit.stderr.get(p, math.inf)
-            if not (math.isfinite(e) and abs(e) <= s.max_rel_stderr * max(abs(v), 1e-12)):
+            if not (math.isfinite(e) and abs(e) <= rel * max(abs(v), 1e-12)):
                 return False
         return True
 
     def _map_ready(self) -> bool:
         """The mapping rule: the leader is decisive (``stop.decisive_ratio``), fits (reduced chi^2 <=
-        ``mapping.max_redchi``) and predicts its map precisely (expected map error <= ``mapping.map_error``),
-        after at least ``mapping.min_physics`` physics points.  Evaluated before every batch of the physics
+        ``mapping.max_redchi``), has the precision ``stop.max_rel_stderr`` asks for (when set) and predicts its
+        map precisely (expected map error <= ``mapping.map_error``), after at least ``mapping.min_physics``
+        physics points.  Evaluated before every batch of the physics
         loop, so a model that stops qualifying (a new leader, a worse fit) hands the batch back to physics."""
         st, mc = self.state, self.cfg.mapping
         self.map_error = None       # recorded with the batch: None = not evaluated (an earlier condition failed)
@@ -511,6 +516,8 @@ class Controller:
         fit = st.fits[st.leader]
         if not (math.isfinite(fit.redchi) and fit.redchi <= mc.max_redchi):
             return False
+        if self.cfg.stop.max_rel_stderr is not None and not self._leader_precise(self.cfg.stop.max_rel_stderr):
+            return False        # the user asked for precise parameters: refine them first, then map
         from .mapping import expected_model_map_error
         self.map_error = expected_model_map_error(st, st.leader, self.cut, self.model, mc.n_ref)
         return self.map_error <= mc.map_error

@@ -209,3 +209,26 @@ def test_kill_in_mapping_phase_and_resume_equals_uninterrupted(short_run, tmp_pa
     assert meas(out) == meas(ref)
     assert json.loads((out / "summary.json").read_text())["phases"] == \
         json.loads((ref / "summary.json").read_text())["phases"]
+
+
+def test_mapping_waits_for_the_requested_parameter_precision(tmp_path):
+    """With stop.max_rel_stderr set, the parameters are refined to that precision before the mapping phase
+    starts, and the run maps to the budget instead of stopping there."""
+    def run(extra, out):
+        cfg, _ = load_config(str(EXAMPLE), ["mapping.policy=map_idw", *SHORT, "run.budget=80", *extra])
+        res = run_experiment(cfg, out=out)
+        return res, {p["phase"]: p["start"] for p in res.summary["phases"]}
+    res0, starts0 = run([], tmp_path / "a")
+    res, starts = run(["stop.max_rel_stderr=0.05"], tmp_path / "b")
+    assert "mapping" in starts0 and "mapping" in starts and starts["mapping"] > starts0["mapping"]
+    assert len(res.measurements) == 80
+    # the mapping checkpoint holds the fit the rule saw: every free parameter within 5 %
+    ck = next((tmp_path / "b" / "checkpoints").glob("*-mapping.json"))
+    inf = json.loads(ck.read_text())["inference"]
+    fit = inf["fits"][inf["leader"]]
+    assert fit["free"] and all(fit["stderr"][p] <= 0.05 * abs(fit["values"][p]) for p in fit["free"])
+    # ... which the run without the requirement did not wait for
+    ck0 = next((tmp_path / "a" / "checkpoints").glob("*-mapping.json"))
+    inf0 = json.loads(ck0.read_text())["inference"]
+    fit0 = inf0["fits"][inf0["leader"]]
+    assert any(fit0["stderr"][p] > 0.05 * abs(fit0["values"][p]) for p in fit0["free"])
