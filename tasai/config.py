@@ -285,6 +285,8 @@ class InferenceConfig(_Cfg):
     mcmc_burn: float = Field(default=0.5, ge=0, lt=1, description="fraction of MCMC steps discarded as burn-in")
     escalate_min_weight: float = Field(default=1e-3, ge=0, le=1, description="escalate only models whose AIC "
                                        "weight is at least this (dead models do not steer the planner)")
+    prior_in_fit: bool = Field(default=False, description="MAP: the free parameters' Gaussian priors (prior_mean "
+                               "+- prior_sigma) enter the fitted objective; chi2 / AIC stay the data's")
     explore: int = Field(default=0, ge=0, le=100_000, description="global chi2 exploration at every update: "
                          "this many parameter vectors (uniform in the bounds, as many from the priors) scored at "
                          "once, the best distinct ones polished; other optima kept as FitResult.basins; 0 = off")

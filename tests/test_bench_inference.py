@@ -26,6 +26,18 @@ def test_refinement_protocol_matches_spec():
     assert pr.budget == 6 and pr.policies == ["tasai"]
 
 
+def test_refinement_rows_share_one_map_engine_whose_priors_are_not_the_truth():
+    from tasai.bench.refinement import Protocol, Scenario
+    p = Protocol()
+    assert p.prior_in_fit is True
+    for k in ("J1", "J2", "D"):      # the prior is a belief of the experimenter, about 1 sigma off the truth
+        assert abs(p.prior_mean[k] - p.truth[k]) > 0.5 * p.prior_sigma[k]
+    sc = Scenario(p, 0, 0, default_registry())
+    assert sc.engine.cfg.prior_in_fit is True
+    off = Scenario(Protocol(prior_in_fit=False), 0, 0, default_registry())
+    assert off.engine.cfg.prior_in_fit is False
+
+
 def test_seeds_come_from_the_prior_not_the_truth():
     from tasai.bench.refinement import Protocol, Scenario, omega_fm
     p = Protocol()

@@ -450,3 +450,60 @@ def test_global_exploration_escapes_a_wrong_basin_and_records_the_others():
     assert found                                              # few points: the likelihood is multimodal
     with pytest.raises(ValueError):
         InferenceEngine([fm_model()], InferenceConfig(mcmc=False), np.random.default_rng(0), explore=-1)
+
+
+def test_prior_in_fit_is_the_map_estimate_and_reports_the_data_chi2():
+    """MAP: the fit minimises chi2_data + sum((theta - mu)/s)^2 (checked against an independent scipy
+    minimisation from many starts); FitResult.chi2 / aic stay the data's; off by default = maximum likelihood."""
+    from scipy.optimize import minimize
+    d = synth(n=6, seed=3)          # few points: the prior matters
+    m = fm_model()
+    X = (d.hkl, d.E, d.I, d.sigma, np.zeros(len(d)))
+    mu = np.array([4.2, 0.35, 0.12])
+    s = np.array([1.0, 0.3, 0.15])
+    lo = np.array([b[0] for b in BOUNDS.values()])
+    hi = np.array([b[1] for b in BOUNDS.values()])
+
+    def chi2_data(x):
+        p = {"J1": x[0], "J2": x[1], "D": x[2], "S": 1.0}
+        r = (d.I - m.obs.intensity(p, d.hkl, d.E, None)) / d.sigma
+        return float(r @ r)
+
+    def best_of(fun):
+        rng = np.random.default_rng(0)
+        outs = [minimize(fun, lo + (hi - lo) * rng.uniform(0.05, 0.95, 3), method="L-BFGS-B",
+                         bounds=list(zip(lo, hi))) for _ in range(40)]
+        return min(outs, key=lambda o: o.fun)
+
+    ref_map = best_of(lambda x: chi2_data(x) + float(np.sum(((x - mu) / s) ** 2)))
+    f = engine([fm_model()], prior_in_fit=True, n_starts=12).update(d, np.zeros(len(d))).fits["fm"]
+    x = np.array([f.values[k] for k in ("J1", "J2", "D")])
+    obj = chi2_data(x) + float(np.sum(((x - mu) / s) ** 2))
+    assert obj <= ref_map.fun + 1e-3 * (1 + ref_map.fun)          # at least as good as the independent optimum
+    np.testing.assert_allclose(x, ref_map.x, atol=2e-2)
+    assert f.chi2 == pytest.approx(chi2_data(x), rel=1e-6)           # the data's chi2, not the objective
+    assert f.aic == pytest.approx(f.chi2 + 6)
+    # maximum likelihood (the default) gives a different estimate with a lower data chi2
+    f0 = engine([fm_model()], n_starts=12).update(d, np.zeros(len(d))).fits["fm"]
+    x0 = np.array([f0.values[k] for k in ("J1", "J2", "D")])
+    assert f0.chi2 <= f.chi2 + 1e-9 and np.max(np.abs(x0 - x)) > 1e-3
+    assert np.sum(((x - mu) / s) ** 2) < np.sum(((x0 - mu) / s) ** 2)   # the MAP estimate sits nearer the prior
+
+
+def test_prior_in_fit_escalation_samples_the_posterior_and_keeps_the_data_chi2():
+    d = synth(n=24, seed=5)
+    m = nn_model(nested_in=[], prior_mean={"J1": 4.0, "D": 0.2}, prior_sigma={"J1": 0.5, "D": 0.1})
+    eng = InferenceEngine([m], InferenceConfig(mcmc=True, mcmc_steps=60, mcmc_walkers=8, prior_in_fit=True),
+                          np.random.default_rng(0))
+    eng.update(d, np.zeros(len(d)), batch_boundary=False)
+    f = eng.update(d, np.zeros(len(d)), batch_boundary=True).fits["nn"]
+    assert f.method == "mcmc"
+    p = {"J1": f.values["J1"], "D": f.values["D"], "J2": 0.0, "S": 1.0}
+    r = (d.I - m.obs.intensity(p, d.hkl, d.E, None)) / d.sigma
+    assert f.chi2 == pytest.approx(float(r @ r), rel=1e-6) and f.aic == pytest.approx(f.chi2 + 4)
+    # the chain's log-probability included the prior: its best point's -2 log p exceeds the data chi2 there
+    best = np.asarray(f.mcmc["best"], float)
+    pb = {"J1": best[0], "D": best[1], "J2": 0.0, "S": 1.0}
+    rb = (d.I - m.obs.intensity(pb, d.hkl, d.E, None)) / d.sigma
+    pen = ((best[0] - 4.0) / 0.5) ** 2 + ((best[1] - 0.2) / 0.1) ** 2
+    assert f.mcmc["best_chi2"] == pytest.approx(float(rb @ rb) + pen, rel=1e-6)

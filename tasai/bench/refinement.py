@@ -14,7 +14,13 @@ Every policy uses the same action space (the reachable 47 x 199 candidate grid o
 0.48], E ∈ [0.5, 50]), the same batch size (1: re-planned after every point), the same simulated
 instrument (registry driver ``simulated_tas`` with ``kinematics = "none"``) and the same inference engine
 (fits of J1, J2, D after every point; amplitude and background known; ``explore`` > 0 adds the engine's
-global chi2 exploration, off by default: it did not change the medians, see ``InferenceEngine``).  Policies:
+global chi2 exploration, off by default: it did not change the medians, see ``InferenceEngine``).  The fits
+are MAP (``prior_in_fit = true``, every row alike): the protocol's priors J1 = 4.2 +- 1.0, J2 = 0.35 +- 0.3,
+D = 0.12 +- 0.15 (the reference's start model as the means; the widths were fixed with the benchmark, before
+MAP existed) enter the fitted objective, so the estimate maximises the posterior whose curvature the Laplace
+covariance already used.  With 3-6 points the maximum-likelihood fit sits in far basins (J2 pinned at a
+bound) and the planner chases them; the prior keeps the early estimates physical.  ``--set
+prior_in_fit=false`` gives the maximum-likelihood rows.  Policies:
 
 * ``tasai``: registry refinement policy ``info_rate`` + registry sequencer ``greedy`` (α = InfoGain^γ /
   (count + move), γ = 0.7);
@@ -29,8 +35,10 @@ global chi2 exploration, off by default: it did not change the medians, see ``In
   info(t)^γ/(t + move) from the current position, and the instrument counts for it) and the A-optimal
   criterion, same greedy sequencer; options ``adaptive_policy_options``; paired with the ``tasai`` row's
   random stream.  The ``tasai`` row keeps the protocol's fixed 10 s (the paper's setting).  Measured
-  (median time to threshold, never = inf, successes): seeds 0-4 233 s 5/5 (tasai 200 s 3/5), seeds 5-9
-  154 s 5/5 (tasai 170 s 4/5), seeds 0-79 196 s 79/80 (tasai 202 s 51/80);
+  (median time to threshold, never = inf, successes), MAP fits: seeds 0-4 156 s 5/5 (tasai 196 s 4/5,
+  random 316 s 5/5), seeds 5-9 124 s 5/5 (tasai 172 s 3/5), seeds 10-39 162 s 30/30 (tasai 197 s 23/30),
+  seeds 40-79 138 s 40/40 (tasai 187 s 30/40); maximum-likelihood fits: 233 s 5/5 (tasai 200 s 3/5), 154 s
+  5/5 (170 s 4/5), seeds 0-79 196 s 79/80 (202 s 51/80);
 * ``random``: H uniform in the window, E = ω_fit(H) + U(-2, 2), snapped to the nearest candidate
   (the reference baseline);
 * ``grid``: 60 H values across the window visited in order, E = ω_fit(H), snapped;
@@ -106,6 +114,8 @@ class Protocol(BaseModel):
     lookahead_sequencer_options: dict = Field(default_factory=lambda: {"horizon": 8, "n_informative": 5},
                                               description="sequencer options of the tasai_lookahead row")
     mcmc: bool = Field(default=False, description="escalate to MCMC inside the loop (off: the paper's fast loop)")
+    prior_in_fit: bool = Field(default=True, description="MAP fits for every row (inference.prior_in_fit): the "
+                               "prior_mean +- prior_sigma priors enter the fitted objective")
     explore: int = Field(default=0, ge=0, le=100_000, description="global chi2 exploration of the inference "
                          "engine: parameter vectors scored per fit (InferenceEngine(explore=...)); 0 = off")
     explore_polish: int = Field(default=6, ge=1, le=100, description="distinct best explored vectors polished")
@@ -141,7 +151,8 @@ class Scenario(FMScenario):
         super().__init__(proto, seed, registry, rng_key=[seed, stream], run_id=f"bench-{NAME}-{seed}-{stream}",
                          motors=MotorConfig(model="simple", v_h=proto.v_h, v_e=proto.v_e, overhead=proto.overhead),
                          start=proto.start, models=models,
-                         inference=InferenceConfig(mcmc=proto.mcmc, **(inference_overrides or {})),
+                         inference=InferenceConfig(mcmc=proto.mcmc, prior_in_fit=proto.prior_in_fit,
+                                                   **(inference_overrides or {})),
                          engine_options={"explore": proto.explore, "explore_polish": proto.explore_polish})
         self.model = self.models[0]
 

@@ -30,6 +30,11 @@ Fitting policy (fast by design):
    ``log("escalation", {...})``.  The next update refits with Laplace again (and escalates again at the
    following boundary if the trigger persists).  ``FitResult.planning_cov()`` is what the refinement
    policy uses: the MCMC covariance when escalated, else the joint Laplace inverse (see laplace.py).
+6. ``prior_in_fit`` (MAP, off by default): the Gaussian parameter priors (``prior_mean`` +- ``prior_sigma``)
+   enter the fitted objective as residuals (theta - mu)/s, so the point estimate maximises the same posterior
+   whose curvature the Laplace covariance already uses (it always adds the prior precision); the MCMC stage
+   and the exploration sample that posterior too.  ``FitResult.chi2``, ``redchi`` and ``aic`` stay the
+   *data's* chi2 (model weights compare fits to the data, not to the priors), as do the basins' chi2.
 """
 from __future__ import annotations
 
@@ -422,11 +427,43 @@ class InferenceEngine:
         free = m.free
         obs = m.obs
 
+        prior = self._prior_terms(m)
+
         def resid(x):
             p = dict(base)
             p.update(zip(free, map(float, x)))
-            return (I - obs.intensity(p, hkl, E, sig_e)) / sigma
+            r = (I - obs.intensity(p, hkl, E, sig_e)) / sigma
+            if prior is None:
+                return r
+            mu, s, has = prior
+            return np.concatenate([r, ((np.asarray(x, float) - mu) / s)[has]])
         return resid
+
+    def _prior_terms(self, m: CandidateModel):
+        """(mu, s, mask) of the free parameters with a Gaussian prior when ``prior_in_fit``, else None."""
+        if not getattr(self.cfg, "prior_in_fit", False) or m.p == 0:
+            return None
+        _, _, pm, ps = m.arrays()
+        has = np.isfinite(pm) & np.isfinite(ps) & (ps > 0)
+        if not has.any():
+            return None
+        return np.where(has, pm, 0.0), np.where(has, ps, 1.0), has
+
+    def _pen(self, m: CandidateModel, x) -> np.ndarray | float:
+        """The prior part of the objective, sum ((theta - mu)/s)^2, for one vector or rows of vectors."""
+        prior = self._prior_terms(m)
+        if prior is None:
+            return 0.0
+        mu, s, has = prior
+        z = ((np.asarray(x, float) - mu) / s) * has
+        return np.sum(z * z, axis=-1)
+
+    def _objective(self, m: CandidateModel, X):
+        """Vectorised objective over rows of parameter vectors: data chi2 (+ the prior part with MAP)."""
+        c2 = walker_chi2(m, X)
+        if self._prior_terms(m) is None:
+            return c2
+        return lambda Z: c2(Z) + self._pen(m, np.atleast_2d(np.asarray(Z, float)))
 
     def _fit_model(self, m: CandidateModel, X, boundary: bool) -> FitResult:
         t0 = time.perf_counter()
@@ -454,7 +491,7 @@ class InferenceEngine:
             best = local_fit(resid, m.free, x0, lo, hi, cfg.max_nfev)
             nfev += best.nfev
             from .laplace import pinned
-            poor = (not best.success) or best.chi2 / dof > cfg.escalate_chi2 or bool(
+            poor = (not best.success) or (best.chi2 - self._pen(m, best.x)) / dof > cfg.escalate_chi2 or bool(
                 np.any(pinned(best.x, lo, hi, cfg.bound_tol)))
             # a fit that *becomes* poor gets multi-starts at once; one that stays poor (e.g. the wrong
             # Hamiltonian) gets them at batch boundaries only, so mid-batch updates stay fast
@@ -482,7 +519,7 @@ class InferenceEngine:
         U = lo + span * self.rng.uniform(0.0, 1.0, size=(self.explore, m.p))
         P = draw_starts(self.rng, self.explore, lo, hi, pm, ps)
         Z = np.vstack([U, P])
-        c2 = walker_chi2(m, X)(Z)
+        c2 = self._objective(m, X)(Z)
         c2 = np.where(np.isfinite(c2), c2, np.inf)
         starts: list[np.ndarray] = []
         for j in np.argsort(c2, kind="stable"):
@@ -510,7 +547,8 @@ class InferenceEngine:
                 break
             if all(np.max(np.abs(f.x - g.x) / span) > self.basin_sep for g in kept):
                 kept.append(f)
-        basins = [{"values": dict(zip(m.free, map(float, f.x))), "chi2": float(f.chi2)} for f in kept[1:]]
+        basins = [{"values": dict(zip(m.free, map(float, f.x))), "chi2": float(f.chi2 - self._pen(m, f.x))}
+                  for f in kept[1:]]
         return top, basins, nfev
 
     def _hint(self, m, prev, lo, hi) -> np.ndarray:
@@ -531,6 +569,7 @@ class InferenceEngine:
         hkl, E, I, sigma, sig_e = X
         n = len(I)
         lo, hi, pm, ps = m.arrays()
+        chi2 = float(chi2 - self._pen(m, x))      # ``chi2`` arrives as the fitted objective
         values = dict(zip(m.free, map(float, x)))
         G = m.obs.gradient(m.params(values), hkl, E, sig_e, names=m.free, bounds=m.bounds)
         lcov, pin, jcov = laplace_cov(G, sigma, np.asarray(x, float), lo, hi, self.cfg.bound_tol, ps, joint=True)
@@ -563,7 +602,7 @@ class InferenceEngine:
                 x0 = np.array([cfull.get(k, fp.values.get(k, 0.5 * (a + b))) for k, a, b in zip(parent.free, lo, hi)])
                 resid = self._resid(parent, X)
                 f = local_fit(resid, parent.free, x0, lo, hi, self.cfg.max_nfev)
-                if f.chi2 < fp.chi2:
+                if f.chi2 - self._pen(parent, f.x) < fp.chi2:
                     self._fits[pname] = self._result(parent, X, f.x, f.chi2, f.success, fp.nfev + f.nfev, t0)
                     if self.log:
                         self.log("nested_repair", {"model": pname, "from": child.name, "chi2_before": _fin(fp.chi2),
@@ -579,10 +618,10 @@ class InferenceEngine:
 
         x = np.array([f.values[k] for k in m.free])
         why = reason or ("high reduced chi2" if f.redchi > self.cfg.escalate_chi2 else "parameters at bounds")
-        res = run_mcmc(walker_chi2(m, X), x, np.asarray(f.cov, float), lo, hi, self.rng, self.cfg.mcmc_walkers,
+        res = run_mcmc(self._objective(m, X), x, np.asarray(f.cov, float), lo, hi, self.rng, self.cfg.mcmc_walkers,
                        self.cfg.mcmc_steps, self.cfg.mcmc_burn, vectorized=True)
-        chi2, success, nfev = f.chi2, f.success, f.nfev + res["n_walkers"] * res["n_steps"]
-        if res["best_chi2"] < f.chi2 - 1e-9:  # the chain found a better basin: polish there
+        chi2, success, nfev = f.chi2 + self._pen(m, x), f.success, f.nfev + res["n_walkers"] * res["n_steps"]
+        if res["best_chi2"] < chi2 - 1e-9:  # the chain found a better basin: polish there
             pol = local_fit(resid, m.free, res["best"], lo, hi, self.cfg.max_nfev)
             nfev += pol.nfev
             if pol.chi2 < res["best_chi2"]:
