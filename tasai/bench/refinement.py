@@ -280,7 +280,12 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     runs, skipped = run_policies(protocol.policies, seeds, progress, one)
     notes = [f"threshold RMS(J1,J2,D) <= {protocol.threshold} meV; budget {protocol.budget} incl. "
              f"{len(protocol.seed_h)} prior-triplet seeds; batch size 1 for every policy; same candidate grid "
-             f"({protocol.n_h}x{protocol.n_e}) and inference engine for every policy",
+             f"({protocol.n_h}x{protocol.n_e}) and inference engine for every policy ("
+             + ("MAP fits: the priors " + ", ".join(f"{k} = {protocol.prior_mean[k]:g} +- {protocol.prior_sigma[k]:g}"
+                                                   for k in PARAMS) + " enter the objective"
+                if protocol.prior_in_fit else "maximum-likelihood fits") + ")",
+             "time_to_threshold_s in the rows is the median over the runs that reached it (see success); the "
+             "line below counts a run that never reaches it as infinite",
              "time = instrument clock (move + count); the paper's 170 s is one searched seed, its five-seed "
              "median 205 s"]
     tas = [r for r in runs if r["policy"] == "tasai"]
