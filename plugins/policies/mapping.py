@@ -55,7 +55,7 @@ class MapIDWPolicy(RefinementPolicy):
         if st is None:
             raise UsageError("the map_idw policy needs ctx.inference (an InferenceState): it maps with a fitted model")
         o = self.opt
-        noise = noise_from_context(ctx, o.noise, "refinement.options.noise")
+        noise = noise_from_context(ctx, o.noise, "mapping.options.noise")
         post = st.posterior
         live = [n for n in st.ranking() if post[n] > o.live_threshold] or [st.leader]
         w = np.array([post[n] for n in live], float)
