@@ -180,27 +180,20 @@ class Scenario(FMScenario):
 def _chooser(name: str, sc: Scenario, proto: Protocol):
     """A function () -> candidate index for policy ``name``, or a skip reason (str)."""
     reg = sc.reg
-    if name == "tasai":
-        pol = reg.create("refinement", "info_rate", **{"gamma": proto.gamma, **proto.policy_options})
+    physics_rows = {   # row -> (info_rate options, sequencer, sequencer options)
+        "tasai": (proto.policy_options, proto.sequencer, proto.sequencer_options),
+        "tasai_adaptive": ({**proto.policy_options, **proto.adaptive_policy_options}, proto.sequencer,
+                           proto.sequencer_options),
+        "tasai_lookahead": (proto.lookahead_policy_options, proto.lookahead_sequencer,
+                            proto.lookahead_sequencer_options),
+    }
+    if name in physics_rows:
+        pol_opts, seq_name, seq_opts = physics_rows[name]
+        pol = reg.create("refinement", "info_rate", **{"gamma": proto.gamma, **pol_opts})
         try:
-            seq = reg.create("sequencer", proto.sequencer, **proto.sequencer_options)
+            seq = reg.create("sequencer", seq_name, **seq_opts)
         except Exception as exc:  # noqa: BLE001 - reported as a skipped row
-            return f"skipped: sequencer {proto.sequencer!r} unavailable ({exc})"
-        return physics_chooser(sc, pol, seq)
-    if name == "tasai_adaptive":
-        pol = reg.create("refinement", "info_rate",
-                         **{"gamma": proto.gamma, **proto.policy_options, **proto.adaptive_policy_options})
-        try:
-            seq = reg.create("sequencer", proto.sequencer, **proto.sequencer_options)
-        except Exception as exc:  # noqa: BLE001 - reported as a skipped row
-            return f"skipped: sequencer {proto.sequencer!r} unavailable ({exc})"
-        return physics_chooser(sc, pol, seq)
-    if name == "tasai_lookahead":
-        pol = reg.create("refinement", "info_rate", **{"gamma": proto.gamma, **proto.lookahead_policy_options})
-        try:
-            seq = reg.create("sequencer", proto.lookahead_sequencer, **proto.lookahead_sequencer_options)
-        except Exception as exc:  # noqa: BLE001 - reported as a skipped row
-            return f"skipped: sequencer {proto.lookahead_sequencer!r} unavailable ({exc})"
+            return f"skipped: sequencer {seq_name!r} unavailable ({exc})"
         return physics_chooser(sc, pol, seq)
     if name == "random":
         @_batched
