@@ -2,36 +2,21 @@
 from __future__ import annotations
 
 import itertools
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tasai.instrument import InstrumentModel, Position, Reach, Resolution
+from tasai.instrument import Position
 from tasai.plugins import Registry, get_plugin_manager
 from tasai.policy import Dataset, LoopContext, ScoredPool
 from tasai.window import Candidates, Cut
 from tasai_plugins.sequencers.basic import rate_of
 
-
-class HEMotors(InstrumentModel):
-    def __init__(self, v_h=0.01, v_e=0.5, overhead=0.0):
-        self.v_h, self.v_e, self.overhead = v_h, v_e, overhead
-
-    def reachable(self, hkl, E):
-        return Reach(np.ones(len(E), bool), [None] * len(E))
-
-    def angles(self, hkl, E):
-        return {}
-
-    def resolution(self, hkl, E):
-        n = len(E)
-        return Resolution(np.tile(np.eye(4), (n, 1, 1)), ("Qx", "Qy", "E", "Qz"), np.ones(n), np.ones(n))
-
-    def move_time(self, start, hkl, E):
-        hkl = np.asarray(hkl, float).reshape(-1, 3)
-        E = np.asarray(E, float).reshape(-1)
-        return np.maximum(np.abs(hkl[:, 0] - start.h) / self.v_h, np.abs(E - start.E) / self.v_e) + self.overhead
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from motor_doubles import HEMotors  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -2,45 +2,22 @@
 from __future__ import annotations
 
 import itertools
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tasai.errors import UsageError
-from tasai.instrument import InstrumentModel, Position, Reach, Resolution
+from tasai.instrument import Position
 from tasai.plugins import Registry, get_plugin_manager
 from tasai.policy import Dataset, LoopContext, Proposal, ScoredPool
 from tasai.tour import (held_karp, improve_tour, local_search, move_time_matrix, nearest_neighbour_order,
                         path_cost)
 from tasai.window import Candidates, Cut
 
-
-class HEMotors(InstrumentModel):
-    """Test instrument: t = max(|dH|/v_h, |dE|/v_e) + overhead on H = h; ``far`` points are unreachable."""
-
-    def __init__(self, v_h=0.01, v_e=0.5, overhead=3.0, blocked=()):
-        self.v_h, self.v_e, self.overhead = v_h, v_e, overhead
-        self.blocked = [tuple(b) for b in blocked]
-        self.calls = 0
-
-    def reachable(self, hkl, E):
-        return Reach(np.ones(len(E), bool), [None] * len(E))
-
-    def angles(self, hkl, E):
-        return {}
-
-    def resolution(self, hkl, E):
-        n = len(E)
-        return Resolution(np.tile(np.eye(4), (n, 1, 1)), ("Qx", "Qy", "E", "Qz"), np.ones(n), np.ones(n))
-
-    def move_time(self, start, hkl, E):
-        self.calls += 1
-        hkl = np.asarray(hkl, float).reshape(-1, 3)
-        E = np.asarray(E, float).reshape(-1)
-        t = np.maximum(np.abs(hkl[:, 0] - start.h) / self.v_h, np.abs(E - start.E) / self.v_e) + self.overhead
-        for h, e in self.blocked:
-            t = np.where((np.abs(hkl[:, 0] - h) < 1e-12) & (np.abs(E - e) < 1e-12), np.inf, t)
-        return t
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from motor_doubles import HEMotors  # noqa: E402
 
 
 @pytest.fixture(scope="module")
