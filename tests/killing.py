@@ -11,10 +11,12 @@ import pytest
 
 
 def kill_when(args: Sequence[str], env: dict, condition: Callable[[], bool], what: str,
-              timeout: float = 240.0, poll: float = 0.005) -> None:
-    """Run ``args``; as soon as ``condition()`` is true, kill -9 the process and wait for it.  Fails the test
-    (with the end of its stderr) if the process exits first, or ``what`` is not reached within ``timeout`` s."""
-    p = subprocess.Popen(list(args), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+              timeout: float = 240.0, poll: float = 0.005, cwd=None) -> None:
+    """Run ``args`` (in ``cwd``); as soon as ``condition()`` is true, kill -9 the process and wait for it.  Fails
+    the test (with the end of its stderr) if the process exits first, or ``what`` is not reached within
+    ``timeout`` s."""
+    p = subprocess.Popen(list(args), env=env, cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE)
     try:
         t0 = time.time()
         while not condition():

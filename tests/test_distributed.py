@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from killing import kill_when
 
 from tasai.config import BusConfig, load_config
 from tasai.models import MeasurementRequest, Provenance
@@ -495,22 +496,9 @@ def test_planner_killed_and_resumed_reattaches_to_the_running_instrument(procs, 
     assert "run=pilot-s0" in procs.read_ready(inst)
     out = tmp_path / "dist"
     e = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    planner = subprocess.Popen([PY, "-m", "tasai", "run", str(PILOT), "--out", str(out), "-q", "--connect",
-                                tcp_endpoint, *sets], cwd=tmp_path, env=e, stdin=subprocess.DEVNULL,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        t0 = time.time()
-        while time.time() - t0 < 120:
-            if (out / "log.jsonl").exists() and len(_records(out, "measurement")) >= 17:
-                break
-            assert planner.poll() is None, "planner ended before it could be killed"
-            time.sleep(0.02)
-        os.kill(planner.pid, signal.SIGKILL)
-        planner.wait(10)
-    finally:
-        if planner.poll() is None:
-            planner.kill()
-            planner.wait()
+    kill_when([PY, "-m", "tasai", "run", str(PILOT), "--out", str(out), "-q", "--connect", tcp_endpoint, *sets], e,
+              lambda: (out / "log.jsonl").exists() and len(_records(out, "measurement")) >= 17,
+              "measurement 17 of the planner", timeout=120, poll=0.02, cwd=tmp_path)
     n_before = len(_records(out, "measurement"))
     assert 0 < n_before < SHORT_BUDGET
     r = _run_cli(["resume", str(out), "-q"], cwd=tmp_path)
