@@ -315,17 +315,15 @@ class Controller:
     # ------------------------------------------------------------------ batches
     def _run_batch(self, props: list[Proposal], mode: str, injected: list[str]) -> list[Measurement]:
         done = []
+        # never past the budget: each proposal adds at most one measurement
         props = props[: max(0, self.cfg.run.budget - len(self.measurements))]
+        phases = ["audit" if p.menu_id else p.phase for p in props]
         # the queue a watcher shows: the batch as planned, before the first of its points is requested
         self._event("batch_queued", {"batch": self.batch, "mode": mode, "planned": [
             {"h": float(p.hkl[0]), "k": float(p.hkl[1]), "l": float(p.hkl[2]), "E": float(p.E),
-             "phase": "audit" if p.menu_id else p.phase, **({"menu_id": p.menu_id} if p.menu_id else {})}
-            for p in props]})
-        for p in props:
-            if len(self.measurements) >= self.cfg.run.budget:
-                break
-            phase = "audit" if p.menu_id else p.phase
-            m = self._measure(p, phase)
+             "phase": ph, **({"menu_id": p.menu_id} if p.menu_id else {})} for p, ph in zip(props, phases)]})
+        for p, ph in zip(props, phases):
+            m = self._measure(p, ph)
             if m is not None:
                 done.append((p, m))
         self._after_batch(done, mode, injected)
