@@ -163,7 +163,7 @@ def test_bilayer_hybrid_explores_with_the_reference_bilayer_explorer():
     box exclusions from the seed (0.03, 0.4) and within the batch (0.03, 0.5), and a motion term that keeps
     it near the seed instead of the window corners; labels only where the hypotheses differ (z >= 0.316)."""
     from tasai.bench import bilayer
-    out = bilayer.run(bilayer.Protocol(policies=["hybrid"], budget=8), [0], lambda m: None)
+    out = bilayer.run(bilayer.Protocol(policies=["hybrid"], budget=8, bound=False), [0], lambda m: None)
     tr = out.extra["traces"]["hybrid"]["0"]
     seeds = np.array([[H, E] for H, E, _ in tr[0]["points"]])
     first = tr[1]
@@ -177,3 +177,26 @@ def test_bilayer_hybrid_explores_with_the_reference_bilayer_explorer():
         for b in range(a + 1, 5):
             assert not (abs(pts[a, 0] - pts[b, 0]) < 0.03 and abs(pts[a, 1] - pts[b, 1]) < 0.5)
     assert np.all(np.abs(pts[:, 0] - 0.24) <= 0.1) and np.all(np.abs(pts[:, 1] - 7.6) <= 3.0)
+
+
+@pytest.mark.timeout(120)
+def test_bilayer_one_probe_bound():
+    """The bench's evidence bound: the frozen value equals the notes' closed form (section 3.3: Lorentzian
+    gamma / ((E - E0)^2 + gamma^2) without 1/pi, w_op = sin^2(pi z_bi L)) maximised over the same grid, and
+    the refitted leader absorbs about half of it, so one probe after the seeds cannot reach ratio 100."""
+    import math
+    from tasai.bench import bilayer, ghost_optic
+    from tasai.config import load_config
+    cfg, _ = load_config(data=ghost_optic.load_example("bilayer", None))
+    b = bilayer.one_probe_bound(cfg, "M_B", 100.0, max_probes=60)["M_A"]
+    H, E = np.meshgrid(np.linspace(0, 0.5, 101), np.linspace(0, 22, 181), indexing="ij")
+    w = 8.0 * (1 - np.cos(2 * np.pi * H)) + 0.1                     # 2 J S (2 - 2 cos 2 pi H) + D (2S - 1)
+    lor = lambda x: 0.6 / (x ** 2 + 0.36)
+    w_op = math.sin(math.pi * 0.35 * 0.16) ** 2
+    I_a = 0.1 + 100 * (1 - w_op) * lor(E - w)
+    I_b = I_a + 100 * w_op * lor(E - w - 0.9)
+    G = (I_b - I_a) ** 2 / (2 * (0.03 * I_b + 0.1))
+    assert b["probe_nats"] == pytest.approx(G.max(), rel=1e-9)
+    assert b["needed_nats"] == pytest.approx(math.log(100) + math.log(0.992 / 0.008))
+    assert b["probe_nats"] + b["seed_nats"] < b["needed_nats"]
+    assert 0 < b["refit_probe_nats"] < 0.7 * b["probe_nats"] and b["refit_p_one_probe_enough"] < 0.1

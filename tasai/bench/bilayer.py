@@ -19,8 +19,16 @@ Metrics (notes section 7.7): ``time_to_decisive``, ``wrong_leader_dwell``, ``fal
 with >= 1 falsification-probe measurement: an injected menu probe flagged by the planner, or any point inside
 the optic region; the Log-GP's coverage labels do not count by themselves), ``optic_hit_fraction`` (batches
 with >= 1 point at E >= 6 meV within 0.35 meV of the true optic branch), ``success``.
+
+The output also states, from the truth (a diagnostic, never seen by a planner), how much evidence one probe
+after the seeds can carry at best (:func:`one_probe_bound`): the decisive rule needs ln(ratio) +
+ln(P(M_A)/P(M_B)) = 9.4 nats, and the best single probe in the window carries ~8 nats in expectation even
+with both models frozen at the truth's shared parameters (refitting the leader only lowers it), so with
+``batch_size = 1`` decisive at 4 measurements needs a lucky noise draw.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -55,6 +63,7 @@ class Protocol(BaseModel):
     md_mode_rule: str = Field(default="physics", description="the max_disagreement row's mode: physics | hybrid_router")
     optic_e_min: float = Field(default=6.0, description="optic hit: E >= this ...")
     optic_tol: float = Field(default=0.35, gt=0, description="... and |E - omega_op(H)| <= this (meV)")
+    bound: bool = Field(default=True, description="state the one-probe evidence bound (one_probe_bound, ~4 s)")
     config: str | None = Field(default=None, description="experiment TOML (default examples/bilayer.toml)")
     llm_members: list[dict] = Field(default_factory=list)
     overrides: list[str] = Field(default_factory=list)
@@ -73,6 +82,84 @@ def optic_region(truth_params: dict, cut, e_min: float, tol: float):
         E = np.asarray(E, float)
         return (E >= e_min) & (np.abs(E - w_op) <= tol)
     return region
+
+
+def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -> dict | None:
+    """How much evidence one probe after the seeds can add for the true model, in expectation.
+
+    Two numbers per competitor c.  *Frozen*: c fixed at the truth's values of its free parameters (the shared
+    acoustic branch: J_par, and the amplitude / background of [observation]); a probe at x carries
+    G(x) = (I_true - I_c)^2 / (2 sigma^2) nats, sigma from the noise model at the true intensity.  *Refit*: the
+    seeds and the probe measured without noise, c refitted by the run's inference engine to them (the true
+    model fits them exactly), gain = the rise of c's chi2 / 2; evaluated on up to ``max_probes`` candidates
+    spread over those with frozen G >= half its maximum.  The log-likelihood ratio of a probe is ~ N(G, 2G),
+    which gives the chance that one probe suffices.  None when a free parameter has no truth counterpart."""
+    from ..inference import InferenceEngine, build_candidates
+    from ..noise import predict_sigma
+    from ..policy import Dataset
+    from ..window import Cut, grid_candidates, make_candidates
+    shared = {**cfg.instrument.truth.params, "amplitude": cfg.observation.amplitude,
+              "background": cfg.observation.background}
+    models = build_candidates(cfg)
+    by = {m.name: m for m in models}
+    if true_model not in by or not cfg.seeds or any(k not in shared for m in models for k in m.free):
+        return None
+    cut = Cut.from_config(cfg.window)
+    cand = grid_candidates(cut, cfg.window.n_h, cfg.window.n_e, None)
+    seeds = make_candidates(cut, np.asarray([s[0] for s in cfg.seeds], float),
+                            np.asarray([s[1] for s in cfg.seeds], float), None)
+
+    def predict(m, c):
+        return np.asarray(m.obs.intensity({**m.fixed, **{k: float(shared[k]) for k in m.free}}, c.hkl, c.E,
+                                          c.sigma_e), float)
+
+    def sigma(I):
+        return np.asarray(predict_sigma(np.maximum(I, 0.0), cfg.run.count_time, cfg.instrument.noise), float)
+
+    def p_enough(need, total):
+        return float(0.5 * math.erfc((need - total) / math.sqrt(4.0 * total))) if total > 0 else 0.0
+
+    tm = by[true_model]
+    It, Is = predict(tm, cand), predict(tm, seeds)
+    st, ss = sigma(It), sigma(Is)
+    seed_data = Dataset.empty()
+    for i in range(len(seeds.E)):
+        seed_data.append(seeds.H[i], seeds.hkl[i], seeds.E[i], Is[i], ss[i], cfg.run.count_time, "seed")
+    engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}), np.random.default_rng(0))
+    st0 = engine.update(seed_data, seeds.sigma_e)
+    warm = engine.state_dict()
+    out = {}
+    for m in models:
+        if m.name == true_model:
+            continue
+        G = (It - predict(m, cand)) ** 2 / (2.0 * st ** 2)
+        g_seed = float(np.sum((Is - predict(m, seeds)) ** 2 / (2.0 * ss ** 2)))
+        j = int(np.argmax(G))
+        pool = np.flatnonzero(G >= 0.5 * G[j])
+        pool = pool[np.linspace(0, len(pool) - 1, min(max_probes, len(pool))).astype(int)]
+        refit = np.zeros(len(pool))
+        for r, k in enumerate(pool):
+            d = Dataset.empty()
+            for i in range(len(seeds.E)):
+                d.append(seed_data.H[i], seed_data.hkl[i], seed_data.E[i], seed_data.I[i], seed_data.sigma[i],
+                         cfg.run.count_time, "seed")
+            d.append(cand.H[k], cand.hkl[k], cand.E[k], It[k], st[k], cfg.run.count_time, "probe")
+            e = InferenceEngine(models, engine.cfg, np.random.default_rng(0))
+            e.load_state_dict(warm)
+            s1 = e.update(d, np.r_[seeds.sigma_e, cand.sigma_e[k]], batch_boundary=False)
+            refit[r] = 0.5 * ((s1.fits[m.name].chi2 - st0.fits[m.name].chi2)
+                              - (s1.fits[true_model].chi2 - st0.fits[true_model].chi2))
+        rj = int(np.argmax(refit))
+        need = math.log(ratio) + math.log(m.prior / tm.prior)
+        refit_seed = 0.5 * (st0.fits[m.name].chi2 - st0.fits[true_model].chi2)
+        out[m.name] = {
+            "needed_nats": need, "seed_nats": g_seed, "probe_nats": float(G[j]),
+            "probe_H": float(cand.H[j]), "probe_E": float(cand.E[j]),
+            "p_one_probe_enough": p_enough(need, g_seed + float(G[j])),
+            "refit_seed_nats": float(refit_seed), "refit_probe_nats": float(refit[rj]),
+            "refit_probe_H": float(cand.H[pool[rj]]), "refit_probe_E": float(cand.E[pool[rj]]),
+            "refit_p_one_probe_enough": p_enough(need, float(refit_seed + refit[rj])), "refit_probes": len(pool)}
+    return out
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
@@ -110,11 +197,24 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "time_to_decisive is the median over successful runs (Supplementary S5 convention)",
         "loggp_active batches: bare Log-GP with the reference's bilayer options (examples/bilayer.toml "
         "[discovery.options]); its coverage labels (leader-vs-runner-up z >= falsify_z) feed the router only",
+        "none: the physics refinement re-measures the leader's most informative points (the zone-boundary "
+        "flanks); it never consumes candidates, unlike the reference's exhausting candidate list, whose walk "
+        "along the flanks reached the optic branch by chance (paper none: optic_hit_fraction 0.56)",
     ]
+    bound = one_probe_bound(cfg0, TRUE_MODEL, protocol.decisive_ratio) if protocol.bound else None
+    for name, b in (bound or {}).items():
+        notes.append(
+            f"bound (from the truth, diagnostic only): decisive against {name} needs {b['needed_nats']:.2f} nats. "
+            f"Models frozen at the truth's parameters: seeds {b['seed_nats']:.2f} + best probe "
+            f"({b['probe_H']:.3f}, {b['probe_E']:.2f} meV) {b['probe_nats']:.2f} nats, P(one probe suffices) = "
+            f"{b['p_one_probe_enough']:.2f}; with {name} refitted to the noise-free seeds + probe: seeds "
+            f"{b['refit_seed_nats']:.2f} + best of {b['refit_probes']} probes ({b['refit_probe_H']:.3f}, "
+            f"{b['refit_probe_E']:.2f} meV) {b['refit_probe_nats']:.2f} nats, P = "
+            f"{b['refit_p_one_probe_enough']:.2f} (batch 1 decisive at {len(cfg0.seeds) + 1} needs that)")
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
                        metrics=["time_to_decisive", "wrong_leader_dwell", "falsification_fraction",
                                 "optic_hit_fraction", "loggp_fraction", "final_p_true"],
-                       skipped=skipped, notes=notes, extra={"traces": traces})
+                       skipped=skipped, notes=notes, extra={"traces": traces, "one_probe_bound": bound})
 
 
 def plot(output, path: str) -> None:
