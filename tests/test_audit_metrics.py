@@ -200,3 +200,25 @@ def test_bilayer_one_probe_bound():
     assert b["needed_nats"] == pytest.approx(math.log(100) + math.log(0.992 / 0.008))
     assert b["probe_nats"] + b["seed_nats"] < b["needed_nats"]
     assert 0 < b["refit_probe_nats"] < 0.7 * b["probe_nats"] and b["refit_p_one_probe_enough"] < 0.1
+
+
+def test_trap_runner_up_switch_probability_matches_monte_carlo():
+    """The trap bench's diagnostic against sampling the noise, with the ridge/pocket written out from the
+    notes (section 3.5) rather than taken from the backend."""
+    from tasai.bench import ghost_optic, trap
+    from tasai.config import load_config
+    cfg, _ = load_config(data=ghost_optic.load_example("trap", None))
+    pts = [(0.72, 0.58), (0.82, 0.64), (0.42, 0.42), (0.50, 0.46), (0.70, 0.522), (0.383, 0.348)]
+    out = trap.runner_up_switch(cfg, pts)
+    h, E = np.array(pts).T
+
+    def model(off, ridge, pocket):
+        return (0.3 + ridge * np.exp(-0.5 * ((E - (0.18 + 0.55 * h + off)) / 0.05) ** 2)
+                + pocket * np.exp(-0.5 * ((h - 0.30) / 0.06) ** 2 - 0.5 * ((E - 0.75) / 0.04) ** 2))
+    I4, I2, I3 = model(0, 120, 9), model(0.001, 119.4, 9), model(0.0005, 119.9, 0)
+    y = I4 + 1.5 * np.random.default_rng(0).standard_normal((200_000, len(pts)))
+    ll = {k: -np.sum((y - I) ** 2, axis=1) / (2 * 1.5 ** 2) for k, I in (("M2", I2), ("M3", I3))}
+    frac = np.mean(np.log(0.15) + ll["M3"] > np.log(0.40) + ll["M2"])
+    assert out["p_switch"] == pytest.approx(frac, abs=0.005)
+    assert out["expected_gain_nats"]["M2"] == pytest.approx(np.sum((I4 - I2) ** 2) / (2 * 1.5 ** 2))
+    assert 0.5 < out["p_switch"] < 0.8

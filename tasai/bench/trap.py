@@ -18,10 +18,13 @@ batch is), ``time_to_decisive`` at ratio 20, ``wrong_leader_dwell``; ``success``
 
 Why top-two still uses the pocket by N = 8: its first batch takes the two best M4-vs-M2 ridge rows (G = 0.75
 each with sigma = 1.5), which in expectation take M2 from 0.405 to 0.14, below M3 (0.17).  The second batch's
-runner-up is then M3, and the same rule probes the pocket.  Both rules measure the same four points in the
+runner-up is then M3, and the same rule probes the pocket; the bench states the exact probability of that
+switch for each run's first batch (:func:`runner_up_switch`, 0.62 for the protocol's points).  Both rules measure the same four points in the
 opposite order, so their expected P(M4) at N = 8 is the same (0.83); the blindness lasts one batch.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -54,6 +57,34 @@ class Protocol(BaseModel):
     config: str | None = Field(default=None, description="experiment TOML (default examples/trap.toml)")
     llm_members: list[dict] = Field(default_factory=list)
     overrides: list[str] = Field(default_factory=list)
+
+
+def runner_up_switch(cfg, points, leader: str = TRUE_MODEL, a: str = "M2", b: str = "M3") -> dict:
+    """Exact for fixed-parameter hypotheses and Gaussian noise of known sigma: after measuring ``points``
+    ((H, E) pairs, seeds included) with the truth generating the data, the probability that ``b`` ranks above
+    ``a`` (log p_b - log p_a = ln(prior_b / prior_a) + sum (I_b - I_a)(2 y - I_a - I_b) / (2 sigma^2) is Gaussian
+    in the noise), and the expected log-likelihood gain of ``leader`` over each.  A diagnostic from the truth:
+    no planner sees it."""
+    from ..inference import build_candidates
+    from ..noise import predict_sigma
+    from ..observation import ObservationModel
+    from ..plugins import default_registry
+    from ..window import Cut, make_candidates
+    t = cfg.instrument.truth
+    truth = ObservationModel(default_registry().create("backend", t.backend, t.model, **t.backend_options),
+                             cfg.observation)
+    models = {m.name: m for m in build_candidates(cfg)}
+    c = make_candidates(Cut.from_config(cfg.window), np.asarray([p[0] for p in points], float),
+                        np.asarray([p[1] for p in points], float), None)
+    It = np.asarray(truth.intensity(dict(t.params), c.hkl, c.E, c.sigma_e), float)
+    sig2 = np.asarray(predict_sigma(np.maximum(It, 0.0), cfg.run.count_time, cfg.instrument.noise), float) ** 2
+    I = {n: np.asarray(m.obs.intensity(dict(m.fixed), c.hkl, c.E, c.sigma_e), float) for n, m in models.items()}
+    d = I[b] - I[a]
+    mean = math.log(models[b].prior / models[a].prior) + float(np.sum(d * (2 * It - I[a] - I[b]) / (2 * sig2)))
+    sd = float(np.sqrt(np.sum(d ** 2 / sig2)))
+    gain = {n: float(np.sum(((It - I[n]) ** 2 - (It - I[leader]) ** 2) / (2 * sig2))) for n in (a, b)}
+    return {"p_switch": float(0.5 * math.erfc(-mean / (sd * math.sqrt(2.0)))) if sd > 0 else float(mean > 0),
+            "expected_gain_nats": gain}
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
@@ -95,11 +126,25 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "top-two's ridge batch demotes M2 below M3 (p_M2/p_M3_after_first_batch), so its second batch probes the "
         "pocket (pocket_batch = 2); at N = 8 both rules have measured the same four points",
     ]
+    switch = {}
+    for seed, tr in traces.get("max_disagreement", {}).items():
+        batches = [h for h in tr if h.get("mode") != "seed"]
+        if batches:
+            pts = [(H, E) for h in tr[:tr.index(batches[0]) + 1] for H, E, _ in h["points"]]
+            switch[seed] = runner_up_switch(cfg0, pts)
+    if switch:
+        ps = [v["p_switch"] for v in switch.values()]
+        g = next(iter(switch.values()))["expected_gain_nats"]
+        notes.append(f"top-two's first audited batch (seeds included; from the truth, diagnostic only): expected "
+                     f"log-likelihood gain of M4 over M2 {g['M2']:.2f} nats, over M3 {g['M3']:.2f}; probability that "
+                     f"M3 then ranks above M2 (so the second batch's runner-up is M3 and the rule probes the "
+                     f"pocket) {min(ps):.2f}-{max(ps):.2f} over the seeds' batches (exact: fixed hypotheses, "
+                     f"Gaussian noise)")
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
                        metrics=["final_p_true", "pocket_probe_used", "pocket_first_batch", "pocket_batch",
                                 "p_true_after_first_batch", "p_M2_after_first_batch", "p_M3_after_first_batch",
                                 "final_p_M2", "final_p_M3", "time_to_decisive", "wrong_leader_dwell"],
-                       skipped=skipped, notes=notes, extra={"traces": traces})
+                       skipped=skipped, notes=notes, extra={"traces": traces, "runner_up_switch": switch})
 
 
 def plot(output, path: str) -> None:
