@@ -94,7 +94,7 @@ from .errors import ConfigError, RequestRefused, TasaiError, ValidationError
 from .instrument import InstrumentDriver, InstrumentModel, Position
 from .models import AuditDecision, AuditRequest, Measurement, MeasurementRequest, Refusal, RunEvent
 from .policy import Auditor
-from .schemas import decode, encode, validate
+from .schemas import decode, decode_obj, encode, validate
 
 __all__ = [
     "BusError", "Keys", "Bus", "InstrumentServer", "RemoteInstrument", "AuditorServer", "RemoteAuditor",
@@ -694,14 +694,14 @@ class InstrumentServer:
         rid = "?"
         try:
             raw = json.loads(text)
-            if isinstance(raw, dict) and isinstance(raw.get("id"), str):
-                rid = raw["id"][:200]
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            pass
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            return self._refuse(rid, f"measurement-request: not valid JSON: {exc}")
+        if isinstance(raw, dict) and isinstance(raw.get("id"), str):
+            rid = raw["id"][:200]
         if enc not in (None, "measurement-request"):
             return self._refuse(rid, f"payload encoding names schema {enc!r}; expected measurement-request")
         try:
-            req: MeasurementRequest = decode("measurement-request", text)
+            req: MeasurementRequest = decode_obj("measurement-request", raw)
         except ValidationError as exc:
             return self._refuse(rid, str(exc))
         canon = json.dumps(req.model_dump(mode="json"), sort_keys=True)

@@ -1,7 +1,9 @@
 """JSON Schemas of the wire messages, exported from the pydantic models, and jsonschema validation.
 
 Every message that crosses a process boundary (the zenoh bus, an auditor host, an LLM reply contract) is
-checked with :func:`validate` against the exported schema on *both* sides, then parsed with pydantic.
+checked with :func:`validate` against the exported schema on *both* sides, then parsed with pydantic.  The
+validators check :func:`validation_schema` of each schema: the same constraints without annotations and
+indirections, which jsonschema evaluates about a third faster.
 """
 from __future__ import annotations
 
@@ -32,12 +34,76 @@ def schema(name: str) -> dict[str, Any]:
     return s
 
 
+# keywords whose values are schemas (or maps / lists of schemas); everything else is copied verbatim
+_SUB = {"items", "additionalProperties", "not", "if", "then", "else", "contains", "propertyNames",
+        "unevaluatedItems", "unevaluatedProperties"}
+_SUB_LIST = {"anyOf", "oneOf", "allOf", "prefixItems"}
+_SUB_MAP = {"properties", "patternProperties", "dependentSchemas", "$defs"}
+_ANNOTATIONS = {"title", "description", "default", "examples"}
+
+
+def validation_schema(s: dict[str, Any]) -> dict[str, Any]:
+    """The same constraints in a form jsonschema checks faster (the wire validators use it; ``tasai schema``
+    exports the full schema).  Annotations (title, description, default, examples) are dropped, local
+    ``$ref``s to ``$defs`` are inlined (kept where a definition refers to itself), and pydantic's
+    ``anyOf: [{"type": T, ...}, {"type": "null"}]`` becomes ``{"type": [T, "null"], ...}`` - the same set of
+    instances, because every other keyword of that branch (minimum, maxLength, properties, ...) only
+    constrains instances of type T.  ``tests/test_runlog_schemas.py`` checks both accept the same payloads."""
+    defs = s.get("$defs", {})
+    kept_defs: set[str] = set()
+
+    def walk(node, stack: tuple[str, ...]):
+        if not isinstance(node, dict):
+            return node
+        ref = node.get("$ref")
+        if isinstance(ref, str) and ref.startswith("#/$defs/") and not (set(node) - {"$ref"} - _ANNOTATIONS):
+            name = ref[len("#/$defs/"):]
+            if name in defs and name not in stack:
+                return walk(defs[name], stack + (name,))
+            kept_defs.add(name)
+            return {"$ref": ref}
+        out: dict[str, Any] = {}
+        for k, v in node.items():
+            if k in _ANNOTATIONS or k == "$defs":
+                continue
+            if k in _SUB and isinstance(v, dict):
+                out[k] = walk(v, stack)
+            elif k in _SUB_LIST and isinstance(v, list):
+                out[k] = [walk(x, stack) for x in v]
+            elif k in _SUB_MAP and isinstance(v, dict):
+                out[k] = {n: walk(x, stack) for n, x in v.items()}
+            else:
+                out[k] = v
+        branches = out.get("anyOf")
+        if set(out) == {"anyOf"} and isinstance(branches, list) and len(branches) == 2 and {"type": "null"} in branches:
+            other = branches[0] if branches[1] == {"type": "null"} else branches[1]
+            if isinstance(other, dict) and isinstance(other.get("type"), str) and other["type"] != "null" and not (
+                    set(other) & {"anyOf", "oneOf", "allOf", "not", "enum", "const", "$ref", "if"}):
+                return {**other, "type": [other["type"], "null"]}
+        return out
+
+    out = walk(s, ())
+    for key in ("$schema", "$id"):
+        if key in s:
+            out[key] = s[key]
+    pending = set(kept_defs)
+    if pending:  # self-referencing definitions stay referenced: keep them (walked) under $defs
+        out["$defs"] = {}
+        while pending:
+            name = pending.pop()
+            out["$defs"][name] = walk(defs[name], (name,))
+            pending |= kept_defs - set(out["$defs"])
+    return out
+
+
 @functools.lru_cache(maxsize=None)
 def _validator(name: str):
     s = schema(name)
     cls = jsonschema.validators.validator_for(s)
     cls.check_schema(s)
-    return cls(s)
+    fast = validation_schema(s)
+    cls.check_schema(fast)
+    return cls(fast)
 
 
 def validate(name: str, payload: Any) -> Any:
@@ -56,6 +122,11 @@ def decode(name: str, raw: bytes | str):
         payload = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValidationError(f"{name}: not valid JSON: {exc}") from None
+    return decode_obj(name, payload)
+
+
+def decode_obj(name: str, payload: Any):
+    """Validate an already-parsed JSON payload against the schema and parse it into the pydantic model."""
     validate(name, payload)
     try:
         return MESSAGE_MODELS[name].model_validate(payload)
