@@ -125,6 +125,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "medians over seeds; the paper's numbers are one seed",
         "top-two's ridge batch demotes M2 below M3 (p_M2/p_M3_after_first_batch), so its second batch probes the "
         "pocket (pocket_batch = 2); at N = 8 both rules have measured the same four points",
+        "none: the fixed hypotheses have no free parameter and the example's contrast_weight is 0, so every "
+        "candidate carries zero refinement information and the sequencer's tie-break (the first candidate, h = 0, "
+        "E = 0.13, then its neighbour) is measured in both batches; that window corner lies one ridge width below "
+        "the ridge, where M4 and M2 differ most, hence none's P(M4) - a coincidence of the grid, not a choice",
     ]
     switch = {}
     for seed, tr in traces.get("max_disagreement", {}).items():
