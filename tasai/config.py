@@ -239,6 +239,10 @@ class MenuConfig(_Cfg):
     predictive_variance: bool = Field(
         default=True, description="G = dI^2 / (2 (sigma^2 + v_leader + v_competitor)), v = the fits' predictive "
                                   "variance g^T Sigma g; false = the measurement sigma only")
+    refit_rows: int = Field(
+        default=32, ge=0, le=512, description="re-score this many probes (the best by the linear G, spread by the "
+        "diversity rule) by refitting the leader: G = the rise of its best chi2 / 2 when the probe returns the "
+        "competitor's prediction; the menu is chosen from them.  0 = the linear formula only")
 
 
 class AuditConfig(_Cfg):

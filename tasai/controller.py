@@ -576,9 +576,17 @@ class Controller:
         cfg = self.cfg
         from .menu import menu_competitors
         competitors = menu_competitors(cfg.audit.menu, self)
+        refit = None
+        if self.engine is not None and cfg.audit.menu.refit_rows > 0 and len(self.data) > 0:
+            sig_e = self._sigma_e_data()
+
+            def refit(name, hkl, E, y, sigma, sigma_e_new):
+                if not st.model(name).free:   # a fixed hypothesis cannot adapt: the linear G is exact
+                    return None
+                return self.engine.added_point_chi2(name, self.data, sig_e, hkl, E, y, sigma, sigma_e_new)
         menu = _call_factory(build_menu, st, self.candidates, self.data, self.position, self.model, cfg.audit.menu,
                              cfg.instrument.noise, cfg.run.count_time, self.batch, self.run_id,
-                             competitors=competitors)
+                             competitors=competitors, refit=refit)
         logged = self.replay.audits.get(self.batch)
         if logged is not None:
             decision = AuditDecision.model_validate(logged["decision"])

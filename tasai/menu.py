@@ -19,6 +19,15 @@ Supplementary S4.1 value dI^2/(2 sigma^2).  The row score is
 ``max_c G_c / (1 + move_weight * move_time)`` (``move_weight`` = 0 by default: score = G, as in the
 reference ablations).
 
+**Refit-aware rows** (``refit_rows`` = 32 by default): the linear value above assumes the leader's prediction
+moves only along its Laplace uncertainty, which a nonlinear model can beat - e.g. a Lorentzian peak measured
+at its centre leaves an amplitude-position trade the Gauss-Newton curvature does not see, so the leader
+bends to meet a probe that "should" refute it.  The ``refit_rows`` best probes by the linear score (spread by
+the diversity rule) are therefore re-scored by refitting: G_c = Δχ²_leader / 2, the rise of the leader's best
+objective when the probe returns the competitor's prediction I_c with uncertainty sqrt(σ(I_c)² + v_c)
+(:meth:`tasai.inference.InferenceEngine.added_point_chi2`, a warm local fit per row and competitor), and the
+menu is chosen from those rows.  A leader without free parameters keeps the linear value (it cannot adapt).
+
 Rows are chosen greedily by score with a diversity rule (no two rows within ``diversity_h`` in H *and*
 ``diversity_e`` in E), and get ids D00, D01, ... in that order.  Each row is labelled with the first
 configured family whose (H, E) box holds it (``other`` if none); a row is a **falsification probe** when
@@ -135,14 +144,16 @@ def near_measured(H: np.ndarray, E: np.ndarray, dH: np.ndarray, dE: np.ndarray, 
 
 def build_menu(state, candidates, data, position, instrument, cfg: MenuConfig, noise_cfg: NoiseConfig | None,
                count_time: float, batch: int, run_id: str, competitors: str = "runner_up",
-               planned: Sequence[tuple[float, float]] = ()) -> CandidateMenu:
+               planned: Sequence[tuple[float, float]] = (), refit=None) -> CandidateMenu:
     """Build the menu for the batch about to be planned (see the module docstring).
 
     ``state`` is the inference state (``.posterior``, ``.leader``, ``.runner_up``,
     ``.predict(name, hkl, E, sigma_e)``), ``candidates`` the reachable :class:`tasai.window.Candidates`,
     ``data`` the :class:`tasai.policy.Dataset` so far, ``position`` the instrument's current
     :class:`tasai.instrument.Position`, ``instrument`` the :class:`tasai.instrument.InstrumentModel`.
-    ``planned`` (H, E) points already chosen this batch are excluded like measured ones."""
+    ``planned`` (H, E) points already chosen this batch are excluded like measured ones.  ``refit(name, hkl, E,
+    y, sigma, sigma_e)`` (the inference engine's :meth:`~tasai.inference.InferenceEngine.added_point_chi2` on
+    the data so far) enables ``cfg.refit_rows``."""
     leader = state.leader
     comps = competitor_names(state, competitors, cfg.min_posterior)
     menu_id = f"{run_id}-b{batch:03d}"
@@ -178,17 +189,39 @@ def build_menu(state, candidates, data, position, instrument, cfg: MenuConfig, n
 
     div_h = cfg.exclusion_h if cfg.diversity_h is None else cfg.diversity_h
     div_e = cfg.exclusion_e if cfg.diversity_e is None else cfg.diversity_e
-    avail = np.ones(len(E), bool)
-    order: list[int] = []
-    s = stable_scores(score)
-    for _ in range(cfg.n_items):
-        if not avail.any():
-            break
-        j = int(np.argmax(np.where(avail, s, -np.inf)))  # ties -> lowest index: deterministic
-        order.append(j)
-        avail &= ~((np.abs(H - H[j]) < div_h) & (np.abs(E - E[j]) < div_e))
-        avail[j] = False
-    sel = np.asarray(order, int)
+
+    def diverse(score: np.ndarray, n: int, allowed: np.ndarray) -> np.ndarray:
+        avail = allowed.copy()
+        order: list[int] = []
+        s = stable_scores(score)
+        for _ in range(n):
+            if not avail.any():
+                break
+            j = int(np.argmax(np.where(avail, s, -np.inf)))  # ties -> lowest index: deterministic
+            order.append(j)
+            avail &= ~((np.abs(H - H[j]) < div_h) & (np.abs(E - E[j]) < div_e))
+            avail[j] = False
+        return np.asarray(order, int)
+
+    allowed = np.ones(len(E), bool)
+    if cfg.refit_rows > 0 and refit is not None:
+        pool = diverse(score, max(cfg.refit_rows, cfg.n_items), allowed)
+        rescored = False
+        for ci, c in enumerate(comps):
+            y = pred[ci + 1, pool]
+            s_new = np.sqrt(np.maximum(_predict_sigma(np.maximum(y, 0.0), count_time, noise_cfg), 1e-12) ** 2
+                            + var[ci + 1, pool])
+            d = refit(leader, hkl[pool], E[pool], y, s_new, sig_e[pool])
+            if d is None:          # the leader has nothing to refit: keep the linear value
+                break
+            G[ci, pool] = 0.5 * np.asarray(d, float)
+            rescored = True
+        if rescored:
+            gmax = G.max(axis=0)
+            score = gmax / (1.0 + cfg.move_weight * move)
+            allowed = np.zeros(len(E), bool)
+            allowed[pool] = True
+    sel = diverse(score, cfg.n_items, allowed)
     families = list(cfg.families) or list(DEFAULT_FAMILIES)
     fam_idx, fam_fals = family_of(H[sel], E[sel], families)
     zmax = np.sqrt(2.0 * gmax[sel])

@@ -226,3 +226,101 @@ def test_contrast_is_the_menu_formula():
         assert pred[0, i] == pytest.approx(it.predicted["A"], rel=1e-12)
     dI = pred[1] - pred[0]
     assert np.allclose(G[0], dI ** 2 / (2 * sigma ** 2))          # no fits: no predictive variance
+
+
+# ------------------------------------------------------------------------------ refit-aware falsification value
+
+
+def _bilayer_after_seeds():
+    """The bilayer example's engine fitted to its three seeds, measured without noise from the truth."""
+    from tasai.bench.ghost_optic import load_example
+    from tasai.config import load_config
+    from tasai.inference import InferenceEngine, build_candidates
+    from tasai.observation import ObservationModel
+    from tasai.plugins import default_registry
+    from tasai.window import grid_candidates
+    cfg, _ = load_config(data=load_example("bilayer", None))
+    t = cfg.instrument.truth
+    truth = ObservationModel(default_registry().create("backend", t.backend, t.model, **t.backend_options),
+                             cfg.observation)
+    cut = Cut.from_config(cfg.window)
+    seeds = make_candidates(cut, np.array([s[0] for s in cfg.seeds]), np.array([s[1] for s in cfg.seeds]), None)
+    I = truth.intensity(dict(t.params), seeds.hkl, seeds.E, seeds.sigma_e)
+    data = Dataset.empty()
+    for i in range(len(I)):
+        data.append(seeds.H[i], seeds.hkl[i], seeds.E[i], I[i], sigma_of(I[i:i + 1])[0], 60.0, "seed")
+    models = build_candidates(cfg)
+    eng = InferenceEngine(models, cfg.inference, np.random.default_rng(0))
+    st = eng.update(data, np.zeros(len(I)))
+    return cfg, eng, st, data, grid_candidates(cut, 26, 45, None), models
+
+
+def test_added_point_chi2_is_the_refitted_minimum():
+    """Against an independent global minimisation (scipy, 60 starts over the bounds) of the same chi2 with
+    the point added, and the closed form for a fixed hypothesis."""
+    from scipy.optimize import minimize
+    cfg, eng, st, data, cands, models = _bilayer_after_seeds()
+    m = next(x for x in models if x.name == "M_A")
+    hkl = np.array([[0.065, 0.065, 0.16], [0.24, 0.24, 0.16], [0.46, 0.46, 0.16]])
+    E = np.array([1.833, 8.6, 16.87])
+    y = st.predict("M_B", hkl, E, np.zeros(3))
+    s = sigma_of(y)
+    got = eng.added_point_chi2("M_A", data, np.zeros(len(data)), hkl, E, y, s)
+    lo, hi, _, _ = m.arrays()
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        Hk, Ek, Ik, Sk = (np.vstack([data.hkl, hkl[i:i + 1]]), np.append(data.E, E[i]), np.append(data.I, y[i]),
+                          np.append(data.sigma, s[i]))
+
+        def chi2(x, Hk=Hk, Ek=Ek, Ik=Ik, Sk=Sk):
+            p = {**m.fixed, **dict(zip(m.free, x))}
+            return float(np.sum(((Ik - m.obs.intensity(p, Hk, Ek, np.zeros(len(Ek)))) / Sk) ** 2))
+        best = min(minimize(chi2, lo + (hi - lo) * rng.uniform(size=len(lo)), bounds=list(zip(lo, hi)),
+                            method="L-BFGS-B").fun for _ in range(60))
+        f = st.fits["M_A"]
+        p0 = {**m.fixed, **f.values}
+        c0 = float(np.sum(((data.I - m.obs.intensity(p0, data.hkl, data.E, np.zeros(len(data)))) / data.sigma) ** 2))
+        assert got[i] == pytest.approx(best - c0, rel=2e-3, abs=2e-3)
+        assert got[i] > 0
+    # the seeds alone cannot pin the monolayer's J_par - amplitude trade: at the low-H optic point the
+    # refitted leader absorbs far more than the linear (Laplace) predictive variance says
+    from tasai.menu import contrast
+    G, _, _ = contrast(st, ["M_A", "M_B"], hkl[:1], E[:1], np.zeros(1), NOISE, 60.0)
+    assert 0.5 * got[0] < 0.75 * G[0, 0]
+    # fixed hypothesis: exact
+    fixed = type(m)(name="F", obs=m.obs, free=[], bounds={}, fixed={**m.fixed, **f.values}, prior=1.0)
+    eng._by_name["F"] = fixed
+    I_f = m.obs.intensity(fixed.fixed, hkl, E, np.zeros(3))
+    assert np.allclose(eng.added_point_chi2("F", data, None, hkl, E, y, s), ((y - I_f) / s) ** 2)
+
+
+def test_menu_refit_rows_rescore_with_the_refitted_leader():
+    from tasai.menu import predictive_variance
+    cfg, eng, st, data, cands, models = _bilayer_after_seeds()
+    inst = FakeInstrument(e_max=100.0)
+    calls = []
+
+    def refit(name, hkl, E, y, sigma, sigma_e):
+        calls.append((name, len(E)))
+        return eng.added_point_chi2(name, data, np.zeros(len(data)), hkl, E, y, sigma, sigma_e)
+
+    base = MenuConfig(n_items=6, exclusion_h=0.03, exclusion_e=0.4, diversity_h=0.03, diversity_e=0.5,
+                      falsify_z=0.316, refit_rows=0)
+    lin = build_menu(st, cands, data, Position(0.24, 0.24, 0.16, 7.6), inst, base, NOISE, 60.0, 1, "r", refit=refit)
+    assert not calls                                               # refit_rows = 0: the linear formula only
+    cfg_r = base.model_copy(update={"refit_rows": 16})
+    ref = build_menu(st, cands, data, Position(0.24, 0.24, 0.16, 7.6), inst, cfg_r, NOISE, 60.0, 1, "r", refit=refit)
+    assert calls == [("M_A", 16)]                                  # the leader, refitted on 16 rows
+    assert len(ref.items) == 6 and ref.leader == "M_A"
+    for it in ref.items:                                           # each row's G is the refitted value
+        hkl = np.array([[it.h, it.k, it.l]])
+        y = np.array([it.predicted["M_B"]])
+        s = np.sqrt(sigma_of(y) ** 2 + predictive_variance(st, "M_B", hkl, np.array([it.E]), np.zeros(1)))
+        d = eng.added_point_chi2("M_A", data, np.zeros(len(data)), hkl, np.array([it.E]), y, s)
+        assert it.G["M_B"] == pytest.approx(0.5 * d[0], rel=1e-9)
+    assert max(it.G["M_B"] for it in ref.items) < max(it.G["M_B"] for it in lin.items)
+    assert [it.G["M_B"] for it in ref.items] == sorted((it.G["M_B"] for it in ref.items), reverse=True)
+    # a leader without free parameters keeps the linear value (the controller's refit returns None)
+    same = build_menu(st, cands, data, Position(0.24, 0.24, 0.16, 7.6), inst, cfg_r, NOISE, 60.0, 1, "r",
+                      refit=lambda *a: None)
+    assert [(i.h, i.E, i.G) for i in same.items] == [(i.h, i.E, i.G) for i in lin.items]

@@ -406,6 +406,41 @@ class InferenceEngine:
         self.state = InferenceState(dict(self._fits), self.models, self.cfg.bound_penalty)
         return self._fits[name]
 
+    def added_point_chi2(self, name: str, data, sigma_e, hkl, E, y, sigma, sigma_e_new=None,
+                         max_nfev: int | None = None) -> np.ndarray:
+        """For each row i: how much model ``name``'s best objective rises when the one point (hkl[i], E[i])
+        with value y[i] +- sigma[i] is added to ``data`` and the model is refitted (a warm local fit from its
+        current estimate; the objective is the engine's, chi2 plus the prior part with ``prior_in_fit``).
+        A model without free parameters gets ((y - I) / sigma)^2 exactly.  The menu uses it to score a
+        probe by what it would do to the leader *after* the leader adapts (``audit.menu.refit_rows``)."""
+        m = self._by_name[name]
+        hkl = as_hkl(np.asarray(hkl, float))
+        E = np.asarray(E, float).reshape(-1)
+        y = np.asarray(y, float).reshape(-1)
+        sigma = np.asarray(sigma, float).reshape(-1)
+        se_new = np.zeros(len(E)) if sigma_e_new is None else np.asarray(sigma_e_new, float).reshape(-1)
+        if m.p == 0:
+            return ((y - np.asarray(m.obs.intensity(dict(m.fixed), hkl, E, se_new), float)) / sigma) ** 2
+        f = self._fits.get(name)
+        if f is None or any(k not in f.values for k in m.free):
+            raise ValueError(f"added_point_chi2: model {name!r} has no fit yet (call update first)")
+        n = len(data)
+        sig_e = np.zeros(n) if sigma_e is None else np.asarray(sigma_e, float).reshape(-1)
+        X = (as_hkl(data.hkl), np.asarray(data.E, float), np.asarray(data.I, float),
+             np.asarray(data.sigma, float), sig_e)
+        lo, hi, _, _ = m.arrays()
+        x0 = np.array([f.values[k] for k in m.free])
+        r0 = self._resid(m, X)(x0)
+        base = float(r0 @ r0)
+        cap = int(max_nfev if max_nfev is not None else self.cfg.multistart_nfev)
+        out = np.empty(len(E))
+        for i in range(len(E)):
+            Xi = (np.vstack([X[0], hkl[i:i + 1]]), np.append(X[1], E[i]), np.append(X[2], y[i]),
+                  np.append(X[3], sigma[i]), np.append(X[4], se_new[i]))
+            fit = local_fit(self._resid(m, Xi), m.free, x0, lo, hi, cap)
+            out[i] = max(fit.chi2 - base, 0.0) if math.isfinite(fit.chi2) else math.inf
+        return out
+
     def state_dict(self) -> dict[str, Any]:
         return {"fits": {n: f.to_dict() for n, f in self._fits.items()}, "pending": sorted(self._pending),
                 "n_boundary": self._n_boundary, "frozen": dict(self._frozen)}
