@@ -3,7 +3,8 @@
 Rows come from component modules, each with ``rows() -> list[dict]`` of
 ``{"component", "ms" (median), "p90" or "p99", "goal_ms", "paper_ms"}``:
 ``latency_physics`` (intensity, Cooper-Nathans), ``latency_inference`` (physics suggestion, local fit),
-``latency_discovery`` (enhanced Log-GP vs gpCAM) and ``latency_bus`` (zenoh round trip).
+``latency_discovery`` (enhanced Log-GP vs gpCAM), ``latency_bus`` (zenoh round trip) and ``latency_memory``
+(allocation and resident-set peaks, ``{"peak_mb", "goal_mb"}`` instead of ``ms``).
 Medians over repeats are measured in this process with one BLAS thread.
 """
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pydantic import BaseModel, ConfigDict
 from . import BenchOutput
 
 NAME = "latency"
-MODULES = ("latency_physics", "latency_inference", "latency_discovery", "latency_bus")
+MODULES = ("latency_physics", "latency_inference", "latency_discovery", "latency_bus", "latency_memory")
 PAPER = {
     "physics suggestion (1000 candidates)": {"ms": 16.0},
     "local fit": {"ms": 100.0},
@@ -43,6 +44,8 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             r = {"policy": row["component"], "seed": 0, **{k: v for k, v in row.items() if k != "component"}}
             if r.get("ms") is not None and r.get("goal_ms") is not None:
                 r["meets_goal"] = bool(r["ms"] <= r["goal_ms"])
+            if r.get("peak_mb") is not None and r.get("goal_mb") is not None:
+                r["meets_goal"] = bool(r["peak_mb"] <= r["goal_mb"])
             runs.append(r)
-    return BenchOutput(runs=runs, noise_model="n/a (timing only)", metrics=["ms", "p90", "p99", "goal_ms"],
+    return BenchOutput(runs=runs, noise_model="n/a (timing and memory only)", metrics=["ms", "p90", "p99", "goal_ms", "peak_mb", "goal_mb"],
                        skipped=skipped, notes=notes, success_key="meets_goal")

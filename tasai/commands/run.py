@@ -34,8 +34,10 @@ def progress_printer(quiet: bool):
 
 def print_summary(summary: dict, folder) -> None:
     print(f"run folder: {folder}")
+    ratio = summary["evidence_ratio"]
+    ratio = f"{ratio:.3g}" if isinstance(ratio, (int, float)) else ratio
     print(f"measurements: {summary['n_measurements']}   leader: {summary['leader']}   "
-          f"decisive: {summary['decisive']}   evidence ratio: {summary['evidence_ratio']}")
+          f"decisive: {summary['decisive']}   evidence ratio: {ratio}")
     t = summary["time"]
     print(f"time: science {t['science_s']:.0f} s, moves {t['move_s']:.0f} s, total {t['total_s']:.0f} s")
     for name, m in sorted(summary["models"].items(), key=lambda kv: -kv[1]["posterior"]):

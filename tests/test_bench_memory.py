@@ -1,0 +1,31 @@
+"""The latency bench's memory rows: the allocation peak sees numpy arrays, and the rows run."""
+import numpy as np
+import pytest
+
+from tasai.bench import latency, latency_memory
+
+
+def test_traced_peak_counts_numpy_allocations():
+    def alloc():
+        a = np.ones(2 ** 20)          # 8 MiB
+        b = a * 2.0                   # another 8 MiB alive at the same time
+        return float(b.sum())
+    peak = latency_memory._traced(alloc)
+    assert 16.0 <= peak < 17.5
+    assert latency_memory._traced(lambda: None) < 0.5
+
+
+def test_resolution_memory_row_and_goal_bookkeeping(monkeypatch):
+    mb = latency_memory._resolution()
+    assert 0.5 < mb < 20.0                     # 10 000 4x4 matrices and their temporaries
+    monkeypatch.setattr(latency_memory, "rows", lambda: [
+        {"component": "a", "ms": None, "peak_mb": 10.0, "goal_mb": 20.0},
+        {"component": "b", "ms": None, "peak_mb": 30.0, "goal_mb": 20.0}])
+    out = latency.run(latency.Protocol(components=["latency_memory"]), [0], lambda m: None)
+    assert [r["meets_goal"] for r in out.runs] == [True, False]
+    assert "peak_mb" in out.metrics and "goal_mb" in out.metrics
+
+
+@pytest.mark.slow
+def test_pilot_rss_row():
+    assert 50.0 < latency_memory._pilot_rss() < 300.0
