@@ -161,6 +161,7 @@ class Controller:
                 self.reg.create("refinement", cfg.refinement.policy, **cfg.refinement.options)
         self.sequencer = self.reg.create("sequencer", cfg.sequencer.name, **cfg.sequencer.options)
         self.mapper = None
+        self._warned_no_info = False
         self.map_error: float | None = None
         if cfg.mapping.policy is not None:
             if self.engine is None:
@@ -559,6 +560,15 @@ class Controller:
             else:
                 ctx = self._ctx(props)
                 pool = self.refinement.score(ctx, self.candidates)
+                if not self._warned_no_info and not np.any(np.asarray(pool.info, float) > 0):
+                    # nothing to refine and nothing to discriminate: say so rather than let the tie-break
+                    # of the sequencer pass for a choice
+                    self._warned_no_info = True
+                    msg = (f"the refinement policy {self.cfg.refinement.policy!r} sees zero information at every "
+                           f"candidate (no free parameter to refine and no contrast term); the "
+                           f"{self.cfg.sequencer.name!r} sequencer's tie-break picks the points")
+                    self._event("warning", {"event": "no_information", "batch": self.batch, "detail": msg})
+                    self.progress(f"warning: {msg}")
                 idx = self.sequencer.plan(ctx, pool, rest)
                 c = pool.candidates
                 for i in idx:

@@ -222,3 +222,21 @@ def test_trap_runner_up_switch_probability_matches_monte_carlo():
     assert out["p_switch"] == pytest.approx(frac, abs=0.005)
     assert out["expected_gain_nats"]["M2"] == pytest.approx(np.sum((I4 - I2) ** 2) / (2 * 1.5 ** 2))
     assert 0.5 < out["p_switch"] < 0.8
+
+
+def test_zero_information_refinement_is_reported_once(tmp_path):
+    """Fixed hypotheses and contrast_weight 0 leave the refinement policy nothing to rank: the run says so
+    (one warning event naming the policy and the sequencer) instead of passing the tie-break for a choice."""
+    from tasai.bench.ghost_optic import load_example
+    from tasai.config import load_config
+    from tasai.controller import run_experiment
+    from tasai.runlog import read_records
+    cfg, _ = load_config(data=load_example("trap", None), overrides=["audit.auditor=none"])
+    run_experiment(cfg, out=tmp_path / "a")
+    warn = [r["data"] for r in read_records(tmp_path / "a") if r["kind"] == "event" and r["data"]["type"] == "warning"]
+    assert len(warn) == 1 and warn[0]["data"]["event"] == "no_information"
+    assert "info_rate" in warn[0]["data"]["detail"] and "greedy" in warn[0]["data"]["detail"]
+    cfg, _ = load_config(data=load_example("trap", None), overrides=["refinement.options.contrast_weight=1.0",
+                                                                      "audit.auditor=none"])
+    run_experiment(cfg, out=tmp_path / "b")
+    assert not [r for r in read_records(tmp_path / "b") if r["kind"] == "event" and r["data"]["type"] == "warning"]
