@@ -410,7 +410,9 @@ class InferenceEngine:
                          max_nfev: int | None = None) -> np.ndarray:
         """For each row i: how much model ``name``'s best objective rises when the one point (hkl[i], E[i])
         with value y[i] +- sigma[i] is added to ``data`` and the model is refitted (a warm local fit from its
-        current estimate; the objective is the engine's, chi2 plus the prior part with ``prior_in_fit``).
+        current estimate, at most ``max_nfev`` evaluations, default ``multistart_nfev``; the objective is the
+        engine's, chi2 plus the prior part with ``prior_in_fit``).  A fit stopped by the cap can only
+        overstate the rise.
         A model without free parameters gets ((y - I) / sigma)^2 exactly.  The menu uses it to score a
         probe by what it would do to the leader *after* the leader adapts (``audit.menu.refit_rows``)."""
         m = self._by_name[name]
