@@ -289,7 +289,9 @@ def test_auditor_serve_decides_remotely_and_a_dead_host_falls_back(procs, tcp_en
         host.send_signal(signal.SIGKILL)
         host.wait(10)
         d2 = ra.decide(req)
-        assert d2.fallback and "not alive" in d2.fallback_reason
+        # whether the host's liveliness token is already gone when the next decision is asked for depends on
+        # how fast zenoh notices the dropped link; either way the planner falls back, and says why
+        assert d2.fallback and ("not alive" in d2.fallback_reason or "no reply" in d2.fallback_reason), d2
         assert d2.model_copy(update={"fallback": False, "fallback_reason": None}) == fallback.decide(req)
 
 
