@@ -126,27 +126,40 @@ class IDWMapState:
         """(G, C) squared distances of the reference nodes to points (H, E), for :meth:`gains` ``d2=``."""
         return self._dist2(np.asarray(H, float).reshape(-1), np.asarray(E, float).reshape(-1))
 
-    def gains(self, H, E, y, var, chunk: int = 1024, d2: np.ndarray | None = None) -> np.ndarray:
+    def gains(self, H, E, y, var, chunk: int = 1024, d2: np.ndarray | None = None,
+              nodes: np.ndarray | None = None) -> np.ndarray:
         """Expected decrease of :meth:`error` when each candidate point (H, E) with predicted value y and
         variance var joins the data on its own (vectorised; ``chunk`` candidates at a time).  ``d2`` may be
-        the candidates' :meth:`distances`, computed once and reused while the data grow."""
+        the candidates' :meth:`distances`, computed once and reused while the data grow.  With ``nodes``
+        (reference-node indices) only those nodes' share of the decrease is summed: the gain is a sum over
+        nodes, so a state that differs from another only at some nodes has the other's gains corrected there
+        (:meth:`changed_nodes`)."""
         H = np.asarray(H, float).reshape(-1)
         E = np.asarray(E, float).reshape(-1)
         y = np.asarray(y, float).reshape(-1)
         var = np.broadcast_to(np.asarray(var, float), H.shape)
-        base = self.node_error()
         norm = np.sum(self.T ** 2) + 1e-12
-        dk = self.d2[:, -1]
-        wk, yk, vk = self.w[:, -1], self.y[:, -1], self.var[:, -1]
-        num = (self.w * self.y).sum(axis=1)
-        den = self.w.sum(axis=1)
-        vnum = (self.w ** 2 * self.var).sum(axis=1)
+        rows = slice(None) if nodes is None else np.asarray(nodes, int)
+        T = self.T[rows]
+        w_, y_, v_ = self.w[rows], self.y[rows], self.var[rows]
+        base = self.node_error()[rows]
+        dk = self.d2[rows, -1]
+        wk, yk, vk = w_[:, -1], y_[:, -1], v_[:, -1]
+        num = (w_ * y_).sum(axis=1)
+        den = w_.sum(axis=1)
+        vnum = (w_ ** 2 * v_).sum(axis=1)
         # the node's sums without its k-th point: what a closer candidate joins
         num0, den0, vnum0 = num - wk * yk, den - wk, vnum - wk ** 2 * vk
         out = np.zeros(len(H))
+        if len(T) == 0:
+            return out
+        Hn, En = self.H_ref[rows], self.E_ref[rows]
         for a in range(0, len(H), chunk):
             sl = slice(a, min(a + chunk, len(H)))
-            dd = self._dist2(H[sl], E[sl]) if d2 is None else d2[:, sl]   # (G, c)
+            if d2 is None:
+                dd = (Hn[:, None] - H[None, sl]) ** 2 + (En[:, None] - E[None, sl]) ** 2 / self.e_scale
+            else:
+                dd = d2[rows, sl]                                    # (G', c)
             gi, ci = np.nonzero(dd < dk[:, None])                # only nodes a candidate would join
             if gi.size == 0:
                 continue
@@ -155,9 +168,16 @@ class IDWMapState:
             den1 = den0[gi] + wc
             mu1 = (num0[gi] + wc * y[cj]) / den1
             v1 = (vnum0[gi] + wc ** 2 * var[cj]) / den1 ** 2
-            delta = base[gi] - expected_abs(mu1 - self.T[gi], v1)
-            out[sl] = np.bincount(ci, weights=self.T[gi] * delta, minlength=sl.stop - sl.start) / norm
+            delta = base[gi] - expected_abs(mu1 - T[gi], v1)
+            out[sl] = np.bincount(ci, weights=T[gi] * delta, minlength=sl.stop - sl.start) / norm
         return out
+
+    def changed_nodes(self, other: "IDWMapState") -> np.ndarray:
+        """Indices of the reference nodes whose k nearest points differ between this state and ``other``
+        (the same reference grid)."""
+        diff = (np.any(self.d2 != other.d2, axis=1) | np.any(self.y != other.y, axis=1)
+                | np.any(self.var != other.var, axis=1))
+        return np.flatnonzero(diff)
 
 
 def expected_model_map_error(state, name: str, cut, instrument, n: int = 30,

@@ -82,6 +82,31 @@ def test_gains_equal_brute_force_recomputation():
         assert after.node_error()[j] == pytest.approx(0.0, abs=1e-9)
 
 
+def test_node_restricted_gains_update_a_state_exactly():
+    """The policy's marginal gains after a set S joins: the base gains corrected only at the nodes S changed
+    equal the full recomputation on the extended state (and the brute-force error differences)."""
+    rng = np.random.default_rng(6)
+    Hr, Er = _grid(12)
+    T = 2 * rng.random(len(Hr))
+    H, E, y = rng.random(40), 20 * rng.random(40), rng.random(40)
+    st = IDWMapState.build(Hr, Er, T, H, E, y, np.zeros(40), k=5)
+    cH, cE, cy, cv = rng.random(80), 20 * rng.random(80), rng.random(80), 0.02 * rng.random(80)
+    D = st.distances(cH, cE)
+    base = st.gains(cH, cE, cy, cv, d2=D)
+    np.testing.assert_allclose(st.gains(cH, cE, cy, cv, d2=D, nodes=np.arange(len(Hr))), base, rtol=1e-12)
+    assert np.all(st.gains(cH, cE, cy, cv, d2=D, nodes=np.zeros(0, int)) == 0)
+    for S in ([3], [3, 41, 7]):
+        new = st.extended(cH[S], cE[S], cy[S], cv[S])
+        nodes = new.changed_nodes(st)
+        assert 0 < len(nodes) < len(Hr)                  # a few points change only their neighbourhood
+        inc = base - st.gains(cH, cE, cy, cv, d2=D, nodes=nodes) + new.gains(cH, cE, cy, cv, d2=D, nodes=nodes)
+        np.testing.assert_allclose(inc, new.gains(cH, cE, cy, cv, d2=D), rtol=1e-9, atol=1e-14)
+        brute = np.array([new.error() - new.extended(cH[i:i + 1], cE[i:i + 1], cy[i:i + 1], cv[i:i + 1]).error()
+                          for i in range(80)])
+        np.testing.assert_allclose(inc, brute, rtol=1e-9, atol=1e-13)
+    assert new.changed_nodes(new).size == 0
+
+
 def test_other_power_and_metric_match_the_scorer():
     rng = np.random.default_rng(5)
     Hr, Er = _grid(9)

@@ -89,7 +89,6 @@ class MapIDWPolicy(RefinementPolicy):
             H, E, y, v = np.r_[H, ph], np.r_[E, pe], np.r_[y, py], np.r_[v, pv]
         state = IDWMapState.build(Hr, Er, T, H, E, y, v, k=o.k, power=o.power, e_scale=o.e_scale)
         D = state.distances(c.H, c.E)          # reused by every marginal_gain call of this batch
-        info = np.maximum(state.gains(c.H, c.E, yc, vc, d2=D), 0.0)
 
         def _with(indices: Sequence[int]) -> IDWMapState:
             idx = np.asarray(list(indices), int)
@@ -98,8 +97,18 @@ class MapIDWPolicy(RefinementPolicy):
         def gain_fn(indices: Sequence[int]) -> float:
             return float(state.error() - _with(indices).error())
 
+        raw = state.gains(c.H, c.E, yc, vc, d2=D)
+        info = np.maximum(raw, 0.0)
+
         def marginal_gain(indices: Sequence[int]) -> np.ndarray:
-            return np.maximum(_with(indices).gains(c.H, c.E, yc, vc, d2=D), 0.0)
+            # the gain is a sum over reference nodes: only the nodes the set S changed need recomputing
+            new = _with(indices)
+            nodes = new.changed_nodes(state)
+            if nodes.size == 0:
+                return info.copy()
+            g = (raw - state.gains(c.H, c.E, yc, vc, d2=D, nodes=nodes)
+                 + new.gains(c.H, c.E, yc, vc, d2=D, nodes=nodes))
+            return np.maximum(g, 0.0)
 
         extra = {"predicted": yc, "sigma": np.sqrt(vc), "live": list(live), "leader": st.leader,
                  "map_error": state.error(), "marginal_gain": marginal_gain}
