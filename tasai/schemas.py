@@ -86,12 +86,25 @@ def validation_schema(s: dict[str, Any]) -> dict[str, Any]:
     for key in ("$schema", "$id"):
         if key in s:
             out[key] = s[key]
+
+    def refs(node):
+        if isinstance(node, dict):
+            r = node.get("$ref")
+            if isinstance(r, str) and r.startswith("#/$defs/"):
+                yield r[len("#/$defs/"):]
+            for v in node.values():
+                yield from refs(v)
+        elif isinstance(node, list):
+            for v in node:
+                yield from refs(v)
+    kept_defs.update(n for n in refs(out) if n in defs)   # e.g. a ref inside a keyword not walked above
     pending = set(kept_defs)
     if pending:  # self-referencing definitions stay referenced: keep them (walked) under $defs
         out["$defs"] = {}
         while pending:
             name = pending.pop()
             out["$defs"][name] = walk(defs[name], (name,))
+            kept_defs.update(n for n in refs(out["$defs"][name]) if n in defs)
             pending |= kept_defs - set(out["$defs"])
     return out
 
