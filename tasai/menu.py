@@ -49,15 +49,12 @@ import numpy as np
 
 from .config import FamilyConfig, MenuConfig, NoiseConfig
 from .models import CandidateMenu, MenuItem
+from .noise import predict_sigma
 
 DEFAULT_FAMILIES = (FamilyConfig(name="window", falsification=True),)
 
 
 def _predict_sigma(I: np.ndarray, count_time: float, noise_cfg: NoiseConfig | None) -> np.ndarray:
-    try:
-        from .noise import predict_sigma
-    except ImportError:  # pragma: no cover - only until tasai.noise exists
-        return np.sqrt(np.maximum(I, 1e-3) / count_time)
     return np.asarray(predict_sigma(I, count_time, noise_cfg if noise_cfg is not None else NoiseConfig()), float)
 
 

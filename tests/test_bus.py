@@ -120,6 +120,17 @@ def _shm_files() -> set[str]:
         return set()
 
 
+def test_shared_memory_is_off_unless_asked_for():
+    """The product default (the conftest also forces it off in this process, so the /dev/shm check below
+    cannot see a wrong default; this reads the config tasai builds)."""
+    from tasai.bus import zenoh_config
+    for kw in ({}, {"listen": ["tcp/127.0.0.1:0"]}):
+        c, _ = zenoh_config(BusConfig(**kw))
+        assert c.get_json("transport/shared_memory/enabled") == "false"
+    c, _ = zenoh_config(BusConfig(shared_memory=True), embedded=True)
+    assert c.get_json("transport/shared_memory/enabled") == "true"
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _no_shared_memory_files_left():
     before = _shm_files()

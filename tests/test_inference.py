@@ -198,7 +198,23 @@ def test_parameter_at_bound_is_listed_and_excluded_from_the_joint_covariance():
     assert np.all(f.cov[k, np.arange(3) != k] == 0)
     assert f.stderr["D"] > 0 and np.isfinite(f.stderr["D"])
     assert f.needs_escalation
-    # the planning covariance keeps the correlated width of the pinned direction (never narrower)
+    # the planning covariance is the joint inverse (F + prior precision)^-1 that ignores the bound: computed
+    # here from finite differences of the intensity, it keeps the pinned direction's correlations
+    obs = fm_obs()
+    x = np.array([f.values[n] for n in f.free])
+    lo, hi = np.array([3.0, 0.0, 0.5]), np.array([7.0, 1.2, 1.0])
+
+    def inten(v):
+        return obs.intensity({"S": 1.0, **dict(zip(f.free, v))}, d.hkl, d.E)
+    G = np.empty((len(d), 3))
+    for j in range(3):
+        h = 1e-6 * (hi[j] - lo[j])
+        e = np.eye(3)[j] * h
+        G[:, j] = (inten(x + e) - inten(x)) / h if x[j] - lo[j] < h else (inten(x + e) - inten(x - e)) / (2 * h)
+    A = G / d.sigma[:, None]
+    joint = np.linalg.inv(A.T @ A + np.diag(12 / (hi - lo) ** 2))
+    np.testing.assert_allclose(f.planning_cov(), joint, rtol=2e-3, atol=1e-12)
+    assert np.all(f.planning_cov()[k, np.arange(3) != k] != 0)
     assert f.planning_cov()[k, k] >= f.cov[k, k] * (1 - 1e-9)
 
 
@@ -234,12 +250,22 @@ def test_zero_free_parameter_models_use_chi2_only():
 
 
 def test_nested_parent_never_fits_worse_than_its_child():
-    d = synth(n=20, seed=4)
-    # a parent that starts far away with a single cheap start, next to a child that fits well
-    eng = engine([fm_model(prior_mean={}, prior_sigma={}, start={"J1": 3.01, "J2": 1.19, "D": 0.99}), nn_model()],
-                 n_starts=1, multistart_nfev=10)
+    # the child (J2 = 0) is the truth; the parent starts in a far corner with one cheap start and a tiny
+    # evaluation cap, so on its own it stays trapped - the repair refits it from the child's optimum
+    d = synth(truth={**TRUTH, "J2": 0.0}, n=20, seed=4)
+    trapped = dict(prior_mean={}, prior_sigma={}, start={"J1": 3.01, "J2": 1.19, "D": 0.99})
+    alone = engine([fm_model(**trapped)], n_starts=1, multistart_nfev=10, max_nfev=10).update(d, np.zeros(len(d)))
+    child = engine([nn_model(nested_in=[])]).update(d, np.zeros(len(d))).fits["nn"]
+    assert alone.fits["fm"].chi2 > child.chi2 + 5.0                   # the set-up really traps the parent
+    events = []
+    eng = InferenceEngine([fm_model(**trapped), nn_model()],
+                          InferenceConfig(mcmc=False, n_starts=1, multistart_nfev=10, max_nfev=10),
+                          np.random.default_rng(0), log=lambda t, x: events.append((t, x)))
     st = eng.update(d, np.zeros(len(d)))
-    assert st.fits["fm"].chi2 <= st.fits["nn"].chi2 * (1 + 1e-9)
+    assert [e[0] for e in events] == ["nested_repair"] and events[0][1]["model"] == "fm"
+    assert events[0][1]["chi2_before"] > events[0][1]["chi2_after"]
+    # (the child's J2 = 0 sits on the parent's bound; the refit starts just inside it)
+    assert st.fits["fm"].chi2 <= st.fits["nn"].chi2 * (1 + 1e-6)
 
 
 def test_misspecified_model_escalates_at_batch_boundary_only():

@@ -129,7 +129,7 @@ def test_mapping_phase_follows_physics_and_is_logged(short_run):
     cfg, res, out = short_run
     phases = [p["phase"] for p in res.summary["phases"]]
     assert "mapping" in phases, res.summary["phases"]
-    assert phases.index("mapping") > phases.index("grid")
+    assert phases.index("mapping") > phases.index("physics") > phases.index("grid")
     ms = [r["data"] for r in read_records(out) if r["kind"] == "measurement"]
     mapped = [m for m in ms if m["provenance"]["phase"] == "mapping"]
     assert mapped and all(m["provenance"]["policy"] == "map_idw+greedy" for m in mapped)
@@ -188,7 +188,10 @@ def test_expected_model_map_error_matches_sampling(short_run):
             p.update(dict(zip(fit.free, d)))
             I = cand.obs.intensity(p, hkl, E, None)
             errs.append(np.sum(np.abs(I - T) * T) / np.sum(T * T))
-        assert est == pytest.approx(float(np.mean(errs)), rel=0.2)
+        errs = np.asarray(errs)
+        se = float(np.std(errs) / np.sqrt(len(errs)))
+        # within the sampling error (4 standard errors) plus 1 % for the linearisation
+        assert abs(est - errs.mean()) < 4 * se + 0.01 * est, (est, errs.mean(), se)
         assert est > 0
     finally:
         ctl.close()

@@ -99,11 +99,7 @@ def test_G_sigma_and_score_follow_the_formula():
     assert abs(top.E - 15.0) < 1e-9                          # G peaks on the optic branch
     IA, IB = FakeState({"A": 1}).predict("A", None, np.array([15.0]), None), st.predict("B", None, np.array([15.0]), None)
     sig = float(sigma_of(IA)[0])
-    try:
-        import tasai.noise  # noqa: F401
-        expected = np.sqrt(0.03 * max(IA[0], 0.1) + 0.10)      # the gaussian model, I_ref = the leader's I
-    except ImportError:
-        expected = np.sqrt(max(IA[0], 1e-3) / 60.0)           # the interim Poisson fallback
+    expected = np.sqrt(0.03 * max(IA[0], 0.1) + 0.10)          # the gaussian model, I_ref = the leader's I
     assert np.isclose(sig, expected, rtol=1e-6)
     assert np.isclose(top.sigma, sig)
     assert np.isclose(top.G["B"], (IB[0] - IA[0]) ** 2 / (2 * sig ** 2))
@@ -324,3 +320,39 @@ def test_menu_refit_rows_rescore_with_the_refitted_leader():
     same = build_menu(st, cands, data, Position(0.24, 0.24, 0.16, 7.6), inst, cfg_r, NOISE, 60.0, 1, "r",
                       refit=lambda *a: None)
     assert [(i.h, i.E, i.G) for i in same.items] == [(i.h, i.E, i.G) for i in lin.items]
+
+
+class FittedState(FakeState):
+    """FakeState with fits: A's intensity gradient (1, E/10) with covariance diag(0.5, 0.2), B's (2, 0)
+    with diag(0.3, 1): the menu's predictive variances are known in closed form."""
+
+    class _Fit:
+        def __init__(self, cov):
+            self.cov, self.cov_plan, self.free = np.asarray(cov, float), None, ["a", "b"]
+
+    def __init__(self, posterior):
+        super().__init__(posterior)
+        self.fits = {"A": self._Fit(np.diag([0.5, 0.2])), "B": self._Fit(np.diag([0.3, 1.0]))}
+
+    def gradient(self, name, hkl, E, sigma_e):
+        E = np.asarray(E, float)
+        return np.c_[np.ones_like(E), E / 10.0] if name == "A" else np.c_[np.full_like(E, 2.0), np.zeros_like(E)]
+
+
+def test_predictive_variance_enters_g_as_stated():
+    cut, inst, cands, data = setup()
+    st = FittedState({"A": 0.9, "B": 0.1})
+    on = build_menu(st, cands, data, Position(1, 0, 0, 5), inst, MenuConfig(n_items=6, exclusion_e=0.35), NOISE,
+                    60.0, 0, "r")
+    off = build_menu(st, cands, data, Position(1, 0, 0, 5), inst,
+                     MenuConfig(n_items=6, exclusion_e=0.35, predictive_variance=False), NOISE, 60.0, 0, "r")
+    for it in on.items:
+        IA, IB = it.predicted["A"], it.predicted["B"]
+        vA = 0.5 + 0.2 * (it.E / 10.0) ** 2
+        vB = 0.3 * 4.0
+        s2 = 0.03 * max(IA, 0.1) + 0.10
+        assert it.G["B"] == pytest.approx((IB - IA) ** 2 / (2 * (s2 + vA + vB)), rel=1e-9)
+    for it in off.items:
+        s2 = 0.03 * max(it.predicted["A"], 0.1) + 0.10
+        assert it.G["B"] == pytest.approx((it.predicted["B"] - it.predicted["A"]) ** 2 / (2 * s2), rel=1e-9)
+    assert on.items[0].G["B"] < off.items[0].G["B"]

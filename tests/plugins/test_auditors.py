@@ -125,6 +125,8 @@ def test_hybrid_router_plugin_and_shared_mode(reg):
 
 
 def test_deterministic_choice_matches_plugins(reg):
+    """A wiring test: the committee's fallback (deterministic_choice) and the auditor plugins share one rule
+    implementation; this guards the names and default options that connect them."""
     items = [item(0, {"B": 1.0}), item(1, {"B": 9.0}, fals=True)]
     req = request(items)
     for rule in ("max_disagreement", "max_disagreement_all", "hybrid_router", "none", "loggp_only"):

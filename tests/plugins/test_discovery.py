@@ -352,3 +352,5 @@ def test_bare_falsify_z_labels_without_moving_picks(reg, world):
     for p in labelled:
         z = 3.0 * np.exp(-0.5 * ((p.E - 20.0) / 2.0) ** 2) / 0.5       # |dI| / sigma = sqrt(2 G)
         assert p.is_falsification_probe == (z >= 2.0)
+    flags = [p.is_falsification_probe for p in labelled]
+    assert any(flags) and not all(flags)                               # both outcomes are exercised
