@@ -226,20 +226,22 @@ BAD_REPLIES = {
 }
 
 
+@pytest.mark.parametrize("decider", [0, 1, 2], ids=[m[0] for m in MEMBERS_OPTS])
 @pytest.mark.parametrize("case", list(BAD_REPLIES))
-def test_bad_decider_reply_falls_back_to_the_rule(registry, trio, _providers, keys, case):
+def test_bad_decider_reply_falls_back_to_the_rule(registry, trio, _providers, keys, case, decider):
+    """Every bad reply, from each SDK's decider (batch b: member b decides) through its own wire format."""
     behaviour, code = BAD_REPLIES[case]
     log = []
     com = sdk_committee(registry, trio, providers=_providers, timeout=0.5, log=log.append)
-    # batch 2: gemini decides; both proposers answer validly
-    trio[0].enqueue(Reply(ok(ids=["D04"])))
-    trio[1].enqueue(Reply(ok(ids=["D05"])))
-    trio[2].enqueue(behaviour)
-    req = request(batch=2)
+    # the other two members propose validly
+    for i, ids in zip([j for j in range(3) if j != decider], (["D04"], ["D05"])):
+        trio[i].enqueue(Reply(ok(ids=ids)))
+    trio[decider].enqueue(behaviour)
+    req = request(batch=decider)
     d = com.decide(req)
     expected = deterministic_choice(req, rule="max_disagreement")
     assert d.fallback is True and d.fallback_reason and code in d.fallback_reason, d.fallback_reason
-    assert d.fallback_reason.startswith("decider gemini")
+    assert d.fallback_reason.startswith(f"decider {MEMBERS_OPTS[decider][0]}")
     assert (d.mode, d.inject_ids) == (expected.mode, expected.inject_ids)
     assert d.provider is None and d.model is None
     assert_on_menu(d, req)
