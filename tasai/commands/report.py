@@ -2,7 +2,8 @@
 
 Writes into DIR: ``map.png`` (measurements over the true map - or, for a real instrument, the leader's
 predicted map - coloured by phase), ``posterior.png`` (posterior evolution with phase bands) and
-``report.md`` (the parameter table and run facts).  Needs matplotlib (``pip install tasai[plot]``)."""
+``report.md`` (the parameter table, run facts, the audit - every audited batch with its injected menu rows,
+fallbacks and LLM calls per provider - and the run's warnings).  Needs matplotlib (``pip install tasai[plot]``)."""
 from __future__ import annotations
 
 import json
@@ -31,7 +32,53 @@ def _load(folder: Path):
     meas = [r["data"] for r in recs if r["kind"] == "measurement"]
     batches = [r["data"]["data"] for r in recs if r["kind"] == "event" and r["data"]["type"] == "batch_planned"]
     summary = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else None
-    return json.loads((folder / "config.json").read_text()), meas, batches, summary
+    return json.loads((folder / "config.json").read_text()), meas, batches, summary, recs
+
+
+def _fmt(x) -> str:
+    return f"{x:.3g}" if isinstance(x, (int, float)) and not isinstance(x, bool) else str(x)
+
+
+def audit_lines(recs: list[dict]) -> list[str]:
+    """The report's audit section: one row per audited batch (mode, injected menu rows with their
+    falsification value, fallbacks and why), LLM calls per provider, and the run's warnings."""
+    audits = [r["data"] for r in recs if r["kind"] == "audit"]
+    events = [r["data"] for r in recs if r["kind"] == "event"]
+    calls = [e["data"] for e in events if e["type"] == "llm_call"]
+    warns = [e["data"] for e in events if e["type"] == "warning"]
+    out: list[str] = []
+    if audits:
+        d0 = audits[0]["decision"]
+        n_fb = sum(bool(a["decision"].get("fallback")) for a in audits)
+        n_inj = sum(len(a["decision"].get("inject_ids", [])) for a in audits)
+        out += ["", "## Audit", "",
+                f"- auditor: {d0.get('auditor')}; {len(audits)} audited batches, {n_inj} menu probes injected, "
+                f"{n_fb} fallbacks", "",
+                "| batch | leader vs | mode | injected (H, E, G) | fallback / reason |", "|---|---|---|---|---|"]
+        for a in audits:
+            d, m = a["decision"], a["menu"]
+            items = {it["id"]: it for it in m.get("items", [])}
+            inj = "; ".join(
+                f"{i} ({items[i]['h']:.3g}, {items[i]['E']:.3g} meV, G {max(items[i]['G'].values() or [0]):.3g})"
+                if i in items else i for i in d.get("inject_ids", [])) or "-"
+            why = (f"**fallback**: {d.get('fallback_reason')}" if d.get("fallback") else (d.get("reason") or ""))
+            who = f" ({d['provider']}/{d['model']})" if d.get("provider") else ""
+            why = why.replace("|", "/")[:160]
+            out.append(f"| {a['batch']} | {m.get('leader')} vs {', '.join(m.get('competitors', []))} | "
+                       f"{d.get('mode')} | {inj} | {why}{who} |")
+    if calls:
+        by: dict[tuple[str, str], list[dict]] = {}
+        for c in calls:
+            by.setdefault((c.get("provider"), c.get("model")), []).append(c)
+        out += ["", "| provider | model | calls | valid | median latency (s) | problems |", "|---|---|---|---|---|---|"]
+        for (prov, model), cs in sorted(by.items(), key=lambda kv: str(kv[0])):
+            lat = [c["latency_s"] for c in cs if c.get("latency_s") is not None]
+            probs = sorted({str(c["problem"]).split(":", 1)[0] for c in cs if c.get("problem")})
+            out.append(f"| {prov} | {model} | {len(cs)} | {sum(bool(c.get('valid')) for c in cs)} | "
+                       f"{_fmt(float(np.median(lat))) if lat else '-'} | {', '.join(probs) or '-'} |")
+    if warns:
+        out += ["", "## Warnings", ""] + [f"- {w.get('event', 'warning')}: {w.get('detail', w)}" for w in warns]
+    return out
 
 
 def _truth_map(raw: dict, summary: dict | None):
@@ -71,7 +118,7 @@ def _truth_map(raw: dict, summary: dict | None):
 
 def run(args) -> int:
     folder = Path(args.folder)
-    raw, meas, batches, summary = _load(folder)
+    raw, meas, batches, summary, recs = _load(folder)
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -124,13 +171,14 @@ def run(args) -> int:
     if summary:
         t = summary["time"]
         lines += [f"- measurements: {summary['n_measurements']}", f"- leader: {summary['leader']} "
-                  f"(decisive: {summary['decisive']}, evidence ratio {summary['evidence_ratio']})",
+                  f"(decisive: {summary['decisive']}, evidence ratio {_fmt(summary['evidence_ratio'])})",
                   f"- time: science {t['science_s']:.0f} s, moves {t['move_s']:.0f} s, total {t['total_s']:.0f} s",
                   "- phases: " + ", ".join(f"{p['phase']} [{p['start']}, {p['end']})" for p in summary["phases"]), "",
                   "| model | posterior | AIC | parameters |", "|---|---|---|---|"]
         for name, m in sorted(summary["models"].items(), key=lambda kv: -kv[1]["posterior"]):
             pars = ", ".join(f"{p} = {v['value']:.5g} ± {v['stderr']:.2g}" for p, v in m["params"].items() if v.get("free"))
             lines.append(f"| {name} | {m['posterior']:.4g} | {m['aic']:.2f} | {pars} |")
+    lines += audit_lines(recs)
     lines += ["", *[f"![{f}]({f})" for f in files], ""]
     (folder / "report.md").write_text("\n".join(lines))
     print(f"wrote {', '.join(files + ['report.md'])} in {folder}")
