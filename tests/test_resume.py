@@ -73,3 +73,29 @@ def test_resume_of_finished_run_measures_nothing(reference, tmp_path):
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert _measurements(out) == before
+
+
+def test_audited_run_with_refit_menu_resumes_exactly(tmp_path):
+    """An audited run whose menu re-scores rows by refitting the leader (bilayer, max_disagreement, free
+    parameters): killed inside its second audited batch and resumed, its measurements, menus and decisions
+    equal the uninterrupted run's."""
+    cfg = str(ROOT / "examples" / "bilayer.toml")
+    sets = ["--set", "run.budget=18", "--set", "audit.auditor=max_disagreement", "--set", "audit.menu.refit_rows=16"]
+
+    def cmd(out):
+        return [sys.executable, "-m", "tasai", "run", cfg, "--out", str(out), "-q", *sets]
+    ref = tmp_path / "ref"
+    r = subprocess.run(cmd(ref), env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = tmp_path / "run"
+    kill_when(cmd(out), _env(), lambda: (out / "log.jsonl").exists() and len(_measurements(out)) >= 10,
+              "measurement 10", poll=0.01)
+    assert 10 <= len(_measurements(out)) < 18
+    r = subprocess.run([sys.executable, "-m", "tasai", "resume", str(out), "-q"], env=_env(), capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert _measurements(out) == _measurements(ref)
+
+    def audits(folder):
+        return [r["data"] for r in read_records(folder) if r["kind"] == "audit"]
+    assert len(audits(ref)) == 3 and audits(out) == audits(ref)
