@@ -27,5 +27,7 @@ def test_resolution_memory_row_and_goal_bookkeeping(monkeypatch):
 
 
 @pytest.mark.slow
-def test_pilot_rss_row():
+def test_pilot_rss_row_is_the_child_s_own_peak():
+    parent = np.ones(50 * 2 ** 20)          # 400 MB alive in this (forking) process
     assert 50.0 < latency_memory._pilot_rss() < 300.0
+    assert parent[-1] == 1.0

@@ -6,8 +6,8 @@
   (N x M).
 * ``peak memory: Cooper-Nathans resolution, 10 000 points``: the allocation peak of the vectorised resolution
   matrices for a 100 x 100 grid of the pilot's window.
-* ``peak RSS: the pilot run``: the resident-set peak of a child process running ``tasai run`` (the main job:
-  90 measurements, four candidate models, embedded bus), interpreter and libraries included.
+* ``peak RSS: the pilot run``: the resident-set peak (VmHWM) of a child process running ``tasai run`` (the main
+  job: 90 measurements, four candidate models, embedded bus), interpreter and libraries included.
 
 Each row: ``{"component", "ms": None, "peak_mb", "goal_mb"}``.  The goals are regression budgets set with
 the first measurement on this 2-core machine (74 MB, 9 MB and 163 MB then), about 1.5-2x above it.
@@ -60,10 +60,13 @@ def _resolution():
     return _traced(lambda: tas.resolution(hkl, E.ravel()))
 
 
-_CHILD = ("import resource, sys\n"
+# VmHWM (the resident high-water mark of this program's memory map) rather than getrusage's ru_maxrss, which
+# on Linux also remembers the forked parent's size from before exec
+_CHILD = ("import sys\n"
           "from tasai.cli import main\n"
           "rc = main(['run', '-q', '--out', sys.argv[1]])\n"
-          "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+          "hwm = [ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM:')]\n"
+          "print(hwm[0] if hwm else -1)\n"
           "sys.exit(rc)\n")
 
 
@@ -74,7 +77,10 @@ def _pilot_rss() -> float:
                            env=env, timeout=600)
         if r.returncode != 0:
             raise RuntimeError(f"pilot run failed: {r.stderr[-2000:]}")
-        return int(r.stdout.strip().splitlines()[-1]) / 1024.0   # ru_maxrss is in KiB on Linux
+        kib = int(r.stdout.strip().splitlines()[-1])
+        if kib < 0:
+            raise RuntimeError("peak RSS: /proc/self/status has no VmHWM on this system")
+        return kib / 1024.0
 
 
 def rows() -> list[dict]:
