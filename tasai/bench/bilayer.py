@@ -63,7 +63,7 @@ class Protocol(BaseModel):
     md_mode_rule: str = Field(default="physics", description="the max_disagreement row's mode: physics | hybrid_router")
     optic_e_min: float = Field(default=6.0, description="optic hit: E >= this ...")
     optic_tol: float = Field(default=0.35, gt=0, description="... and |E - omega_op(H)| <= this (meV)")
-    bound: bool = Field(default=True, description="state the one-probe evidence bound (one_probe_bound, ~4 s)")
+    bound: bool = Field(default=True, description="state the one-probe evidence bound (one_probe_bound, ~2 s)")
     config: str | None = Field(default=None, description="experiment TOML (default examples/bilayer.toml)")
     llm_members: list[dict] = Field(default_factory=list)
     overrides: list[str] = Field(default_factory=list)
@@ -90,8 +90,9 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
     Two numbers per competitor c.  *Frozen*: c fixed at the truth's values of its free parameters (the shared
     acoustic branch: J_par, and the amplitude / background of [observation]); a probe at x carries
     G(x) = (I_true - I_c)^2 / (2 sigma^2) nats, sigma from the noise model at the true intensity.  *Refit*: the
-    seeds and the probe measured without noise, c refitted by the run's inference engine to them (the true
-    model fits them exactly), gain = the rise of c's chi2 / 2; evaluated on up to ``max_probes`` candidates
+    seeds and the probe measured without noise, c refitted by the run's inference engine to them (its fit to the
+    seeds, then :meth:`~tasai.inference.InferenceEngine.added_point_chi2` - the refit the menu's ``refit_rows``
+    uses), gain = the rise of c's chi2 minus the true model's, / 2; evaluated on up to ``max_probes`` candidates
     spread over those with frozen G >= half its maximum.  The log-likelihood ratio of a probe is ~ N(G, 2G),
     which gives the chance that one probe suffices.  None when a free parameter has no truth counterpart."""
     from ..inference import InferenceEngine, build_candidates
@@ -127,7 +128,6 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
         seed_data.append(seeds.H[i], seeds.hkl[i], seeds.E[i], Is[i], ss[i], cfg.run.count_time, "seed")
     engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}), np.random.default_rng(0))
     st0 = engine.update(seed_data, seeds.sigma_e)
-    warm = engine.state_dict()
     out = {}
     for m in models:
         if m.name == true_model:
@@ -137,18 +137,9 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
         j = int(np.argmax(G))
         pool = np.flatnonzero(G >= 0.5 * G[j])
         pool = pool[np.linspace(0, len(pool) - 1, min(max_probes, len(pool))).astype(int)]
-        refit = np.zeros(len(pool))
-        for r, k in enumerate(pool):
-            d = Dataset.empty()
-            for i in range(len(seeds.E)):
-                d.append(seed_data.H[i], seed_data.hkl[i], seed_data.E[i], seed_data.I[i], seed_data.sigma[i],
-                         cfg.run.count_time, "seed")
-            d.append(cand.H[k], cand.hkl[k], cand.E[k], It[k], st[k], cfg.run.count_time, "probe")
-            e = InferenceEngine(models, engine.cfg, np.random.default_rng(0))
-            e.load_state_dict(warm)
-            s1 = e.update(d, np.r_[seeds.sigma_e, cand.sigma_e[k]], batch_boundary=False)
-            refit[r] = 0.5 * ((s1.fits[m.name].chi2 - st0.fits[m.name].chi2)
-                              - (s1.fits[true_model].chi2 - st0.fits[true_model].chi2))
+        rise = {n: engine.added_point_chi2(n, seed_data, seeds.sigma_e, cand.hkl[pool], cand.E[pool], It[pool],
+                                           st[pool], cand.sigma_e[pool]) for n in (m.name, true_model)}
+        refit = 0.5 * (rise[m.name] - rise[true_model])
         rj = int(np.argmax(refit))
         need = math.log(ratio) + math.log(m.prior / tm.prior)
         refit_seed = 0.5 * (st0.fits[m.name].chi2 - st0.fits[true_model].chi2)
