@@ -19,11 +19,14 @@ def test_resolution_memory_row_and_goal_bookkeeping(monkeypatch):
     mb = latency_memory._resolution()
     assert 0.5 < mb < 20.0                     # 10 000 4x4 matrices and their temporaries
     monkeypatch.setattr(latency_memory, "rows", lambda: [
-        {"component": "a", "ms": None, "peak_mb": 10.0, "goal_mb": 20.0},
-        {"component": "b", "ms": None, "peak_mb": 30.0, "goal_mb": 20.0}])
+        {"component": "a", "peak_mb": 10.0, "goal_mb": 20.0},
+        {"component": "b", "peak_mb": 30.0, "goal_mb": 20.0}])
     out = latency.run(latency.Protocol(components=["latency_memory"]), [0], lambda m: None)
     assert [r["meets_goal"] for r in out.runs] == [True, False]
     assert "peak_mb" in out.metrics and "goal_mb" in out.metrics
+    from tasai.bench import format_table, summarise
+    text = format_table("latency", out, summarise(out), {})
+    assert "peak_mb=10" in text and "ms=" not in text          # a row shows only the metrics it has
 
 
 @pytest.mark.slow

@@ -143,7 +143,10 @@ def format_table(name: str, out: BenchOutput, summary: dict[str, Any], paper: di
             lines.append(f"  {pol:<26} {s['skipped']}")
             continue
         cells = []
+        rows = [r for r in out.runs if r.get("policy") == pol]
         for m in out.metrics:
+            if rows and not any(m in r for r in rows):
+                continue                     # a metric this row does not have (e.g. ms of a memory row)
             v = s.get(m, {})
             if v.get("median") is None:
                 cell = f"{m}=n/a"

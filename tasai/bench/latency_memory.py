@@ -9,7 +9,7 @@
 * ``peak RSS: the pilot run``: the resident-set peak (VmHWM) of a child process running ``tasai run`` (the main
   job: 90 measurements, four candidate models, embedded bus), interpreter and libraries included.
 
-Each row: ``{"component", "ms": None, "peak_mb", "goal_mb"}``.  The goals are regression budgets set with
+Each row: ``{"component", "peak_mb", "goal_mb"}``.  The goals are regression budgets set with
 the first measurement on this 2-core machine (74 MB, 9 MB and 163 MB then), about 1.5-2x above it.
 """
 from __future__ import annotations
@@ -85,12 +85,12 @@ def _pilot_rss() -> float:
 
 def rows() -> list[dict]:
     return [
-        {"component": "peak memory: enhanced Log-GP, N=300 over 10 201 candidates", "ms": None,
-         "peak_mb": _loggp(), "goal_mb": 120.0},
-        {"component": "peak memory: Cooper-Nathans resolution, 10 000 points", "ms": None,
-         "peak_mb": _resolution(), "goal_mb": 20.0},
-        {"component": "peak RSS: the pilot run (tasai run, 90 measurements)", "ms": None,
-         "peak_mb": _pilot_rss(), "goal_mb": 300.0},
+        {"component": "peak memory: enhanced Log-GP, N=300 over 10 201 candidates", "peak_mb": _loggp(),
+         "goal_mb": 120.0},
+        {"component": "peak memory: Cooper-Nathans resolution, 10 000 points", "peak_mb": _resolution(),
+         "goal_mb": 20.0},
+        {"component": "peak RSS: the pilot run (tasai run, 90 measurements)", "peak_mb": _pilot_rss(),
+         "goal_mb": 300.0},
     ]
 
 
