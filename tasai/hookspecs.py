@@ -134,6 +134,12 @@ def tasai_auditors() -> Iterable[AuditorSpec]:
     ``factory(**options)`` returns a :class:`tasai.policy.Auditor`.  Auditors are selected in the config
     (``[audit] auditor = "NAME"``); committees are configured in ``[audit.committee]``.
 
+    ``decide(request)`` gets a :class:`tasai.models.AuditRequest` (loop state only, never the truth) whose
+    ``menu.items`` are the vetted probes; each row's ``G`` maps competitor -> falsification value in nats
+    (the expected log-likelihood ratio if that competitor is right: the linear formula, or for a leader with
+    free parameters the refit-aware value - see :mod:`tasai.menu`).  It returns an
+    :class:`tasai.models.AuditDecision`; ids not on the menu are dropped and recorded as a fallback.
+
     :return: An iterable of :class:`tasai.types.AuditorSpec`.
 
     **Example:**
