@@ -47,5 +47,6 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             if r.get("peak_mb") is not None and r.get("goal_mb") is not None:
                 r["meets_goal"] = bool(r["peak_mb"] <= r["goal_mb"])
             runs.append(r)
-    return BenchOutput(runs=runs, noise_model="n/a (timing and memory only)", metrics=["ms", "p90", "p99", "goal_ms", "peak_mb", "goal_mb"],
+    return BenchOutput(runs=runs, noise_model="n/a (timing and memory only)",
+                       metrics=["ms", "p90", "p99", "goal_ms", "peak_mb", "goal_mb"],
                        skipped=skipped, notes=notes, success_key="meets_goal")

@@ -19,8 +19,9 @@ batch is), ``time_to_decisive`` at ratio 20, ``wrong_leader_dwell``; ``success``
 Why top-two still uses the pocket by N = 8: its first batch takes the two best M4-vs-M2 ridge rows (G = 0.75
 each with sigma = 1.5), which in expectation take M2 from 0.405 to 0.14, below M3 (0.17).  The second batch's
 runner-up is then M3, and the same rule probes the pocket; the bench states the exact probability of that
-switch for each run's first batch (:func:`runner_up_switch`, 0.62 for the protocol's points).  Both rules measure the same four points in the
-opposite order, so their expected P(M4) at N = 8 is the same (0.83); the blindness lasts one batch.
+switch for each run's first batch (:func:`runner_up_switch`, 0.62 for the protocol's points).  Both rules
+measure the same four points in the opposite order, so their expected P(M4) at N = 8 is the same (0.83); the
+blindness lasts one batch.
 """
 from __future__ import annotations
 
