@@ -131,6 +131,9 @@ def test_trap_top_two_is_blind_in_the_first_audited_batch():
     assert out.skipped["llm"].startswith("skipped")
     assert rows["max_disagreement_all"]["pocket_first_batch"] is True
     assert rows["max_disagreement"]["pocket_first_batch"] is False
+    # the structural blindness: top-two never probes the pocket while M2 is its runner-up
+    assert rows["max_disagreement"]["pocket_with_M2_runner_up"] is False
+    assert rows["max_disagreement_all"]["pocket_with_M2_runner_up"] is True
     assert rows["max_disagreement_all"]["final_p_M3"] < 1e-6          # the pocket falsifies M3
     # why the top-two rule still reaches the pocket by N = 8: its ridge batch demotes M2 below M3, so the
     # runner-up of the second audited batch is M3 and that batch probes the pocket

@@ -12,7 +12,8 @@ Every row runs the real loop (4 seeds + 2 batches of 2 = 8 measurements) and dif
 
 Metrics: ``final_p_true`` = P(M4) at N = 8, ``pocket_probe_used`` (a measurement with |h - 0.30| <= 0.08 and
 |E - 0.75| <= 0.08), ``pocket_first_batch`` (the first audited batch already probes the pocket: the
-structural top-two blindness shows here), ``pocket_batch`` (the first audited batch, 1-based, with a pocket
+structural top-two blindness shows here), ``pocket_with_M2_runner_up`` (a pocket probe in a batch planned
+while M2 was the runner-up: never for top-two, by construction of its menu), ``pocket_batch`` (the first audited batch, 1-based, with a pocket
 probe), ``p_true_after_first_batch`` and ``p_M2/p_M3_after_first_batch`` (who the runner-up of the second
 batch is), ``time_to_decisive`` at ratio 20, ``wrong_leader_dwell``; ``success`` = decisive for M4 at the end.
 
@@ -111,6 +112,14 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         hit = [k + 1 for k, h in enumerate(audited)
                if h["points"] and np.any(in_pocket([p["H"] for p in h["points"]], [p["E"] for p in h["points"]]))]
         m["pocket_batch"] = hit[0] if hit else None
+        # the structural blindness: a pocket probe in a batch planned while M2 was the runner-up
+        blind_hit = False
+        for prev, h in zip(history, history[1:]):
+            ranked = sorted(prev.get("posterior", {}).items(), key=lambda kv: -kv[1])
+            if len(ranked) > 1 and ranked[1][0] == "M2" and h["points"] and np.any(
+                    in_pocket([p["H"] for p in h["points"]], [p["E"] for p in h["points"]])):
+                blind_hit = True
+        m["pocket_with_M2_runner_up"] = blind_hit
         post = history[-1]["posterior"] if history else {}
         for name in ("M2", "M3"):
             m[f"final_p_{name}"] = float(post.get(name, 0.0))
@@ -146,7 +155,8 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                      f"pocket) {min(ps):.2f}-{max(ps):.2f} over the seeds' batches (exact: fixed hypotheses, "
                      f"Gaussian noise)")
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
-                       metrics=["final_p_true", "pocket_probe_used", "pocket_first_batch", "pocket_batch",
+                       metrics=["final_p_true", "pocket_probe_used", "pocket_first_batch", "pocket_with_M2_runner_up",
+                                "pocket_batch",
                                 "p_true_after_first_batch", "p_M2_after_first_batch", "p_M3_after_first_batch",
                                 "final_p_M2", "final_p_M3", "time_to_decisive", "wrong_leader_dwell"],
                        skipped=skipped, notes=notes, extra={"traces": traces, "runner_up_switch": switch})
