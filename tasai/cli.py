@@ -51,10 +51,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         rc = args.func(args)
+        sys.stdout.flush()          # inside the handlers below: a closed pipe is reported here, not at exit
     except UsageError as exc:
         print(f"tasai: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("tasai: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (e.g. `tasai plugins | head`): no traceback, and none at interpreter exit
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     return int(rc or 0)

@@ -223,8 +223,30 @@ class Registry:
                 row["models"] = list(getattr(e.spec, "models", ()))
             if e.kind == "provider":
                 row["key_env_var"] = getattr(e.spec, "key_env_var", None)
+            opts = options_summary(getattr(e.spec, "options", None))
+            if opts is not None:
+                row["options"] = opts
             out.append(row)
         return out
+
+
+def options_summary(model) -> dict[str, dict[str, Any]] | None:
+    """{option: {"default", "description"}} of a plugin's pydantic options model (None without one); a
+    required option has default None and ``"required": True``."""
+    fields = getattr(model, "model_fields", None)
+    if not fields:
+        return None if fields is None else {}
+    from pydantic_core import to_jsonable_python
+
+    def default(f):
+        if f.is_required():
+            return None
+        try:
+            return to_jsonable_python(f.get_default(call_default_factory=True))
+        except Exception:
+            return None
+    return {n: {"default": default(f), "description": f.description or "",
+                **({"required": True} if f.is_required() else {})} for n, f in fields.items()}
 
 
 def call_factory(factory: Callable, *args, **maybe) -> Any:

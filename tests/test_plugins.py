@@ -262,6 +262,25 @@ def test_cli_plugins_json_lists_builtins_by_kind():
         assert set(row) >= {"name", "kind", "distribution", "version", "summary"}
 
 
+def test_plugins_list_their_options_with_defaults_and_descriptions():
+    from pydantic import BaseModel, Field
+
+    from tasai.plugins import options_summary
+    rows = {r["name"]: r for r in json.loads(_cli("plugins", "--kind", "auditor", "--json").stdout)}
+    md = rows["max_disagreement"]["options"]
+    assert md["mode_rule"]["default"] == "physics" and "hybrid router" in md["mode_rule"]["description"]
+    assert md["router"]["default"]["entropy_min"] == 0.2
+    text = _cli("plugins", "--kind", "auditor").stdout
+    assert "      margin_min = 0.35   # loggp_active when p1 - p2 < this" in text
+
+    class Opt(BaseModel):
+        need: float = Field(description="no default")
+        k: int = 3
+    assert options_summary(Opt) == {"need": {"default": None, "description": "no default", "required": True},
+                                    "k": {"default": 3, "description": ""}}
+    assert options_summary(None) is None
+
+
 def test_cli_plugins_shows_third_party_distribution():
     r = _cli("plugins", "--kind", "backend", "--json", env_extra={"PYTHONPATH": str(DATA)})
     assert r.returncode == 0, r.stderr
@@ -280,3 +299,13 @@ def test_third_party_plugin_selectable_in_a_config(tmp_path):
     recs = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     pols = {rec["data"]["provenance"]["policy"] for rec in recs if rec["kind"] == "measurement"}
     assert pols == {"centre_first"}
+
+
+def test_cli_output_into_a_closed_pipe_is_quiet():
+    """`tasai plugins --kind refinement | head -1`: the reader leaves early; no traceback, exit 141."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    p = subprocess.Popen([sys.executable, "-m", "tasai", "plugins", "--kind", "refinement"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, env=env)
+    p.stdout.close()                     # the reader is gone before the first write (like `head -0`)
+    err = p.stderr.read().decode()
+    assert p.wait(60) == 141 and "Traceback" not in err and "Exception ignored" not in err, err

@@ -26,4 +26,8 @@ def run(args) -> int:
         print(f"{k} ({len(sel)})")
         for r in sel:
             print(f"  {r['name']:<24} {r['distribution']} {r['version']:<8} {r['summary']}")
+            if args.kind:   # one kind asked for: its plugins' options too
+                for o, d in (r.get("options") or {}).items():
+                    dflt = "required" if d.get("required") else json.dumps(d["default"])
+                    print(f"      {o} = {dflt}" + (f"   # {d['description']}" if d["description"] else ""))
     return 0
