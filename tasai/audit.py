@@ -335,6 +335,14 @@ def time_to_decisive(history: Sequence[Mapping[str, Any]], truth: str, ratio: fl
     return None
 
 
+def decisive_first_batch(history: Sequence[Mapping[str, Any]], truth: str, ratio: float = 100.0) -> bool:
+    """Decisive for the truth at the end of the first batch after the seed (the least the protocol allows,
+    or earlier); a per-run yes/no, so the summary's k/n shows every run, where a median would hide one."""
+    first = next(iter(_decision_batches(history)), None)
+    t = time_to_decisive(history, truth, ratio)
+    return first is not None and t is not None and t <= int(first["n_measurements"])
+
+
 def wrong_leader_dwell(history: Sequence[Mapping[str, Any]], truth: str) -> int:
     """Sum of batch sizes of the (non-seed) batches whose post-batch leader is not the truth."""
     return int(sum(int(h["batch_size"]) for h in _decision_batches(history) if _leader(h) != truth))
@@ -393,6 +401,7 @@ def audit_metrics(history: Sequence[Mapping[str, Any]], truth: str, ratio: float
     """The common audit-benchmark metrics of one run."""
     return {
         "time_to_decisive": time_to_decisive(history, truth, ratio),
+        "decisive_first_batch": decisive_first_batch(history, truth, ratio),
         "wrong_leader_dwell": wrong_leader_dwell(history, truth),
         "falsification_fraction": falsification_fraction(history),
         "success": success(history, truth, ratio),

@@ -59,8 +59,12 @@ def test_falsification_fraction_region_hits_coverage_success():
     assert audit.success(HIST, "B", 100) and not audit.success(HIST, "A", 100)
     assert not audit.success(HIST[:4], "B", 100)
     m = audit.audit_metrics(HIST, "B")
-    assert m == {"time_to_decisive": 24, "wrong_leader_dwell": 10, "falsification_fraction": 0.5,
-                 "success": True, "final_p_true": 0.999, "n_measurements": 24}
+    assert m == {"time_to_decisive": 24, "decisive_first_batch": False, "wrong_leader_dwell": 10,
+                 "falsification_fraction": 0.5, "success": True, "final_p_true": 0.999, "n_measurements": 24}
+    # decisive at the first batch end after the seed: only when that batch already was
+    fast = [HIST[0], batch(9, {"A": 0.001, "B": 0.999}, [pt(15.0, "audit", True)] * 5)]
+    assert audit.decisive_first_batch(fast, "B") and not audit.decisive_first_batch(fast, "A")
+    assert not audit.decisive_first_batch(HIST[:1], "B")
 
 
 def test_leader_and_ratio_fall_back_to_the_posterior():

@@ -1,4 +1,4 @@
-"""The latency bench's memory rows: the allocation peak sees numpy arrays, and the rows run."""
+"""The latency bench's memory rows, and how bench tables show their rows (only their metrics, yes/no as k/n)."""
 import numpy as np
 import pytest
 
@@ -34,3 +34,13 @@ def test_pilot_rss_row_is_the_child_s_own_peak():
     parent = np.ones(50 * 2 ** 20)          # 400 MB alive in this (forking) process
     assert 50.0 < latency_memory._pilot_rss() < 300.0
     assert parent[-1] == 1.0
+
+
+def test_yes_no_metrics_are_counted_not_medianed():
+    """A median of [1, 1, 1, 0, 1] reads 1 and hides the run that failed; a yes/no metric shows k/n."""
+    from tasai.bench import BenchOutput, format_table, summarise
+    out = BenchOutput(runs=[{"policy": "p", "seed": s, "ok": s != 3, "t": 8 + 5 * (s == 3)} for s in range(5)],
+                      noise_model="n/a", metrics=["ok", "t"])
+    summ = summarise(out)
+    assert summ["p"]["ok"]["count"] == "4/5" and "count" not in summ["p"]["t"]
+    assert "ok=4/5" in format_table("x", out, summ, {})

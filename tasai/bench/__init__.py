@@ -106,6 +106,9 @@ def summarise(out: BenchOutput) -> dict[str, Any]:
             if vals:
                 q1, med, q3 = np.percentile(vals, [25, 50, 75])
                 s[m] = {"median": float(med), "q1": float(q1), "q3": float(q3), "n": len(vals)}
+                flags = [r.get(m) for r in rows if isinstance(r.get(m), bool)]
+                if flags and len(flags) == len(vals):     # a yes/no metric: say how many, not a median
+                    s[m]["count"] = f"{sum(flags)}/{len(flags)}"
             else:
                 s[m] = {"median": None, "q1": None, "q3": None, "n": 0}
         if out.success_key:
@@ -150,6 +153,8 @@ def format_table(name: str, out: BenchOutput, summary: dict[str, Any], paper: di
             v = s.get(m, {})
             if v.get("median") is None:
                 cell = f"{m}=n/a"
+            elif v.get("count"):
+                cell = f"{m}={v['count']}"
             else:
                 cell = f"{m}={_fmt(v['median'])} [{_fmt(v['q1'])}-{_fmt(v['q3'])}]"
             pv = (paper.get(pol) or {}).get(m)

@@ -203,7 +203,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             f"{b['refit_probe_E']:.2f} meV) {b['refit_probe_nats']:.2f} nats, P = "
             f"{b['refit_p_one_probe_enough']:.2f} (batch 1 decisive at {len(cfg0.seeds) + 1} needs that)")
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
-                       metrics=["time_to_decisive", "wrong_leader_dwell", "falsification_fraction",
+                       metrics=["time_to_decisive", "decisive_first_batch", "wrong_leader_dwell", "falsification_fraction",
                                 "optic_hit_fraction", "loggp_fraction", "final_p_true"],
                        skipped=skipped, notes=notes, extra={"traces": traces, "one_probe_bound": bound})
 

@@ -216,7 +216,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "simulated noise uses the true intensity as I_ref; the planner's sigma uses the leader's prediction",
     ]
     return BenchOutput(runs=rows, noise_model=describe(cfg.instrument.noise),
-                       metrics=["time_to_decisive", "wrong_leader_dwell", "falsification_fraction", "final_p_true",
+                       metrics=["time_to_decisive", "decisive_first_batch", "wrong_leader_dwell", "falsification_fraction", "final_p_true",
                                 "n_measurements"],
                        skipped=skipped, notes=notes, extra={"traces": traces})
 
