@@ -105,3 +105,17 @@ class ObservationModel:
                 up[n], dn[n] = b, a
                 out[:, j] = p["amplitude"] * (self.spectrum(up, hkl, E, sigma_e) - self.spectrum(dn, hkl, E, sigma_e)) / (b - a)
         return out
+
+
+def truth_observation(cfg, registry=None) -> ObservationModel:
+    """The observation model of a config's hidden truth (``[instrument.truth]``: its backend and model, the
+    run's ``[observation]`` with the truth's own overrides) - what the simulated instrument counts."""
+    t = cfg.instrument.truth
+    if t is None:
+        from .errors import ConfigError
+        raise ConfigError("instrument.truth", "this config has no hidden truth ([instrument.truth] table)")
+    if registry is None:
+        from .plugins import default_registry
+        registry = default_registry()
+    return ObservationModel(registry.create("backend", t.backend, t.model, **t.backend_options),
+                            cfg.observation_for(t.observation))

@@ -232,13 +232,11 @@ def _bilayer_after_seeds():
     from tasai.bench.ghost_optic import load_example
     from tasai.config import load_config
     from tasai.inference import InferenceEngine, build_candidates
-    from tasai.observation import ObservationModel
-    from tasai.plugins import default_registry
+    from tasai.observation import truth_observation
     from tasai.window import grid_candidates
     cfg, _ = load_config(data=load_example("bilayer", None))
     t = cfg.instrument.truth
-    truth = ObservationModel(default_registry().create("backend", t.backend, t.model, **t.backend_options),
-                             cfg.observation)
+    truth = truth_observation(cfg)
     cut = Cut.from_config(cfg.window)
     seeds = make_candidates(cut, np.array([s[0] for s in cfg.seeds]), np.array([s[1] for s in cfg.seeds]), None)
     I = truth.intensity(dict(t.params), seeds.hkl, seeds.E, seeds.sigma_e)

@@ -99,8 +99,8 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
     from ..noise import predict_sigma
     from ..policy import Dataset
     from ..window import Cut, grid_candidates, make_candidates
-    shared = {**cfg.instrument.truth.params, "amplitude": cfg.observation.amplitude,
-              "background": cfg.observation.background}
+    obs_t = cfg.observation_for(cfg.instrument.truth.observation)
+    shared = {**cfg.instrument.truth.params, "amplitude": obs_t.amplitude, "background": obs_t.background}
     models = build_candidates(cfg)
     by = {m.name: m for m in models}
     if true_model not in by or not cfg.seeds or any(k not in shared for m in models for k in m.free):

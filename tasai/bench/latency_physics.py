@@ -51,7 +51,7 @@ def _row(component, fn, repeats, goal, paper, **extra):
 def rows(peer: bool = False) -> list[dict]:
     """The timing rows; ``peer=True`` adds rescalculator's CN on the same points (informational, no goal)."""
     from ..config import builtin_config, validate_config
-    from ..observation import ObservationModel
+    from ..observation import truth_observation
     from ..plugins import default_registry
     from ..tas import TASModel
 
@@ -75,8 +75,8 @@ def rows(peer: bool = False) -> list[dict]:
             out.append({"component": comp, "ms": None, "p90": None, "goal_ms": goal, "paper_ms": paper,
                         "skipped": skip})
     else:
-        fwd = reg.create("backend", truth.backend, truth.model, **truth.backend_options)
-        obs = ObservationModel(fwd, cfg.observation_for(truth.observation))
+        obs = truth_observation(cfg, reg)
+        fwd = obs.model
         params = obs.full_params(truth.params)
         sig = tas.sigma_e(hkl, E)
         phys = {k: params[k] for k in fwd.param_names}

@@ -69,12 +69,10 @@ def runner_up_switch(cfg, points, leader: str = TRUE_MODEL, a: str = "M2", b: st
     no planner sees it."""
     from ..inference import build_candidates
     from ..noise import predict_sigma
-    from ..observation import ObservationModel
-    from ..plugins import default_registry
+    from ..observation import truth_observation
     from ..window import Cut, make_candidates
     t = cfg.instrument.truth
-    truth = ObservationModel(default_registry().create("backend", t.backend, t.model, **t.backend_options),
-                             cfg.observation)
+    truth = truth_observation(cfg)
     models = {m.name: m for m in build_candidates(cfg)}
     c = make_candidates(Cut.from_config(cfg.window), np.asarray([p[0] for p in points], float),
                         np.asarray([p[1] for p in points], float), None)

@@ -83,7 +83,7 @@ def audit_lines(recs: list[dict]) -> list[str]:
 
 def _truth_map(raw: dict, summary: dict | None):
     from ..config import validate_config
-    from ..observation import ObservationModel
+    from ..observation import truth_observation
     from ..plugins import default_registry
     from ..window import Cut
     cfg = validate_config(raw)
@@ -101,8 +101,7 @@ def _truth_map(raw: dict, summary: dict | None):
     label = "truth"
     if cfg.instrument.truth is not None:
         t = cfg.instrument.truth
-        obs = ObservationModel(reg.create("backend", t.backend, t.model, **t.backend_options), cfg.observation_for(t.observation))
-        I = obs.intensity(dict(t.params), hkl, EE.ravel(), sig)
+        I = truth_observation(cfg, reg).intensity(dict(t.params), hkl, EE.ravel(), sig)
     elif summary and summary.get("leader"):
         from ..inference import build_candidates
         cm = {c.name: c for c in build_candidates(cfg, reg)}[summary["leader"]]
