@@ -209,6 +209,28 @@ def test_bilayer_one_probe_bound():
     assert 0 < b["refit_probe_nats"] < 0.7 * b["probe_nats"] and b["refit_p_one_probe_enough"] < 0.1
 
 
+@pytest.mark.timeout(120)
+def test_bilayer_batch_ceiling_tool():
+    """tools/bilayer_batch_ceiling.py (the first-batch ceiling quoted in docs/audit.md): its exact profile
+    refit agrees with the inference engine's multi-start fit on the same design, a whole batch designed with
+    the truth is decisive far more often than the protocol's two injections plus refinement fill, and the
+    latter stays well short of 'every run'."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "tools" / "bilayer_batch_ceiling.py"), "--draws", "200"],
+                         capture_output=True, text=True, timeout=110, check=True,
+                         env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}).stdout
+    r = json.loads(out.split("JSON ", 1)[1])
+    assert r["engine_chi2"] <= r["profile_chi2"] + 1e-6            # the grid profile can only be above the optimum
+    assert r["profile_chi2"] - r["engine_chi2"] < 0.01 * r["profile_chi2"]
+    assert r["greedy5"]["mean_ln_ratio"] > 2 * r["need"] and r["greedy5"]["p_decisive"] > 0.85
+    assert r["pair_fill"]["p_decisive"] < min(0.85, r["greedy5"]["p_decisive"] - 0.1)
+
+
 def test_trap_runner_up_switch_probability_matches_monte_carlo():
     """The trap bench's diagnostic against sampling the noise, with the ridge/pocket written out from the
     notes (section 3.5) rather than taken from the backend."""
