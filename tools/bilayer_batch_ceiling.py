@@ -38,8 +38,9 @@ def main() -> None:
     cfg, _ = load_config(data=load_example("bilayer", None), overrides=[])
     models = {m.name: m for m in build_candidates(cfg)}
     A, B = models["M_A"], models["M_B"]
-    truth = {**cfg.instrument.truth.params, "amplitude": cfg.observation.amplitude}
-    bkg = cfg.observation.background
+    obs_t = cfg.observation_for(cfg.instrument.truth.observation)   # [observation] with the truth's overrides
+    truth = {**cfg.instrument.truth.params, "amplitude": obs_t.amplitude}
+    bkg = obs_t.background
     cut = Cut.from_config(cfg.window)
     cand = grid_candidates(cut, cfg.window.n_h, cfg.window.n_e, None)
     seeds = make_candidates(cut, np.array([s[0] for s in cfg.seeds]), np.array([s[1] for s in cfg.seeds]), None)
