@@ -35,7 +35,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
 from ..errors import UsageError
-from .ghost_optic import load_example, plot_traces, policy_setup, region_flagged, run_rows, ttd_over_successes
+from .ghost_optic import (LLM_METRICS, llm_notes, load_example, plot_traces, policy_setup, region_flagged, run_rows,
+                          ttd_over_successes)
 
 NAME = "bilayer"
 TRUE_MODEL = "M_B"
@@ -202,9 +203,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             f"{b['refit_seed_nats']:.2f} + best of {b['refit_probes']} probes ({b['refit_probe_H']:.3f}, "
             f"{b['refit_probe_E']:.2f} meV) {b['refit_probe_nats']:.2f} nats, P = "
             f"{b['refit_p_one_probe_enough']:.2f} (batch 1 decisive at {len(cfg0.seeds) + 1} needs that)")
+    notes += llm_notes(rows)
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
                        metrics=["time_to_decisive", "decisive_first_batch", "wrong_leader_dwell", "falsification_fraction",
-                                "optic_hit_fraction", "loggp_fraction", "final_p_true"],
+                                "optic_hit_fraction", "loggp_fraction", "final_p_true", *LLM_METRICS],
                        skipped=skipped, notes=notes, extra={"traces": traces, "one_probe_bound": bound})
 
 

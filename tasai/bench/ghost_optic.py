@@ -74,6 +74,34 @@ def llm_skip_reason(members: list[dict[str, Any]]) -> str | None:
     return None
 
 
+def llm_stats(events: list[dict[str, Any]]) -> dict[str, Any]:
+    """What an LLM row's committee did, from the run's events: the members that answered (``provider:model``,
+    as the providers report them), the calls, the fraction of replies that passed the contract, the audited
+    batches and how many of them fell back to the deterministic rule."""
+    calls = [e["data"] for e in events if e.get("type") == "llm_call"]
+    audits = [e["data"] for e in events if e.get("type") == "audit"]
+    members = sorted({f"{c.get('provider')}:{c.get('model')}" for c in calls})
+    return {"llm_members": ", ".join(members) or "none answered", "llm_calls": len(calls),
+            "llm_valid_fraction": (sum(bool(c.get("valid")) for c in calls) / len(calls)) if calls else 0.0,
+            "llm_batches": len(audits), "llm_fallback_batches": sum(bool(a.get("fallback")) for a in audits)}
+
+
+LLM_METRICS = ["llm_valid_fraction", "llm_fallback_batches"]
+
+
+def llm_notes(rows: list[dict[str, Any]]) -> list[str]:
+    """One note per LLM row set, stating the providers and models that ran and how often the rule stood in."""
+    llm = [r for r in rows if "llm_members" in r]
+    if not llm:
+        return []
+    members = sorted({m for r in llm for m in r["llm_members"].split(", ")})
+    calls = sum(r["llm_calls"] for r in llm)
+    valid = sum(r["llm_valid_fraction"] * r["llm_calls"] for r in llm)
+    fb, nb = sum(r["llm_fallback_batches"] for r in llm), sum(r["llm_batches"] for r in llm)
+    return [f"llm: providers/models {', '.join(members)}; {calls} calls, {valid / calls if calls else 0:.0%} valid "
+            f"replies; {fb} of {nb} audited batches fell back to the deterministic rule"]
+
+
 def policy_setup(bench: str, protocol, raw: dict[str, Any], auditors: dict[str, str]
                  ) -> tuple[list[str], dict[str, list[str]], dict[str, str]]:
     """The overrides every row shares, the per-policy auditor overrides, and the skipped rows (an LLM row
@@ -113,6 +141,8 @@ def run_rows(raw: dict[str, Any], policy_overrides: dict[str, list[str]], seeds,
             wall = time.perf_counter() - t0
             m = metrics_fn(res.history, cfg)
             row = {"policy": pol, "seed": seed, **m, "wall_s": wall}
+            if cfg.audit.auditor == "llm_committee":
+                row.update(llm_stats(res.events))
             rows.append(row)
             traces.setdefault(pol, {})[str(seed)] = [
                 {"n": h["n_measurements"], "leader": h["leader"], "posterior": h["posterior"], "mode": h["mode"],
@@ -215,9 +245,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "successful runs (Supplementary S5 convention)",
         "simulated noise uses the true intensity as I_ref; the planner's sigma uses the leader's prediction",
     ]
+    notes += llm_notes(rows)
     return BenchOutput(runs=rows, noise_model=describe(cfg.instrument.noise),
                        metrics=["time_to_decisive", "decisive_first_batch", "wrong_leader_dwell", "falsification_fraction", "final_p_true",
-                                "n_measurements"],
+                                "n_measurements", *LLM_METRICS],
                        skipped=skipped, notes=notes, extra={"traces": traces})
 
 

@@ -3,7 +3,10 @@
 Variants (rows): ``non-llm`` (the built-in pilot config), ``symmetry-seeded`` (the same plus three
 high-symmetry seed points H = 0.5, 1.0, 1.5 at the energy the M4 candidate predicts *at its prior
 means* - never the truth), ``equal-priors`` (S5.4: all model priors 0.25; the posterior is also reported
-at 40, 60 and 90 measurements) and ``llm`` (needs a configured committee; otherwise "skipped").
+at 40, 60 and 90 measurements) and ``llm`` (the same loop with the LLM committee auditing every batch after
+discovery: ``--set 'llm_members=[{provider="anthropic"}, ...]'``; without members the row says "skipped").
+LLM rows state the providers and models that answered, the share of valid replies and the batches that fell
+back to the deterministic rule (:func:`tasai.bench.ghost_optic.llm_stats`).
 Every run uses candidates started from their priors.
 """
 from __future__ import annotations
@@ -12,9 +15,12 @@ import math
 import time
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
+from ..errors import UsageError
 
 NAME = "pilot"
 TRUE_MODEL = "M4"
@@ -29,11 +35,17 @@ PAPER = {
 }
 
 
+VARIANTS = ("non-llm", "symmetry-seeded", "equal-priors", "llm")
+
+
 class Protocol(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    variants: list[str] = ["non-llm", "symmetry-seeded", "equal-priors", "llm"]
-    budget: int = 90
-    batch_size: int = 5
+    variants: list[str] = list(VARIANTS)
+    budget: int = Field(default=90, ge=1)
+    batch_size: int = Field(default=5, ge=1)
+    llm_members: list[dict[str, Any]] = Field(
+        default_factory=list, description="audit.committee.members of the llm variant (none: the row is skipped)")
+    llm_scenario: str = Field(default="afm_gap", description="prompt hint of the llm variant's committee")
     overrides: list[str] = []
 
 
@@ -44,6 +56,10 @@ def _config(variant: str, seed: int, protocol: Protocol):
           *protocol.overrides]
     if variant == "equal-priors":
         ov += [f"models.{m}.prior=0.25" for m in ("M1", "M2", "M3", "M4")]
+    if variant == "llm":   # the same loop with the committee auditing every batch (S5.4)
+        raw.setdefault("audit", {})["auditor"] = "llm_committee"
+        raw["audit"]["scenario"] = protocol.llm_scenario
+        raw["audit"].setdefault("committee", {})["members"] = protocol.llm_members
     cfg, raw = load_config(data=raw, overrides=ov)
     if variant == "symmetry-seeded":
         m4 = next(m for m in cfg.models if m.name == TRUE_MODEL)
@@ -61,10 +77,14 @@ def _config(variant: str, seed: int, protocol: Protocol):
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     from ..controller import run_experiment
+    from .ghost_optic import LLM_METRICS, llm_notes, llm_skip_reason, llm_stats
     runs, skipped, notes = [], {}, []
+    bad = [v for v in protocol.variants if v not in VARIANTS]
+    if bad:
+        raise UsageError(f"bench.pilot.variants: unknown variant(s) {bad}; choose from {list(VARIANTS)}")
     for variant in protocol.variants:
-        if variant == "llm":
-            skipped[variant] = "skipped: no provider configured (set audit.committee.members in the config)"
+        if variant == "llm" and llm_skip_reason(protocol.llm_members):
+            skipped[variant] = llm_skip_reason(protocol.llm_members)
             continue
         for seed in seeds:
             cfg = _config(variant, seed, protocol)
@@ -87,6 +107,8 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                 else:
                     ok = False
             row["success"] = bool(ok and (m.get("posterior") or 0) > 0.999)
+            if variant == "llm":
+                row.update(llm_stats(res.events))
             for n in (40, 60, 90):
                 h = [e for e in res.history if e["n_measurements"] <= n and e["posterior"]]
                 if h:
@@ -96,8 +118,9 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             progress(f"pilot {variant} seed {seed}: leader {s['leader']} P(M4)={row['posterior']} "
                      f"J1={row['J1']} J2={row['J2']} D={row['D']} ({wall:.0f} s)")
     notes.append("success = leader M4 with posterior > 0.999 and J1, J2, D within 3 sigma and 3 % of the truth")
+    notes += llm_notes(runs)
     return BenchOutput(runs=runs, noise_model="Poisson (counts = I*60 s) with a 3 % systematic floor in quadrature, "
                                               "sigma >= 1e-4",
                        metrics=["n_measurements", "posterior", "J1", "J1_stderr", "J2", "J2_stderr", "D", "D_stderr",
-                                "p_true_at_40", "p_true_at_60", "p_true_at_90", "wall_s"],
+                                "p_true_at_40", "p_true_at_60", "p_true_at_90", "wall_s", *LLM_METRICS],
                        skipped=skipped, notes=notes)

@@ -32,7 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
-from .ghost_optic import load_example, plot_traces, policy_setup, run_rows
+from .ghost_optic import LLM_METRICS, llm_notes, load_example, plot_traces, policy_setup, run_rows
 
 NAME = "trap"
 TRUE_MODEL = "M4"
@@ -152,11 +152,12 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                      f"M3 then ranks above M2 (so the second batch's runner-up is M3 and the rule probes the "
                      f"pocket) {min(ps):.2f}-{max(ps):.2f} over the seeds' batches (exact: fixed hypotheses, "
                      f"Gaussian noise)")
+    notes += llm_notes(rows)
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
                        metrics=["final_p_true", "pocket_probe_used", "pocket_first_batch", "pocket_with_M2_runner_up",
                                 "pocket_batch",
                                 "p_true_after_first_batch", "p_M2_after_first_batch", "p_M3_after_first_batch",
-                                "final_p_M2", "final_p_M3", "time_to_decisive", "wrong_leader_dwell"],
+                                "final_p_M2", "final_p_M3", "time_to_decisive", "wrong_leader_dwell", *LLM_METRICS],
                        skipped=skipped, notes=notes, extra={"traces": traces, "runner_up_switch": switch})
 
 
