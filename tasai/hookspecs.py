@@ -158,8 +158,10 @@ def tasai_auditors() -> Iterable[AuditorSpec]:
 def tasai_llm_providers() -> Iterable[LLMProviderSpec]:
     """Register LLM providers used by the LLM committee auditor.
 
-    ``factory(**options)`` returns a :class:`tasai.providers.Provider`.  ``key_env_var`` names the
-    environment variable that holds the API key (``None`` for keyless providers).
+    ``factory(**options)`` returns a :class:`tasai.providers.Provider` (implement ``_complete``; override
+    ``check()`` to say, without calling out, why the provider cannot be called - a missing key or binary -
+    so a benchmark skips its LLM row with that reason).  ``key_env_var`` names the environment variable
+    that holds the API key (``None`` for keyless providers).
 
     :return: An iterable of :class:`tasai.types.LLMProviderSpec`.
 

@@ -88,6 +88,12 @@ class Provider(ABC):
     def _complete(self, prompt: str, *, system: str | None, timeout: float) -> tuple[str, dict[str, Any]]:
         """Return ``(text, usage)``; raise :class:`ProviderError` on any failure."""
 
+    def check(self) -> str | None:
+        """Why this provider cannot be called now (e.g. no API key, no executable), found without calling
+        out; None when nothing is known to stop it.  Benchmarks use it to skip an LLM row with the reason
+        instead of running every batch on the fallback."""
+        return None
+
     def close(self) -> None:  # pragma: no cover - default no-op
         pass
 
@@ -158,4 +164,30 @@ def get_key(spec: Any, explicit: str | None = None, keys_file: str | Path | None
     how = f"set the {env_var} environment variable or add it" if env_var else "add it"
     raise ProviderError("missing_key", f"No key found for provider '{name}' - {how} to the keys file "
                         f"({str(path)!r}) under the alias '{alias or name}'", provider=name)
+
+
+def build_members(committee, registry=None) -> tuple[list[Provider], list[str]]:
+    """Create the member providers of ``committee`` (an ``[audit.committee]``
+    :class:`tasai.config.CommitteeConfig`) through the plugin registry; their labels are the provider names.
+    A bad member option is a :class:`~tasai.errors.ConfigError` naming ``audit.committee.members[i]``."""
+    if registry is None:
+        from .plugins import default_registry
+        registry = default_registry()
+    members, labels = [], []
+    for i, m in enumerate(committee.members):
+        spec = registry.get("provider", m.provider)
+        fields = set(spec.options.model_fields) if spec.options is not None else set()
+        opts = dict(m.options)
+        if m.model is not None:
+            opts["model"] = m.model
+        if "timeout" in fields:
+            opts.setdefault("timeout", committee.timeout)
+        if "keys_file" in fields and committee.keys_file:
+            opts.setdefault("keys_file", committee.keys_file)
+        try:
+            members.append(registry.create("provider", m.provider, **opts))
+        except ConfigError as exc:
+            raise ConfigError(f"audit.committee.members[{i}]", str(exc), getattr(exc, "value", None)) from None
+        labels.append(m.provider)
+    return members, labels
 

@@ -81,3 +81,29 @@ def test_llm_rows_are_skipped_without_members():
     from tasai.bench import pilot
     out = pilot.run(pilot.Protocol(variants=["llm"]), [0], lambda s: None)
     assert out.runs == [] and out.skipped["llm"].startswith("skipped: no provider configured")
+
+
+def test_llm_row_with_an_uncallable_member_is_skipped_with_the_reason(monkeypatch, tmp_path):
+    """A member without its API key, or a CLI that is not installed, skips the row and says what to set -
+    instead of running every batch on the deterministic fallback under the name 'llm'."""
+    from tasai.bench import ghost_optic, pilot
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    monkeypatch.setenv("ANTHROPIC_API_KEY", "sk-ant-test")
+    monkeypatch.setenv("TASAI_KEYS_FILE", str(tmp_path / "absent.json"))
+    members = [{"provider": "anthropic", "model": "m"}, {"provider": "openai", "model": "m"},
+               {"provider": "claude_cli", "options": {"executable": "no-such-claude-binary"}}]
+    out = ghost_optic.run(ghost_optic.Protocol(policies=["llm"], llm_members=members), [0], lambda s: None)
+    why = out.skipped["llm"]
+    assert out.runs == [] and why.startswith("skipped: ")
+    assert "member 1 (openai)" in why and "OPENAI_API_KEY" in why and "member 0" not in why
+    assert "member 2 (claude_cli)" in why and "no-such-claude-binary" in why
+    out = pilot.run(pilot.Protocol(variants=["llm"], llm_members=members[1:2]), [0], lambda s: None)
+    assert out.runs == [] and "OPENAI_API_KEY" in out.skipped["llm"]
+
+
+def test_llm_members_are_validated_like_a_config():
+    from tasai.bench import ghost_optic
+    from tasai.errors import ConfigError
+    with pytest.raises(ConfigError, match=r"audit.committee.members\[0\].modle"):
+        ghost_optic.run(ghost_optic.Protocol(policies=["llm"], llm_members=[{"provider": "openai", "modle": "x"}]),
+                        [0], lambda s: None)

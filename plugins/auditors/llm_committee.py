@@ -65,7 +65,7 @@ from tasai.config import CommitteeConfig
 from tasai.errors import ConfigError
 from tasai.models import AuditDecision, AuditRequest
 from tasai.policy import Auditor
-from tasai.providers import Provider, ProviderError
+from tasai.providers import Provider, ProviderError, build_members
 
 AUDITOR_NAME = "llm_committee"
 MAX_REASON = 500
@@ -491,30 +491,6 @@ class LLMCommittee(Auditor):
 
 
 # -------------------------------------------------------------------------------------------- factory
-
-
-def build_members(committee: CommitteeConfig, registry=None) -> tuple[list[Provider], list[str]]:
-    """Create the member providers of ``committee`` through the plugin registry."""
-    if registry is None:
-        from tasai.plugins import default_registry
-        registry = default_registry()
-    members, labels = [], []
-    for i, m in enumerate(committee.members):
-        spec = registry.get("provider", m.provider)
-        fields = set(spec.options.model_fields) if spec.options is not None else set()
-        opts = dict(m.options)
-        if m.model is not None:
-            opts["model"] = m.model
-        if "timeout" in fields:
-            opts.setdefault("timeout", committee.timeout)
-        if "keys_file" in fields and committee.keys_file:
-            opts.setdefault("keys_file", committee.keys_file)
-        try:
-            members.append(registry.create("provider", m.provider, **opts))
-        except ConfigError as exc:
-            raise ConfigError(f"audit.committee.members[{i}]", str(exc), getattr(exc, "value", None)) from None
-        labels.append(m.provider)
-    return members, labels
 
 
 def make_llm_committee(committee: CommitteeConfig | dict | None = None, *, log=None, registry=None,

@@ -71,6 +71,13 @@ class CLIProvider(Provider):
                                 f"the provider option executable)", provider=self.name)
         return [path, *self.base_args, *self.extra_args, *self.model_args(self._model_flag), *self.tail_args]
 
+    def check(self) -> str | None:
+        try:
+            self.argv()
+        except ProviderError as exc:
+            return str(exc)
+        return None
+
     def _complete(self, prompt, *, system, timeout):
         argv = self.argv()
         text_in = f"{system}\n\n{prompt}" if system else prompt

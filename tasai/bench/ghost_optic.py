@@ -68,10 +68,22 @@ def load_example(name: str, path: str | None):
     return read_toml(p)
 
 
-def llm_skip_reason(members: list[dict[str, Any]]) -> str | None:
-    if not members:
+def llm_skip_reason(committee=None) -> str | None:
+    """Why an LLM row cannot run as configured (``committee``: the validated ``[audit.committee]``): no
+    members, or a member that reports it cannot be called (:meth:`tasai.providers.Provider.check`: a missing
+    API key names the variable to set, a missing CLI its executable) - a row whose every batch fell back to
+    the deterministic rule would be that rule under another name.  None when the row can run."""
+    if committee is None or not committee.members:
         return "skipped: no provider configured (pass --set 'llm_members=[{provider=\"anthropic\"}, ...]')"
-    return None
+    from ..providers import build_members
+    providers, labels = build_members(committee)
+    try:
+        problems = [f"member {i} ({lab}): {why}" for i, (p, lab) in enumerate(zip(providers, labels))
+                    if (why := p.check())]
+    finally:
+        for p in providers:
+            p.close()
+    return ("skipped: " + "; ".join(problems)) if problems else None
 
 
 def llm_stats(events: list[dict[str, Any]]) -> dict[str, Any]:
@@ -116,11 +128,15 @@ def policy_setup(bench: str, protocol, raw: dict[str, Any], auditors: dict[str, 
             raise UsageError(f"bench.{bench}.policies: unknown policy {pol!r}; choose from {list(auditors)}")
         pov[pol] = [f"audit.auditor={auditors[pol]}"]
         if pol == "llm":
-            why = llm_skip_reason(protocol.llm_members)
+            if protocol.llm_members:   # validated like any config (errors name the member and key, exit 2)
+                from ..config import load_config
+                raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
+                cfg, _ = load_config(data=raw, overrides=[*common, *pov[pol]])
+                why = llm_skip_reason(cfg.audit.committee)
+            else:
+                why = llm_skip_reason(None)
             if why:
                 skipped[pol] = why
-            else:
-                raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
     return common, pov, skipped
 
 

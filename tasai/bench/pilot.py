@@ -83,9 +83,12 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     if bad:
         raise UsageError(f"bench.pilot.variants: unknown variant(s) {bad}; choose from {list(VARIANTS)}")
     for variant in protocol.variants:
-        if variant == "llm" and llm_skip_reason(protocol.llm_members):
-            skipped[variant] = llm_skip_reason(protocol.llm_members)
-            continue
+        if variant == "llm":
+            why = llm_skip_reason(_config(variant, seeds[0], protocol).audit.committee if protocol.llm_members
+                                  and seeds else None)
+            if why:
+                skipped[variant] = why
+                continue
         for seed in seeds:
             cfg = _config(variant, seed, protocol)
             truth = cfg.instrument.truth.params

@@ -191,6 +191,16 @@ def test_missing_key_message_says_what_to_set(registry, srv, clean_env):
     assert srv.requests == []  # nothing was sent
 
 
+def test_check_reports_a_missing_key_without_calling_out(registry, srv, clean_env, monkeypatch):
+    p = make(registry, "anthropic", srv)
+    why = p.check()
+    assert why and "missing_key" in why and "ANTHROPIC_API_KEY" in why
+    monkeypatch.setenv("ANTHROPIC_API_KEY", "sk-ant-test")
+    assert p.check() is None
+    assert make(registry, "openai_compatible", srv).check() is None      # on-site endpoints need no key
+    assert srv.requests == []
+
+
 def test_key_lookup_order(tmp_path, clean_env):
     spec = LLMProviderSpec(name="anthropic", factory=lambda **k: None, summary="x", key_env_var="ANTHROPIC_API_KEY",
                            needs_key="anthropic")
@@ -261,6 +271,7 @@ def cli_log(tmp_path):
 ])
 def test_cli_invocation_prompt_on_stdin(registry, tmp_path, name, model, expect):
     p = cli(registry, name, tmp_path, reply='{"mode": "physics"}\n', expect=expect, model=model, timeout=10)
+    assert p.check() is None                                 # the (fake) CLI is on PATH
     r = p.complete("PROMPT-PACKET\nwith lines", system="SYSTEM-TEXT")
     assert r.text == '{"mode": "physics"}' and r.provider == name
     (rec,) = cli_log(tmp_path)
@@ -296,6 +307,7 @@ def test_cli_missing_executable(registry, tmp_path):
         p.complete("hello")
     assert ei.value.kind == "unavailable"
     p = registry.create("provider", "codex_cli", env={"PATH": str(tmp_path)})
+    assert "not found on PATH" in p.check()                 # check() says so without running anything
     with pytest.raises(ProviderError, match="not found on PATH"):
         p.complete("hello")
 
