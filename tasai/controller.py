@@ -412,6 +412,11 @@ class Controller:
         bs = cfg.run.batch_size
         self._event("run_resumed" if self.replay else "run_started",
                     {"run_id": self.run_id, "seed": cfg.run.seed, "budget": cfg.run.budget})
+        check = getattr(self.auditor, "check", None)
+        for problem in (check() if callable(check) else []):
+            msg = f"auditor {cfg.audit.auditor}: {problem}"
+            self._event("warning", {"event": "auditor_unavailable", "detail": msg})
+            self.progress(f"warning: {msg}")
         try:
             # 1. seeds
             if cfg.seeds:

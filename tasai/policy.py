@@ -134,5 +134,10 @@ class Auditor(ABC):
     def decide(self, request: AuditRequest) -> AuditDecision:
         """Choose the next mode and up to ``request.max_inject`` menu ids.  Never invent a point."""
 
+    def check(self) -> list[str]:
+        """Problems known before the run that will make decisions fall back (e.g. an LLM member without
+        its key); the controller reports each as a ``warning`` event when the run starts.  Never blocks."""
+        return []
+
     def close(self) -> None:
         pass

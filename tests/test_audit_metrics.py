@@ -123,7 +123,8 @@ def test_examples_validate_and_llm_rows_skip():
     assert p.batch_size == 1 and p.budget == 30
     with pytest.raises(Exception, match="batch_size"):
         make_protocol(ghost_optic, ["batch_size=0"])
-    assert ghost_optic.llm_skip_reason([]).startswith("skipped: no provider configured")
+    assert ghost_optic.llm_skip_reason(None).startswith("skipped: no provider configured")
+    assert ghost_optic.llm_skip_reason(cfg.audit.committee).startswith("skipped: no provider configured")
 
 
 @pytest.mark.timeout(120)

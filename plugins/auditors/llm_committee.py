@@ -407,6 +407,12 @@ class LLMCommittee(Auditor):
         finally:
             pool.shutdown(wait=False, cancel_futures=True)
 
+    def check(self) -> list[str]:
+        """Members that cannot be called as configured (:meth:`tasai.providers.Provider.check`); their
+        calls will fail and be recorded, and a batch whose decider is among them falls back to the rule."""
+        return [f"member {i} ({lab}): {why} - its calls will fail and fall back"
+                for i, (p, lab) in enumerate(zip(self.members, self.labels)) if (why := p.check())]
+
     def _emit(self, request: AuditRequest, rec: CallRecord, **extra: Any) -> None:
         if self.log is None:
             return

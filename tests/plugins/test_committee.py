@@ -306,9 +306,37 @@ def test_missing_key_falls_back(registry, trio, keys):
     com = sdk_committee(registry, trio, log=log.append)
     trio[1].enqueue(Reply(ok()))
     trio[2].enqueue(Reply(ok()))
+    (problem,) = com.check()          # known before any call: the run warns at its start
+    assert problem.startswith("member 0 (anthropic)") and "ANTHROPIC_API_KEY" in problem
     d = com.decide(request(batch=0))  # anthropic decides but has no key
     assert d.fallback and "missing_key" in d.fallback_reason and "ANTHROPIC_API_KEY" in log[-1]["problem"]
     assert trio[0].requests == []
+
+
+def test_run_warns_at_start_about_an_uncallable_member(trio, keys, tmp_path):
+    """A real run with a committee member that has no key: a warning event names the variable before the
+    first batch, and every decision still comes from the committee or its recorded fallback."""
+    from tasai.config import load_config
+    from tasai.controller import run_experiment
+    keys.delenv("OPENAI_API_KEY")
+    for s in trio:
+        s.reset(lambda api, body: Reply(ok(ids=[])))
+    members = [{"provider": n, "model": m, "options": {"base_url": trio[i].url + ("/v1" if n == "openai" else ""),
+                                                        "max_retries": 0}} for n, m, i in MEMBERS_OPTS]
+    root = Path(__file__).resolve().parents[2]
+    cfg, _ = load_config(root / "examples" / "ghost_optic.toml", overrides=[
+        "audit.auditor=llm_committee", "run.budget=14"])
+    cfg = cfg.model_copy(update={"audit": cfg.audit.model_copy(update={
+        "committee": CommitteeConfig.model_validate({"members": members, "timeout": 5.0})})})
+    res = run_experiment(cfg, out=tmp_path / "run")
+    warns = [e for e in res.events if e["type"] == "warning" and e["data"].get("event") == "auditor_unavailable"]
+    assert len(warns) == 1 and "member 1 (openai)" in warns[0]["data"]["detail"]
+    assert "OPENAI_API_KEY" in warns[0]["data"]["detail"] and warns[0]["seq"] == 0
+    assert trio[1].requests == []                       # the keyless member never sent anything
+    audits = [e["data"] for e in res.events if e["type"] == "audit"]
+    assert audits and all(a["auditor"] == "llm_committee" for a in audits)
+    # batch 1's decider is member 1 (openai): that batch falls back, recorded
+    assert any(a["fallback"] for a in audits)
 
 
 def test_injectable_fallback_is_sanitised(registry, trio, keys):
