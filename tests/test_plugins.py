@@ -301,6 +301,23 @@ def test_third_party_plugin_selectable_in_a_config(tmp_path):
     assert pols == {"centre_first"}
 
 
+def test_third_party_provider_joins_a_committee_configured_in_the_toml(tmp_path):
+    """A provider from an installed third-party distribution (its entry point only) sits on an LLM committee
+    named in the config; the committee's decisions are its replies, not fallbacks."""
+    out = tmp_path / "run"
+    members = '[{provider="site_rules"}, {provider="site_rules", model="rules-v2"}, {provider="site_rules"}]'
+    r = _cli("run", str(ROOT / "examples" / "ghost_optic.toml"), "--out", str(out), "-q", "--set",
+             "audit.auditor=llm_committee", "--set", f"audit.committee.members={members}", "--set", "run.budget=14",
+             env_extra={"PYTHONPATH": str(DATA)})
+    assert r.returncode == 0, r.stderr[-2000:]
+    recs = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    audits = [rec["data"]["decision"] for rec in recs if rec["kind"] == "audit"]
+    calls = [rec["data"]["data"] for rec in recs if rec["kind"] == "event" and rec["data"]["type"] == "llm_call"]
+    assert audits and not any(a["fallback"] for a in audits)
+    assert {a["provider"] for a in audits} == {"site_rules"} and audits[0]["inject_ids"] == ["D00"]
+    assert {c["model"] for c in calls} == {"rules-v1", "rules-v2"} and all(c["valid"] for c in calls)
+
+
 def test_cli_output_into_a_closed_pipe_is_quiet():
     """`tasai plugins --kind refinement | head -1`: the reader leaves early; no traceback, exit 141."""
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")

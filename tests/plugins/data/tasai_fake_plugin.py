@@ -1,9 +1,13 @@
 """A third-party tasai plugin distribution used by the tests (installed via its own dist-info)."""
+import json
+import re
+
 import numpy as np
 
-from tasai import BackendSpec, DiscoveryPolicySpec, hookimpl
+from tasai import BackendSpec, DiscoveryPolicySpec, LLMProviderSpec, hookimpl
 from tasai.backend import ForwardModel, Modes
 from tasai.policy import DiscoveryPolicy, Proposal
+from tasai.providers import Provider
 
 
 class FlatBand(ForwardModel):
@@ -36,3 +40,23 @@ def tasai_forward_backends():
 @hookimpl
 def tasai_discovery_policies():
     yield DiscoveryPolicySpec(name="centre_first", factory=lambda **kw: Centre(), summary="Centre first (test plugin)")
+
+
+class SiteRules(Provider):
+    """A facility's own 'model' behind the committee's provider interface: it answers every prompt with
+    physics mode and the first menu row it was shown (menu rows read 'Dxx | family | ...')."""
+    name = "site_rules"
+
+    def __init__(self, model="rules-v1", timeout=120.0, **_):
+        super().__init__(model, timeout=timeout)
+
+    def _complete(self, prompt, *, system, timeout):
+        ids = re.findall(r"^(D\d{2}) \| ", prompt, flags=re.M)
+        return json.dumps({"mode": "physics", "inject_ids": ids[:1],
+                           "reason": f"{ids[0] if ids else 'nothing'} is the planner's top row"}), {}
+
+
+@hookimpl
+def tasai_llm_providers():
+    yield LLMProviderSpec(name="site_rules", factory=SiteRules, summary="On-site rule-based stand-in (test plugin)")
+
