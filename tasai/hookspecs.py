@@ -139,6 +139,8 @@ def tasai_auditors() -> Iterable[AuditorSpec]:
     (the expected log-likelihood ratio if that competitor is right: the linear formula, or for a leader with
     free parameters the refit-aware value - see :mod:`tasai.menu`).  It returns an
     :class:`tasai.models.AuditDecision`; ids not on the menu are dropped and recorded as a fallback.
+    ``check()`` (optional) lists problems known before the run that will make decisions fall back (the
+    committee: a member without its key); the run reports each as a ``warning`` event when it starts.
 
     :return: An iterable of :class:`tasai.types.AuditorSpec`.
 
