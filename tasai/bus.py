@@ -92,7 +92,7 @@ import jsonschema
 from .config import BusConfig
 from .errors import ConfigError, RequestRefused, TasaiError, ValidationError
 from .instrument import InstrumentDriver, InstrumentModel, Position
-from .models import AuditDecision, AuditRequest, Measurement, MeasurementRequest, Refusal, RunEvent
+from .models import AuditDecision, AuditReply, AuditRequest, Measurement, MeasurementRequest, Refusal, RunEvent
 from .policy import Auditor
 from .schemas import decode, decode_obj, encode, validate
 
@@ -982,10 +982,14 @@ class RemoteInstrument(InstrumentDriver):
 class AuditorServer:
     """Hosts an :class:`Auditor` (or committee) on ``P/R/auditor/decide``; both directions validated."""
 
-    def __init__(self, bus: Bus, auditor: Auditor):
+    def __init__(self, bus: Bus, auditor: Auditor, calls: list | None = None):
+        """``calls``: the list the auditor's call log appends to (the committee's ``log`` callback); what it
+        gathers during a decision is sent back with it (an ``audit-reply``) and the list is emptied."""
         self.bus = bus
         self.auditor = auditor
         self.decisions = 0
+        self.calls = calls
+        self._lock = threading.Lock()
         bus.serve(bus.keys.decide, self._on_decide, "auditor")
         bus.token("auditor")
 
@@ -995,9 +999,15 @@ class AuditorServer:
         if enc not in (None, "audit-request"):
             raise ValidationError(f"payload encoding names schema {enc!r}; expected audit-request")
         req: AuditRequest = decode("audit-request", text)
-        d = self.auditor.decide(req)
-        self.decisions += 1
-        return "audit-decision", encode("audit-decision", d)
+        with self._lock:                     # one decision at a time: its call records are its own
+            if self.calls is not None:
+                del self.calls[:]
+            d = self.auditor.decide(req)
+            self.decisions += 1
+            calls = list(self.calls[-64:]) if self.calls is not None else []
+            if self.calls is not None:
+                del self.calls[:]
+        return "audit-reply", encode("audit-reply", AuditReply(decision=d, calls=calls))
 
 
 def check_decision(d: AuditDecision, req: AuditRequest) -> str | None:
@@ -1020,8 +1030,9 @@ class RemoteAuditor(Auditor):
     remote one is dead, slow, errs or returns an invalid decision (``fallback=True``, with the reason)."""
 
     def __init__(self, bus: Bus, fallback: Auditor, *, timeout: float | None = None, grace: float = 2.0,
-                 owns_bus: bool = False):
+                 owns_bus: bool = False, log: Callable[[dict], None] | None = None):
         self.bus = bus
+        self.log = log
         self.fallback = fallback
         self.timeout = float(timeout if timeout is not None else bus.cfg.audit_timeout)
         self.grace = grace
@@ -1050,12 +1061,19 @@ class RemoteAuditor(Auditor):
             enc, reply = self.bus.query(self.bus.keys.decide, text, self.timeout, encoding=_enc("audit-request"))
         except BusError as exc:
             return self._fallback(request, str(exc))
-        if enc != "audit-decision":
+        if enc not in ("audit-reply", "audit-decision"):
             return self._fallback(request, f"reply has schema {enc!r}")
         try:
-            d: AuditDecision = decode("audit-decision", reply)
+            if enc == "audit-reply":
+                r: AuditReply = decode("audit-reply", reply)
+                d, calls = r.decision, r.calls
+            else:                            # a host that sends the bare decision
+                d, calls = decode("audit-decision", reply), []
         except ValidationError as exc:
             return self._fallback(request, f"invalid decision: {exc}")
+        if self.log is not None:
+            for c in calls:                  # the host's LLM calls, into the planner's run log
+                self.log(c)
         why = check_decision(d, request)
         if why:
             return self._fallback(request, f"invalid decision: {why}")
@@ -1179,15 +1197,17 @@ def connect_instrument(cfg: BusConfig, run_id: str, model: InstrumentModel | Non
         raise
 
 
-def connect_auditor(cfg: BusConfig, run_id: str, fallback: Auditor, *, bus: Bus | None = None) -> RemoteAuditor:
-    """Connect to the auditor host of ``run_id`` (reusing ``bus`` if given); falls back to ``fallback``."""
+def connect_auditor(cfg: BusConfig, run_id: str, fallback: Auditor, *, bus: Bus | None = None,
+                    log: Callable[[dict], None] | None = None) -> RemoteAuditor:
+    """Connect to the auditor host of ``run_id`` (reusing ``bus`` if given); falls back to ``fallback``.
+    ``log`` receives the LLM call records the host sends back with each decision."""
     if bus is None:
         if not cfg.connect and not cfg.listen:
             raise ConfigError("bus.connect", "a remote auditor needs bus.connect or bus.listen")
         b = Bus(cfg, run_id, listen=[] if cfg.connect else None)
         try:
-            return RemoteAuditor(b, fallback, owns_bus=True)
+            return RemoteAuditor(b, fallback, owns_bus=True, log=log)
         except BaseException:
             b.close()
             raise
-    return RemoteAuditor(bus, fallback)
+    return RemoteAuditor(bus, fallback, log=log)

@@ -177,7 +177,8 @@ class Controller:
                 from .bus import connect_auditor
                 fallback = self.auditor if cfg.audit.auditor != "llm_committee" else \
                     self._build_auditor(cfg.audit.committee.fallback_rule)
-                self.auditor = connect_auditor(cfg.bus, self.run_id, fallback, bus=self.instrument.bus)
+                self.auditor = connect_auditor(cfg.bus, self.run_id, fallback, bus=self.instrument.bus,
+                                               log=self._llm_log)
 
     # ------------------------------------------------------------------ helpers
     @property

@@ -160,6 +160,14 @@ class RunEvent(_Msg):
     data: dict[str, Any] = Field(default_factory=dict)
 
 
+class AuditReply(_Msg):
+    """An auditor host's answer: the decision, and the LLM call records made while reaching it (prompt,
+    reply, provider, model, latency, problem - the committee's ``llm_call`` data), which the planner writes
+    to its run log as ``llm_call`` events, as an embedded committee's would be."""
+    decision: AuditDecision
+    calls: list[dict[str, Any]] = Field(default_factory=list, max_length=64)
+
+
 MESSAGE_MODELS: dict[str, type[BaseModel]] = {
     "measurement-request": MeasurementRequest,
     "measurement": Measurement,
@@ -167,5 +175,6 @@ MESSAGE_MODELS: dict[str, type[BaseModel]] = {
     "candidate-menu": CandidateMenu,
     "audit-request": AuditRequest,
     "audit-decision": AuditDecision,
+    "audit-reply": AuditReply,
     "run-event": RunEvent,
 }

@@ -451,6 +451,33 @@ def test_remote_auditor_round_trip_and_fallbacks(unix_endpoint):
         assert d.fallback and "not alive" in d.fallback_reason and d.inject_ids == []
 
 
+def test_remote_auditor_brings_back_the_hosts_llm_call_records(unix_endpoint):
+    """What the host's auditor logged while deciding (an LLM committee's prompts, replies, latencies)
+    travels back with the decision and reaches the planner's log callback - once, with that decision."""
+    from tasai.bus import AuditorServer, Bus, RemoteAuditor
+    calls: list[dict] = []
+
+    class Logging(FixedAuditor):
+        def decide(self, request):
+            calls.append({"role": "proposer", "provider": "openai", "model": "m", "prompt": "P" * 3000,
+                          "reply": '{"mode": "physics"}', "latency_s": 0.25, "valid": True, "batch": request.batch})
+            calls.append({"role": "decider", "provider": "gemini", "model": "g", "valid": False,
+                          "problem": "timeout: no reply", "batch": request.batch})
+            return super().decide(request)
+
+    got: list[dict] = []
+    with Bus(BusConfig(), "r1", listen=[unix_endpoint]) as host, \
+            Bus(BusConfig(timeout=5.0), "r1", connect=[unix_endpoint]) as planner:
+        calls.append({"stale": "from before the request"})
+        AuditorServer(host, Logging(ids=("D02",)), calls=calls)
+        ra = RemoteAuditor(planner, FixedAuditor(ids=()), timeout=5.0, grace=2.0, log=got.append)
+        d1 = ra.decide(_audit_request())
+        d2 = ra.decide(_audit_request())
+    assert d1.inject_ids == d2.inject_ids == ["D02"] and not d1.fallback
+    assert [c["role"] for c in got] == ["proposer", "decider"] * 2 and got[0]["prompt"] == "P" * 3000
+    assert got[1]["problem"] == "timeout: no reply" and calls == []
+
+
 def test_remote_auditor_slow_falls_back(unix_endpoint):
     import threading
     from tasai.bus import AuditorServer, Bus, RemoteAuditor

@@ -401,6 +401,54 @@ def test_three_processes_full_pilot_matches_embedded(procs, tcp_endpoint, tmp_pa
 
 
 @pytest.mark.timeout(180)
+def test_llm_committee_on_the_auditor_host_with_its_keys(procs, tcp_endpoint, tmp_path, monkeypatch):
+    """The committee runs on the auditor host, the only process with the API keys, against loopback Anthropic,
+    OpenAI and Gemini servers; the planner's run log holds every decision and every LLM call record (prompt,
+    reply, provider, model, latency) the host made, as an embedded committee's log would."""
+    from llm_servers import LLMServer, Reply
+
+    def first_row(api, body):
+        ids = re.findall(r"(D\d{2}) \| ", json.dumps(body))
+        return Reply(json.dumps({"mode": "physics", "inject_ids": ids[:1], "reason": "the planner's top row"}))
+    keys = {"ANTHROPIC_API_KEY": "sk-ant-test", "OPENAI_API_KEY": "sk-oai-test", "GEMINI_API_KEY": "g-test"}
+    for k in (*keys, "GOOGLE_API_KEY"):
+        monkeypatch.delenv(k, raising=False)          # neither the planner nor the instrument host has a key
+    monkeypatch.setenv("TASAI_KEYS_FILE", str(tmp_path / "absent.json"))
+    servers = [LLMServer(first_row) for _ in range(3)]
+    try:
+        members = ", ".join(
+            f'{{provider="{n}", model="{n}-test", options={{base_url="{s.url}{"/v1" if n == "openai" else ""}", '
+            f'max_retries=0}}}}' for n, s in zip(("anthropic", "openai", "gemini"), servers))
+        overrides = [o for o in SHORT if not o.startswith("audit.auditor")] + [
+            'audit.auditor="llm_committee"', f"audit.committee.members=[{members}]", "audit.committee.timeout=10"]
+        sets = _sets(overrides)
+        inst = procs.start([PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", tcp_endpoint, *sets])
+        procs.read_ready(inst)
+        aud = procs.start([PY, "-m", "tasai", "auditor", "serve", str(PILOT), "--connect", tcp_endpoint, *sets],
+                          env=keys)
+        assert "auditor=llm_committee" in procs.read_ready(aud)
+        dist = _run_cli(["run", str(PILOT), "--out", str(tmp_path / "dist"), "-q", "--connect", tcp_endpoint, *sets],
+                        cwd=tmp_path)
+        assert dist.returncode == 0, dist.stderr[-3000:]
+        audits = _records(tmp_path / "dist", "audit")
+        events = _records(tmp_path / "dist", "event")
+        calls = [e["data"] for e in events if e["type"] == "llm_call"]
+        assert audits and not any(a["decision"]["fallback"] for a in audits)
+        assert {a["decision"]["provider"] for a in audits} <= {"anthropic", "openai", "gemini"}
+        assert len({a["decision"]["provider"] for a in audits}) >= 2          # the decider rotated
+        assert len(calls) == 3 * len(audits) and all(c["valid"] and c["latency_s"] > 0 for c in calls)
+        assert {c["model"] for c in calls} == {"anthropic-test", "openai-test", "gemini-test"}
+        assert all("CANDIDATE MENU" in c["prompt"] and c["reply"] for c in calls)
+        assert sum(len(s.requests) for s in servers) == len(calls)
+        # the planner needs no key of its own: no auditor warning (the remote auditor has nothing to report)
+        assert not [e for e in events if e["type"] == "warning" and e["data"].get("event") == "auditor_unavailable"]
+        _check_exactly_once(_records(tmp_path / "dist", "measurement"), SHORT_BUDGET)
+    finally:
+        for s in servers:
+            s.close()
+
+
+@pytest.mark.timeout(180)
 def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(procs, tcp_endpoint, tmp_path,
                                                                            embedded_run):
     from tasai.bus import Bus, Watcher

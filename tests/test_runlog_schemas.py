@@ -121,6 +121,10 @@ def _wire_samples(tmp_path):
                                    families=cfg.audit.menu.families, last_mode="physics", points_since_loggp=2,
                                    scenario="trap", n_recent=4)
     out["audit-request"].append(req.model_dump(mode="json"))
+    out["audit-reply"].append({"decision": out["audit-decision"][0], "calls": []})
+    out["audit-reply"].append({"decision": out["audit-decision"][-1], "calls": [
+        {"auditor": "llm_committee", "role": "decider", "provider": "openai", "model": "m", "prompt": "p",
+         "reply": "{}", "latency_s": 0.5, "valid": False, "problem": "schema: ..."}]})
     out["experiment-config"].append(json.loads((tmp_path / "run" / "config.json").read_text()))
     out["refusal"].append({"request_id": "r-1", "run_id": "r", "seq": 1, "reason": "unreachable",
                            "detail": "A4 = 130 deg > 120"})

@@ -49,7 +49,10 @@ def serve(args) -> int:
     cfg, buscfg, run_id = load(args, need_listen=False)
     shutdown = Shutdown(not args.no_stdin)
 
+    calls: list[dict] = []     # a decision's LLM call records: sent back with it to the planner's run log
+
     def log(data):
+        calls.append(data)
         try:
             print(json.dumps({"llm_call": redact(data)}, default=str)[:4000], file=sys.stderr, flush=True)
         except Exception:
@@ -61,7 +64,7 @@ def serve(args) -> int:
         print(f"tasai auditor: warning: {problem}", file=sys.stderr, flush=True)
     try:
         with Bus(buscfg, run_id) as bus:
-            server = AuditorServer(bus, auditor)
+            server = AuditorServer(bus, auditor, calls=calls)
             where = (f"listen={','.join(bus.listen)}" if bus.listen else "") + \
                     (f" connect={','.join(bus.connect)}" if bus.connect else "")
             print(f"READY auditor run={run_id} {where.strip()} auditor={cfg.audit.auditor}", flush=True)
