@@ -211,25 +211,23 @@ def test_bilayer_one_probe_bound():
 
 
 @pytest.mark.timeout(120)
-def test_bilayer_batch_ceiling_tool():
-    """tools/bilayer_batch_ceiling.py (the first-batch ceiling quoted in docs/audit.md): its exact profile
-    refit agrees with the inference engine's multi-start fit on the same design, a whole batch designed with
-    the truth is decisive far more often than the protocol's two injections plus refinement fill, and the
-    latter stays well short of 'every run'."""
-    import json
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-    root = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, str(root / "tools" / "bilayer_batch_ceiling.py"), "--draws", "200"],
-                         capture_output=True, text=True, timeout=110, check=True,
-                         env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}).stdout
-    r = json.loads(out.split("JSON ", 1)[1])
+def test_bilayer_first_batch_ceiling():
+    """The bench's first-batch ceiling (quoted in docs/audit.md): its exact profile refit agrees with the
+    inference engine's multi-start fit on the same design, a whole batch designed with the truth is decisive
+    far more often than the protocol's two injections plus refinement fill, and the latter stays well short
+    of 'every run'."""
+    from tasai.bench import bilayer, ghost_optic
+    from tasai.config import load_config
+    cfg, _ = load_config(data=ghost_optic.load_example("bilayer", None))
+    r = bilayer.first_batch_ceiling(cfg, draws=200)
     assert r["engine_chi2"] <= r["profile_chi2"] + 1e-6            # the grid profile can only be above the optimum
     assert r["profile_chi2"] - r["engine_chi2"] < 0.01 * r["profile_chi2"]
     assert r["greedy5"]["mean_ln_ratio"] > 2 * r["need"] and r["greedy5"]["p_decisive"] > 0.85
     assert r["pair_fill"]["p_decisive"] < min(0.85, r["greedy5"]["p_decisive"] - 0.1)
+    assert len(r["pair_fill"]["points"]) == len(r["greedy5"]["points"]) == cfg.run.batch_size
+    cfg1, _ = load_config(data=ghost_optic.load_example("bilayer", None), overrides=[
+        "models.M_A.params.D={min = 0.0, max = 1.0}"])
+    assert bilayer.first_batch_ceiling(cfg1, draws=10) is None      # not the two-parameter pair it is exact for
 
 
 def test_trap_runner_up_switch_probability_matches_monte_carlo():

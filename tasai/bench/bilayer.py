@@ -65,6 +65,8 @@ class Protocol(BaseModel):
     optic_e_min: float = Field(default=6.0, description="optic hit: E >= this ...")
     optic_tol: float = Field(default=0.35, gt=0, description="... and |E - omega_op(H)| <= this (meV)")
     bound: bool = Field(default=True, description="state the one-probe evidence bound (one_probe_bound, ~2 s)")
+    ceiling_draws: int = Field(default=400, ge=0, description="noise draws of the first-batch ceiling "
+                               "(first_batch_ceiling, ~6 s); 0 = do not compute it")
     config: str | None = Field(default=None, description="experiment TOML (default examples/bilayer.toml)")
     llm_members: list[dict] = Field(default_factory=list)
     overrides: list[str] = Field(default_factory=list)
@@ -154,6 +156,144 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
     return out
 
 
+def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws: int = 400,
+                        seed: int = 1) -> dict | None:
+    """How often can *any* first batch after the seeds be decisive?  A diagnostic that uses the truth.
+
+    Both candidates have one nonlinear free parameter (J_par) and a linear one (the amplitude), so their
+    global refit to any set of points is exact on a J_par grid with the amplitude in closed form (checked
+    against the inference engine's multi-start fit: ``profile_chi2`` vs ``engine_chi2``).  Two designs,
+    each measured ``draws`` times with the benchmark's noise (seeds included) and both models refitted:
+
+    * ``pair_fill`` - the protocol's action space: the best pair of probes found (all pairs of the 250 best
+      single probes) given a refinement fill of batch_size - max_inject points, the leader's D-optimal
+      (J_par, amplitude) points after the seeds (the zone-boundary flanks where the physics mode measures);
+    * ``greedy5`` - all points of the batch injected, each maximising the leader's refitted chi2 given the
+      points before it (the truth's noise-free intensities).
+
+    ``p_decisive`` is the fraction of draws with ln(evidence ratio) >= ln(decisive ratio) + ln(prior odds).
+    None when the candidates are not this two-parameter pair."""
+    from ..inference import InferenceEngine, build_candidates
+    from ..noise import predict_sigma
+    from ..policy import Dataset
+    from ..window import Cut, grid_candidates, make_candidates
+    models = {m.name: m for m in build_candidates(cfg)}
+    if set(models) != {leader, true_model} or any(sorted(m.free) != ["J_par", "amplitude"] for m in models.values()):
+        return None
+    A, B = models[leader], models[true_model]
+    obs_t = cfg.observation_for(cfg.instrument.truth.observation)   # [observation] with the truth's overrides
+    truth = {**cfg.instrument.truth.params, "amplitude": obs_t.amplitude}
+    bkg = obs_t.background
+    if any(abs(m.fixed.get("background", bkg) - bkg) > 1e-12 for m in (A, B)) or "J_par" not in truth:
+        return None       # the closed-form amplitude needs the candidates' background to be the truth's
+    cut = Cut.from_config(cfg.window)
+    cand = grid_candidates(cut, cfg.window.n_h, cfg.window.n_e, None)
+    seeds = make_candidates(cut, np.array([s[0] for s in cfg.seeds]), np.array([s[1] for s in cfg.seeds]), None)
+
+    def I(m, J, amp, c):
+        return np.asarray(m.obs.intensity({**m.fixed, "J_par": J, "amplitude": amp}, c.hkl, c.E, c.sigma_e), float)
+
+    def sig(x):
+        return np.asarray(predict_sigma(np.maximum(x, 0), cfg.run.count_time, cfg.instrument.noise), float)
+
+    yC, yS = I(B, truth["J_par"], truth["amplitude"], cand) - bkg, I(B, truth["J_par"], truth["amplitude"], seeds) - bkg
+    wC, wS = 1 / sig(yC + bkg) ** 2, 1 / sig(yS + bkg) ** 2
+    Js = np.linspace(truth["J_par"] - 0.3, truth["J_par"] + 0.3, 601)
+    shape = {n: (np.stack([I(m, J, 1.0, cand) - bkg for J in Js], 1), np.stack([I(m, J, 1.0, seeds) - bkg for J in Js], 1))
+             for n, m in (("A", A), ("B", B))}
+    fC, fS = shape["A"]
+
+    def sums(idx):
+        idx = list(idx)
+        return ((wS[:, None] * fS ** 2).sum(0) + (wC[idx, None] * fC[idx] ** 2).sum(0),
+                (wS[:, None] * fS * yS[:, None]).sum(0) + (wC[idx, None] * fC[idx] * yC[idx, None]).sum(0),
+                float((wS * yS ** 2).sum() + (wC[idx] * yC[idx] ** 2).sum()))
+
+    def add_one(s, idx=slice(None)):   # the monolayer's exact refitted chi2 with each candidate idx added
+        ff, fy, yy = s
+        f, w, y = fC[idx], wC[idx], yC[idx]
+        nff, nfy, nyy = ff[None] + w[:, None] * f ** 2, fy[None] + w[:, None] * f * y[:, None], yy + w * y ** 2
+        return (nyy[:, None] - nfy ** 2 / nff).min(1)
+
+    greedy: list[int] = []
+    for _ in range(cfg.run.batch_size):
+        T = add_one(sums(greedy))
+        T[greedy] = -1
+        greedy.append(int(np.argmax(T)))
+
+    # D-optimal refinement triple for the monolayer at the truth's shared parameters, after the seeds
+    th = np.array([truth["J_par"], truth["amplitude"]])
+
+    def jac(c):
+        out = []
+        for q in range(2):
+            h = 1e-4 * max(1.0, abs(th[q]))
+            p, m_ = th.copy(), th.copy()
+            p[q] += h
+            m_[q] -= h
+            out.append((I(A, *p, c) - I(A, *m_, c)) / (2 * h))
+        return np.stack(out, 1)
+    gC, gS = jac(cand), jac(seeds)
+    F = (gS * wS[:, None]).T @ gS
+    fill: list[int] = []
+    for _ in range(max(cfg.run.batch_size - cfg.audit.max_inject, 0)):
+        gain = np.log1p(wC * np.einsum("ni,ij,nj->n", gC, np.linalg.inv(F + 1e-12 * np.eye(2)), gC))
+        gain[fill] = -1
+        j = int(np.argmax(gain))
+        fill.append(j)
+        F += wC[j] * np.outer(gC[j], gC[j])
+    base = sums(fill)
+    T1 = add_one(base)
+    top = np.argsort(-T1)[:250]
+    best = (-1.0, (0, 0))
+    for a, i in enumerate(top[:-1]):
+        s = sums(fill + [int(i)])
+        T = add_one(s, top[a + 1:])
+        k = int(np.argmax(T))
+        if T[k] > best[0]:
+            best = (float(T[k]), (int(i), int(top[a + 1 + k])))
+    pair = list(best[1])
+
+    fBC, fBS = shape["B"]
+    need = math.log(cfg.stop.decisive_ratio) + math.log(A.prior / B.prior)
+    rng = np.random.default_rng(seed)
+
+    def evaluate(S):
+        S = np.asarray(S)
+        y0 = np.concatenate([yS, yC[S]])
+        sd = np.concatenate([1 / np.sqrt(wS), 1 / np.sqrt(wC[S])])
+        w = 1 / sd ** 2
+        fa, fb = np.vstack([fS, fC[S]]), np.vstack([fBS, fBC[S]])
+        llr = np.empty(draws)
+        for d in range(draws):
+            y = y0 + rng.normal(0, sd)
+
+            def chi(f):
+                ff, fy = (w[:, None] * f ** 2).sum(0), (w[:, None] * f * y[:, None]).sum(0)
+                return float(((w * y ** 2).sum() - fy ** 2 / ff).min())
+            llr[d] = 0.5 * (chi(fa) - chi(fb))
+        return float(np.mean(llr)), float(np.mean(llr >= need))
+
+    # cross-check of the exact profile refit against the run's inference engine (multi-start lmfit fits)
+    data = Dataset.empty()
+    pts = [(seeds, i) for i in range(len(seeds.E))] + [(cand, j) for j in greedy]
+    for c, i in pts:
+        yy = (yS[i] if c is seeds else yC[i]) + bkg
+        data.append(c.H[i], c.hkl[i], c.E[i], yy, 1 / math.sqrt(wS[i] if c is seeds else wC[i]), cfg.run.count_time,
+                    "x")
+    engine = InferenceEngine([A, B], cfg.inference.model_copy(update={"mcmc": False}), np.random.default_rng(0))
+    st = engine.update(data, np.zeros(len(data)))
+    ff, fy, yy = sums(greedy)
+    profile = float((yy - fy ** 2 / ff).min())
+    result = {"need": need, "draws": draws, "profile_chi2": profile, "engine_chi2": float(st.fits[leader].chi2)}
+    for key, S in (("greedy5", greedy), ("pair_fill", pair + fill)):
+        mean, p = evaluate(S)
+        result[key] = {"mean_ln_ratio": mean, "p_decisive": p,
+                       "points": [[float(cand.H[j]), float(cand.E[j])] for j in S]}
+    return result
+
+
+
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     from ..audit import audit_metrics, falsification_fraction, region_hit_fraction
     from ..config import load_config
@@ -204,10 +344,23 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             f"{b['refit_probe_E']:.2f} meV) {b['refit_probe_nats']:.2f} nats, P = "
             f"{b['refit_p_one_probe_enough']:.2f} (batch 1 decisive at {len(cfg0.seeds) + 1} needs that)")
     notes += llm_notes(rows)
+    ceiling = first_batch_ceiling(cfg0, "M_A", TRUE_MODEL, protocol.ceiling_draws) \
+        if protocol.ceiling_draws > 0 and protocol.batch_size > 1 else None
+    if ceiling:
+        pf, g5 = ceiling["pair_fill"], ceiling["greedy5"]
+        notes.append(
+            f"first-batch ceiling (from the truth, diagnostic only; first_batch_ceiling, {ceiling['draws']} noise "
+            f"draws, both models refitted exactly): in this action space ({protocol.max_inject} injected + "
+            f"{protocol.batch_size - protocol.max_inject} refinement points) the best design found with the truth "
+            f"is decisive at the first batch end in {pf['p_decisive']:.2f} of runs (mean ln ratio "
+            f"{pf['mean_ln_ratio']:.1f}, {ceiling['need']:.2f} needed); with all {protocol.batch_size} points "
+            f"injected {g5['p_decisive']:.2f}; even that best pair is first-batch decisive in all {len(seeds)} "
+            f"seeds with probability {pf['p_decisive'] ** len(seeds):.2f}")
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
                        metrics=["time_to_decisive", "decisive_first_batch", "wrong_leader_dwell", "falsification_fraction",
                                 "optic_hit_fraction", "loggp_fraction", "final_p_true", *LLM_METRICS],
-                       skipped=skipped, notes=notes, extra={"traces": traces, "one_probe_bound": bound})
+                       skipped=skipped, notes=notes, extra={"traces": traces, "one_probe_bound": bound,
+                                                                "first_batch_ceiling": ceiling})
 
 
 def plot(output, path: str) -> None:
