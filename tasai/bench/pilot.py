@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import math
 import time
-
-import numpy as np
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
