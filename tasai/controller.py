@@ -46,7 +46,7 @@ from .instrument import InstrumentDriver, Position
 from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
                      RunEvent)
 from .plugins import Registry, call_factory as _call_factory, default_registry
-from .policy import Dataset, LoopContext, Proposal
+from .policy import Dataset, LoopContext, Proposal, auditor_problems
 from .runlog import RunLog, read_records
 from .window import Cut, grid_candidates
 
@@ -413,8 +413,7 @@ class Controller:
         bs = cfg.run.batch_size
         self._event("run_resumed" if self.replay else "run_started",
                     {"run_id": self.run_id, "seed": cfg.run.seed, "budget": cfg.run.budget})
-        check = getattr(self.auditor, "check", None)
-        for problem in (check() if callable(check) else []):
+        for problem in auditor_problems(self.auditor):
             msg = f"auditor {cfg.audit.auditor}: {problem}"
             self._event("warning", {"event": "auditor_unavailable", "detail": msg})
             self.progress(f"warning: {msg}")

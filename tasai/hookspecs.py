@@ -161,8 +161,8 @@ def tasai_llm_providers() -> Iterable[LLMProviderSpec]:
     """Register LLM providers used by the LLM committee auditor.
 
     ``factory(**options)`` returns a :class:`tasai.providers.Provider` (implement ``_complete``; override
-    ``check()`` to say, without calling out, why the provider cannot be called - a missing key or binary -
-    so a benchmark skips its LLM row with that reason).  ``key_env_var`` names the environment variable
+    ``preflight()`` to raise ``ProviderError``, without calling out, when the provider cannot be called - a
+    missing key or binary - so the run warns and a benchmark skips its LLM row with that reason).  ``key_env_var`` names the environment variable
     that holds the API key (``None`` for keyless providers).
 
     :return: An iterable of :class:`tasai.types.LLMProviderSpec`.

@@ -141,3 +141,10 @@ class Auditor(ABC):
 
     def close(self) -> None:
         pass
+
+
+def auditor_problems(auditor: Any) -> list[str]:
+    """``auditor.check()`` for any auditor object (a plugin's auditor need not subclass :class:`Auditor`)."""
+    check = getattr(auditor, "check", None)
+    return list(check()) if callable(check) else []
+

@@ -88,10 +88,17 @@ class Provider(ABC):
     def _complete(self, prompt: str, *, system: str | None, timeout: float) -> tuple[str, dict[str, Any]]:
         """Return ``(text, usage)``; raise :class:`ProviderError` on any failure."""
 
+    def preflight(self) -> None:
+        """Raise :class:`ProviderError` if this provider cannot be called now (e.g. no API key, no
+        executable), without calling out.  Subclasses override it; the default knows of no obstacle."""
+
     def check(self) -> str | None:
-        """Why this provider cannot be called now (e.g. no API key, no executable), found without calling
-        out; None when nothing is known to stop it.  Benchmarks use it to skip an LLM row with the reason
-        instead of running every batch on the fallback."""
+        """Why this provider cannot be called now (:meth:`preflight`'s error), or None.  Benchmarks use it to
+        skip an LLM row with the reason instead of running every batch on the fallback."""
+        try:
+            self.preflight()
+        except ProviderError as exc:
+            return str(exc)
         return None
 
     def close(self) -> None:  # pragma: no cover - default no-op

@@ -71,12 +71,8 @@ class CLIProvider(Provider):
                                 f"the provider option executable)", provider=self.name)
         return [path, *self.base_args, *self.extra_args, *self.model_args(self._model_flag), *self.tail_args]
 
-    def check(self) -> str | None:
-        try:
-            self.argv()
-        except ProviderError as exc:
-            return str(exc)
-        return None
+    def preflight(self) -> None:
+        self.argv()            # raises ProviderError(unavailable) when the executable is not found
 
     def _complete(self, prompt, *, system, timeout):
         argv = self.argv()

@@ -91,12 +91,8 @@ class _SDKProvider(Provider):
     def _key(self) -> str | None:
         return get_key(self.spec, self._explicit_key, self._keys_file)
 
-    def check(self) -> str | None:
-        try:
-            self._key()
-        except ProviderError as exc:
-            return str(exc)
-        return None
+    def preflight(self) -> None:
+        self._key()            # raises ProviderError(missing_key) when required and absent
 
     def client(self):
         if self._client is None:

@@ -87,6 +87,21 @@ def optic_region(truth_params: dict, cut, e_min: float, tol: float):
     return region
 
 
+def _grid_seeds_sigma(cfg):
+    """The bench config's candidate grid, its seed points and sigma(I) of its noise model (for the diagnostics
+    below, which measure the truth without noise)."""
+    from ..noise import predict_sigma
+    from ..window import Cut, grid_candidates, make_candidates
+    cut = Cut.from_config(cfg.window)
+    cand = grid_candidates(cut, cfg.window.n_h, cfg.window.n_e, None)
+    seeds = make_candidates(cut, np.asarray([s[0] for s in cfg.seeds], float),
+                            np.asarray([s[1] for s in cfg.seeds], float), None)
+
+    def sigma(I):
+        return np.asarray(predict_sigma(np.maximum(I, 0.0), cfg.run.count_time, cfg.instrument.noise), float)
+    return cand, seeds, sigma
+
+
 def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -> dict | None:
     """How much evidence one probe after the seeds can add for the true model, in expectation.
 
@@ -99,26 +114,18 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
     spread over those with frozen G >= half its maximum.  The log-likelihood ratio of a probe is ~ N(G, 2G),
     which gives the chance that one probe suffices.  None when a free parameter has no truth counterpart."""
     from ..inference import InferenceEngine, build_candidates
-    from ..noise import predict_sigma
     from ..policy import Dataset
-    from ..window import Cut, grid_candidates, make_candidates
     obs_t = cfg.observation_for(cfg.instrument.truth.observation)
     shared = {**cfg.instrument.truth.params, "amplitude": obs_t.amplitude, "background": obs_t.background}
     models = build_candidates(cfg)
     by = {m.name: m for m in models}
     if true_model not in by or not cfg.seeds or any(k not in shared for m in models for k in m.free):
         return None
-    cut = Cut.from_config(cfg.window)
-    cand = grid_candidates(cut, cfg.window.n_h, cfg.window.n_e, None)
-    seeds = make_candidates(cut, np.asarray([s[0] for s in cfg.seeds], float),
-                            np.asarray([s[1] for s in cfg.seeds], float), None)
+    cand, seeds, sigma = _grid_seeds_sigma(cfg)
 
     def predict(m, c):
         return np.asarray(m.obs.intensity({**m.fixed, **{k: float(shared[k]) for k in m.free}}, c.hkl, c.E,
                                           c.sigma_e), float)
-
-    def sigma(I):
-        return np.asarray(predict_sigma(np.maximum(I, 0.0), cfg.run.count_time, cfg.instrument.noise), float)
 
     def p_enough(need, total):
         return float(0.5 * math.erfc((need - total) / math.sqrt(4.0 * total))) if total > 0 else 0.0
@@ -174,9 +181,7 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
     ``p_decisive`` is the fraction of draws with ln(evidence ratio) >= ln(decisive ratio) + ln(prior odds).
     None when the candidates are not this two-parameter pair."""
     from ..inference import InferenceEngine, build_candidates
-    from ..noise import predict_sigma
     from ..policy import Dataset
-    from ..window import Cut, grid_candidates, make_candidates
     models = {m.name: m for m in build_candidates(cfg)}
     if set(models) != {leader, true_model} or any(sorted(m.free) != ["J_par", "amplitude"] for m in models.values()):
         return None
@@ -186,15 +191,10 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
     bkg = obs_t.background
     if any(abs(m.fixed.get("background", bkg) - bkg) > 1e-12 for m in (A, B)) or "J_par" not in truth:
         return None       # the closed-form amplitude needs the candidates' background to be the truth's
-    cut = Cut.from_config(cfg.window)
-    cand = grid_candidates(cut, cfg.window.n_h, cfg.window.n_e, None)
-    seeds = make_candidates(cut, np.array([s[0] for s in cfg.seeds]), np.array([s[1] for s in cfg.seeds]), None)
+    cand, seeds, sig = _grid_seeds_sigma(cfg)
 
     def I(m, J, amp, c):
         return np.asarray(m.obs.intensity({**m.fixed, "J_par": J, "amplitude": amp}, c.hkl, c.E, c.sigma_e), float)
-
-    def sig(x):
-        return np.asarray(predict_sigma(np.maximum(x, 0), cfg.run.count_time, cfg.instrument.noise), float)
 
     yC, yS = I(B, truth["J_par"], truth["amplitude"], cand) - bkg, I(B, truth["J_par"], truth["amplitude"], seeds) - bkg
     wC, wS = 1 / sig(yC + bkg) ** 2, 1 / sig(yS + bkg) ** 2
@@ -291,7 +291,6 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
         result[key] = {"mean_ln_ratio": mean, "p_decisive": p,
                        "points": [[float(cand.H[j]), float(cand.E[j])] for j in S]}
     return result
-
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:

@@ -59,8 +59,8 @@ def serve(args) -> int:
             pass
 
     auditor = build_auditor(cfg, log=log)
-    check = getattr(auditor, "check", None)
-    for problem in (check() if callable(check) else []):     # e.g. a committee member without its key
+    from ..policy import auditor_problems
+    for problem in auditor_problems(auditor):     # e.g. a committee member without its key
         print(f"tasai auditor: warning: {problem}", file=sys.stderr, flush=True)
     try:
         with Bus(buscfg, run_id) as bus:

@@ -435,9 +435,7 @@ class InferenceEngine:
         # the reference objective is a local optimum of the data alone from the same start (a fit reported
         # at an MCMC posterior mean, or stopped early, is not one: its chi2 would make every rise look smaller)
         start = local_fit(self._resid(m, X), m.free, np.array([f.values[k] for k in m.free]), lo, hi, cap)
-        x0 = start.x
-        r0 = self._resid(m, X)(x0)
-        base = float(r0 @ r0)
+        x0, base = start.x, start.chi2
         out = np.empty(len(E))
         for i in range(len(E)):
             Xi = (np.vstack([X[0], hkl[i:i + 1]]), np.append(X[1], E[i]), np.append(X[2], y[i]),
