@@ -10,12 +10,13 @@ import copy
 import json
 import math
 import tomllib
+import typing
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError
+from .errors import ConfigError, did_you_mean
 
 
 class _Cfg(BaseModel):
@@ -382,13 +383,54 @@ def _fmt_loc(loc: tuple) -> str:
     return out or "(top level)"
 
 
-def _raise_pydantic(exc: ValidationError, prefix: str = "", data: Any = None) -> None:
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The pydantic models an annotation can hold (through Optional, unions, lists and dicts)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    out: list[type[BaseModel]] = []
+    for arg in typing.get_args(annotation):
+        out += [m for m in _models_in(arg) if m not in out]
+    return out
+
+
+def _keys_at(model: type[BaseModel] | None, loc: tuple) -> list[str]:
+    """The valid keys of the table at ``loc`` (the location of an unknown key) inside ``model``."""
+    nodes = [model] if model is not None else []
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        named = [m for m in nodes if m.__name__ == part]  # pydantic names the union member it tried
+        if named:
+            nodes = named
+            continue
+        nxt: list[type[BaseModel]] = []
+        for m in nodes:
+            f = m.model_fields.get(part) or next((f for f in m.model_fields.values() if f.alias == part), None)
+            if f is not None:
+                nxt += _models_in(f.annotation)
+        nodes = nxt
+    keys: list[str] = []
+    for m in nodes:
+        keys += [f.alias or n for n, f in m.model_fields.items() if (f.alias or n) not in keys]
+    return keys
+
+
+def _raise_pydantic(exc: ValidationError, prefix: str = "", data: Any = None, model: type[BaseModel] | None = None,
+                    hint: str = "see `tasai schema experiment-config`") -> None:
     err = exc.errors()[0]
-    loc = _fmt_loc(tuple(err.get("loc", ())))
+    raw_loc = tuple(err.get("loc", ()))
+    loc = _fmt_loc(raw_loc)
     key = f"{prefix}.{loc}" if prefix and loc != "(top level)" else (prefix or loc)
     msg = err.get("msg", "invalid value")
     if err.get("type") == "extra_forbidden":
-        msg = "unknown key (check the spelling; see `tasai schema experiment-config`)"
+        valid = _keys_at(model, raw_loc)
+        guess = did_you_mean(str(raw_loc[-1]) if raw_loc else "", valid)
+        if guess:
+            msg = f"unknown key.{guess} ({hint})"
+        elif valid:
+            msg = f"unknown key; allowed: {', '.join(valid)}"
+        else:
+            msg = f"unknown key (check the spelling; {hint})"
     elif err.get("type") == "missing":
         msg = "required key is missing"
     val = err.get("input", None)
@@ -412,17 +454,28 @@ def validate_config(data: dict[str, Any]) -> ExperimentConfig:
     try:
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
-        _raise_pydantic(exc)
+        _raise_pydantic(exc, model=ExperimentConfig)
     raise AssertionError("unreachable")
 
 
 def validate_options(model: type[BaseModel], options: dict[str, Any], where: str) -> dict[str, Any]:
-    """Validate a plugin's options table; return it as plain keyword arguments."""
-    try:
-        obj = model.model_validate(options or {})
-    except ValidationError as exc:
-        _raise_pydantic(exc, prefix=f"{where}.options")
+    """Validate a plugin's options table; return it as plain keyword arguments.
+
+    A bad value raises :class:`ConfigError` naming ``{where}.options.<key>``; an unknown key names the
+    nearest valid one."""
+    obj = validate_model(model, options or {}, f"{where}.options")
     return {k: getattr(obj, k) for k in type(obj).model_fields}
+
+
+def validate_model(model: type[BaseModel], data: Any, where: str, *,
+                   hint: str = "see `tasai plugins --json`") -> BaseModel:
+    """``model.model_validate(data)``, with a failure raised as one :class:`ConfigError` line naming the
+    dotted key under ``where``, the value and what is allowed (the nearest valid name for an unknown key)."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        _raise_pydantic(exc, prefix=where, model=model, hint=hint)
+    raise AssertionError("unreachable")
 
 
 def parse_value(text: str) -> Any:

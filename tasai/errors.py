@@ -2,6 +2,9 @@
 and a single line, without a traceback."""
 from __future__ import annotations
 
+import difflib
+from typing import Iterable
+
 
 class TasaiError(Exception):
     """Base class of every error tasai raises on purpose."""
@@ -39,3 +42,16 @@ class RequestRefused(TasaiError):
 
 class ValidationError(TasaiError):
     """A message crossing a process boundary did not match its JSON Schema."""
+
+
+def did_you_mean(word: object, choices: Iterable[str]) -> str:
+    """`` Did you mean 'x'?`` for the valid name closest to ``word`` (difflib), or an empty string when none
+    is close; append it to an error message about an unknown name."""
+    if not isinstance(word, str):
+        return ""
+    pool = [c for c in choices if isinstance(c, str)]
+    best = difflib.get_close_matches(word, pool, n=1, cutoff=0.6)
+    if not best:
+        lowered = {c.lower(): c for c in pool}
+        best = [lowered[m] for m in difflib.get_close_matches(word.lower(), list(lowered), n=1, cutoff=0.6)]
+    return f" Did you mean '{best[0]}'?" if best else ""

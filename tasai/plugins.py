@@ -23,7 +23,7 @@ from typing import Any, Iterable
 import pluggy
 
 from . import hookspecs
-from .errors import PluginError
+from .errors import PluginError, did_you_mean
 from .types import KINDS, SPEC_TYPES, PluginSpec
 
 ENTRY_POINT_GROUP = "tasai"
@@ -186,7 +186,8 @@ class Registry:
 
     def entries(self, kind: str | None = None) -> list[Entry]:
         if kind is not None and kind not in self._entries:
-            raise PluginError(f"unknown plugin kind '{kind}'. Choose one of: {', '.join(KINDS)}")
+            raise PluginError(f"unknown plugin kind '{kind}'.{did_you_mean(kind, KINDS)} Choose one of: "
+                              f"{', '.join(KINDS)}")
         kinds = [kind] if kind else list(KINDS)
         return [e for k in kinds for e in sorted(self._entries[k].values(), key=lambda e: e.name)]
 
@@ -195,12 +196,14 @@ class Registry:
 
     def get(self, kind: str, name: str) -> PluginSpec:
         if kind not in self._entries:
-            raise PluginError(f"unknown plugin kind '{kind}'. Choose one of: {', '.join(KINDS)}")
+            raise PluginError(f"unknown plugin kind '{kind}'.{did_you_mean(kind, KINDS)} Choose one of: "
+                              f"{', '.join(KINDS)}")
         try:
             return self._entries[kind][name].spec
         except KeyError:
             avail = ", ".join(self.names(kind)) or "(none installed)"
-            raise PluginError(f"Unknown {KIND_LABEL[kind]} '{name}'. Choose one of: {avail}") from None
+            raise PluginError(f"Unknown {KIND_LABEL[kind]} '{name}'.{did_you_mean(name, self.names(kind))} "
+                              f"Choose one of: {avail}") from None
 
     def entry(self, kind: str, name: str) -> Entry:
         self.get(kind, name)

@@ -16,10 +16,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict
 
-from tasai import AuditorSpec, hookimpl
-from tasai.audit import decide_rule, validate_decision
-from tasai.models import AuditDecision, AuditRequest
-from tasai.policy import Auditor
+from tasai.api import AuditDecision, Auditor, AuditorSpec, AuditRequest, decide_rule, hookimpl, validate_decision
 from tasai_plugins.auditors.max_disagreement import RouterOptions
 
 

@@ -60,12 +60,8 @@ from typing import Any, Callable
 
 import jsonschema
 
-from tasai import AuditorSpec, hookimpl
-from tasai.config import CommitteeConfig
-from tasai.errors import ConfigError
-from tasai.models import AuditDecision, AuditRequest
-from tasai.policy import Auditor
-from tasai.providers import Provider, ProviderError, build_members
+from tasai.api import (AuditDecision, Auditor, AuditorSpec, AuditRequest, build_members, CommitteeConfig, ConfigError,
+                       hookimpl, Provider, ProviderError, validate_model)
 
 AUDITOR_NAME = "llm_committee"
 MAX_REASON = 500
@@ -306,7 +302,7 @@ class LLMCommittee(Auditor):
         self.log = log
         self.fallback_rule = fallback_rule
         if fallback is None:
-            from tasai.audit import RULES, deterministic_choice
+            from tasai.api import RULES, deterministic_choice
             if fallback_rule not in RULES:
                 raise ConfigError("audit.committee.fallback_rule", f"unknown rule {fallback_rule!r}; choose one "
                                   f"of {', '.join(RULES)}", fallback_rule)
@@ -512,12 +508,8 @@ def make_llm_committee(committee: CommitteeConfig | dict | None = None, *, log=N
     if committee is None:
         committee = CommitteeConfig()
     elif isinstance(committee, dict):
-        from pydantic import ValidationError
-        try:
-            committee = CommitteeConfig.model_validate(committee)
-        except ValidationError as exc:
-            from tasai.config import _raise_pydantic
-            _raise_pydantic(exc, prefix="audit.committee")
+        committee = validate_model(CommitteeConfig, committee, "audit.committee",
+                                   hint="see `tasai schema experiment-config`")
     if options:
         committee = committee.model_copy(update=options)
     if providers is not None:

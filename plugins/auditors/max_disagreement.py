@@ -14,10 +14,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import AuditorSpec, hookimpl
-from tasai.audit import RouterThresholds, decide_rule, validate_decision
-from tasai.models import AuditDecision, AuditRequest
-from tasai.policy import Auditor
+from tasai.api import (AuditDecision, Auditor, AuditorSpec, AuditRequest, decide_rule, hookimpl, RouterThresholds,
+                       validate_decision)
 
 
 class RouterOptions(BaseModel):

@@ -64,9 +64,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import BackendSpec, hookimpl
-from tasai.backend import ForwardModel, Modes, as_hkl
-from tasai.errors import ConfigError
+from tasai.api import as_hkl, BackendSpec, ConfigError, did_you_mean, ForwardModel, hookimpl, Modes
 
 TWO_PI = 2.0 * np.pi
 SQRT_2PI = np.sqrt(2.0 * np.pi)
@@ -493,7 +491,8 @@ def make(model: str, **options) -> AnalyticModel:
     try:
         cls = MODELS[model]
     except KeyError:
-        raise ConfigError("model", f"unknown analytic model {model!r}; choose one of {sorted(MODELS)}",
+        raise ConfigError("model", f"unknown analytic model {model!r};{did_you_mean(model, MODELS)} choose one of "
+                                   f"{sorted(MODELS)}",
                           value=model) from None
     given = {k: v for k, v in options.items() if v is not None}
     unknown = [k for k in given if k not in AnalyticOptions.model_fields]

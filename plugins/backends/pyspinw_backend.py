@@ -62,9 +62,7 @@ from typing import Any, Callable, Literal, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from tasai import BackendSpec, hookimpl
-from tasai.backend import ForwardModel, Modes, as_hkl
-from tasai.errors import ConfigError, MissingDependencyError
+from tasai.api import as_hkl, BackendSpec, ConfigError, ForwardModel, hookimpl, MissingDependencyError, Modes
 
 Vec3 = tuple[float, float, float]
 Int3 = tuple[int, int, int]

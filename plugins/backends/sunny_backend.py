@@ -36,9 +36,7 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import BackendSpec, hookimpl
-from tasai.backend import ForwardModel, Modes, as_hkl
-from tasai.errors import ConfigError, MissingDependencyError
+from tasai.api import as_hkl, BackendSpec, ConfigError, ForwardModel, hookimpl, MissingDependencyError, Modes
 
 from .pyspinw_backend import (PRESETS, Description, _afm_square_extra, _chain, _chain_floor, _chain_stable,
                               _fm_square_stable, _square, parse_description)

@@ -33,12 +33,9 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import InstrumentDriverSpec, hookimpl
-from tasai.config import InstrumentConfig, ObservationConfig, WindowConfig, validate_options
-from tasai.errors import ConfigError, RequestRefused
-from tasai.instrument import InstrumentDriver, Position
-from tasai.models import Measurement, MeasurementRequest
-from tasai import noise as _noise
+from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriver, InstrumentDriverSpec, Measurement,
+                       MeasurementRequest, noise as _noise, ObservationConfig, Position, RequestRefused,
+                       validate_options, WindowConfig)
 
 
 class SimulatedTASOptions(BaseModel):
@@ -52,8 +49,8 @@ class SimulatedTAS(InstrumentDriver):
 
     def __init__(self, config: InstrumentConfig, observation: ObservationConfig | Mapping | None = None,
                  seed: int = 0, registry=None, window: WindowConfig | Mapping | None = None):
-        from tasai.observation import NUISANCE, ObservationModel
-        from tasai.tas import TASModel
+        from tasai.api import NUISANCE, ObservationModel
+        from tasai.api import TASModel
 
         self.config = config
         opts = validate_options(SimulatedTASOptions, config.options, where="instrument")
@@ -68,7 +65,7 @@ class SimulatedTAS(InstrumentDriver):
             raise ConfigError("instrument.truth", "the simulated TAS needs a hidden truth: add a [truth] table "
                                                   "(backend, model, params)")
         if registry is None:
-            from tasai.plugins import default_registry
+            from tasai.api import default_registry
             registry = default_registry()
         fm = registry.create("backend", truth.backend, truth.model, **truth.backend_options)
         phys = {k: v for k, v in truth.params.items() if k not in NUISANCE}

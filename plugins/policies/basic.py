@@ -19,8 +19,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import DiscoveryPolicySpec, hookimpl
-from tasai.policy import DiscoveryPolicy, LoopContext, Proposal
+from tasai.api import DiscoveryPolicy, DiscoveryPolicySpec, hookimpl, LoopContext, Proposal
 
 KEY_RES = 1e-6   # taken-candidate matching resolution, in window-normalised units
 

@@ -60,9 +60,7 @@ from typing import Literal, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from tasai import RefinementPolicySpec, hookimpl
-from tasai.errors import UsageError
-from tasai.policy import LoopContext, RefinementPolicy, ScoredPool
+from tasai.api import hookimpl, LoopContext, RefinementPolicy, RefinementPolicySpec, ScoredPool, UsageError
 
 
 class InfoRateOptions(BaseModel):
@@ -133,7 +131,7 @@ class InfoRatePolicy(RefinementPolicy):
         if st is None:
             raise UsageError("the info_rate refinement policy needs ctx.inference (an InferenceState): "
                              "run it in the physics phase after at least one inference update")
-        from tasai.noise import noise_from_context, predict_sigma
+        from tasai.api import noise_from_context, predict_sigma
         noise = noise_from_context(ctx, self.opt.noise, "refinement.options.noise")
         o = self.opt
         c = candidates
@@ -154,7 +152,7 @@ class InfoRatePolicy(RefinementPolicy):
 
         basins = []  # (weight, model, predicted intensity) of other chi2 basins of the live fits
         if o.basin_contrast and o.contrast_weight > 0:
-            from tasai.backend import as_hkl
+            from tasai.api import as_hkl
             for n, w in zip(live, wl):
                 f = st.fits[n]
                 bs = getattr(f, "basins", None) or []

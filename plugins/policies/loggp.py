@@ -49,11 +49,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import DiscoveryPolicySpec, hookimpl
-from tasai.gp import LogGP, last_refit
-from tasai.instrument import Position
-from tasai.menu import near_measured
-from tasai.policy import DiscoveryPolicy, LoopContext, Proposal
+from tasai.api import (DiscoveryPolicy, DiscoveryPolicySpec, hookimpl, last_refit, LogGP, LoopContext, near_measured,
+                       Position, Proposal)
 
 from .basic import boustrophedon_nodes, grid_shape, nearest_candidates, proposal, snapped_sequence, taken_mask
 
@@ -267,7 +264,7 @@ class LogGPPolicy(DiscoveryPolicy):
         st = ctx.inference
         if st is None or getattr(st, "runner_up", None) is None or st.runner_up == st.leader:
             return
-        from tasai.menu import contrast
+        from tasai.api import contrast
         hkl = np.asarray([p.hkl for p in props], float)
         E = np.asarray([p.E for p in props], float)
         c = ctx.candidates
@@ -372,7 +369,7 @@ class EnhancedLogGPPolicy(LogGPPolicy):
             return self._sig_h
         inst = ctx.instrument
         if not hasattr(inst, "q_sample"):
-            from tasai.errors import ConfigError
+            from tasai.api import ConfigError
             raise ConfigError("discovery.options.exclusion_h_mode",
                               f"'resolution' needs an instrument model with q_sample (a TAS model); "
                               f"{type(inst).__name__} has none", value="resolution")
@@ -389,7 +386,7 @@ class EnhancedLogGPPolicy(LogGPPolicy):
         var = ux ** 2 * C[:, 0, 0] + uy ** 2 * C[:, 1, 1] + qd[2] ** 2 * C[:, 3, 3]
         ok = np.all(np.isfinite(res.matrix.reshape(len(c), -1)), axis=1)
         if not ok.any():
-            from tasai.errors import ConfigError
+            from tasai.api import ConfigError
             raise ConfigError("discovery.options.exclusion_h_mode",
                               "'resolution' needs a Cooper-Nathans resolution, but the instrument model gives none "
                               "(kinematics = 'none'?); use 'window'", value="resolution")

@@ -21,11 +21,8 @@ from typing import Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import RefinementPolicySpec, hookimpl
-from tasai.errors import UsageError
-from tasai.mapping import IDWMapState, map_reference, reference_sigma_e
-from tasai.noise import noise_from_context, predict_sigma
-from tasai.policy import LoopContext, RefinementPolicy, ScoredPool
+from tasai.api import (hookimpl, IDWMapState, LoopContext, map_reference, noise_from_context, predict_sigma,
+                       reference_sigma_e, RefinementPolicy, RefinementPolicySpec, ScoredPool, UsageError)
 
 
 class MapIDWOptions(BaseModel):

@@ -19,9 +19,7 @@ import subprocess
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import LLMProviderSpec, hookimpl
-from tasai.errors import ConfigError
-from tasai.providers import Provider, ProviderError
+from tasai.api import ConfigError, hookimpl, LLMProviderSpec, Provider, ProviderError
 
 
 class CLIOptions(BaseModel):

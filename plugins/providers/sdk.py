@@ -20,9 +20,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import LLMProviderSpec, hookimpl
-from tasai.errors import MissingDependencyError
-from tasai.providers import Provider, ProviderError, get_key
+from tasai.api import get_key, hookimpl, LLMProviderSpec, MissingDependencyError, Provider, ProviderError
 
 
 class SDKOptions(BaseModel):
@@ -256,11 +254,11 @@ class OpenAICompatibleProvider(OpenAIProvider):
 
     def __init__(self, spec, **kw):
         if not kw.get("base_url"):
-            from tasai.errors import ConfigError
+            from tasai.api import ConfigError
             raise ConfigError("base_url", "the openai_compatible provider needs base_url, e.g. "
                               "'http://localhost:8000/v1' (vLLM) or 'http://localhost:11434/v1' (Ollama)")
         if not kw.get("model"):
-            from tasai.errors import ConfigError
+            from tasai.api import ConfigError
             raise ConfigError("model", "the openai_compatible provider needs the served model name")
         super().__init__(spec, **kw)
 

@@ -44,9 +44,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai import SequencerSpec, hookimpl
-from tasai.instrument import Position
-from tasai.policy import LoopContext, ScoredPool, Sequencer
+from tasai.api import hookimpl, LoopContext, Position, ScoredPool, Sequencer, SequencerSpec
 
 __all__ = ["GreedyOptions", "NearestOptions", "AsGivenOptions", "GreedySequencer", "NearestSequencer",
            "AsGivenSequencer", "pool_arrays", "planning_length", "rate_of", "reorder"]
@@ -162,7 +160,7 @@ EXACT_MAX = 9
 
 def reorder(ctx: LoopContext, pool: ScoredPool, order: list[int], restarts: int, kicks: int) -> list[int]:
     """Reorder a chosen set to the shortest open path from ctx.position (never worse than ``order``)."""
-    from tasai.tour import held_karp, improve_tour, move_time_matrix, path_cost
+    from tasai.api import held_karp, improve_tour, move_time_matrix, path_cost
     if len(order) < 2:
         return list(order)
     c = pool.candidates

@@ -46,8 +46,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from tasai import SequencerSpec, hookimpl
-from tasai.policy import LoopContext, ScoredPool, Sequencer
+from tasai.api import hookimpl, LoopContext, ScoredPool, Sequencer, SequencerSpec
 
 from .basic import GreedySequencer, _Opts, moves_from, planning_length, pool_arrays, position_of, reorder
 

@@ -1,0 +1,74 @@
+"""The public API for plugins: everything a plugin needs, from one module.
+
+Plugins (the built-ins under ``plugins/`` and third-party distributions alike) import from here and
+from nowhere else in tasai::
+
+    from tasai.api import BackendSpec, ForwardModel, Modes, hookimpl
+
+Every name in ``__all__`` is public and stable: it keeps its meaning and signature within a minor
+release, and a change goes through one release of ``DeprecationWarning`` first.  The modules these
+names are defined in (``tasai.backend``, ``tasai.policy``, ...) are internal and may be reorganised
+at any time; so is every name that is not listed here.  ``docs/plugin_hooks.md`` documents the
+contract of each plugin kind.
+
+The names are grouped by what they are for:
+
+* registration: the hook marker and the spec records the registration hooks return;
+* errors: the exceptions a plugin raises (``UsageError`` and its subclasses end a CLI command with
+  exit status 2 and one line);
+* the contract of each plugin kind: the base classes and the records they receive and return;
+* building blocks: kernel computations the built-in plugins are made of, offered to plugin authors
+  (the Log-GP, the candidate-menu contrast, the IDW map, tour optimisation, the counting-noise model,
+  the TAS kinematics and resolution, the plugin registry).
+"""
+from __future__ import annotations
+
+from . import noise
+from .audit import RULES, RouterThresholds, decide_rule, deterministic_choice, validate_decision
+from .backend import ForwardModel, Modes, as_hkl
+from .config import (CommitteeConfig, InstrumentConfig, NoiseConfig, ObservationConfig, WindowConfig,
+                     validate_model, validate_options)
+from .errors import (ConfigError, MissingDependencyError, PluginError, RequestRefused, TasaiError, UsageError,
+                     ValidationError, did_you_mean)
+from .gp import LogGP, last_refit
+from .hookspecs import hookimpl
+from .instrument import InstrumentDriver, InstrumentModel, Position, Reach, Resolution
+from .mapping import IDWMapState, map_reference, reference_sigma_e
+from .menu import contrast, near_measured
+from .models import (AuditDecision, AuditRequest, CandidateMenu, Measurement, MeasurementRequest, MenuItem,
+                     Provenance)
+from .noise import noise_from_context, predict_sigma
+from .observation import NUISANCE, ObservationModel
+from .plugins import Registry, default_registry
+from .policy import (Auditor, Dataset, DiscoveryPolicy, LoopContext, Proposal, RefinementPolicy, ScoredPool,
+                     Sequencer)
+from .providers import Provider, ProviderError, ProviderReply, build_members, get_key
+from .tas import TASModel
+from .tour import held_karp, improve_tour, move_time_matrix, path_cost
+from .types import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec, LLMProviderSpec, PluginSpec,
+                    RefinementPolicySpec, SequencerSpec)
+from .window import Candidates, Cut
+
+#: The public names, by group (the order ``docs/plugin_hooks.md`` lists them in).
+GROUPS: dict[str, tuple[str, ...]] = {
+    "registration": ("hookimpl", "PluginSpec", "BackendSpec", "DiscoveryPolicySpec", "RefinementPolicySpec",
+                     "SequencerSpec", "AuditorSpec", "LLMProviderSpec", "InstrumentDriverSpec"),
+    "errors": ("TasaiError", "UsageError", "ConfigError", "PluginError", "MissingDependencyError",
+               "RequestRefused", "ValidationError", "ProviderError", "did_you_mean"),
+    "options": ("validate_options", "validate_model"),
+    "backend": ("ForwardModel", "Modes", "as_hkl"),
+    "planning": ("DiscoveryPolicy", "RefinementPolicy", "Sequencer", "LoopContext", "Dataset", "Proposal",
+                 "ScoredPool", "Candidates", "Cut"),
+    "audit": ("Auditor", "AuditRequest", "AuditDecision", "CandidateMenu", "MenuItem", "RULES", "RouterThresholds",
+              "decide_rule", "deterministic_choice", "validate_decision"),
+    "providers": ("Provider", "ProviderReply", "get_key", "build_members", "CommitteeConfig"),
+    "instrument": ("InstrumentDriver", "InstrumentModel", "Position", "Reach", "Resolution", "Measurement",
+                   "MeasurementRequest", "Provenance", "InstrumentConfig", "ObservationConfig", "WindowConfig",
+                   "NoiseConfig"),
+    "building blocks": ("LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference",
+                        "reference_sigma_e", "noise", "noise_from_context", "predict_sigma", "NUISANCE",
+                        "ObservationModel", "TASModel", "held_karp", "improve_tour", "move_time_matrix",
+                        "path_cost", "Registry", "default_registry"),
+}
+
+__all__ = [name for names in GROUPS.values() for name in names]
