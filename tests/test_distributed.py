@@ -63,9 +63,9 @@ def _requests(model, run_id: str, n: int) -> list[MeasurementRequest]:
 
 
 def _pilot_driver(seed: int = 0):
-    from tasai.commands.instrument import build_driver
+    from tasai.controller import build_instrument
     cfg, _ = load_config(PILOT, [f"run.seed={seed}"])
-    return build_driver(cfg)
+    return build_instrument(cfg)
 
 
 def test_instrument_serve_ready_and_clean_exit(procs, tcp_endpoint):

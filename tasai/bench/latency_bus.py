@@ -50,10 +50,10 @@ def _stats(ts) -> tuple[float, float]:
 
 
 def _driver():
-    from ..commands.instrument import build_driver
     from ..config import load_config
+    from ..controller import build_instrument
     cfg, _ = load_config(_pilot())
-    return build_driver(cfg)
+    return build_instrument(cfg)
 
 
 def _serve(run_id: str):

@@ -122,18 +122,12 @@ def wait_for_shutdown(watch_stdin: bool = True) -> str:
 from ..plugins import call_factory  # noqa: E402,F401  (re-exported for the auditor host)
 
 
-def build_driver(cfg, registry=None):
-    """The same driver an embedded run builds (one function for both: tasai.controller.build_instrument)."""
-    from ..controller import build_instrument
-    from ..plugins import Registry
-    return build_instrument(cfg, registry or Registry())
-
-
 def serve(args) -> int:
     from ..bus import Bus, InstrumentServer
+    from ..controller import build_instrument
     cfg, buscfg, run_id = load(args, need_listen=True)
     shutdown = Shutdown(not args.no_stdin)
-    driver = build_driver(cfg)
+    driver = build_instrument(cfg)
     try:
         with Bus(buscfg, run_id) as bus:
             server = InstrumentServer(bus, driver)
