@@ -134,3 +134,10 @@ def test_top_level_aliases_are_the_public_objects():
     for name in tasai.__all__:
         if name != "__version__" and name != "hookspec":
             assert getattr(tasai, name) is getattr(api, name), name
+
+
+def test_the_example_plugin_package_imports_only_the_public_api():
+    files = sorted((ROOT / "examples" / "plugin-package").rglob("*.py"))
+    assert len(files) >= 3
+    problems = [p for f in files for p in scan(f.read_text(), f)[0]]
+    assert not problems, problems
