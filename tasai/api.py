@@ -39,7 +39,7 @@ from .models import (AuditDecision, AuditRequest, CandidateMenu, Measurement, Me
                      Provenance)
 from .noise import noise_from_context, predict_sigma
 from .observation import NUISANCE, ObservationModel
-from .plugins import Registry, default_registry
+from .plugins import Registry, default_registry, get_plugin_manager
 from .policy import (Auditor, Dataset, DiscoveryPolicy, LoopContext, Proposal, RefinementPolicy, ScoredPool,
                      Sequencer)
 from .providers import Provider, ProviderError, ProviderReply, build_members, get_key
@@ -68,7 +68,7 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "building blocks": ("LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference",
                         "reference_sigma_e", "noise", "noise_from_context", "predict_sigma", "NUISANCE",
                         "ObservationModel", "TASModel", "held_karp", "improve_tour", "move_time_matrix",
-                        "path_cost", "Registry", "default_registry"),
+                        "path_cost", "Registry", "default_registry", "get_plugin_manager"),
 }
 
 __all__ = [name for names in GROUPS.values() for name in names]

@@ -5,7 +5,7 @@ arguments, and returns an iterable of typed spec records from :mod:`tasai.types`
 collected; a name must be unique within its kind across every plugin (a clash is an error naming both
 plugins).  Build nothing heavy here: put imports of large packages inside the spec's ``factory``.
 
-Plugins implement hooks with ``from tasai import hookimpl`` and are found through the ``tasai``
+Plugins implement hooks with ``from tasai.api import hookimpl`` and are found through the ``tasai``
 entry-point group::
 
     [project.entry-points.tasai]
@@ -43,7 +43,7 @@ def tasai_forward_backends() -> Iterable[BackendSpec]:
 
     .. code-block:: python
 
-        from tasai import hookimpl, BackendSpec
+        from tasai.api import hookimpl, BackendSpec
 
         @hookimpl
         def tasai_forward_backends():
@@ -72,7 +72,7 @@ def tasai_discovery_policies() -> Iterable[DiscoveryPolicySpec]:
 
     .. code-block:: python
 
-        from tasai import hookimpl, DiscoveryPolicySpec
+        from tasai.api import hookimpl, DiscoveryPolicySpec
 
         @hookimpl
         def tasai_discovery_policies():
@@ -93,7 +93,7 @@ def tasai_refinement_policies() -> Iterable[RefinementPolicySpec]:
 
     .. code-block:: python
 
-        from tasai import hookimpl, RefinementPolicySpec
+        from tasai.api import hookimpl, RefinementPolicySpec
 
         @hookimpl
         def tasai_refinement_policies():
@@ -113,7 +113,7 @@ def tasai_sequencers() -> Iterable[SequencerSpec]:
 
     .. code-block:: python
 
-        from tasai import hookimpl, SequencerSpec
+        from tasai.api import hookimpl, SequencerSpec
 
         @hookimpl
         def tasai_sequencers():
@@ -148,7 +148,7 @@ def tasai_auditors() -> Iterable[AuditorSpec]:
 
     .. code-block:: python
 
-        from tasai import hookimpl, AuditorSpec
+        from tasai.api import hookimpl, AuditorSpec
 
         @hookimpl
         def tasai_auditors():
@@ -171,7 +171,7 @@ def tasai_llm_providers() -> Iterable[LLMProviderSpec]:
 
     .. code-block:: python
 
-        from tasai import hookimpl, LLMProviderSpec
+        from tasai.api import hookimpl, LLMProviderSpec
 
         @hookimpl
         def tasai_llm_providers():
@@ -199,7 +199,7 @@ def tasai_instrument_drivers() -> Iterable[InstrumentDriverSpec]:
 
     .. code-block:: python
 
-        from tasai import hookimpl, InstrumentDriverSpec
+        from tasai.api import hookimpl, InstrumentDriverSpec
 
         @hookimpl
         def tasai_instrument_drivers():

@@ -124,7 +124,7 @@ def test_public_api_is_documented():
     doc = (ROOT / "docs" / "plugin_hooks.md").read_text()
     section = doc.split("## The public API", 1)
     assert len(section) == 2, "docs/plugin_hooks.md has no '## The public API' section"
-    listed = set(re.findall(r"`([A-Za-z_][A-Za-z0-9_]*)`", section[1].split("\n## ", 1)[0]))
+    listed = set(re.findall(r"`([A-Za-z_][A-Za-z0-9_]*)[`(]", section[1].split("\n## ", 1)[0]))
     missing = [n for n in api.__all__ if n not in listed]
     assert not missing, f"public names missing from docs/plugin_hooks.md: {missing}"
 
