@@ -404,11 +404,14 @@ def _keys_at(model: type[BaseModel] | None, loc: tuple) -> list[str]:
             nodes = named
             continue
         nxt: list[type[BaseModel]] = []
+        found = False
         for m in nodes:
             f = m.model_fields.get(part) or next((f for f in m.model_fields.values() if f.alias == part), None)
             if f is not None:
+                found = True
                 nxt += _models_in(f.annotation)
-        nodes = nxt
+        if found:  # otherwise ``part`` is a key of a dict of models (e.g. models[0].params.J1): stay
+            nodes = nxt
     keys: list[str] = []
     for m in nodes:
         keys += [f.alias or n for n, f in m.model_fields.items() if (f.alias or n) not in keys]
@@ -416,14 +419,14 @@ def _keys_at(model: type[BaseModel] | None, loc: tuple) -> list[str]:
 
 
 def _raise_pydantic(exc: ValidationError, prefix: str = "", data: Any = None, model: type[BaseModel] | None = None,
-                    hint: str = "see `tasai schema experiment-config`") -> None:
+                    hint: str = "see `tasai schema experiment-config`", top_level: tuple[str, ...] = ()) -> None:
     err = exc.errors()[0]
     raw_loc = tuple(err.get("loc", ()))
     loc = _fmt_loc(raw_loc)
     key = f"{prefix}.{loc}" if prefix and loc != "(top level)" else (prefix or loc)
     msg = err.get("msg", "invalid value")
     if err.get("type") == "extra_forbidden":
-        valid = _keys_at(model, raw_loc)
+        valid = _keys_at(model, raw_loc) + (list(top_level) if len(raw_loc) == 1 else [])
         guess = did_you_mean(str(raw_loc[-1]) if raw_loc else "", valid)
         if guess:
             msg = f"unknown key.{guess} ({hint})"
@@ -454,7 +457,7 @@ def validate_config(data: dict[str, Any]) -> ExperimentConfig:
     try:
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
-        _raise_pydantic(exc, model=ExperimentConfig)
+        _raise_pydantic(exc, model=ExperimentConfig, top_level=("truth",))
     raise AssertionError("unreachable")
 
 
