@@ -24,7 +24,7 @@ The names are grouped by what they are for:
 from __future__ import annotations
 
 from . import noise
-from .audit import RULES, RouterThresholds, decide_rule, deterministic_choice, validate_decision
+from .audit import RULES, RouterOptions, RouterThresholds, decide_rule, deterministic_choice, validate_decision
 from .backend import ForwardModel, Modes, as_hkl
 from .config import (CommitteeConfig, InstrumentConfig, NoiseConfig, ObservationConfig, WindowConfig,
                      validate_model, validate_options)
@@ -49,26 +49,30 @@ from .types import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDri
                     RefinementPolicySpec, SequencerSpec)
 from .window import Candidates, Cut
 
-#: The public names, by group (the order ``docs/plugin_hooks.md`` lists them in).
-GROUPS: dict[str, tuple[str, ...]] = {
-    "registration": ("hookimpl", "PluginSpec", "BackendSpec", "DiscoveryPolicySpec", "RefinementPolicySpec",
-                     "SequencerSpec", "AuditorSpec", "LLMProviderSpec", "InstrumentDriverSpec"),
-    "errors": ("TasaiError", "UsageError", "ConfigError", "PluginError", "MissingDependencyError",
-               "RequestRefused", "ValidationError", "ProviderError", "did_you_mean"),
-    "options": ("validate_options", "validate_model"),
-    "backend": ("ForwardModel", "Modes", "as_hkl"),
-    "planning": ("DiscoveryPolicy", "RefinementPolicy", "Sequencer", "LoopContext", "Dataset", "Proposal",
-                 "ScoredPool", "Candidates", "Cut"),
-    "audit": ("Auditor", "AuditRequest", "AuditDecision", "CandidateMenu", "MenuItem", "RULES", "RouterThresholds",
-              "decide_rule", "deterministic_choice", "validate_decision"),
-    "providers": ("Provider", "ProviderReply", "get_key", "build_members", "CommitteeConfig"),
-    "instrument": ("InstrumentDriver", "InstrumentModel", "Position", "Reach", "Resolution", "Measurement",
-                   "MeasurementRequest", "Provenance", "InstrumentConfig", "ObservationConfig", "WindowConfig",
-                   "NoiseConfig"),
-    "building blocks": ("LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference",
-                        "reference_sigma_e", "noise", "noise_from_context", "predict_sigma", "NUISANCE",
-                        "ObservationModel", "TASModel", "held_karp", "improve_tour", "move_time_matrix",
-                        "path_cost", "Registry", "default_registry", "get_plugin_manager"),
-}
-
-__all__ = [name for names in GROUPS.values() for name in names]
+__all__ = [
+    # registration
+    "hookimpl", "PluginSpec", "BackendSpec", "DiscoveryPolicySpec", "RefinementPolicySpec", "SequencerSpec",
+    "AuditorSpec", "LLMProviderSpec", "InstrumentDriverSpec",
+    # errors
+    "TasaiError", "UsageError", "ConfigError", "PluginError", "MissingDependencyError", "RequestRefused",
+    "ValidationError", "ProviderError", "did_you_mean",
+    # options
+    "validate_options", "validate_model",
+    # backends
+    "ForwardModel", "Modes", "as_hkl",
+    # planning
+    "DiscoveryPolicy", "RefinementPolicy", "Sequencer", "LoopContext", "Dataset", "Proposal", "ScoredPool",
+    "Candidates", "Cut",
+    # audit
+    "Auditor", "AuditRequest", "AuditDecision", "CandidateMenu", "MenuItem", "RULES", "RouterThresholds",
+    "RouterOptions", "decide_rule", "deterministic_choice", "validate_decision",
+    # LLM providers
+    "Provider", "ProviderReply", "get_key", "build_members", "CommitteeConfig",
+    # instruments
+    "InstrumentDriver", "InstrumentModel", "Position", "Reach", "Resolution", "Measurement", "MeasurementRequest",
+    "Provenance", "InstrumentConfig", "ObservationConfig", "WindowConfig", "NoiseConfig",
+    # building blocks
+    "LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference", "reference_sigma_e",
+    "noise", "noise_from_context", "predict_sigma", "NUISANCE", "ObservationModel", "TASModel", "held_karp",
+    "improve_tour", "move_time_matrix", "path_cost", "Registry", "default_registry", "get_plugin_manager",
+]

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from .models import AuditDecision, AuditRequest, CandidateMenu, MenuItem, RecentPoint
 
@@ -77,6 +78,19 @@ class RouterThresholds:
     entropy_min: float = 0.20
     coverage_min: float = 0.10
     margin_min: float = 0.35
+
+
+class RouterOptions(BaseModel):
+    """Thresholds of the hybrid router (Supplementary S5 values)."""
+    model_config = ConfigDict(extra="forbid")
+    min_run_points: int = Field(default=2, ge=1, description="hold a mode for at least this many measurements")
+    forced_interval: int = Field(default=6, ge=1, description="force loggp_active after this many points without it")
+    entropy_min: float = Field(default=0.20, ge=0, description="loggp_active when posterior entropy (nats) >= this")
+    coverage_min: float = Field(default=0.10, ge=0, le=1, description="loggp_active when falsification coverage < this")
+    margin_min: float = Field(default=0.35, ge=0, le=1, description="loggp_active when p1 - p2 < this")
+
+    def thresholds(self) -> RouterThresholds:
+        return RouterThresholds(**self.model_dump())
 
 
 def mode_run_length(request: AuditRequest) -> int:

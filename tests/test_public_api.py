@@ -17,7 +17,6 @@ PUBLIC = "tasai.api"
 #: Plugin modules that share code with a sibling of the same group (plugins otherwise never import each
 #: other).  The set is exact: a new cross-plugin import fails, and so does an entry that is no longer true.
 SIBLING_SHARING = {
-    ("auditors/hybrid_router.py", "auditors/max_disagreement.py"),
     ("backends/sunny_backend.py", "backends/pyspinw_backend.py"),
     ("policies/loggp.py", "policies/basic.py"),
     ("sequencers/mcts.py", "sequencers/basic.py"),

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict
 
-from tasai.api import AuditDecision, Auditor, AuditorSpec, AuditRequest, decide_rule, hookimpl, validate_decision
-from tasai_plugins.auditors.max_disagreement import RouterOptions
+from tasai.api import (AuditDecision, Auditor, AuditorSpec, AuditRequest, decide_rule, hookimpl, RouterOptions,
+                       validate_decision)
 
 
 class HybridRouter(Auditor):

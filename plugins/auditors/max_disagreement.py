@@ -14,21 +14,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (AuditDecision, Auditor, AuditorSpec, AuditRequest, decide_rule, hookimpl, RouterThresholds,
-                       validate_decision)
-
-
-class RouterOptions(BaseModel):
-    """Thresholds of the hybrid router (Supplementary S5 values)."""
-    model_config = ConfigDict(extra="forbid")
-    min_run_points: int = Field(default=2, ge=1, description="hold a mode for at least this many measurements")
-    forced_interval: int = Field(default=6, ge=1, description="force loggp_active after this many points without it")
-    entropy_min: float = Field(default=0.20, ge=0, description="loggp_active when posterior entropy (nats) >= this")
-    coverage_min: float = Field(default=0.10, ge=0, le=1, description="loggp_active when falsification coverage < this")
-    margin_min: float = Field(default=0.35, ge=0, le=1, description="loggp_active when p1 - p2 < this")
-
-    def thresholds(self) -> RouterThresholds:
-        return RouterThresholds(**self.model_dump())
+from tasai.api import (AuditDecision, Auditor, AuditorSpec, AuditRequest, decide_rule, hookimpl, RouterOptions,
+                       RouterThresholds, validate_decision)
 
 
 class MaxDisagreementOptions(BaseModel):
