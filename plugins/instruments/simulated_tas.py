@@ -49,8 +49,7 @@ class SimulatedTAS(InstrumentDriver):
 
     def __init__(self, config: InstrumentConfig, observation: ObservationConfig | Mapping | None = None,
                  seed: int = 0, registry=None, window: WindowConfig | Mapping | None = None):
-        from tasai.api import NUISANCE, ObservationModel
-        from tasai.api import TASModel
+        from tasai.api import NUISANCE, ObservationModel, TASModel
 
         self.config = config
         opts = validate_options(SimulatedTASOptions, config.options, where="instrument")
