@@ -1,6 +1,7 @@
 """tasai: autonomous triple-axis neutron spectroscopy of spin waves.
 
-Plugins write ``from tasai import hookimpl`` and return spec records from the registration hooks.
+Plugins import from :mod:`tasai.api`, the public plugin API (``from tasai.api import hookimpl, BackendSpec``);
+the hook marker and the spec records are re-exported here too (the same objects).
 """
 from __future__ import annotations
 
