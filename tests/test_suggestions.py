@@ -73,12 +73,21 @@ def test_unknown_plugin_names_suggest_the_nearest(kind, name, nearest):
     assert f"'{name}'. Did you mean '{nearest}'? Choose one of: " in msg, msg
 
 
-def test_unknown_kind_and_analytic_model():
+def test_unknown_plugin_kind():
     reg = Registry(get_plugin_manager(load_entrypoints=False))
     with pytest.raises(PluginError, match="unknown plugin kind 'backends'. Did you mean 'backend'?"):
         reg.entries("backends")
-    with pytest.raises(ConfigError, match="unknown analytic model 'afm_sqare'; Did you mean 'afm_square'?"):
-        reg.create("backend", "analytic", "afm_sqare")
+
+
+@pytest.mark.parametrize("backend, model, nearest", [
+    ("analytic", "afm_sqare", "afm_square"),
+    ("pyspinw", "afm_sqare", "afm_square"),
+    ("sunny", "fm_squar", "fm_square"),
+])
+def test_unknown_backend_models_suggest_the_nearest(backend, model, nearest):
+    reg = Registry(get_plugin_manager(load_entrypoints=False))
+    with pytest.raises(ConfigError, match=f"unknown {backend} model '{model}'; Did you mean '{nearest}'?"):
+        reg.create("backend", backend, model)
 
 
 def test_did_you_mean():

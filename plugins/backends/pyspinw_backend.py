@@ -62,7 +62,8 @@ from typing import Any, Callable, Literal, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from tasai.api import as_hkl, BackendSpec, ConfigError, ForwardModel, hookimpl, MissingDependencyError, Modes
+from tasai.api import (as_hkl, BackendSpec, ConfigError, did_you_mean, ForwardModel, hookimpl, MissingDependencyError,
+                       Modes)
 
 Vec3 = tuple[float, float, float]
 Int3 = tuple[int, int, int]
@@ -482,7 +483,7 @@ def make(model: str, description=None, lattice=None, q_res=None, cache_size: int
                                                  "in the description")
         return PySpinWModel(parse_description(description), "custom", cache_size)
     if model not in PRESETS:
-        raise ConfigError("model", f"unknown pyspinw model {model!r}; choose 'custom' or a preset: "
+        raise ConfigError("model", f"unknown pyspinw model {model!r};{did_you_mean(model, ('custom',) + PRESETS)} choose 'custom' or a preset: "
                                    f"{list(PRESETS)}", value=model)
     if description is not None:
         raise ConfigError("backend_options.description", f"preset {model!r} takes no description; use "

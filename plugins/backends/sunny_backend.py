@@ -36,7 +36,8 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import as_hkl, BackendSpec, ConfigError, ForwardModel, hookimpl, MissingDependencyError, Modes
+from tasai.api import (as_hkl, BackendSpec, ConfigError, did_you_mean, ForwardModel, hookimpl, MissingDependencyError,
+                       Modes)
 
 from .pyspinw_backend import (PRESETS, Description, _afm_square_extra, _chain, _chain_floor, _chain_stable,
                               _fm_square_stable, _square, parse_description)
@@ -225,7 +226,8 @@ def resolve(model: str, description=None, lattice=None, q_res=None):
             raise ConfigError("backend_options.description", "model 'custom' needs a description")
         return parse_description(description), None, None
     if model not in PRESETS:
-        raise ConfigError("model", f"unknown sunny model {model!r}; choose 'custom' or a preset: {list(PRESETS)}",
+        raise ConfigError("model", f"unknown sunny model {model!r};{did_you_mean(model, ('custom',) + PRESETS)} "
+                                   f"choose 'custom' or a preset: {list(PRESETS)}",
                           value=model)
     if description is not None:
         raise ConfigError("backend_options.description", f"preset {model!r} takes no description")
