@@ -707,6 +707,12 @@ def build_instrument(cfg: ExperimentConfig, registry: Registry | None = None) ->
                          registry=reg, window=cfg.window)
 
 
+def _observe(log: RunLog) -> None:
+    """Files derived from the run log as it grows: ``run.nxs`` (NeXus NXtas, :mod:`tasai.nexus`)."""
+    from .nexus import NexusObserver
+    log.observe(NexusObserver(log))
+
+
 def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, registry: Registry | None = None,
                    progress: Callable[[str], None] | None = None, raw: dict[str, Any] | None = None,
                    config_text: str | None = None, instrument: InstrumentDriver | None = None, auditor=None,
@@ -719,6 +725,7 @@ def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, regi
     if out is not None:
         try:
             log = RunLog.create(out, raw if raw is not None else cfg.model_dump(mode="json"), config_text)
+            _observe(log)
         except BaseException:
             ctl.close()
             raise
@@ -743,6 +750,7 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
     if replay.requests:
         run_id = next(iter(replay.requests.values()))["run_id"]
     ctl = Controller(cfg, registry=registry, log=log, replay=replay, progress=progress, run_id=run_id)
+    _observe(log)
     try:
         return ctl.run()
     finally:

@@ -7,7 +7,13 @@ A run folder holds
                     every measurement or refusal as it arrives, audit decisions and run events.  Each
                     line is flushed and fsynced before anything acts on it;
 * ``checkpoints/``  a JSON snapshot at every phase boundary;
-* ``summary.json``  written (atomically) at the end, and refreshed at checkpoints.
+* ``summary.json``  written (atomically) at the end, and refreshed at checkpoints;
+* ``run.nxs``       the NeXus NXtas file of the measurements, kept current by an observer
+                    (:class:`tasai.nexus.NexusObserver`) and completed with the summary.
+
+Observers (``RunLog.observe(obj)``) see every appended record (``obj.record(kind, data)``, after it is
+durable) and the summary (``obj.on_summary(summary)``, after it is written); they derive files from the log
+and must never fail the run.
 
 A run killed at any point is resumed by *replay*: the controller runs again from the start with the same
 seed, and every request whose record is already in the log takes the logged measurement instead of
@@ -76,6 +82,11 @@ class RunLog:
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
         self._f = None
+        self.observers: list[Any] = []
+
+    def observe(self, observer: Any) -> None:
+        """Tell ``observer`` about every record appended (and the summary) from now on."""
+        self.observers.append(observer)
 
     # ------------------------------------------------------------------ creation
     @classmethod
@@ -136,6 +147,8 @@ class RunLog:
         self._f.write(json.dumps({"kind": kind, "data": data}, sort_keys=True, default=_json_default) + "\n")
         self._f.flush()
         os.fsync(self._f.fileno())
+        for obs in self.observers:
+            obs.record(kind, data)
 
     def records(self) -> list[dict[str, Any]]:
         return read_records(self.folder)
@@ -153,11 +166,16 @@ class RunLog:
 
     def write_summary(self, summary: dict[str, Any]) -> None:
         atomic_write(self.folder / SUMMARY, json.dumps(summary, indent=2, sort_keys=True, default=_json_default))
+        for obs in self.observers:
+            obs.on_summary(summary)
 
     def close(self) -> None:
         if self._f is not None:
             self._f.close()
             self._f = None
+        for obs in self.observers:
+            if hasattr(obs, "close"):
+                obs.close()
 
 
 def _json_default(o: Any):
