@@ -9,7 +9,7 @@ import sys
 from .errors import UsageError
 
 #: subcommand modules, in help order
-COMMANDS = ("run", "resume", "plugins", "schema", "preview", "resolution", "report", "bench",
+COMMANDS = ("run", "resume", "fit", "export", "plugins", "schema", "preview", "resolution", "report", "bench",
             "instrument", "auditor", "watch")
 
 
