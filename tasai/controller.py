@@ -52,6 +52,7 @@ from .window import Cut, grid_candidates
 
 
 EVENT_TYPES = frozenset(get_args(EventType))
+SEED_DATA = "seed_data.json"
 
 
 @dataclass
@@ -84,6 +85,9 @@ def _entropy(post: dict[str, float]) -> float:
 
 
 class Controller:
+    #: measurement records imported from a file (``tasai run --seed-data``), measured first as phase seed
+    seed_data: list[dict[str, Any]] = []
+
     def __init__(self, cfg: ExperimentConfig, *, registry: Registry | None = None, log: RunLog | None = None,
                  replay: _Replay | None = None, progress: Callable[[str], None] | None = None,
                  instrument: InstrumentDriver | None = None, auditor=None, run_id: str | None = None):
@@ -294,6 +298,25 @@ class Controller:
         self._record(m, prop)
         return m
 
+    def _import_seed_data(self) -> None:
+        """Points measured elsewhere (``tasai run --seed-data FILE``, :mod:`tasai.datafile`): one batch of phase
+        ``seed`` with provenance policy ``imported``, never requested from the instrument.  Each is logged as a
+        measurement (taken from the log when the run is resumed); they count toward the budget, not the beam
+        time, and do not move the instrument."""
+        self._set_phase("seed")
+        done = []
+        for rec in self.seed_data:
+            m = Measurement.model_validate(rec)
+            self.seq = max(self.seq, m.seq + 1)
+            if m.request_id not in self.replay.measurements and self.log is not None:
+                self.log.append("measurement", m.model_dump(mode="json"))
+            self.measurements.append(m)
+            H = float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0])
+            self.data.append(H, (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, "seed", False)
+            done.append((Proposal(H=H, E=m.E, hkl=(m.h, m.k, m.l), phase="seed", policy="imported"), m))
+        self._after_batch(done, "seed", [])
+        self.batch += 1
+
     def _go_live(self) -> None:
         self._live = True
         self._replaying = False
@@ -418,7 +441,9 @@ class Controller:
             self._event("warning", {"event": "auditor_unavailable", "detail": msg})
             self.progress(f"warning: {msg}")
         try:
-            # 1. seeds
+            # 1. seeds (points imported from a file first)
+            if self.seed_data:
+                self._import_seed_data()
             if cfg.seeds:
                 self._set_phase("seed")
                 props = [Proposal(H=h, E=e, hkl=tuple(self.cut.hkl([h])[0]), phase="seed", policy="seed")
@@ -716,15 +741,27 @@ def _observe(log: RunLog) -> None:
 def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, registry: Registry | None = None,
                    progress: Callable[[str], None] | None = None, raw: dict[str, Any] | None = None,
                    config_text: str | None = None, instrument: InstrumentDriver | None = None, auditor=None,
-                   run_id: str | None = None) -> RunResult:
-    """Run one experiment.  With ``out`` the run folder and its durable log are written."""
+                   run_id: str | None = None, seed_data=None) -> RunResult:
+    """Run one experiment.  With ``out`` the run folder and its durable log are written.  ``seed_data``: a
+    :class:`tasai.datafile.PointSet` of points measured elsewhere, imported as the first batch."""
     # Build everything first: a bad plugin name or option fails before any run folder exists.
     ctl = Controller(cfg, registry=registry, log=None, progress=progress, instrument=instrument, auditor=auditor,
                      run_id=run_id)
+    files = None
+    if seed_data is not None:
+        from .datafile import seed_records
+        try:
+            ctl.seed_data = seed_records(seed_data, ctl.run_id, cfg)
+        except BaseException:
+            ctl.close()
+            raise
+        files = {SEED_DATA: json.dumps({"source": seed_data.source, "format": seed_data.format,
+                                        "measurements": ctl.seed_data}, indent=1)}
     log = None
     if out is not None:
         try:
-            log = RunLog.create(out, raw if raw is not None else cfg.model_dump(mode="json"), config_text)
+            log = RunLog.create(out, raw if raw is not None else cfg.model_dump(mode="json"), config_text,
+                                files=files)
             _observe(log)
         except BaseException:
             ctl.close()
@@ -750,6 +787,8 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
     if replay.requests:
         run_id = next(iter(replay.requests.values()))["run_id"]
     ctl = Controller(cfg, registry=registry, log=log, replay=replay, progress=progress, run_id=run_id)
+    if (log.folder / SEED_DATA).is_file():
+        ctl.seed_data = json.loads((log.folder / SEED_DATA).read_text())["measurements"]
     _observe(log)
     try:
         return ctl.run()

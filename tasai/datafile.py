@@ -382,3 +382,48 @@ def _provenance(proc, n: int) -> list[dict] | None:
                 d[k] = float(v[i])
         out.append(d)
     return out
+
+
+def measurement_record(p: dict, i: int, source: str, **override) -> dict:
+    """A point as a valid ``Measurement`` record (raises UsageError naming the point if it is not one)."""
+    from pydantic import ValidationError
+
+    from .models import Measurement
+    rec = {"request_id": p["request_id"], "seq": p["seq"], "run_id": p["run_id"], "h": p["h"], "k": p["k"],
+           "l": p["l"], "E": p["E"], "counts": p["counts"], "count_time": p["count_time"],
+           "monitor": p.get("monitor"), "intensity": p["intensity"], "sigma": p["sigma"],
+           "move_time": float(p.get("move_time") or 0.0), "started_at": float(p.get("started_at") or 0.0),
+           "finished_at": float(p.get("finished_at") or 0.0), "angles": p.get("angles"),
+           "instrument": "imported", "provenance": p["provenance"]}
+    rec.update(override)
+    try:
+        return Measurement.model_validate(rec).model_dump(mode="json")
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise UsageError(f"{source}: point {i}: {'.'.join(map(str, err['loc']))}: {err['msg']} "
+                         f"(got {err.get('input')!r})") from None
+
+
+def seed_records(ps: PointSet, run_id: str, cfg) -> list[dict]:
+    """The measurement records a run imports as its first batch (``tasai run --seed-data FILE``): phase
+    ``seed``, policy ``imported``, batch 0, request ids ``RUNID-00000``... (the run's own requests follow).
+    Points must lie on the configured cut, and the budget must leave room for new measurements."""
+    from .window import Cut
+    if len(ps) >= cfg.run.budget:
+        raise UsageError(f"--seed-data: {len(ps)} imported points count toward run.budget ({cfg.run.budget}); "
+                         f"set run.budget above {len(ps)} to measure new points")
+    cut = Cut.from_config(cfg.window)
+    hkl = np.array([[p["h"], p["k"], p["l"]] for p in ps.points], float)
+    H = cut.H_of(hkl)
+    off = np.linalg.norm(hkl - cut.hkl(H), axis=1)
+    for i in np.flatnonzero(off > 1e-3)[:1]:
+        p = ps.points[i]
+        raise UsageError(f"{ps.source}: point {i}: Q = ({p['h']:g}, {p['k']:g}, {p['l']:g}) is {off[i]:.3g} r.l.u. "
+                         f"off the cut {tuple(cfg.window.origin)} + H*{tuple(cfg.window.direction)} ([window]); "
+                         "seed points must lie on it")
+    out = []
+    for i, p in enumerate(ps.points):
+        out.append(measurement_record(p, i, ps.source, request_id=f"{run_id}-{i:05d}", seq=i, run_id=run_id,
+                                      move_time=0.0, started_at=0.0, finished_at=0.0,
+                                      provenance={"phase": "seed", "policy": "imported", "batch": 0}))
+    return out

@@ -7,6 +7,8 @@ A run folder holds
                     every measurement or refusal as it arrives, audit decisions and run events.  Each
                     line is flushed and fsynced before anything acts on it;
 * ``checkpoints/``  a JSON snapshot at every phase boundary;
+* ``seed_data.json`` the points imported with ``tasai run --seed-data FILE`` (written with the folder; a
+                    resumed run takes them from here);
 * ``summary.json``  written (atomically) at the end, and refreshed at checkpoints;
 * ``run.nxs``       the NeXus NXtas file of the measurements, kept current by an observer
                     (:class:`tasai.nexus.NexusObserver`) and completed with the summary.
@@ -91,8 +93,9 @@ class RunLog:
     # ------------------------------------------------------------------ creation
     @classmethod
     def create(cls, folder: str | Path, config: dict[str, Any], config_text: str | None = None,
-               exist_ok: bool = False) -> "RunLog":
-        """Create a run folder atomically: it appears complete (with its config) or not at all."""
+               exist_ok: bool = False, files: dict[str, str] | None = None) -> "RunLog":
+        """Create a run folder atomically: it appears complete (with its config and ``files``, name -> text,
+        e.g. the imported seed data) or not at all."""
         folder = Path(folder)
         if folder.exists() and any(folder.iterdir()):
             if not exist_ok:
@@ -104,6 +107,8 @@ class RunLog:
         atomic_write(tmp / CONFIG, json.dumps(config, indent=2, default=_json_default))
         if config_text is not None:
             atomic_write(tmp / "config.toml", config_text)
+        for name, text in (files or {}).items():
+            atomic_write(tmp / name, text)
         (tmp / LOG).touch()
         (tmp / "checkpoints").mkdir()
         if folder.exists():

@@ -26,9 +26,9 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..config import load_config
-    from ..datafile import load_points
+    from ..datafile import load_points, measurement_record
     from ..fit import fit_points
-    from ..models import Measurement, RunEvent
+    from ..models import RunEvent
     from ..runlog import RunLog
     from .run import print_summary, progress_printer
     text = Path(args.config).read_text() if Path(args.config).is_file() else None
@@ -37,22 +37,7 @@ def run(args) -> int:
     progress = progress_printer(args.quiet)
     progress(f"{ps.source}: {len(ps)} points ({ps.format})" + "".join(f"; {n}" for n in ps.notes))
     # every point must be a valid measurement record before anything is written
-    from pydantic import ValidationError
-    records = []
-    for i, p in enumerate(ps.points):
-        rec = {"request_id": p["request_id"], "seq": p["seq"], "run_id": p["run_id"], "h": p["h"], "k": p["k"],
-               "l": p["l"], "E": p["E"], "counts": p["counts"], "count_time": p["count_time"],
-               "monitor": p.get("monitor"), "intensity": p["intensity"], "sigma": p["sigma"],
-               "move_time": float(p.get("move_time") or 0.0), "started_at": float(p.get("started_at") or 0.0),
-               "finished_at": float(p.get("finished_at") or 0.0), "angles": p.get("angles"),
-               "instrument": "imported", "provenance": p["provenance"]}
-        try:
-            records.append(Measurement.model_validate(rec).model_dump(mode="json"))
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            from ..errors import UsageError
-            raise UsageError(f"{ps.source}: point {i}: {'.'.join(map(str, err['loc']))}: {err['msg']} "
-                             f"(got {err.get('input')!r})") from None
+    records = [measurement_record(p, i, ps.source) for i, p in enumerate(ps.points)]
     out = Path(args.out) if args.out else Path("tasai-fits") / f"{cfg.run.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     log = RunLog.create(out, raw, text)
     try:

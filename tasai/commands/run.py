@@ -18,6 +18,9 @@ def register(sub) -> None:
                    help="override any config value by dotted key, e.g. --set run.budget=60")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint of a remote instrument/auditor host (sets bus.mode=zenoh)")
+    p.add_argument("--seed-data", metavar="FILE",
+                   help="start from points measured elsewhere (NXtas file or CSV/TSV table; phase seed, "
+                        "provenance imported, never re-measured; they count toward run.budget)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -56,8 +59,12 @@ def run(args) -> int:
         overrides.append("bus.connect=" + json.dumps(args.connect))
     text = Path(args.config).read_text() if args.config and Path(args.config).is_file() else None
     cfg, raw = load_config(args.config, overrides)
+    seed = None
+    if getattr(args, "seed_data", None):
+        from ..datafile import load_points
+        seed = load_points(args.seed_data, count_time=cfg.run.count_time)
     out = Path(args.out) if args.out else Path("tasai-runs") / f"{cfg.run.name}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     res = run_experiment(cfg, out=out, raw=raw, config_text=text,
-                         progress=progress_printer(args.quiet or getattr(args, "quiet", False)))
+                         progress=progress_printer(args.quiet or getattr(args, "quiet", False)), seed_data=seed)
     print_summary(res.summary, res.folder)
     return 0
