@@ -13,7 +13,7 @@ Layout (``/entry``, NXentry, ``definition = "NXtas"``; nP = number of points, in
         a1..a6 (NXpositioner)          value [nP]: the same datasets, by motor name
     entry/sample (NXsample)            name, qh, qk, ql [nP] r.l.u., en [nP] meV, polar_angle [nP] = A2,
                                        rotation_angle [nP] = A3, sgu, sgl [nP] (0: no tilts), unit_cell [6],
-                                       orientation_matrix [9] (UB, row-major, 1/Angstrom without 2 pi),
+                                       orientation_matrix [3, 3] (UB, 1/Angstrom without 2 pi),
                                        plane_vector_1 / plane_vector_2 (orient1, orient2), mosaic
     entry/control (NXmonitor)          mode (timer | monitor), preset, data [nP] monitor counts (NaN where
                                        the instrument reported none), count_time [nP] s
@@ -216,8 +216,12 @@ class NXtasImage:
         self._set(smp, "name", str(run.get("name", "sample")))
         self._set(smp, "unit_cell", np.asarray(inst.lattice, float), "Angstrom and degree",
                   description="a, b, c (Angstrom), alpha, beta, gamma (degree)")
-        self._set(smp, "orientation_matrix", _ub(inst).ravel(), "1/Angstrom",
-                  description="UB (Busing-Levy, row-major, reciprocal lengths without 2 pi): hkl -> sample frame "
+        self._set(smp, "unit_cell_abc", np.asarray(inst.lattice[:3], float), "Angstrom")
+        self._set(smp, "unit_cell_alphabetagamma", np.asarray(inst.lattice[3:], float), "degree")
+        # 3 x 3 as the NXsample base class (and readers such as scippnexus) have it; NXtas lists the same nine
+        # numbers as [9]
+        self._set(smp, "orientation_matrix", _ub(inst), "1/Angstrom",
+                  description="UB (Busing-Levy, reciprocal lengths without 2 pi): hkl -> sample frame "
                               "(x along plane_vector_1, z normal to the scattering plane)")
         self._set(smp, "plane_vector_1", np.asarray(inst.orient1, float), "rlu")
         self._set(smp, "plane_vector_2", np.asarray(inst.orient2, float), "rlu")
@@ -326,7 +330,7 @@ class NXtasImage:
                 del proc["summary"]
             note = self._group(proc, "summary", "NXnote")
             self._set(note, "type", "application/json")
-            self._set(note, "data", json.dumps(summary, indent=1, default=_json_default))
+            self._set(note, "data", json.dumps(summary, indent=1, sort_keys=True, default=_json_default))
             self._set(note, "description", "the run's summary.json")
 
     def finish(self, summary: dict, end_time: float) -> None:
