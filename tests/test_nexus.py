@@ -408,3 +408,73 @@ def test_seed_data_errors_exit_2(pilot, tmp_path):
     r = _tasai("run", PILOT, "--out", str(tmp_path / "b"), "-q", "--seed-data", str(off), check=False)
     assert r.returncode == 2 and "point 1" in r.stderr and "off the cut" in r.stderr
     assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.slow
+def test_full_pilot_validates_and_round_trips(tmp_path):
+    """The built-in pilot as shipped (90 points): run.nxs validates with zero errors, and fitting the exported
+    file gives the run's summary back."""
+    run = tmp_path / "pilot"
+    _tasai("run", PILOT, "--out", str(run), "-q")
+    warnings, errors, msg = validate(run / "run.nxs")
+    assert (warnings, errors) == (0, 0), msg
+    exported = tmp_path / "pilot.nxs"
+    _tasai("export", str(run), "--nexus", str(exported))
+    _tasai("fit", PILOT, "--data", str(exported), "--out", str(tmp_path / "fit"), "-q")
+    _summary_close(json.loads((tmp_path / "fit" / "summary.json").read_text()),
+                   json.loads((run / "summary.json").read_text()))
+
+
+def test_an_nxtas_file_without_tasai_extras_reads_from_counts_and_monitor(pilot, tmp_path):
+    """A file as another NeXus writer would leave it (no tasai intensity, no NXprocess): the intensity is the
+    counts over the count time, sigma the detector errors over it; in monitor mode, over the monitor."""
+    from tasai.datafile import load_points
+    ms = _measurements(pilot)
+    p = tmp_path / "foreign.nxs"
+    shutil.copy(pilot / "run.nxs", p)
+    with h5py.File(p, "r+") as f:
+        for name in ("data/intensity", "data/intensity_errors", "tasai"):
+            del f[f"entry/{name}"]
+    ps = load_points(p)
+    np.testing.assert_allclose([q["intensity"] for q in ps.points], [m["intensity"] for m in ms], rtol=1e-12)
+    np.testing.assert_allclose([q["sigma"] for q in ps.points], [m["sigma"] for m in ms], rtol=1e-12)
+    assert {q["provenance"]["policy"] for q in ps.points} == {"imported"}
+    assert ps.points[5]["angles"] == ms[5]["angles"]
+    with h5py.File(p, "r+") as f:
+        mon = f["entry/control"]
+        del mon["mode"], mon["data"], mon["count_time"]
+        mon["mode"] = "monitor"
+        mon["data"] = np.full(len(ms), 2.0e4)
+        del f["entry/instrument/detector/data_errors"], f["entry/data/errors"]
+    ps = load_points(p)
+    np.testing.assert_allclose([q["intensity"] for q in ps.points], [m["counts"] / 2e4 for m in ms])
+    np.testing.assert_allclose([q["sigma"] for q in ps.points], [max(m["counts"], 1) ** 0.5 / 2e4 for m in ms])
+    assert all(q["monitor"] == 2e4 for q in ps.points)
+
+
+def test_a_nexus_write_failure_never_stops_the_run(tmp_path, capsys):
+    """run.nxs cannot be written (here: a folder is in the way): one warning on stderr and in the log, the run
+    log goes on, and `tasai export` writes the file later."""
+    from tasai.nexus import NexusObserver
+    from tasai.runlog import RunLog
+    log = RunLog.create(tmp_path / "run", {"run": {"name": "r"}, "instrument": {}})
+    (log.folder / "run.nxs").mkdir()
+    obs = NexusObserver(log)
+    log.observe(obs)
+    m = {"request_id": "r-00000", "seq": 0, "run_id": "r", "h": 0.5, "k": 0.5, "l": 0.0, "E": 5.0, "counts": 10.0,
+         "count_time": 60.0, "monitor": None, "intensity": 10 / 60, "sigma": 0.05, "move_time": 1.0,
+         "started_at": 0.0, "finished_at": 61.0, "angles": None, "instrument": "x",
+         "provenance": {"phase": "grid", "policy": "p"}}
+    log.append("measurement", m)
+    log.append("measurement", {**m, "request_id": "r-00001", "seq": 1})
+    log.close()
+    err = capsys.readouterr().err
+    assert err.count("NeXus file not written") == 1 and "tasai export" in err
+    recs = read_records(log.folder)
+    assert [r["kind"] for r in recs].count("measurement") == 2
+    warn = [r["data"] for r in recs if r["kind"] == "event"]
+    assert len(warn) == 1 and warn[0]["data"]["event"] == "nexus_write_failed"
+    (log.folder / "run.nxs").rmdir()
+    assert main(["export", str(log.folder), "--nexus"]) == 0
+    with h5py.File(log.folder / "run.nxs", "r") as f:
+        assert f["entry/sample/qh"].shape == (2,) and f["entry/tasai/status"][()] == b"running"

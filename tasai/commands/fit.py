@@ -54,7 +54,9 @@ def run(args) -> int:
         log.write_summary(summary)
     finally:
         log.close()
-    print_summary(summary, out)
+    print_summary(summary, out, label="fit folder")
+    if summary.get("frozen"):
+        print("frozen after the data's discovery part: " + ", ".join(f"{k}={v:.4g}" for k, v in summary["frozen"].items()))
     if not args.no_report:
         from argparse import Namespace
 

@@ -35,8 +35,8 @@ def progress_printer(quiet: bool):
     return show
 
 
-def print_summary(summary: dict, folder) -> None:
-    print(f"run folder: {folder}")
+def print_summary(summary: dict, folder, label: str = "run folder") -> None:
+    print(f"{label}: {folder}")
     ratio = summary["evidence_ratio"]
     ratio = f"{ratio:.3g}" if isinstance(ratio, (int, float)) else ratio
     print(f"measurements: {summary['n_measurements']}   leader: {summary['leader']}   "
