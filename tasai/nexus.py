@@ -34,18 +34,23 @@ The hidden truth of a simulated run (``[instrument.truth]``) is not written: the
 config without it (``truth_withheld`` says so); ``config.json`` in the run folder keeps it.
 
 **Durability.**  An HDF5 file held open for writing is neither safe nor readable: a kill -9 between two
-writes can leave the on-disk metadata half-updated (we saw a dataset one point longer than its sibling
-attribute after a kill), and HDF5's file locking stops other processes (a facility's live viewer, a
-validator) from opening it at all while the writer holds it.  So every update writes the whole (small) file
-to a temporary name in the run folder, flushes and fsyncs it and renames it over ``run.nxs`` (then fsyncs the
-folder).  ``run.nxs`` is therefore always a complete, closed NXtas file; after a kill it holds every point up
-to the last one written (at most the one point being written is missing, and it is in ``log.jsonl``, from
-which ``tasai resume`` and ``tasai export DIR --nexus`` rebuild it).  Cost: ~10 ms per point for a few
-hundred points, linear in the number of points.
+flushes can leave the on-disk state half-updated (we saw datasets one point longer than an attribute written
+after them, after a kill), and HDF5's file locking stops other processes (a facility's live viewer, a
+validator) from opening it at all while the writer holds it.  So the file is built in memory (HDF5 core
+driver, :class:`NXtasImage`, grown point by point) and after every point its bytes are written to a
+temporary name in the run folder and renamed over ``run.nxs``.  ``run.nxs`` is therefore always a complete,
+closed NXtas file that any process can open; after a kill -9 it holds every point up to the last one written
+(at most the point being written is missing; it is in ``log.jsonl``, from which ``tasai resume`` and
+``tasai export DIR --nexus`` rebuild it).  The rename survives a killed process at once; against a power cut
+the file and folder are fsynced at most once a second (every point on a real instrument, where a point takes
+longer than that) and always at the end.  Cost: ~10 ms per point on a busy 2-core machine, independent of the
+run's length (plus writing the file's bytes: ~230 kB up to 256 points, the per-point datasets growing in
+chunks of 256).
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import tempfile
@@ -56,6 +61,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 NXS = "run.nxs"
+SYNC_INTERVAL = 1.0       # s: the longest run.nxs goes without an fsync while a run measures
 MOTORS = ("a1", "a2", "a3", "a4", "a5", "a6")
 # where each spectrometer angle lives (group path under /entry, field)
 ANGLE_PLACES = {"a1": ("instrument/monochromator", "rotation_angle"), "a2": ("sample", "polar_angle"),
@@ -439,8 +445,8 @@ def export_run(folder: str | Path, out: str | Path | None = None) -> tuple[Path,
 class NexusObserver:
     """Keeps ``run.nxs`` of a run folder current: an observer of its :class:`tasai.runlog.RunLog`.  After
     every logged measurement the point is added to the in-memory NXtas image and the file is replaced by
-    rename (no fsync: a killed process loses nothing that was renamed; ``log.jsonl`` is the fsynced record);
-    the summary completes it, durably.  A failure to write never stops the run (the log is the record): it
+    rename (fsynced at most every ``SYNC_INTERVAL`` s: a killed process loses nothing that was renamed, and
+    ``log.jsonl`` is the fsynced record); the summary completes it, durably.  A failure to write never stops the run (the log is the record): it
     is reported once on stderr and as a warning in the log."""
 
     def __init__(self, log, path: str | Path | None = None):
@@ -452,6 +458,7 @@ class NexusObserver:
         self.points = [r["data"] for r in log.records() if r["kind"] == "measurement"]
         self.failed = False
         self.img: NXtasImage | None = None
+        self._synced = -math.inf       # time.monotonic() of the last fsync
         for stale in self.folder.glob(f".{self.path.name}.*.tmp"):   # left by a kill mid-write
             try:
                 stale.unlink()
@@ -463,7 +470,7 @@ class NexusObserver:
         if self.img is not None:
             self.img.close()
         self.img = build_image(self.raw, self.points, self.start, summary, end)
-        _replace(self.path, self.img.image(), durable=summary is not None)
+        self._put(durable=summary is not None)
 
     def record(self, kind: str, data: dict[str, Any]) -> None:
         if kind != "measurement":
@@ -477,15 +484,23 @@ class NexusObserver:
                 self.img.add([data])
             except _NeedsFloat:
                 return self._rebuild()
-            _replace(self.path, self.img.image(), durable=False)
+            self._put(durable=False)
         self._guard(add)
+
+    def _put(self, durable: bool) -> None:
+        """Replace run.nxs by the image; fsync when asked or when the last fsync is a second old."""
+        now = time.monotonic()
+        durable = durable or now - self._synced >= SYNC_INTERVAL
+        _replace(self.path, self.img.image(), durable=durable)
+        if durable:
+            self._synced = now
 
     def on_summary(self, summary: dict[str, Any]) -> None:
         def finish():
             if self.img is None:
                 return self._rebuild(summary, time.time())
             self.img.finish(summary, time.time())
-            _replace(self.path, self.img.image(), durable=True)
+            self._put(durable=True)
         self._guard(finish)
 
     def close(self) -> None:
