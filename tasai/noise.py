@@ -9,10 +9,16 @@ Notation: ``I`` is the true intensity (model units), ``t`` the count time (s), `
     ``predict_sigma`` uses the expected counts max(I, 0)·r·t in place of the observed counts.
 
 ``kind = "gaussian"``
-    σ_G² = gaussian_var_slope · max(I_ref, gaussian_ref_min) + gaussian_var_offset  (I_ref defaults to I),
-    or σ_G = gaussian_sigma when that is set; independent of the count time.
-    intensity ~ N(I, σ_G²);  σ = max(sqrt(σ_G² + (s·I)²), floor);  counts = max(intensity, 0)·r·t
+    σ_G²(x) = gaussian_var_slope · max(x, gaussian_ref_min) + gaussian_var_offset, or σ_G = gaussian_sigma
+    when that is set; independent of the count time.
+    intensity ~ N(I, σ_G²(I_ref))  (the draw: I_ref defaults to the true I);  counts = max(intensity, 0)·r·t
     (the equivalent counts, for the record only).
+    The *reported* σ is computed from the observation, like a detector's:
+    σ = max(sqrt(σ_G²(intensity) + (s·intensity)²), floor).  It never encodes the true intensity (a σ
+    evaluated at I could be inverted to I exactly).
+
+The systematic term is likewise evaluated at the observed intensity in every ``sample`` branch; only
+``predict_sigma`` (the planner's expectation at a model intensity) evaluates it at the intensity it is given.
 
 ``kind = "none"``
     intensity = I exactly, counts = max(I, 0)·r·t; σ is the Poisson prediction (so fits stay weighted).
@@ -68,10 +74,10 @@ def sample(I_true, count_time, cfg: NoiseConfig, rng: np.random.Generator, I_ref
         inten = counts / rt
         sig = np.sqrt(np.maximum(counts, 1.0) / rt ** 2 + (cfg.systematic * inten) ** 2)
     elif cfg.kind == "gaussian":
-        sg = _gauss_sigma(I, cfg, I_ref)
+        sg = _gauss_sigma(I, cfg, I_ref)               # the draw may use the truth ...
         inten = I + sg * rng.standard_normal(I.shape)
         counts = np.maximum(inten, 0.0) * rt
-        sig = np.sqrt(sg ** 2 + (cfg.systematic * I) ** 2)
+        sig = np.sqrt(_gauss_sigma(inten, cfg, None) ** 2 + (cfg.systematic * inten) ** 2)   # ... the report never
     elif cfg.kind == "none":
         inten = I.copy()
         counts = np.maximum(I, 0.0) * rt
@@ -84,17 +90,19 @@ def sample(I_true, count_time, cfg: NoiseConfig, rng: np.random.Generator, I_ref
 def describe(cfg: NoiseConfig) -> str:
     """One line stating the noise formula with the configured numbers."""
     s = f" (+) {cfg.systematic:g}*I systematic in quadrature" if cfg.systematic else ""
+    s_obs = f" (+) {cfg.systematic:g}*I_obs systematic in quadrature" if cfg.systematic else ""
     fl = f", sigma >= {cfg.floor:g}"
     if cfg.kind == "poisson":
         return (f"poisson: counts ~ Poisson(I*{cfg.counts_per_unit:g}*t), I_obs = counts/({cfg.counts_per_unit:g}*t), "
-                f"sigma = sqrt(max(counts,1))/({cfg.counts_per_unit:g}*t){s}{fl}")
+                f"reported sigma = sqrt(max(counts,1))/({cfg.counts_per_unit:g}*t){s_obs}{fl}")
     if cfg.kind == "gaussian":
         if cfg.gaussian_sigma is not None:
-            core = f"sigma_G = {cfg.gaussian_sigma:g}"
-        else:
-            core = (f"sigma_G^2 = {cfg.gaussian_var_slope:g}*max(I_ref,{cfg.gaussian_ref_min:g}) + "
-                    f"{cfg.gaussian_var_offset:g}")
-        return f"gaussian: I_obs ~ N(I, sigma_G^2), {core}, independent of count time{s}{fl}"
+            return (f"gaussian: I_obs ~ N(I, sigma_G^2), sigma_G = {cfg.gaussian_sigma:g}, independent of count "
+                    f"time; reported sigma = sigma_G{s_obs}{fl}")
+        a, b, m = cfg.gaussian_var_slope, cfg.gaussian_var_offset, cfg.gaussian_ref_min
+        return (f"gaussian: I_obs ~ N(I, sigma_G^2), sigma_G^2 = {a:g}*max(I_ref,{m:g}) + {b:g} with I_ref = the "
+                f"true I, independent of count time; reported sigma = sqrt({a:g}*max(I_obs,{m:g}) + {b:g}) "
+                f"(from the observation, never the truth){s_obs}{fl}")
     return (f"none: I_obs = I (no noise); sigma reported as the Poisson expectation "
             f"sqrt(max(I*{cfg.counts_per_unit:g}*t,1))/({cfg.counts_per_unit:g}*t){s}{fl}")
 

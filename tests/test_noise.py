@@ -59,11 +59,13 @@ def test_gaussian_variance_model():
         var = 0.03 * max(level, 0.1) + 0.10
         assert inten.mean() == pytest.approx(level, abs=0.01)
         assert inten.var() == pytest.approx(var, rel=0.02)
-        np.testing.assert_allclose(sig, np.sqrt(var))
+        # the reported sigma is the variance formula at the *observed* intensity (a detector's estimate)
+        np.testing.assert_allclose(sig, np.sqrt(0.03 * np.maximum(inten, 0.1) + 0.10))
         np.testing.assert_allclose(noise.predict_sigma(level, 123.0, cfg), np.sqrt(var))
-    # I_ref sets the variance instead of the truth
-    _, _, sig = noise.sample(np.array([1.0]), 1.0, cfg, rng, I_ref=np.array([20.0]))
-    assert sig[0] == pytest.approx(np.sqrt(0.03 * 20 + 0.1))
+    # I_ref sets the variance of the draw instead of the truth; the report still comes from the observation
+    _, inten, sig = noise.sample(np.full(100_000, 1.0), 1.0, cfg, rng, I_ref=np.full(100_000, 20.0))
+    assert inten.var() == pytest.approx(0.03 * 20 + 0.1, rel=0.02)
+    np.testing.assert_allclose(sig, np.sqrt(0.03 * np.maximum(inten, 0.1) + 0.10))
     fixed = NoiseConfig(kind="gaussian", gaussian_sigma=0.25)
     _, inten, sig = noise.sample(np.full(50_000, 3.0), 1.0, fixed, rng)
     assert inten.std() == pytest.approx(0.25, rel=0.02) and np.all(sig == 0.25)
@@ -76,7 +78,8 @@ def test_none_and_describe_and_errors():
     np.testing.assert_allclose(c, [30.0, 0.0])
     np.testing.assert_allclose(s, [np.sqrt(30) / 20, 1 / 20])
     assert "Poisson(I*1*t)" in noise.describe(NoiseConfig())
-    assert "0.03*I systematic" in noise.describe(NoiseConfig(systematic=0.03))
+    assert "0.03*I_obs systematic" in noise.describe(NoiseConfig(systematic=0.03))
+    assert "reported sigma = sqrt(0.03*max(I_obs,0.1) + 0.1)" in noise.describe(NoiseConfig(kind="gaussian"))
     assert "0.03*max(I_ref,0.1) + 0.1" in noise.describe(NoiseConfig(kind="gaussian"))
     assert "sigma_G = 0.2" in noise.describe(NoiseConfig(kind="gaussian", gaussian_sigma=0.2))
     assert noise.describe(cfg).startswith("none:")
@@ -104,3 +107,18 @@ def test_noise_from_context_order_and_error():
         noise_from_context(SimpleNamespace(options={}, instrument=SimpleNamespace()), None, "refinement.options.noise")
     with pytest.raises(Exception, match="kind"):
         noise_from_context(ctx, {"kind": "laplace"})
+
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "poisson"])
+def test_reported_sigma_is_a_function_of_the_observation_only(kind):
+    """The reported sigma must not be invertible to the true intensity: it is the variance formula at the
+    observed intensity, so at a fixed truth it scatters with the observation."""
+    cfg = NoiseConfig(kind=kind, systematic=0.03, counts_per_unit=1.0)
+    I = np.full(200_000, 4.0)
+    _, inten, sig = noise.sample(I, 1.0, cfg, np.random.default_rng(5))
+    base = 0.03 * np.maximum(inten, 0.1) + 0.10 if kind == "gaussian" else np.maximum(inten, 1.0)
+    np.testing.assert_allclose(sig, np.sqrt(base + (0.03 * inten) ** 2))
+    assert np.std(sig) > 1e-3 and np.corrcoef(inten, sig)[0, 1] > 0.9
+    if kind == "gaussian":  # a continuous observation: sigma essentially never equals its value at the truth
+        assert np.mean(np.isclose(sig, noise.predict_sigma(4.0, 1.0, cfg), rtol=1e-9, atol=0)) < 0.001
