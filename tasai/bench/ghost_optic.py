@@ -259,7 +259,8 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "falsification mechanism compared",
         f"falsification region E >= {protocol.falsification_e_min:g} meV; time_to_decisive is the median over "
         "successful runs (Supplementary S5 convention)",
-        "simulated noise uses the true intensity as I_ref; the planner's sigma uses the leader's prediction",
+        "simulated noise is drawn with the true intensity as I_ref and reports sigma at the observed intensity; "
+        "the planner's sigma uses the leader's prediction",
     ]
     notes += llm_notes(rows)
     return BenchOutput(runs=rows, noise_model=describe(cfg.instrument.noise),
