@@ -145,8 +145,14 @@ class InstrumentConfig(_Cfg):
     kinematics: Literal["tas", "none"] = Field(
         default="tas", description="'none' only for abstract toy benchmarks with no spectrometer (fixed-Q toys)")
     start: tuple[float, float, float, float] = Field(default=(0.0, 0.0, 0.0, 5.0), description="h, k, l, E")
-    truth: TruthConfig | None = None
+    truth: TruthConfig | None = Field(default=None, description="the simulated instrument's hidden truth; only "
+                                      "the instrument driver holds it (never the planner's copy)")
     options: dict[str, Any] = Field(default_factory=dict)
+
+    def without_truth(self) -> "InstrumentConfig":
+        """The planner's instrument config: kinematics, resolution, motors, limits and the noise model - the
+        same config with ``truth = None``."""
+        return self if self.truth is None else self.model_copy(update={"truth": None})
 
 
 # ---------------------------------------------------------------------------------------------- planning
@@ -362,6 +368,14 @@ class ExperimentConfig(_Cfg):
                 if parent not in names:
                     raise ValueError(f"models.{m.name}.nested_in: unknown model {parent!r}; models are {names}")
         return self
+
+    def without_truth(self) -> "ExperimentConfig":
+        """The planner's config: everything but the simulated instrument's hidden truth
+        (``instrument.truth = None``).  The controller, the policies, the auditors and the run summary only
+        ever see this; the truth stays with the driver built from the full config."""
+        if self.instrument.truth is None:
+            return self
+        return self.model_copy(update={"instrument": self.instrument.without_truth()})
 
     def observation_for(self, overrides: dict[str, Any]) -> ObservationConfig:
         data = self.observation.model_dump()

@@ -128,8 +128,9 @@ class TASModel(InstrumentModel):
     """A triple-axis spectrometer built from :class:`tasai.config.InstrumentConfig` (see the module doc)."""
 
     def __init__(self, config: InstrumentConfig, cut_direction=None):
-        self.config = config
-        c = config
+        # the model is what a planner may compute with: never the simulated instrument's hidden truth
+        self.config = config.without_truth()
+        c = self.config
         self.kinematics_kind = c.kinematics
         self.efixed = float(c.efixed)
         self.fixed = c.fixed
