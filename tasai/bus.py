@@ -44,7 +44,7 @@ Semantics
   truth**.  When an instrument host is restarted it comes up with an empty table and a new *instance* id;
   :class:`RemoteInstrument` notices the new instance, sends it the planner's view (position, clock and
   every measurement received so far, :meth:`InstrumentDriver.sync`) and resends the in-flight request with
-  the *same* id.  The simulated instrument derives the noise of request ``seq`` from ``(seed, seq)``, so
+  the *same* id.  The simulated instrument derives the noise of request ``seq`` from the run seed and ``seq`` (tasai.streams), so
   the re-count of a request whose reply was lost is identical to the lost one: the planner receives every
   measurement exactly once and the run matches an uninterrupted one.  (A real instrument re-counts.)
 * **Dead peers are seen through liveliness.**  Killing a host (even ``kill -9``) drops its token within

@@ -48,6 +48,7 @@ from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, 
 from .plugins import Registry, call_factory as _call_factory, default_registry
 from .policy import Dataset, LoopContext, Proposal, auditor_problems
 from .runlog import RunLog, read_records
+from .streams import RunStreams
 from .window import Cut, grid_candidates
 
 
@@ -87,13 +88,20 @@ class Controller:
     def __init__(self, cfg: ExperimentConfig, *, registry: Registry | None = None, log: RunLog | None = None,
                  replay: _Replay | None = None, progress: Callable[[str], None] | None = None,
                  instrument: InstrumentDriver | None = None, auditor=None, run_id: str | None = None):
+        # The planner's config never holds the simulated instrument's hidden truth: only the in-process
+        # driver is built from the full config (and keeps the truth to itself); in zenoh mode the planner's
+        # config may have no [truth] at all (the instrument host holds the full config).
+        full_cfg, cfg = cfg, cfg.without_truth()
         self.cfg = cfg
         self.reg = registry or default_registry()
         self.log = log
         self.replay = replay or _Replay([])
         self.progress = progress or (lambda msg: None)
         self.run_id = run_id or f"{cfg.run.name}-s{cfg.run.seed}"
-        self.rng = np.random.default_rng(cfg.run.seed)
+        # independent streams from one SeedSequence (tasai.streams): the planner's generator is never the
+        # noise's, nor the inference engine's
+        self.streams = RunStreams(cfg.run.seed)
+        self.rng = self.streams.planner_rng()
         self.events: list[dict[str, Any]] = []
         self.history: list[dict[str, Any]] = []
         self.measurements: list[Measurement] = []
@@ -115,7 +123,9 @@ class Controller:
         self._replaying = bool(self.replay)  # events of the replayed part are already in the log
         self._menu_pref: str | None = None
 
-        # ---- instrument (in zenoh mode the planner never builds the driver - nor sees a simulated truth)
+        # ---- instrument (in zenoh mode the planner never builds the driver, so it never loads a simulated
+        # truth; in-process the driver alone is built from the full config; the planner's instrument model is
+        # a TASModel of the truth-free config either way)
         self._publisher = None
         if instrument is None:
             if cfg.bus.mode == "zenoh":
@@ -129,7 +139,8 @@ class Controller:
                 except Exception:  # watchers are optional; the run log is the record
                     self._publisher = None
             else:
-                instrument = self._wrap_bus(build_instrument(cfg, self.reg))
+                instrument = self._wrap_bus(build_instrument(full_cfg, self.reg))
+        del full_cfg
         self.instrument = instrument
         self.model = instrument.model
         p = instrument.position()
@@ -146,7 +157,7 @@ class Controller:
             from .inference import InferenceEngine, build_candidates
             self.models = build_candidates(cfg, self.reg)
             ic = cfg.inference
-            self.engine = InferenceEngine(self.models, ic, np.random.default_rng([cfg.run.seed, 1]),
+            self.engine = InferenceEngine(self.models, ic, self.streams.inference_rng(),
                                           log=self._event, explore=ic.explore, explore_polish=ic.explore_polish,
                                           basin_dchi2=ic.basin_dchi2)
         # ---- policies

@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from tasai.streams import RunStreams
 from tasai.bench.blind import (CANDIDATE_PRIORS, METHODS, SCENARIOS, Protocol, controller_config, make_world,
                                score_trace, seed_points)
 
@@ -14,8 +15,9 @@ SMALL = dict(n_h=21, n_e=21)
 
 def _run(method, scenario, seed, protocol):
     world = make_world(scenario, protocol)
-    trace = METHODS[method](scenario, seed, np.random.default_rng(seed), protocol.budget, world=world,
-                            protocol=protocol)
+    streams = RunStreams(seed)
+    trace = METHODS[method](scenario, seed, streams.planner_rng(), protocol.budget, noise_rng=streams.rng("noise"),
+                            world=world, protocol=protocol)
     return world, trace
 
 
@@ -87,8 +89,8 @@ def test_physics_only_column_runs_through_the_controller():
     assert trace.summary["phase_counts"] == {"seed": 8, "physics": 12}
     assert [tuple(t[:2]) for t in trace[:8]] == seed_points(world, 8)
     assert trace.summary["leader"] == "single_branch"
-    # the counts are the benchmark's own noise stream: replaying the rng over the same points reproduces them
-    rng = np.random.default_rng(0)
+    # the counts are the benchmark's own noise stream: replaying it over the same points reproduces them
+    rng = RunStreams(0).rng("noise")
     for H, E, I, s in trace:
         assert world.measure(H, E, rng) == (I, s)
     r = score_trace(world, trace, p)

@@ -17,8 +17,10 @@ Behaviour
   the Cooper-Nathans *projected* energy width at each point (``observation.resolution = "none"``: no
   broadening).
 * A virtual clock: each measurement advances it by move time + count time; nothing sleeps.
-* Counting noise comes from :mod:`tasai.noise` with a fresh generator ``np.random.default_rng([seed, seq])``
-  per request, so a resumed run that repeats a sequence number reproduces the same counts.
+* Counting noise comes from :mod:`tasai.noise` with a fresh generator per request: the ``seq``-th child of
+  the ``noise`` child of the run's SeedSequence (:class:`tasai.streams.RunStreams`), never the bare seed and
+  never a planner, inference or scenario stream; a resumed run that repeats a sequence number reproduces
+  the same counts.
 * Idempotent by request id: a repeated id returns the stored measurement (no new count, no move); a
   repeated id with a different point or count time is refused.
 * Requests outside the window, the count-time limits, e_limits, the scattering triangle or the motor limits
@@ -38,6 +40,7 @@ from tasai.config import InstrumentConfig, ObservationConfig, WindowConfig, vali
 from tasai.errors import ConfigError, RequestRefused
 from tasai.instrument import InstrumentDriver, Position
 from tasai.models import Measurement, MeasurementRequest
+from tasai.streams import RunStreams
 from tasai import noise as _noise
 
 
@@ -55,15 +58,16 @@ class SimulatedTAS(InstrumentDriver):
         from tasai.observation import NUISANCE, ObservationModel
         from tasai.tas import TASModel
 
-        self.config = config
+        truth = config.truth                # the hidden truth: kept in this driver only (self._obs, self._params)
+        self.config = config.without_truth()
         opts = validate_options(SimulatedTASOptions, config.options, where="instrument")
         self.seed = int(opts["seed"] if opts["seed"] is not None else seed)
+        self._streams = RunStreams(self.seed)
         self.monitor_rate = float(opts["monitor_rate"])
         if window is not None and not isinstance(window, WindowConfig):
             window = WindowConfig.model_validate(dict(window))
         self.window = window
-        self.model = TASModel(config, cut_direction=None if window is None else window.direction)
-        truth = config.truth
+        self.model = TASModel(self.config, cut_direction=None if window is None else window.direction)
         if truth is None:
             raise ConfigError("instrument.truth", "the simulated TAS needs a hidden truth: add a [truth] table "
                                                   "(backend, model, params)")
@@ -144,7 +148,7 @@ class SimulatedTAS(InstrumentDriver):
         if not np.isfinite(move):
             raise RequestRefused("move time is not finite (the target cannot be set)", req.id)
         I = self._truth(hkl, E)
-        rng = np.random.default_rng([self.seed, req.seq])
+        rng = self._streams.noise_rng(req.seq)
         counts, inten, sig = _noise.sample(I, t, self._noise, rng)
         ang = None
         if self.model.kinematics_kind == "tas":

@@ -34,6 +34,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
+from ..streams import RunStreams
 from ..errors import UsageError
 from .ghost_optic import (LLM_METRICS, llm_notes, load_example, plot_traces, policy_setup, region_flagged, run_rows,
                           ttd_over_successes)
@@ -136,7 +137,7 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
     seed_data = Dataset.empty()
     for i in range(len(seeds.E)):
         seed_data.append(seeds.H[i], seeds.hkl[i], seeds.E[i], Is[i], ss[i], cfg.run.count_time, "seed")
-    engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}), np.random.default_rng(0))
+    engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}), RunStreams(0).inference_rng())
     st0 = engine.update(seed_data, seeds.sigma_e)
     out = {}
     for m in models:
@@ -256,7 +257,7 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
 
     fBC, fBS = shape["B"]
     need = math.log(cfg.stop.decisive_ratio) + math.log(A.prior / B.prior)
-    rng = np.random.default_rng(seed)
+    rng = RunStreams(seed).rng("noise")   # the simulated noise draws of the Monte Carlo (tasai.streams)
 
     def evaluate(S):
         S = np.asarray(S)
@@ -281,7 +282,7 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
         yy = (yS[i] if c is seeds else yC[i]) + bkg
         data.append(c.H[i], c.hkl[i], c.E[i], yy, 1 / math.sqrt(wS[i] if c is seeds else wC[i]), cfg.run.count_time,
                     "x")
-    engine = InferenceEngine([A, B], cfg.inference.model_copy(update={"mcmc": False}), np.random.default_rng(0))
+    engine = InferenceEngine([A, B], cfg.inference.model_copy(update={"mcmc": False}), RunStreams(0).inference_rng())
     st = engine.update(data, np.zeros(len(data)))
     ff, fy, yy = sums(greedy)
     profile = float((yy - fy ** 2 / ff).min())

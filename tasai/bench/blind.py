@@ -28,14 +28,16 @@ Truth and noise
 
 Methods
 -------
-``METHODS`` maps a name to ``fn(scenario, seed, rng, budget) -> list[(H, E, I, sigma)]`` (a
+``METHODS`` maps a name to ``fn(scenario, seed, rng, budget, *, noise_rng) -> list[(H, E, I, sigma)]`` (a
 :class:`Trace`, a list that also carries the per-suggestion planner times).  grid, random and
-enhanced Log-GP are the discovery plugins of this package.  Each run uses ``rng =
-numpy.random.default_rng(seed)`` for both the method and the noise.
+enhanced Log-GP are the discovery plugins of this package.  Each run derives two independent generators
+from the seed's SeedSequence (:class:`tasai.streams.RunStreams`): ``rng`` (its ``planner`` child) for the
+method, ``noise_rng`` (its ``noise`` child) for the counting noise - a method never shares, sees or can
+replay the noise generator.
 
 ``physics`` and ``hybrid`` run the real controller (:func:`tasai.controller.run_experiment`) with the
 benchmark's world behind the instrument interface (:class:`WorldDriver`: the same truth, the same noise
-from the same ``rng``; the config holds no truth), in batches of ``controller_batch`` (5) with 60 s counts:
+from the same ``noise_rng``; the config holds no truth), in batches of ``controller_batch`` (5) with 60 s counts:
 
 * candidates (``candidates = "own"``): the scenario's Hamiltonian class (``blind_*``), every parameter
   (incl. amplitude and background) free over the broad bounds of :data:`CANDIDATE_PRIORS`, the same for
@@ -72,6 +74,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from ..errors import MissingDependencyError, RequestRefused
 from ..instrument import InstrumentDriver, Position
 from ..models import Measurement, MeasurementRequest
+from ..streams import RunStreams
 from ..scoring import BlindScorer
 from . import BenchOutput
 
@@ -274,8 +277,10 @@ def _spinw_world(sc: SpinWScenario, protocol: Protocol) -> World:
     return World(sc, protocol, truth, cut, cands, inst)
 
 
-def run_policy(world: World, policy, seed: int, rng: np.random.Generator, budget: int, batch: int) -> Trace:
-    """Drive a discovery policy: suggest, measure, append, until ``budget`` points."""
+def run_policy(world: World, policy, seed: int, rng: np.random.Generator, budget: int, batch: int,
+               noise_rng: np.random.Generator) -> Trace:
+    """Drive a discovery policy (its generator ``rng``): suggest, measure (noise from ``noise_rng``), append,
+    until ``budget`` points."""
     from ..instrument import Position
     from ..policy import Dataset, LoopContext
 
@@ -292,7 +297,7 @@ def run_policy(world: World, policy, seed: int, rng: np.random.Generator, budget
         if not props:
             break
         for p in props:
-            I, s = world.measure(p.H, p.E, rng)
+            I, s = world.measure(p.H, p.E, noise_rng)
             data.append(p.H, p.hkl, p.E, I, s, 60.0, p.phase)
             trace.append((p.H, p.E, I, s))
             pos = Position(*p.hkl, p.E)
@@ -300,11 +305,11 @@ def run_policy(world: World, policy, seed: int, rng: np.random.Generator, budget
 
 
 def _plugin_method(name: str, options_fn: Callable[[Scenario, int], dict]):
-    def method(scenario: str, seed: int, rng: np.random.Generator, budget: int, *, world: World | None = None,
-               batch: int = 1) -> Trace:
+    def method(scenario: str, seed: int, rng: np.random.Generator, budget: int, *, noise_rng: np.random.Generator,
+               world: World | None = None, batch: int = 1) -> Trace:
         world = world or make_world(scenario, Protocol())
         policy = _registry().create("discovery", name, **options_fn(world.scenario, budget, world.protocol))
-        return run_policy(world, policy, seed, rng, budget, batch)
+        return run_policy(world, policy, seed, rng, budget, batch, noise_rng)
     method.__name__ = f"method_{name}"
     return method
 
@@ -416,7 +421,7 @@ def controller_config(world: World, method: str, seed: int, budget: int, protoco
 
 class WorldDriver(InstrumentDriver):
     """The benchmark's world behind the controller's instrument interface: the same truth and the same
-    noise (:meth:`World.measure`, from the run's ``rng``) as every other column; the virtual clock uses the
+    noise (:meth:`World.measure`, from the run's ``noise_rng``) as every other column; the virtual clock uses the
     scenario instrument's motor model.  It also records when each request arrived and returned, so the
     planner's time per batch can be told from the (instantaneous) simulated counting."""
     name = "blind_world"
@@ -494,13 +499,15 @@ def model_error(world: World, cfg, summary: dict[str, Any], protocol: Protocol) 
 
 
 def _controller_method(method: str):
-    def fn(scenario: str, seed: int, rng: np.random.Generator, budget: int, *, world: World | None = None,
-           protocol: Protocol | None = None) -> Trace:
+    def fn(scenario: str, seed: int, rng: np.random.Generator, budget: int, *, noise_rng: np.random.Generator,
+           world: World | None = None, protocol: Protocol | None = None) -> Trace:
+        # the controller derives its planner and inference streams from the same run seed (tasai.streams);
+        # ``rng`` (that seed's planner child) is not needed here
         from ..controller import run_experiment
         protocol = protocol or Protocol()
         world = world or make_world(scenario, protocol)
         cfg, _ = controller_config(world, method, seed, budget, protocol)
-        drv = WorldDriver(world, rng)
+        drv = WorldDriver(world, noise_rng)
         res = run_experiment(cfg, instrument=drv)
         trace = Trace()
         for m in res.measurements:
@@ -516,7 +523,7 @@ def _controller_method(method: str):
         if sc in SPINW_SCENARIOS and not protocol.controller_pyspinw else None)
     return fn
 
-#: method name -> fn(scenario, seed, rng, budget) -> Trace of (H, E, I, sigma)
+#: method name -> fn(scenario, seed, rng, budget, *, noise_rng) -> Trace of (H, E, I, sigma)
 METHODS: dict[str, Callable[..., Trace]] = {
     # grid sized to the budget: round(sqrt(N))^2 nodes (17 x 17 = 289 at N = 300, as the reference)
     "grid": _plugin_method("grid", lambda sc, budget, p: {"n_points": budget}),
@@ -530,9 +537,14 @@ UNAVAILABLE: dict[str, str] = {}
 
 
 def register_method(name: str, fn: Callable[..., Trace]) -> None:
-    """Add a method ``fn(scenario, seed, rng, budget, *, world=..., batch=..., protocol=...)`` (the keyword
-    arguments are passed when ``fn`` accepts them).  ``fn.unsupported(scenario, protocol)``, if present, returns the
+    """Add a method ``fn(scenario, seed, rng, budget, *, noise_rng, world=..., batch=..., protocol=...)``:
+    ``rng`` is the method's generator, ``noise_rng`` the separate counting-noise generator it must measure
+    with (required: a method that takes no ``noise_rng`` is refused); the other keyword arguments are passed
+    when ``fn`` accepts them.  ``fn.unsupported(scenario, protocol)``, if present, returns the
     "skipped: ..." reason for scenarios it cannot run, else None."""
+    if "noise_rng" not in inspect.signature(fn).parameters:
+        raise TypeError(f"blind method {name!r}: fn must take the keyword noise_rng (the counting-noise generator, "
+                        "separate from the method's rng)")
     METHODS[name] = fn
     UNAVAILABLE.pop(name, None)
 
@@ -608,13 +620,14 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                 raise ConfigError("bench.blind.methods", f"unknown method {m!r}; choose from "
                                                          f"{list(METHODS) + list(UNAVAILABLE)}")
             for seed in seeds:
-                rng = np.random.default_rng(seed)
+                streams = RunStreams(seed)
+                rng, noise_rng = streams.planner_rng(), streams.rng("noise")
                 t0 = time.perf_counter()
                 fn = METHODS[m]
                 kw = inspect.signature(fn).parameters
                 extra = {k: v for k, v in (("world", world), ("batch", protocol.batch_size), ("protocol", protocol))
                          if k in kw}
-                trace = fn(sc, seed, rng, protocol.budget, **extra)
+                trace = fn(sc, seed, rng, protocol.budget, noise_rng=noise_rng, **extra)
                 row = {"policy": f"{sc}/{m}", "scenario": sc, "method": m, "seed": seed}
                 row.update(score_trace(world, trace, protocol))
                 row["wall_s"] = round(time.perf_counter() - t0, 3)

@@ -90,7 +90,7 @@ class Scenario(FMScenario):
             full = CandidateModel(name="J1J2", obs=obs, free=["J1", "J2", "D"], bounds=dict(b), fixed={"S": S},
                                   prior=0.5, prior_mean=dict(pm), prior_sigma=dict(ps))
             return [nn, full]
-        super().__init__(proto, seed, registry, rng_key=[seed, stream, 7], run_id=f"bench-{NAME}-{seed}-{stream}",
+        super().__init__(proto, seed, registry, stream=stream, run_id=f"bench-{NAME}-{seed}-{stream}",
                          motors=MotorConfig(model="simple"), start=(0.0, 0.0, 0.0, 5.0), models=models,
                          inference=InferenceConfig(mcmc=proto.mcmc), log=None)
         self.truth_model = "J1J2"

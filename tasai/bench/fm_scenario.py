@@ -8,7 +8,7 @@ its candidate grid, the inference engine over the benchmark's candidate models, 
 
 The benchmark protocol object supplies the physical settings (``truth``, ``amplitude``, ``background``,
 ``temperature``, ``linewidth``, ``rate``, ``count_time``, ``budget`` and the window ``h_min``, ``h_max``,
-``e_min``, ``e_max``, ``n_h``, ``n_e``); the benchmark supplies what differs: the random-stream key, the
+``e_min``, ``e_max``, ``n_h``, ``n_e``); the benchmark supplies what differs: the policy's stream index, the
 motors and start, and the candidate models.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 class FMScenario:
     """One seeded run of the FM toy: instrument, candidates, engine, dataset and trace."""
 
-    def __init__(self, proto, seed: int, registry, *, rng_key: list[int], run_id: str, motors,
+    def __init__(self, proto, seed: int, registry, *, stream: int, run_id: str, motors,
                  start: tuple[float, float, float, float], models: Callable[[Any], list], inference,
                  log: Callable[[str, dict], None] | None = None, engine_options: dict | None = None):
         """``models(obs) -> [CandidateModel, ...]`` builds the candidates on the scenario's observation
@@ -31,11 +31,17 @@ class FMScenario:
         from ..inference import InferenceEngine
         from ..observation import ObservationModel
         from ..policy import Dataset
+        from ..streams import RunStreams
         from ..window import Cut, grid_candidates
 
         self.proto = proto
         self.reg = registry
-        self.rng = np.random.default_rng(rng_key)
+        # independent streams of the run seed (tasai.streams): the driver counts with the seed's noise child
+        # (shared by every policy: the same noise for each row), the policy and the engine get their own
+        # children, one per policy ``stream``
+        streams = RunStreams(seed)
+        self.rng = streams.planner_rng(stream)
+        self.engine_rng = streams.inference_rng(stream)
         self.obs_cfg = ObservationConfig(amplitude=proto.amplitude, background=proto.background,
                                          temperature=proto.temperature, linewidth=proto.linewidth,
                                          lineshape="lorentzian", resolution="none")
@@ -52,7 +58,7 @@ class FMScenario:
         self.obs = ObservationModel(self.fwd, self.obs_cfg)
         self.models = list(models(self.obs))
         self.events: list[tuple[str, dict]] = []
-        self.engine = InferenceEngine(self.models, inference, self.rng,
+        self.engine = InferenceEngine(self.models, inference, self.engine_rng,
                                       log=log if log is not None else (lambda t, d: self.events.append((t, d))),
                                       **(engine_options or {}))
         self.data = Dataset.empty()

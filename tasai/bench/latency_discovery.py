@@ -30,19 +30,21 @@ PAPER_MS = 848.0     # paper Table S1, analytic enhanced Log-GP mean time per su
 
 def _problem(n: int = 300, seed: int = 0):
     from .blind import Protocol, make_world
+    from ..streams import RunStreams
     world = make_world("single_branch", Protocol())
-    rng = np.random.default_rng(seed)
+    streams = RunStreams(seed)   # planner, noise and the scenario's random points: independent streams
+    rng, noise, place = streams.planner_rng(), streams.rng("noise"), streams.scenario_rng()
     from ..policy import Dataset
     data = Dataset.empty()
     from tasai_plugins.policies.loggp import EnhancedLogGPPolicy
     g = EnhancedLogGPPolicy().grid_sequence(_ctx(world, data, rng))   # the policy's own 25 grid candidates
     c = world.candidates
-    H = np.concatenate([c.H[g], rng.uniform(*world.cut.h_range, n - len(g))])
-    E = np.concatenate([c.E[g], rng.uniform(*world.cut.e_range, n - len(g))])
+    H = np.concatenate([c.H[g], place.uniform(*world.cut.h_range, n - len(g))])
+    E = np.concatenate([c.E[g], place.uniform(*world.cut.e_range, n - len(g))])
     for h, e in zip(H, E):
-        I, s = world.measure(h, e, rng)
+        I, s = world.measure(h, e, noise)
         data.append(h, world.cut.hkl([h])[0], e, I, s, 60.0, "discovery")
-    return world, data, rng
+    return world, data, rng, noise
 
 
 def _ctx(world, data, rng):
@@ -55,7 +57,7 @@ def _ctx(world, data, rng):
 def tasai_timings(steps: int = 40, cold_repeats: int = 3):
     from ..plugins import default_registry
     reg = default_registry()
-    world, data, rng = _problem()
+    world, data, rng, noise = _problem()
     cold = []
     for _ in range(cold_repeats):
         pol = reg.create("discovery", "enhanced_loggp")
@@ -65,7 +67,7 @@ def tasai_timings(steps: int = 40, cold_repeats: int = 3):
     ts = []
     for _ in range(steps):
         p = props[0]
-        I, s = world.measure(p.H, p.E, rng)
+        I, s = world.measure(p.H, p.E, noise)
         data.append(p.H, p.hkl, p.E, I, s, 60.0, p.phase)
         t0 = time.perf_counter()
         props = pol.suggest(_ctx(world, data, rng), 1)
@@ -75,7 +77,7 @@ def tasai_timings(steps: int = 40, cold_repeats: int = 3):
 
 def gpcam_timings(repeats: int = 5, chunk: int = 500):
     from gpcam import LogGPOptimizer
-    world, data, rng = _problem()
+    world, data, rng, noise = _problem()
     X = np.column_stack([data.H, data.E])
     y = np.maximum(data.I, 1e-9)
     C = np.column_stack([world.candidates.H, world.candidates.E])
@@ -86,7 +88,7 @@ def gpcam_timings(repeats: int = 5, chunk: int = 500):
     ts = []
     for _ in range(repeats):
         h, e = rng.uniform(*world.cut.h_range), rng.uniform(*world.cut.e_range)
-        I, s = world.measure(h, e, rng)
+        I, s = world.measure(h, e, noise)
         t0 = time.perf_counter()
         gp.tell(np.array([[h, e]]), np.array([max(I, 1e-9)]), noise_variances=np.array([s * s]), append=True)
         mu = np.concatenate([np.asarray(gp.posterior_mean(C[i:i + chunk])["m(x)"]).ravel()

@@ -21,6 +21,8 @@ import time
 
 import numpy as np
 
+from ..streams import RunStreams
+
 
 def _stats(ts):
     ts = np.asarray(ts) * 1e3
@@ -46,24 +48,25 @@ def _setup(equal_priors: bool = False, n_data: int = 60, seed: int = 0):
     inst = TASModel(cfg.instrument, cut_direction=cfg.window.direction)
     cut = Cut.from_config(cfg.window)
     cands = grid_candidates(cut, cfg.window.n_h, cfg.window.n_e, inst)
-    rng = np.random.default_rng(seed)
+    streams = RunStreams(seed)           # scenario draws, noise and the planner's generator: independent streams
+    place, rng = streams.scenario_rng(), streams.planner_rng()
     if len(cands) > 1000:
-        cands = cands.subset(np.sort(rng.choice(len(cands), 1000, replace=False)))
+        cands = cands.subset(np.sort(place.choice(len(cands), 1000, replace=False)))
     t = cfg.instrument.truth
     fwd = reg.create("backend", t.backend, t.model, **t.backend_options)
     tobs = ObservationModel(fwd, cfg.observation_for(t.observation))
-    H = rng.uniform(cfg.window.h_min, cfg.window.h_max, n_data)
+    H = place.uniform(cfg.window.h_min, cfg.window.h_max, n_data)
     hkl = cut.hkl(H)
     phys = {k: v for k, v in t.params.items() if k in fwd.param_names}
     w = fwd.modes(phys, hkl).energies.max(axis=1)
-    E = np.where(rng.random(n_data) < 0.7, w + rng.normal(0, 0.7, n_data),
-                 rng.uniform(cfg.window.e_min, cfg.window.e_max, n_data))
+    E = np.where(place.random(n_data) < 0.7, w + place.normal(0, 0.7, n_data),
+                 place.uniform(cfg.window.e_min, cfg.window.e_max, n_data))
     E = np.clip(E, cfg.window.e_min, cfg.window.e_max)
     ok = inst.reachable(hkl, E).ok
     H, hkl, E = H[ok], hkl[ok], E[ok]
     se = inst.sigma_e(hkl, E)
     I = tobs.intensity(t.params, hkl, E, se)
-    _, Iobs, sig = sample(I, cfg.run.count_time, cfg.instrument.noise, rng)
+    _, Iobs, sig = sample(I, cfg.run.count_time, cfg.instrument.noise, streams.rng("noise"))
     data = Dataset.empty()
     for i in range(len(E)):
         data.append(H[i], hkl[i], E[i], Iobs[i], sig[i], cfg.run.count_time, "physics")
@@ -90,7 +93,7 @@ def rows(repeats: int = 30) -> list[dict]:
     n0 = max(len(data) - 12, 5)
     # ---- local fit: warm M4 fit after each new point
     m4 = [m for m in models if m.name == max(models, key=lambda m: len(m.free)).name]
-    eng = InferenceEngine(m4, icfg, np.random.default_rng(1))
+    eng = InferenceEngine(m4, icfg, RunStreams(0).inference_rng(1))
     eng.update(_slice(data, n0), se[:n0])
     ts = []
     for k in range(n0 + 1, len(data) + 1):
@@ -101,7 +104,7 @@ def rows(repeats: int = 30) -> list[dict]:
     out.append({"component": "local fit", "ms": ms, "p90": p90, "goal_ms": 20.0, "paper_ms": 100.0,
                 "repeats": len(ts), "n_points": int(len(data)), "model": m4[0].name})
     # ---- full update, all candidates
-    eng = InferenceEngine(models, icfg, np.random.default_rng(2))
+    eng = InferenceEngine(models, icfg, RunStreams(0).inference_rng(2))
     eng.update(_slice(data, n0), se[:n0])
     ts = []
     for k in range(n0 + 1, len(data) + 1):
@@ -137,7 +140,7 @@ def rows(repeats: int = 30) -> list[dict]:
                     "repeats": repeats, "live_models": len(score().extra["live"]), "n_candidates": len(cands)})
     # ---- two live models
     cfg2, reg2, models2, inst2, cut2, cands2, data2, se2, rng2 = _setup(equal_priors=True)
-    eng = InferenceEngine(models2, icfg, np.random.default_rng(3))
+    eng = InferenceEngine(models2, icfg, RunStreams(0).inference_rng(3))
     k2 = 4
     for k2 in range(4, len(data2) + 1):           # the first data prefix with at least two live models
         st2 = eng.update(_slice(data2, k2), se2[:k2])

@@ -37,14 +37,14 @@ def _traced(fn) -> float:
 def _loggp():
     from ..plugins import default_registry
     from .latency_discovery import _ctx, _problem
-    world, data, rng = _problem()
+    world, data, rng, noise = _problem()
     pol = default_registry().create("discovery", "enhanced_loggp")
 
     def go():
         ctx = _ctx(world, data, rng)
         for _ in range(11):
             p = pol.suggest(ctx, 1)[0]
-            I, s = world.measure(p.H, p.E, rng)
+            I, s = world.measure(p.H, p.E, noise)
             data.append(p.H, p.hkl, p.E, I, s, 60.0, "discovery")
     return _traced(go)
 

@@ -32,7 +32,8 @@ def _time(fn: Callable[[], object], repeats: int, warmup: int = 2) -> tuple[floa
 
 
 def _points(n: int, seed: int = 0):
-    rng = np.random.default_rng(seed)
+    from ..streams import RunStreams
+    rng = RunStreams(seed).scenario_rng()
     H = rng.uniform(0.5, 1.7, n)
     E = rng.uniform(0.5, 12.0, n)
     return np.c_[H, H, np.zeros(n)], E

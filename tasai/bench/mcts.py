@@ -34,6 +34,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
+from ..streams import RunStreams
 
 NAME = "mcts"
 
@@ -194,7 +195,8 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     runs = []
     noise_desc = None
     for seed in seeds:
-        obs, t, names, hkl, E, cov, noise = scenario(p, np.random.default_rng([seed, 7]))
+        streams = RunStreams(seed)   # the scenario draws and each sequencer's generator: independent streams
+        obs, t, names, hkl, E, cov, noise = scenario(p, streams.scenario_rng())
         noise_desc = describe(noise)
         for ri, ct in enumerate(p.count_times):
             pool = pool_for(p, obs, t, names, hkl, E, cov, noise, ct)
@@ -205,7 +207,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                     opts = {k: v for k, v in spec.items() if k != "sequencer"}
                     seq = reg.create("sequencer", spec.get("sequencer", pol), **opts)
                     ctx = LoopContext(cut=cut, data=Dataset.empty(), instrument=model, position=start,
-                                      rng=np.random.default_rng([seed, ri, b]), candidates=pool.candidates,
+                                      rng=streams.planner_rng(ri, b), candidates=pool.candidates,
                                       count_time=ct)
                     t0 = time.perf_counter()
                     order = seq.plan(ctx, pool, b)

@@ -148,7 +148,7 @@ class Scenario(FMScenario):
             return [CandidateModel(name="fm", obs=obs, free=list(PARAMS), bounds=dict(proto.bounds),
                                    fixed={"S": proto.truth.get("S", 1.0)}, prior_mean=dict(proto.prior_mean),
                                    prior_sigma=dict(proto.prior_sigma))]
-        super().__init__(proto, seed, registry, rng_key=[seed, stream], run_id=f"bench-{NAME}-{seed}-{stream}",
+        super().__init__(proto, seed, registry, stream=stream, run_id=f"bench-{NAME}-{seed}-{stream}",
                          motors=MotorConfig(model="simple", v_h=proto.v_h, v_e=proto.v_e, overhead=proto.overhead),
                          start=proto.start, models=models,
                          inference=InferenceConfig(mcmc=proto.mcmc, prior_in_fit=proto.prior_in_fit,

@@ -14,7 +14,7 @@ Two fixed sets, 60 s counts, start at H = 0, E = 5 meV (``start``), each order e
   14.7 meV, PG(002), a = b = 4, c = 10 Å), with the angle-space motor model (per-motor speeds, parallel
   moves, settling per moving motor).
 
-Orders: ``random`` (``default_rng(seed)``), ``nearest`` (the ``nearest`` sequencer over the whole set: nearest
+Orders: ``random`` (a permutation from the seed's planner stream, :mod:`tasai.streams`), ``nearest`` (the ``nearest`` sequencer over the whole set: nearest
 neighbour in move time), ``tasai`` (the configured sequencer, default ``greedy`` with ``improve=True``) and
 ``reference`` (:func:`tasai.tour.improve_tour` with a large budget, the best-known order).  For ordering a
 fixed set the information of every point is the same (``info = 1``), so the information-rate score
@@ -34,6 +34,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
+from ..streams import RunStreams
 
 NAME = "scheduling"
 
@@ -180,24 +181,25 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     for name in protocol.sets:
         for seed in seeds:
             progress(f"scheduling: {name} seed {seed}")
+            streams = RunStreams(seed)   # the scattered set and each order's generator: independent streams
             if name == "table2":
                 model, hkl, E = table2_set(protocol.table2, start)
             else:
-                model, hkl, E = scattered_set(protocol.scattered, start, np.random.default_rng([seed, 1]))
+                model, hkl, E = scattered_set(protocol.scattered, start, streams.scenario_rng())
             n = len(E)
             orders, ms = {}, {}
-            orders["random"] = np.random.default_rng(seed).permutation(n)
-            ctx, pool = _ctx(model, hkl, E, start, t, np.random.default_rng([seed, 2]))
+            orders["random"] = streams.planner_rng(0).permutation(n)
+            ctx, pool = _ctx(model, hkl, E, start, t, streams.planner_rng(1))
             t0 = time.perf_counter()
             orders["nearest"] = reg.create("sequencer", "nearest", top_k=n).plan(ctx, pool, n)
             ms["nearest"] = 1e3 * (time.perf_counter() - t0)
-            ctx, pool = _ctx(model, hkl, E, start, t, np.random.default_rng([seed, 3]))
+            ctx, pool = _ctx(model, hkl, E, start, t, streams.planner_rng(2))
             t0 = time.perf_counter()
             orders["tasai"] = reg.create("sequencer", protocol.tasai_sequencer, **protocol.tasai_options).plan(ctx, pool, n)
             ms["tasai"] = 1e3 * (time.perf_counter() - t0)
             t0 = time.perf_counter()
             D0, D = move_time_matrix(model, Position(*start), hkl, E)
-            ref = improve_tour(D0, D, rng=np.random.default_rng([seed, 4]), restarts=protocol.reference_restarts,
+            ref = improve_tour(D0, D, rng=streams.planner_rng(3), restarts=protocol.reference_restarts,
                                kicks=protocol.reference_kicks)
             orders["reference"] = ref.order
             ms["reference"] = 1e3 * (time.perf_counter() - t0)

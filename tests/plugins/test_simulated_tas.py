@@ -63,6 +63,8 @@ def test_registered_and_interface(registry):
     assert d.position().as_tuple() == (0.5, 0.5, 0.0, 5.0)
     assert d.clock() == 0.0
     assert "truth" not in str(d.describe()) and "E0" not in str(d.describe())
+    # the driver alone holds the truth: its instrument model (what a planner computes with) has none
+    assert d.model.config.truth is None and d.config.truth is None
 
 
 def test_truth_uses_cn_projected_width_and_counts_are_poisson(registry):
@@ -74,8 +76,9 @@ def test_truth_uses_cn_projected_width_and_counts_are_poisson(registry):
     sig = tas.sigma_e(np.array([[1.0, 1.0, 0]]), [8.0])[0]
     assert 0.3 < sig < 1.5
     I_true = 0.5 + 50.0 / (sig * np.sqrt(2 * np.pi))
-    # same generator as the driver documents: default_rng([seed, seq])
-    exp_counts = np.random.default_rng([11, 0]).poisson(I_true * 100.0)
+    # same generator as the driver documents: the seq-th child of the run seed's noise stream
+    from tasai.streams import RunStreams
+    exp_counts = RunStreams(11).noise_rng(0).poisson(I_true * 100.0)
     assert m.counts == exp_counts
     assert m.intensity == pytest.approx(exp_counts / 100.0)
     assert m.sigma == pytest.approx(np.sqrt(exp_counts) / 100.0)
