@@ -562,3 +562,44 @@ def test_planner_killed_and_resumed_reattaches_to_the_running_instrument(procs, 
     # the host counted each request once: any in-flight request at the kill was answered from its table
     assert stats["counted"] == SHORT_BUDGET
     assert _shm() - shm0 == set()
+
+
+def _truth_free_pilot(path: Path) -> Path:
+    """The planner's copy of the pilot: the same TOML with its ``[instrument.truth]`` table left out."""
+    out, skip = [], False
+    for line in PILOT.read_text().splitlines():
+        if line.startswith("["):
+            head = line.split("#")[0].strip()
+            skip = head in ("[truth]", "[instrument.truth]") or head.startswith(("[truth.", "[instrument.truth."))
+        if not skip:
+            out.append(line)
+    path.write_text("\n".join(out) + "\n")
+    cfg, raw = load_config(path)
+    assert cfg.instrument.truth is None and "truth" not in raw and "truth" not in raw["instrument"]
+    return path
+
+
+@pytest.mark.timeout(400)
+def test_planner_with_a_truth_free_config_finishes_the_pilot_against_the_instrument_host(procs, tcp_endpoint,
+                                                                                        tmp_path):
+    """`tasai run --connect` with a planner config that has no [truth] at all: the instrument host holds the
+    full config; the pilot (as shipped) ends with M4 decisive and nothing of the truth is in the planner's
+    run folder.  Without an instrument host the same config is refused, naming the missing table."""
+    planner = _truth_free_pilot(tmp_path / "planner.toml")
+    alone = _run_cli(["run", str(planner), "--out", str(tmp_path / "alone"), "-q"], cwd=tmp_path)
+    assert alone.returncode == 2 and "instrument.truth" in alone.stderr and "Traceback" not in alone.stderr
+    assert not (tmp_path / "alone").exists()
+    inst = procs.start([PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", tcp_endpoint])
+    assert "run=pilot-s0" in procs.read_ready(inst)
+    out = tmp_path / "dist"
+    r = _run_cli(["run", str(planner), "--out", str(out), "-q", "--connect", tcp_endpoint], cwd=tmp_path,
+                 timeout=380)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["leader"] == "M4" and summary["decisive"] is True, summary["models"]["M4"]["posterior"]
+    assert "leader: M4   decisive: True" in r.stdout
+    _check_exactly_once(_records(out, "measurement"), summary["n_measurements"])
+    import tomllib
+    for saved in (json.loads((out / "config.json").read_text()), tomllib.loads((out / "config.toml").read_text())):
+        assert "truth" not in saved and not (saved.get("instrument") or {}).get("truth")
+    assert _stats_line(inst)["counted"] == summary["n_measurements"]

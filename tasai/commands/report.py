@@ -93,24 +93,25 @@ def _truth_map(raw: dict, summary: dict | None):
     E = np.linspace(*cut.e_range, max(cfg.window.n_e, 2))
     HH, EE = np.meshgrid(H, E, indexing="ij")
     hkl = cut.hkl(HH.ravel())
-    from ..controller import build_instrument
-    drv = build_instrument(cfg, reg)
-    model = drv.model
+    from ..tas import model_from_config
+    model = model_from_config(cfg.instrument, cfg.window)     # no driver: a truth-free run folder draws too
     ok = model.reachable(hkl, EE.ravel()).ok
     sig = np.nan_to_num(model.sigma_e(hkl, EE.ravel()), nan=0.0)
-    label = "truth"
-    if cfg.instrument.truth is not None:
+    if cfg.instrument.truth is not None:   # read only to draw it, and labelled as the hidden truth
         t = cfg.instrument.truth
         I = truth_observation(cfg, reg).intensity(dict(t.params), hkl, EE.ravel(), sig)
+        label = "hidden truth of the simulated instrument"
+
     elif summary and summary.get("leader"):
         from ..inference import build_candidates
         cm = {c.name: c for c in build_candidates(cfg, reg)}[summary["leader"]]
-        vals = {p: v["value"] for p, v in summary["models"][summary["leader"]]["params"].items()}
+        vals = dict(cm.fixed)                       # fixed parameters (e.g. S), then frozen, then fitted
+        vals.update(summary.get("frozen") or {})
+        vals.update({p: v["value"] for p, v in summary["models"][summary["leader"]]["params"].items()})
         I = cm.obs.intensity(vals, hkl, EE.ravel(), sig)
         label = f"leader {summary['leader']} (fit)"
     else:
         return None
-    drv.close()
     I = np.where(ok, I, np.nan).reshape(HH.shape)
     return H, E, I, label
 
