@@ -355,7 +355,8 @@ class ExperimentConfig(_Cfg):
     inference: InferenceConfig = Field(default_factory=InferenceConfig)
     bus: BusConfig = Field(default_factory=BusConfig)
     seeds: list[tuple[float, float]] = Field(default_factory=list, description="(H, E) points measured first")
-    # the truth is reachable as truth.params.<name> (an alias of instrument.truth)
+    # the truth is reachable as truth.params.<name> (an alias of instrument.truth); planner-side code gets
+    # without_truth(), the simulated driver alone the full config
 
     @model_validator(mode="after")
     def _check(self):

@@ -4,6 +4,8 @@ Hosts the auditor (or LLM committee) configured in ``[audit]`` on ``{prefix}/{ru
 (:class:`tasai.bus.AuditorServer`).  Usually it connects to the instrument host (the hub) as a client; it
 may also listen itself.  Prints ``READY auditor run=ID ...`` and serves until SIGTERM, SIGINT or end of
 stdin.  The planner falls back to its deterministic auditor whenever this host is dead or slow.
+CONFIG needs no ``[truth]``; if it has one (the same TOML as the instrument host's) it is dropped on load:
+the auditor never holds the simulated instrument's truth.
 """
 from __future__ import annotations
 
@@ -47,6 +49,7 @@ def serve(args) -> int:
     from ..bus import AuditorServer, Bus, redact
 
     cfg, buscfg, run_id = load(args, need_listen=False)
+    cfg = cfg.without_truth()       # the auditor is planner-side: a simulated truth in its TOML is dropped at once
     shutdown = Shutdown(not args.no_stdin)
 
     calls: list[dict] = []     # a decision's LLM call records: sent back with it to the planner's run log

@@ -22,7 +22,7 @@ def register(sub) -> None:
     isub = p.add_subparsers(dest="action", metavar="ACTION")
     s = isub.add_parser("serve", help="serve the configured instrument until SIGTERM/SIGINT/stdin EOF")
     add_bus_args(s, listen_required=True)
-    s.add_argument("--seed", type=int, help="override run.seed (the simulated instrument's noise seed)")
+    s.add_argument("--seed", type=int, help="override run.seed (the simulated instrument derives its noise stream from it, tasai.streams)")
     s.set_defaults(func=serve)
     p.set_defaults(func=lambda args: _need_action(p))
 
