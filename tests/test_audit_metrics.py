@@ -131,8 +131,8 @@ def test_examples_validate_and_llm_rows_skip():
 def test_trap_top_two_is_blind_in_the_first_audited_batch():
     """Through the real loop: the all-competitor rule probes the pocket at once, the top-two rule does not."""
     from tasai.bench import trap
-    out = trap.run(trap.Protocol(policies=["max_disagreement", "max_disagreement_all", "llm"]), [0], lambda m: None)
-    rows = {r["policy"]: r for r in out.runs}
+    out = trap.run(trap.Protocol(policies=["max_disagreement", "max_disagreement_all", "llm"]), [0, 1], lambda m: None)
+    rows = {r["policy"]: r for r in out.runs if r["seed"] == 0}
     assert out.skipped["llm"].startswith("skipped")
     assert rows["max_disagreement_all"]["pocket_first_batch"] is True
     assert rows["max_disagreement"]["pocket_first_batch"] is False
@@ -140,10 +140,15 @@ def test_trap_top_two_is_blind_in_the_first_audited_batch():
     assert rows["max_disagreement"]["pocket_with_M2_runner_up"] is False
     assert rows["max_disagreement_all"]["pocket_with_M2_runner_up"] is True
     assert rows["max_disagreement_all"]["final_p_M3"] < 1e-6          # the pocket falsifies M3
-    # why the top-two rule still reaches the pocket by N = 8: its ridge batch demotes M2 below M3, so the
-    # runner-up of the second audited batch is M3 and that batch probes the pocket
-    assert rows["max_disagreement_all"]["pocket_batch"] == 1 and rows["max_disagreement"]["pocket_batch"] == 2
-    assert rows["max_disagreement"]["p_M3_after_first_batch"] > rows["max_disagreement"]["p_M2_after_first_batch"]
+    assert rows["max_disagreement_all"]["pocket_batch"] == 1
+    # when the top-two rule reaches the pocket by N = 8: only when its ridge batch demotes M2 below M3, so the
+    # runner-up of the second audited batch is M3 and that batch probes the pocket; while M2 stays the
+    # runner-up it never does (seed 0 keeps M2 second, seed 1 demotes it: both cases are exercised)
+    md = {r["seed"]: r for r in out.runs if r["policy"] == "max_disagreement"}
+    demoted = {s: r["p_M3_after_first_batch"] > r["p_M2_after_first_batch"] for s, r in md.items()}
+    assert set(demoted.values()) == {True, False}
+    for s, r in md.items():
+        assert r["pocket_batch"] == (2 if demoted[s] else None), (s, r["pocket_batch"], demoted[s])
     # every injected probe of the run was a menu row and lies inside the window
     for pol in ("max_disagreement", "max_disagreement_all"):
         for h in out.extra["traces"][pol]["0"]:

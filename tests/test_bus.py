@@ -1,7 +1,7 @@
 """The zenoh bus: key layout, validated round trips, refusals, idempotency, auth, auditor fallback.
 
 ``TinyDriver`` is a small but honest :class:`InstrumentDriver` (limits, move time, clock, seeded noise from
-(seed, seq)), so these tests do not depend on the simulated TAS; the multi-process tests in
+the run seed's noise stream and seq, :mod:`tasai.streams`), so these tests do not depend on the simulated TAS; the multi-process tests in
 ``test_distributed.py`` use the real ``simulated_tas`` through ``tasai instrument serve``.
 """
 from __future__ import annotations
@@ -20,6 +20,7 @@ from tasai.instrument import InstrumentDriver, InstrumentModel, Position, Reach,
 from tasai.models import (AuditDecision, AuditRequest, CandidateMenu, Measurement, MeasurementRequest, MenuItem,
                           Provenance)
 from tasai.policy import Auditor
+from tasai.streams import RunStreams
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -55,7 +56,7 @@ class TinyModel(InstrumentModel):
 
 class TinyDriver(InstrumentDriver):
     """Counts a Gaussian peak at E = 10 meV; motor limit a4 <= 60 deg (h <= 1.5); count time 0.1-100 s.
-    Noise of request ``seq`` comes from ``default_rng([seed, seq])`` so a re-count is identical."""
+    Noise of request ``seq`` comes from ``RunStreams(seed).noise_rng(seq)`` so a re-count is identical."""
     name = "tiny"
 
     def __init__(self, seed: int = 0):
@@ -76,7 +77,7 @@ class TinyDriver(InstrumentDriver):
         t = req.count_time if req.count_time is not None else 1.0
         if not 0.1 <= t <= 100.0:
             raise RequestRefused(f"count_time: {t:g} s is outside [0.1, 100] s", req.id)
-        rng = np.random.default_rng([self.seed, req.seq])
+        rng = RunStreams(self.seed).noise_rng(req.seq)
         mv = float(self.model.move_time(self._pos, np.array([[req.h, req.k, req.l]]), np.array([req.E]))[0])
         rate = 5.0 + 100.0 * np.exp(-0.5 * ((req.E - 10.0) / 1.5) ** 2)
         counts = float(rng.poisson(rate * t))

@@ -2,7 +2,7 @@
 
 * kill -9 of the instrument host mid-run and restart: every measurement arrives exactly once and the run
   is identical to an uninterrupted embedded one (the restarted host gets the planner's view and the
-  simulated instrument's noise comes from (seed, seq));
+  simulated instrument's noise comes from the run seed's noise stream and seq);
 * the ``tasai instrument serve`` command: READY line, clean exit on SIGTERM and on stdin EOF;
 * the three-process pilot (instrument, auditor, planner) matches the embedded run with the same seed, and a
   ``tasai watch --plain`` attached to the hub shows the phases, batches, posterior/leader and measurements;
