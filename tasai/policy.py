@@ -66,11 +66,14 @@ class Proposal:
 
 @dataclass
 class LoopContext:
+    """What a policy or sequencer sees of the loop.  ``instrument`` is the planner's instrument model
+    (kinematics, resolution, motors; a :class:`tasai.tas.TASModel` holds no hidden truth); ``rng`` is the
+    run's ``planner`` stream (:mod:`tasai.streams`), independent of the instrument's noise."""
     cut: Cut
     data: Dataset
-    instrument: InstrumentModel
+    instrument: InstrumentModel    # never holds the simulated instrument's truth
     position: Position
-    rng: np.random.Generator
+    rng: np.random.Generator       # the planner stream, never a noise or inference stream
     candidates: Candidates
     count_time: float
     batch: int = 0
