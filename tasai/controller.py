@@ -99,9 +99,11 @@ class Controller:
         self.progress = progress or (lambda msg: None)
         self.run_id = run_id or f"{cfg.run.name}-s{cfg.run.seed}"
         # independent streams from one SeedSequence (tasai.streams): the planner's generator is never the
-        # noise's, nor the inference engine's
-        self.streams = RunStreams(cfg.run.seed)
-        self.rng = self.streams.planner_rng()
+        # noise's, nor the inference engine's; the controller keeps only its own two generators
+        streams = RunStreams(cfg.run.seed)
+        self.rng = streams.planner_rng()
+        inference_rng = streams.inference_rng()
+        del streams
         self.events: list[dict[str, Any]] = []
         self.history: list[dict[str, Any]] = []
         self.measurements: list[Measurement] = []
@@ -157,7 +159,7 @@ class Controller:
             from .inference import InferenceEngine, build_candidates
             self.models = build_candidates(cfg, self.reg)
             ic = cfg.inference
-            self.engine = InferenceEngine(self.models, ic, self.streams.inference_rng(),
+            self.engine = InferenceEngine(self.models, ic, inference_rng,
                                           log=self._event, explore=ic.explore, explore_polish=ic.explore_polish,
                                           basin_dchi2=ic.basin_dchi2)
         # ---- policies
