@@ -43,6 +43,7 @@ from .plugins import Registry, default_registry, get_plugin_manager
 from .policy import (Auditor, Dataset, DiscoveryPolicy, LoopContext, Proposal, RefinementPolicy, ScoredPool,
                      Sequencer)
 from .providers import Provider, ProviderError, ProviderReply, build_members, get_key
+from .streams import RunStreams
 from .tas import TASModel
 from .tour import held_karp, improve_tour, move_time_matrix, path_cost
 from .types import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec, LLMProviderSpec, PluginSpec,
@@ -75,4 +76,5 @@ __all__ = [
     "LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference", "reference_sigma_e",
     "noise", "noise_from_context", "predict_sigma", "NUISANCE", "ObservationModel", "TASModel", "held_karp",
     "improve_tour", "move_time_matrix", "path_cost", "Registry", "default_registry", "get_plugin_manager",
+    "RunStreams",
 ]
