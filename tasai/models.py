@@ -71,6 +71,8 @@ class Measurement(_Msg):
     angles: dict[str, float] | None = None
     instrument: str = "unknown"
     provenance: Provenance
+    source: dict[str, Any] | None = Field(default=None, description="the control system's own record of the count "
+                                          "(e.g. NICOS scan number, data file, detector values)")
 
 
 class Refusal(_Msg):

@@ -1,0 +1,3 @@
+description = 'tasai test peer: startup'
+group = 'lowlevel'
+includes = ['system']
