@@ -127,3 +127,104 @@ def test_point_outside_nicos_limits_is_refused_with_nicos_reason(peer):
         assert abs(m.h - 0.9) < 1e-3
     finally:
         d.close()
+
+
+def _in_thread(fn):
+    out = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as exc:  # handed to the test
+            out["error"] = exc
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th, out
+
+
+def _wait(cond, what, timeout=60.0):
+    t0 = time.time()
+    while not cond():
+        if time.time() - t0 > timeout:
+            pytest.fail(f"{what} not reached within {timeout:.0f} s")
+        time.sleep(0.02)
+
+
+@pytest.mark.parametrize("moment", ["reply", "count"])
+def test_kill9_daemon_mid_request_counts_exactly_once(peer, moment):
+    """kill -9 the daemon at a chosen moment of a request, restart it: the driver waits, reads NICOS's scan
+    files and either recovers the finished count ("reply": counted, reply lost) or sends it again ("count":
+    killed while counting - no data row, nothing was counted)."""
+    d = _driver(peer)
+    rid = f"k9{moment}-00001"
+    try:
+        n0, f0 = len(peer.oracle.calls), len(peer.scanfiles())
+        peer.hold(moment)
+        th, out = _in_thread(lambda: d.measure(_req(1, 0.7, 0.7, 0.0, 9.0, run=f"k9{moment}")))
+        _wait(peer.held, f"the daemon held at {moment!r}")
+        t_kill = time.time()
+        peer.kill_daemon()
+        peer.hold(None)
+        time.sleep(1.0)
+        peer.start_daemon()
+        th.join(180)
+        assert not th.is_alive(), "measure did not return after the daemon came back"
+        assert "error" not in out, out.get("error")
+        m = out["value"]
+        print(f"{moment}: back after {time.time() - t_kill:.1f} s; recovered={d.recovered} resent={d.resent} "
+              f"scan={m.source['scan']}")
+        scans = _scans_for(peer, rid)
+        complete = [s for s in scans if s["rows"]]
+        assert len(complete) == 1 and complete[0]["number"] == m.source["scan"]
+        assert len(peer.oracle.calls) == n0 + 1              # NICOS's detector counted exactly once
+        assert m.counts == peer.oracle.calls[-1]["counts"]
+        assert abs(m.h - 0.7) < 1e-3 and abs(m.E - 9.0) < 1e-2
+        assert d.reconnects == 1
+        if moment == "reply":
+            assert m.source["recovered"] and d.recovered == 1 and d.resent == 0
+            assert len(scans) == 1 and len(peer.scanfiles()) == f0 + 1
+        else:
+            # the killed count left a scan file without a data row (NICOS writes the header with the first
+            # point): that proves nothing was counted, and the request went again
+            assert not m.source["recovered"] and d.resent == 1 and d.recovered == 0
+            assert len(scans) == 1 and len(peer.scanfiles()) == f0 + 2
+        # the driver goes on after the restart
+        m2 = d.measure(_req(2, 0.75, 0.75, 0.0, 9.0, run=f"k9{moment}"))
+        assert len(_scans_for(peer, f"k9{moment}-00002")) == 1 and m2.counts == peer.oracle.calls[-1]["counts"]
+    finally:
+        peer.hold(None)
+        d.close()
+
+
+def test_slow_count_beyond_timeout_is_an_error_not_a_hang(peer):
+    from tasai_plugins.instruments.nicos import NicosError
+    d = _driver(peer, "instrument.options.timeout=3")
+    try:
+        t0 = time.time()
+        with pytest.raises(NicosError) as ei:
+            d.measure(_req(1, 0.8, 0.8, 0.0, 7.0, t=30.0, run="slow"))
+        took = time.time() - t0
+        print(f"slow count: error after {took:.1f} s: {ei.value}")
+        assert "timeout=3" in str(ei.value) and took < 20
+        m = d.measure(_req(2, 0.8, 0.8, 0.0, 7.5, t=0.5, run="slow"))   # NICOS is usable again
+        assert m.count_time == pytest.approx(0.5)
+    finally:
+        d.close()
+
+
+def _tasai(args, env_extra=None, timeout=900):
+    env = dict(os.environ)
+    env.update(env_extra or {})
+    return subprocess.run([sys.executable, "-m", "tasai", *args], env=env, stdin=subprocess.DEVNULL,
+                          capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+def test_wrong_password_exits_2_with_one_line(peer, tmp_path):
+    r = _tasai(["run", str(PILOT), "--out", str(tmp_path / "run"), "-q", *sum((["--set", o] for o in
+                                                                             _overrides(peer)), [])],
+               {"TASAI_NICOS_PASSWORD": "wrong"}, timeout=120)
+    print(r.stderr)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "refused the login" in lines[0] and "TASAI_NICOS_PASSWORD" in lines[0]
+    assert "Traceback" not in r.stderr

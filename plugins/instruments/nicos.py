@@ -221,6 +221,8 @@ class NicosTAS(InstrumentDriver):
 
     def _ensure_setup(self) -> None:
         o = self.opts
+        # scripts queue behind the daemon's own start-up (it loads its setups first): wait for an empty one
+        self._run_wait("pass", max(120.0, o.connect_timeout))
         loaded = set(self._eval("list(session.loaded_setups)", []) or [])
         missing = [s for s in o.setups if s not in loaded]
         if missing:

@@ -17,7 +17,8 @@ import socket
 import time
 from time import monotonic as currenttime
 
-from nicos.core import Param, status
+from nicos.core import Override, Param, status
+from nicos.core.constants import SCAN
 from nicos.core.data import DataSink, DataSinkHandler
 from nicos.devices.tas.virtual import VirtualTasDetector
 
@@ -99,5 +100,8 @@ class HoldSinkHandler(DataSinkHandler):
 class HoldSink(DataSink):
     parameters = {
         'statedir': Param('Peer state directory (test hooks)', type=str, mandatory=True),
+    }
+    parameter_overrides = {
+        'settypes': Override(default=[SCAN]),   # hold after the scan file is complete, not after the point
     }
     handlerclass = HoldSinkHandler
