@@ -6,7 +6,7 @@ import argparse
 import importlib
 import sys
 
-from .errors import UsageError
+from .errors import TasaiError, UsageError
 
 #: subcommand modules, in help order
 COMMANDS = ("run", "resume", "plugins", "schema", "preview", "resolution", "report", "bench",
@@ -55,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"tasai: error: {exc}", file=sys.stderr)
         return 2
+    except TasaiError as exc:       # a run that failed on purpose-built grounds (e.g. a lost instrument): one line
+        print(f"tasai: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("tasai: interrupted", file=sys.stderr)
         return 130

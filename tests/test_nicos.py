@@ -228,3 +228,102 @@ def test_wrong_password_exits_2_with_one_line(peer, tmp_path):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "refused the login" in lines[0] and "TASAI_NICOS_PASSWORD" in lines[0]
     assert "Traceback" not in r.stderr
+
+
+def _log(folder):
+    recs = [json.loads(line) for line in (Path(folder) / "log.jsonl").read_text().splitlines() if line.strip()]
+    return recs
+
+
+def _measurements(folder):
+    return [r["data"] for r in _log(folder) if r["kind"] == "measurement"]
+
+
+def _exactly_once(peer, ms, calls):
+    """Every measurement has exactly one complete NICOS scan file, and NICOS counted nothing else."""
+    ids = [m["request_id"] for m in ms]
+    assert len(ids) == len(set(ids))
+    by_info = {}
+    for s in peer.scans():
+        if s["rows"]:
+            by_info.setdefault(s["info"], []).append(s)
+    for m in ms:
+        files = by_info.get(f"tasai {m['request_id']}", [])
+        assert len(files) == 1, (m["request_id"], files)
+        assert files[0]["number"] == m["source"]["scan"]
+        assert float(files[0]["rows"][0][-1]) == m["counts"]
+    assert len(calls) == len(ms)
+
+
+def test_pilot_through_nicos(peer, tmp_path):
+    """The pilot (seed -> discovery -> physics) through the NICOS daemon: M4 decisive, parameters within 3
+    sigma of the truth, every point NICOS's read-back; the planner's move-time model against NICOS's motors."""
+    cfg = _cfg()
+    out = tmp_path / "pilot"
+    n0 = len(peer.oracle.calls)
+    t0 = time.time()
+    r = _tasai(["run", str(PILOT), "--out", str(out), *sum((["--set", o] for o in _overrides(peer)), [])])
+    wall = time.time() - t0
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    ms = _measurements(out)
+    truth = cfg.instrument.truth.params
+    m4 = s["models"]["M4"]["params"]
+    pred = np.array([m["source"]["predicted_move_time"] for m in ms if m["source"]["move_time_measured"]])
+    meas = np.array([m["move_time"] for m in ms if m["source"]["move_time_measured"]])
+    ratio_total = float(pred.sum() / meas.sum())
+    ratio_med = float(np.median(pred / np.maximum(meas, 1e-9)))
+    lines = [f"pilot through NICOS: {len(ms)} measurements, wall {wall:.0f} s, leader {s['leader']}, "
+             f"decisive {s['decisive']}, evidence ratio {s['evidence_ratio']:.3g}",
+             "posterior " + ", ".join(f"{k}={v['posterior']:.3g}" for k, v in s["models"].items())]
+    for k in ("J1", "J2", "D"):
+        lines.append(f"  {k} = {m4[k]['value']:.4f} +- {m4[k]['stderr']:.4f}  (truth {truth[k]}, "
+                     f"{abs(m4[k]['value'] - truth[k]) / m4[k]['stderr']:.2f} sigma)")
+    lines.append(f"move time: NICOS {meas.sum():.1f} s over {len(meas)} moves, planner predicted {pred.sum():.1f} s; "
+                 f"predicted/measured = {ratio_total:.3f} (total), {ratio_med:.3f} (median per move)")
+    lines.append(f"science {s['time']['science_s']:.0f} s, moves {s['time']['move_s']:.0f} s (instrument clock)")
+    print("\n" + "\n".join(lines))
+    (Path(os.environ.get("TASAI_NICOS_REPORT", tmp_path / "report.txt"))).write_text("\n".join(lines) + "\n")
+    assert s["leader"] == "M4" and s["decisive"]
+    for k in ("J1", "J2", "D"):
+        assert abs(m4[k]["value"] - truth[k]) <= 3 * m4[k]["stderr"], k
+    _exactly_once(peer, ms, peer.oracle.calls[n0:])
+    for m in ms:          # NICOS's read-back, close to what was asked
+        req = m["source"]["requested"]
+        assert np.allclose([m["h"], m["k"], m["l"]], req[:3], atol=1e-3) and abs(m["E"] - req[3]) < 1e-2
+        assert m["source"]["system"] == "nicos" and m["angles"] is not None
+    assert 0.5 < ratio_total < 2.0
+
+
+def test_kill9_daemon_mid_run_every_measurement_exactly_once(peer, tmp_path):
+    """tasai run through NICOS; kill -9 the daemon after the 8th measurement and restart it a second later:
+    the run finishes and every measurement is in the log exactly once and in NICOS exactly once."""
+    out = tmp_path / "k9run"
+    n0 = len(peer.oracle.calls)
+    args = [sys.executable, "-m", "tasai", "run", str(PILOT), "--out", str(out), "--seed", "1", "-q",
+            *sum((["--set", o] for o in _overrides(peer, "run.budget=20")), [])]
+    p = subprocess.Popen(args, env=dict(os.environ), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        def n_measured():
+            try:
+                return sum(1 for line in (out / "log.jsonl").read_text().splitlines() if '"measurement"' in line)
+            except OSError:
+                return 0
+        _wait(lambda: n_measured() >= 8 or p.poll() is not None, "8 measurements", timeout=300)
+        assert p.poll() is None, p.stderr.read()[-2000:]
+        time.sleep(0.3)                       # land inside the next request (a move or a count)
+        peer.kill_daemon()
+        killed_at = n_measured()
+        time.sleep(1.0)
+        peer.start_daemon()
+        stdout, stderr = p.communicate(timeout=600)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, stderr[-3000:]
+    ms = _measurements(out)
+    print(f"\nkill -9 at {killed_at} measurements; run finished with {len(ms)}; daemon starts {peer.daemon_starts}")
+    assert len(ms) == 20
+    _exactly_once(peer, ms, peer.oracle.calls[n0:])
