@@ -35,18 +35,24 @@ def _cfg(*overrides):
     return cfg
 
 
+def _unavailable(msg):
+    # CI sets TASAI_REQUIRE_NICOS_PEER=1: there a peer that cannot be built is a failure, not a skip
+    (pytest.fail if os.environ.get("TASAI_REQUIRE_NICOS_PEER") == "1" else pytest.skip)(msg)
+
+
 @pytest.fixture(scope="session")
 def peer(tmp_path_factory):
     try:
         py, root = nicospeer.build_env(log=lambda s: print(s, file=sys.stderr))
     except nicospeer.PeerUnavailable as exc:
-        pytest.skip(f"NICOS test peer cannot be built: {exc}")
-    p = nicospeer.NicosPeer(py, root, tmp_path_factory.mktemp("nicos-peer"), _cfg(), password=PASSWORD, limits=PEER_LIMITS)
+        _unavailable(f"NICOS test peer cannot be built: {exc}")
+    p = nicospeer.NicosPeer(py, root, tmp_path_factory.mktemp("nicos-peer"), _cfg(), password=PASSWORD,
+                            limits=PEER_LIMITS)
     try:
         p.start()
     except nicospeer.PeerUnavailable as exc:
         p.stop()
-        pytest.skip(f"NICOS test peer cannot be started: {exc}")
+        _unavailable(f"NICOS test peer cannot be started: {exc}")
     saved = {k: os.environ.get(k) for k in ("NICOS_ROOT", "TASAI_NICOS_PASSWORD")}
     os.environ["NICOS_ROOT"] = str(root)
     os.environ["TASAI_NICOS_PASSWORD"] = PASSWORD
