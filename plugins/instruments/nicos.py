@@ -180,7 +180,16 @@ class NicosTAS(InstrumentDriver):
         self.reconnects = 0
         self.recovered = 0
         self.resent = 0
-        self._connect(first=True)
+        t_end = time.monotonic() + self.opts.connect_timeout
+        while True:
+            try:
+                self._connect(first=True)
+                break
+            except (NicosError, ConnectionError) as exc:
+                if time.monotonic() >= t_end:
+                    raise NicosError(f"cannot connect to {self._where()} within connect_timeout="
+                                     f"{self.opts.connect_timeout:g} s: {exc}") from None
+                time.sleep(0.5)
         self._pos = self._read_position()
 
     # ------------------------------------------------------------------------------------ connection
@@ -203,13 +212,29 @@ class NicosTAS(InstrumentDriver):
             self._forcescan = bool(self._eval("Exp.forcescandata", False))
 
     def _eval(self, expr: str, default: Any = Ellipsis) -> Any:
-        assert self._link is not None
-        return self._link.client.eval(expr, default)
+        link = self._link
+        if link is None or not link.alive:
+            raise ConnectionError("not connected")
+        try:
+            return link.client.eval(expr, default)
+        except Exception as exc:
+            if not link.alive or not link.client.isconnected:
+                raise ConnectionError(str(exc)) from None
+            raise NicosError(f"{self._where()}: evaluating {expr!r} failed: {exc}") from None
 
     def _run_wait(self, code: str, timeout: float) -> tuple[dict, list]:
         link = self._link
-        reqid = link.client.run(code)
+        if link is None or not link.alive:
+            raise ConnectionError("not connected")
+        try:
+            reqid = link.client.run(code)
+        except Exception as exc:
+            if not link.alive or not link.client.isconnected:
+                raise ConnectionError(str(exc)) from None
+            raise NicosError(f"{self._where()} did not accept the script: {exc}") from None
         if reqid is None:
+            if not link.alive or not link.client.isconnected:
+                raise ConnectionError("lost while sending")
             raise NicosError(f"{self._where()} did not accept the script")
         try:
             d = link.wait_done(reqid, time.monotonic() + timeout)
@@ -245,7 +270,7 @@ class NicosTAS(InstrumentDriver):
                 self._connect()
                 self.reconnects += 1
                 return
-            except NicosError as exc:
+            except (NicosError, ConnectionError) as exc:
                 last = str(exc)
             if time.monotonic() >= t_end:
                 raise NicosError(f"lost the {self._where()} ({why}) and it did not come back within "
@@ -300,20 +325,33 @@ if _tasai['allowed'][0]:
             raise RequestRefused(f"count_time={t:g} s outside count_time_limits [{lo:g}, {hi:g}]", req.id)
         start = self._pos
         predicted = float(self.model.move_time(start, np.array([[req.h, req.k, req.l]]), np.array([req.E]))[0])
-        scan0 = int(self._eval("Exp.lastscan", 0) or 0)
+        while True:
+            try:
+                scan0 = int(self._eval("Exp.lastscan", 0) or 0)
+                break
+            except ConnectionError:       # lost between requests: nothing of this one was sent yet
+                self._reconnect(f"connection lost before request {req.id}")
         while True:
             try:
                 res, msgs = self._attempt(req)
                 break
             except ConnectionError:
-                self._reconnect(f"connection lost during request {req.id}")
-                found = self._recover(req, scan0)
-                if found is not None:
-                    res, msgs = found, []
-                    self.recovered += 1
-                    break
-                self.resent += 1          # the scan files prove it was not counted: send it again
+                found = self._after_loss(req, scan0)
+            if found is not None:
+                res, msgs = found, []
+                self.recovered += 1
+                break
+            self.resent += 1              # NICOS's scan files prove it was not counted: send it again
         return self._finish(req, res, msgs, start, predicted)
+
+    def _after_loss(self, req: MeasurementRequest, scan0: int) -> dict | None:
+        """Reconnect (waiting up to reconnect_timeout), then ask NICOS's scan files what became of ``req``."""
+        while True:
+            self._reconnect(f"connection lost during request {req.id}")
+            try:
+                return self._recover(req, scan0)
+            except ConnectionError:
+                continue                  # lost again before the files could be read: wait, then look again
 
     def _attempt(self, req: MeasurementRequest) -> tuple[dict, list]:
         try:
