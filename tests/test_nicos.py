@@ -330,6 +330,22 @@ def test_kill9_daemon_mid_run_every_measurement_exactly_once(peer, tmp_path):
             p.wait()
     assert p.returncode == 0, stderr[-3000:]
     ms = _measurements(out)
-    print(f"\nkill -9 at {killed_at} measurements; run finished with {len(ms)}; daemon starts {peer.daemon_starts}")
+    run_files = [f for f in peer.scans() if (f["info"] or "").startswith("tasai pilot_nicos-s1-")]
+    empty = sum(1 for f in peer.scans() if f["info"] is None)
+    print(f"\nkill -9 at {killed_at} measurements; run finished with {len(ms)}; daemon starts {peer.daemon_starts}; "
+          f"recovered from a scan file: {sum(1 for m in ms if m['source']['recovered'])}; scan files of this run "
+          f"{len(run_files)}, killed counts (file without data) in the session {empty}")
     assert len(ms) == 20
     _exactly_once(peer, ms, peer.oracle.calls[n0:])
+
+
+def test_monitor_preset(peer):
+    """preset = "mon": the request's count time becomes a monitor preset (monitor_rate); the count time is
+    the one NICOS's detector reports."""
+    d = _driver(peer, "instrument.options.preset=mon", "instrument.options.monitor_rate=1000")
+    try:
+        m = d.measure(_req(1, 0.85, 0.85, 0.0, 10.0, t=0.7, run="mon"))
+        assert m.source["values"]["mon"] == 700 and m.count_time == pytest.approx(0.7)
+        assert m.counts == peer.oracle.calls[-1]["counts"] and peer.oracle.calls[-1]["t"] == pytest.approx(0.7)
+    finally:
+        d.close()

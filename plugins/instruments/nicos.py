@@ -11,7 +11,7 @@ Config (``[instrument] driver = "nicos"``, options in ``[instrument.options]``):
     host = "127.0.0.1"; port = 1301; user = "guest"
     password_env = "TASAI_NICOS_PASSWORD"   # the password is read from this environment variable
     tas = "tas"                              # the nicos.devices.tas.TAS device
-    detector = "det"; preset = "t"           # count with t=<count_time> (or "mon": monitor=<monitor>)
+    detector = "det"; preset = "t"           # count(det, t=count_time); "mon": mon=monitor or count_time*monitor_rate
     counts_value = "ctr"; time_value = "t"; monitor_value = "mon"   # names in the detector's valueInfo
     setups = ["tas"]                         # AddSetup() these when they are not loaded
     motors = {a1 = "mth", a2 = "mtt", a3 = "sth", a4 = "stt", a5 = "ath", a6 = "att"}
@@ -72,6 +72,8 @@ class NicosOptions(BaseModel):
     counts_value: str = "ctr"
     time_value: str = "t"
     monitor_value: str = "mon"
+    monitor_rate: float | None = Field(default=None, gt=0, description="preset 'mon': monitor counts per second, "
+                                       "to turn a request's count_time into a monitor preset")
     setups: list[str] = Field(default_factory=list)
     motors: dict[str, str] = Field(default_factory=lambda: {"a1": "mth", "a2": "mtt", "a3": "sth", "a4": "stt",
                                                             "a5": "ath", "a6": "att"})
@@ -289,8 +291,11 @@ class NicosTAS(InstrumentDriver):
     def _script(self, req: MeasurementRequest) -> str:
         o = self.opts
         target = [float(req.h), float(req.k), float(req.l), float(req.E)]
-        preset = f"t={float(req.count_time)!r}" if o.preset == "t" else \
-            f"mon={float(req.monitor if req.monitor is not None else req.count_time)!r}"
+        if o.preset == "t":
+            preset = f"t={float(req.count_time if req.count_time is not None else 0.0)!r}"
+        else:
+            mon = req.monitor if req.monitor is not None else float(req.count_time) * float(o.monitor_rate)
+            preset = f"mon={int(round(mon))!r}"
         motors = "{%s}" % ", ".join(f"{a!r}: {m}.read(0)" for a, m in o.motors.items())
         return f"""\
 _tasai = {{'id': {req.id!r}, 'target': {target!r}}}
@@ -320,6 +325,12 @@ if _tasai['allowed'][0]:
                                      "unique", req.id)
             return old
         t = float(req.count_time) if req.count_time is not None else None
+        if self.opts.preset == "t" and t is None:
+            raise RequestRefused("this NICOS driver counts by time (instrument.options.preset = 't'); the request "
+                                 "gives a monitor preset only", req.id)
+        if self.opts.preset == "mon" and req.monitor is None and self.opts.monitor_rate is None:
+            raise RequestRefused("instrument.options.preset = 'mon' needs the request's monitor or "
+                                 "instrument.options.monitor_rate to turn count_time into a monitor preset", req.id)
         lo, hi = self.config.count_time_limits
         if t is not None and not lo <= t <= hi:
             raise RequestRefused(f"count_time={t:g} s outside count_time_limits [{lo:g}, {hi:g}]", req.id)
