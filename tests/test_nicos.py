@@ -261,44 +261,68 @@ def _exactly_once(peer, ms, calls):
     assert len(calls) == len(ms)
 
 
-def test_pilot_through_nicos(peer, tmp_path):
-    """The pilot (seed -> discovery -> physics) through the NICOS daemon: M4 decisive, parameters within 3
-    sigma of the truth, every point NICOS's read-back; the planner's move-time model against NICOS's motors."""
+def _pilot(peer, folder, seed=0, name="pilot_nicos"):
+    """Run the pilot through NICOS; check exactly-once and read-back; return its figures."""
     cfg = _cfg()
-    out = tmp_path / "pilot"
     n0 = len(peer.oracle.calls)
     t0 = time.time()
-    r = _tasai(["run", str(PILOT), "--out", str(out), *sum((["--set", o] for o in _overrides(peer)), [])])
+    # a run name of its own: request ids (and so NICOS's scan-file info) never collide between tests
+    r = _tasai(["run", str(PILOT), "--out", str(folder), "--seed", str(seed), "-q",
+                *sum((["--set", o] for o in _overrides(peer, f"run.name={name}")), [])])
     wall = time.time() - t0
     assert r.returncode == 0, r.stderr[-3000:]
-    s = json.loads((out / "summary.json").read_text())
-    ms = _measurements(out)
-    truth = cfg.instrument.truth.params
-    m4 = s["models"]["M4"]["params"]
-    pred = np.array([m["source"]["predicted_move_time"] for m in ms if m["source"]["move_time_measured"]])
-    meas = np.array([m["move_time"] for m in ms if m["source"]["move_time_measured"]])
-    ratio_total = float(pred.sum() / meas.sum())
-    ratio_med = float(np.median(pred / np.maximum(meas, 1e-9)))
-    lines = [f"pilot through NICOS: {len(ms)} measurements, wall {wall:.0f} s, leader {s['leader']}, "
-             f"decisive {s['decisive']}, evidence ratio {s['evidence_ratio']:.3g}",
-             "posterior " + ", ".join(f"{k}={v['posterior']:.3g}" for k, v in s["models"].items())]
-    for k in ("J1", "J2", "D"):
-        lines.append(f"  {k} = {m4[k]['value']:.4f} +- {m4[k]['stderr']:.4f}  (truth {truth[k]}, "
-                     f"{abs(m4[k]['value'] - truth[k]) / m4[k]['stderr']:.2f} sigma)")
-    lines.append(f"move time: NICOS {meas.sum():.1f} s over {len(meas)} moves, planner predicted {pred.sum():.1f} s; "
-                 f"predicted/measured = {ratio_total:.3f} (total), {ratio_med:.3f} (median per move)")
-    lines.append(f"science {s['time']['science_s']:.0f} s, moves {s['time']['move_s']:.0f} s (instrument clock)")
-    print("\n" + "\n".join(lines))
-    (Path(os.environ.get("TASAI_NICOS_REPORT", tmp_path / "report.txt"))).write_text("\n".join(lines) + "\n")
-    assert s["leader"] == "M4" and s["decisive"]
-    for k in ("J1", "J2", "D"):
-        assert abs(m4[k]["value"] - truth[k]) <= 3 * m4[k]["stderr"], k
+    s = json.loads((folder / "summary.json").read_text())
+    ms = _measurements(folder)
     _exactly_once(peer, ms, peer.oracle.calls[n0:])
     for m in ms:          # NICOS's read-back, close to what was asked
         req = m["source"]["requested"]
         assert np.allclose([m["h"], m["k"], m["l"]], req[:3], atol=1e-3) and abs(m["E"] - req[3]) < 1e-2
         assert m["source"]["system"] == "nicos" and m["angles"] is not None
-    assert 0.5 < ratio_total < 2.0
+    truth = cfg.instrument.truth.params
+    m4 = s["models"]["M4"]["params"]
+    pred = np.array([m["source"]["predicted_move_time"] for m in ms if m["source"]["move_time_measured"]])
+    meas = np.array([m["move_time"] for m in ms if m["source"]["move_time_measured"]])
+    return {"seed": seed, "n": len(ms), "wall": wall, "summary": s, "m4": m4, "truth": truth,
+            "pull": {k: abs(m4[k]["value"] - truth[k]) / m4[k]["stderr"] for k in ("J1", "J2", "D")},
+            "pred": float(pred.sum()), "meas": float(meas.sum()), "n_moves": len(meas),
+            "ratio_total": float(pred.sum() / meas.sum()), "ratio_median": float(np.median(pred / np.maximum(meas, 1e-9)))}
+
+
+def test_pilot_through_nicos(peer, tmp_path):
+    """The pilot (seed -> discovery -> physics) through the NICOS daemon: M4 decisive, parameters within 3
+    sigma of the truth, every point NICOS's read-back; the planner's move-time model against NICOS's motors."""
+    f = _pilot(peer, tmp_path / "pilot")
+    s, m4 = f["summary"], f["m4"]
+    lines = [f"pilot through NICOS: {f['n']} measurements, wall {f['wall']:.0f} s, leader {s['leader']}, "
+             f"decisive {s['decisive']}, evidence ratio {s['evidence_ratio']:.3g}",
+             "posterior " + ", ".join(f"{k}={v['posterior']:.3g}" for k, v in s["models"].items())]
+    for k in ("J1", "J2", "D"):
+        lines.append(f"  {k} = {m4[k]['value']:.4f} +- {m4[k]['stderr']:.4f}  (truth {f['truth'][k]}, "
+                     f"{f['pull'][k]:.2f} sigma)")
+    lines.append(f"move time: NICOS {f['meas']:.1f} s over {f['n_moves']} moves, planner predicted {f['pred']:.1f} s; "
+                 f"predicted/measured = {f['ratio_total']:.3f} (total), {f['ratio_median']:.3f} (median per move)")
+    lines.append(f"science {s['time']['science_s']:.0f} s, moves {s['time']['move_s']:.0f} s (instrument clock)")
+    print("\n" + "\n".join(lines))
+    (Path(os.environ.get("TASAI_NICOS_REPORT", tmp_path / "report.txt"))).write_text("\n".join(lines) + "\n")
+    assert s["leader"] == "M4" and s["decisive"]
+    assert all(v <= 3 for v in f["pull"].values()), f["pull"]
+    assert 0.5 < f["ratio_total"] < 2.0
+
+
+@pytest.mark.slow
+def test_pilot_through_nicos_seeds(peer, tmp_path):
+    """Seeds 0-4 of the pilot through NICOS (~3 min each; slow: not in CI's nicos step): k/n decisive M4
+    within 3 sigma, medians of wall time and move-time ratio."""
+    rows = [_pilot(peer, tmp_path / f"s{seed}", seed, name="pilot_nicos_seeds") for seed in range(5)]
+    ok = [r["summary"]["leader"] == "M4" and r["summary"]["decisive"] and max(r["pull"].values()) <= 3 for r in rows]
+    lines = [f"seed {r['seed']}: leader {r['summary']['leader']} decisive {r['summary']['decisive']} "
+             f"max pull {max(r['pull'].values()):.2f} sigma, wall {r['wall']:.0f} s, "
+             f"move ratio {r['ratio_total']:.3f}" for r in rows]
+    lines.append(f"M4 decisive within 3 sigma: {sum(ok)}/{len(ok)}; median wall {np.median([r['wall'] for r in rows]):.0f} s; "
+                 f"median predicted/measured move time {np.median([r['ratio_total'] for r in rows]):.3f}")
+    print("\n" + "\n".join(lines))
+    (Path(os.environ.get("TASAI_NICOS_REPORT", tmp_path / "report.txt"))).write_text("\n".join(lines) + "\n")
+    assert sum(ok) == len(ok)
 
 
 def test_kill9_daemon_mid_run_every_measurement_exactly_once(peer, tmp_path):
@@ -307,7 +331,7 @@ def test_kill9_daemon_mid_run_every_measurement_exactly_once(peer, tmp_path):
     out = tmp_path / "k9run"
     n0 = len(peer.oracle.calls)
     args = [sys.executable, "-m", "tasai", "run", str(PILOT), "--out", str(out), "--seed", "1", "-q",
-            *sum((["--set", o] for o in _overrides(peer, "run.budget=20")), [])]
+            *sum((["--set", o] for o in _overrides(peer, "run.budget=20", "run.name=pilot_nicos_k9")), [])]
     p = subprocess.Popen(args, env=dict(os.environ), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     try:
@@ -330,7 +354,7 @@ def test_kill9_daemon_mid_run_every_measurement_exactly_once(peer, tmp_path):
             p.wait()
     assert p.returncode == 0, stderr[-3000:]
     ms = _measurements(out)
-    run_files = [f for f in peer.scans() if (f["info"] or "").startswith("tasai pilot_nicos-s1-")]
+    run_files = [f for f in peer.scans() if (f["info"] or "").startswith("tasai pilot_nicos_k9-s1-")]
     empty = sum(1 for f in peer.scans() if f["info"] is None)
     print(f"\nkill -9 at {killed_at} measurements; run finished with {len(ms)}; daemon starts {peer.daemon_starts}; "
           f"recovered from a scan file: {sum(1 for m in ms if m['source']['recovered'])}; scan files of this run "

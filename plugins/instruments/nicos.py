@@ -177,7 +177,6 @@ class NicosTAS(InstrumentDriver):
         self.model = TASModel(config, cut_direction=None if window is None else getattr(window, "direction", None))
         self._done: dict[str, Measurement] = {}
         self._clock = 0.0
-        self._t0 = time.time()
         self._link: _Link | None = None
         self.reconnects = 0
         self.recovered = 0
@@ -209,9 +208,14 @@ class NicosTAS(InstrumentDriver):
                                  f"and the password in ${self.opts.password_env}")
             raise NicosError(f"cannot connect to {self._where()}: {why}")
         self._link = link
-        self._ensure_setup()
-        if first:
-            self._forcescan = bool(self._eval("Exp.forcescandata", False))
+        try:
+            self._ensure_setup()
+            if first:
+                self._forcescan = bool(self._eval("Exp.forcescandata", False))
+        except BaseException:
+            link.close()
+            self._link = None
+            raise
 
     def _eval(self, expr: str, default: Any = Ellipsis) -> Any:
         link = self._link
@@ -238,10 +242,7 @@ class NicosTAS(InstrumentDriver):
             if not link.alive or not link.client.isconnected:
                 raise ConnectionError("lost while sending")
             raise NicosError(f"{self._where()} did not accept the script")
-        try:
-            d = link.wait_done(reqid, time.monotonic() + timeout)
-        except TimeoutError:
-            raise
+        d = link.wait_done(reqid, time.monotonic() + timeout)      # TimeoutError: the caller decides
         if d is None:
             raise ConnectionError(reqid)
         return d, link.messages.pop(reqid, [])
