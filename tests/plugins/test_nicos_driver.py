@@ -19,10 +19,14 @@ def _inst(*overrides):
 
 
 def test_registered_and_imports_without_nicos():
-    from tasai.plugins import Registry
-    spec = Registry().get("instrument", "nicos")
-    assert "NICOS" in spec.summary
-    assert "nicos" not in sys.modules or hasattr(sys.modules["nicos"], "clients")   # nothing imported on load
+    """Registering the plugin imports nothing of NICOS (GPL-2, installed separately): only building it does."""
+    import subprocess
+    code = ("import sys; from tasai.plugins import Registry; s = Registry().get('instrument', 'nicos'); "
+            "print(s.summary); print(sorted(m for m in sys.modules if m == 'nicos' or m.startswith('nicos.')))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    summary, mods = r.stdout.strip().splitlines()[-2:]
+    assert "NICOS" in summary and mods == "[]"
 
 
 def test_password_env_unset_names_the_variable(monkeypatch):
