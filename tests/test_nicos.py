@@ -261,9 +261,16 @@ def _exactly_once(peer, ms, calls):
     assert len(calls) == len(ms)
 
 
+def _idle(peer):
+    """Wait until NICOS has finished every queued script (e.g. one left by a test that failed mid-run), so
+    the oracle's count of detector calls starts clean: scripts queue, so an empty one done means idle."""
+    _driver(peer).close()
+
+
 def _pilot(peer, folder, seed=0, name="pilot_nicos"):
     """Run the pilot through NICOS; check exactly-once and read-back; return its figures."""
     cfg = _cfg()
+    _idle(peer)
     n0 = len(peer.oracle.calls)
     t0 = time.time()
     # a run name of its own: request ids (and so NICOS's scan-file info) never collide between tests
@@ -310,6 +317,7 @@ def test_pilot_through_nicos(peer, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_pilot_through_nicos_seeds(peer, tmp_path):
     """Seeds 0-4 of the pilot through NICOS (~3 min each; slow: not in CI's nicos step): k/n decisive M4
     within 3 sigma, medians of wall time and move-time ratio."""
@@ -329,6 +337,7 @@ def test_kill9_daemon_mid_run_every_measurement_exactly_once(peer, tmp_path):
     """tasai run through NICOS; kill -9 the daemon after the 8th measurement and restart it a second later:
     the run finishes and every measurement is in the log exactly once and in NICOS exactly once."""
     out = tmp_path / "k9run"
+    _idle(peer)
     n0 = len(peer.oracle.calls)
     args = [sys.executable, "-m", "tasai", "run", str(PILOT), "--out", str(out), "--seed", "1", "-q",
             *sum((["--set", o] for o in _overrides(peer, "run.budget=20", "run.name=pilot_nicos_k9")), [])]
