@@ -382,3 +382,23 @@ def test_monitor_preset(peer):
         assert m.counts == peer.oracle.calls[-1]["counts"] and peer.oracle.calls[-1]["t"] == pytest.approx(0.7)
     finally:
         d.close()
+
+
+def test_run_logs_nicos_refusals_and_goes_on(peer, tmp_path):
+    """A window reaching past NICOS's stt limits (but inside tasai's model): the points NICOS refuses are in
+    the run log as refusals with NICOS's reason, nothing was counted for them, and the run finishes."""
+    out = tmp_path / "limits"
+    _idle(peer)
+    n0 = len(peer.oracle.calls)
+    r = _tasai(["run", str(PILOT), "--out", str(out), "-q", *sum((["--set", o] for o in _overrides(
+        peer, "run.name=pilot_nicos_limits", "run.budget=30", "window.h_max=2.4")), [])])
+    assert r.returncode == 0, r.stderr[-3000:]
+    recs = _log(out)
+    refusals = [x["data"] for x in recs if x["kind"] == "refusal"]
+    ms = [x["data"] for x in recs if x["kind"] == "measurement"]
+    print(f"\n{len(refusals)} refused by NICOS, {len(ms)} measured; first: {refusals[0]['reason'] if refusals else None}")
+    assert refusals and all("outside limits for stt" in x["reason"] for x in refusals)
+    assert not {x["request_id"] for x in refusals} & {m["request_id"] for m in ms}
+    assert len(ms) == 30
+    _exactly_once(peer, ms, peer.oracle.calls[n0:])
+    assert not any(s["info"] == f"tasai {x['request_id']}" for s in peer.scans() for x in refusals)
