@@ -138,6 +138,10 @@ class InstrumentConfig(_Cfg):
     limits: dict[str, tuple[float, float]] = Field(default_factory=lambda: {
         "a1": (5.0, 85.0), "a2": (10.0, 170.0), "a3": (-180.0, 180.0), "a4": (-130.0, 130.0),
         "a5": (5.0, 85.0), "a6": (10.0, 170.0)})
+    min_abs_a4: float = Field(
+        default=4.0, ge=0.0, lt=180.0,
+        description="degrees: smallest |A4| (sample scattering angle) that can be measured; below it the "
+                    "analyser and detector sit in the direct beam")
     e_limits: tuple[float, float] = Field(default=(-20.0, 60.0), description="meV allowed energy transfer")
     count_time_limits: tuple[float, float] = Field(default=(0.1, 3600.0), description="s")
     motors: MotorConfig = Field(default_factory=MotorConfig)

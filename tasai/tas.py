@@ -15,6 +15,12 @@ Units and conventions
   ``A4 = s_S·2θ_S``.  ``A3`` (sample rotation) is the lab angle from k_i to Q minus the angle from
   ``orient1`` to Q in the sample frame, i.e. ``A3 = 0`` puts ``orient1`` along k_i; wrapped to (-180, 180].
   Angles are in degrees.
+* Reachable means: E within ``e_limits``, both Bragg conditions possible, Q in the scattering plane, the
+  scattering triangle closes, every angle within its ``limits`` and ``|A4| >= min_abs_a4`` (default 4°).
+  The last rule keeps the detector out of the direct beam: where the triangle barely closes
+  (|Q| ≈ |k_i - k_f|) A4 goes to 0 and the analyser would look straight into the unscattered beam.  With
+  the default 40'-40' collimation around the sample, the direct beam is ~1° FWHM in A4, and its wings
+  and the beam stop spoil a few degrees more; 4° is the default, and each instrument sets its own.
 
 Cooper-Nathans resolution
 -------------------------
@@ -153,6 +159,8 @@ class TASModel(InstrumentModel):
         if unknown:
             raise ConfigError(f"instrument.limits.{unknown[0]}", f"unknown motor; motors are {list(MOTORS)}")
         self.limits = lim
+        # the direct beam: no measurement with the detector at (nearly) zero scattering angle
+        self.min_abs_a4 = float(c.min_abs_a4)
         self.e_limits = tuple(float(x) for x in c.e_limits)
         # Cooper-Nathans constants
         f = ARCMIN / FWHM
@@ -304,6 +312,10 @@ class TASModel(InstrumentModel):
                 bad = (a < lo_m - 1e-9) | (a > hi_m + 1e-9)
             fail(bad, lambda i, m=m, a=a, lo_m=lo_m, hi_m=hi_m:
                  f"{m.upper()}={a[i]:.4g}° outside [{lo_m:g}, {hi_m:g}]")
+        a4, a4_min = ang["a4"], self.min_abs_a4
+        with np.errstate(invalid="ignore"):
+            direct = np.abs(a4) < a4_min - 1e-9
+        fail(direct, lambda i: f"A4={a4[i]:.4g}° is in the direct beam: |A4| < instrument.min_abs_a4 = {a4_min:g}°")
         fail(~np.isfinite(kin.two_theta), lambda i: "scattering triangle does not close")
         return Reach(ok, reasons)
 
@@ -348,6 +360,7 @@ class TASModel(InstrumentModel):
             for m in MOTORS:
                 lo_m, hi_m = self.limits[m]
                 ok &= (ang[m] >= lo_m - 1e-9) & (ang[m] <= hi_m + 1e-9)
+            ok &= np.abs(ang["a4"]) >= self.min_abs_a4 - 1e-9
         return ok
 
     def sigma_e(self, hkl, E) -> np.ndarray:
@@ -406,7 +419,7 @@ class TASModel(InstrumentModel):
         return {"fixed": c.fixed, "efixed": c.efixed, "mono_d": c.mono_d, "ana_d": c.ana_d,
                 "mosaic": [c.mono_mosaic, c.sample_mosaic, c.ana_mosaic], "hcol": list(c.hcol),
                 "vcol": list(c.vcol), "senses": list(c.senses), "lattice": list(c.lattice),
-                "orient1": list(c.orient1), "orient2": list(c.orient2), "motors": c.motors.model,
+                "orient1": list(c.orient1), "orient2": list(c.orient2), "motors": c.motors.model, "min_abs_a4": c.min_abs_a4,
                 "kinematics": c.kinematics, "axes": list(AXES)}
 
 

@@ -254,6 +254,26 @@ def test_malformed_and_out_of_limit_requests_are_refused_nothing_moves(hub, plan
     assert enc == "refusal"
 
 
+def test_instrument_host_refuses_the_direct_beam_whatever_the_planner_thinks(unix_endpoint):
+    """The host's own TAS model applies instrument.min_abs_a4, even for a planner whose model does not."""
+    from tasai.bus import Bus, InstrumentServer, RemoteInstrument
+    from tasai.config import InstrumentConfig
+    from tasai.tas import TASModel
+    from tasai_plugins.instruments.simulated_tas import make
+    truth = {"backend": "analytic", "model": "afm_square", "params": {"J1": 1.25, "J2": 0.2, "D": 0.02, "S": 2.5}}
+    drv = make(InstrumentConfig(truth=truth), seed=0)
+    with Bus(BusConfig(timeout=5.0), "r1", listen=[unix_endpoint]) as hb:
+        InstrumentServer(hb, drv)
+        with Bus(BusConfig(timeout=5.0), "r1", connect=[unix_endpoint]) as pb:
+            lax = TASModel(InstrumentConfig(min_abs_a4=0.0))
+            assert lax.reachable(np.array([[0.05, 0.0, 0.0]]), np.array([0.0])).ok[0]
+            ri = RemoteInstrument(pb, lax)
+            with pytest.raises(RequestRefused, match=r"A4=-1.69° is in the direct beam.*min_abs_a4 = 4°"):
+                ri.measure(make_request(0, h=0.05, E=0.0))
+            assert ri.measure(make_request(1, h=1.0, E=5.0)).counts >= 0
+    assert drv.clock() > 0
+
+
 def test_no_instrument_is_a_clear_error_not_a_hang(unix_endpoint):
     from tasai.bus import Bus, BusError, RemoteInstrument
     with Bus(BusConfig(), "r1", listen=[unix_endpoint]) as bus:

@@ -270,3 +270,39 @@ def test_resolution_nan_outside_motor_limits():
     assert res.ok.tolist() == [False, True]
     assert np.isnan(res.fwhm_e_projected[0]) and np.isfinite(res.fwhm_e_projected[1])
     assert np.isnan(m.sigma_e(np.array([[1.0, 1.0, 0]]), [5.0])[0])
+
+
+def test_direct_beam_is_unreachable_and_the_refusal_names_the_limit():
+    """(0.05, 0, 0, 0) closes its triangle at A4 = -1.69 deg: the detector would sit in the direct beam."""
+    hkl, E = np.array([[0.05, 0, 0], [0.5, 0.5, 0]]), np.array([0.0, 5.0])
+    m = TASModel(InstrumentConfig())
+    assert InstrumentConfig().min_abs_a4 == 4.0
+    r = m.reachable(hkl, E)
+    assert r.ok.tolist() == [False, True]
+    assert "A4=-1.69°" in r.reasons[0] and "direct beam" in r.reasons[0] and "min_abs_a4 = 4°" in r.reasons[0]
+    np.testing.assert_array_equal(m.reachable_mask(hkl, E), r.ok)
+    assert np.isnan(m.resolution(hkl, E).fwhm_e_projected[0])
+    # configurable: a smaller limit lets it through, a larger one refuses more
+    m0 = TASModel(InstrumentConfig(min_abs_a4=1.0))
+    assert m0.reachable(hkl, E).ok.tolist() == [True, True]
+    assert m0.angles(hkl, E)["a4"][0] == pytest.approx(-1.69, abs=0.005)
+    a4 = abs(float(m.angles(hkl, E)["a4"][1]))
+    mbig = TASModel(InstrumentConfig(min_abs_a4=a4 + 0.1))
+    assert mbig.reachable_mask(hkl, E).tolist() == [False, False]
+    with pytest.raises(Exception, match="min_abs_a4"):
+        InstrumentConfig(min_abs_a4=-1.0)
+
+
+def test_direct_beam_limit_trims_the_pilot_window_edge_only():
+    """In the pilot's window only the points where the triangle barely closes (|Q| ~ |ki - kf|) go."""
+    from tasai.config import load_config
+    cfg, _ = load_config(None, [])
+    w = cfg.window
+    H, E = np.meshgrid(np.linspace(w.h_min, w.h_max, w.n_h), np.linspace(w.e_min, w.e_max, w.n_e))
+    hkl = np.asarray(w.origin) + H.ravel()[:, None] * np.asarray(w.direction)
+    with_limit = TASModel(cfg.instrument).reachable_mask(hkl, E.ravel())
+    without = TASModel(cfg.instrument.model_copy(update={"min_abs_a4": 0.0})).reachable_mask(hkl, E.ravel())
+    gone = without & ~with_limit
+    assert not np.any(with_limit & ~without) and 0 < gone.sum() < 0.01 * without.sum()
+    kin = TASModel(cfg.instrument).kinematics(hkl[gone], E.ravel()[gone])
+    np.testing.assert_array_less(kin.q - np.abs(kin.ki - kin.kf), 0.2)
