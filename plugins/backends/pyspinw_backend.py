@@ -329,14 +329,41 @@ class PySpinWOptions(BaseModel):
 # ---------------------------------------------------------------------------------------------- the model
 
 
+#: what only pyspinw's 3-D viewer (``pyspinw.gui.viewer``) needs; tasai never opens the viewer
+_GUI_ONLY = ("PySide6", "shiboken6", "OpenGL", "imageio")
+
+
+def _viewer_stub():
+    """pyspinw 1.1.0b2's ``__init__`` imports its Qt viewer unconditionally (the only module that needs Qt,
+    OpenGL and imageio).  Without those, a stand-in ``pyspinw.gui.viewer`` lets the calculation import; its
+    functions say what is missing."""
+    import types
+
+    def _no_viewer(*args, **kwargs):
+        raise RuntimeError("pyspinw's viewer needs PySide6, PyOpenGL and imageio (pip install pyspinw "
+                           "with its dependencies); tasai's pyspinw backend does not use it")
+    mod = types.ModuleType("pyspinw.gui.viewer", "stand-in for pyspinw's Qt viewer (not installed)")
+    mod.show_object = mod.snapshot = _no_viewer
+    return mod
+
+
 def _import_pyspinw():
+    import sys
     try:
         import logging
         import warnings
         logging.getLogger("pyspinw").setLevel(logging.ERROR)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            import pyspinw  # noqa: F401
+            try:
+                import pyspinw  # noqa: F401
+            except ModuleNotFoundError as exc:
+                if (exc.name or "").split(".")[0] not in _GUI_ONLY:
+                    raise
+                for name in [m for m in sys.modules if m == "pyspinw" or m.startswith("pyspinw.")]:
+                    del sys.modules[name]           # the half-imported package
+                sys.modules["pyspinw.gui.viewer"] = _viewer_stub()
+                import pyspinw  # noqa: F401
     except Exception as exc:  # ImportError or a broken binary dependency (libGL, ...)
         raise MissingDependencyError(
             f"backend 'pyspinw' needs the pyspinw package (pip install 'pyspinw==1.1.0b2', or "

@@ -3,7 +3,7 @@
 Writes into DIR: ``map.png`` (measurements over the true map - or, for a real instrument, the leader's
 predicted map - coloured by phase), ``posterior.png`` (posterior evolution with phase bands) and
 ``report.md`` (the parameter table, run facts, the audit - every audited batch with its injected menu rows,
-fallbacks and LLM calls per provider - and the run's warnings).  Needs matplotlib (``pip install tasai[plot]``)."""
+fallbacks and LLM calls per provider - and the run's warnings).  Needs matplotlib (part of the base install)."""
 from __future__ import annotations
 
 import json
@@ -124,7 +124,7 @@ def run(args) -> int:
         import matplotlib.pyplot as plt
     except ImportError:
         from ..errors import MissingDependencyError
-        raise MissingDependencyError("report: matplotlib is needed for figures: pip install 'tasai[plot]'") from None
+        raise MissingDependencyError("report: matplotlib is needed for figures: pip install matplotlib (part of tasai's base install)") from None
     from ..config import validate_config
     from ..window import Cut
     cut = Cut.from_config(validate_config(raw).window)

@@ -22,7 +22,7 @@ def require_emcee():
         import emcee  # noqa: F401
     except ImportError:
         raise MissingDependencyError(
-            "inference.mcmc = true needs the optional dependency 'emcee' (pip install 'tasai[mcmc]'); "
+            "inference.mcmc = true needs 'emcee' (part of tasai's base install: pip install emcee); "
             "install it or set inference.mcmc = false") from None
     return emcee
 

@@ -10,7 +10,11 @@ from tasai.errors import ConfigError
 from tasai.observation import ObservationModel
 from tasai.plugins import Registry
 
-pytest.importorskip("pyspinw")
+try:  # through the backend: it imports pyspinw's calculation without its Qt viewer when Qt is absent
+    from tasai_plugins.backends.pyspinw_backend import _import_pyspinw
+    _import_pyspinw()
+except Exception as exc:  # noqa: BLE001
+    pytest.skip(f"pyspinw not importable: {exc}", allow_module_level=True)
 
 ROOT = Path(__file__).resolve().parents[2]
 PILOT = dict(J1=1.25, J2=0.20, D=0.020, S=2.5)
