@@ -47,6 +47,7 @@ from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, 
                      RunEvent)
 from .plugins import Registry, call_factory as _call_factory, default_registry
 from .policy import Dataset, LoopContext, Proposal, auditor_problems
+from .progress import BatchStatus
 from .runlog import RunLog, read_records
 from .window import Cut, grid_candidates
 
@@ -366,12 +367,18 @@ class Controller:
         if self.log is not None:
             self._event("batch_planned", {k: entry[k] for k in ("batch", "n_measurements", "mode", "injected",
                                                                  "posterior", "leader", "evidence_ratio")})
-        lead = ""
-        if st is not None:
-            top = sorted(st.posterior.items(), key=lambda kv: -kv[1])[:3]
-            lead = f"leader {st.leader}  " + " ".join(f"{k}={v:.3f}" for k, v in top) + \
-                   (f"  ratio {st.evidence_ratio:.3g}" if st.evidence_ratio is not None else "")
-        self.progress(f"[{self.phase:>9}] {len(self.measurements):4d}/{self.cfg.run.budget}  {mode:<12} {lead}")
+        status = BatchStatus(n=len(self.measurements), budget=self.cfg.run.budget, phase=self.phase, mode=mode,
+                             leader=st.leader if st is not None else None,
+                             posterior=dict(st.posterior) if st is not None else {},
+                             evidence_ratio=float(st.evidence_ratio) if st is not None and
+                             st.evidence_ratio is not None else None,
+                             beam_s=self.science_s + self.move_s, science_s=self.science_s,
+                             replayed=not self._live)
+        show = getattr(self.progress, "status", None)   # a tasai.progress sink draws it its own way
+        if show is not None:
+            show(status)
+        else:
+            self.progress(status.line())
 
     def _discovery_props(self, n: int, planned: list[Proposal]) -> list[Proposal]:
         props = self.discovery.suggest(self._ctx(planned), n)

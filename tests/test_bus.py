@@ -563,7 +563,7 @@ def test_watch_command_shows_posterior_measurements_and_ends_at_run_finished(hub
     out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
     assert "event run_started" in out and "phase=physics" in out
-    assert "measured #0 (0.500, 0.000, 0.000) E=10.00" in out
+    assert "measured #0 (h, k, l)=(0.500, 0.000, 0.000) r.l.u. E=10.00 meV  I=" in out and " counts/s in 2 s" in out
     assert "leader=M4" in out and "event run_finished" in out
     assert "posterior M4=0.75 M1=0.25" in out                  # the plain line carries the posterior too
     from tasai.commands.watch import WatchState
@@ -573,16 +573,18 @@ def test_watch_command_shows_posterior_measurements_and_ends_at_run_finished(hub
     st.update("event", RunEvent(type="batch_planned", seq=5, t=1.0, data={"posterior": {"a": 0.9, "b": 0.1},
                                                                          "leader": "a", "queue": [{"H": 1.0}]}))
     view = st.render()
-    assert "instrument:up" in view and "posterior  a=0.9  b=0.1" in view and "queue (1): H=1" in view
+    assert "instrument:up" in view and "posterior  P(a)=0.9  P(b)=0.1" in view and "queue (1): H=1" in view
     # the planner's batch_queued event fills the queue; each measured point leaves it
     line = st.update("event", RunEvent(type="batch_queued", seq=5, t=1.0, data={"batch": 2, "mode": "physics", "planned": [
         {"h": 0.5, "k": 0.0, "l": 0.0, "E": 10.0, "phase": "audit", "menu_id": "D03"},
         {"h": 0.6, "k": 0.0, "l": 0.0, "E": 12.5, "phase": "physics"}]}))
-    assert "queued 2: (0.500,0.000,0.000) E=10.00 audit D03; (0.600,0.000,0.000) E=12.50 physics" in line
-    assert "queue (2): (0.500,0.000,0.000) E=10.00 audit D03" in st.render()
+    assert ("queued 2: (0.500,0.000,0.000) r.l.u. E=10.00 meV audit D03; (0.600,0.000,0.000) r.l.u. E=12.50 meV "
+            "physics") in line
+    assert "queue (2): (0.500,0.000,0.000) r.l.u. E=10.00 meV audit D03" in st.render()
     req = make_request(5, h=0.5, E=10.0)
     st.update("measurement", Measurement(request_id=req.id, seq=5, run_id="r1", h=0.5, k=0.0, l=0.0, E=10.0,
                                          counts=10.0, count_time=2.0, intensity=5.0, sigma=1.6, move_time=1.0,
                                          started_at=0.0, finished_at=3.0, instrument="t", provenance=req.provenance))
     view = st.render()
-    assert "queue (1): (0.600,0.000,0.000) E=12.50 physics" in view and "D03" not in view.split("latest")[0]
+    assert "queue (1): (0.600,0.000,0.000) r.l.u. E=12.50 meV physics" in view and "D03" not in view.split("latest")[0]
+    assert "#5    (h,k,l)=(0.500,0.000,0.000) r.l.u.  E= 10.00 meV  I=        5 ± 1.6 counts/s  grid" in view

@@ -39,7 +39,15 @@ def test_resolution_text_set_and_errors(capsys):
     assert main(["resolution", "--at", "1,1,0,5", "--set", "instrument.hcol=[48.0,40.0,40.0,120.0]",
                  "--set", "instrument.mono_mosaic=35.0", "--set", "instrument.ana_mosaic=35.0"]) == 0
     out = capsys.readouterr().out
-    assert "FWHM_E projected 1.51" in out and "A4=" in out and "axes Qx, Qy, E, Qz" in out
+    assert "FWHM_E projected 1.51" in out and "A4=" in out and "rows/columns Qx, Qy, E, Qz" in out
+    # units and frame stated: angles in degrees, k and Q in inverse Angstrom, M and R0 explained
+    assert "r.l.u., E = 5 meV" in out and "|Q|=2.2214 Å⁻¹" in out and "A4=-44.742°" in out
+    assert "Qx along Q, Qy perpendicular to Q in the scattering plane, Qz vertical" in out
+    assert "Å² (Q-Q), Å/meV (Q-E), 1/meV² (E-E)" in out and "(relative)" in out
+    # the direct beam is refused and the refusal names the limit
+    assert main(["resolution", "--at", "0.05,0,0,0"]) == 0
+    out = capsys.readouterr().out
+    assert "unreachable: A4=-1.69° is in the direct beam: |A4| < instrument.min_abs_a4 = 4°" in out
     assert main(["resolution", "--at", "1,1,0"]) == 2
     assert "--at" in capsys.readouterr().err
     assert main(["resolution"]) == 2

@@ -1,7 +1,8 @@
 """``tasai resolution [CONFIG] --at h,k,l,E [--at ...] [--json] [--set key=value]``.
 
 Per point: reachable or the reason (the failed check or limit), spectrometer angles A1..A6 (degrees), the
-Cooper-Nathans matrix (Gaussian ``exp(-1/2 X^T M X)``, axes ``(Qx, Qy, E, Qz)``, Qx ∥ Q, Å⁻¹ and meV),
+Cooper-Nathans matrix (Gaussian ``exp(-1/2 X^T M X)``, axes ``(Qx, Qy, E, Qz)``: Qx ∥ Q, Qy ⊥ Q in the
+scattering plane, Qz vertical, in Å⁻¹, E in meV; so M is in Å², Å/meV and 1/meV²),
 ``fwhm_e_projected`` (the broadening tasai uses) and ``fwhm_e_slice`` (fixed-Q width), and R0.
 With no CONFIG the built-in pilot's instrument is used.  Negative coordinates: ``--at=-1,0,0,5``.
 """
@@ -77,20 +78,31 @@ def run(args) -> int:
         print(json.dumps({"instrument": model.describe(), "points": rows}, indent=2))
         return 0
     ins = cfg.instrument
-    print(f"instrument {ins.name}: fixed {ins.fixed.upper()}={ins.efixed:g} meV, hcol {'-'.join(f'{c:g}' for c in ins.hcol)}, "
-          f"mosaic {ins.mono_mosaic:g}'/{ins.sample_mosaic:g}'/{ins.ana_mosaic:g}', senses {tuple(ins.senses)}")
+    print(f"instrument {ins.name}: fixed {ins.fixed.upper()}={ins.efixed:g} meV, hcol {'-'.join(f'{c:g}' for c in ins.hcol)} "
+          f"(arc min), mosaic {ins.mono_mosaic:g}'/{ins.sample_mosaic:g}'/{ins.ana_mosaic:g}' (mono/sample/analyser, "
+          f"arc min), senses {tuple(ins.senses)}, |A4| >= {ins.min_abs_a4:g}°")
+    print(FRAME)
     for r in rows:
-        head = f"({r['h']:g}, {r['k']:g}, {r['l']:g}, E={r['E']:g} meV)"
+        head = f"(h, k, l) = ({r['h']:g}, {r['k']:g}, {r['l']:g}) r.l.u., E = {r['E']:g} meV"
         if not r["reachable"]:
             print(f"{head}: unreachable: {r['reason']}")
             continue
         a = r["angles"]
-        print(f"{head}: reachable  ki={r['ki']:.4f} kf={r['kf']:.4f} |Q|={r['q']:.4f} 1/A" if "ki" in r else f"{head}: reachable")
-        print("  angles  " + "  ".join(f"{m.upper()}={v:.3f}" if v is not None else f"{m.upper()}=n/a" for m, v in a.items()))
+        print(f"{head}: reachable  ki={r['ki']:.4f} Å⁻¹  kf={r['kf']:.4f} Å⁻¹  |Q|={r['q']:.4f} Å⁻¹"
+              if "ki" in r else f"{head}: reachable")
+        print("  angles  " + "  ".join(f"{m.upper()}={v:.3f}°" if v is not None else f"{m.upper()}=n/a" for m, v in a.items()))
         print(f"  FWHM_E projected {r['fwhm_e_projected']:.4f} meV   slice {r['fwhm_e_slice']:.4f} meV"
-              + (f"   R0 {r['r0']:.4g}" if r["r0"] is not None else ""))
+              + (f"   R0 {r['r0']:.4g} (relative)" if r["r0"] is not None else ""))
         if r["matrix"][0][0] is not None:
-            print("  M (axes Qx, Qy, E, Qz; exp(-1/2 X^T M X)):")
+            print("  M (rows/columns Qx, Qy, E, Qz):")
             for row in r["matrix"]:
                 print("    " + " ".join(f"{x:12.5g}" for x in row))
     return 0
+
+
+#: printed once above the points: what the matrix and R0 mean
+FRAME = ("frame: X = (dQx, dQy, dE, dQz) from the point; Qx along Q, Qy perpendicular to Q in the scattering "
+         "plane, Qz vertical (Å⁻¹), E in meV.\n"
+         "M: R(X) = R0 exp(-1/2 X^T M X); entries in Å² (Q-Q), Å/meV (Q-E), 1/meV² (E-E).  "
+         "R0: Cooper-Nathans prefactor in ResLib's normalisation (monitor, Chesser-Axe, kf/ki), relative units "
+         "for comparing points of one instrument.")

@@ -12,6 +12,10 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..controller import resume_experiment
     from .run import print_summary, progress_printer
-    res = resume_experiment(args.folder, progress=progress_printer(args.quiet))
+    progress = progress_printer(args.quiet)
+    try:
+        res = resume_experiment(args.folder, progress=progress)
+    finally:
+        progress.close()
     print_summary(res.summary, res.folder)
     return 0

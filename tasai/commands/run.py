@@ -4,7 +4,6 @@ With no CONFIG it runs the built-in pilot (the AFM J1-J2-D system on the simulat
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -23,25 +22,26 @@ def register(sub) -> None:
 
 
 def progress_printer(quiet: bool):
-    if quiet:
-        return lambda msg: None
-    t0 = time.perf_counter()
-
-    def show(msg: str) -> None:
-        print(f"{time.perf_counter() - t0:7.1f}s {msg}", file=sys.stderr, flush=True)
-    return show
+    """The progress sink: a bar on a terminal, one line per batch otherwise, nothing under --quiet
+    (:mod:`tasai.progress`).  Call ``.close()`` when the run ends."""
+    from ..progress import make_progress
+    return make_progress(quiet)
 
 
 def print_summary(summary: dict, folder) -> None:
+    from ..progress import fmt_duration
+    from ..units import param_unit, with_unit
     print(f"run folder: {folder}")
     ratio = summary["evidence_ratio"]
     ratio = f"{ratio:.3g}" if isinstance(ratio, (int, float)) else ratio
     print(f"measurements: {summary['n_measurements']}   leader: {summary['leader']}   "
-          f"decisive: {summary['decisive']}   evidence ratio: {ratio}")
+          f"decisive: {summary['decisive']}   evidence ratio (leader/runner-up posterior): {ratio}")
     t = summary["time"]
-    print(f"time: science {t['science_s']:.0f} s, moves {t['move_s']:.0f} s, total {t['total_s']:.0f} s")
+    print(f"beam time: counting {t['science_s']:.0f} s, moves {t['move_s']:.0f} s, total {t['total_s']:.0f} s"
+          f" ({fmt_duration(t['total_s'])})")
     for name, m in sorted(summary["models"].items(), key=lambda kv: -kv[1]["posterior"]):
-        pars = "  ".join(f"{p}={v['value']:.4g}±{v['stderr']:.2g}" for p, v in m["params"].items() if v.get("free"))
+        pars = "  ".join(with_unit(f"{p}={v['value']:.4g}±{v['stderr']:.2g}", param_unit(p))
+                         for p, v in m["params"].items() if v.get("free"))
         print(f"  {name:<6} P={m['posterior']:.4g}  AIC={m['aic']:.2f}  {pars}")
 
 
@@ -57,7 +57,10 @@ def run(args) -> int:
     text = Path(args.config).read_text() if args.config and Path(args.config).is_file() else None
     cfg, raw = load_config(args.config, overrides)
     out = Path(args.out) if args.out else Path("tasai-runs") / f"{cfg.run.name}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    res = run_experiment(cfg, out=out, raw=raw, config_text=text,
-                         progress=progress_printer(args.quiet or getattr(args, "quiet", False)))
+    progress = progress_printer(args.quiet or getattr(args, "quiet", False))
+    try:
+        res = run_experiment(cfg, out=out, raw=raw, config_text=text, progress=progress)
+    finally:
+        progress.close()
     print_summary(res.summary, res.folder)
     return 0

@@ -41,7 +41,7 @@ def _fmt_point(q: Any) -> str:
         return str(q)
     if all(isinstance(q.get(k), (int, float)) for k in ("h", "k", "l", "E")):
         extra = " ".join(str(q[k]) for k in ("phase", "menu_id") if q.get(k))
-        return f"({q['h']:.3f},{q['k']:.3f},{q['l']:.3f}) E={q['E']:.2f}" + (f" {extra}" if extra else "")
+        return f"({q['h']:.3f},{q['k']:.3f},{q['l']:.3f}) r.l.u. E={q['E']:.2f} meV" + (f" {extra}" if extra else "")
     return ", ".join(f"{k}={_fmt_num(v)}" for k, v in q.items())
 
 
@@ -83,8 +83,8 @@ class WatchState:
                     del self.queue[i]
                     break
             self.n_measurements = max(self.n_measurements, m.seq + 1)
-            return (f"measured #{m.seq} ({m.h:.3f}, {m.k:.3f}, {m.l:.3f}) E={m.E:.2f} meV  "
-                    f"I={m.intensity:.4g}±{m.sigma:.2g}  {m.provenance.phase}")
+            return (f"measured #{m.seq} (h, k, l)=({m.h:.3f}, {m.k:.3f}, {m.l:.3f}) r.l.u. E={m.E:.2f} meV  "
+                    f"I={m.intensity:.4g}±{m.sigma:.2g} counts/s in {m.count_time:.4g} s  {m.provenance.phase}")
         ev = obj
         d = ev.data or {}
         self.events.append(ev)
@@ -117,7 +117,7 @@ class WatchState:
             brief += f"; injected {len(d['injected'])}"
         if ev.type == "batch_queued" and isinstance(d.get("planned"), list):
             brief += f"; queued {len(d['planned'])}: " + "; ".join(_fmt_point(q) for q in d["planned"][:8])
-        return f"event {ev.type} at seq {ev.seq} t={ev.t:.0f}s" + (f": {brief}" if brief else "")
+        return f"event {ev.type} at seq {ev.seq} t={ev.t:.0f} s (beam clock)" + (f": {brief}" if brief else "")
 
     def render(self) -> str:
         up = "  ".join(f"{c}:{'up' if a else 'DOWN'}" for c, a in sorted(self.alive.items())) or "(no hosts seen)"
@@ -127,18 +127,18 @@ class WatchState:
                  (f"   mode {self.mode}" if self.mode else "")]
         if self.posterior:
             top = sorted(self.posterior.items(), key=lambda kv: -kv[1])
-            lines.append("posterior  " + "  ".join(f"{k}={v:.3g}" for k, v in top) +
+            lines.append("posterior  " + "  ".join(f"P({k})={v:.3g}" for k, v in top) +
                          (f"   leader {self.leader}" if self.leader else "") +
                          (f"   ratio {self.ratio:.3g}" if self.ratio is not None else ""))
         if self.queue:
             lines.append(f"queue ({len(self.queue)}): " + "; ".join(_fmt_point(q) for q in self.queue[:8]))
         lines.append("latest measurements:")
         for m in reversed(self.measurements):
-            lines.append(f"  #{m.seq:<4} H,K,L=({m.h:.3f},{m.k:.3f},{m.l:.3f}) E={m.E:6.2f}  I={m.intensity:9.4g} "
-                         f"± {m.sigma:.2g}  {m.provenance.phase}")
+            lines.append(f"  #{m.seq:<4} (h,k,l)=({m.h:.3f},{m.k:.3f},{m.l:.3f}) r.l.u.  E={m.E:6.2f} meV  "
+                         f"I={m.intensity:9.4g} ± {m.sigma:.2g} counts/s  {m.provenance.phase}")
         lines.append("events:")
         for e in reversed(self.events):
-            lines.append(f"  {e.type:<14} seq {e.seq:<4} t={e.t:.0f}s")
+            lines.append(f"  {e.type:<14} seq {e.seq:<4} t={e.t:.0f} s")
         if self.invalid:
             lines.append(f"({self.invalid} invalid payloads ignored)")
         return "\n".join(lines)
