@@ -78,6 +78,14 @@ class _Replay:
         return bool(self.requests)
 
 
+def _finite_or_none(x) -> float | None:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
 def _entropy(post: dict[str, float]) -> float:
     p = np.maximum(np.array(list(post.values()), float), 1e-12)
     p = p / p.sum()
@@ -365,8 +373,15 @@ class Controller:
                              "is_falsification_probe": m.provenance.is_falsification_probe} for _, m in done]}
         self.history.append(entry)
         if self.log is not None:
-            self._event("batch_planned", {k: entry[k] for k in ("batch", "n_measurements", "mode", "injected",
-                                                                 "posterior", "leader", "evidence_ratio")})
+            data = {k: entry[k] for k in ("batch", "n_measurements", "phase", "mode", "injected", "posterior",
+                                          "leader", "evidence_ratio")}
+            if st is not None:   # each model's free parameters as fitted at this boundary (tasai report draws them)
+                data["fits"] = {name: {"chi2": _finite_or_none(fit.chi2),
+                                       "params": {p: [_finite_or_none(fit.values.get(p)),
+                                                      _finite_or_none(fit.stderr.get(p))] for p in fit.free}}
+                                for name, fit in st.fits.items()}
+                data["log10_odds"] = {n: _finite_or_none(v) for n, v in getattr(st, "log10_odds", {}).items()}
+            self._event("batch_planned", data)
         status = BatchStatus(n=len(self.measurements), budget=self.cfg.run.budget, phase=self.phase, mode=mode,
                              leader=st.leader if st is not None else None,
                              posterior=dict(st.posterior) if st is not None else {},

@@ -251,6 +251,7 @@ class InferenceState:
         score = {n: a + (BOUND_PENALTY if bound_penalty and fits[n].at_bounds else 0.0) for n, a in self.aic.items()}
         self.bound_penalty = bool(bound_penalty)
         self.posterior = W.model_weights(score, self.priors)
+        self.log10_odds = W.log10_odds(score, self.priors)
         order = W.rank(self.posterior)
         self.leader = order[0]
         self.runner_up = order[1] if len(order) > 1 else None

@@ -47,6 +47,23 @@ def rank(weights: Mapping[str, float]) -> list[str]:
     return sorted(names, key=lambda n: (-weights[n], names.index(n)))
 
 
+def log10_odds(aics: Mapping[str, float], priors: Mapping[str, float]) -> dict[str, float]:
+    """Per model, log10 of its posterior odds w_i / (1 - w_i) = w_i / sum_{j != i} w_j, in log space (exact
+    where the weights round to 0 or 1); +-inf for a lone model or a failed fit."""
+    names = list(aics)
+    if not names:
+        return {}
+    pri = np.array([float(priors[n]) for n in names])
+    a = np.array([float(aics[n]) for n in names])
+    logw = -0.5 * np.where(np.isfinite(a), a, np.inf) + np.log(pri / pri.sum())
+    out = {}
+    for i, n in enumerate(names):
+        rest = np.delete(logw, i)
+        lr = np.logaddexp.reduce(rest) if len(rest) else -np.inf
+        out[n] = float((logw[i] - lr) / math.log(10.0)) if np.isfinite(logw[i]) or np.isfinite(lr) else float("nan")
+    return out
+
+
 def evidence_ratio(aics: Mapping[str, float], priors: Mapping[str, float], leader: str,
                    runner_up: str | None) -> float:
     """w_leader / w_runner_up computed in log space (exact even when the weights underflow)."""
