@@ -359,6 +359,11 @@ class Controller:
         else:
             self.points_since_loggp += len(done)
         st = self.state
+        # each model's free parameters as fitted at this boundary (the run log and tasai report carry them)
+        fits = {name: {"chi2": _finite_or_none(fit.chi2),
+                       "params": {p: [_finite_or_none(fit.values.get(p)), _finite_or_none(fit.stderr.get(p))]
+                                  for p in fit.free}}
+                for name, fit in st.fits.items()} if st is not None else {}
         entry = {"batch": self.batch, "n_measurements": len(self.measurements), "batch_size": len(done),
                  "phase": self.phase, "mode": mode, "injected": list(injected),
                  "falsification_probe": any(p.is_falsification_probe for p, _ in done),
@@ -366,7 +371,7 @@ class Controller:
                  "leader": st.leader if st is not None else None,
                  "runner_up": st.runner_up if st is not None else None,
                  "evidence_ratio": float(st.evidence_ratio) if st is not None else None,
-                 "map_error": self.map_error,
+                 "map_error": self.map_error, "fits": fits,
                  "points": [{"H": float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0]), "E": m.E,
                              "I": m.intensity, "sigma": m.sigma, "phase": m.provenance.phase,
                              "menu_id": m.provenance.menu_id,
@@ -375,11 +380,8 @@ class Controller:
         if self.log is not None:
             data = {k: entry[k] for k in ("batch", "n_measurements", "phase", "mode", "injected", "posterior",
                                           "leader", "evidence_ratio")}
-            if st is not None:   # each model's free parameters as fitted at this boundary (tasai report draws them)
-                data["fits"] = {name: {"chi2": _finite_or_none(fit.chi2),
-                                       "params": {p: [_finite_or_none(fit.values.get(p)),
-                                                      _finite_or_none(fit.stderr.get(p))] for p in fit.free}}
-                                for name, fit in st.fits.items()}
+            if st is not None:
+                data["fits"] = fits
                 data["log10_odds"] = {n: _finite_or_none(v) for n, v in getattr(st, "log10_odds", {}).items()}
             self._event("batch_planned", data)
         status = BatchStatus(n=len(self.measurements), budget=self.cfg.run.budget, phase=self.phase, mode=mode,

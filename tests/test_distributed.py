@@ -389,6 +389,7 @@ def _three_process_pilot(procs, tcp_endpoint, tmp_path, embedded_run, overrides:
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.slow  # ~50 s: four processes and an embedded reference run
 def test_three_processes_short_pilot_matches_embedded_and_watch_sees_it(procs, tcp_endpoint, tmp_path,
                                                                         embedded_run):
     _three_process_pilot(procs, tcp_endpoint, tmp_path, embedded_run, SHORT, SHORT_BUDGET)
@@ -401,6 +402,7 @@ def test_three_processes_full_pilot_matches_embedded(procs, tcp_endpoint, tmp_pa
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.slow  # ~50 s: three processes and fake LLM servers
 def test_llm_committee_on_the_auditor_host_with_its_keys(procs, tcp_endpoint, tmp_path, monkeypatch):
     """The committee runs on the auditor host, the only process with the API keys, against loopback Anthropic,
     OpenAI and Gemini servers; the planner's run log holds every decision and every LLM call record (prompt,
@@ -449,6 +451,7 @@ def test_llm_committee_on_the_auditor_host_with_its_keys(procs, tcp_endpoint, tm
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.slow  # ~50 s: three processes and a restarted auditor host
 def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(procs, tcp_endpoint, tmp_path,
                                                                            embedded_run):
     from tasai.bus import Bus, Watcher
@@ -535,6 +538,7 @@ def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(proc
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.slow  # ~60-110 s: three processes, a kill and a reconnect
 def test_planner_killed_and_resumed_reattaches_to_the_running_instrument(procs, tcp_endpoint, tmp_path,
                                                                          embedded_run):
     """kill -9 of the *planner* mid-run; `tasai resume DIR` re-attaches to the same (still running) instrument

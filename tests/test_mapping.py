@@ -214,6 +214,7 @@ def test_cli_rejects_bad_mapping_values(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow  # ~60 s: reference, killed and resumed runs into the mapping phase
 def test_kill_in_mapping_phase_and_resume_equals_uninterrupted(short_run, tmp_path):
     cfg, res, ref = short_run
     start = next(p["start"] for p in res.summary["phases"] if p["phase"] == "mapping")
@@ -239,6 +240,7 @@ def test_kill_in_mapping_phase_and_resume_equals_uninterrupted(short_run, tmp_pa
         json.loads((ref / "summary.json").read_text())["phases"]
 
 
+@pytest.mark.slow  # ~30 s: a long run to the precision stop
 def test_mapping_waits_for_the_requested_parameter_precision(tmp_path):
     """With stop.max_rel_stderr set, the parameters are refined to that precision before the mapping phase
     starts, and the run maps to the budget instead of stopping there."""

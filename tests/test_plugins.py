@@ -289,6 +289,7 @@ def test_cli_plugins_shows_third_party_distribution():
     assert "broken" in r.stderr  # the broken plugin is named in a warning
 
 
+@pytest.mark.slow  # ~40 s: a subprocess run with a third-party distribution on the path
 def test_third_party_plugin_selectable_in_a_config(tmp_path):
     """A policy from an installed third-party distribution (no change to tasai) runs a real experiment."""
     out = tmp_path / "run"

@@ -44,7 +44,7 @@ def reference(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("kill_at", [7, 23])  # inside the grid; inside the physics phase
+@pytest.mark.parametrize("kill_at", [pytest.param(7, marks=pytest.mark.slow), 23])  # inside the grid (slow: ~50 s); inside the physics phase
 def test_kill_and_resume_equals_uninterrupted(reference, tmp_path, kill_at):
     out = tmp_path / "run"
     _kill_after(out, kill_at)

@@ -53,6 +53,7 @@ def reference(tmp_path_factory):
 
 
 @pytest.mark.parametrize("phase", ["discovery", "physics"])
+@pytest.mark.slow  # ~20-45 s per phase
 def test_kill_after_phase_boundary_resumes_in_that_phase(reference, tmp_path, phase):
     ref_summary = json.loads((reference / "summary.json").read_text())
     ref_phases = {p["phase"]: p for p in ref_summary["phases"]}

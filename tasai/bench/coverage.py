@@ -105,3 +105,44 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     metrics = [f"coverage_{p}" for p in PARAMS] + [f"width_{p}" for p in PARAMS]
     return BenchOutput(runs=runs, noise_model=describe(_noise(protocol.refinement)), metrics=metrics,
                        skipped=skipped, notes=notes, extra={"per_seed": per_seed}, success_key=None)
+
+
+def plot(output, path: str) -> None:
+    """Supplementary S3.4: every seed's nominal 90 % interval per parameter and method, the truth as a
+    vertical line, and the coverage k/n in each panel title."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from ..errors import UsageError
+    extra = output.get("extra", {}) if isinstance(output, dict) else output.extra
+    cfg = output.get("config", {}) if isinstance(output, dict) else {}
+    per_seed = extra.get("per_seed", [])
+    if not per_seed:
+        raise UsageError("nothing to plot: no per-seed intervals")
+    truth = (cfg.get("refinement") or {}).get("truth") or RefinementProtocol().truth
+    fig, axes = plt.subplots(1, len(PARAMS), figsize=(4.2 * len(PARAMS), 0.35 * len(per_seed) + 2.4), sharey=True)
+    for ax, p in zip(axes, PARAMS):
+        t = float(truth[p])
+        for k, method in enumerate(("laplace", "mcmc")):
+            iv = [(i, r[method][p]) for i, r in enumerate(per_seed) if r.get(method) and p in r[method]]
+            if not iv:
+                continue
+            y = np.array([i for i, _ in iv], float) + (0.15 if k else -0.15)
+            lo = np.array([a for _, (a, b) in iv])
+            hi = np.array([b for _, (a, b) in iv])
+            hit = (lo <= t) & (t <= hi)
+            ax.hlines(y, lo, hi, color=f"C{k}", lw=2.2, label=f"{method}: {int(hit.sum())}/{len(hit)} cover")
+            ax.plot(lo[~hit], y[~hit], "|", color="black", ms=7)
+            ax.plot(hi[~hit], y[~hit], "|", color="black", ms=7)
+        ax.axvline(t, color="black", ls="--", lw=0.9)
+        ax.set_xlabel(f"{p} (meV); dashed: truth {t:g}")
+        ax.set_title(f"{p}: 90 % intervals", fontsize=10)
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.18), frameon=False, ncol=2)
+    axes[0].set_yticks(range(len(per_seed)))
+    axes[0].set_yticklabels([str(r.get("seed", i)) for i, r in enumerate(per_seed)])
+    axes[0].set_ylabel("seed")
+    fig.suptitle("coverage: nominal 90 % intervals at the end of the refinement run (black ticks: miss)",
+                 fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

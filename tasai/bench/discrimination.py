@@ -225,3 +225,50 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
 
 def NoiseConfig_for(proto):
     return noise_config(proto)
+
+
+def plot(output, path: str) -> None:
+    """Paper Fig. 6: log10 of the J1J2 / NN evidence ratio after every measurement, per policy and seed, with
+    the decisive threshold and the measurement at which each run became decisive."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from ..errors import UsageError
+    runs = output["runs"] if isinstance(output, dict) else output.runs
+    cfg = output.get("config", {}) if isinstance(output, dict) else {}
+    thr = float(cfg.get("decisive_ratio", 100.0))
+    traced = [r for r in runs if r.get("trace")]
+    if not traced:
+        raise UsageError("nothing to plot: no run with a per-measurement trace (end_to_end only?)")
+    fig, ax = plt.subplots(figsize=(9, 5.2))
+    pols = list(dict.fromkeys(r["policy"] for r in traced))
+    n_seed = len(cfg.get("seed_h", [])) or 6
+    ax.axvspan(0, n_seed + 0.5, color="#eeeeee", lw=0, zorder=0)
+    ax.text(n_seed / 2 + 0.25, 0.97, "seeds", transform=ax.get_xaxis_transform(), ha="center", va="top", fontsize=8)
+    top = 10.0
+    for k, pol in enumerate(pols):
+        for j, r in enumerate(x for x in traced if x["policy"] == pol):
+            n = np.array([t["n"] for t in r["trace"]], float)
+            v = np.array([t["ln_ratio"] / math.log(10.0) * (1 if t["leader"] == "J1J2" else -1) for t in r["trace"]])
+            v = np.clip(v, -20, 400)
+            top = max(top, float(np.nanmax(v)))
+            ax.plot(n, v, ls="-" if k == 0 else "--", marker="os^D"[k % 4], ms=3, lw=1.2, color=f"C{k}", alpha=0.8,
+                    label=pol if j == 0 else None, zorder=3)
+            if r.get("measurements_to_decisive"):
+                ax.plot([r["measurements_to_decisive"]], [math.log10(thr)], "v", ms=8, color=f"C{k}", mec="black",
+                        mew=0.5, zorder=4)
+    ax.axhline(math.log10(thr), color="black", ls=":", lw=0.8)
+    ax.text(0.3, math.log10(thr) + 0.01 * top, f"decisive: ratio {thr:g}", fontsize=8)
+    ax.axhline(0, color="grey", lw=0.6)
+    ax.axvline(8, color="grey", ls="--", lw=0.8)
+    ax.text(8.2, 0.9 * top, "paper: decisive at 8", fontsize=8, color="grey")
+    ax.set_ylim(-0.05 * top, 1.05 * top)
+    ax.set_xlim(0, max(max(t["n"] for r in traced for t in r["trace"]), 9) + 0.5)
+    ax.set_xlabel("measurements (seeds included)")
+    ax.set_ylabel("log10 evidence ratio J1J2 / NN")
+    ax.set_title(f"discrimination: NN vs J1-J2, {len(traced)} runs (triangles: decisive at a batch end)",
+                 fontsize=11)
+    ax.legend(loc="center right", frameon=False, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -50,3 +50,57 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     return BenchOutput(runs=runs, noise_model="n/a (timing and memory only)",
                        metrics=["ms", "p90", "p99", "goal_ms", "peak_mb", "goal_mb"],
                        skipped=skipped, notes=notes, success_key="meets_goal")
+
+
+def plot(output, path: str) -> None:
+    """Table S1 as a chart: median latency per component (ms, log axis) beside the paper's number and the
+    goal; memory rows (MB) in a second panel."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from ..errors import UsageError
+    runs = output["runs"] if isinstance(output, dict) else output.runs
+    paper = output.get("paper", PAPER) if isinstance(output, dict) else PAPER
+    t_rows = [r for r in runs if r.get("ms") is not None]
+    m_rows = [r for r in runs if r.get("peak_mb") is not None]
+    if not t_rows and not m_rows:
+        raise UsageError("nothing to plot: no latency rows")
+    fig, axes = plt.subplots(1, 2, figsize=(13, 0.42 * max(len(t_rows), len(m_rows), 3) + 2.0),
+                             gridspec_kw={"width_ratios": [2, 1]})
+    ax = axes[0]
+    y = np.arange(len(t_rows))
+    ax.barh(y, [r["ms"] for r in t_rows], height=0.5, color="tab:blue", label="tasai (median)")
+    for i, r in enumerate(t_rows):
+        pm = (paper.get(r["policy"]) or {}).get("ms", r.get("paper_ms"))
+        if pm is not None:
+            ax.plot([pm], [i], "D", color="tab:red", ms=6, label="paper" if "paper" not in
+                    [h.get_label() for h in ax.get_lines()] else None)
+        if r.get("goal_ms") is not None:
+            ax.plot([r["goal_ms"]], [i], "|", color="black", ms=14, mew=2,
+                    label="goal" if "goal" not in [h.get_label() for h in ax.get_lines()] else None)
+    ax.set_yticks(y)
+    ax.set_yticklabels([r["policy"] for r in t_rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlabel("latency (ms, log scale)")
+    ax.set_title("planner latency per component", fontsize=10)
+    ax.legend(fontsize=8, loc="lower right", frameon=False)
+    ax = axes[1]
+    if m_rows:
+        y = np.arange(len(m_rows))
+        ax.barh(y, [r["peak_mb"] for r in m_rows], height=0.5, color="tab:green")
+        for i, r in enumerate(m_rows):
+            if r.get("goal_mb") is not None:
+                ax.plot([r["goal_mb"]], [i], "|", color="black", ms=14, mew=2)
+        ax.set_yticks(y)
+        ax.set_yticklabels([r["policy"] for r in m_rows], fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlabel("peak memory (MB); tick: goal")
+        ax.set_title("memory", fontsize=10)
+    else:
+        ax.set_axis_off()
+    fig.suptitle("latency bench (paper Table S1)", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -116,6 +116,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                 if h:
                     row[f"p_true_at_{n}"] = h[-1]["posterior"].get(TRUE_MODEL)
                     row[f"leader_at_{n}"] = h[-1]["leader"]
+            # the per-batch course of the run (what `--plot` draws: the paper's Figs 9-10)
+            row["trace"] = [{"n": e["n_measurements"], "posterior": e["posterior"],
+                             "params": (e.get("fits") or {}).get(TRUE_MODEL, {}).get("params", {})}
+                            for e in res.history if e.get("posterior")]
             runs.append(row)
             progress(f"pilot {variant} seed {seed}: leader {s['leader']} P(M4)={row['posterior']} "
                      f"J1={row['J1']} J2={row['J2']} D={row['D']} ({wall:.0f} s)")
@@ -126,3 +130,56 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                        metrics=["n_measurements", "posterior", "J1", "J1_stderr", "J2", "J2_stderr", "D", "D_stderr",
                                 "p_true_at_40", "p_true_at_60", "p_true_at_90", "wall_s", *LLM_METRICS],
                        skipped=skipped, notes=notes)
+
+
+def plot(output, path: str) -> None:
+    """Paper Figs 9-10: P(M4) on a log-odds axis and the M4 parameters with standard errors against the
+    number of measurements, every seed of every variant (the truth as a dashed line: a benchmark figure)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    runs = output["runs"] if isinstance(output, dict) else output.runs
+    cfg = output.get("config", {}) if isinstance(output, dict) else {}
+    runs = [r for r in runs if r.get("trace")]
+    if not runs:
+        raise UsageError("nothing to plot: no run has a trace (every variant skipped?)")
+    from ..config import builtin_config
+    truth = builtin_config("pilot")["instrument"]["truth"]["params"]
+    variants = list(dict.fromkeys(r["policy"] for r in runs))
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+    ax = axes[0, 0]
+    for k, v in enumerate(variants):
+        for j, r in enumerate(x for x in runs if x["policy"] == v):
+            n = [t["n"] for t in r["trace"]]
+            p = np.array([t["posterior"].get(TRUE_MODEL, np.nan) for t in r["trace"]], float)
+            lo = np.log10(np.clip(p, 1e-12, None) / np.clip(1 - p, 1e-12, None))
+            ax.plot(n, lo, "-", color=f"C{k}", alpha=0.75, lw=1.2, label=v if j == 0 else None)
+    ax.axhline(np.log10(999), color="black", ls=":", lw=0.8)
+    ax.text(1, np.log10(999) + 0.2, "P = 0.999 (paper)", fontsize=8)
+    ax.set_ylim(-6, 12.5)
+    ax.set_xlabel("measurements")
+    ax.set_ylabel(f"log10 odds of {TRUE_MODEL}, P/(1-P) (clipped at 12)")
+    ax.set_title(f"P({TRUE_MODEL}) per batch, {len(runs)} runs", fontsize=10)
+    ax.legend(fontsize=8, loc="lower right", frameon=False)
+    for ax, p in zip([axes[0, 1], axes[1, 0], axes[1, 1]], ("J1", "J2", "D")):
+        for k, v in enumerate(variants):
+            for j, r in enumerate(x for x in runs if x["policy"] == v):
+                pts = [(t["n"], *t["params"][p]) for t in r["trace"] if p in t["params"]
+                       and t["params"][p][0] is not None and t["params"][p][1] is not None]
+                if not pts:
+                    continue
+                n, val, se = (np.array(c, float) for c in zip(*pts))
+                off = (k - (len(variants) - 1) / 2) * 0.6 + 0.15 * j
+                ax.errorbar(n + off, val, yerr=se, fmt="o", ms=2.5, color=f"C{k}", elinewidth=0.7, alpha=0.8,
+                            label=v if j == 0 else None)
+        t = float(truth[p])
+        ax.axhline(t, color="black", ls="--", lw=0.9)
+        ax.set_ylim(t * 0.9, t * 1.1)
+        ax.set_xlabel("measurements")
+        ax.set_ylabel(f"{p} of {TRUE_MODEL} (meV)")
+        ax.set_title(f"{p}: fit ± stderr per batch (dashed: truth {t:g} meV; axis ±10 %)", fontsize=10)
+    fig.suptitle(f"pilot bench: AFM J1-J2-D, budget {cfg.get('budget', '?')}, batch {cfg.get('batch_size', '?')}",
+                 fontsize=12)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
