@@ -347,6 +347,19 @@ def _viewer_stub():
     return mod
 
 
+def _from_the_viewer(exc: ImportError) -> bool:
+    """The import failed in pyspinw's viewer: a GUI-only package is missing, or present but unloadable
+    (e.g. PySide6 without libGL on a headless host)."""
+    if isinstance(exc, ModuleNotFoundError) and (exc.name or "").split(".")[0] in _GUI_ONLY:
+        return True
+    tb = exc.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_filename.replace("\\", "/").endswith("pyspinw/gui/viewer.py"):
+            return True
+        tb = tb.tb_next
+    return False
+
+
 def _import_pyspinw():
     import sys
     try:
@@ -357,8 +370,8 @@ def _import_pyspinw():
             warnings.simplefilter("ignore")
             try:
                 import pyspinw  # noqa: F401
-            except ModuleNotFoundError as exc:
-                if (exc.name or "").split(".")[0] not in _GUI_ONLY:
+            except ImportError as exc:
+                if not _from_the_viewer(exc):
                     raise
                 for name in [m for m in sys.modules if m == "pyspinw" or m.startswith("pyspinw.")]:
                     del sys.modules[name]           # the half-imported package

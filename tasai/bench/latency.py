@@ -53,12 +53,13 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
 
 
 def plot(output, path: str) -> None:
-    """Table S1 as a chart: median latency per component (ms, log axis) beside the paper's number and the
-    goal; memory rows (MB) in a second panel."""
+    """Table S1 as a chart: median latency per component (ms, log axis) with the paper's number and the
+    goal; the memory rows (MB) below."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.lines import Line2D
     from ..errors import UsageError
     runs = output["runs"] if isinstance(output, dict) else output.runs
     paper = output.get("paper", PAPER) if isinstance(output, dict) else PAPER
@@ -66,41 +67,38 @@ def plot(output, path: str) -> None:
     m_rows = [r for r in runs if r.get("peak_mb") is not None]
     if not t_rows and not m_rows:
         raise UsageError("nothing to plot: no latency rows")
-    fig, axes = plt.subplots(1, 2, figsize=(13, 0.42 * max(len(t_rows), len(m_rows), 3) + 2.0),
-                             gridspec_kw={"width_ratios": [2, 1]})
-    ax = axes[0]
-    y = np.arange(len(t_rows))
-    ax.barh(y, [r["ms"] for r in t_rows], height=0.5, color="tab:blue", label="tasai (median)")
-    for i, r in enumerate(t_rows):
-        pm = (paper.get(r["policy"]) or {}).get("ms", r.get("paper_ms"))
-        if pm is not None:
-            ax.plot([pm], [i], "D", color="tab:red", ms=6, label="paper" if "paper" not in
-                    [h.get_label() for h in ax.get_lines()] else None)
-        if r.get("goal_ms") is not None:
-            ax.plot([r["goal_ms"]], [i], "|", color="black", ms=14, mew=2,
-                    label="goal" if "goal" not in [h.get_label() for h in ax.get_lines()] else None)
-    ax.set_yticks(y)
-    ax.set_yticklabels([r["policy"] for r in t_rows], fontsize=8)
-    ax.invert_yaxis()
-    ax.set_xscale("log")
-    ax.set_xlabel("latency (ms, log scale)")
-    ax.set_title("planner latency per component", fontsize=10)
-    ax.legend(fontsize=8, loc="lower right", frameon=False)
-    ax = axes[1]
-    if m_rows:
-        y = np.arange(len(m_rows))
-        ax.barh(y, [r["peak_mb"] for r in m_rows], height=0.5, color="tab:green")
-        for i, r in enumerate(m_rows):
-            if r.get("goal_mb") is not None:
-                ax.plot([r["goal_mb"]], [i], "|", color="black", ms=14, mew=2)
+    panels = [(rows, kind) for rows, kind in ((t_rows, "ms"), (m_rows, "mb")) if rows]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(11, 0.33 * (len(t_rows) + len(m_rows)) + 1.6 * len(panels)),
+                             gridspec_kw={"height_ratios": [len(r) + 1 for r, _ in panels]}, squeeze=False)
+    for ax, (rows, kind) in zip(axes[:, 0], panels):
+        y = np.arange(len(rows))
+        val = np.array([r["ms"] if kind == "ms" else r["peak_mb"] for r in rows], float)
+        ax.barh(y, val, height=0.55, color="tab:blue" if kind == "ms" else "tab:green", zorder=2)
+        for i, r in enumerate(rows):
+            goal = r.get("goal_ms") if kind == "ms" else r.get("goal_mb")
+            if goal is not None:
+                ax.plot([goal], [i], "|", color="black", ms=13, mew=2, zorder=3)
+            pm = (paper.get(r["policy"]) or {}).get("ms", r.get("paper_ms")) if kind == "ms" else None
+            if pm is not None:
+                ax.plot([pm], [i], "D", color="tab:red", ms=6, zorder=4)
+            ax.annotate(f"{val[i]:.3g} {'ms' if kind == 'ms' else 'MB'}", (val[i], i), xytext=(4, 0),
+                        textcoords="offset points", va="center", fontsize=7, zorder=5)
         ax.set_yticks(y)
-        ax.set_yticklabels([r["policy"] for r in m_rows], fontsize=8)
+        ax.set_yticklabels([r["policy"] for r in rows], fontsize=8)
         ax.invert_yaxis()
-        ax.set_xlabel("peak memory (MB); tick: goal")
-        ax.set_title("memory", fontsize=10)
-    else:
-        ax.set_axis_off()
-    fig.suptitle("latency bench (paper Table S1)", fontsize=11)
+        ax.grid(axis="x", color="#e5e5e5", zorder=0)
+        if kind == "ms":
+            ax.set_xscale("log")
+            ax.set_xlabel("median latency (ms, log scale)")
+            ax.set_title("planner latency per component", fontsize=10)
+            ax.legend(handles=[Line2D([], [], ls="", marker="D", color="tab:red", label="paper"),
+                               Line2D([], [], ls="", marker="|", ms=12, mew=2, color="black", label="goal")],
+                      loc="lower right", fontsize=8, frameon=True)
+        else:
+            ax.set_xlabel("peak memory (MB)")
+            ax.set_title("memory (tick: goal)", fontsize=10)
+            ax.set_xlim(0, max(float(np.nanmax(val)), max((r.get("goal_mb") or 0) for r in rows)) * 1.25)
+    fig.suptitle("latency bench (paper Table S1), one BLAS thread", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -223,3 +223,51 @@ def test_missing_pyspinw_is_a_clear_error(reg, monkeypatch):
     with pytest.raises(MissingDependencyError, match=r"backend 'pyspinw' needs the pyspinw package \(pip install "
                                                      r"'pyspinw==1.1.0b2'"):
         reg.create("backend", "pyspinw", "afm_square")
+
+
+_BLOCK = """
+import importlib.abc, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        top = name.split('.')[0]
+        if top in ('PySide6', 'shiboken6', 'OpenGL', 'imageio'):
+            if KIND == 'missing':
+                raise ModuleNotFoundError('No module named ' + repr(name), name=name)
+            raise ImportError('libGL.so.1: cannot open shared object file: No such file or directory')
+sys.meta_path.insert(0, Block())
+"""
+
+
+@pytest.mark.parametrize("kind", ["missing", pytest.param("unloadable", marks=pytest.mark.slow)])
+def test_pyspinw_computes_without_its_qt_viewer(kind):
+    """The test install leaves out pyspinw's Qt viewer (PySide6, PyOpenGL, imageio): the backend still
+    imports pyspinw's calculation - also where Qt is installed but cannot load (no libGL) - and computes
+    exactly what this process computes; the viewer stand-in says what is missing."""
+    import subprocess
+    import sys
+    code = f"KIND = {kind!r}\n" + _BLOCK + """
+import numpy as np
+from tasai.plugins import Registry
+reg = Registry()
+q = np.array([[0.6, 0.6, 0.0], [0.8, 0.8, 0.0]])
+p = {"J1": 1.25, "J2": 0.2, "D": 0.02, "S": 2.5}
+sw = reg.create("backend", "pyspinw", "afm_square").modes(p, q)
+assert not any(m.split('.')[0] in ('PySide6', 'OpenGL', 'imageio') for m in sys.modules), 'a GUI module loaded'
+import pyspinw
+try:
+    pyspinw.view(None)
+except RuntimeError as exc:
+    assert 'viewer needs PySide6' in str(exc)
+else:
+    raise AssertionError('the viewer stand-in did not refuse')
+import json
+print(json.dumps({"E": sw.energies.tolist(), "W": sw.weights.tolist()}))
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-3000:]
+    import json
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    q = np.array([[0.6, 0.6, 0.0], [0.8, 0.8, 0.0]])
+    ref = Registry().create("backend", "pyspinw", "afm_square").modes({"J1": 1.25, "J2": 0.2, "D": 0.02, "S": 2.5}, q)
+    np.testing.assert_allclose(got["E"], ref.energies, rtol=1e-12, atol=1e-12)   # the same calculation
+    np.testing.assert_allclose(got["W"], ref.weights, rtol=1e-12, atol=1e-12)
