@@ -310,8 +310,9 @@ def plot_map(run: _Run, path: Path, with_maps: bool, plt) -> None:
         if tm is not None:
             panels.append(("truth", tm))
     norm = _log_norm(run.I)
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels) + 1.0, 5.0), squeeze=False,
-                             sharex=True, sharey=True)
+    ratios = [1.5] + [1.0] * (len(panels) - 1)          # the measured panel is the one to read
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * sum(ratios) + 1.0, 5.6), squeeze=False,
+                             sharex=True, sharey=True, gridspec_kw={"width_ratios": ratios})
     axes = axes[0]
     disp = run.dispersion() if run.cm is not None else None
     e0, e1 = run.cut.e_range
@@ -326,11 +327,21 @@ def plot_map(run: _Run, path: Path, with_maps: bool, plt) -> None:
                 mk = PHASE_STYLE.get(ph, ("grey", "o"))[1]
                 im = ax.scatter(run.H[sel], run.E[sel], c=np.log10(np.maximum(run.I[sel], 1e-3)), cmap="viridis",
                                 norm=norm, marker=mk, s=46, edgecolors="black", linewidths=0.5, zorder=3)
+            h0, h1 = run.cut.h_range
+            ax.set_xlim(h0 - 0.02 * (h1 - h0), h1 + 0.02 * (h1 - h0))
+            ax.set_ylim(e0 - 0.02 * (e1 - e0), e1 + 0.02 * (e1 - e0))
+            placed: list[np.ndarray] = []      # label positions in pixels: no two count labels on top of each other
             for g in run.repeats():
                 ax.scatter(run.H[g[0]], run.E[g[0]], s=190, facecolors="none", edgecolors="magenta", linewidths=1.4,
                            zorder=4)
-                ax.annotate(f"×{len(g)}", (run.H[g[0]], run.E[g[0]]), xytext=(7, 5), textcoords="offset points",
-                            fontsize=8, color="magenta", zorder=5)
+                at = ax.transData.transform((run.H[g[0]], run.E[g[0]]))
+                for off in ((8, 6), (-24, 6), (8, -14), (-24, -14), (8, 18), (-24, 18), (8, -26), (-24, -26)):
+                    pos = at + np.array(off) * fig.dpi / 72.0
+                    if all(np.abs(pos - q).max() > 14 * fig.dpi / 72.0 for q in placed):
+                        break
+                placed.append(pos)
+                ax.annotate(f"×{len(g)}", (run.H[g[0]], run.E[g[0]]), xytext=off, textcoords="offset points",
+                            fontsize=8, color="magenta", zorder=5, fontweight="bold")
             n_pos = len(np.unique(np.round(np.c_[run.H, run.E], 6), axis=0)) if len(run.E) else 0
             ax.set_title(f"Measured intensity ({len(run.E)} measurements at {n_pos} positions)", fontsize=11)
         else:
