@@ -268,7 +268,7 @@ def plot(output, path: str) -> None:
     ax.set_ylabel("log10 evidence ratio J1J2 / NN")
     ax.set_title(f"discrimination: NN vs J1-J2, {len(traced)} runs (triangles: decisive at a batch end)",
                  fontsize=11)
-    ax.legend(loc="center right", frameon=False, fontsize=9)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

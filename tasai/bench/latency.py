@@ -93,7 +93,7 @@ def plot(output, path: str) -> None:
             ax.set_title("planner latency per component", fontsize=10)
             ax.legend(handles=[Line2D([], [], ls="", marker="D", color="tab:red", label="paper"),
                                Line2D([], [], ls="", marker="|", ms=12, mew=2, color="black", label="goal")],
-                      loc="lower right", fontsize=8, frameon=True)
+                      loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
         else:
             ax.set_xlabel("peak memory (MB)")
             ax.set_title("memory (tick: goal)", fontsize=10)

@@ -160,7 +160,6 @@ def plot(output, path: str) -> None:
     ax.set_xlabel("measurements")
     ax.set_ylabel(f"log10 odds of {TRUE_MODEL}, P/(1-P) (clipped at 12)")
     ax.set_title(f"P({TRUE_MODEL}) per batch, {len(runs)} runs", fontsize=10)
-    ax.legend(fontsize=8, loc="lower right", frameon=False)
     for ax, p in zip([axes[0, 1], axes[1, 0], axes[1, 1]], ("J1", "J2", "D")):
         for k, v in enumerate(variants):
             for j, r in enumerate(x for x in runs if x["policy"] == v):
@@ -180,6 +179,8 @@ def plot(output, path: str) -> None:
         ax.set_title(f"{p}: fit ± stderr per batch (dashed: truth {t:g} meV; axis ±10 %)", fontsize=10)
     fig.suptitle(f"pilot bench: AFM J1-J2-D, budget {cfg.get('budget', '?')}, batch {cfg.get('batch_size', '?')}",
                  fontsize=12)
-    fig.tight_layout()
+    handles = [plt.Line2D([], [], color=f"C{k}", lw=1.5, label=v) for k, v in enumerate(variants)]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False, fontsize=9)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)

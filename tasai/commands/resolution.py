@@ -75,7 +75,7 @@ def run(args) -> int:
     model = TASModel(cfg.instrument, cut_direction=cfg.window.direction)
     rows = evaluate(model, points)
     if args.json:
-        print(json.dumps({"instrument": model.describe(), "points": rows}, indent=2))
+        print(json.dumps({"instrument": model.describe(), "units": UNITS, "points": rows}, indent=2))
         return 0
     ins = cfg.instrument
     print(f"instrument {ins.name}: fixed {ins.fixed.upper()}={ins.efixed:g} meV, hcol {'-'.join(f'{c:g}' for c in ins.hcol)} "
@@ -99,6 +99,12 @@ def run(args) -> int:
                 print("    " + " ".join(f"{x:12.5g}" for x in row))
     return 0
 
+
+#: the units of the JSON output's numbers
+UNITS = {"h,k,l": "r.l.u.", "E": "meV", "angles": "degrees", "ki,kf,q": "1/Angstrom",
+         "matrix": "axes (Qx, Qy, E, Qz): Qx along Q, Qy perpendicular to Q in the scattering plane, Qz vertical; "
+                   "entries in Angstrom^2 (Q-Q), Angstrom/meV (Q-E), 1/meV^2 (E-E)",
+         "fwhm_e_projected,fwhm_e_slice": "meV", "r0": "relative (ResLib normalisation)"}
 
 #: printed once above the points: what the matrix and R0 mean
 FRAME = ("frame: X = (dQx, dQy, dE, dQz) from the point; Qx along Q, Qy perpendicular to Q in the scattering "
