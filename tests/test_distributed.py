@@ -528,7 +528,7 @@ def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(proc
     last = [e for e in _records(out_dir, "event") if e["type"] == "batch_planned"][-1]["data"]
     screen = view.render()
     assert f"phase physics   batch {last['batch']}   measurements {SHORT_BUDGET}/{SHORT_BUDGET}" in screen, screen
-    assert f"posterior  {last['leader']}=" in screen and f"leader {last['leader']}" in screen, screen
+    assert f"posterior  P({last['leader']})=" in screen and f"leader {last['leader']}" in screen, screen
     assert f"  #{SHORT_BUDGET - 1:<4} (h,k,l)=" in screen and "planner:" in screen, screen
     # the restarted host decided exactly the trailing remote decisions; the instrument counted each point once
     trailing = len(flags) - flags.rindex("F") - 1
