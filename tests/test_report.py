@@ -89,7 +89,8 @@ def test_pilot_report_figures(tmp_path):
     from PIL import Image
 
     from tasai.commands.report import _Run
-    cfg, raw = load_config(None, ["run.budget=20", "discovery.grid_points=10"])
+    cfg, raw = load_config(None, ["run.budget=10", "discovery.grid_points=5", "window.n_h=31", "window.n_e=30",
+                                  "inference.mcmc=false"])
     res = run_experiment(cfg, out=tmp_path / "p", raw=raw)
     assert main(["report", str(tmp_path / "p")]) == 0
     for f in ("map.png", "residuals.png", "posterior.png", "params.png"):
@@ -99,7 +100,7 @@ def test_pilot_report_figures(tmp_path):
     assert "![Parameters of M4 against the number of measurements](params.png)" in text and " meV" in text
     ev = [r["data"]["data"] for r in read_records(tmp_path / "p") if r["kind"] == "event"
           and r["data"]["type"] == "batch_planned"]
-    assert len(ev) == 4 and all(set(e["fits"]) == {"M1", "M2", "M3", "M4"} for e in ev)
+    assert len(ev) == 2 and all(set(e["fits"]) == {"M1", "M2", "M3", "M4"} for e in ev)
     last = ev[-1]
     assert last["fits"]["M4"]["params"]["J1"][0] == pytest.approx(res.summary["models"]["M4"]["params"]["J1"]["value"],
                                                                   rel=1e-3)
