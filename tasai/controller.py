@@ -47,6 +47,7 @@ from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, 
                      RunEvent)
 from .plugins import Registry, call_factory as _call_factory, default_registry
 from .policy import Dataset, LoopContext, Proposal, auditor_problems
+from .progress import BatchStatus
 from .runlog import RunLog, read_records
 from .streams import RunStreams
 from .window import Cut, grid_candidates
@@ -77,6 +78,14 @@ class _Replay:
 
     def __bool__(self) -> bool:
         return bool(self.requests)
+
+
+def _finite_or_none(x) -> float | None:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
 
 
 def _entropy(post: dict[str, float]) -> float:
@@ -386,6 +395,11 @@ class Controller:
         else:
             self.points_since_loggp += len(done)
         st = self.state
+        # each model's free parameters as fitted at this boundary (the run log and tasai report carry them)
+        fits = {name: {"chi2": _finite_or_none(fit.chi2),
+                       "params": {p: [_finite_or_none(fit.values.get(p)), _finite_or_none(fit.stderr.get(p))]
+                                  for p in fit.free}}
+                for name, fit in st.fits.items()} if st is not None else {}
         entry = {"batch": self.batch, "n_measurements": len(self.measurements), "batch_size": len(done),
                  "phase": self.phase, "mode": mode, "injected": list(injected),
                  "falsification_probe": any(p.is_falsification_probe for p, _ in done),
@@ -393,21 +407,31 @@ class Controller:
                  "leader": st.leader if st is not None else None,
                  "runner_up": st.runner_up if st is not None else None,
                  "evidence_ratio": float(st.evidence_ratio) if st is not None else None,
-                 "map_error": self.map_error,
+                 "map_error": self.map_error, "fits": fits,
                  "points": [{"H": float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0]), "E": m.E,
                              "I": m.intensity, "sigma": m.sigma, "phase": m.provenance.phase,
                              "menu_id": m.provenance.menu_id,
                              "is_falsification_probe": m.provenance.is_falsification_probe} for _, m in done]}
         self.history.append(entry)
         if self.log is not None:
-            self._event("batch_planned", {k: entry[k] for k in ("batch", "n_measurements", "mode", "injected",
-                                                                 "posterior", "leader", "evidence_ratio")})
-        lead = ""
-        if st is not None:
-            top = sorted(st.posterior.items(), key=lambda kv: -kv[1])[:3]
-            lead = f"leader {st.leader}  " + " ".join(f"{k}={v:.3f}" for k, v in top) + \
-                   (f"  ratio {st.evidence_ratio:.3g}" if st.evidence_ratio is not None else "")
-        self.progress(f"[{self.phase:>9}] {len(self.measurements):4d}/{self.cfg.run.budget}  {mode:<12} {lead}")
+            data = {k: entry[k] for k in ("batch", "n_measurements", "phase", "mode", "injected", "posterior",
+                                          "leader", "evidence_ratio")}
+            if st is not None:
+                data["fits"] = fits
+                data["log10_odds"] = {n: _finite_or_none(v) for n, v in getattr(st, "log10_odds", {}).items()}
+            self._event("batch_planned", data)
+        status = BatchStatus(n=len(self.measurements), budget=self.cfg.run.budget, phase=self.phase, mode=mode,
+                             leader=st.leader if st is not None else None,
+                             posterior=dict(st.posterior) if st is not None else {},
+                             evidence_ratio=float(st.evidence_ratio) if st is not None and
+                             st.evidence_ratio is not None else None,
+                             beam_s=self.science_s + self.move_s, science_s=self.science_s,
+                             replayed=not self._live)
+        show = getattr(self.progress, "status", None)   # a tasai.progress sink draws it its own way
+        if show is not None:
+            show(status)
+        else:
+            self.progress(status.line())
 
     def _discovery_props(self, n: int, planned: list[Proposal]) -> list[Proposal]:
         props = self.discovery.suggest(self._ctx(planned), n)

@@ -143,13 +143,16 @@ def test_truth_free_config_cannot_run_in_process(tmp_path):
 def test_report_draws_the_truth_only_labelled_and_works_without_it():
     """`tasai report` may read the truth only to draw it, labelled; a truth-free run folder (a --connect
     planner) draws the leader's fitted map instead, without building the simulated instrument."""
-    from tasai.commands.report import _truth_map
+    from tasai.commands.report import _Run
     from tasai.controller import run_experiment
     cfg, raw = load_config(None, SHORT[:4] + ["run.budget=12"])
     res = run_experiment(cfg)
-    H, E, I, label = _truth_map(raw, res.summary)
-    assert label == "hidden truth of the simulated instrument" and np.isfinite(I).any()
+    meas = [m.model_dump(mode="json") for m in res.measurements]
+    H, E, I = _Run(raw, meas, res.summary).truth_map()
+    assert np.isfinite(I).any()
     free = cfg.without_truth().model_dump(mode="json")
-    H2, E2, I2, label2 = _truth_map(free, res.summary)
-    assert label2 == f"leader {res.summary['leader']} (fit)" and np.isfinite(I2).any()
-    assert _truth_map(free, None) is None
+    run = _Run(free, meas, res.summary)          # a --connect planner's folder: no truth, no simulated driver
+    assert run.truth_map() is None
+    H2, E2, I2 = run.fit_map()
+    assert np.isfinite(I2).any()
+    assert _Run(free, meas, None).cm is None     # nothing to draw a fitted map from without a summary
