@@ -19,7 +19,8 @@ The names are grouped by what they are for:
 * the contract of each plugin kind: the base classes and the records they receive and return;
 * building blocks: kernel computations the built-in plugins are made of, offered to plugin authors
   (the Log-GP, the candidate-menu contrast, the IDW map, tour optimisation, the counting-noise model,
-  the TAS kinematics and resolution, the plugin registry).
+  the TAS kinematics and resolution, the plugin registry, the magnet description format and presets of
+  the LSWT backends, choosing among the window's candidates, motion-aware sequencing).
 """
 from __future__ import annotations
 
@@ -28,11 +29,14 @@ from .audit import RULES, RouterOptions, RouterThresholds, decide_rule, determin
 from .backend import ForwardModel, Modes, as_hkl
 from .config import (CommitteeConfig, InstrumentConfig, NoiseConfig, ObservationConfig, WindowConfig,
                      validate_model, validate_options)
+from .discovery_grid import (boustrophedon_nodes, candidate_proposal, grid_shape, maximin_fill, nearest_candidates,
+                             snapped_sequence, taken_mask, window_normalised)
 from .errors import (ConfigError, MissingDependencyError, PluginError, RequestRefused, TasaiError, UsageError,
                      ValidationError, did_you_mean)
 from .gp import LogGP, last_refit
 from .hookspecs import hookimpl
 from .instrument import InstrumentDriver, InstrumentModel, Position, Reach, Resolution
+from .magnet import MAGNET_PRESETS, MagnetDescription, MagnetPreset, magnet_preset, parse_magnet_description
 from .mapping import IDWMapState, map_reference, reference_sigma_e
 from .menu import contrast, near_measured
 from .models import (AuditDecision, AuditRequest, CandidateMenu, Measurement, MeasurementRequest, MenuItem,
@@ -43,6 +47,8 @@ from .plugins import Registry, default_registry, get_plugin_manager
 from .policy import (Auditor, Dataset, DiscoveryPolicy, LoopContext, Proposal, RefinementPolicy, ScoredPool,
                      Sequencer)
 from .providers import Provider, ProviderError, ProviderReply, build_members, get_key
+from .sequencing import (candidate_position, greedy_rate_order, move_times_from, planning_length, scored_pool_arrays,
+                         tour_reorder)
 from .streams import RunStreams
 from .tas import TASModel
 from .tour import held_karp, improve_tour, move_time_matrix, path_cost
@@ -77,4 +83,12 @@ __all__ = [
     "noise", "noise_from_context", "predict_sigma", "NUISANCE", "ObservationModel", "TASModel", "held_karp",
     "improve_tour", "move_time_matrix", "path_cost", "Registry", "default_registry", "get_plugin_manager",
     "RunStreams",
+    # building blocks: the magnet description format and presets of the LSWT backends
+    "MagnetDescription", "parse_magnet_description", "MagnetPreset", "magnet_preset", "MAGNET_PRESETS",
+    # building blocks: choosing among the window's candidates (discovery policies)
+    "window_normalised", "taken_mask", "nearest_candidates", "snapped_sequence", "grid_shape",
+    "boustrophedon_nodes", "maximin_fill", "candidate_proposal",
+    # building blocks: motion-aware sequencing
+    "scored_pool_arrays", "candidate_position", "move_times_from", "planning_length", "tour_reorder",
+    "greedy_rate_order",
 ]

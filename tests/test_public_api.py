@@ -1,5 +1,6 @@
-"""The public plugin API (``tasai.api``): the built-in plugins import tasai only through it, every public
-name resolves and is documented, and the scan that enforces this catches what it should."""
+"""The public plugin API (``tasai.api``): the built-in plugins import tasai only through it and never each
+other, every public name resolves and is documented, and the scan that enforces this catches what it
+should."""
 from __future__ import annotations
 
 import ast
@@ -13,15 +14,6 @@ import tasai.api as api
 ROOT = Path(__file__).parent.parent
 PLUGINS = ROOT / "plugins"
 PUBLIC = "tasai.api"
-
-#: Plugin modules that share code with a sibling of the same group (plugins otherwise never import each
-#: other).  The set is exact: a new cross-plugin import fails, and so does an entry that is no longer true.
-SIBLING_SHARING = {
-    ("backends/sunny_backend.py", "backends/pyspinw_backend.py"),
-    ("policies/loggp.py", "policies/basic.py"),
-    ("sequencers/mcts.py", "sequencers/basic.py"),
-}
-
 
 def _plugin_module(module: str | None, level: int, here: Path) -> Path | None:
     """The plugins/ file an import names (relative or ``tasai_plugins.*``), or None."""
@@ -87,8 +79,8 @@ def test_plugins_import_only_the_public_api():
         problems += p
         siblings |= s
     assert not problems, "plugins import tasai only from tasai.api:\n" + "\n".join(problems)
-    assert siblings == SIBLING_SHARING, (f"cross-plugin imports changed: new {sorted(siblings - SIBLING_SHARING)}, "
-                                         f"gone {sorted(SIBLING_SHARING - siblings)}")
+    assert not siblings, ("plugins never import each other (move what they share into the kernel and export it "
+                          "from tasai.api):\n" + "\n".join(f"{a} imports {b}" for a, b in sorted(siblings)))
 
 
 @pytest.mark.parametrize("source, expected", [
@@ -110,6 +102,17 @@ def test_scan_passes_public_imports_and_reports_siblings():
     problems, siblings = scan(src, PLUGINS / "backends" / "probe.py")
     assert problems == []
     assert siblings == {("backends/probe.py", "backends/analytic.py")}
+
+
+@pytest.mark.parametrize("source, other", [
+    ("from .basic import taken_mask", "policies/basic.py"),
+    ("from . import basic", "policies/__init__.py"),
+    ("from ..sequencers.basic import GreedySequencer", "sequencers/basic.py"),
+    ("def f():\n    from tasai_plugins.backends.pyspinw_backend import make", "backends/pyspinw_backend.py"),
+])
+def test_scan_reports_every_form_of_cross_plugin_import(source, other):
+    _, siblings = scan(source, PLUGINS / "policies" / "probe.py")
+    assert siblings == {("policies/probe.py", other)}
 
 
 def test_every_public_name_resolves_once_and_is_grouped():

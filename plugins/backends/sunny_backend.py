@@ -1,8 +1,8 @@
 """Sunny.jl forward backend (through ``juliacall``): the same magnet descriptions as the pyspinw backend.
 
-``backend = "sunny"``, ``model`` = ``custom`` (with ``backend_options.description``, see
-:mod:`tasai_plugins.backends.pyspinw_backend`) or one of the presets ``fm_square``, ``afm_square``,
-``blind_pyspinw_single``, ``blind_pyspinw_gapped``.
+``backend = "sunny"``, ``model`` = ``custom`` (with ``backend_options.description``, a
+:class:`tasai.api.MagnetDescription` table or file) or one of the presets of :func:`tasai.api.magnet_preset`:
+``fm_square``, ``afm_square``, ``blind_pyspinw_single``, ``blind_pyspinw_gapped``.
 
 How a description becomes Sunny calls (:func:`sunny_commands` returns them as data, :func:`julia_source`
 renders them; both are pure Python and tested without Julia):
@@ -36,11 +36,8 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (as_hkl, BackendSpec, ConfigError, did_you_mean, ForwardModel, hookimpl, MissingDependencyError,
-                       Modes)
-
-from .pyspinw_backend import (PRESETS, Description, _afm_square_extra, _chain, _chain_floor, _chain_stable,
-                              _fm_square_stable, _square, parse_description)
+from tasai.api import (as_hkl, BackendSpec, ConfigError, did_you_mean, ForwardModel, hookimpl, MAGNET_PRESETS,
+                       MagnetDescription, magnet_preset, MissingDependencyError, Modes, parse_magnet_description)
 
 INSTALL_HINT = ("install the extra with `pip install 'tasai[sunny]'` (juliacall), a Julia >= 1.10 that "
                 "juliacall can find (or let juliapkg download one: needs network), and Sunny.jl "
@@ -52,14 +49,15 @@ class SunnyOptions(BaseModel):
     description: dict[str, Any] | str | None = Field(
         default=None, description="model 'custom': a description table, or a .toml/.py file path")
     lattice: tuple[float, float, float] | None = Field(default=None, description="fm_square/afm_square presets")
-    q_res: float | None = Field(default=None, gt=0, le=0.5, description="afm_square preset Goldstone radius")
+    q_res: float | None = Field(default=None, gt=0, le=0.5,
+                                description="afm_square and chain presets: Goldstone regularisation radius")
     cache_size: int = Field(default=64, ge=1, le=100000)
 
 
 # ---------------------------------------------------------------------------------------------- translation
 
 
-def sunny_commands(desc: Description, params: Mapping[str, float]) -> list[dict]:
+def sunny_commands(desc: MagnetDescription, params: Mapping[str, float]) -> list[dict]:
     """The Sunny.jl calls that build ``desc`` at parameter values ``params``, as data.
 
     Each entry is ``{"fn": name, "args": [...], "kwargs": {...}}``; values are plain numbers, lists and
@@ -163,7 +161,7 @@ def _import_julia():
 
 
 class SunnyModel(ForwardModel):
-    def __init__(self, description: Description, name: str = "custom", cache_size: int = 64,
+    def __init__(self, description: MagnetDescription, name: str = "custom", cache_size: int = 64,
                  stability=None, floor=None, conventions: str = ""):
         self.desc = description
         self.name = name
@@ -209,35 +207,26 @@ class SunnyModel(ForwardModel):
         e = np.asarray(res.disp, float).T  # (nq, nbands)
         w = np.maximum(np.asarray(res.data, float).T, 0.0)
         e = np.maximum(e, 0.0)
-        if self.desc.weight_unit != "spin":
-            w = w / (float(np.mean([self.desc.value(s.S, p) for s in self.desc.sites])) / 2)
-        floor = self._floor(p) if self._floor is not None else self.desc.omega_floor
-        if floor > 0:
-            w = w * np.minimum(1.0, e / floor)
+        w = self.desc.lswt_weights(e, w, p, None if self._floor is None else self._floor(p))
         if self._stability is not None and self._stability(p) is not None:
             w = np.zeros_like(w)
         return Modes(e, w)
 
 
 def resolve(model: str, description=None, lattice=None, q_res=None):
-    """(Description, stability, floor) for a model name and options; shared validation with pyspinw."""
+    """(MagnetDescription, stability, floor) for a model name and options (presets: :func:`magnet_preset`)."""
     if model == "custom":
         if description is None:
             raise ConfigError("backend_options.description", "model 'custom' needs a description")
-        return parse_description(description), None, None
-    if model not in PRESETS:
-        raise ConfigError("model", f"unknown sunny model {model!r};{did_you_mean(model, ('custom',) + PRESETS)} "
-                                   f"choose 'custom' or a preset: {list(PRESETS)}",
+        return parse_magnet_description(description), None, None
+    if model not in MAGNET_PRESETS:
+        raise ConfigError("model", f"unknown sunny model {model!r};"
+                                   f"{did_you_mean(model, ('custom',) + MAGNET_PRESETS)} "
+                                   f"choose 'custom' or a preset: {list(MAGNET_PRESETS)}",
                           value=model)
     if description is not None:
         raise ConfigError("backend_options.description", f"preset {model!r} takes no description")
-    if model == "fm_square":
-        return parse_description(_square(False, lattice)), _fm_square_stable, None
-    if model == "afm_square":
-        stable, floor = _afm_square_extra(0.01 if q_res is None else float(q_res))
-        return parse_description(_square(True, lattice)), stable, floor
-    return (parse_description(_chain(model.endswith("gapped"))), _chain_stable,
-            _chain_floor(0.01 if q_res is None else float(q_res)))
+    return tuple(magnet_preset(model, lattice, q_res))
 
 
 def make(model: str, description=None, lattice=None, q_res=None, cache_size: int = 64) -> SunnyModel:
@@ -249,4 +238,4 @@ def make(model: str, description=None, lattice=None, q_res=None, cache_size: int
 def tasai_forward_backends():
     yield BackendSpec(name="sunny", factory=make, options=SunnyOptions,
                       summary="linear spin-wave theory in Sunny.jl via juliacall (needs Julia + Sunny.jl)",
-                      models=("custom",) + PRESETS)
+                      models=("custom",) + MAGNET_PRESETS)

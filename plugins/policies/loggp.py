@@ -49,10 +49,9 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (DiscoveryPolicy, DiscoveryPolicySpec, hookimpl, last_refit, LogGP, LoopContext, near_measured,
-                       Position, Proposal)
-
-from .basic import boustrophedon_nodes, grid_shape, nearest_candidates, proposal, snapped_sequence, taken_mask
+from tasai.api import (boustrophedon_nodes, candidate_proposal, DiscoveryPolicy, DiscoveryPolicySpec, grid_shape,
+                       hookimpl, last_refit, LogGP, LoopContext, near_measured, nearest_candidates, Position, Proposal,
+                       snapped_sequence, taken_mask)
 
 
 class _GPOptions(BaseModel):
@@ -233,7 +232,7 @@ class LogGPPolicy(DiscoveryPolicy):
             s = np.where(ok, score, -np.inf)
             j = int(np.argmax(s))
             chosen.append(j)
-            out.append(proposal(ctx, j, float(score[j]), "discovery", self.name))
+            out.append(candidate_proposal(ctx, j, float(score[j]), "discovery", self.name))
             pos = Position(*[float(v) for v in c.hkl[j]], float(c.E[j]))
             self.last_info = {"exclusion": how, "n_data": len(ctx.data), "n_fit": gp.n_fit, "hyper": gp.hyper.as_dict()}
         return out
@@ -442,7 +441,7 @@ class EnhancedLogGPPolicy(LogGPPolicy):
         out: list[Proposal] = []
         if len(seq):
             todo = seq[~taken[seq]][:n]
-            out = [proposal(ctx, int(j), 1.0, "grid", self.name) for j in todo]
+            out = [candidate_proposal(ctx, int(j), 1.0, "grid", self.name) for j in todo]
             taken[todo] = True
         if len(out) < n:
             out += self.active(ctx, n - len(out), taken, out)

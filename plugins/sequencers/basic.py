@@ -44,10 +44,11 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import hookimpl, LoopContext, Position, ScoredPool, Sequencer, SequencerSpec
+from tasai.api import (candidate_position, greedy_rate_order, hookimpl, LoopContext, move_times_from, planning_length,
+                       scored_pool_arrays, ScoredPool, Sequencer, SequencerSpec, tour_reorder)
 
 __all__ = ["GreedyOptions", "NearestOptions", "AsGivenOptions", "GreedySequencer", "NearestSequencer",
-           "AsGivenSequencer", "pool_arrays", "planning_length", "rate_of", "reorder"]
+           "AsGivenSequencer", "rate_of"]
 
 
 class _Opts(BaseModel):
@@ -82,51 +83,10 @@ class AsGivenOptions(_Opts):
 # ---------------------------------------------------------------------------------------------- helpers
 
 
-def pool_arrays(ctx: LoopContext, pool: ScoredPool):
-    """(gain, count_time, usable) as arrays over the pool, with shape checks naming the bad field."""
-    c = pool.candidates
-    n = len(c)
-    info = np.asarray(pool.info, float).reshape(-1)
-    if len(info) != n:
-        raise ValueError(f"ScoredPool.info has {len(info)} entries for {n} candidates")
-    gain = info.copy()
-    if pool.bonus is not None:
-        bonus = np.asarray(pool.bonus, float).reshape(-1)
-        if len(bonus) != n:
-            raise ValueError(f"ScoredPool.bonus has {len(bonus)} entries for {n} candidates")
-        gain = gain + bonus
-    if pool.count_time is None:
-        ct = np.full(n, float(ctx.count_time))
-    else:
-        ct = np.asarray(pool.count_time, float).reshape(-1)
-        if ct.size == 1 and n != 1:
-            ct = np.full(n, float(ct[0]))
-        if len(ct) != n:
-            raise ValueError(f"ScoredPool.count_time has {len(ct)} entries for {n} candidates")
-    usable = np.isfinite(gain) & np.isfinite(ct) & (ct >= 0)
-    if ctx.planned:
-        hkl = np.asarray(c.hkl, float)
-        for p in ctx.planned:
-            same = np.all(np.abs(hkl - np.asarray(p.hkl, float)) < 1e-9, axis=1) & (np.abs(c.E - p.E) < 1e-9)
-            usable &= ~same
-    return gain, ct, usable
-
-
-def position_of(pool: ScoredPool, i: int) -> Position:
-    c = pool.candidates
-    h, k, l = (float(x) for x in c.hkl[i])
-    return Position(h, k, l, float(c.E[i]))
-
-
-def moves_from(ctx: LoopContext, pool: ScoredPool, pos: Position) -> np.ndarray:
-    c = pool.candidates
-    return np.asarray(ctx.instrument.move_time(pos, c.hkl, c.E), float).reshape(len(c))
-
-
 def rate_of(ctx: LoopContext, pool: ScoredPool, order, use_gain_fn: bool = True) -> dict[str, float]:
     """Information, science time, move time and information rate of executing ``order`` from ctx.position."""
     order = [int(i) for i in order]
-    gain, ct, _ = pool_arrays(ctx, pool)
+    gain, ct, _ = scored_pool_arrays(ctx, pool)
     if not order:
         return {"info": 0.0, "science_s": 0.0, "move_s": 0.0, "rate": 0.0}
     c = pool.candidates
@@ -140,41 +100,6 @@ def rate_of(ctx: LoopContext, pool: ScoredPool, order, use_gain_fn: bool = True)
     sci = float(np.sum(ct[order]))
     mv = float(np.sum(legs))
     return {"info": info, "science_s": sci, "move_s": mv, "rate": info / (sci + mv) if sci + mv > 0 else 0.0}
-
-
-def planning_length(ctx: LoopContext, n: int, horizon: int | None) -> int:
-    """How many points to plan for a request of ``n``: ``n`` without a horizon, else ``max(n, min(horizon,
-    budget_left))`` (``ctx.budget_left`` <= 0 means unknown: the horizon alone)."""
-    n = max(0, int(n))
-    if horizon is None or n == 0:
-        return n
-    h = int(horizon)
-    if ctx.budget_left and ctx.budget_left > 0:
-        h = min(h, int(ctx.budget_left))
-    return max(n, h)
-
-
-#: sets of at most this many points are reordered exactly (Held-Karp), larger ones by the tour improver
-EXACT_MAX = 9
-
-
-def reorder(ctx: LoopContext, pool: ScoredPool, order: list[int], restarts: int, kicks: int) -> list[int]:
-    """Reorder a chosen set to the shortest open path from ctx.position (never worse than ``order``)."""
-    from tasai.api import held_karp, improve_tour, move_time_matrix, path_cost
-    if len(order) < 2:
-        return list(order)
-    c = pool.candidates
-    idx = np.asarray(order, int)
-    D0, D = move_time_matrix(ctx.instrument, ctx.position, c.hkl[idx], c.E[idx])
-    if not (np.all(np.isfinite(D0)) and np.all(np.isfinite(D))):
-        return list(order)
-    if len(idx) <= EXACT_MAX:
-        res = held_karp(D0, D)
-    else:
-        res = improve_tour(D0, D, order=np.arange(len(idx)), rng=ctx.rng, restarts=restarts, kicks=kicks)
-    if res.cost < path_cost(D0, D, np.arange(len(idx))) - 1e-12:
-        return [int(x) for x in idx[res.order]]
-    return list(order)
 
 
 # ---------------------------------------------------------------------------------------------- greedy
@@ -200,71 +125,14 @@ class GreedySequencer(Sequencer):
         n = max(0, int(n))
         order = self.greedy_order(ctx, pool, planning_length(ctx, n, self.horizon))
         if self.improve and len(order) > 2:
-            order = reorder(ctx, pool, order, self.tour_restarts, self.tour_kicks)
+            order = tour_reorder(ctx, pool, order, self.tour_restarts, self.tour_kicks)
         return order[:n]
 
     def greedy_order(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
-        """The one-step greedy order (no reordering)."""
-        gain, ct, usable = pool_arrays(ctx, pool)
-        g = float(self.gamma if self.gamma is not None else pool.gamma)
-        bonus = np.zeros(len(gain)) if pool.bonus is None else np.asarray(pool.bonus, float)
-        set_aware = self.use_gain_fn and pool.gain_fn is not None
-        marginal = pool.extra.get("marginal_gain") if (set_aware and self.use_marginal) else None
-        if marginal is not None and not callable(marginal):
-            raise ValueError("ScoredPool.extra['marginal_gain'] must be a callable S -> (N,) marginal gains")
-        stats = {"gain_fn_calls": 0, "move_time_calls": 0, "marginal_calls": 0}
-        bound = gain.copy()                    # lazy upper bounds of the marginal gain (+ bonus)
-        chosen: list[int] = []
-        g_cur = 0.0
-        if set_aware and marginal is None:
-            g_cur = float(pool.gain_fn([]))
-            stats["gain_fn_calls"] += 1
-        pos = ctx.position
-        avail = usable.copy()
-        for _ in range(max(0, int(n))):
-            mt = moves_from(ctx, pool, pos)
-            stats["move_time_calls"] += 1
-            ok = avail & np.isfinite(mt)
-            if not ok.any():
-                break
-            denom = ct + mt
-            if not set_aware:
-                alpha = np.where(ok, np.maximum(gain, 0.0) ** g / denom, -np.inf)
-                best = int(np.argmax(alpha))
-            elif marginal is not None:
-                marg = np.asarray(marginal(list(chosen)), float).reshape(-1)
-                stats["marginal_calls"] += 1
-                if len(marg) != len(gain):
-                    raise ValueError(f"ScoredPool.extra['marginal_gain'] returned {len(marg)} values for "
-                                     f"{len(gain)} candidates")
-                alpha = np.where(ok & np.isfinite(marg), np.maximum(marg + bonus, 0.0) ** g / denom, -np.inf)
-                best = int(np.argmax(alpha))
-                if not np.isfinite(alpha[best]):
-                    break
-            else:
-                best, best_a = -1, -np.inf
-                ub = np.where(ok, np.maximum(bound, 0.0) ** g / denom, -np.inf)
-                for c in np.argsort(-ub, kind="stable"):
-                    if not ok[c]:
-                        break
-                    if self.lazy and best >= 0 and ub[c] <= best_a:
-                        break
-                    marg = float(pool.gain_fn(chosen + [int(c)])) - g_cur
-                    stats["gain_fn_calls"] += 1
-                    val = marg + bonus[c]
-                    bound[c] = val
-                    a = max(val, 0.0) ** g / denom[c]
-                    if a > best_a or (a == best_a and c < best):
-                        best, best_a = int(c), a
-                if best < 0:
-                    break
-                g_cur = float(pool.gain_fn(chosen + [best]))
-                stats["gain_fn_calls"] += 1
-            chosen.append(best)
-            avail[best] = False
-            pos = position_of(pool, best)
-        self.last_stats = stats
-        return chosen
+        """The one-step greedy order (no reordering); its call counts go to ``last_stats``."""
+        order, self.last_stats = greedy_rate_order(ctx, pool, n, gamma=self.gamma, use_gain_fn=self.use_gain_fn,
+                                                   lazy=self.lazy, use_marginal=self.use_marginal)
+        return order
 
 
 # ---------------------------------------------------------------------------------------------- nearest
@@ -281,7 +149,7 @@ class NearestSequencer(Sequencer):
 
     def plan(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
         n = max(0, int(n))
-        gain, _, usable = pool_arrays(ctx, pool)
+        gain, _, usable = scored_pool_arrays(ctx, pool)
         k = max(n, self.top_k if self.top_k is not None else 2 * n)
         cand = np.nonzero(usable)[0]
         cand = cand[np.argsort(-gain[cand], kind="stable")][:k]
@@ -290,7 +158,7 @@ class NearestSequencer(Sequencer):
         chosen: list[int] = []
         pos = ctx.position
         for _ in range(n):
-            mt = moves_from(ctx, pool, pos)
+            mt = move_times_from(ctx, pool, pos)
             ok = keep & np.isfinite(mt)
             if not ok.any():
                 break
@@ -299,9 +167,9 @@ class NearestSequencer(Sequencer):
             best = int(near[np.argmax(gain[near])])
             chosen.append(best)
             keep[best] = False
-            pos = position_of(pool, best)
+            pos = candidate_position(pool, best)
         if self.improve and len(chosen) > 2:
-            chosen = reorder(ctx, pool, chosen, self.tour_restarts, self.tour_kicks)
+            chosen = tour_reorder(ctx, pool, chosen, self.tour_restarts, self.tour_kicks)
         return chosen
 
 
@@ -315,7 +183,7 @@ class AsGivenSequencer(Sequencer):
         self.order = order
 
     def plan(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
-        gain, _, usable = pool_arrays(ctx, pool)
+        gain, _, usable = scored_pool_arrays(ctx, pool)
         idx = np.nonzero(usable)[0]
         if self.order == "info":
             idx = idx[np.argsort(-gain[idx], kind="stable")]

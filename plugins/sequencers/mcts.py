@@ -44,16 +44,16 @@ import math
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import hookimpl, LoopContext, ScoredPool, Sequencer, SequencerSpec
-
-from .basic import GreedySequencer, _Opts, moves_from, planning_length, pool_arrays, position_of, reorder
+from tasai.api import (candidate_position, greedy_rate_order, hookimpl, LoopContext, move_times_from, planning_length,
+                       scored_pool_arrays, ScoredPool, Sequencer, SequencerSpec, tour_reorder)
 
 __all__ = ["MCTSOptions", "MCTSSequencer"]
 
 
-class MCTSOptions(_Opts):
+class MCTSOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
     n_simulations: int = Field(default=100, ge=0, le=1_000_000, description="tree simulations per plan")
     exploration_constant: float = Field(default=1.41, ge=0, description="UCB1 exploration constant c")
     n_candidates: int = Field(default=20, ge=1, le=100_000, description="children per node (best next points)")
@@ -131,7 +131,7 @@ class MCTSSequencer(Sequencer):
         return self._plan(ctx, pool, planning_length(ctx, n, self.horizon))[:n]
 
     def _plan(self, ctx: LoopContext, pool: ScoredPool, n: int) -> list[int]:
-        gain, ct, usable = pool_arrays(ctx, pool)
+        gain, ct, usable = scored_pool_arrays(ctx, pool)
         g = float(self.gamma if self.gamma is not None else pool.gamma)
         gpow = np.maximum(gain, 0.0) ** g
         bonus = np.zeros(len(gain)) if pool.bonus is None else np.asarray(pool.bonus, float)
@@ -145,7 +145,7 @@ class MCTSSequencer(Sequencer):
         def row(i: int) -> np.ndarray:
             r = rows.get(i)
             if r is None:
-                r = moves_from(ctx, pool, ctx.position if i < 0 else position_of(pool, i))
+                r = move_times_from(ctx, pool, ctx.position if i < 0 else candidate_position(pool, i))
                 rows[i] = r
                 stats["move_time_calls"] += 1
             return r
@@ -277,8 +277,8 @@ class MCTSSequencer(Sequencer):
         root = _Node(-1, None, ())
 
         if self.seed_greedy:
-            seed = GreedySequencer(gamma=self.gamma, use_gain_fn=self.use_gain_fn, use_marginal=self.use_marginal,
-                                   improve=False).greedy_order(ctx, pool, L)
+            seed, _ = greedy_rate_order(ctx, pool, L, gamma=self.gamma, use_gain_fn=self.use_gain_fn,
+                                        use_marginal=self.use_marginal)
             if seed:
                 node, path = root, [root]
                 for a in seed[:depth_cap]:
@@ -326,7 +326,7 @@ class MCTSSequencer(Sequencer):
                 if key in done:
                     continue
                 done.add(key)
-                r_seq = reorder(ctx, pool, cand, self.tour_restarts, self.tour_kicks)
+                r_seq = tour_reorder(ctx, pool, cand, self.tour_restarts, self.tour_kicks)
                 dG, dT = steps(r_seq)
                 r = float(dG.sum() / dT.sum())
                 if r > best_r:

@@ -252,7 +252,7 @@ def test_gamma_use_gain_fn_and_improve_top_are_honoured(reg):
 
 
 def test_tour_settings_reach_the_improver(reg, monkeypatch):
-    import tasai.api as tour   # the sequencers take the improver from the public API
+    import tasai.sequencing as tour   # the sequencers reorder with tasai.api.tour_reorder, defined here
     seen = []
     real = tour.improve_tour
 
