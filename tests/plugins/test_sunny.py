@@ -94,6 +94,19 @@ def test_description_errors_are_config_errors():
         sb.sunny_commands(d, dict(PILOT, S=0.0))
 
 
+def test_presets_refuse_the_options_they_do_not_take_like_pyspinw():
+    # the presets are tasai.api.magnet_preset for both LSWT backends: the same one-line errors
+    with pytest.raises(ConfigError, match=r"backend_options.lattice: preset 'blind_pyspinw_single' has its own"):
+        sb.resolve("blind_pyspinw_single", lattice=(3.0, 3.0, 8.0))
+    with pytest.raises(ConfigError, match=r"backend_options.q_res: q_res applies to afm_square only"):
+        sb.resolve("fm_square", q_res=0.02)
+    with pytest.raises(ConfigError, match=r"backend_options.lattice: need three positive lengths"):
+        sb.resolve("afm_square", lattice=(3.0, -1.0, 8.0))
+    desc, stable, floor = sb.resolve("blind_pyspinw_gapped", q_res=0.02)
+    assert desc.params == ["J1", "D"] and stable(dict(J1=-1.0, D=0.1))[0] == "J1"
+    assert floor(dict(J1=1.0, D=0.1)) == pytest.approx(2 * np.pi * 0.02)
+
+
 @pytest.mark.skipif(_julia_reason() is None, reason="Julia and Sunny.jl are available here")
 def test_missing_dependency_error_names_what_and_how():
     with pytest.raises(MissingDependencyError) as ei:
