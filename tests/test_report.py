@@ -102,8 +102,10 @@ def test_pilot_report_figures(tmp_path):
           and r["data"]["type"] == "batch_planned"]
     assert len(ev) == 2 and all(set(e["fits"]) == {"M1", "M2", "M3", "M4"} for e in ev)
     last = ev[-1]
-    assert last["fits"]["M4"]["params"]["J1"][0] == pytest.approx(res.summary["models"]["M4"]["params"]["J1"]["value"],
-                                                                  rel=1e-3)
+    # the logged fit is the controller's fit at that boundary (the summary may differ: the handoff refits the
+    # models with the background frozen after the last discovery batch)
+    assert last["fits"]["M4"]["params"]["J1"][0] == pytest.approx(res.history[-1]["fits"]["M4"]["params"]["J1"][0],
+                                                                  rel=1e-12)
     # exact log-odds even where the posterior rounds to 0 or 1
     p = last["posterior"]["M4"]
     if 1e-12 < p < 1 - 1e-12:
