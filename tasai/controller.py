@@ -364,8 +364,9 @@ class Controller:
                              "is_falsification_probe": m.provenance.is_falsification_probe} for _, m in done]}
         self.history.append(entry)
         if self.log is not None:
-            self._event("batch_planned", {k: entry[k] for k in ("batch", "n_measurements", "mode", "injected",
-                                                                 "posterior", "leader", "evidence_ratio")})
+            self._event("batch_planned", {**{k: entry[k] for k in ("batch", "n_measurements", "mode", "injected",
+                                                                    "posterior", "leader", "evidence_ratio")},
+                                          "leader_params": self._leader_params()})
         lead = ""
         if st is not None:
             top = sorted(st.posterior.items(), key=lambda kv: -kv[1])[:3]
@@ -483,7 +484,11 @@ class Controller:
             if self.phases:
                 self.phases[-1]["end"] = len(self.measurements)
         summary = self.summary()
-        self._event("run_finished", {"n_measurements": len(self.measurements)})
+        # the final figures travel with the event, so a watcher on the bus sees what summary.json holds
+        self._event("run_finished", {"n_measurements": len(self.measurements), "leader": summary["leader"],
+                                     "evidence_ratio": summary["evidence_ratio"],
+                                     "posterior": {n: m["posterior"] for n, m in summary["models"].items()},
+                                     "leader_params": self._leader_params()})
         if self.log is not None:
             self.log.write_summary(summary)
         return RunResult(summary, self.measurements, self.history, self.log.folder if self.log else None, self.events)
@@ -622,7 +627,9 @@ class Controller:
             self.log.append("audit", {"batch": self.batch, "menu": menu.model_dump(mode="json"),
                                       "decision": decision.model_dump(mode="json")})
         self._event("audit", {"batch": self.batch, "mode": decision.mode, "inject_ids": decision.inject_ids,
-                              "auditor": decision.auditor, "fallback": decision.fallback})
+                              "auditor": decision.auditor, "fallback": decision.fallback,
+                              "fallback_reason": decision.fallback_reason, "reason": decision.reason[:2000],
+                              "provider": decision.provider, "model": decision.model})
         return decision, menu
 
     def _audit_request(self, menu):
@@ -655,6 +662,19 @@ class Controller:
             entropy=_entropy(post), margin=float(margin), coverage=coverage, ambiguity=amb,
             scenario=cfg.audit.scenario, window={"H": list(self.cut.h_range), "E": list(self.cut.e_range)},
             recent=recent, menu=menu)
+
+    def _leader_params(self) -> dict[str, dict[str, Any]]:
+        """The leader's fitted parameters ``{name: {value, stderr (None if fixed or not finite), free}}``."""
+        st = self.state
+        if st is None or st.leader not in st.fits:
+            return {}
+        fit = st.fits[st.leader]
+        out = {}
+        for p, v in fit.values.items():
+            e = fit.stderr.get(p) if p in fit.free else None
+            out[p] = {"value": float(v), "free": p in fit.free,
+                      "stderr": float(e) if e is not None and math.isfinite(float(e)) else None}
+        return out
 
     # ------------------------------------------------------------------ summary
     def summary(self) -> dict[str, Any]:

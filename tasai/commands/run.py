@@ -19,6 +19,8 @@ def register(sub) -> None:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint of a remote instrument/auditor host (sets bus.mode=zenoh)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    from .watch import add_web_args
+    add_web_args(p, "serve a live page of this run in the browser (it stays up after the run until Ctrl-C)")
     p.set_defaults(func=run)
 
 
@@ -57,7 +59,24 @@ def run(args) -> int:
     text = Path(args.config).read_text() if args.config and Path(args.config).is_file() else None
     cfg, raw = load_config(args.config, overrides)
     out = Path(args.out) if args.out else Path("tasai-runs") / f"{cfg.run.name}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    res = run_experiment(cfg, out=out, raw=raw, config_text=text,
-                         progress=progress_printer(args.quiet or getattr(args, "quiet", False)))
+    srv = None
+    from .watch import check_web_args
+    check_web_args(args)
+    if args.web:
+        from ..web import announce, folder_server
+        srv = folder_server(out, host=args.host, port=args.port, require_token=args.require_token, cfg=cfg)
+        srv.start()
+        announce(srv)
+    try:
+        res = run_experiment(cfg, out=out, raw=raw, config_text=text,
+                             progress=progress_printer(args.quiet or getattr(args, "quiet", False)))
+    except BaseException:
+        if srv is not None:
+            srv.stop()
+        raise
     print_summary(res.summary, res.folder)
+    if srv is not None:
+        from ..web import serve_forever
+        print(f"web: the run has finished; the page stays at {srv.url} until Ctrl-C", flush=True)
+        serve_forever(srv)
     return 0

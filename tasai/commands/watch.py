@@ -1,4 +1,8 @@
-"""``tasai watch --connect ENDPOINT --run-id ID [--config CONFIG] [--plain] [--follow] [--timeout S]``.
+"""``tasai watch --connect ENDPOINT --run-id ID [--config CONFIG] [--plain] [--follow] [--timeout S]``;
+``tasai watch --web [--host H] [--port P] (--connect ENDPOINT --run-id ID [--config CONFIG] | --folder DIR)``.
+
+With ``--web`` the view is a live page in the browser (:mod:`tasai.web`) instead of the terminal: from the
+bus, or from a run folder (``--folder``, which also replays a finished run); it serves until Ctrl-C.
 
 A live terminal view of a distributed run: which hosts are alive, the phase, the queue (the batch the
 planner queued - its ``batch_queued`` event - minus the points measured since), the model posterior and evidence ratio, the latest measurements and events.
@@ -12,6 +16,7 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 from collections import deque
 from typing import Any
 
@@ -20,13 +25,38 @@ def register(sub) -> None:
     p = sub.add_parser("watch", help="live view of a distributed run (queue, posterior, latest measurements)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint of the instrument host (the hub), e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--run-id", required=True, help="run id to watch (the planner's default is {run.name}-s{seed})")
+    p.add_argument("--run-id", help="run id to watch on the bus (the planner's default is {run.name}-s{seed})")
+    p.add_argument("--folder", metavar="DIR", help="watch a run folder instead of the bus (replays a finished run; "
+                                                   "needs --web)")
     p.add_argument("--config", help="experiment TOML whose [bus] table gives prefix, credentials and TLS")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
     p.add_argument("--plain", action="store_true", help="one line per update (default when not a terminal)")
     p.add_argument("--follow", action="store_true", help="keep watching after run_finished")
     p.add_argument("--timeout", type=float, default=None, help="stop after this many seconds without updates")
+    add_web_args(p, "serve a live page in the browser instead of the text view")
     p.set_defaults(func=run)
+
+
+def add_web_args(p, help_web: str) -> None:
+    g = p.add_argument_group("web view (pip install 'tasai[web]')")
+    g.add_argument("--web", action="store_true", help=help_web)
+    g.add_argument("--host", default="127.0.0.1",
+                   help="address the page is served on (default 127.0.0.1; any other address requires the token "
+                        "printed at start)")
+    g.add_argument("--port", type=int, default=8765, help="port of the page (default 8765; 0 picks a free one)")
+    g.add_argument("--require-token", action="store_true", help="require the token on loopback too")
+
+
+def check_web_args(args) -> None:
+    from ..errors import UsageError
+    if not args.web:
+        for flag, val, dflt in (("--host", args.host, "127.0.0.1"), ("--port", args.port, 8765),
+                                ("--require-token", args.require_token, False)):
+            if val != dflt:
+                raise UsageError(f"{flag}: only used with --web")
+        return
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port: {args.port} is not a port; use 0-65535 (0 picks a free one)")
 
 
 def _fmt_num(v: Any) -> str:
@@ -148,6 +178,22 @@ def run(args) -> int:
     from ..bus import Bus, Watcher
     from ..config import BusConfig, load_config
     from ..errors import UsageError
+    check_web_args(args)
+    if args.folder is not None:
+        if not args.web:
+            raise UsageError("--folder: the run-folder view is the web page; add --web")
+        if args.connect or args.run_id:
+            raise UsageError("--folder: watch either a run folder or the bus (--connect/--run-id), not both")
+        folder = Path(args.folder)
+        if not (folder / "config.json").is_file():
+            raise UsageError(f"--folder: {folder} is not a tasai run folder (no config.json)")
+        from ..web import announce, folder_server, serve_forever
+        srv = folder_server(folder, host=args.host, port=args.port, require_token=args.require_token)
+        srv.start()
+        announce(srv)
+        serve_forever(srv)
+        return 0
+    cfg = None
     if args.config:
         cfg, _ = load_config(args.config, list(args.set))
         bus_cfg = cfg.bus
@@ -156,7 +202,19 @@ def run(args) -> int:
     if args.connect:
         bus_cfg = bus_cfg.model_copy(update={"connect": list(args.connect)})
     if not bus_cfg.connect:
-        raise UsageError("--connect: give the endpoint of the instrument host, e.g. --connect tcp/127.0.0.1:7447")
+        raise UsageError("--connect: give the endpoint of the instrument host, e.g. --connect tcp/127.0.0.1:7447"
+                         + (" (or --folder DIR for a run folder)" if args.web else ""))
+    if not args.run_id:
+        raise UsageError("--run-id: give the run id to watch on the bus (the planner's default is {run.name}-s{seed})")
+    if args.web:
+        from ..web import announce, bus_server, serve_forever
+        srv = bus_server(bus_cfg, args.run_id, host=args.host, port=args.port, require_token=args.require_token,
+                         cfg=cfg)
+        srv.start()
+        print(f"WATCHING run={args.run_id} connect={','.join(bus_cfg.connect)}", flush=True)
+        announce(srv)
+        serve_forever(srv)
+        return 0
     plain = args.plain or not sys.stdout.isatty()
     state = WatchState(args.run_id)
     with Bus(bus_cfg, args.run_id, listen=[]) as bus:

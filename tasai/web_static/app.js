@@ -1,0 +1,184 @@
+// tasai live view: applies the server's snapshot and messages (server-sent events) and redraws with Plotly.
+"use strict";
+(function () {
+  const S = { points: [], queue: [], posterior: [], params: {}, decision: {}, status: {}, map: null, final: null,
+              window: null, colours: {}, run_id: null };
+  // what a test reads: when each point reached the screen (epoch ms), the first full render, message count
+  const view = window.tasaiView = { shownAt: {}, firstRenderMs: null, messages: 0, renders: 0, connected: false };
+  let pending = [];           // seqs of points applied but not yet drawn
+  let dirty = false;
+  const $ = (id) => document.getElementById(id);
+  const now = () => performance.timeOrigin + performance.now();
+  const fmt = (v, d = 4) => (v === null || v === undefined || !isFinite(v)) ? "-" :
+    (Math.abs(v) >= 1e4 || (Math.abs(v) < 1e-3 && v !== 0) ? Number(v).toExponential(2) : Number(v).toPrecision(d));
+  const hours = (s) => (s / 3600).toFixed(2) + " h";
+
+  function apply(m) {
+    view.messages += 1;
+    switch (m.type) {
+      case "snapshot":
+        S.points = m.points; S.queue = m.queue; S.posterior = m.posterior; S.params = m.params || {};
+        S.decision = m.decision || {}; S.status = m.status || {}; S.map = m.map; S.final = m.final;
+        S.window = m.window; S.colours = m.phase_colours || {}; S.run_id = m.run_id;
+        pending = pending.concat(m.points.map((p) => p.seq));
+        break;
+      case "point": S.points.push(m.point); S.queue = m.queue; S.status = m.status; pending.push(m.point.seq); break;
+      case "queue": S.queue = m.queue; S.decision = m.decision; S.status = m.status; break;
+      case "decision": S.decision = m.decision; break;
+      case "posterior": S.posterior = S.posterior.concat(m.posterior); S.params = m.params; S.decision = m.decision;
+        S.status = m.status; break;
+      case "final": S.final = m.final; S.params = m.params; S.status = m.status; break;
+      case "status": S.status = m.status; break;
+      case "map": S.map = m.map; break;
+    }
+    if (!dirty) { dirty = true; requestAnimationFrame(render); }
+  }
+
+  const axisH = { title: { text: "H (r.l.u. along the cut)" }, zeroline: false };
+  const axisE = { title: { text: "E (meV)" }, zeroline: false };
+
+  function mapTraces() {
+    const tr = [];
+    if (S.map) {
+      tr.push({ type: "heatmap", x: S.map.H, y: S.map.E, z: S.map.z, colorscale: "Viridis", hoverinfo: "skip",
+                colorbar: { title: { text: "log10 I", side: "right" }, thickness: 12 }, name: "map", showlegend: false });
+    }
+    const byPhase = {};
+    for (const p of S.points) (byPhase[p.phase || "?"] = byPhase[p.phase || "?"] || []).push(p);
+    for (const [ph, ps] of Object.entries(byPhase)) {
+      tr.push({ type: "scatter", mode: "markers", name: ph, meta: "measured", x: ps.map((p) => p.H), y: ps.map((p) => p.E),
+                text: ps.map((p) => `#${p.seq} I=${fmt(p.I)}±${fmt(p.sigma, 2)}`), hoverinfo: "text+x+y",
+                marker: { size: 8, color: S.colours[ph] || "#888", line: { color: "#fff", width: 1 } } });
+    }
+    const probes = S.points.filter((p) => p.probe);
+    tr.push({ type: "scatter", mode: "markers", name: "audit probe", meta: "probe", x: probes.map((p) => p.H),
+              y: probes.map((p) => p.E), text: probes.map((p) => p.menu_id || "falsification probe"), hoverinfo: "text",
+              marker: { size: 16, symbol: "star-open", color: "#ff2fd0", line: { width: 2 } } });
+    tr.push({ type: "scatter", mode: "markers", name: "queued", meta: "queued", x: S.queue.map((q) => q.H),
+              y: S.queue.map((q) => q.E), text: S.queue.map((q) => q.menu_id ? `queued ${q.menu_id}` : `queued ${q.phase}`),
+              hoverinfo: "text",
+              marker: { size: 13, symbol: S.queue.map((q) => q.menu_id ? "diamond-open" : "circle-open"),
+                        color: "#ffffff", line: { width: 2.5, color: "#ffffff" } } });
+    return tr;
+  }
+
+  function posteriorTraces() {
+    const models = new Set();
+    for (const r of S.posterior) Object.keys(r.posterior).forEach((k) => models.add(k));
+    if (S.final) Object.keys(S.final.posterior).forEach((k) => models.add(k));
+    return [...models].sort().map((name) => {
+      const x = S.posterior.map((r) => r.n), y = S.posterior.map((r) => r.posterior[name] ?? null);
+      if (S.final && S.final.n !== null && !(x.length && x[x.length - 1] === S.final.n)) {
+        x.push(S.final.n); y.push(S.final.posterior[name] ?? null);
+      }
+      return { type: "scatter", mode: "lines+markers", name, x, y, marker: { size: 4 } };
+    });
+  }
+
+  function paramTraces() {
+    const ps = Object.entries((S.params && S.params.params) || {}).filter(([, v]) => v && v.free !== false);
+    return [{ type: "scatter", mode: "markers", x: ps.map(([k]) => k), y: ps.map(([, v]) => Math.abs(v.value)),
+              error_y: { type: "data", array: ps.map(([, v]) => v.stderr ?? 0), visible: true, thickness: 1.5, width: 6 },
+              marker: { size: 9, color: "#d62728" }, name: "leader", hovertext: ps.map(([k, v]) => `${k} = ${fmt(v.value)} ± ${fmt(v.stderr, 2)}`),
+              hoverinfo: "text" }];
+  }
+
+  function tables() {
+    const st = S.status || {};
+    $("run-id").textContent = st.run_id || S.run_id || "-";
+    $("phase").textContent = st.phase || "-";
+    $("batch").textContent = st.batch ?? "-";
+    $("n-points").textContent = String(S.points.length);
+    $("budget").textContent = st.budget ?? "-";
+    $("beam-time").textContent = st.clock_s !== undefined ?
+      `${hours(st.clock_s)} (counting ${hours(st.count_s || 0)}, moving ${hours(st.move_s || 0)})` : "-";
+    $("leader").textContent = st.leader || "-";
+    $("ratio").textContent = fmt(st.evidence_ratio, 3);
+    $("status").dataset.finished = String(!!st.finished);
+    $("state").textContent = st.finished ? "finished" : (view.connected ? "live" : "connecting");
+    const alive = Object.entries(st.alive || {}).map(([c, up]) => `${c}:${up ? "up" : "DOWN"}`).join(" ");
+    $("source").textContent = `source: ${st.source || "-"}` + (alive ? `  hosts: ${alive}` : "") +
+      (st.invalid ? `  (${st.invalid} invalid payloads ignored)` : "") + (st.refused ? `  refused: ${st.refused}` : "");
+    // posterior: the final figures (summary.json) when the run has ended, else the last batch's
+    const last = S.final ? S.final.posterior : (S.posterior.length ? S.posterior[S.posterior.length - 1].posterior : {});
+    const tb = $("posterior-table").tBodies[0];
+    tb.replaceChildren(...Object.entries(last).sort((a, b) => b[1] - a[1]).map(([k, v]) => {
+      const tr = document.createElement("tr");
+      if (k === st.leader) tr.className = "lead";
+      tr.innerHTML = `<td></td><td></td>`;
+      tr.children[0].textContent = k;
+      tr.children[1].textContent = fmt(v, 4);
+      tr.dataset.model = k; tr.dataset.value = String(v);
+      return tr;
+    }));
+    $("posterior-source").textContent = S.final ? `final (${S.final.source})` :
+      (S.posterior.length ? `after ${S.posterior[S.posterior.length - 1].n} measurements` : "");
+    $("params-model").textContent = S.params && S.params.model ? `(${S.params.model}, ${S.params.n} points)` : "";
+    const pb = $("params-table").tBodies[0];
+    pb.replaceChildren(...Object.entries((S.params && S.params.params) || {}).map(([k, v]) => {
+      const tr = document.createElement("tr");
+      tr.innerHTML = "<td></td><td></td><td></td>";
+      tr.children[0].textContent = k + (v.free === false ? " (fixed)" : "");
+      tr.children[1].textContent = fmt(v.value, 5);
+      tr.children[2].textContent = v.free === false ? "" : fmt(v.stderr, 2);
+      tr.dataset.param = k; tr.dataset.value = String(v.value);
+      return tr;
+    }));
+    const d = S.decision || {}, a = d.audit || null;
+    const rows = [["batch", d.batch], ["mode", d.mode], ["injected menu ids", (d.injected || d.queued_menu_ids || []).join(", ") || "none"]];
+    if (a) {
+      rows.push(["auditor", a.auditor + (a.provider ? ` (${a.provider}/${a.model})` : "")]);
+      rows.push(["audit choice", `${a.mode}` + ((a.inject_ids || []).length ? `: ${a.inject_ids.join(", ")}` : "")]);
+      if (a.fallback) rows.push(["fallback", a.fallback_reason || "yes"]);
+      if (a.reason) rows.push(["reason", a.reason]);
+    }
+    for (const c of d.llm_calls || []) rows.push(["LLM call", `${c.provider}/${c.model} ${c.valid ? "valid" : "INVALID"}` +
+      (c.latency_s != null ? ` ${fmt(c.latency_s, 3)} s` : "") + (c.problem ? ` - ${c.problem}` : "")]);
+    $("decision-list").replaceChildren(...rows.flatMap(([k, v]) => {
+      const dt = document.createElement("dt"), dd = document.createElement("dd");
+      dt.textContent = k; dd.textContent = v ?? "-";
+      if (k === "reason") dd.className = "reason";
+      if (k === "fallback") dd.className = "fallback";
+      return [dt, dd];
+    }));
+    $("queue-list").replaceChildren(...S.queue.map((q) => {
+      const li = document.createElement("li");
+      li.textContent = `H=${fmt(q.H)} E=${fmt(q.E, 3)} meV ${q.phase || ""}${q.menu_id ? " " + q.menu_id : ""}`;
+      return li;
+    }));
+  }
+
+  const cfgPlot = { displaylogo: false, responsive: true };
+  async function render() {
+    dirty = false;
+    const drawn = pending; pending = [];
+    tables();
+    const w = S.window || {};
+    $("map-label").textContent = S.map ? `map: ${S.map.label}` : "map: none (no candidate models known to this view)";
+    await Promise.all([
+      Plotly.react("map", mapTraces(), { margin: { l: 55, r: 10, t: 28, b: 45 }, uirevision: "map",
+        title: { text: "measured points over the predicted map", font: { size: 14 } },
+        xaxis: { ...axisH, range: w.H }, yaxis: { ...axisE, range: w.E },
+        legend: { orientation: "h", y: -0.15, bgcolor: "rgba(255,255,255,0.6)" } }, cfgPlot),
+      Plotly.react("posterior-plot", posteriorTraces(), { margin: { l: 45, r: 10, t: 28, b: 38 }, uirevision: "p",
+        title: { text: "posterior per model", font: { size: 14 } },
+        xaxis: { title: { text: "measurements" } }, yaxis: { range: [-0.02, 1.02], title: { text: "P" } } }, cfgPlot),
+      Plotly.react("params-plot", paramTraces(), { margin: { l: 55, r: 10, t: 28, b: 30 }, uirevision: "q",
+        title: { text: "leader's parameters (|value| ± stderr)", font: { size: 14 } },
+        yaxis: { type: "log" }, showlegend: false }, cfgPlot),
+    ]);
+    const t = now();
+    for (const s of drawn) if (!(s in view.shownAt)) view.shownAt[s] = t;
+    view.renders += 1;
+    if (view.firstRenderMs === null) view.firstRenderMs = performance.now();
+  }
+
+  function connect() {
+    const tok = new URLSearchParams(location.search).get("token");
+    const es = new EventSource("/events" + (tok ? "?token=" + encodeURIComponent(tok) : ""));
+    es.onopen = () => { view.connected = true; };
+    es.onmessage = (e) => apply(JSON.parse(e.data));
+    es.onerror = () => { view.connected = false; $("state").textContent = S.status.finished ? "finished" : "reconnecting"; };
+  }
+  connect();
+})();
