@@ -74,9 +74,14 @@ def run(args) -> int:
         if srv is not None:
             srv.stop()
         raise
-    print_summary(res.summary, res.folder)
-    if srv is not None:
-        from ..web import serve_forever
+    if srv is None:
+        print_summary(res.summary, res.folder)
+        return 0
+    from ..web import serve_forever
+    try:            # the run is complete and logged: Ctrl-C from here on just closes the page
+        print_summary(res.summary, res.folder)
         print(f"web: the run has finished; the page stays at {srv.url} until Ctrl-C", flush=True)
         serve_forever(srv)
+    except KeyboardInterrupt:
+        srv.stop()
     return 0
