@@ -205,7 +205,7 @@ class WebState:
         st["count_s"] += float(m.get("count_time") or 0.0)
         st["move_s"] += float(m.get("move_time") or 0.0)
         st["clock_s"] = max(st["clock_s"], float(m.get("finished_at") or 0.0))
-        self._emit({"type": "point", "point": pt, "queue": self.queue, "status": dict(st)})
+        self._emit({"type": "point", "point": pt, "queue": self.queue, "status": dict(st), "seen": time.time()})
 
     def event(self, ev: dict) -> bool:
         """Apply one run event; return True when the map should be recomputed."""
@@ -227,7 +227,8 @@ class WebState:
                            "menu_id": q.get("menu_id")}
                           for q in d.get("planned", []) if isinstance(q, dict)]
             st["batch"] = d.get("batch", st["batch"])
-            self.decision = {**self.decision, "batch": d.get("batch"), "mode": d.get("mode"),
+            self.decision = {**{k: v for k, v in self.decision.items() if k != "injected"},
+                             "batch": d.get("batch"), "mode": d.get("mode"),
                              "queued_menu_ids": [q["menu_id"] for q in self.queue if q.get("menu_id")]}
             if self.decision.get("audit", {}).get("batch") != d.get("batch"):
                 self.decision.pop("audit", None)

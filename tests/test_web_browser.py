@@ -21,6 +21,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -83,38 +84,48 @@ def _wait(page, expr: str, timeout: float, what: str):
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
-class LogTail:
-    """When each measurement's line became complete in log.jsonl (wall clock, polled every 2 ms)."""
+_TAIL = r"""
+import json, sys, time
+path, off, buf, seen = sys.argv[1], 0, b"", set()
+while True:
+    try:
+        with open(path, "rb") as f:
+            f.seek(off)
+            data = f.read()
+    except FileNotFoundError:
+        data = b""
+    if data:
+        now = time.time()
+        off += len(data)
+        *lines, buf = (buf + data).split(b"\n")
+        for ln in lines:
+            rec = json.loads(ln)
+            if rec["kind"] == "measurement" and rec["data"]["seq"] not in seen:
+                seen.add(rec["data"]["seq"])
+                print(rec["data"]["seq"], repr(now), flush=True)
+    time.sleep(0.001)
+"""
 
-    def __init__(self, folder: Path):
-        self.path = folder / "log.jsonl"
+
+class LogTail:
+    """When each measurement's line became complete in log.jsonl (wall clock, polled every 1 ms by a separate
+    process, so that the browser driver in this one cannot delay the timestamps)."""
+
+    def __init__(self, procs, folder: Path):
         self.seen: dict[int, float] = {}
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
+        self.p = procs.start([PY, "-c", _TAIL, str(folder / "log.jsonl")])
+        self._t = threading.Thread(target=self._read, daemon=True)
         self._t.start()
 
-    def _run(self):
-        off, buf = 0, b""
-        while not self._stop.is_set():
-            try:
-                with open(self.path, "rb") as f:
-                    f.seek(off)
-                    data = f.read()
-            except FileNotFoundError:
-                data = b""
-            if data:
-                now = time.time()
-                off += len(data)
-                *lines, buf = (buf + data).split(b"\n")
-                for ln in lines:
-                    rec = json.loads(ln)
-                    if rec["kind"] == "measurement":
-                        self.seen.setdefault(rec["data"]["seq"], now)
-            time.sleep(0.002)
+    def _read(self):
+        for line in self.p.stdout:
+            seq, t = line.split()
+            self.seen[int(seq)] = float(t)
 
     def stop(self):
-        self._stop.set()
-        self._t.join(2)
+        time.sleep(0.2)
+        self.p.kill()
+        self._t.join(5)
 
 
 def _records(folder: Path, kind: str) -> list[dict]:
@@ -148,7 +159,7 @@ def test_live_pilot_in_chromium_dom_equals_log_and_summary(browser, procs, tmp_p
     p = procs.start([PY, "-m", "tasai", "run", str(PILOT), "--out", str(out), "-q", "--web", "--port", "0",
                      "--set", "audit.auditor=\"max_disagreement\""])
     url = procs.read_ready(p, marker="WEB ", timeout=60).split()[1]
-    tail = LogTail(out)
+    tail = LogTail(procs, out)
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
@@ -162,7 +173,7 @@ def test_live_pilot_in_chromium_dom_equals_log_and_summary(browser, procs, tmp_p
     # during the run: points appear, and never more than the log holds
     _wait(page, "Number(document.getElementById('n-points').textContent) >= 30", 300, "30 points on the page")
     during = _dom(page)
-    assert during["finished"] == "false" and int(during["n_text"]) <= len(_records(out, "measurement"))
+    assert during["finished"] == "false" and int(during["n_text"]) <= len(_records(out, "measurement")) < 90
     shot_during = tmp_path / "web-pilot-during.png"
     page.screenshot(path=str(shot_during), full_page=True)
     # the end: summary.json reached the page and the leader's final map is drawn
@@ -187,15 +198,25 @@ def test_live_pilot_in_chromium_dom_equals_log_and_summary(browser, procs, tmp_p
     assert "max_disagreement" in dom["decision"]
     assert not errors, errors
     # event-to-screen latency over the points measured while the page was open
-    shown = page.evaluate("window.tasaiView.shownAt")
-    lat = [float(shown[str(s)]) / 1000.0 - t for s, t in tail.seen.items() if t > t_open and str(s) in shown]
+    v = page.evaluate("({shown: window.tasaiView.shownAt, seen: window.tasaiView.seenAt, recv: window.tasaiView.recvAt})")
+    shown = v["shown"]
+    keys = [s for s, t in tail.seen.items() if t > t_open and str(s) in shown and str(s) in v["seen"]]
+    lat = [float(shown[str(s)]) / 1000.0 - tail.seen[s] for s in keys]
+    # where it goes: log line -> read by the server; -> message in the page; -> drawn
+    parts = {name: 1000 * statistics.median(vals) for name, vals in (
+        ("file_to_server_ms", [v["seen"][str(s)] / 1000.0 - tail.seen[s] for s in keys]),
+        ("server_to_page_ms", [(v["recv"][str(s)] - v["seen"][str(s)]) / 1000.0 for s in keys]),
+        ("page_to_screen_ms", [(shown[str(s)] - v["recv"][str(s)]) / 1000.0 for s in keys]))} if keys else {}
+    res = page.evaluate("(() => { const r = performance.getEntriesByType('resource')"
+                        ".find(e => e.name.endsWith('plotly.min.js')); return r ? r.responseEnd - r.startTime : null; })()")
     assert len(lat) >= 60, f"only {len(lat)} points were measured while the page was open"
     assert min(lat) > 0                                  # drawn after the line existed (same clock)
     med = statistics.median(lat)
     p90 = sorted(lat)[int(0.9 * (len(lat) - 1))]
     metrics = {"load_dom_content_loaded_ms": nav["dcl"], "load_event_end_ms": nav["load"],
                "first_render_ms": first_render, "latency_median_ms": 1000 * med, "latency_p90_ms": 1000 * p90,
-               "latency_max_ms": 1000 * max(lat), "latency_n": len(lat), "points": len(meas)}
+               "latency_max_ms": 1000 * max(lat), "latency_n": len(lat), "latency_median_parts": parts,
+               "plotly_js_fetch_ms": res, "points": len(meas)}
     print("WEB-METRICS " + json.dumps(metrics))
     assert med < 1.0, metrics                            # a live view: well under a second, event to screen
     if art:
@@ -238,3 +259,67 @@ def test_token_in_the_browser(browser, procs, tmp_path):
         page.screenshot(path=str(_artifacts() / "web-token-page.png"))
         other.screenshot(path=str(_artifacts() / "web-token-refused.png"))
     ctx.close()
+
+
+_FREEZE = r"""
+import json, os, signal, sys, time
+path, pid, at = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+off, buf = 0, b""
+while True:
+    try:
+        with open(path, "rb") as f:
+            f.seek(off)
+            data = f.read()
+    except FileNotFoundError:
+        data = b""
+    off += len(data)
+    *lines, buf = (buf + data).split(b"\n")
+    for ln in lines:
+        rec = json.loads(ln)
+        if rec["kind"] == "measurement" and rec["data"]["seq"] == at:
+            os.kill(pid, signal.SIGSTOP)
+            print("STOPPED", flush=True)
+            sys.exit(0)
+    time.sleep(0.0005)
+"""
+
+
+def test_watch_folder_follows_a_live_run_and_marks_the_queue(browser, procs, tmp_path):
+    """``tasai watch --web --folder`` on a run in another process; the run is frozen (SIGSTOP, by a tail that
+    watches its log) right after the first point of batch 6, so the page must show the rest of that batch as
+    queued - with the audit probes the max-disagreement auditor put in it - then SIGCONT and the run ends."""
+    out = tmp_path / "run"
+    run = procs.start([PY, "-m", "tasai", "run", str(PILOT), "--out", str(out), "-q",
+                       "--set", "audit.auditor=\"max_disagreement\""])
+    freeze = procs.start([PY, "-c", _FREEZE, str(out / "log.jsonl"), str(run.pid), "30"])
+    deadline = time.monotonic() + 60
+    while not (out / "config.json").is_file():
+        assert time.monotonic() < deadline and run.poll() is None, "the run folder never appeared"
+        time.sleep(0.01)
+    w = procs.start([PY, "-m", "tasai", "watch", "--web", "--folder", str(out), "--port", "0"])
+    url = procs.read_ready(w, marker="WEB ").split()[1]
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    page.goto(url)
+    assert procs.read_ready(freeze, marker="STOPPED", timeout=300)
+    try:
+        _wait(page, "Number(document.getElementById('n-points').textContent) === 31 && "
+                    "document.querySelectorAll('#queue-list li').length === 4", 30, "31 points and 4 queued")
+        queued = [e for e in _records(out, "event") if e["type"] == "batch_queued"][-1]["data"]["planned"]
+        time.sleep(0.3)
+        dom = _dom(page)
+        n_queue_plot = page.evaluate("document.getElementById('map').data.find(t => t.meta === 'queued').x.length")
+        items = page.evaluate("[...document.querySelectorAll('#queue-list li')].map(li => li.textContent)")
+        shot = tmp_path / "web-pilot-queued.png"
+        page.screenshot(path=str(shot), full_page=True)
+    finally:
+        os.kill(run.pid, signal.SIGCONT)
+    assert dom["finished"] == "false" and int(dom["n_text"]) == dom["n_plot"] == 31
+    assert n_queue_plot == 4 and len(queued) == 5
+    menu = [q["menu_id"] for q in queued[1:] if q.get("menu_id")]
+    assert all(any(m in it for it in items) for m in menu)           # the queued audit probes are named
+    assert run.wait(300) == 0
+    _wait(page, "document.getElementById('status').dataset.finished === 'true' && "
+                "document.getElementById('posterior-source').textContent.includes('summary.json')", 120, "the end")
+    assert int(page.inner_text("#n-points")) == len(_records(out, "measurement")) == 90
+    if _artifacts():
+        shutil.copy(shot, _artifacts() / shot.name)

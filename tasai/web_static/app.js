@@ -4,9 +4,12 @@
   const S = { points: [], queue: [], posterior: [], params: {}, decision: {}, status: {}, map: null, final: null,
               window: null, colours: {}, run_id: null };
   // what a test reads: when each point reached the screen (epoch ms), the first full render, message count
-  const view = window.tasaiView = { shownAt: {}, firstRenderMs: null, messages: 0, renders: 0, connected: false };
+  // (and, per point, when the server read it and when its message arrived here, to split the latency)
+  const view = window.tasaiView = { shownAt: {}, seenAt: {}, recvAt: {}, firstRenderMs: null, messages: 0,
+                                    renders: 0, connected: false };
   let pending = [];           // seqs of points applied but not yet drawn
   let dirty = false;
+  const stale = { map: true, post: true, params: true };   // which plots need a redraw
   const $ = (id) => document.getElementById(id);
   const now = () => performance.timeOrigin + performance.now();
   const fmt = (v, d = 4) => (v === null || v === undefined || !isFinite(v)) ? "-" :
@@ -22,15 +25,17 @@
         S.window = m.window; S.colours = m.phase_colours || {}; S.run_id = m.run_id;
         pending = pending.concat(m.points.map((p) => p.seq));
         break;
-      case "point": S.points.push(m.point); S.queue = m.queue; S.status = m.status; pending.push(m.point.seq); break;
-      case "queue": S.queue = m.queue; S.decision = m.decision; S.status = m.status; break;
+      case "point": S.points.push(m.point); S.queue = m.queue; S.status = m.status; pending.push(m.point.seq);
+        view.seenAt[m.point.seq] = 1000 * m.seen; view.recvAt[m.point.seq] = now(); stale.map = true; break;
+      case "queue": S.queue = m.queue; S.decision = m.decision; S.status = m.status; stale.map = true; break;
       case "decision": S.decision = m.decision; break;
       case "posterior": S.posterior = S.posterior.concat(m.posterior); S.params = m.params; S.decision = m.decision;
-        S.status = m.status; break;
-      case "final": S.final = m.final; S.params = m.params; S.status = m.status; break;
+        S.status = m.status; stale.post = stale.params = true; break;
+      case "final": S.final = m.final; S.params = m.params; S.status = m.status; stale.post = stale.params = true; break;
       case "status": S.status = m.status; break;
-      case "map": S.map = m.map; break;
+      case "map": S.map = m.map; stale.map = true; break;
     }
+    if (m.type === "snapshot") stale.map = stale.post = stale.params = true;
     if (!dirty) { dirty = true; requestAnimationFrame(render); }
   }
 
@@ -155,15 +160,17 @@
     tables();
     const w = S.window || {};
     $("map-label").textContent = S.map ? `map: ${S.map.label}` : "map: none (no candidate models known to this view)";
+    const redraw = { ...stale };
+    stale.map = stale.post = stale.params = false;
     await Promise.all([
-      Plotly.react("map", mapTraces(), { margin: { l: 55, r: 10, t: 28, b: 45 }, uirevision: "map",
+      !redraw.map ? null : Plotly.react("map", mapTraces(), { margin: { l: 55, r: 10, t: 28, b: 45 }, uirevision: "map",
         title: { text: "measured points over the predicted map", font: { size: 14 } },
         xaxis: { ...axisH, range: w.H }, yaxis: { ...axisE, range: w.E },
-        legend: { orientation: "h", y: -0.15, bgcolor: "rgba(255,255,255,0.6)" } }, cfgPlot),
-      Plotly.react("posterior-plot", posteriorTraces(), { margin: { l: 45, r: 10, t: 28, b: 38 }, uirevision: "p",
+        legend: { orientation: "h", y: -0.15, bgcolor: "#1d2b3a", font: { color: "#ffffff" } } }, cfgPlot),
+      !redraw.post ? null : Plotly.react("posterior-plot", posteriorTraces(), { margin: { l: 45, r: 10, t: 28, b: 38 }, uirevision: "p",
         title: { text: "posterior per model", font: { size: 14 } },
         xaxis: { title: { text: "measurements" } }, yaxis: { range: [-0.02, 1.02], title: { text: "P" } } }, cfgPlot),
-      Plotly.react("params-plot", paramTraces(), { margin: { l: 55, r: 10, t: 28, b: 30 }, uirevision: "q",
+      !redraw.params ? null : Plotly.react("params-plot", paramTraces(), { margin: { l: 55, r: 10, t: 28, b: 30 }, uirevision: "q",
         title: { text: "leader's parameters (|value| ± stderr)", font: { size: 14 } },
         yaxis: { type: "log" }, showlegend: false }, cfgPlot),
     ]);
