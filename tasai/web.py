@@ -241,8 +241,10 @@ class WebState:
             self._emit({"type": "decision", "decision": self.decision})
         elif t == "llm_call":
             calls = list(self.decision.get("llm_calls", []))
-            calls.append({k: d.get(k) for k in ("provider", "model", "valid", "latency_s", "problem", "member",
-                                                "choice") if k in d})
+            if calls and calls[-1].get("batch") != d.get("batch"):      # a new audited batch's calls
+                calls = []
+            calls.append({k: d.get(k) for k in ("batch", "role", "member", "provider", "model", "valid",
+                                                "latency_s", "problem") if k in d})
             self.decision = {**self.decision, "llm_calls": calls[-12:]}
             self._emit({"type": "decision", "decision": self.decision})
         elif t in ("batch_planned", "run_finished"):

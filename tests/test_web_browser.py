@@ -323,3 +323,72 @@ def test_watch_folder_follows_a_live_run_and_marks_the_queue(browser, procs, tmp
     assert int(page.inner_text("#n-points")) == len(_records(out, "measurement")) == 90
     if _artifacts():
         shutil.copy(shot, _artifacts() / shot.name)
+
+
+def test_bus_view_of_a_distributed_run_with_an_llm_committee(browser, procs, tmp_path, monkeypatch, tcp_endpoint):
+    """Three processes on loopback (instrument host, auditor host running an LLM committee against loopback
+    Anthropic/OpenAI/Gemini servers, planner) and ``tasai watch --web --connect``: the page shows the points
+    as the instrument host publishes them, and the committee's decision - decider, injected ids, rationale -
+    and its calls; at the end the posterior equals the planner's summary.json (it travels in run_finished)."""
+    from llm_servers import LLMServer, Reply
+
+    def first_row(api, body):
+        ids = re.findall(r"(D\d{2}) \| ", json.dumps(body))
+        return Reply(json.dumps({"mode": "physics", "inject_ids": ids[:1],
+                                 "reason": f"row {ids[0] if ids else '-'} splits the leader from the runner-up"}))
+    keys = {"ANTHROPIC_API_KEY": "sk-ant-test", "OPENAI_API_KEY": "sk-oai-test", "GEMINI_API_KEY": "g-test"}
+    for k in (*keys, "GOOGLE_API_KEY"):
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("TASAI_KEYS_FILE", str(tmp_path / "absent.json"))
+    servers = [LLMServer(first_row) for _ in range(3)]
+    try:
+        members = ", ".join(
+            f'{{provider="{n}", model="{n}-test", options={{base_url="{s.url}{"/v1" if n == "openai" else ""}", '
+            f'max_retries=0}}}}' for n, s in zip(("anthropic", "openai", "gemini"), servers))
+        sets = [a for o in ["run.budget=40", "discovery.grid_points=10", "discovery.max_points=15",
+                            "discovery.min_active=3", 'audit.auditor="llm_committee"',
+                            f"audit.committee.members=[{members}]", "audit.committee.timeout=10"]
+                for a in ("--set", o)]
+        inst = procs.start([PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", tcp_endpoint, *sets])
+        procs.read_ready(inst)
+        aud = procs.start([PY, "-m", "tasai", "auditor", "serve", str(PILOT), "--connect", tcp_endpoint, *sets],
+                          env=keys)
+        procs.read_ready(aud)
+        w = procs.start([PY, "-m", "tasai", "watch", "--web", "--port", "0", "--connect", tcp_endpoint,
+                         "--run-id", "pilot-s0", "--config", str(PILOT), *sets])
+        url = procs.read_ready(w, marker="WEB ").split()[1]
+        page = browser.new_page(viewport={"width": 1400, "height": 1000})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(url)
+        _wait(page, "window.tasaiView && window.tasaiView.renders > 0", 30, "the first render")
+        out = tmp_path / "dist"
+        plan = procs.start([PY, "-m", "tasai", "run", str(PILOT), "--out", str(out), "-q", "--connect",
+                            tcp_endpoint, *sets])
+        _wait(page, "/LLM call/.test(document.getElementById('decision-list').textContent) && "
+                    "/reason/.test(document.getElementById('decision-list').textContent)", 240, "a committee decision")
+        mid = tmp_path / "web-bus-llm-during.png"
+        page.screenshot(path=str(mid), full_page=True)
+        assert plan.wait(300) == 0
+        _wait(page, "document.getElementById('status').dataset.finished === 'true'", 60, "the run's end")
+        time.sleep(0.5)
+        dom = _dom(page)
+        end = tmp_path / "web-bus-llm-end.png"
+        page.screenshot(path=str(end), full_page=True)
+        meas = _records(out, "measurement")
+        summary = json.loads((out / "summary.json").read_text())
+        assert int(dom["n_text"]) == dom["n_plot"] == len(meas) == 40
+        assert {k: float(v) for k, v in dom["posterior"].items()} == \
+            {n: m["posterior"] for n, m in summary["models"].items()}
+        last = _records(out, "audit")[-1]["decision"]
+        assert last["provider"] in {"anthropic", "openai", "gemini"} and not last["fallback"]
+        assert last["reason"] in dom["decision"] and f"{last['provider']}/{last['model']}" in dom["decision"]
+        src = page.inner_text("#source")             # liveliness: the hosts stay, the planner has gone
+        assert "instrument:up" in src and "auditor:up" in src and "planner:DOWN" in src
+        assert not errors, errors
+        if _artifacts():
+            shutil.copy(mid, _artifacts() / mid.name)
+            shutil.copy(end, _artifacts() / end.name)
+    finally:
+        for s in servers:
+            s.close()

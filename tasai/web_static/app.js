@@ -81,11 +81,18 @@
   }
 
   function paramTraces() {
+    // |value| with its error bar on a log axis; a value within one stderr of zero is drawn as an upper
+    // bound (a down triangle at the stderr), so it cannot stretch the axis to 1e-11
     const ps = Object.entries((S.params && S.params.params) || {}).filter(([, v]) => v && v.free !== false);
-    return [{ type: "scatter", mode: "markers", x: ps.map(([k]) => k), y: ps.map(([, v]) => Math.abs(v.value)),
-              error_y: { type: "data", array: ps.map(([, v]) => v.stderr ?? 0), visible: true, thickness: 1.5, width: 6 },
-              marker: { size: 9, color: "#d62728" }, name: "leader", hovertext: ps.map(([k, v]) => `${k} = ${fmt(v.value)} ± ${fmt(v.stderr, 2)}`),
-              hoverinfo: "text" }];
+    const zero = ps.map(([, v]) => v.stderr != null && Math.abs(v.value) < v.stderr);
+    return [{ type: "scatter", mode: "markers", x: ps.map(([k]) => k),
+              y: ps.map(([, v], i) => zero[i] ? v.stderr : Math.abs(v.value)),
+              error_y: { type: "data", array: ps.map(([, v], i) => zero[i] ? 0 : (v.stderr ?? 0)), visible: true,
+                         thickness: 1.5, width: 6 },
+              marker: { size: 9, color: "#d62728", symbol: zero.map((z) => z ? "triangle-down" : "circle") },
+              name: "leader", hoverinfo: "text",
+              hovertext: ps.map(([k, v], i) => `${k} = ${fmt(v.value)} ± ${fmt(v.stderr, 2)}` +
+                                               (zero[i] ? " (consistent with 0)" : "")) }];
   }
 
   function tables() {
@@ -137,7 +144,8 @@
       if (a.fallback) rows.push(["fallback", a.fallback_reason || "yes"]);
       if (a.reason) rows.push(["reason", a.reason]);
     }
-    for (const c of d.llm_calls || []) rows.push(["LLM call", `${c.provider}/${c.model} ${c.valid ? "valid" : "INVALID"}` +
+    for (const c of d.llm_calls || []) rows.push(["LLM call", (c.role ? c.role + " " : "") +
+      `${c.provider}/${c.model} ${c.valid ? "valid" : "INVALID"}` +
       (c.latency_s != null ? ` ${fmt(c.latency_s, 3)} s` : "") + (c.problem ? ` - ${c.problem}` : "")]);
     $("decision-list").replaceChildren(...rows.flatMap(([k, v]) => {
       const dt = document.createElement("dt"), dd = document.createElement("dd");
@@ -171,7 +179,7 @@
         title: { text: "posterior per model", font: { size: 14 } },
         xaxis: { title: { text: "measurements" } }, yaxis: { range: [-0.02, 1.02], title: { text: "P" } } }, cfgPlot),
       !redraw.params ? null : Plotly.react("params-plot", paramTraces(), { margin: { l: 55, r: 10, t: 28, b: 30 }, uirevision: "q",
-        title: { text: "leader's parameters (|value| ± stderr)", font: { size: 14 } },
+        title: { text: "leader's parameters (|value| ± stderr; ▼ within 1σ of 0)", font: { size: 14 } },
         yaxis: { type: "log" }, showlegend: false }, cfgPlot),
     ]);
     const t = now();
