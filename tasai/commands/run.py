@@ -21,6 +21,8 @@ def register(sub) -> None:
                    help="start from points measured elsewhere (NXtas file or CSV/TSV table; phase seed, "
                         "provenance imported, never re-measured; they count toward run.budget)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    from .watch import add_web_args
+    add_web_args(p, "serve a live page of this run in the browser (it stays up after the run until Ctrl-C)")
     p.set_defaults(func=run)
 
 
@@ -64,10 +66,31 @@ def run(args) -> int:
         from ..datafile import load_points
         seed = load_points(args.seed_data, count_time=cfg.run.count_time)
     out = Path(args.out) if args.out else Path("tasai-runs") / f"{cfg.run.name}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    srv = None
+    from .watch import check_web_args
+    check_web_args(args)
+    if args.web:
+        from ..web import announce, folder_server
+        srv = folder_server(out, host=args.host, port=args.port, require_token=args.require_token, cfg=cfg)
+        srv.start()
+        announce(srv)
     progress = progress_printer(args.quiet or getattr(args, "quiet", False))
     try:
         res = run_experiment(cfg, out=out, raw=raw, config_text=text, progress=progress, seed_data=seed)
+    except BaseException:
+        if srv is not None:
+            srv.stop()
+        raise
     finally:
         progress.close()
-    print_summary(res.summary, res.folder)
+    if srv is None:
+        print_summary(res.summary, res.folder)
+        return 0
+    from ..web import serve_forever
+    try:            # the run is complete and logged: Ctrl-C from here on just closes the page
+        print_summary(res.summary, res.folder)
+        print(f"web: the run has finished; the page stays at {srv.url} until Ctrl-C", flush=True)
+        serve_forever(srv)
+    except KeyboardInterrupt:
+        srv.stop()
     return 0
