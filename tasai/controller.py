@@ -114,6 +114,10 @@ class Controller:
         self._live = False
         self._replaying = bool(self.replay)  # events of the replayed part are already in the log
         self._menu_pref: str | None = None
+        # an outside executor of whole batches (tasai.bluesky.TasaiOptimizer: bluesky-adaptive acquires the points):
+        # called with the planned proposals and the mode, returns them in the order they were acquired (points
+        # it did not acquire last; the instrument refuses those).  None: the controller measures in plan order.
+        self.batch_executor: Callable[[list[Proposal], str], list[Proposal]] | None = None
 
         # ---- instrument (in zenoh mode the planner never builds the driver - nor sees a simulated truth)
         self._publisher = None
@@ -319,6 +323,8 @@ class Controller:
         done = []
         # never past the budget: each proposal adds at most one measurement
         props = props[: max(0, self.cfg.run.budget - len(self.measurements))]
+        if self.batch_executor is not None and props:
+            props = list(self.batch_executor(props, mode))
         phases = ["audit" if p.menu_id else p.phase for p in props]
         # the queue a watcher shows: the batch as planned, before the first of its points is requested
         self._event("batch_queued", {"batch": self.batch, "mode": mode, "planned": [

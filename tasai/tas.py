@@ -255,6 +255,27 @@ class TASModel(InstrumentModel):
             return {m: np.full(len(E), np.nan) for m in MOTORS}
         return self._angles_from(self.kinematics(hkl, E))
 
+    def hkle_from_angles(self, angles) -> tuple[np.ndarray, np.ndarray]:
+        """The inverse of :meth:`angles`: (hkl (N, 3), E (N,)) at which the spectrometer stands for the given
+        angles (a mapping ``a1..a6`` -> degrees, scalars or (N,) arrays; the read-back of real motors).
+
+        k_i and k_f come from the monochromator and analyser *arms* (A2, A6: ``k = τ / (2 |sin(A/2)|)``), |Q| from
+        the sample arm A4 and the direction of Q in the sample frame from A3 (the convention of the module doc);
+        A1 and A5 (the crystal rotations) set the reflected intensity, not the wave vector.  The result lies in
+        the scattering plane."""
+        a = {m: np.atleast_1d(np.asarray(angles[m], float)) for m in ("a2", "a3", "a4", "a6")}
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ki = self.tau_m / (2 * np.abs(np.sin(np.radians(a["a2"]) / 2)))
+            kf = self.tau_a / (2 * np.abs(np.sin(np.radians(a["a6"]) / 2)))
+            tt = np.radians(a["a4"])
+            q = np.sqrt(np.maximum(ki ** 2 + kf ** 2 - 2 * ki * kf * np.cos(tt), 0.0))
+            phi = np.arctan2(-kf * np.sin(tt), ki - kf * np.cos(tt))
+            psi = phi - np.radians(a["a3"])
+        qf = np.stack([q * np.cos(psi), q * np.sin(psi), np.zeros_like(q)], axis=1)
+        hkl = np.linalg.solve(self.T, qf.T).T
+        E = HBAR2_2M * (ki ** 2 - kf ** 2)
+        return hkl, E
+
     def reachable(self, hkl, E) -> Reach:
         hkl, E = self._prep(hkl, E)
         n = len(E)
