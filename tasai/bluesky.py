@@ -106,9 +106,14 @@ def make_devices(motor_pvs: Mapping[str, str], counter_prefix: str, *, connect_t
 def wait_connected(devices, timeout: float) -> None:
     """Wait until every device is connected; raise TimeoutError naming the PVs that are not."""
     end = time.monotonic() + timeout
+    lost = []
     for d in devices:
-        left = max(0.1, end - time.monotonic())
-        d.wait_for_connection(timeout=left)
+        try:
+            d.wait_for_connection(timeout=max(0.1, end - time.monotonic()))
+        except TimeoutError:
+            lost.append(f"{d.name} ({d.prefix})")
+    if lost:
+        raise TimeoutError(f"not connected within {timeout:g} s: {', '.join(lost)}")
 
 
 # ---------------------------------------------------------------------------------------------- plans
@@ -320,7 +325,8 @@ class TasaiOptimizer:
     except that each planned batch is handed to bluesky instead of an instrument driver:
 
     * ``suggest(n)`` returns up to ``n`` points of the current batch, each ``{"_id", "a1".."a6" (degrees, tasai's
-      kinematics), count_time_key: seconds, "h", "k", "l", "E"}``.  Points outside the motor limits (``limits``:
+      kinematics), count_time_key: seconds}`` - actuator names only (bluesky-adaptive routes over every float
+      key and reads each from the actuators).  Points outside the motor limits (``limits``:
       motor -> (low, high), e.g. read from the EPICS motors with :func:`motor_limits`) are not suggested; the
       controller logs them as refusals naming the limit.  With ``plan_within_limits`` (default) the planner's
       instrument model already knows these limits (intersected with ``[instrument] limits``), so it plans inside
@@ -431,8 +437,10 @@ class TasaiOptimizer:
         return self._batch is not None and all(b["outcome"] is not None for b in self._batch)
 
     def _wait_settled(self) -> None:
+        """Wait until the controller has a batch with points to acquire, or has finished (a complete batch that
+        is still published means its thread has not yet taken it)."""
         with self._cv:
-            while self._state == "planning":
+            while self._state == "planning" or (self._state == "ready" and self._complete()):
                 self._cv.wait()
         if self._state == "failed":
             raise RuntimeError(f"tasai controller failed: {type(self.error).__name__}: {self.error}") from self.error
@@ -451,11 +459,9 @@ class TasaiOptimizer:
                 if b["suggested"] or b["outcome"] is not None:
                     continue
                 b["suggested"] = True
-                p = b["prop"]
                 s = {"_id": b["_id"], **b["angles"]}
                 if self.count_time_key:
                     s[self.count_time_key] = b["count_time"]
-                s.update(h=float(p.hkl[0]), k=float(p.hkl[1]), l=float(p.hkl[2]), E=float(p.E))
                 out.append(s)
             return out
 

@@ -187,6 +187,11 @@ def test_driver_moves_counts_reads_back_and_refuses_limits(ioc):
             d.measure(_req(1, 1.7, 1.0))
         assert "LimitError" in exc.value.reason and "A4" in exc.value.reason and "[-70.0, 0.0]" in exc.value.reason
         assert {k: d.motors[k].position for k in want} == before
+        # kinematically unreachable (the scattering triangle does not close): refused the same way
+        with pytest.raises(RequestRefused) as exc:
+            d.measure(_req(2, 0.02, 25.0))
+        assert "triangle" in exc.value.reason
+        assert {k: d.motors[k].position for k in want} == before
         assert len(docs) == 4
         # idempotent by request id: no new count, no new run
         assert d.measure(_req(0, 1.0, 10.0)) == m and len(docs) == 4
@@ -338,12 +343,14 @@ def _optimize(cfg, peer, out: Path, iterations, n_points: int):
 
 def test_optimize_plan_drives_the_controller_in_acquisition_order(ioc, tmp_path):
     """bluesky-adaptive's ``optimize`` with ``TasaiOptimizer`` on the IOC, six iterations of five points: the
-    controller's grid -> discovery -> handoff -> physics, the run log in the order bluesky acquired the points
-    (its router reorders them), and the posterior moving as in the native simulated run of the same experiment."""
+    controller's grid -> discovery -> handoff -> physics with the max-disagreement auditor's injections, the run
+    log in the order bluesky acquired the points (its router reorders them), and the posterior moving as in the
+    native simulated run of the same experiment."""
     from tasai.controller import run_experiment
 
     peer = ioc()
-    small = ["run.budget=30", "discovery.grid_points=10", "discovery.max_points=15", "window.n_h=31", "window.n_e=30"]
+    small = ["run.budget=30", "discovery.grid_points=10", "discovery.max_points=15", "window.n_h=31", "window.n_e=30",
+             'audit.auditor="max_disagreement"', "audit.max_inject=2"]
     cfg = _cfg(peer.prefix, *small)
     out = tmp_path / "opt"
     opt, docs = _optimize(cfg, peer, out, iterations=6, n_points=5)
@@ -361,7 +368,7 @@ def test_optimize_plan_drives_the_controller_in_acquisition_order(ioc, tmp_path)
     assert [e["data"]["counter_counts"] for e in events] == [m["counts"] for m in meas]
     for sid, m in zip(order, meas):      # the k-th logged measurement is the k-th point bluesky acquired
         assert all(abs(m["angles"][a] - asked[sid][a]) < 1e-3 for a in m["angles"])
-        assert abs(m["E"] - asked[sid]["E"]) < 1e-4
+        assert asked[sid]["counter_preset_time"] == m["count_time"]
     reordered = 0
     for r in acq:
         ids = r["start"]["blop_acquisition_order"]
@@ -369,6 +376,9 @@ def test_optimize_plan_drives_the_controller_in_acquisition_order(ioc, tmp_path)
     print(f"\noptimize: {reordered} of 6 batches acquired in an order other than planned")
     phases = [m["provenance"]["phase"] for m in meas]
     assert phases[:10] == ["grid"] * 10 and "physics" in phases
+    injected = [m for m in meas if m["provenance"]["phase"] == "audit"]
+    assert injected and all(m["provenance"]["menu_id"] for m in injected)      # the auditor's vetted probes
+    assert len(_kind(out, "audit")) >= 1
     hist = [e["data"] for e in (r["data"] for r in read_records(out) if r["kind"] == "event")
             if e["type"] == "batch_planned"]
     post = [h["posterior"].get("M4", 0.0) for h in hist if h["posterior"]]

@@ -88,8 +88,9 @@ class BlueskyTAS(InstrumentDriver):
         try:
             self.motors, self.counter = tb.make_devices(self.pvs, self.counter_pv, connect_timeout=opts.connect_timeout)
         except TimeoutError as exc:
-            raise ConfigError("instrument.options", f"cannot connect to the EPICS motors/counter {self.pvs['a1']}.. "
-                                                    f"{self.counter_pv} within {opts.connect_timeout:g} s: {exc}") from None
+            raise ConfigError("instrument.options", f"cannot reach the EPICS IOC: {exc} (is it running? check "
+                                                    "prefix/motors/counter and EPICS_CA_ADDR_LIST, "
+                                                    "EPICS_CA_SERVER_PORT)") from None
         self.epics_limits = tb.motor_limits(self.motors)
         cfg_model = config
         if opts.limits_from_epics:
