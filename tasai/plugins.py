@@ -35,6 +35,7 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "pyspinw": "tasai_plugins.backends.pyspinw_backend",
     "sunny": "tasai_plugins.backends.sunny_backend",
     "simulated_tas": "tasai_plugins.instruments.simulated_tas",
+    "bluesky": "tasai_plugins.instruments.bluesky",
     "discovery_basic": "tasai_plugins.policies.basic",
     "loggp": "tasai_plugins.policies.loggp",
     "info_rate": "tasai_plugins.policies.info_rate",

@@ -281,6 +281,8 @@ def test_ioc_kill9_mid_run_and_restart_every_measurement_once(ioc, tmp_path):
     assert ids == [r["id"] for r in requests]                          # every request answered, none twice
     assert [m["seq"] for m in meas] == list(range(20))
     assert not _kind(out, "refusal")
+    print(f"\nkill -9 of the IOC after {n_at_kill} measurements, restarted 2 s later: {len(meas)} measurements, "
+          f"{len(set(ids))} distinct request ids, {len(requests)} requests, 0 refusals")
 
 
 # ---------------------------------------------------------------------------------------------- the pilot
