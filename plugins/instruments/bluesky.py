@@ -162,6 +162,7 @@ class BlueskyTAS(InstrumentDriver):
         md = {"tasai_request": req.id, "seq": req.seq, "run_id": req.run_id,
               "request": {"h": req.h, "k": req.k, "l": req.l, "E": req.E}}
         deadline = None
+        failed_connected = 0
         while True:
             before = set(self.collector.runs)
             timing: dict[str, float] = {}
@@ -184,6 +185,13 @@ class BlueskyTAS(InstrumentDriver):
                 if "counter: the read-back point cannot be counted" in msg:
                     raise RequestRefused(msg, req.id) from None
                 self.retries += 1
+                if all(d.connected for d in [*self.motors.values(), self.counter]):
+                    # not an outage: a plan that fails on a live IOC is retried a few times, then reported
+                    failed_connected += 1
+                    if failed_connected >= 3:
+                        raise TasaiError(f"bluesky: the measurement plan of request {req.id} failed 3 times with "
+                                         f"the IOC connected: {type(exc).__name__}: {exc}") from None
+                    continue
                 if deadline is None:
                     self.outages += 1
                     deadline = time.monotonic() + self.opts.reconnect_timeout
