@@ -239,7 +239,8 @@ class TasaiEvaluation:
     """bluesky-adaptive evaluation function for the TAS devices: reads the acquisition run's documents (collected
     by ``collector``), takes the acquisition order the acquisition plan recorded (``blop_acquisition_order`` in the
     start document; the default acquisition may reorder points) and returns one outcome per suggestion *in that
-    order*: the read-back angles ``a1``..``a6``, ``counts``, ``monitor`` and ``count_time``."""
+    order*: the read-back angles ``a1``..``a6``, ``counts``, ``monitor``, ``count_time`` and ``move_time`` (from the
+    previous reading to the last read-back update of a motor, from the documents' timestamps)."""
 
     __name__ = "tasai_evaluation"
 
@@ -256,7 +257,13 @@ class TasaiEvaluation:
         events = self.collector.primary_events(uid)
         if len(events) != len(order):
             raise ValueError(f"tasai_evaluation: run {uid} has {len(events)} events for {len(order)} suggestions")
-        return [{"_id": sid, **event_reading(ev)} for sid, ev in zip(order, events)]
+        out, prev = [], float(run["start"]["time"])
+        for sid, ev in zip(order, events):
+            # the move: from the previous point's reading to the last read-back update of any motor
+            arrived = max(float(ev["timestamps"][m]) for m in MOTORS)
+            out.append({"_id": sid, **event_reading(ev), "move_time": max(0.0, arrived - prev)})
+            prev = float(ev["time"])
+        return out
 
 
 class _BridgeInstrument:

@@ -371,6 +371,7 @@ def test_optimize_plan_drives_the_controller_in_acquisition_order(ioc, tmp_path)
     for sid, m in zip(order, meas):      # the k-th logged measurement is the k-th point bluesky acquired
         assert all(abs(m["angles"][a] - asked[sid][a]) < 1e-3 for a in m["angles"])
         assert asked[sid]["counter_preset_time"] == m["count_time"]
+    assert all(m["move_time"] >= 0 for m in meas) and sum(m["move_time"] for m in meas) > 0
     reordered = 0
     for r in acq:
         ids = r["start"]["blop_acquisition_order"]
