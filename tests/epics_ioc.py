@@ -1,7 +1,7 @@
 """A Channel Access test peer for the ``bluesky`` instrument driver: a caproto IOC of a triple-axis spectrometer.
 
 Run: ``python tests/epics_ioc.py --config EXPERIMENT.toml --prefix tasai: [--velocity 40] [--time-scale 0.01]
-[--limit a4=-60,0] [--start-angles]``, with the loopback environment of :func:`loopback_env` (the CA ports
+[--limit a4=-60,0] [--start-angles] [--seed N]``, with the loopback environment of :func:`loopback_env` (the CA ports
 come from ``EPICS_CAS_SERVER_PORT``).  This is the *instrument side*: it reads the experiment's hidden truth.
 
 PVs (``P`` = the prefix)
@@ -40,7 +40,7 @@ def loopback_env(port: int, repeater_port: int) -> dict[str, str]:
 
 
 def build_ioc(cfg_path: str, prefix: str, velocity: float, time_scale: float, limits: dict, start_angles: bool,
-              tick_rate_hz: float = 20.0):
+              tick_rate_hz: float = 20.0, seed: int | None = None):
     from caproto import ChannelType
     from caproto.ioc_examples.fake_motor_record import motor_record_simulator
     from caproto.server import PVGroup, SubGroup, pvproperty
@@ -54,7 +54,7 @@ def build_ioc(cfg_path: str, prefix: str, velocity: float, time_scale: float, li
         cfg = validate_config(tomllib.load(f))
     # the instrument side simulates the physics with the simulated TAS (its own options, not the driver's)
     inst = cfg.instrument.model_copy(update={"driver": "simulated_tas", "options": {}})
-    sim = make(inst, observation=cfg.observation, seed=cfg.run.seed)
+    sim = make(inst, observation=cfg.observation, seed=cfg.run.seed if seed is None else seed)
     model = sim.model
     lim = {m: tuple(limits.get(m, model.limits[m])) for m in MOTORS}
     start = {m: 0.0 for m in MOTORS}
@@ -163,6 +163,7 @@ def main(argv=None) -> int:
     ap.add_argument("--time-scale", type=float, default=0.01, help="real seconds per counted second")
     ap.add_argument("--limit", type=_limit, action="append", default=[], help="MOTOR=LOW,HIGH (degrees)")
     ap.add_argument("--start-angles", action="store_true", help="motors start at the config's start point")
+    ap.add_argument("--seed", type=int, default=None, help="counting-noise seed (default: the config's run.seed)")
     a = ap.parse_args(argv)
     if os.environ.get("EPICS_CAS_INTF_ADDR_LIST") != "127.0.0.1":
         print("epics_ioc: refusing to start without EPICS_CAS_INTF_ADDR_LIST=127.0.0.1 (loopback only)",
@@ -170,7 +171,7 @@ def main(argv=None) -> int:
         return 2
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     from caproto.server import run
-    ioc = build_ioc(a.config, a.prefix, a.velocity, a.time_scale, dict(a.limit), a.start_angles)
+    ioc = build_ioc(a.config, a.prefix, a.velocity, a.time_scale, dict(a.limit), a.start_angles, seed=a.seed)
     print(f"epics_ioc: serving {len(ioc.pvdb)} PVs under {a.prefix} on port "
           f"{os.environ.get('EPICS_CAS_SERVER_PORT')}", flush=True)
     run(ioc.pvdb, interfaces=["127.0.0.1"])
