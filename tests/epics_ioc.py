@@ -11,7 +11,8 @@ PVs (``P`` = the prefix)
   ``[instrument] limits``, or ``--limit``) are written as the control limits of ``.VAL`` (what ophyd reads and
   enforces with ``LimitError``; caproto also rejects a put outside them) and as ``.LLM``/``.HLM``.
 * ``Pcnt:`` the counter: ``PRESET`` (s), ``PRESET_MON``, ``MODE`` (time / monitor), ``SEQ`` (the request's
-  sequence number: it seeds the counting noise, so a repeated request counts the same), ``START`` (put 1: counts;
+  sequence number: it seeds the counting noise, so a repeated request counts the same; reset to -1 by each count,
+  and a count without one draws a fresh stream), ``START`` (put 1: counts;
   the put completes when counting is done), read-only ``COUNTS``, ``MONITOR``, ``ELAPSED`` (counted seconds),
   ``BUSY``, ``STATUS``.  Counts come from tasai's simulated physics (:mod:`tasai_plugins.instruments.simulated_tas`:
   the truth, the Cooper-Nathans width, the noise model) at the (h, k, l, E) computed from the motors' *read-back*
@@ -90,7 +91,7 @@ def build_ioc(cfg_path: str, prefix: str, velocity: float, time_scale: float, li
         preset = pvproperty(name="PRESET", value=1.0, precision=3)
         preset_mon = pvproperty(name="PRESET_MON", value=1000.0, precision=1)
         mode = pvproperty(name="MODE", value="time", dtype=ChannelType.ENUM, enum_strings=["time", "monitor"])
-        seq = pvproperty(name="SEQ", value=0)
+        seq = pvproperty(name="SEQ", value=-1)
         start = pvproperty(name="START", value=0)
         counts = pvproperty(name="COUNTS", value=0.0, read_only=True)
         monitor = pvproperty(name="MONITOR", value=0.0, read_only=True)
@@ -111,7 +112,13 @@ def build_ioc(cfg_path: str, prefix: str, velocity: float, time_scale: float, li
             ang = readback()
             hkl, E = model.hkle_from_angles(ang)
             Counter.n += 1
-            req = MeasurementRequest(id=f"ioc-{Counter.n}", seq=int(self.seq.value), run_id="ioc",
+            # the noise stream: the request's sequence number when the client wrote one for this count (a repeated
+            # request counts the same), else a fresh one per count (e.g. a plain list scan)
+            seq = int(self.seq.value)
+            await self.seq.write(-1)
+            if seq < 0:
+                seq = 1_000_000 + Counter.n
+            req = MeasurementRequest(id=f"ioc-{Counter.n}", seq=seq, run_id="ioc",
                                      h=float(hkl[0, 0]), k=float(hkl[0, 1]), l=float(hkl[0, 2]), E=float(E[0]),
                                      count_time=t, provenance=Provenance(phase="physics", policy="ioc-counter"))
             try:
