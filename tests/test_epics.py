@@ -204,6 +204,7 @@ def test_driver_moves_counts_reads_back_and_refuses_limits(ioc):
         d.RE(bps.mv(d.counter.mode, "time", d.counter.preset_time, 60.0, d.counter.seq, 7))
         d.counter.trigger().wait(30)
         got = d.counter.counts.get()
+        assert d.counter.seq.get() == -1        # consumed: a count without one draws a fresh noise stream
         inst = cfg.instrument.model_copy(update={"driver": "simulated_tas", "options": {}})
         sim = make_sim(inst, observation=cfg.observation, seed=cfg.run.seed)
         hkl, E = sim.model.hkle_from_angles({k: d.motors[k].position for k in other})
