@@ -24,6 +24,7 @@ The names are grouped by what they are for:
 """
 from __future__ import annotations
 
+from . import bluesky as bluesky_tools  # ophyd/bluesky are imported only when its functions are called
 from . import noise
 from .audit import RULES, RouterOptions, RouterThresholds, decide_rule, deterministic_choice, validate_decision
 from .backend import ForwardModel, Modes, as_hkl
