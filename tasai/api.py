@@ -83,7 +83,7 @@ __all__ = [
     "LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference", "reference_sigma_e",
     "noise", "noise_from_context", "predict_sigma", "NUISANCE", "ObservationModel", "TASModel", "held_karp",
     "improve_tour", "move_time_matrix", "path_cost", "Registry", "default_registry", "get_plugin_manager",
-    "RunStreams",
+    "RunStreams", "bluesky_tools",
     # building blocks: the magnet description format and presets of the LSWT backends
     "MagnetDescription", "parse_magnet_description", "MagnetPreset", "magnet_preset", "MAGNET_PRESETS",
     # building blocks: choosing among the window's candidates (discovery policies)
