@@ -21,7 +21,10 @@ points are spent.  At the handoff the background of every candidate model that l
 ``frozen_after_discovery`` is frozen at b (paper section 3.3).
 
 **Stopping**: the budget, or - when ``stop.max_rel_stderr`` is set - decisive evidence (leader /
-runner-up >= ``stop.decisive_ratio``) with every free parameter of the leader at least that precise.
+runner-up >= ``stop.decisive_ratio``) with every free parameter of the leader at least that precise; or a
+physics batch with nothing to measure - no audit injection, and zero information at every candidate for the
+refinement policy (fixed hypotheses without a contrast term): the planner abstains (a ``no_information``
+warning, then ``stopped`` with that reason) instead of letting a sequencer's tie-break pick points.
 
 **Resume** is replay (see :mod:`tasai.runlog`): the run restarts from its config and seed; requests
 already answered in the log take the logged measurement, logged audit decisions are reused, and the
@@ -467,7 +470,9 @@ class Controller:
                         self._event("stopped", {"reason": "decisive and precise"})
                         break
                     self._set_phase("physics")
-                    self._physics_batch(n)
+                    if not self._physics_batch(n):
+                        self._event("stopped", {"reason": "no_information"})
+                        break
             elif not self.discovery_enabled:
                 raise UsageError("models: no candidate models and discovery disabled: nothing to do")
             else:
@@ -540,7 +545,10 @@ class Controller:
         self._run_batch(props, "mapping", [])
 
     # ------------------------------------------------------------------ physics + audit
-    def _physics_batch(self, n: int) -> None:
+    def _physics_batch(self, n: int) -> bool:
+        """Plan and measure one physics batch (audit injections + refinement fill); False when there was
+        nothing to measure (no injection, and the refinement policy sees no information anywhere: the planner
+        abstains and the run stops, event ``stopped`` with reason ``no_information``)."""
         mode, injected_props, injected_ids = "physics", [], []
         if self.auditor is not None and self.state is not None:
             decision, menu = self._audit()
@@ -565,16 +573,17 @@ class Controller:
             else:
                 ctx = self._ctx(props)
                 pool = self.refinement.score(ctx, self.candidates)
-                if not self._warned_no_info and not np.any(np.asarray(pool.info, float) > 0):
-                    # nothing to refine and nothing to discriminate: say so rather than let the tie-break
-                    # of the sequencer pass for a choice
+                no_info = not np.any(np.asarray(pool.info, float) > 0)
+                if no_info and not self._warned_no_info:
+                    # nothing to refine and nothing to discriminate: abstain rather than let the sequencer's
+                    # tie-break (the first candidate: a grid corner) pass for a choice
                     self._warned_no_info = True
                     msg = (f"the refinement policy {self.cfg.refinement.policy!r} sees zero information at every "
-                           f"candidate (no free parameter to refine and no contrast term); the "
-                           f"{self.cfg.sequencer.name!r} sequencer's tie-break picks the points")
+                           f"candidate (no free parameter to refine and no contrast term): the planner abstains "
+                           f"from refinement points (a tie-break would pick them by accident)")
                     self._event("warning", {"event": "no_information", "batch": self.batch, "detail": msg})
                     self.progress(f"warning: {msg}")
-                idx = self.sequencer.plan(ctx, pool, rest)
+                idx = [] if no_info else self.sequencer.plan(ctx, pool, rest)
                 c = pool.candidates
                 for i in idx:
                     props.append(Proposal(H=float(c.H[i]), E=float(c.E[i]), hkl=tuple(c.hkl[i]),
@@ -583,7 +592,10 @@ class Controller:
                                           count_time=float(pool.count_time[i]) if pool.count_time is not None else None,
                                           is_falsification_probe=bool(pool.extra.get("falsification", np.zeros(len(c), bool))[i])
                                           if isinstance(pool.extra.get("falsification"), np.ndarray) else False))
+        if not props:      # nothing injected and no information anywhere: measuring would be a tie-break
+            return False
         self._run_batch(props, mode, injected_ids)
+        return True
 
     def _audit(self):
         from .menu import build_menu

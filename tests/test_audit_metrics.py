@@ -208,6 +208,36 @@ def test_bilayer_one_probe_bound():
     assert b["needed_nats"] == pytest.approx(math.log(100) + math.log(0.992 / 0.008))
     assert b["probe_nats"] + b["seed_nats"] < b["needed_nats"]
     assert 0 < b["refit_probe_nats"] < 0.7 * b["probe_nats"] and b["refit_p_one_probe_enough"] < 0.1
+    # the sampled P (noise draws, both models refitted exactly) is far below the normal approximation's
+    # (~0.03): the refit absorbs the large deviations a Gaussian tail would count
+    assert b["sample_draws"] == 20000 and b["refit_p_one_probe_sampled"] < 2e-4 < b["refit_p_one_probe_enough"]
+    assert b["refit_p_one_probe_sampled_hi95"] < 2e-4
+
+
+def test_profile_refit_sampling_agrees_with_direct_fits():
+    """ProfileRefit.sample_llr (vectorised over draws) equals a direct per-draw minimisation of both models'
+    chi2 over J_par (a fine scalar search) with the amplitude solved in closed form."""
+    from scipy.optimize import minimize_scalar
+    from tasai.bench import bilayer, ghost_optic
+    from tasai.config import load_config
+    cfg, _ = load_config(data=ghost_optic.load_example("bilayer", None))
+    P = bilayer.ProfileRefit.build(cfg, "M_A", "M_B")
+    S = [int(np.argmax(P.yC)), 1234, 4321]
+    llr = P.sample_llr(S, 6, np.random.default_rng(5))
+    rng = np.random.default_rng(5)
+    y0 = np.concatenate([P.yS, P.yC[S]])
+    sd = np.concatenate([1 / np.sqrt(P.wS), 1 / np.sqrt(P.wC[S])])
+    pts = [(P.seeds, i) for i in range(len(P.yS))] + [(P.cand, j) for j in S]
+    for d in range(6):
+        y = y0 + rng.normal(0.0, 1.0, len(y0)) * sd
+
+        def chi(m):
+            def f(J):
+                g = np.array([P.I(m, J, 1.0, c)[[i]][0] - P.bkg for c, i in pts])
+                a = np.sum(g * y / sd ** 2) / np.sum(g ** 2 / sd ** 2)
+                return float(np.sum((y - a * g) ** 2 / sd ** 2))
+            return minimize_scalar(f, bounds=(1.7, 2.3), method="bounded", options={"xatol": 1e-7}).fun
+        assert llr[d] == pytest.approx(0.5 * (chi(P.A) - chi(P.B)), abs=0.05)
 
 
 @pytest.mark.timeout(120)
@@ -252,9 +282,11 @@ def test_trap_runner_up_switch_probability_matches_monte_carlo():
     assert 0.5 < out["p_switch"] < 0.8
 
 
-def test_zero_information_refinement_is_reported_once(tmp_path):
-    """Fixed hypotheses and contrast_weight 0 leave the refinement policy nothing to rank: the run says so
-    (one warning event naming the policy and the sequencer) instead of passing the tie-break for a choice."""
+def test_zero_information_refinement_abstains(tmp_path):
+    """Fixed hypotheses and contrast_weight 0 leave the refinement policy nothing to rank: the planner
+    abstains - one warning event naming the policy, then the run stops after the seeds with reason
+    no_information - instead of letting the sequencer's tie-break (the window corner h = 0, E = 0.13) pass
+    for a choice.  With a contrast term the same run measures its whole budget."""
     from tasai.bench.ghost_optic import load_example
     from tasai.config import load_config
     from tasai.controller import run_experiment
@@ -263,8 +295,15 @@ def test_zero_information_refinement_is_reported_once(tmp_path):
     run_experiment(cfg, out=tmp_path / "a")
     warn = [r["data"] for r in read_records(tmp_path / "a") if r["kind"] == "event" and r["data"]["type"] == "warning"]
     assert len(warn) == 1 and warn[0]["data"]["event"] == "no_information"
-    assert "info_rate" in warn[0]["data"]["detail"] and "greedy" in warn[0]["data"]["detail"]
+    assert "info_rate" in warn[0]["data"]["detail"] and "abstains" in warn[0]["data"]["detail"]
+    recs = read_records(tmp_path / "a")
+    meas = [r for r in recs if r["kind"] == "measurement"]
+    assert len(meas) == len(cfg.seeds) == 4              # the seeds only: no tie-break point measured
+    assert all(abs(m["data"]["h"]) > 1e-9 or m["data"]["E"] > 0.2 for m in meas)
+    stops = [r["data"]["data"] for r in recs if r["kind"] == "event" and r["data"]["type"] == "stopped"]
+    assert stops == [{"reason": "no_information"}]
     cfg, _ = load_config(data=load_example("trap", None), overrides=["refinement.options.contrast_weight=1.0",
                                                                       "audit.auditor=none"])
-    run_experiment(cfg, out=tmp_path / "b")
+    res = run_experiment(cfg, out=tmp_path / "b")
     assert not [r for r in read_records(tmp_path / "b") if r["kind"] == "event" and r["data"]["type"] == "warning"]
+    assert len(res.measurements) == cfg.run.budget

@@ -101,7 +101,13 @@ def test_discrimination_metric_definition():
     tr = r["trace"]
     assert len(tr) == 8 and tr[5]["boundary"]                # the six seeds close one batch
     first = next((y for y in tr if y["boundary"] and y["leader"] == "J1J2" and y["ratio"] >= 100), None)
-    assert r["measurements_to_decisive"] == (first["n"] if first else None)
+    # the locating scan is counted: 45 energies (0.5-44.5 meV, 1 meV steps) at each of the six seed H
+    assert r["locating_measurements"] == 6 * 45
+    assert r["measurements_after_locating"] == (first["n"] if first else None)
+    assert r["measurements_to_decisive"] == (6 * 45 + first["n"] if first else None)
+    if first:   # beam time from nothing: the scan's 270 x 5 s counts, the points' 30 s counts, and the moves
+        assert r["beam_time_to_decisive_h"] == pytest.approx(first["clock_s"] / 3600)
+        assert first["clock_s"] > 270 * 5 + first["n"] * 30
     assert r["success"] == bool(first and first["n"] <= 8)
     sign = 1 if tr[-1]["leader"] == "J1J2" else -1
     assert r["log10_final_ratio"] == pytest.approx(sign * tr[-1]["ln_ratio"] / math.log(10))
@@ -125,8 +131,12 @@ def test_coverage_runs_two_seeds():
     out = mod.run(mod.Protocol(mcmc_steps=200, mcmc_walkers=16), [0, 1], lambda m: None)
     s = summarise(out)
     assert set(s) == {"laplace", "mcmc"}
+    assert sorted((r["policy"], r["seed"]) for r in out.runs) == [("laplace", 0), ("laplace", 1), ("mcmc", 0),
+                                                                    ("mcmc", 1)]
     for row in out.runs:
-        assert 0 <= row["coverage_J1"] <= 1 and row["n_seeds"] == 2
+        assert isinstance(row["covered_J1"], bool) and row["width_J1"] > 0
+    k = sum(r["covered_J1"] for r in out.runs if r["policy"] == "laplace")
+    assert s["laplace"]["covered_J1"]["count"] == f"{k}/2" and s["laplace"]["covered_J1"]["seeds"] == [0, 1]
 
 
 def test_latency_rows_have_the_contract_keys():

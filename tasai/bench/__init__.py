@@ -9,8 +9,11 @@ Each benchmark is a module ``tasai.bench.<module>`` exposing
 * ``run(protocol, seeds, progress) -> BenchOutput``;
 * optionally ``plot(output, path)``.
 
-The harness computes, per policy and metric, the median and quartiles over seeds (never a chosen seed),
-and ``success`` as ``k/n``.
+The harness computes, per policy and metric, the median and quartiles over seeds (never a chosen seed; the
+seeds each median is over are listed with it), and counts yes/no metrics (and ``success``) as ``k/n`` with a
+95 % Wilson score interval (:func:`wilson_interval`).  Every JSON document records how it was made
+(:func:`provenance`: the command, the git commit, the date and the machine), so a committed result under
+``benchmarks/results/`` is an artifact that README's table is generated from (:mod:`tasai.bench.table`).
 """
 from __future__ import annotations
 
@@ -86,6 +89,91 @@ def make_protocol(mod, overrides: list[str]):
     return mod.Protocol(**validate_options(mod.Protocol, data, where=f"bench.{mod.NAME}"))
 
 
+#: the binomial interval used for every k/n in a summary
+INTERVAL_METHOD = "Wilson score interval, 95 %"
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion k/n (95 % for the default z): well behaved at k = 0
+    and k = n, unlike the normal (Wald) interval."""
+    if n <= 0:
+        return (0.0, 1.0)
+    if not 0 <= k <= n:
+        raise ValueError(f"wilson_interval: k = {k} is not in [0, n = {n}]")
+    p = k / n
+    d = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _count(flags: list[bool]) -> dict[str, Any]:
+    k, n = sum(bool(f) for f in flags), len(flags)
+    lo, hi = wilson_interval(k, n)
+    return {"count": f"{k}/{n}", "k": k, "n": n, "ci95": [lo, hi]}
+
+
+def seed_spec(seeds: list[int]) -> str:
+    """``[0, 1, 2, 3, 5]`` -> ``"0-3,5"`` (the inverse of :func:`parse_seeds`)."""
+    out: list[str] = []
+    s = list(seeds)
+    i = 0
+    while i < len(s):
+        j = i
+        while j + 1 < len(s) and s[j + 1] == s[j] + 1:
+            j += 1
+        out.append(str(s[i]) if i == j else f"{s[i]}-{s[j]}")
+        i = j + 1
+    return ",".join(out)
+
+
+def _git(*args: str) -> str | None:
+    import subprocess
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    try:
+        r = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on (CPU model and count, memory, OS, Python, numpy, BLAS threads)."""
+    import os
+    import platform
+    cpu = None
+    mem = None
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), None)
+        with open("/proc/meminfo") as f:
+            kb = next((int(ln.split()[1]) for ln in f if ln.startswith("MemTotal")), None)
+            mem = f"{kb / 2 ** 20:.1f} GiB" if kb else None
+    except OSError:
+        pass
+    return {"cpu": cpu or platform.processor() or platform.machine(), "cpu_count": os.cpu_count(), "memory": mem,
+            "os": platform.platform(), "python": platform.python_version(), "numpy": np.__version__,
+            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS")}
+
+
+def provenance(name: str, seeds: list[int], overrides: list[str], json_path: str | None = None) -> dict[str, Any]:
+    """The command that regenerates a result, the code it ran (git commit; ``dirty`` when tracked files other
+    than ``benchmarks/results/`` differ from it), the date (UTC) and the machine."""
+    import datetime
+    import shlex
+    cmd = ["tasai", "bench", name, "--seeds", seed_spec(seeds)]
+    for o in overrides:
+        cmd += ["--set", o]
+    if json_path:
+        cmd += ["--json", json_path]
+    status = _git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)benchmarks/results")
+    return {"command": " ".join(shlex.quote(c) for c in cmd), "git_commit": _git("rev-parse", "HEAD"),
+            "git_dirty": (bool(status) if status is not None else None),
+            "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "machine": machine()}
+
+
 def _num(v) -> float | None:
     if isinstance(v, bool):
         return float(v)
@@ -101,21 +189,25 @@ def summarise(out: BenchOutput) -> dict[str, Any]:
         rows = [r for r in out.runs if r["policy"] == pol]
         s: dict[str, Any] = {}
         for m in out.metrics:
-            vals = [_num(r.get(m)) for r in rows]
-            vals = [v for v in vals if v is not None]
+            have = [(r.get("seed"), _num(r.get(m))) for r in rows]
+            have = [(sd, v) for sd, v in have if v is not None]
+            vals = [v for _, v in have]
             if vals:
                 q1, med, q3 = np.percentile(vals, [25, 50, 75])
-                s[m] = {"median": float(med), "q1": float(q1), "q3": float(q3), "n": len(vals)}
+                s[m] = {"median": float(med), "q1": float(q1), "q3": float(q3), "n": len(vals),
+                        "seeds": [sd for sd, _ in have]}
                 flags = [r.get(m) for r in rows if isinstance(r.get(m), bool)]
                 if flags and len(flags) == len(vals):     # a yes/no metric: say how many, not a median
-                    s[m]["count"] = f"{sum(flags)}/{len(flags)}"
+                    s[m].update(_count(flags))
             else:
-                s[m] = {"median": None, "q1": None, "q3": None, "n": 0}
+                s[m] = {"median": None, "q1": None, "q3": None, "n": 0, "seeds": []}
         if out.success_key:
             judged = [r for r in rows if r.get(out.success_key) is not None]
             if judged:
-                k = sum(1 for r in judged if r.get(out.success_key))
-                s["success"] = f"{k}/{len(judged)}"
+                c = _count([bool(r.get(out.success_key)) for r in judged])
+                s["success"] = c["count"]
+                s["success_ci95"] = c["ci95"]
+                s["success_seeds"] = [r.get("seed") for r in judged]
         summary[pol] = s
     for pol, why in out.skipped.items():
         summary[pol] = {"skipped": why}
@@ -154,7 +246,7 @@ def format_table(name: str, out: BenchOutput, summary: dict[str, Any], paper: di
             if v.get("median") is None:
                 cell = f"{m}=n/a"
             elif v.get("count"):
-                cell = f"{m}={v['count']}"
+                cell = f"{m}={v['count']} [{v['ci95'][0]:.2f}-{v['ci95'][1]:.2f}]"
             else:
                 cell = f"{m}={_fmt(v['median'])} [{_fmt(v['q1'])}-{_fmt(v['q3'])}]"
             pv = (paper.get(pol) or {}).get(m)
@@ -163,27 +255,41 @@ def format_table(name: str, out: BenchOutput, summary: dict[str, Any], paper: di
             cells.append(cell)
         if "success" in s:
             ps = (paper.get(pol) or {}).get("success")
-            cells.append(f"success={s['success']}" + (f" (paper {ps})" if ps is not None else ""))
+            ci = s.get("success_ci95")
+            cells.append(f"success={s['success']}" + (f" [{ci[0]:.2f}-{ci[1]:.2f}]" if ci else "")
+                         + (f" (paper {ps})" if ps is not None else ""))
         lines.append(f"  {pol:<26} " + "  ".join(cells))
     for n in out.notes:
         lines.append(f"  note: {n}")
+    lines.append(f"  note: k/n counts carry a {INTERVAL_METHOD}")
     return "\n".join(lines)
 
 
-def run_benchmark(name: str, seeds: list[int], overrides: list[str], progress: Callable[[str], None] | None = None):
+def run_benchmark(name: str, seeds: list[int], overrides: list[str], progress: Callable[[str], None] | None = None,
+                  json_path: str | None = None):
+    import time
     mod = load(name)
     protocol = make_protocol(mod, overrides)
+    prov = provenance(name, seeds, overrides, json_path)     # before the run: the commit that ran
+    t0 = time.perf_counter()
     out: BenchOutput = mod.run(protocol, seeds, progress or (lambda msg: None))
+    prov["wall_s"] = round(time.perf_counter() - t0, 1)
     summary = summarise(out)
-    doc = {"benchmark": name, "config": protocol.model_dump(mode="json"), "overrides": list(overrides),
-           "seeds": seeds, "noise_model": out.noise_model, "runs": out.runs, "summary": summary,
-           "paper": getattr(mod, "PAPER", {}), "notes": out.notes}
+    doc = {"benchmark": name, "provenance": prov, "config": protocol.model_dump(mode="json"),
+           "overrides": list(overrides), "seeds": seeds, "noise_model": out.noise_model, "runs": out.runs,
+           "summary": summary, "interval_method": INTERVAL_METHOD, "paper": getattr(mod, "PAPER", {}),
+           "notes": out.notes}
     if out.extra:
         doc["extra"] = out.extra
     return mod, out, doc
 
 
 def dump_json(doc: dict[str, Any], path: str) -> None:
+    """Write the result document atomically (a temporary file renamed over ``path``: never half-written)."""
+    import os
     from ..runlog import _json_default
-    with open(path, "w") as f:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
         json.dump(doc, f, indent=2, default=_json_default)
+        f.write("\n")
+    os.replace(tmp, path)

@@ -35,8 +35,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
 from ..errors import UsageError
-from .ghost_optic import (LLM_METRICS, llm_notes, load_example, plot_traces, policy_setup, region_flagged, run_rows,
-                          ttd_over_successes)
+from .ghost_optic import (LLM_METRICS, add_decisive_by, add_design_evidence, apply_seed_rule, llm_notes, load_example,
+                          none_notes, plot_traces, policy_setup, region_flagged, run_rows, seed_note, ttd_over_successes)
 
 NAME = "bilayer"
 TRUE_MODEL = "M_B"
@@ -65,6 +65,12 @@ class Protocol(BaseModel):
     optic_e_min: float = Field(default=6.0, description="optic hit: E >= this ...")
     optic_tol: float = Field(default=0.35, gt=0, description="... and |E - omega_op(H)| <= this (meV)")
     bound: bool = Field(default=True, description="state the one-probe evidence bound (one_probe_bound, ~2 s)")
+    bound_draws: int = Field(default=20000, ge=0, description="noise draws of the one-probe bound's sampled P "
+                             "(0 = only the normal approximation)")
+    seeds: str = Field(default="prior", description="seed rule: 'prior' (energies from the candidates' priors, "
+                       "the headline) or 'paper' (the paper's seeds on the true acoustic energy at H = 0.24: a "
+                       "labelled variant)")
+    decisive_by: int = Field(default=8, ge=1, description="decisive_by_N: decisive at or before N measurements")
     ceiling_draws: int = Field(default=400, ge=0, description="noise draws of the first-batch ceiling "
                                "(first_batch_ceiling, ~6 s); 0 = do not compute it")
     config: str | None = Field(default=None, description="experiment TOML (default examples/bilayer.toml)")
@@ -102,7 +108,8 @@ def _grid_seeds_sigma(cfg):
     return cand, seeds, sigma
 
 
-def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -> dict | None:
+def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200, draws: int = 20000,
+                    seed: int = 2) -> dict | None:
     """How much evidence one probe after the seeds can add for the true model, in expectation.
 
     Two numbers per competitor c.  *Frozen*: c fixed at the truth's values of its free parameters (the shared
@@ -112,7 +119,13 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
     seeds, then :meth:`~tasai.inference.InferenceEngine.added_point_chi2` - the refit the menu's ``refit_rows``
     uses), gain = the rise of c's chi2 minus the true model's, / 2; evaluated on up to ``max_probes`` candidates
     spread over those with frozen G >= half its maximum.  The log-likelihood ratio of a probe is ~ N(G, 2G),
-    which gives the chance that one probe suffices.  None when a free parameter has no truth counterpart."""
+    which gives the chance that one probe suffices for the frozen models (exact: Gaussian noise of known sigma).
+    With the competitor refitted the ratio is not Gaussian (the refit absorbs large deviations), so
+    ``refit_p_one_probe_sampled`` is sampled: ``draws`` noise draws of the seeds + the best refit probe, both
+    models refitted exactly (:class:`ProfileRefit`; None when the pair is not of that form), the fraction whose
+    ratio reaches the decisive rule (with a 95 % Wilson upper bound when none does);
+    ``refit_p_one_probe_enough`` is the normal approximation N(G, 2G), which overstates it.  None when a free
+    parameter has no truth counterpart."""
     from ..inference import InferenceEngine, build_candidates
     from ..policy import Dataset
     obs_t = cfg.observation_for(cfg.instrument.truth.observation)
@@ -153,7 +166,16 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
         rj = int(np.argmax(refit))
         need = math.log(ratio) + math.log(m.prior / tm.prior)
         refit_seed = 0.5 * (st0.fits[m.name].chi2 - st0.fits[true_model].chi2)
+        sampled = sampled_hi = None
+        prof = ProfileRefit.build(cfg, m.name, true_model) if draws > 0 else None
+        if prof is not None:
+            from . import wilson_interval
+            llr = prof.sample_llr([int(pool[rj])], draws, np.random.default_rng(seed))
+            k = int(np.sum(llr >= need))
+            sampled, sampled_hi = k / draws, wilson_interval(k, draws)[1]
         out[m.name] = {
+            "refit_p_one_probe_sampled": sampled, "refit_p_one_probe_sampled_hi95": sampled_hi,
+            "sample_draws": draws if sampled is not None else 0,
             "needed_nats": need, "seed_nats": g_seed, "probe_nats": float(G[j]),
             "probe_H": float(cand.H[j]), "probe_E": float(cand.E[j]),
             "p_one_probe_enough": p_enough(need, g_seed + float(G[j])),
@@ -161,6 +183,59 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200) -
             "refit_probe_H": float(cand.H[pool[rj]]), "refit_probe_E": float(cand.E[pool[rj]]),
             "refit_p_one_probe_enough": p_enough(need, float(refit_seed + refit[rj])), "refit_probes": len(pool)}
     return out
+
+
+class ProfileRefit:
+    """The exact global refit of the bilayer pair (one nonlinear free parameter J_par on a grid, the amplitude
+    in closed form) to the seeds plus any candidates of the bench grid, measured from the truth - the
+    machinery of :func:`first_batch_ceiling` and of the sampled P of :func:`one_probe_bound`.  Uses the truth:
+    a diagnostic, never seen by a planner."""
+
+    @classmethod
+    def build(cls, cfg, leader: str, true_model: str):
+        from ..inference import build_candidates
+        models = {m.name: m for m in build_candidates(cfg)}
+        if set(models) != {leader, true_model} or any(sorted(m.free) != ["J_par", "amplitude"]
+                                                      for m in models.values()):
+            return None
+        self = cls()
+        self.A, self.B = A, B = models[leader], models[true_model]
+        obs_t = cfg.observation_for(cfg.instrument.truth.observation)   # [observation] with the truth's overrides
+        self.truth = truth = {**cfg.instrument.truth.params, "amplitude": obs_t.amplitude}
+        self.bkg = bkg = obs_t.background
+        if any(abs(m.fixed.get("background", bkg) - bkg) > 1e-12 for m in (A, B)) or "J_par" not in truth:
+            return None       # the closed-form amplitude needs the candidates' background to be the truth's
+        self.cand, self.seeds, sig = cand, seeds, _ = _grid_seeds_sigma(cfg)
+
+        def I(m, J, amp, c):
+            return np.asarray(m.obs.intensity({**m.fixed, "J_par": J, "amplitude": amp}, c.hkl, c.E, c.sigma_e),
+                              float)
+        self.I = I
+        self.yC = I(B, truth["J_par"], truth["amplitude"], cand) - bkg
+        self.yS = I(B, truth["J_par"], truth["amplitude"], seeds) - bkg
+        self.wC, self.wS = 1 / sig(self.yC + bkg) ** 2, 1 / sig(self.yS + bkg) ** 2
+        Js = np.linspace(truth["J_par"] - 0.3, truth["J_par"] + 0.3, 601)
+        shape = {n: (np.stack([I(m, J, 1.0, cand) - bkg for J in Js], 1),
+                     np.stack([I(m, J, 1.0, seeds) - bkg for J in Js], 1)) for n, m in (("A", A), ("B", B))}
+        self.fC, self.fS = shape["A"]
+        self.fBC, self.fBS = shape["B"]
+        self.need = math.log(cfg.stop.decisive_ratio) + math.log(A.prior / B.prior)
+        return self
+
+    def sample_llr(self, S, draws: int, rng) -> np.ndarray:
+        """ln(evidence ratio) true model / leader of the seeds + candidates ``S`` in ``draws`` noise draws."""
+        S = np.asarray(S, int)
+        y0 = np.concatenate([self.yS, self.yC[S]])
+        sd = np.concatenate([1 / np.sqrt(self.wS), 1 / np.sqrt(self.wC[S])])
+        w = 1 / sd ** 2
+        fa, fb = np.vstack([self.fS, self.fC[S]]), np.vstack([self.fBS, self.fBC[S]])
+        y = y0[None, :] + rng.normal(0.0, 1.0, (draws, len(y0))) * sd[None, :]      # (draws, points)
+
+        def chi(f):                       # (draws,) exact profile chi2 minimised over the J grid
+            ff = (w[:, None] * f ** 2).sum(0)                       # (J,)
+            fy = (y * w[None, :]) @ f                               # (draws, J)
+            return ((w[None, :] * y ** 2).sum(1)[:, None] - fy ** 2 / ff[None, :]).min(1)
+        return 0.5 * (chi(fa) - chi(fb))
 
 
 def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws: int = 400,
@@ -180,28 +255,14 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
 
     ``p_decisive`` is the fraction of draws with ln(evidence ratio) >= ln(decisive ratio) + ln(prior odds).
     None when the candidates are not this two-parameter pair."""
-    from ..inference import InferenceEngine, build_candidates
+    from ..inference import InferenceEngine
     from ..policy import Dataset
-    models = {m.name: m for m in build_candidates(cfg)}
-    if set(models) != {leader, true_model} or any(sorted(m.free) != ["J_par", "amplitude"] for m in models.values()):
+    P = ProfileRefit.build(cfg, leader, true_model)
+    if P is None:
         return None
-    A, B = models[leader], models[true_model]
-    obs_t = cfg.observation_for(cfg.instrument.truth.observation)   # [observation] with the truth's overrides
-    truth = {**cfg.instrument.truth.params, "amplitude": obs_t.amplitude}
-    bkg = obs_t.background
-    if any(abs(m.fixed.get("background", bkg) - bkg) > 1e-12 for m in (A, B)) or "J_par" not in truth:
-        return None       # the closed-form amplitude needs the candidates' background to be the truth's
-    cand, seeds, sig = _grid_seeds_sigma(cfg)
-
-    def I(m, J, amp, c):
-        return np.asarray(m.obs.intensity({**m.fixed, "J_par": J, "amplitude": amp}, c.hkl, c.E, c.sigma_e), float)
-
-    yC, yS = I(B, truth["J_par"], truth["amplitude"], cand) - bkg, I(B, truth["J_par"], truth["amplitude"], seeds) - bkg
-    wC, wS = 1 / sig(yC + bkg) ** 2, 1 / sig(yS + bkg) ** 2
-    Js = np.linspace(truth["J_par"] - 0.3, truth["J_par"] + 0.3, 601)
-    shape = {n: (np.stack([I(m, J, 1.0, cand) - bkg for J in Js], 1), np.stack([I(m, J, 1.0, seeds) - bkg for J in Js], 1))
-             for n, m in (("A", A), ("B", B))}
-    fC, fS = shape["A"]
+    A, B, I, truth, bkg = P.A, P.B, P.I, P.truth, P.bkg
+    cand, seeds = P.cand, P.seeds
+    yC, yS, wC, wS, fC, fS = P.yC, P.yS, P.wC, P.wS, P.fC, P.fS
 
     def sums(idx):
         idx = list(idx)
@@ -254,24 +315,11 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
             best = (float(T[k]), (int(i), int(top[a + 1 + k])))
     pair = list(best[1])
 
-    fBC, fBS = shape["B"]
-    need = math.log(cfg.stop.decisive_ratio) + math.log(A.prior / B.prior)
+    need = P.need
     rng = np.random.default_rng(seed)
 
     def evaluate(S):
-        S = np.asarray(S)
-        y0 = np.concatenate([yS, yC[S]])
-        sd = np.concatenate([1 / np.sqrt(wS), 1 / np.sqrt(wC[S])])
-        w = 1 / sd ** 2
-        fa, fb = np.vstack([fS, fC[S]]), np.vstack([fBS, fBC[S]])
-        llr = np.empty(draws)
-        for d in range(draws):
-            y = y0 + rng.normal(0, sd)
-
-            def chi(f):
-                ff, fy = (w[:, None] * f ** 2).sum(0), (w[:, None] * f * y[:, None]).sum(0)
-                return float(((w * y ** 2).sum() - fy ** 2 / ff).min())
-            llr[d] = 0.5 * (chi(fa) - chi(fb))
+        llr = P.sample_llr(S, draws, rng)
         return float(np.mean(llr)), float(np.mean(llr >= need))
 
     # cross-check of the exact profile refit against the run's inference engine (multi-start lmfit fits)
@@ -301,6 +349,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     if protocol.md_mode_rule not in ("hybrid_router", "physics"):
         raise UsageError(f"bench.bilayer.md_mode_rule: {protocol.md_mode_rule!r}; use hybrid_router or physics")
     raw = load_example("bilayer", protocol.config)
+    seed_pts = apply_seed_rule(raw, protocol.seeds, "bench.bilayer.seeds")
     common, pov, skipped = policy_setup("bilayer", protocol, raw, AUDITORS)
     for pol, opt in (("max_disagreement", protocol.md_mode_rule), ("max_disagreement_router", "hybrid_router")):
         if pol in pov:
@@ -311,6 +360,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
 
     def metrics(history, cfg):
         m = audit_metrics(history, TRUE_MODEL, protocol.decisive_ratio)
+        add_decisive_by(m, protocol.decisive_by)
         m["falsification_fraction"] = falsification_fraction(region_flagged(history, region, menu_flags_only=True))
         m["optic_hit_fraction"] = region_hit_fraction(history, region)
         m["loggp_fraction"] = float(np.mean([h["mode"] == "loggp_active" for h in history if h.get("phase") != "seed"]
@@ -328,11 +378,14 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "time_to_decisive is the median over successful runs (Supplementary S5 convention)",
         "loggp_active batches: bare Log-GP with the reference's bilayer options (examples/bilayer.toml "
         "[discovery.options]); its coverage labels (leader-vs-runner-up z >= falsify_z) feed the router only",
-        "none: the physics refinement re-measures the leader's most informative points (the zone-boundary "
-        "flanks); it never consumes candidates, unlike the reference's exhausting candidate list, whose walk "
-        "along the flanks reached the optic branch by chance (paper none: optic_hit_fraction 0.56)",
+        seed_note(protocol.seeds, seed_pts),
     ]
-    bound = one_probe_bound(cfg0, TRUE_MODEL, protocol.decisive_ratio) if protocol.bound else None
+    add_design_evidence(rows, traces, cfg0, TRUE_MODEL)
+    notes += none_notes(rows, "none", "; the reference's none never re-measured a point (it consumed its candidate "
+                        "list), and its walk along the flanks reached the optic branch (paper none: "
+                        "optic_hit_fraction 0.56, decisive at 23)")
+    bound = one_probe_bound(cfg0, TRUE_MODEL, protocol.decisive_ratio, draws=protocol.bound_draws) \
+        if protocol.bound else None
     for name, b in (bound or {}).items():
         notes.append(
             f"bound (from the truth, diagnostic only): decisive against {name} needs {b['needed_nats']:.2f} nats. "
@@ -341,7 +394,11 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             f"{b['p_one_probe_enough']:.2f}; with {name} refitted to the noise-free seeds + probe: seeds "
             f"{b['refit_seed_nats']:.2f} + best of {b['refit_probes']} probes ({b['refit_probe_H']:.3f}, "
             f"{b['refit_probe_E']:.2f} meV) {b['refit_probe_nats']:.2f} nats, P = "
-            f"{b['refit_p_one_probe_enough']:.2f} (batch 1 decisive at {len(cfg0.seeds) + 1} needs that)")
+            f"{b['refit_p_one_probe_enough']:.2f} by the normal approximation"
+            + (f", sampled over {b['sample_draws']} noise draws with both models refitted exactly: "
+               f"{b['refit_p_one_probe_sampled']:.2g} (95 % upper bound {b['refit_p_one_probe_sampled_hi95']:.2g})"
+               if b.get("refit_p_one_probe_sampled") is not None else "")
+            + f" (batch 1 decisive at {len(cfg0.seeds) + 1} needs that)")
     notes += llm_notes(rows)
     ceiling = first_batch_ceiling(cfg0, "M_A", TRUE_MODEL, protocol.ceiling_draws) \
         if protocol.ceiling_draws > 0 and protocol.batch_size > 1 else None
@@ -356,8 +413,9 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             f"injected {g5['p_decisive']:.2f}; even that best pair is first-batch decisive in all {len(seeds)} "
             f"seeds with probability {pf['p_decisive'] ** len(seeds):.2f}")
     return BenchOutput(runs=rows, noise_model=describe(cfg0.instrument.noise),
-                       metrics=["time_to_decisive", "decisive_first_batch", "wrong_leader_dwell", "falsification_fraction",
-                                "optic_hit_fraction", "loggp_fraction", "final_p_true", *LLM_METRICS],
+                       metrics=["time_to_decisive", "decisive_first_batch", f"decisive_by_{protocol.decisive_by}",
+                                "wrong_leader_dwell", "falsification_fraction", "optic_hit_fraction", "loggp_fraction",
+                                "final_p_true", "design_nats", "distinct_points", *LLM_METRICS],
                        skipped=skipped, notes=notes, extra={"traces": traces, "one_probe_bound": bound,
                                                                 "first_batch_ceiling": ceiling})
 

@@ -9,8 +9,9 @@ to its budget (18 points, fast Laplace loop).  At the end:
 * MCMC: the engine's escalation stage (emcee over J1, J2, D inside the bounds, flat prior) is run on the
   same final data and the interval is the 5-95 % quantile range of the chain.
 
-``coverage_<p>`` = fraction of seeds whose interval contains the true value; ``width_<p>`` = median interval
-width (meV).  One summary row per method (``seed`` = "all"); per-seed intervals are in ``extra``.
+``covered_<p>`` = whether a seed's interval contains the true value (a yes/no metric: the summary counts it
+k/n with its binomial interval, which is the coverage); ``width_<p>`` = the interval width (meV), medianed.
+One row per method and seed; per-seed intervals are in ``extra``.  Run it on >= 20 seeds (``min_seeds``).
 The paper's Laplace coverage: J1 0.30, J2 0.70, D 0.10 (10 seeds).
 """
 from __future__ import annotations
@@ -25,7 +26,7 @@ from .refinement import PARAMS, Protocol as RefinementProtocol, Scenario, _choos
 
 NAME = "coverage"
 
-PAPER = {"laplace": {"coverage_J1": 0.30, "coverage_J2": 0.70, "coverage_D": 0.10,
+PAPER = {"laplace": {"covered_J1": "3/10", "covered_J2": "7/10", "covered_D": "1/10",
                      "width_J1": 0.0171, "width_J2": 0.0277, "width_D": 0.0258}}
 
 
@@ -35,7 +36,8 @@ class Protocol(BaseModel):
     level: float = Field(default=0.90, gt=0, lt=1)
     mcmc_steps: int = Field(default=1000, ge=50)
     mcmc_walkers: int = Field(default=32, ge=4)
-    min_seeds: int = Field(default=10, ge=1, description="the paper used 10 seeds; fewer are flagged in the notes")
+    min_seeds: int = Field(default=20, ge=1, description="fewer seeds are flagged in the notes (a coverage of 0.9 "
+                           "needs >= 20 seeds to be told from 0.7)")
 
 
 def coverage_of(intervals: list[tuple[float, float]], truth: float) -> float:
@@ -90,18 +92,19 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
         if not rows:
             skipped[method] = "skipped: " + (per_seed[0].get("mcmc_error", "no intervals") if per_seed else "no seeds")
             continue
-        row: dict[str, Any] = {"policy": method, "seed": "all", "n_seeds": len(rows)}
-        for p in PARAMS:
-            iv = [tuple(r[method][p]) for r in rows]
-            row[f"coverage_{p}"] = coverage_of(iv, truth[p])
-            row[f"width_{p}"] = float(np.median([hi - lo for lo, hi in iv]))
-        runs.append(row)
+        for r in rows:                      # one row per seed: covered_<p> is a yes/no metric, counted k/n
+            row: dict[str, Any] = {"policy": method, "seed": r["seed"]}
+            for p in PARAMS:
+                lo, hi = r[method][p]
+                row[f"covered_{p}"] = bool(lo <= truth[p] <= hi)
+                row[f"width_{p}"] = float(hi - lo)
+            runs.append(row)
     notes = [f"nominal {protocol.level:.2f} intervals at the end of the refinement run (budget "
              f"{protocol.refinement.budget}), {len(seeds)} seeds; Laplace = value ± z·stderr, MCMC = 5-95 % "
              f"chain quantiles ({protocol.mcmc_walkers} walkers x {protocol.mcmc_steps} steps, half burn-in)"]
     if len(seeds) < protocol.min_seeds:
         notes.append(f"only {len(seeds)} seeds (< {protocol.min_seeds}): binomial s.e. ~ "
                      f"{np.sqrt(0.9 * 0.1 / max(len(seeds), 1)):.2f} at 0.9")
-    metrics = [f"coverage_{p}" for p in PARAMS] + [f"width_{p}" for p in PARAMS]
+    metrics = [f"covered_{p}" for p in PARAMS] + [f"width_{p}" for p in PARAMS]
     return BenchOutput(runs=runs, noise_model=describe(_noise(protocol.refinement)), metrics=metrics,
                        skipped=skipped, notes=notes, extra={"per_seed": per_seed}, success_key=None)

@@ -8,19 +8,23 @@ intensity), 30 s counts.  Candidates: ``NN`` (fm_square with J2 = 0 fixed; J1, D
 
 Seeds: six points at H = 0.1, 0.2, 0.25, 0.3, 0.35, 0.4 "on the observed branch (what a discovery phase
 hands over)".  The branch energy is *located from data*, not taken from the truth: a model-free
-constant-H energy scan (``locate_step`` meV steps, ``locate_time`` s each, not counted in the budget and
-not handed to the fit) gives the energy of the highest observed intensity at each H, and the seed is
-measured there (snapped to the candidate grid).
+constant-H energy scan (``locate_step`` meV steps, ``locate_time`` s each, not handed to the fit) gives the
+energy of the highest observed intensity at each H, and the seed is measured there (snapped to the candidate
+grid).  The scan is counted: the headline ``measurements_to_decisive`` and ``beam_time_to_decisive_h`` run
+from nothing (scan + seeds + planner, moves and counts on the instrument clock);
+``measurements_after_locating`` is the paper's count (seeds + planner).
 
 ``end_to_end`` runs the same scenario through the hybrid controller from no data at all (discovery,
 automatic handoff, physics batches) and reports the count at which it becomes decisive.
 
 Then the refinement policy ``info_rate`` (posterior-weighted Laplace information + leader/competitor
 contrast) and the registry sequencer ``greedy`` choose ``batch_size`` points per batch; ``random`` (uniform
-over the candidates) is the baseline.  Metric: ``measurements_to_decisive`` = the measurement count, seeds
-included, at the end of the first batch where the leader is the true family (J1J2) and the evidence ratio
-≥ ``decisive_ratio`` (100); ``final_evidence_ratio`` at the budget (log10 is also reported);
-``success`` = decisive within ``decisive_within`` (8) measurements; ``log10_ratio_at_within`` = log10 of
+over the candidates) is the baseline.  Metric: ``measurements_to_decisive`` = the measurement count from
+nothing (locating scan + seeds + planner points) at the end of the first batch where the leader is the true
+family (J1J2) and the evidence ratio ≥ ``decisive_ratio`` (100), ``beam_time_to_decisive_h`` the instrument
+clock then; ``budget`` counts the fitted measurements (seeds + planner), the scan comes on top;
+``final_evidence_ratio`` at the budget (log10 is also reported); ``success`` = decisive within
+``decisive_within`` (8) measurements after locating; ``log10_ratio_at_within`` = log10 of
 the J1J2/NN evidence ratio after measurement 8 (how strongly the two post-seed points discriminate).
 """
 from __future__ import annotations
@@ -36,7 +40,7 @@ from .fm_scenario import FMScenario, noise_config, physics_chooser, run_policies
 
 NAME = "discrimination"
 
-PAPER = {"tasai": {"measurements_to_decisive": 8, "success": "1/1 (one representative seed)"}}
+PAPER = {"tasai": {"measurements_after_locating": 8, "success": "1/1 (one representative seed)"}}
 
 
 class Protocol(BaseModel):
@@ -104,10 +108,10 @@ class Scenario(FMScenario):
         return float(Es[int(np.argmax(I))])
 
     def measure(self, i: int, phase: str, policy: str, boundary: bool) -> None:
-        super().measure(i, phase, policy, boundary=boundary)
+        m = super().measure(i, phase, policy, boundary=boundary)
         c = self.cands
         st = self.state
-        self.trace.append({"n": len(self.data), "H": float(c.H[i]), "E": float(c.E[i]), "leader": st.leader,
+        self.trace.append({"n": len(self.data), "clock_s": float(m.finished_at), "H": float(c.H[i]), "E": float(c.E[i]), "leader": st.leader,
                            "ratio": float(st.evidence_ratio), "ln_ratio": float(st.log_evidence_ratio),
                            "p_true": float(st.posterior[self.truth_model]), "boundary": boundary})
 
@@ -157,7 +161,9 @@ def run_end_to_end(proto: Protocol, seed: int, registry) -> dict[str, Any] | str
     hit = next((h for h in hist if h.get("leader") == "J1J2" and (h.get("evidence_ratio") or 0) >= proto.decisive_ratio),
                None)
     s = res.summary
+    beam = float(res.measurements[hit["n_measurements"] - 1].finished_at) / 3600.0 if hit else None
     return {"policy": "end_to_end", "seed": seed, "measurements_to_decisive": hit["n_measurements"] if hit else None,
+            "beam_time_to_decisive_h": beam,
             "final_p_true": (s.get("models", {}).get("J1J2", {}) or {}).get("posterior"),
             "n_measurements": s.get("n_measurements"), "success": hit is not None,
             "phases": [(h.get("n_measurements"), h.get("mode"), h.get("leader")) for h in res.history]}
@@ -176,6 +182,7 @@ def run_policy(name: str, proto: Protocol, seed: int, registry, stream: int) -> 
     else:
         raise ValueError(f"policies: unknown policy {name!r}; choose from tasai, random")
     seeds = [sc.nearest(h, sc.locate_branch(h)) for h in proto.seed_h]
+    n_locate = sc._seq                  # the locating scan's measurements (counted, not fitted)
     for k, i in enumerate(seeds):
         sc.measure(i, "seed", "seed", boundary=(k == len(seeds) - 1))
     while len(sc.data) < proto.budget:
@@ -187,7 +194,9 @@ def run_policy(name: str, proto: Protocol, seed: int, registry, stream: int) -> 
                 and r["ratio"] >= proto.decisive_ratio), None)
     last = sc.trace[-1]
     lr = last["ln_ratio"] / math.log(10.0)
-    return {"policy": name, "seed": seed, "measurements_to_decisive": hit["n"] if hit else None,
+    return {"policy": name, "seed": seed, "measurements_to_decisive": n_locate + hit["n"] if hit else None,
+            "beam_time_to_decisive_h": hit["clock_s"] / 3600.0 if hit else None,
+            "measurements_after_locating": hit["n"] if hit else None, "locating_measurements": n_locate,
             "final_evidence_ratio": last["ratio"] if last["leader"] == sc.truth_model else 1.0 / last["ratio"],
             "log10_final_ratio": lr if last["leader"] == sc.truth_model else -lr,
             "final_p_true": last["p_true"], "success": bool(hit and hit["n"] <= proto.decisive_within),
@@ -211,15 +220,19 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     runs, skipped = run_policies(protocol.policies, seeds, progress,
                                  lambda name, seed, k: run_policy(name, protocol, seed, reg, stream=k))
     notes = [f"decisive = leader is J1J2 with evidence ratio >= {protocol.decisive_ratio:g}, checked at batch ends "
-             f"(batch {protocol.batch_size}); count includes the {len(protocol.seed_h)} seeds; success = decisive "
-             f"within {protocol.decisive_within}",
-             "seed energies located by a model-free energy scan (not counted, not fitted), never the truth",
+             f"(batch {protocol.batch_size}); measurements_to_decisive and beam_time_to_decisive_h count from "
+             f"nothing: the locating scan, the {len(protocol.seed_h)} seeds and the planner's points (moves and "
+             f"counts on the instrument clock); measurements_after_locating = the seeds and the planner's points "
+             f"(the paper's count); success = decisive within {protocol.decisive_within} after locating",
+             f"seed energies located by a model-free constant-H energy scan ({protocol.locate_step:g} meV steps, "
+             f"{protocol.locate_time:g} s per point; counted in the headline, not fitted), never the truth",
              "final_evidence_ratio is J1J2 / NN (< 1 when NN leads)",
              f"end_to_end: the hybrid controller from nothing (enhanced_loggp discovery with "
              f"{protocol.e2e_grid_points} grid points, automatic handoff, info_rate + greedy, batch "
              f"{protocol.e2e_batch}, budget {protocol.e2e_budget}); decisive checked at its batch ends"]
     return BenchOutput(runs=runs, noise_model=describe(NoiseConfig_for(protocol)),
-                       metrics=["measurements_to_decisive", "log10_ratio_at_within", "final_evidence_ratio",
+                       metrics=["measurements_to_decisive", "beam_time_to_decisive_h", "measurements_after_locating",
+                                "locating_measurements", "log10_ratio_at_within", "final_evidence_ratio",
                                 "log10_final_ratio", "final_p_true"], skipped=skipped, notes=notes)
 
 

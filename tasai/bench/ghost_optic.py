@@ -50,6 +50,10 @@ class Protocol(BaseModel):
     max_inject: int = Field(default=2, ge=0)
     decisive_ratio: float = Field(default=100.0, gt=1)
     falsification_e_min: float = Field(default=11.0, description="falsification region E >= this (meV)")
+    seeds: str = Field(default="prior", description="seed rule: 'prior' (energies from the candidates' priors, "
+                       "the headline) or 'paper' (the paper's seeds, symmetric about the true E_ac: a labelled "
+                       "variant)")
+    decisive_by: int = Field(default=9, ge=1, description="decisive_by_N: decisive at or before N measurements")
     config: str | None = Field(default=None, description="experiment TOML (default examples/ghost_optic.toml)")
     llm_members: list[dict[str, Any]] = Field(default_factory=list,
                                               description="audit.committee.members for the llm row (none: skipped)")
@@ -66,6 +70,66 @@ def load_example(name: str, path: str | None):
     if not p.is_file():
         raise UsageError(f"bench config {p} not found (pass --set config=PATH)")
     return read_toml(p)
+
+
+#: entropy of the generator that samples the candidates' priors for the seed energies (a protocol constant:
+#: the seeds are part of the design, the same for every run seed, and drawn from no run's streams)
+PRIOR_SEED_ENTROPY = 20261216
+
+
+def prior_seed_energies(cfg, H: float, n: int, draws: int = 2000) -> list[float]:
+    """Energies of ``n`` seed points at ``H`` from the candidates' priors - never the truth.
+
+    ``draws`` prior draws: a candidate by its prior probability, its free parameters from their Gaussian
+    priors (uniform over the bounds when a parameter has none) clipped to the bounds, fixed ones at their
+    values; each draw's predicted intensity over the window's energy grid at ``H`` gives its peak energy
+    (the argmax), and the seeds sit at the (k - 1/2)/n quantiles of those peaks (k = 1..n): where the
+    candidates, before any data, expect the bright branch, spread over their prior uncertainty."""
+    from ..inference import build_candidates
+    from ..window import Cut, make_candidates
+    models = build_candidates(cfg)
+    rng = np.random.default_rng(np.random.SeedSequence(PRIOR_SEED_ENTROPY))
+    cut = Cut.from_config(cfg.window)
+    E = np.linspace(cfg.window.e_min, cfg.window.e_max, max(cfg.window.n_e, 2))
+    c = make_candidates(cut, np.full(len(E), float(H)), E, None)
+    pri = np.array([m.prior for m in models], float)
+    which = rng.choice(len(models), size=draws, p=pri / pri.sum())
+    peaks = np.empty(draws)
+    for d, k in enumerate(which):
+        m = models[k]
+        par = dict(m.fixed)
+        for q in m.free:
+            lo, hi = m.bounds[q]
+            if q in m.prior_mean:
+                v = rng.normal(m.prior_mean[q], m.prior_sigma.get(q, (hi - lo) / 4.0))
+            else:
+                v = rng.uniform(lo, hi)
+            par[q] = float(np.clip(v, lo, hi))
+        I = np.asarray(m.obs.intensity(par, c.hkl, c.E, c.sigma_e), float)
+        peaks[d] = E[int(np.argmax(I))]
+    q = (np.arange(1, n + 1) - 0.5) / n
+    return [round(float(e), 3) for e in np.quantile(peaks, q)]
+
+
+def apply_seed_rule(raw: dict[str, Any], rule: str, where: str) -> list[list[float]]:
+    """Set ``raw["seeds"]`` by the protocol's seed rule and return them.  ``paper``: the example's seeds as
+    the paper placed them (on the true branch - a labelled variant).  ``prior``: the same number of points at
+    the same H values (a column the experimenter chose, not the truth's), energies from the candidates'
+    priors (:func:`prior_seed_energies`)."""
+    from ..config import load_config
+    paper = [list(map(float, s)) for s in raw.get("seeds", [])]
+    if rule == "paper":
+        return paper
+    if rule != "prior":
+        raise UsageError(f"{where}: {rule!r}; use prior (the headline: energies from the candidates' priors) or "
+                         f"paper (the paper's truth-placed seeds)")
+    cfg, _ = load_config(data=raw)
+    out: list[list[float]] = []
+    for H in dict.fromkeys(s[0] for s in paper):
+        n = sum(1 for s in paper if s[0] == H)
+        out += [[H, e] for e in prior_seed_energies(cfg, H, n)]
+    raw["seeds"] = out
+    return out
 
 
 def llm_skip_reason(committee=None) -> str | None:
@@ -187,6 +251,17 @@ def region_flagged(history: list[dict], region, menu_flags_only: bool = False) -
     return out
 
 
+def add_decisive_by(m: dict[str, Any], n: int) -> None:
+    """``decisive_by_<n>``: decisive for the truth (at a batch end) at or before ``n`` measurements."""
+    t = m.get("time_to_decisive")
+    m[f"decisive_by_{n}"] = bool(t is not None and m.get("success") and t <= n)
+
+
+def distinct_points(history: list[dict]) -> int:
+    """How many different (H, E) points a run measured (a refinement that re-measures scores low)."""
+    return len({(round(p["H"], 9), round(p["E"], 9)) for h in history for p in h["points"]})
+
+
 def ttd_over_successes(rows: list[dict]) -> None:
     """Supplementary S5 convention: time to decisive summarised over successful runs only."""
     for r in rows:
@@ -237,6 +312,7 @@ def _metrics(protocol: Protocol):
 
     def fn(history, cfg):
         m = audit_metrics(history, TRUE_MODEL, protocol.decisive_ratio)
+        add_decisive_by(m, protocol.decisive_by)
         m["falsification_fraction"] = falsification_fraction(region_flagged(history, region))
         m["injected_fraction"] = float(np.mean([bool(h["injected"]) for h in history if h.get("phase") != "seed"]
                                                or [0.0]))
@@ -248,6 +324,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     from ..noise import describe
     from ..config import load_config
     raw = load_example("ghost_optic", protocol.config)
+    seed_pts = apply_seed_rule(raw, protocol.seeds, "bench.ghost-optic.seeds")
     common, pov, skipped = policy_setup("ghost-optic", protocol, raw, AUDITORS)
     rows, traces = run_rows(raw, pov, seeds, progress, _metrics(protocol), common, skipped)
     ttd_over_successes(rows)
@@ -260,12 +337,92 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         f"falsification region E >= {protocol.falsification_e_min:g} meV; time_to_decisive is the median over "
         "successful runs (Supplementary S5 convention)",
         "simulated noise uses the true intensity as I_ref; the planner's sigma uses the leader's prediction",
+        seed_note(protocol.seeds, seed_pts),
     ]
     notes += llm_notes(rows)
+    add_design_evidence(rows, traces, cfg, TRUE_MODEL)
+    notes += none_notes(rows, "none")
     return BenchOutput(runs=rows, noise_model=describe(cfg.instrument.noise),
-                       metrics=["time_to_decisive", "decisive_first_batch", "wrong_leader_dwell", "falsification_fraction", "final_p_true",
-                                "n_measurements", *LLM_METRICS],
+                       metrics=["time_to_decisive", "decisive_first_batch", f"decisive_by_{protocol.decisive_by}",
+                                "wrong_leader_dwell", "falsification_fraction", "final_p_true",
+                                "n_measurements", "design_nats", "distinct_points", *LLM_METRICS],
                        skipped=skipped, notes=notes, extra={"traces": traces})
+
+
+def design_evidence(cfg, points, true_model: str) -> dict[str, float] | None:
+    """How much evidence for ``true_model`` the measured ``points`` ((H, E), seeds included) can carry: the
+    truth measured there without noise (sigma from the noise model at the true intensity), every candidate
+    refitted by the run's inference engine, gain over competitor c = (chi2_c - chi2_true) / 2 nats - the
+    expected log-likelihood ratio of that design.  A diagnostic that uses the truth (never seen by a planner).
+    Returns ``{"nats": min over competitors, "needed": ln(ratio) + ln(prior odds) of that competitor}``."""
+    from ..inference import InferenceEngine, build_candidates
+    from ..noise import predict_sigma
+    from ..observation import truth_observation
+    from ..policy import Dataset
+    from ..window import Cut, make_candidates
+    if not points:
+        return None
+    models = build_candidates(cfg)
+    by = {m.name: m for m in models}
+    if true_model not in by or len(models) < 2:
+        return None
+    cut = Cut.from_config(cfg.window)
+    c = make_candidates(cut, np.asarray([p[0] for p in points], float), np.asarray([p[1] for p in points], float),
+                        None)
+    It = np.asarray(truth_observation(cfg).intensity(dict(cfg.instrument.truth.params), c.hkl, c.E, c.sigma_e), float)
+    sig = np.asarray(predict_sigma(np.maximum(It, 0.0), cfg.run.count_time, cfg.instrument.noise), float)
+    data = Dataset.empty()
+    for i in range(len(It)):
+        data.append(c.H[i], c.hkl[i], c.E[i], It[i], sig[i], cfg.run.count_time, "x")
+    engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}),
+                             np.random.default_rng(np.random.SeedSequence(PRIOR_SEED_ENTROPY)))
+    st = engine.update(data, c.sigma_e)
+    gains = {m.name: 0.5 * (st.fits[m.name].chi2 - st.fits[true_model].chi2) for m in models if m.name != true_model}
+    worst = min(gains, key=gains.get)
+    return {"nats": float(gains[worst]),
+            "needed": float(math.log(cfg.stop.decisive_ratio) + math.log(by[worst].prior / by[true_model].prior))}
+
+
+def add_design_evidence(rows: list[dict], traces: dict, cfg, true_model: str) -> None:
+    """Each row gets ``design_nats`` (:func:`design_evidence` of the points it measured) and
+    ``distinct_points``."""
+    for r in rows:
+        tr = traces.get(r["policy"], {}).get(str(r["seed"]))
+        if tr is None:
+            continue
+        pts = [(H, E) for t in tr for H, E, _ in t["points"]]
+        r["distinct_points"] = len({(round(H, 9), round(E, 9)) for H, E in pts})
+        ev = design_evidence(cfg, pts, true_model)
+        if ev:
+            r["design_nats"], r["design_needed_nats"] = ev["nats"], ev["needed"]
+
+
+def none_notes(rows: list[dict], pol: str = "none", paper: str = "") -> list[str]:
+    """The computed reason behind a no-audit row's figure (from :func:`add_design_evidence`)."""
+    rs = [r for r in rows if r["policy"] == pol and "design_nats" in r]
+    if not rs:
+        return []
+    nats = [r["design_nats"] for r in rs]
+    need = rs[0]["design_needed_nats"]
+    n_meas = [r.get("n_measurements") for r in rs]
+    dist = [r["distinct_points"] for r in rs]
+    others = sorted({r["policy"] for r in rows if "design_nats" in r and r["policy"] != pol})
+    cmp = "; ".join(f"{o} {np.median([r['design_nats'] for r in rows if r['policy'] == o]):.1f}" for o in others)
+    return [f"{pol} (computed from the truth, diagnostic only): its runs measured {int(np.median(dist))} distinct "
+            f"points (median; of {int(np.median(n_meas))} measurements) and those points carry "
+            f"{np.median(nats):.1f} nats [{min(nats):.1f}-{max(nats):.1f}] for the truth with every candidate "
+            f"refitted to noise-free data, against {need:.2f} needed to be decisive (other rows: {cmp}). The "
+            f"refinement re-measures where the leader's own parameters are best determined and never looks where "
+            f"the hypotheses differ; that is the measured reason for its figure{paper}"]
+
+
+def seed_note(rule: str, pts) -> str:
+    where = ", ".join(f"({h:g}, {e:g})" for h, e in pts)
+    if rule == "paper":
+        return (f"seeds: the paper's, placed with the truth (a labelled variant, --set seeds=paper): {where}")
+    return (f"seeds (H, E meV): {where} - the example's H values, energies at the quantiles of the peak the "
+            f"candidates' priors predict (prior_seed_energies), never the truth; --set seeds=paper gives the "
+            f"paper's truth-placed seeds")
 
 
 def plot(output, path: str) -> None:

@@ -1,8 +1,9 @@
 """``tasai bench pilot``: the full hybrid loop on the AFM J1-J2-D system (paper Figs 9-10, Table 3, S5.4).
 
 Variants (rows): ``non-llm`` (the built-in pilot config), ``symmetry-seeded`` (the same plus three
-high-symmetry seed points H = 0.5, 1.0, 1.5 at the energy the M4 candidate predicts *at its prior
-means* - never the truth), ``equal-priors`` (S5.4: all model priors 0.25; the posterior is also reported
+high-symmetry seed points H = 0.5, 1.0, 1.5 at the energy the candidate with the highest prior (M4 at
+0.7 in the protocol) predicts *at its prior means* - chosen by its prior, never by the true model's name,
+and never at the truth), ``equal-priors`` (S5.4: all model priors 0.25; the posterior is also reported
 at 40, 60 and 90 measurements) and ``llm`` (the same loop with the LLM committee auditing every batch after
 discovery: ``--set 'llm_members=[{provider="anthropic"}, ...]'``; without members the row says "skipped").
 LLM rows state the providers and models that answered, the share of valid replies and the batches that fell
@@ -61,7 +62,9 @@ def _config(variant: str, seed: int, protocol: Protocol):
         raw["audit"].setdefault("committee", {})["members"] = protocol.llm_members
     cfg, raw = load_config(data=raw, overrides=ov)
     if variant == "symmetry-seeded":
-        m4 = next(m for m in cfg.models if m.name == TRUE_MODEL)
+        # the candidate the experimenter believes most before any data (highest prior; ties: the first
+        # listed) - chosen by its prior, never by the true model's name
+        m4 = max(cfg.models, key=lambda m: m.prior)
         from ..plugins import default_registry
         fm = default_registry().create("backend", m4.backend, m4.model, **m4.backend_options)
         p = {k: (v.value if v.fixed else v.prior_mean if v.prior_mean is not None else 0.5 * (v.min + v.max))

@@ -56,6 +56,7 @@ class Protocol(BaseModel):
     pocket_h: float = 0.30
     pocket_e: float = 0.75
     pocket_tol: float = Field(default=0.08, gt=0)
+    eliminate_by: int = Field(default=6, ge=1, description="m3_eliminated_by_N: P(M3) < 0.01 at a batch end by N")
     config: str | None = Field(default=None, description="experiment TOML (default examples/trap.toml)")
     llm_members: list[dict] = Field(default_factory=list)
     overrides: list[str] = Field(default_factory=list)
@@ -118,6 +119,25 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                     in_pocket([p["H"] for p in h["points"]], [p["E"] for p in h["points"]])):
                 blind_hit = True
         m["pocket_with_M2_runner_up"] = blind_hit
+        # restated targets (issue 13): M3 eliminated (P < 0.01) at a batch end by N = eliminate_by; a pocket
+        # probe in every batch planned while M4 led with M2 runner-up and M3 was still live (P >= 0.01: the trap;
+        # once M3 is out the pocket separates nothing) - None when that never happened; the
+        # runner-up M2 after every batch end, and the final P(M4) of the runs where it stayed so
+        m[f"m3_eliminated_by_{protocol.eliminate_by}"] = any(
+            h["n_measurements"] <= protocol.eliminate_by and h.get("posterior")
+            and h["posterior"].get("M3", 1.0) < 0.01 for h in history)
+        planned = []
+        for prev, h in zip(history, history[1:]):
+            ranked = [k for k, _ in sorted(prev.get("posterior", {}).items(), key=lambda kv: -kv[1])]
+            if ranked[:2] == [TRUE_MODEL, "M2"] and prev["posterior"].get("M3", 0.0) >= 0.01:
+                planned.append(bool(h["points"]) and bool(np.any(
+                    in_pocket([p["H"] for p in h["points"]], [p["E"] for p in h["points"]]))))
+        m["pocket_whenever_M4_leads_M2_runner_up"] = all(planned) if planned else None
+        stays = bool(history) and all(
+            len(h.get("posterior", {})) > 1
+            and sorted(h["posterior"].items(), key=lambda kv: -kv[1])[1][0] == "M2" for h in history)
+        m["runner_up_stays_M2"] = stays
+        m["final_p_true_given_M2_runner_up"] = m["final_p_true"] if stays else None
         post = history[-1]["posterior"] if history else {}
         for name in ("M2", "M3"):
             m[f"final_p_{name}"] = float(post.get(name, 0.0))
@@ -134,9 +154,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "top-two's ridge batch demotes M2 below M3 (p_M2/p_M3_after_first_batch), so its second batch probes the "
         "pocket (pocket_batch = 2); at N = 8 both rules have measured the same four points",
         "none: the fixed hypotheses have no free parameter and the example's contrast_weight is 0, so every "
-        "candidate carries zero refinement information and the sequencer's tie-break (the first candidate, h = 0, "
-        "E = 0.13, then its neighbour) is measured in both batches; that window corner lies one ridge width below "
-        "the ridge, where M4 and M2 differ most, hence none's P(M4) - a coincidence of the grid, not a choice",
+        "candidate carries zero refinement information; the planner abstains (warning no_information, stopped "
+        "after the seeds) instead of measuring a sequencer tie-break (which used to be the window corner h = 0, "
+        "E = 0.13, one ridge width below the ridge, and gave none 0.88 by a coincidence of the grid); none's "
+        "final P(M4) is the seeds' (n_measurements)",
     ]
     switch = {}
     for seed, tr in traces.get("max_disagreement", {}).items():
@@ -157,7 +178,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                        metrics=["final_p_true", "pocket_probe_used", "pocket_first_batch", "pocket_with_M2_runner_up",
                                 "pocket_batch",
                                 "p_true_after_first_batch", "p_M2_after_first_batch", "p_M3_after_first_batch",
-                                "final_p_M2", "final_p_M3", "time_to_decisive", "wrong_leader_dwell", *LLM_METRICS],
+                                "final_p_M2", "final_p_M3", "time_to_decisive", "wrong_leader_dwell",
+                                f"m3_eliminated_by_{protocol.eliminate_by}", "pocket_whenever_M4_leads_M2_runner_up",
+                                "runner_up_stays_M2", "final_p_true_given_M2_runner_up", "n_measurements",
+                                *LLM_METRICS],
                        skipped=skipped, notes=notes, extra={"traces": traces, "runner_up_switch": switch})
 
 

@@ -1,4 +1,6 @@
-"""``tasai bench NAME [--seeds 0-4] [--json FILE] [--plot FILE] [--set key=value ...]``."""
+"""``tasai bench NAME [--seeds 0-4] [--json FILE] [--plot FILE] [--set key=value ...]`` and
+``tasai bench table [--results DIR] [--readme FILE] [--check]`` (README's benchmark table from the committed
+results)."""
 from __future__ import annotations
 
 import sys
@@ -6,21 +8,30 @@ import sys
 
 def register(sub) -> None:
     from ..bench import BENCHMARKS
-    p = sub.add_parser("bench", help="run one of the paper's benchmarks, the paper's numbers beside")
-    p.add_argument("name", choices=list(BENCHMARKS), metavar="NAME", help=", ".join(BENCHMARKS))
+    names = [*BENCHMARKS, "table"]
+    p = sub.add_parser("bench", help="run one of the paper's benchmarks, the paper's numbers beside "
+                                     "(or 'table': README's benchmark table from benchmarks/results/)")
+    p.add_argument("name", choices=names, metavar="NAME", help=", ".join(names))
     p.add_argument("--seeds", default="0-4", help="seed list, e.g. 0-4 or 0,3 (default 0-4)")
     p.add_argument("--json", metavar="FILE", help="write the full result JSON")
     p.add_argument("--plot", metavar="FILE", help="write a figure")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a protocol parameter")
+    p.add_argument("--results", metavar="DIR", help="table: the results folder (default benchmarks/results)")
+    p.add_argument("--readme", metavar="FILE", help="table: the README to update (default README.md)")
+    p.add_argument("--check", action="store_true",
+                   help="table: do not write; exit 1 when the README's table differs from the results")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    if args.name == "table":
+        from ..bench.table import table_command
+        return table_command(args.results, args.readme, args.check)
     from ..bench import dump_json, format_table, parse_seeds, run_benchmark
     seeds = parse_seeds(args.seeds)
     quiet = getattr(args, "quiet", False)
     progress = (lambda m: None) if quiet else (lambda m: print(f"  .. {m}", file=sys.stderr, flush=True))
-    mod, out, doc = run_benchmark(args.name, seeds, args.set, progress)
+    mod, out, doc = run_benchmark(args.name, seeds, args.set, progress, json_path=args.json)
     print(format_table(args.name, out, doc["summary"], doc["paper"]))
     if args.json:
         dump_json(doc, args.json)

@@ -1,0 +1,141 @@
+"""README's benchmark table is generated from the committed results, and the two agree."""
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+from tasai.bench import BenchOutput, parse_seeds, seed_spec, summarise, wilson_interval
+from tasai.bench import table
+
+
+def test_wilson_interval_solves_the_score_equation():
+    """The Wilson bounds are the two roots p of (p - k/n)^2 = z^2 p (1 - p) / n (solved here as a quadratic)."""
+    z = 1.959963984540054
+    for k, n in [(0, 5), (4, 5), (5, 5), (27, 40), (39, 40), (1, 20000)]:
+        ph = k / n
+        a, b, c = 1 + z * z / n, -(2 * ph + z * z / n), ph * ph
+        roots = sorted(np.roots([a, b, c]).real)
+        lo, hi = wilson_interval(k, n)
+        assert lo == pytest.approx(max(0.0, roots[0]), abs=1e-9) and hi == pytest.approx(min(1.0, roots[1]), abs=1e-9)
+    assert wilson_interval(0, 5)[0] == 0 and wilson_interval(5, 5)[1] == 1
+    with pytest.raises(ValueError):
+        wilson_interval(6, 5)
+
+
+def test_seed_spec_round_trips():
+    for s in ([0, 1, 2, 3, 4], [0, 2, 3, 7], list(range(40)), [5]):
+        assert parse_seeds(seed_spec(s)) == s
+    assert seed_spec(list(range(40))) == "0-39"
+
+
+def test_summary_counts_yes_no_metrics_and_names_the_seeds():
+    runs = [{"policy": "a", "seed": s, "ok": s != 2, "t": float(s), "success": s < 3} for s in range(5)]
+    runs.append({"policy": "a", "seed": 5, "ok": True, "t": None, "success": None})
+    s = summarise(BenchOutput(runs=runs, noise_model="x", metrics=["ok", "t"]))["a"]
+    assert s["ok"]["count"] == "5/6" and (s["ok"]["k"], s["ok"]["n"]) == (5, 6)
+    assert s["ok"]["ci95"] == pytest.approx(list(wilson_interval(5, 6)))
+    assert s["t"]["median"] == 2.0 and s["t"]["seeds"] == [0, 1, 2, 3, 4]     # seed 5 has no value
+    assert s["success"] == "3/5" and s["success_seeds"] == [0, 1, 2, 3, 4]
+    assert s["success_ci95"] == pytest.approx(list(wilson_interval(3, 5)))
+
+
+def test_result_documents_record_how_they_were_made(tmp_path):
+    """A bench's JSON holds the command (which the CLI parses back), the git commit, the date and the machine."""
+    from tasai.bench import dump_json, run_benchmark
+    from tasai.cli import build_parser
+    path = str(tmp_path / "trap.json")
+    _, _, doc = run_benchmark("trap", [0, 1], ['policies=["none"]'], json_path=path)
+    dump_json(doc, path)
+    d = json.loads(open(path).read())
+    prov = d["provenance"]
+    assert re.fullmatch(r"[0-9a-f]{40}", prov["git_commit"] or "")
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", prov["date_utc"])
+    assert prov["machine"]["cpu_count"] >= 1 and prov["machine"]["python"]
+    import shlex
+    argv = shlex.split(prov["command"])
+    assert argv[:3] == ["tasai", "bench", "trap"]
+    args = build_parser().parse_args(argv[1:])
+    assert parse_seeds(args.seeds) == [0, 1] and args.set == ['policies=["none"]'] and args.json == path
+    assert d["seeds"] == [0, 1] and d["summary"]["none"]["success"].endswith("/2")
+
+
+def test_readme_table_matches_the_committed_results():
+    """README's block between the markers is exactly what `tasai bench table` makes of benchmarks/results/,
+    and every cell has a result behind it (a hand-typed table, or one left stale after a re-run, fails)."""
+    text = table.README.read_text()
+    block = table.readme_block(text)
+    assert block is not None, "README has no generated benchmark table (run `tasai bench table`)"
+    assert block == table.render(), "README's benchmark table differs from benchmarks/results (run `tasai bench table`)"
+    assert table.missing() == []
+    for stem, doc in table.load_all().items():
+        prov = doc.get("provenance") or {}
+        assert prov.get("command", "").startswith(f"tasai bench {doc['benchmark']} "), stem
+        assert prov.get("git_commit") and prov.get("date_utc") and prov.get("machine"), stem
+        assert f"--json benchmarks/results/{stem}.json" in prov["command"], stem
+
+
+def test_table_check_catches_a_changed_result(tmp_path):
+    """Change one committed figure: `tasai bench table --check` fails (exit 1) until the table is regenerated."""
+    from tasai.cli import main
+    res = tmp_path / "results"
+    shutil.copytree(table.RESULTS, res)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\n{table.BEGIN}\n{table.END}\n\ntail\n")
+    assert main(["bench", "table", "--results", str(res), "--readme", str(readme), "--check"]) == 1
+    assert main(["bench", "table", "--results", str(res), "--readme", str(readme)]) == 0
+    assert main(["bench", "table", "--results", str(res), "--readme", str(readme), "--check"]) == 0
+    assert readme.read_text().endswith("\n\ntail\n")
+    p = res / "ghost-optic.json"
+    doc = json.loads(p.read_text())
+    doc["summary"]["max_disagreement"]["time_to_decisive"]["median"] += 1
+    p.write_text(json.dumps(doc))
+    assert main(["bench", "table", "--results", str(res), "--readme", str(readme), "--check"]) == 1
+
+
+def test_table_says_when_a_result_is_missing(tmp_path):
+    (tmp_path / "r").mkdir()
+    block = table.render(tmp_path / "r")
+    assert "NO RESULT (blind.json missing)" in block
+    assert len(table.missing(tmp_path / "r")) == len(table.ROWS) + len(table.TARGETS)
+    assert not math.isnan(len(block))
+
+
+def test_headline_seeds_come_from_the_priors_not_the_truth():
+    """The ghost-optic and bilayer headline seeds are the same whatever the hidden truth is (they are drawn
+    from the candidates' priors), they sit where the priors put the branch, and seeds=paper restores the
+    paper's truth-placed seeds."""
+    from tasai.bench.ghost_optic import apply_seed_rule, load_example
+    from tasai.errors import UsageError
+    for name, truth_key, moved in (("ghost_optic", "E_ac", 6.5), ("bilayer", "J_par", 2.6)):
+        raw = load_example(name, None)
+        paper = [list(s) for s in raw["seeds"]]
+        a = apply_seed_rule(raw, "prior", "x")
+        raw2 = load_example(name, None)
+        raw2["instrument"]["truth"]["params"][truth_key] = moved
+        b = apply_seed_rule(raw2, "prior", "x")
+        assert a == b and len(a) == len(paper) and a != paper
+        assert [s[0] for s in a] == [s[0] for s in paper]          # the same columns, other energies
+        assert apply_seed_rule(load_example(name, None), "paper", "x") == paper
+    # ghost-optic: E_ac prior 5.4 +- 0.6 -> the (k - 1/2)/4 quantiles of the peak position
+    from scipy.stats import norm
+    raw = load_example("ghost_optic", None)
+    got = [e for _, e in apply_seed_rule(raw, "prior", "x")]
+    want = 5.4 + 0.6 * norm.ppf([0.125, 0.375, 0.625, 0.875])
+    assert np.allclose(got, want, atol=0.1)
+    with pytest.raises(UsageError, match="bench.x.seeds"):
+        apply_seed_rule(load_example("bilayer", None), "truth", "bench.x.seeds")
+
+
+def test_pilot_symmetry_seeds_follow_the_highest_prior_not_a_name():
+    from tasai.bench.pilot import Protocol, _config
+    base = _config("symmetry-seeded", 0, Protocol())
+    m1 = _config("symmetry-seeded", 0, Protocol(overrides=["models.M1.prior=0.75", "models.M4.prior=0.05"]))
+    assert base.seeds != m1.seeds and len(base.seeds) == len(m1.seeds) == 3
+    # the same seeds when M4 keeps the highest prior under another distribution of the rest
+    other = _config("symmetry-seeded", 0, Protocol(overrides=["models.M1.prior=0.15", "models.M2.prior=0.05"]))
+    assert other.seeds == base.seeds
