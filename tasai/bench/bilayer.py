@@ -24,7 +24,12 @@ The output also states, from the truth (a diagnostic, never seen by a planner), 
 after the seeds can carry at best (:func:`one_probe_bound`): the decisive rule needs ln(ratio) +
 ln(P(M_A)/P(M_B)) = 9.4 nats, and the best single probe in the window carries ~8 nats in expectation even
 with both models frozen at the truth's shared parameters (refitting the leader only lowers it), so with
-``batch_size = 1`` decisive at 4 measurements needs a lucky noise draw.
+``batch_size = 1`` decisive at 4 measurements needs a lucky noise draw (its chance is sampled, not taken
+from a normal approximation).
+
+Seeds: as in :mod:`tasai.bench.ghost_optic` - the headline's three seed energies at H = 0.24 come from the
+candidates' priors (J_par 1.8 +- 0.4), ``--set seeds=paper`` is the paper's variant on the true acoustic
+energy (7.598 meV +- 0.03); the ``none`` row states the evidence its measured points carry.
 """
 from __future__ import annotations
 

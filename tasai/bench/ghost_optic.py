@@ -15,6 +15,13 @@ batch end with leader = truth and leader/runner-up >= 100), ``wrong_leader_dwell
 (batches with >= 1 point in the falsification region E >= 11, reached by injection or by exploration),
 ``success`` (decisive for the truth at the end).  The summary median of ``time_to_decisive`` is over the
 successful runs (Supplementary S5 convention); ``success`` is k/n.
+
+Seeds (``seeds``): the headline (``prior``) keeps the example's seed columns and count but places their
+energies at the quantiles of the peak the candidates' priors predict (:func:`prior_seed_energies`); the
+paper's seeds, symmetric about the true E_ac, are the labelled variant ``--set seeds=paper``.  Each run also
+gets ``design_nats`` - the evidence for the truth that the points it measured can carry (noise-free truth,
+every candidate refitted: :func:`design_evidence`, a diagnostic from the truth) - which is the computed
+reason printed for the ``none`` row's figure.
 """
 from __future__ import annotations
 

@@ -286,6 +286,95 @@ TARGETS: list[tuple[str, Callable[[Results], tuple[str, bool]]]] = [
 ]
 
 
+# ---------------------------------------------------------------------------------------------- before / after
+
+#: the bench rows issue 13's items 1-5 change: (label, results stem, [(row, metric), ...])
+BEFORE_AFTER: list[tuple[str, str, list[tuple[str, str]]]] = [
+    ("ghost-optic", "ghost-optic", [("none", "time_to_decisive"), ("none", "success"), ("loggp", "time_to_decisive"),
+                                    ("max_disagreement", "time_to_decisive"),
+                                    ("max_disagreement", "decisive_first_batch"),
+                                    ("max_disagreement", "wrong_leader_dwell"), ("max_disagreement", "success")]),
+    ("ghost-optic batch 1", "ghost-optic-batch1", [("max_disagreement", "time_to_decisive"),
+                                                   ("max_disagreement", "success")]),
+    ("bilayer", "bilayer", [("none", "time_to_decisive"), ("none", "success"), ("hybrid", "time_to_decisive"),
+                            ("hybrid", "success"), ("max_disagreement", "time_to_decisive"),
+                            ("max_disagreement", "decisive_first_batch"), ("max_disagreement", "success"),
+                            ("max_disagreement_router", "time_to_decisive")]),
+    ("bilayer batch 1", "bilayer-batch1", [("max_disagreement", "time_to_decisive"), ("max_disagreement", "success")]),
+    ("trap", "trap", [("none", "final_p_true"), ("none", "n_measurements"), ("max_disagreement", "final_p_true"),
+                      ("max_disagreement_all", "final_p_true"),
+                      ("max_disagreement_all", "pocket_with_M2_runner_up")]),
+    ("pilot", "pilot", [("non-llm", "posterior"), ("non-llm", "success"), ("symmetry-seeded", "success"),
+                        ("equal-priors", "success")]),
+    ("discrimination", "discrimination", [("tasai", "measurements_to_decisive"), ("tasai", "success"),
+                                          ("end_to_end", "measurements_to_decisive")]),
+    ("coverage", "coverage", [("laplace", "J1"), ("laplace", "J2"), ("laplace", "D"), ("mcmc", "J1"),
+                              ("mcmc", "J2"), ("mcmc", "D")]),
+    ("refinement", "refinement", [("tasai_adaptive", "time_to_threshold_s"), ("tasai_adaptive", "success"),
+                                  ("tasai", "time_to_threshold_s"), ("tasai", "success")]),
+]
+
+
+def _value(doc: dict, pol: str, metric: str) -> str:
+    """One figure of a results document, whichever summary format it has (the pre-artifact documents had no
+    k/ci95 and coverage as one fraction per method)."""
+    if doc.get("benchmark") == "coverage":
+        s = _summary(doc, pol)
+        if f"covered_{metric}" in s:
+            return count(doc, pol, f"covered_{metric}")
+        row = next((r for r in doc["runs"] if r.get("policy") == pol), None)
+        if row is None or f"coverage_{metric}" not in row:
+            raise Missing(f"coverage: no {pol} {metric}")
+        k, n = round(row[f"coverage_{metric}"] * row["n_seeds"]), row["n_seeds"]
+        lo, hi = wilson_interval(k, n)
+        return f"{k}/{n} [{lo:.2f}-{hi:.2f}]"
+    s = _summary(doc, pol)
+    if metric == "success":
+        return count(doc, pol)
+    v = s.get(metric)
+    if v is not None and v.get("count"):
+        k, n = (int(x) for x in v["count"].split("/"))
+        lo, hi = wilson_interval(k, n)
+        return f"{k}/{n} [{lo:.2f}-{hi:.2f}]"
+    if v is None:      # a metric the old bench did not summarise: from its runs
+        vals = [r[metric] for r in doc["runs"] if r.get("policy") == pol and isinstance(r.get(metric), (int, float))]
+        if not vals:
+            raise Missing(f"{doc.get('benchmark')}: no {pol} {metric}")
+        return _median_of(vals)
+    return med(doc, pol, metric)
+
+
+def render_before_after(folder: str | Path | None = None) -> str:
+    """Before (``benchmarks/results/before/``: the same benches on the code before issue 13) beside after
+    (``benchmarks/results/``), every bench and row items 1-5 change."""
+    f = Path(folder) if folder else RESULTS
+    A, B = Results(f), Results(f / "before")
+    lines = ["| bench | row | metric | before | after |", "|---|---|---|---|---|"]
+    for label, stem, cells in BEFORE_AFTER:
+        try:
+            cb = B(stem).get("provenance", {}).get("git_commit", "?")[:7]
+            sb = seeds(B(stem))
+        except Missing:
+            cb, sb = "?", "?"
+        try:
+            ca = A(stem).get("provenance", {}).get("git_commit", "?")[:7]
+            sa = seeds(A(stem))
+        except Missing:
+            ca, sa = "?", "?"
+        first = True
+        for pol, metric in cells:
+            vals = []
+            for R in (B, A):
+                try:
+                    vals.append(_value(R(stem), pol, metric))
+                except Missing as exc:
+                    vals.append(f"NO RESULT ({exc})")
+            head = f"{label} ({sb} at {cb} / {sa} at {ca})" if first else ""
+            lines.append(f"| {head} | {pol} | {metric} | {vals[0]} | {vals[1]} |")
+            first = False
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------------------------- render / check
 
 
@@ -311,8 +400,22 @@ def render(folder: str | Path | None = None) -> str:
         except Missing as exc:
             lines.append(f"| {label} | NO RESULT ({exc}) | no |")
     lines += ["", "Counts k/n carry the 95 % Wilson score interval; medians are over the seeds stated, with the "
-              "interquartile range in brackets."]
+              "interquartile range in brackets.  " + commits_line(R.folder)]
     return "\n".join(lines)
+
+
+def commits_line(folder: Path) -> str:
+    """Which code each result ran (the git commit in its provenance), so mixed commits are visible."""
+    by: dict[str, list[str]] = {}
+    for p in sorted(Path(folder).glob("*.json")):
+        try:
+            c = (json.loads(p.read_text()).get("provenance") or {}).get("git_commit") or "unknown"
+        except ValueError:
+            c = "unreadable"
+        by.setdefault(c[:10], []).append(p.stem)
+    if not by:
+        return "No results."
+    return "Results ran at commit " + "; ".join(f"{c} ({', '.join(v)})" for c, v in by.items()) + "."
 
 
 def missing(folder: str | Path | None = None) -> list[str]:
@@ -348,34 +451,48 @@ def replace_block(text: str, block: str) -> str:
     return f"{head}{BEGIN}\n{block}\n{END}{tail}"
 
 
+def _targets(folder: Path, readme: Path | None) -> list[tuple[Path, str]]:
+    """(file, generated block) pairs: README's table, and - when the folder has ``before/`` - the
+    before/after table in the folder's own README.md."""
+    out = [(readme if readme else README, render(folder))]
+    if (folder / "before").is_dir():
+        out.append((folder / "README.md", render_before_after(folder)))
+    return out
+
+
 def table_command(results: str | None, readme: str | None, check: bool) -> int:
     folder = Path(results) if results else RESULTS
-    path = Path(readme) if readme else README
     if not folder.is_dir():
         raise UsageError(f"--results: {folder} is not a folder")
-    if not path.is_file():
-        raise UsageError(f"--readme: {path} not found")
-    text = path.read_text()
-    block = render(folder)
-    have = readme_block(text)
-    if check:
-        if have == block:
-            print(f"{path}: the benchmark table matches {folder}")
-            return 0
-        if have is None:
-            print(f"{path}: no generated benchmark table (markers {BEGIN!r} ... {END!r} missing)", file=sys.stderr)
-        else:
-            sys.stderr.writelines(difflib.unified_diff((have + "\n").splitlines(True), (block + "\n").splitlines(True),
-                                                       f"{path} (README)", f"{folder} (results)"))
-        return 1
-    new = replace_block(text, block)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(new)
-    tmp.replace(path)
-    for m in missing(folder):
-        print(f"warning: no result for {m}", file=sys.stderr)
-    print(f"{path}: benchmark table regenerated from {folder}")
-    return 0
+    if readme and not Path(readme).is_file():
+        raise UsageError(f"--readme: {readme} not found")
+    bad = 0
+    for path, block in _targets(folder, Path(readme) if readme else None):
+        if not path.is_file():
+            raise UsageError(f"{path} not found (it needs the lines {BEGIN} and {END})")
+        text = path.read_text()
+        have = readme_block(text)
+        if check:
+            if have == block:
+                print(f"{path}: the generated table matches {folder}")
+                continue
+            bad = 1
+            if have is None:
+                print(f"{path}: no generated table (markers {BEGIN!r} ... {END!r} missing)", file=sys.stderr)
+            else:
+                sys.stderr.writelines(difflib.unified_diff((have + "\n").splitlines(True),
+                                                           (block + "\n").splitlines(True),
+                                                           f"{path} (as committed)", f"{folder} (results)"))
+            continue
+        new = replace_block(text, block)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(new)
+        tmp.replace(path)
+        print(f"{path}: generated table rewritten from {folder}")
+    if not check:
+        for m in missing(folder):
+            print(f"warning: no result for {m}", file=sys.stderr)
+    return bad
 
 
 def load_all(folder: str | Path | None = None) -> dict[str, dict[str, Any]]:
