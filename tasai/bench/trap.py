@@ -133,9 +133,12 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                 planned.append(bool(h["points"]) and bool(np.any(
                     in_pocket([p["H"] for p in h["points"]], [p["E"] for p in h["points"]]))))
         m["pocket_whenever_M4_leads_M2_runner_up"] = all(planned) if planned else None
+        # "the runner-up stays M2": M3 never ranks among the top two at a batch end (seeds included), so the
+        # rule's second choice never moves to M3 - the runs in which top-two stays blind to the pocket
         stays = bool(history) and all(
-            len(h.get("posterior", {})) > 1
-            and sorted(h["posterior"].items(), key=lambda kv: -kv[1])[1][0] == "M2" for h in history)
+            len(h.get("posterior", {})) > 2
+            and "M3" not in [k for k, _ in sorted(h["posterior"].items(), key=lambda kv: -kv[1])[:2]]
+            for h in history)
         m["runner_up_stays_M2"] = stays
         m["final_p_true_given_M2_runner_up"] = m["final_p_true"] if stays else None
         post = history[-1]["posterior"] if history else {}
