@@ -248,8 +248,8 @@ def _t_ghost(R):
                                                                           if r["policy"] == "max_disagreement"])
 
 
-def _t_bilayer(R):
-    d = R("bilayer-seeds0-39")
+def _t_bilayer(R, stem="bilayer-seeds0-39"):
+    d = R(stem)
     s = count(d, "max_disagreement")
     fb = count(d, "max_disagreement", "decisive_first_batch")
     m = _summary(d, "max_disagreement")["time_to_decisive"]["median"]
@@ -257,8 +257,8 @@ def _t_bilayer(R):
     return f"success by N = 30 {s}; median {med(d, 'max_disagreement', 'time_to_decisive')}; first batch {fb}", ok
 
 
-def _t_bilayer1(R):
-    d = R("bilayer-batch1-seeds0-39")
+def _t_bilayer1(R, stem="bilayer-batch1-seeds0-39"):
+    d = R(stem)
     m = _summary(d, "max_disagreement")["time_to_decisive"]["median"]
     c = count(d, "max_disagreement", "decisive_by_8")
     return (f"median {med(d, 'max_disagreement', 'time_to_decisive')}; decisive by N = 8 {c}",
@@ -283,6 +283,14 @@ TARGETS: list[tuple[str, Callable[[Results], tuple[str, bool]]]] = [
     ("bilayer batch 1: median <= 7, decisive by N = 8 in >= 30/40", _t_bilayer1),
     ("trap: all-competitor eliminates M3 (P < 0.01) by N = 6 in >= 39/40; pocket whenever M4 leads with M2 "
      "runner-up", _t_trap),
+]
+
+
+#: extra target rows shown only when their results exist: the same targets with the paper's seeds
+TARGETS_VARIANTS: list[tuple[str, Callable[[Results], tuple[str, bool]]]] = [
+    ("bilayer batch 5, the paper's truth-placed seeds (`--set seeds=paper`)",
+     lambda R: _t_bilayer(R, "bilayer-paper-seeds-seeds0-39")),
+    ("bilayer batch 1, the paper's truth-placed seeds", lambda R: _t_bilayer1(R, "bilayer-paper-seeds-batch1-seeds0-39")),
 ]
 
 
@@ -399,6 +407,12 @@ def render(folder: str | Path | None = None) -> str:
             lines.append(f"| {label} | {text} | {'yes' if ok else 'no'} |")
         except Missing as exc:
             lines.append(f"| {label} | NO RESULT ({exc}) | no |")
+    for label, fn in TARGETS_VARIANTS:
+        try:
+            text, ok = fn(R)
+        except Missing:
+            continue
+        lines.append(f"| {label} | {text} | {'yes' if ok else 'no'} |")
     lines += ["", "Counts k/n carry the 95 % Wilson score interval; medians are over the seeds stated, with the "
               "interquartile range in brackets.  " + commits_line(R.folder)]
     return "\n".join(lines)
