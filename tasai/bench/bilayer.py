@@ -39,6 +39,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import BenchOutput
+from ..streams import RunStreams
 from ..errors import UsageError
 from .ghost_optic import (LLM_METRICS, add_decisive_by, add_design_evidence, apply_seed_rule, llm_notes, load_example,
                           none_notes, plot_traces, policy_setup, region_flagged, run_rows, seed_note, ttd_over_successes)
@@ -154,7 +155,7 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200, d
     seed_data = Dataset.empty()
     for i in range(len(seeds.E)):
         seed_data.append(seeds.H[i], seeds.hkl[i], seeds.E[i], Is[i], ss[i], cfg.run.count_time, "seed")
-    engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}), np.random.default_rng(0))
+    engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}), RunStreams(0).inference_rng())
     st0 = engine.update(seed_data, seeds.sigma_e)
     out = {}
     for m in models:
@@ -175,7 +176,7 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200, d
         prof = ProfileRefit.build(cfg, m.name, true_model) if draws > 0 else None
         if prof is not None:
             from . import wilson_interval
-            llr = prof.sample_llr([int(pool[rj])], draws, np.random.default_rng(seed))
+            llr = prof.sample_llr([int(pool[rj])], draws, RunStreams(seed).rng("noise"))
             k = int(np.sum(llr >= need))
             sampled, sampled_hi = k / draws, wilson_interval(k, draws)[1]
         out[m.name] = {
@@ -321,7 +322,7 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
     pair = list(best[1])
 
     need = P.need
-    rng = np.random.default_rng(seed)
+    rng = RunStreams(seed).rng("noise")   # the simulated noise draws of the Monte Carlo (tasai.streams)
 
     def evaluate(S):
         llr = P.sample_llr(S, draws, rng)
@@ -334,7 +335,7 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
         yy = (yS[i] if c is seeds else yC[i]) + bkg
         data.append(c.H[i], c.hkl[i], c.E[i], yy, 1 / math.sqrt(wS[i] if c is seeds else wC[i]), cfg.run.count_time,
                     "x")
-    engine = InferenceEngine([A, B], cfg.inference.model_copy(update={"mcmc": False}), np.random.default_rng(0))
+    engine = InferenceEngine([A, B], cfg.inference.model_copy(update={"mcmc": False}), RunStreams(0).inference_rng())
     st = engine.update(data, np.zeros(len(data)))
     ff, fy, yy = sums(greedy)
     profile = float((yy - fy ** 2 / ff).min())

@@ -95,7 +95,8 @@ def prior_seed_energies(cfg, H: float, n: int, draws: int = 2000) -> list[float]
     from ..inference import build_candidates
     from ..window import Cut, make_candidates
     models = build_candidates(cfg)
-    rng = np.random.default_rng(np.random.SeedSequence(PRIOR_SEED_ENTROPY))
+    from ..streams import RunStreams
+    rng = RunStreams(PRIOR_SEED_ENTROPY).scenario_rng()
     cut = Cut.from_config(cfg.window)
     E = np.linspace(cfg.window.e_min, cfg.window.e_max, max(cfg.window.n_e, 2))
     c = make_candidates(cut, np.full(len(E), float(H)), E, None)
@@ -343,7 +344,8 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "falsification mechanism compared",
         f"falsification region E >= {protocol.falsification_e_min:g} meV; time_to_decisive is the median over "
         "successful runs (Supplementary S5 convention)",
-        "simulated noise uses the true intensity as I_ref; the planner's sigma uses the leader's prediction",
+        "simulated noise is drawn with the true intensity as I_ref and reports sigma at the observed intensity; "
+        "the planner's sigma uses the leader's prediction",
         seed_note(protocol.seeds, seed_pts),
     ]
     notes += llm_notes(rows)
@@ -381,8 +383,8 @@ def design_evidence(cfg, points, true_model: str) -> dict[str, float] | None:
     data = Dataset.empty()
     for i in range(len(It)):
         data.append(c.H[i], c.hkl[i], c.E[i], It[i], sig[i], cfg.run.count_time, "x")
-    engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}),
-                             np.random.default_rng(np.random.SeedSequence(PRIOR_SEED_ENTROPY)))
+    from ..streams import RunStreams
+    engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}), RunStreams(0).inference_rng())
     st = engine.update(data, c.sigma_e)
     gains = {m.name: 0.5 * (st.fits[m.name].chi2 - st.fits[true_model].chi2) for m in models if m.name != true_model}
     worst = min(gains, key=gains.get)
