@@ -130,8 +130,10 @@ def _blind(R: Results) -> str:
         best = min((m(a), a) for a in agn if m(a) is not None)
         wins += int(h is not None and h < best[0])
         parts.append(f"{sc} {_fmt(h)} ({best[1]} {_fmt(best[0])})")
+    spinw = any(sc.startswith("pyspinw") for sc in scen)
     return (f"hybrid final map error below the best agnostic method (grid, random, enhanced Log-GP) on {wins} of "
-            f"{len(scen)} scenarios: " + ", ".join(parts) + f"; {seeds(d)}")
+            f"{len(scen)} scenarios: " + ", ".join(parts) + f"; {seeds(d)}"
+            + ("" if spinw else "; the PySpinW scenarios are not in this result"))
 
 
 def _refinement(R: Results) -> str:
