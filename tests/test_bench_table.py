@@ -100,8 +100,9 @@ def test_table_check_catches_a_changed_result(tmp_path):
 def test_table_says_when_a_result_is_missing(tmp_path):
     (tmp_path / "r").mkdir()
     block = table.render(tmp_path / "r")
-    assert "NO RESULT (blind.json missing)" in block
-    assert len(table.missing(tmp_path / "r")) == len(table.ROWS) + len(table.TARGETS)
+    assert "NO RESULT (ghost-optic.json missing)" in block
+    assert "blind" in block and "no result at this commit" in block       # the one optional row says so
+    assert len(table.missing(tmp_path / "r")) == len(table.ROWS) - 1 + len(table.TARGETS)
     assert not math.isnan(len(block))
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import difflib
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -30,6 +31,10 @@ END = "<!-- bench-table:end -->"
 
 class Missing(Exception):
     """A results file, policy or metric the table needs is not there."""
+
+
+class Optional(Exception):
+    """A row whose result is not committed at this commit, said so in the table (not a missing figure)."""
 
 
 class Results:
@@ -118,7 +123,11 @@ def _median_of(vals: list[float]) -> str:
 
 
 def _blind(R: Results) -> str:
-    d = R("blind")
+    try:
+        d = R("blind")
+    except Missing:
+        raise Optional("no result at this commit (the full blind table takes about an hour on this machine: "
+                       "`tasai bench blind --seeds 0-4 --json benchmarks/results/blind.json`)") from None
     scen = list(dict.fromkeys(r["scenario"] for r in d["runs"]))
     agn = ("grid", "random", "enhanced_loggp")
     parts, wins = [], 0
@@ -259,12 +268,26 @@ def _t_bilayer(R, stem="bilayer-seeds0-39"):
     return f"success by N = 30 {s}; median {med(d, 'max_disagreement', 'time_to_decisive')}; first batch {fb}", ok
 
 
+def _censored_median(d: dict, pol: str, metric: str = "time_to_decisive") -> tuple[float, str]:
+    """The median over *all* runs of a row, a run that never got there counting as infinitely late (so a
+    shorter budget cannot flatter it): (value, text)."""
+    import numpy as np
+    vals = [r.get(metric) for r in d["runs"] if r.get("policy") == pol]
+    x = np.sort([math.inf if v is None else float(v) for v in vals])
+    if not len(x):
+        raise Missing(f"{d.get('benchmark')}: no {pol} runs")
+    m = float(np.median(x)) if np.isfinite(np.median(x)) else math.inf
+    budget = d.get("config", {}).get("budget")
+    text = (_fmt(m) if math.isfinite(m) else f"> {budget}") + f" over all {len(x)} runs (not decisive within the " \
+        f"budget of {budget} = never)"
+    return m, text
+
+
 def _t_bilayer1(R, stem="bilayer-batch1-seeds0-39"):
     d = R(stem)
-    m = _summary(d, "max_disagreement")["time_to_decisive"]["median"]
+    m, mt = _censored_median(d, "max_disagreement")
     c = count(d, "max_disagreement", "decisive_by_8")
-    return (f"median {med(d, 'max_disagreement', 'time_to_decisive')}; decisive by N = 8 {c}",
-            m is not None and m <= 7 and int(c.split("/")[0]) >= 30)
+    return f"median {mt}; decisive by N = 8 {c}", m <= 7 and int(c.split("/")[0]) >= 30
 
 
 def _t_trap(R):
@@ -393,6 +416,8 @@ def _cell(fn, R) -> str:
         return fn(R)
     except Missing as exc:
         return f"NO RESULT ({exc})"
+    except Optional as exc:
+        return str(exc)
 
 
 def render(folder: str | Path | None = None) -> str:
@@ -443,6 +468,8 @@ def missing(folder: str | Path | None = None) -> list[str]:
             fn(R)
         except Missing as exc:
             out.append(f"{label}: {exc}")
+        except Optional:
+            pass
     for label, fn in TARGETS:
         try:
             fn(R)
