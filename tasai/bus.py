@@ -90,7 +90,7 @@ from typing import Any, Callable, Iterable
 import jsonschema
 
 from .config import BusConfig
-from .errors import ConfigError, RequestRefused, TasaiError, ValidationError
+from .errors import ConfigError, RequestRefused, TransportError, ValidationError
 from .instrument import InstrumentDriver, InstrumentModel, Position
 from .models import AuditDecision, AuditReply, AuditRequest, Measurement, MeasurementRequest, Refusal, RunEvent
 from .policy import Auditor
@@ -103,7 +103,7 @@ __all__ = [
 ]
 
 
-class BusError(TasaiError):
+class BusError(TransportError):
     """The bus could not deliver: no peer, a timeout, an invalid reply, a peer error."""
 
 
@@ -421,7 +421,8 @@ class Bus:
                     raise BusError(f"bus: cannot open a zenoh session ({self._where()}): {msg}") from None
                 if time.monotonic() >= deadline:
                     raise BusError(f"bus: could not connect to {', '.join(self.connect)} within {wait:g} s "
-                                   f"(nothing listening, or the host refused our credentials)") from None
+                                   f"(nothing listening, or the host refused our credentials; is the instrument "
+                                   f"host running?)") from None
                 pause.wait(0.05)
         _OPEN_BUSES.add(self)
 

@@ -1,5 +1,7 @@
 """The ``tasai`` command line.  Each subcommand lives in its own module under :mod:`tasai.commands`
-with a ``register(subparsers)`` function; usage and config errors exit 2 with one line, no traceback."""
+with a ``register(subparsers)`` function.  Every ordinary mishap ends in one line on stderr and an exit
+status (the table is in :mod:`tasai.errors` and the README): usage and config errors 2, an unreachable
+host 3, Ctrl-C 130.  ``TASAI_TRACEBACK=1`` shows the traceback as well (for bug reports)."""
 from __future__ import annotations
 
 import argparse
@@ -41,6 +43,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from . import interrupt
+    with interrupt.handling():
+        try:
+            return _main(argv)
+        except KeyboardInterrupt:   # while parsing or importing, before a command took over
+            return _interrupted(None)
+
+
+def _main(argv: list[str] | None) -> int:
+    import os
+    from . import interrupt
+    from .errors import Interrupted, TasaiError, TransportError
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if not argv:
@@ -49,18 +63,46 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    debug = os.environ.get("TASAI_TRACEBACK", "") not in ("", "0")
     try:
         rc = args.func(args)
         sys.stdout.flush()          # inside the handlers below: a closed pipe is reported here, not at exit
-    except UsageError as exc:
-        print(f"tasai: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("tasai: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        return _interrupted(exc if isinstance(exc, Interrupted) else None)
     except BrokenPipeError:
         # the reader went away (e.g. `tasai plugins | head`): no traceback, and none at interpreter exit
-        import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except (TasaiError, OSError) as exc:
+        if interrupt.requested():   # a failure caused by the interrupt itself (e.g. a cut-off query)
+            return _interrupted(None)
+        if debug:
+            import traceback
+            traceback.print_exc()
+        if isinstance(exc, UsageError):
+            print(f"tasai: error: {exc}", file=sys.stderr)
+            return 2
+        if isinstance(exc, TransportError):
+            print(f"tasai: error: {exc}", file=sys.stderr)
+            return 3
+        if isinstance(exc, OSError) and not isinstance(exc, TasaiError):
+            where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+            print(f"tasai: error:{where}: {exc.strerror or exc}", file=sys.stderr)
+            return 1
+        print(f"tasai: error: {exc}", file=sys.stderr)
+        return 1
+    except BaseException:
+        if interrupt.requested() and not debug:
+            return _interrupted(None)
+        raise
     return int(rc or 0)
+
+
+def _interrupted(exc) -> int:
+    """One line for an interrupt; the status is 128 + the signal (130 for Ctrl-C)."""
+    from . import interrupt
+    if exc is not None:
+        print(f"tasai: {exc}", file=sys.stderr)
+        return exc.status
+    print(f"tasai: interrupted ({interrupt.signal_name()})", file=sys.stderr)
+    return interrupt.exit_status()

@@ -269,9 +269,13 @@ class MappingConfig(_Cfg):
 
 
 class StopConfig(_Cfg):
+    """When a run stops (README "Stopping"): at ``run.budget`` measurements; earlier when ``max_rel_stderr`` is
+    set and the leader is decisive and that precise; earlier when ``max_beam_time`` is set and used up."""
     decisive_ratio: float = Field(default=100.0, gt=1)
     max_rel_stderr: float | None = Field(default=None, gt=0, description="stop when every free parameter is this precise")
     min_measurements: int = Field(default=0, ge=0)
+    max_beam_time: float | None = Field(default=None, gt=0, description="seconds of instrument time (counting + "
+                                        "moves); no measurement starts once the instrument clock has reached it")
 
 
 class InferenceConfig(_Cfg):

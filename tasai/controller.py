@@ -40,14 +40,15 @@ from typing import Any, Callable, get_args
 
 import numpy as np
 
+from . import interrupt
 from .config import ExperimentConfig
-from .errors import RequestRefused, TasaiError, UsageError
+from .errors import Interrupted, RequestRefused, TasaiError, UsageError
 from .instrument import InstrumentDriver, Position
 from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
                      RunEvent)
 from .plugins import Registry, call_factory as _call_factory, default_registry
 from .policy import Dataset, LoopContext, Proposal, auditor_problems
-from .runlog import RunLog, read_records
+from .runlog import CorruptLogError, RunLog, read_records
 from .window import Cut, grid_candidates
 
 
@@ -114,6 +115,8 @@ class Controller:
         self._live = False
         self._replaying = bool(self.replay)  # events of the replayed part are already in the log
         self._menu_pref: str | None = None
+        self.stop_reason: str | None = None
+        self.stop_detail: str | None = None
 
         # ---- instrument (in zenoh mode the planner never builds the driver - nor sees a simulated truth)
         self._publisher = None
@@ -282,16 +285,23 @@ class Controller:
         if not self._live:
             self._go_live()
         try:
-            m = self.instrument.measure(req)
+            with interrupt.activity(f"waiting for the instrument (request {req.id})"):
+                m = self.instrument.measure(req)
         except RequestRefused as exc:
+            interrupt.check()   # a reply cut off by an interrupt is not a refusal: log nothing, stop
             ref = {"request_id": req.id, "reason": exc.reason}
             if self.log is not None:
                 self.log.append("refusal", ref)
             self._event("refused", ref)
             return None
-        if self.log is not None:
-            self.log.append("measurement", m.model_dump(mode="json"))
-        self._record(m, prop)
+        except Exception:
+            interrupt.check()
+            raise
+        with interrupt.deferred():  # logged and counted together: an interrupt message counts it
+            if self.log is not None:
+                self.log.append("measurement", m.model_dump(mode="json"))
+            self._record(m, prop)
+        interrupt.check()       # a measurement that arrived despite an interrupt is kept, then we stop
         return m
 
     def _go_live(self) -> None:
@@ -325,6 +335,8 @@ class Controller:
             {"h": float(p.hkl[0]), "k": float(p.hkl[1]), "l": float(p.hkl[2]), "E": float(p.E),
              "phase": ph, **({"menu_id": p.menu_id} if p.menu_id else {})} for p, ph in zip(props, phases)]})
         for p, ph in zip(props, phases):
+            if self._time_up():
+                break
             m = self._measure(p, ph)
             if m is not None:
                 done.append((p, m))
@@ -341,7 +353,8 @@ class Controller:
     def _update_inference(self) -> None:
         if self.engine is None or len(self.data) < 3:
             return
-        self.state = self.engine.update(self.data, self._sigma_e_data(), batch_boundary=True)
+        with interrupt.activity("fitting"):
+            self.state = self.engine.update(self.data, self._sigma_e_data(), batch_boundary=True)
 
     def _after_batch(self, done, mode: str, injected: list[str]) -> None:
         self._update_inference()
@@ -425,10 +438,10 @@ class Controller:
                          for h, e in cfg.seeds]
                 self._run_batch(props, "seed", [])
             # 2-3. discovery
-            if self.discovery_enabled and len(self.measurements) < cfg.run.budget:
+            if self.discovery_enabled and self._can_continue():
                 n_grid = n_active = 0
                 grid_target = min(cfg.discovery.grid_points, cfg.discovery.max_points)
-                while len(self.measurements) < cfg.run.budget:
+                while self._can_continue():
                     if self._handoff_ready(n_grid, n_active):
                         break
                     n = min(bs, cfg.run.budget - len(self.measurements), cfg.discovery.max_points - n_grid - n_active)
@@ -457,14 +470,14 @@ class Controller:
                     self._update_inference()
             # 4. physics (5. mapping, when configured and the model is ready for it)
             if self.engine is not None:
-                while len(self.measurements) < cfg.run.budget:
+                while self._can_continue():
                     n = min(bs, cfg.run.budget - len(self.measurements))
                     if self.mapper is not None and self._map_ready():
                         self._set_phase("mapping")
                         self._mapping_batch(n)
                         continue
                     if self._should_stop():
-                        self._event("stopped", {"reason": "decisive and precise"})
+                        self._stop("decisive and precise", self._precise_detail())
                         break
                     self._set_phase("physics")
                     self._physics_batch(n)
@@ -472,21 +485,54 @@ class Controller:
                 raise UsageError("models: no candidate models and discovery disabled: nothing to do")
             else:
                 # discovery-only run: keep discovering to the budget
-                while len(self.measurements) < cfg.run.budget:
+                while self._can_continue():
                     props = self._discovery_props(min(bs, cfg.run.budget - len(self.measurements)), [])
                     if not props:
+                        self._stop("nothing left to measure", f"the discovery policy {cfg.discovery.policy!r} "
+                                                              f"proposed no further point")
                         break
                     self._set_phase("discovery")
                     if not self._run_batch(props, "loggp_active", []):
+                        self._stop("nothing left to measure", "every point of the last batch was refused")
                         break
         finally:
             if self.phases:
                 self.phases[-1]["end"] = len(self.measurements)
+        if self.stop_reason is None:
+            if self._time_up():
+                self._stop("time limit", f"the instrument clock reached {self.clock:.0f} s of the "
+                                         f"{cfg.stop.max_beam_time:g} s of stop.max_beam_time")
+            elif len(self.measurements) >= cfg.run.budget:
+                self._stop("budget", f"all {cfg.run.budget} measurements of run.budget are done")
+            else:
+                self._stop("nothing left to measure", f"{len(self.measurements)} of {cfg.run.budget} measurements")
         summary = self.summary()
-        self._event("run_finished", {"n_measurements": len(self.measurements)})
+        self._event("run_finished", {"n_measurements": len(self.measurements), "stop_reason": self.stop_reason})
         if self.log is not None:
             self.log.write_summary(summary)
         return RunResult(summary, self.measurements, self.history, self.log.folder if self.log else None, self.events)
+
+    def _time_up(self) -> bool:
+        """``stop.max_beam_time`` is set and the instrument clock (counting + moves) has reached it."""
+        t = self.cfg.stop.max_beam_time
+        return t is not None and self.clock >= t
+
+    def _can_continue(self) -> bool:
+        return len(self.measurements) < self.cfg.run.budget and not self._time_up()
+
+    def _stop(self, reason: str, detail: str) -> None:
+        """Record why the run stops (summary ``stop_reason`` / ``stop_detail``, and a ``stopped`` event)."""
+        self.stop_reason, self.stop_detail = reason, detail
+        self._event("stopped", {"reason": reason, "detail": detail, "n_measurements": len(self.measurements)})
+
+    def _precise_detail(self) -> str:
+        st, s = self.state, self.cfg.stop
+        fit = st.fits[st.leader]
+        worst = max((abs(fit.stderr.get(p, math.inf)) / max(abs(fit.values.get(p, 0.0)), 1e-12), p) for p in fit.free) \
+            if fit.free else (0.0, "-")
+        return (f"leader {st.leader} at evidence ratio {st.evidence_ratio:.3g} >= {s.decisive_ratio:g} and every free "
+                f"parameter within {s.max_rel_stderr:g} relative stderr (worst: {worst[1]} at {worst[0]:.2g}), "
+                f"after {len(self.measurements)} of {self.cfg.run.budget} measurements")
 
     def _should_stop(self) -> bool:
         st, s = self.state, self.cfg.stop
@@ -608,10 +654,12 @@ class Controller:
             return decision, menu
         req = self._audit_request(menu)
         try:
-            decision = self.auditor.decide(req)
+            with interrupt.activity("waiting for the auditor"):
+                decision = self.auditor.decide(req)
         except Exception as exc:  # an auditor must never stop the run: fall back to physics, recorded
             decision = AuditDecision(mode="physics", auditor=cfg.audit.auditor, fallback=True,
                                      fallback_reason=f"auditor raised {type(exc).__name__}: {exc}")
+        interrupt.check()         # never log a fallback (or a decision) an interrupt cut short
         valid = {it.id for it in menu.items}
         bad = [i for i in decision.inject_ids if i not in valid]
         if bad:
@@ -663,7 +711,8 @@ class Controller:
                                "leader": None, "decisive": False, "evidence_ratio": None, "models": {},
                                "time": {"science_s": self.science_s, "move_s": self.move_s,
                                         "total_s": self.clock},
-                               "phases": self.phases, "frozen": self.frozen}
+                               "phases": self.phases, "frozen": self.frozen,
+                               "stop_reason": self.stop_reason, "stop_detail": self.stop_detail}
         counts: dict[str, int] = {}
         for ph in self.data.phase:
             counts[ph] = counts.get(ph, 0) + 1
@@ -711,7 +760,8 @@ def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, regi
                    progress: Callable[[str], None] | None = None, raw: dict[str, Any] | None = None,
                    config_text: str | None = None, instrument: InstrumentDriver | None = None, auditor=None,
                    run_id: str | None = None) -> RunResult:
-    """Run one experiment.  With ``out`` the run folder and its durable log are written."""
+    """Run one experiment.  With ``out`` the run folder and its durable log are written.  An interrupt
+    (Ctrl-C, SIGTERM) raises :class:`tasai.errors.Interrupted` saying where the run stopped."""
     # Build everything first: a bad plugin name or option fails before any run folder exists.
     ctl = Controller(cfg, registry=registry, log=None, progress=progress, instrument=instrument, auditor=auditor,
                      run_id=run_id)
@@ -725,26 +775,128 @@ def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, regi
         ctl.log = log
     try:
         return ctl.run()
+    except KeyboardInterrupt:
+        raise _interrupted(ctl, log.folder if log is not None else None) from None
     finally:
         ctl.close()
         if log is not None:
             log.close()
 
 
+def _interrupted(ctl: Controller, folder: Path | None) -> Interrupted:
+    """Record an interrupt in the run log (a ``stopped`` event) and build the one line the CLI prints."""
+    what = interrupt.current_activity()
+    sig = interrupt.signal_name()
+    n, budget = len(ctl.measurements), ctl.cfg.run.budget
+    try:
+        ctl._event("stopped", {"reason": "interrupted", "signal": sig, "activity": what, "n_measurements": n})
+    except Exception:
+        pass
+    msg = (f"interrupted ({sig}) " + (f"while {what} " if what else "") +
+           f"at {n}/{budget} measurements, phase {ctl.phase}")
+    if folder is not None:
+        msg += f"; the run log is consistent - continue with: tasai resume {folder}"
+    return Interrupted(msg, interrupt.exit_status())
+
+
+def _progress_evidence(folder: Path) -> tuple[int, str] | None:
+    """The most measurements any checkpoint or summary of the folder says were made, and which file says so."""
+    best = None
+    for p in sorted((folder / "checkpoints").glob("*.json")) + [folder / "summary.json"]:
+        try:
+            n = int(json.loads(p.read_text()).get("n_measurements", 0))
+        except (OSError, ValueError, AttributeError, TypeError):
+            continue
+        if best is None or n > best[0]:
+            best = (n, str(p.relative_to(folder)))
+    return best
+
+
 def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
-                      progress: Callable[[str], None] | None = None) -> RunResult:
-    """Continue an interrupted run from its folder (replay; see module docstring)."""
+                      progress: Callable[[str], None] | None = None,
+                      notify: Callable[[str], None] | None = None) -> RunResult:
+    """Continue an interrupted run from its folder (replay; see module docstring).
+
+    The whole log is verified first (:meth:`RunLog.open`): a corrupt line is refused with its line number
+    (exit status 2), a torn last line is repaired.  A log with fewer measurements than a checkpoint or the
+    summary recorded (a truncated or emptied log) is refused; an empty log with no such trace starts the
+    run from its beginning, saying so.  A finished run is reported, not replayed (no instrument is
+    contacted).  ``notify`` (default: stderr) receives these one-line statements."""
     from .config import validate_config
+    folder = Path(folder)
+    if notify is None:
+        def notify(msg: str) -> None:
+            print(f"tasai: {msg}", file=sys.stderr, flush=True)
     log = RunLog.open(folder)
-    raw = log.config()
-    cfg = validate_config(raw)
-    replay = _Replay(log.records())
-    run_id = None
-    if replay.requests:
-        run_id = next(iter(replay.requests.values()))["run_id"]
-    ctl = Controller(cfg, registry=registry, log=log, replay=replay, progress=progress, run_id=run_id)
+    try:
+        for note in log.notes:
+            notify(note)
+        raw = log.config()
+        cfg = validate_config(raw)
+        recs = log.check.records
+        replay = _Replay(recs)
+        _check_replay(folder, recs, log.check.lines)
+        n_done = len(replay.measurements)
+        seen = _progress_evidence(folder)
+        if seen is not None and seen[0] > n_done:
+            raise CorruptLogError(folder / "log.jsonl", len(recs) + 1,
+                                  f"the log holds {n_done} measurements but {seen[1]} was written after "
+                                  f"{seen[0]}: records are missing from the log (it was truncated or emptied)")
+        events = [r["data"] for r in recs if r["kind"] == "event"]
+        finished = next((e for e in reversed(events) if e.get("type") == "run_finished"), None)
+        summary_path = folder / "summary.json"
+        if finished is not None and summary_path.is_file():
+            summary = json.loads(summary_path.read_text())
+            reason = summary.get("stop_reason") or (finished.get("data") or {}).get("stop_reason") or "budget"
+            notify(f"{folder} is a finished run ({n_done}/{cfg.run.budget} measurements, stopped: {reason}); "
+                   f"nothing to resume")
+            ms = [Measurement.model_validate(r["data"]) for r in recs if r["kind"] == "measurement"]
+            return RunResult(summary, ms, [], folder, events)
+        if not recs:
+            notify(f"{folder / 'log.jsonl'} is empty: the run recorded nothing before it stopped; "
+                   f"starting it from the beginning")
+        run_id = next((e["data"].get("run_id") for e in events if e.get("type") == "run_started"
+                       and isinstance(e.get("data"), dict) and e["data"].get("run_id")), None)
+        if run_id is None and replay.requests:
+            run_id = next(iter(replay.requests.values()))["run_id"]
+        if recs:
+            phase = next((e["data"]["phase"] for e in reversed(events) if e.get("type") == "phase_changed"
+                          and e.get("data", {}).get("phase") not in (None, "handoff")), None)
+            pending = [rid for rid in replay.requests if rid not in replay.measurements and rid not in replay.refusals]
+            notify(f"resuming {run_id or cfg.run.name} at {n_done}/{cfg.run.budget} measurements, phase "
+                   f"{phase or 'none yet'}" + (f" ({len(pending)} request sent but not answered: sent again with the "
+                                              f"same id)" if pending else ""))
+        ctl = Controller(cfg, registry=registry, log=log, replay=replay, progress=progress, run_id=run_id)
+    except BaseException:
+        log.close()
+        raise
     try:
         return ctl.run()
+    except KeyboardInterrupt:
+        raise _interrupted(ctl, folder) from None
     finally:
         ctl.close()
         log.close()
+
+
+def _check_replay(folder: Path, recs: list[dict[str, Any]], lines: list[int]) -> None:
+    """A log the replay can trust: one request per id, at most one answer per request and only to a logged
+    request (else :class:`CorruptLogError` naming the line)."""
+    path = folder / "log.jsonl"
+    req_at: dict[str, int] = {}
+    ans_at: dict[str, int] = {}
+    for r, line in zip(recs, lines):
+        d = r["data"]
+        if r["kind"] == "request":
+            rid = d.get("id")
+            if rid in req_at:
+                raise CorruptLogError(path, line, f"request {rid!r} is logged twice (first at line {req_at[rid]})")
+            req_at[rid] = line
+        elif r["kind"] in ("measurement", "refusal"):
+            rid = d.get("request_id")
+            if rid in ans_at:
+                raise CorruptLogError(path, line, f"a second answer to request {rid!r} (the first is at line "
+                                                  f"{ans_at[rid]}): it was measured twice")
+            if rid not in req_at:
+                raise CorruptLogError(path, line, f"an answer to request {rid!r}, which is not logged before it")
+            ans_at[rid] = line

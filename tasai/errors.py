@@ -1,5 +1,15 @@
-"""Exception types.  Anything derived from :class:`UsageError` makes the CLI exit with status 2
-and a single line, without a traceback."""
+"""Exception types and the CLI's exit statuses (each a single line on stderr, never a traceback):
+
+====  ==========================================================================================
+0     done (a run: finished - by its budget, its stop rule or its time limit)
+1     a run-time failure tasai reports on purpose (:class:`TasaiError`, a file that cannot be written)
+2     bad usage or configuration, or a run folder that cannot be trusted (:class:`UsageError`)
+3     an instrument or auditor host could not be reached or stopped answering (:class:`TransportError`)
+130   interrupted by Ctrl-C (SIGINT); 143 by SIGTERM - the run log is consistent: ``tasai resume DIR``
+141   the reader of stdout went away (e.g. ``tasai plugins | head``)
+====  ==========================================================================================
+
+Anything else that escapes is a bug and keeps its traceback."""
 from __future__ import annotations
 
 
@@ -18,6 +28,18 @@ class ConfigError(UsageError):
         self.key = key
         self.value = value
         super().__init__(f"{key}: {message}")
+
+
+class TransportError(TasaiError):
+    """An instrument or auditor host could not be reached, or stopped answering (CLI exit status 3)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by a signal; ``str()`` is the one line to print (where it stopped, how to resume)."""
+
+    def __init__(self, message: str, status: int = 130):
+        self.status = status
+        super().__init__(message)
 
 
 class PluginError(UsageError):

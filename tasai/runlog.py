@@ -3,26 +3,37 @@
 A run folder holds
 
 * ``config.json``   the resolved configuration (and ``config.toml``, the text it came from, if any);
-* ``log.jsonl``     append-only records ``{"kind": ..., "data": ...}``: every request before it is sent,
-                    every measurement or refusal as it arrives, audit decisions and run events.  Each
-                    line is flushed and fsynced before anything acts on it;
+* ``log.jsonl``     append-only records ``{"kind": ..., "data": ..., "n": ..., "crc32": ...}``: every request
+                    before it is sent, every measurement or refusal as it arrives, audit decisions and run
+                    events.  Each line carries its record number and a CRC-32 of its canonical JSON, and is
+                    flushed and fsynced before anything acts on it (an interrupt waits for the whole line);
+                    one process at a time appends (an exclusive lock on the file);
 * ``checkpoints/``  a JSON snapshot at every phase boundary;
-* ``summary.json``  written (atomically) at the end, and refreshed at checkpoints.
+* ``summary.json``  written (atomically) at the end.
 
 A run killed at any point is resumed by *replay*: the controller runs again from the start with the same
 seed, and every request whose record is already in the log takes the logged measurement instead of
 counting again.  Planning is deterministic given the data, so the resumed run makes exactly the choices
-the killed one did; nothing is lost or measured twice.  A torn last line (killed mid-write) is dropped.
+the killed one did; nothing is lost or measured twice.
+
+Before a resume the whole log is verified (:func:`verify_log`): a torn last line (killed mid-write) is
+dropped - or completed, when only its newline is missing - and the repair is reported; any other bad line
+(altered, missing, repeated or out of order) is refused with its line number (:class:`CorruptLogError`,
+exit status 2), never skipped.
 """
 from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
+import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
 from .errors import UsageError
+from .interrupt import deferred
 
 LOG = "log.jsonl"
 CONFIG = "config.json"
@@ -53,29 +64,124 @@ def atomic_write(path: Path, text: str) -> None:
         raise
 
 
-def read_records(folder: Path) -> list[dict[str, Any]]:
-    """All complete records of a run log, in order (a torn trailing line is ignored)."""
-    path = Path(folder) / LOG
-    if not path.exists():
-        return []
-    out = []
-    with open(path, "rb") as f:
-        data = f.read()
-    for raw in data.split(b"\n"):
-        if not raw.strip():
-            continue
+# ---------------------------------------------------------------------------------------------- records
+#
+# One record per line: the canonical JSON of {"data": ..., "kind": ..., "n": N} (keys sorted), with
+# ``, "crc32": "xxxxxxxx"`` inserted before its closing brace - the CRC-32 of exactly those canonical bytes.
+# ``n`` is the record's index in the log (0, 1, 2, ...), so a lost, repeated or reordered line is detected
+# as well as an altered one.  Logs written before checksums existed (records {"kind", "data"} only) are
+# still read: such lines are accepted before the first checksummed record (their JSON form is checked).
+
+_CRC_TAIL = re.compile(rb', "crc32": "([0-9a-f]{8})"\}$')
+
+
+class CorruptLogError(UsageError):
+    """The run log fails verification somewhere other than a torn last line."""
+
+    def __init__(self, path: Path, line: int, why: str):
+        self.path, self.line, self.why = path, line, why
+        super().__init__(f"{path}: line {line}: {why}; refusing to use this log (restore it from a backup, "
+                         f"or start a new run)")
+
+
+def encode_record(kind: str, data: dict[str, Any], n: int) -> bytes:
+    """The log line (with its trailing newline) of record number ``n``."""
+    body = json.dumps({"data": data, "kind": kind, "n": int(n)}, sort_keys=True,
+                      default=_json_default).encode()
+    return body[:-1] + b', "crc32": "%08x"}\n' % (zlib.crc32(body) & 0xFFFFFFFF)
+
+
+@dataclass
+class LogCheck:
+    """The result of verifying a run log: its records and where each one is."""
+    records: list[dict[str, Any]] = field(default_factory=list)   # {"kind", "data"} in order
+    lines: list[int] = field(default_factory=list)                # 1-based line number of each record
+    legacy: int = 0                                               # records without a checksum (older tasai)
+    torn: bytes | None = None                                     # an unfinished last line (killed mid-write)
+    torn_line: int | None = None
+    torn_record: dict[str, Any] | None = None                     # ... that is complete but for its newline
+    torn_legacy: bool = False
+    size: int = 0                                                 # bytes of the verified part
+
+
+def _decode_line(raw: bytes, index: int, allow_legacy: bool) -> tuple[dict[str, Any] | None, str | None, bool]:
+    """``(record, error, legacy)`` of one line (without its newline)."""
+    m = _CRC_TAIL.search(raw)
+    if m is not None:
+        body = raw[: m.start()] + b"}"
+        if "%08x" % (zlib.crc32(body) & 0xFFFFFFFF) != m.group(1).decode():
+            return None, "checksum mismatch (the line was altered or partly overwritten)", False
+        try:
+            rec = json.loads(body)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:  # pragma: no cover - a matching CRC
+            return None, f"not valid JSON ({exc})", False
+        if not isinstance(rec, dict) or set(rec) != {"data", "kind", "n"}:
+            return None, "not a run-log record", False
+        if rec["n"] != index:
+            return None, (f"record number {rec['n']} where {index} was expected (a record is missing, "
+                          f"repeated or out of order)"), False
+        legacy = False
+    else:
         try:
             rec = json.loads(raw)
-        except json.JSONDecodeError:
-            break  # torn last line
-        out.append(rec)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            return None, f"not valid JSON ({exc.__class__.__name__}: {exc})", False
+        if not isinstance(rec, dict) or set(rec) != {"data", "kind"}:
+            return None, "no checksum (crc32) and not a run-log record", False
+        if not allow_legacy:
+            return None, "record without a checksum after checksummed records", False
+        legacy = True
+    if rec["kind"] not in KINDS or not isinstance(rec["data"], dict):
+        return None, f"unknown record kind {rec.get('kind')!r}", legacy
+    return {"kind": rec["kind"], "data": rec["data"]}, None, legacy
+
+
+def verify_log(folder: str | Path) -> LogCheck:
+    """Verify every line of ``folder/log.jsonl``.  An unfinished last line (no newline: the writer was
+    killed mid-write) or a tail of NUL bytes is reported as ``torn``, not an error; any other bad line
+    raises :class:`CorruptLogError` naming it."""
+    path = Path(folder) / LOG
+    out = LogCheck()
+    if not path.exists():
+        return out
+    data = path.read_bytes()
+    pos, line_no = 0, 0
+    while pos < len(data):
+        nl = data.find(b"\n", pos)
+        line_no += 1
+        if nl < 0 or not data[pos:].rstrip(b"\x00\n"):
+            # the tail: no newline (unfinished write), or only NUL bytes (a write lost in a crash)
+            tail = data[pos:]
+            rec, legacy = None, False
+            if nl < 0 and tail.strip(b"\x00"):
+                rec, _, legacy = _decode_line(tail, len(out.records), out.legacy == len(out.records))
+            out.torn, out.torn_line, out.torn_record, out.torn_legacy = tail, line_no, rec, legacy
+            break
+        raw = data[pos:nl]
+        rec, err, legacy = _decode_line(raw, len(out.records), out.legacy == len(out.records))
+        if err is not None:
+            raise CorruptLogError(path, line_no, err)
+        out.records.append(rec)
+        out.lines.append(line_no)
+        out.legacy += int(legacy)
+        pos = nl + 1
+        out.size = pos
     return out
+
+
+def read_records(folder: Path) -> list[dict[str, Any]]:
+    """All verified records of a run log, in order, as ``{"kind", "data"}`` (an unfinished last line is
+    ignored; a corrupt line elsewhere raises :class:`CorruptLogError`)."""
+    return verify_log(folder).records
 
 
 class RunLog:
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
         self._f = None
+        self._n = 0                         # number of the next record
+        self.check: LogCheck | None = None  # what open() verified
+        self.notes: list[str] = []          # what open() repaired or found, for the user
 
     # ------------------------------------------------------------------ creation
     @classmethod
@@ -98,44 +204,86 @@ class RunLog:
         if folder.exists():
             folder.rmdir()
         os.replace(tmp, folder)
-        return cls(folder)
+        log = cls(folder)
+        log._lock()
+        return log
 
     @classmethod
     def open(cls, folder: str | Path) -> "RunLog":
+        """Open an existing run folder for appending: verify the whole log (a corrupt line anywhere but an
+        unfinished last one raises :class:`CorruptLogError`, exit status 2) and repair a torn tail, saying
+        so in :attr:`notes`."""
         folder = Path(folder)
         if not (folder / CONFIG).is_file():
             raise UsageError(f"{folder}: not a tasai run folder (no {CONFIG})")
         log = cls(folder)
-        log._repair()
+        log._lock()
+        try:
+            log._repair()
+        except BaseException:
+            log.close()
+            raise
         return log
 
-    def _repair(self) -> None:
-        """Drop a torn trailing line so appends start on a record boundary."""
+    def _lock(self) -> None:
+        """Hold the log open for appending with an exclusive lock: two processes never write one run."""
+        import fcntl
         path = self.folder / LOG
-        if not path.exists():
-            path.touch()
-            return
-        data = path.read_bytes()
-        if not data or data.endswith(b"\n"):
-            return
-        cut = data.rfind(b"\n") + 1
-        with open(path, "r+b") as f:
-            f.truncate(cut)
-            f.flush()
-            os.fsync(f.fileno())
+        f = open(path, "ab", buffering=0)
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            raise UsageError(f"{self.folder}: another tasai process is writing this run folder "
+                             f"(wait for it to end, or stop it first)") from None
+        self._f = f
+
+    def _repair(self) -> None:
+        """Verify the log; drop (or complete) a torn trailing line so appends start on a record boundary."""
+        path = self.folder / LOG
+        chk = verify_log(self.folder)
+        self.check = chk
+        if chk.torn is not None:
+            if chk.torn_record is not None:
+                # the whole record made it but its newline did not: keep it (nothing measured is dropped)
+                self._f.write(b"\n")
+                os.fsync(self._f.fileno())
+                chk.records.append(chk.torn_record)
+                chk.lines.append(chk.torn_line)
+                chk.legacy += int(chk.torn_legacy)
+                self.notes.append(f"{path}: line {chk.torn_line} was complete but for its newline; completed it")
+            else:
+                with open(path, "r+b") as f:
+                    f.truncate(chk.size)
+                    f.flush()
+                    os.fsync(f.fileno())
+                what = "NUL bytes" if not chk.torn.strip(b"\x00\n") else "an unfinished write"
+                self.notes.append(f"{path}: dropped a torn last line {chk.torn_line} ({len(chk.torn)} bytes, "
+                                  f"{what} when the run stopped)")
+            chk.torn = None
+        if chk.legacy:
+            self.notes.append(f"{path}: {chk.legacy} records were written by an older tasai without checksums "
+                              f"(their JSON form was checked); new records carry checksums")
+        self._n = len(chk.records)
 
     def config(self) -> dict[str, Any]:
         return json.loads((self.folder / CONFIG).read_text())
 
     # ------------------------------------------------------------------ appending
     def append(self, kind: str, data: dict[str, Any]) -> None:
+        """Append one record, flushed and fsynced before returning (an interrupt waits for the whole line)."""
         if kind not in KINDS:
             raise ValueError(f"unknown record kind {kind!r}")
-        if self._f is None:
-            self._f = open(self.folder / LOG, "a", buffering=1)
-        self._f.write(json.dumps({"kind": kind, "data": data}, sort_keys=True, default=_json_default) + "\n")
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        line = encode_record(kind, data, self._n)
+        with deferred():
+            if self._f is None:
+                self._lock()
+                if self.check is None and (self.folder / LOG).stat().st_size:
+                    self._repair()          # continue the numbering of what is there
+                    line = encode_record(kind, data, self._n)
+            self._f.write(line)
+            os.fsync(self._f.fileno())
+            self._n += 1
 
     def records(self) -> list[dict[str, Any]]:
         return read_records(self.folder)
@@ -156,7 +304,7 @@ class RunLog:
 
     def close(self) -> None:
         if self._f is not None:
-            self._f.close()
+            self._f.close()     # releases the lock
             self._f = None
 
 

@@ -1,4 +1,5 @@
-"""Shared by the kill -9 tests: start a ``tasai`` subprocess and SIGKILL it the moment a condition holds."""
+"""Shared by the kill -9 and interrupt tests: start a ``tasai`` subprocess and SIGKILL it (or send it another
+signal and collect how it ended) the moment a condition holds."""
 from __future__ import annotations
 
 import os
@@ -32,3 +33,41 @@ def kill_when(args: Sequence[str], env: dict, condition: Callable[[], bool], wha
             p.kill()
             p.wait()
         p.stderr.close()
+
+
+def signal_when(args: Sequence[str], env: dict, condition: Callable[[], bool], what: str, sig: int = signal.SIGINT,
+                delay: float = 0.0, timeout: float = 240.0, poll: float = 0.005, cwd=None, repeat: int = 1,
+                on_reached: Callable[[], None] | None = None) -> tuple[int, str, str]:
+    """Run ``args``; once ``condition()`` holds, wait ``delay`` s, send ``sig`` (``repeat`` times, 0.1 s apart)
+    and let the process end by itself.  Returns ``(returncode, stdout, stderr)``.  Fails the test if the process
+    exits before ``what`` is reached, or does not end within 60 s of the signal."""
+    p = subprocess.Popen(list(args), env=env, cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.time()
+        while not condition():
+            if p.poll() is not None:
+                pytest.fail(f"run ended before {what}: {p.stderr.read()[-2000:]}")
+            if time.time() - t0 > timeout:
+                pytest.fail(f"{what} not reached within {timeout:.0f} s")
+            time.sleep(poll)
+        if on_reached is not None:
+            on_reached()
+        if delay:
+            time.sleep(delay)
+        for i in range(repeat):
+            if i:
+                time.sleep(0.1)
+            if p.poll() is None:
+                p.send_signal(sig)
+        try:
+            out, err = p.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out, err = p.communicate()
+            pytest.fail(f"the process did not end within 60 s of signal {sig}: {err[-2000:]}")
+        return p.returncode, out, err
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()

@@ -152,6 +152,10 @@ def plot(p: dict, path: str) -> None:
 def run(args) -> int:
     import numpy as np
     from ..config import load_config
+    from . import check_output_path
+    for key, path in (("--plot", args.plot), ("--json", args.json)):
+        if path and path != "-":
+            check_output_path(path, key)
     cfg, _ = load_config(args.config, list(args.set))
     p = build_map(cfg, args.model)
     inten = p["_arrays"]["intensity"]

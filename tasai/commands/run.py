@@ -38,6 +38,8 @@ def print_summary(summary: dict, folder) -> None:
     ratio = f"{ratio:.3g}" if isinstance(ratio, (int, float)) else ratio
     print(f"measurements: {summary['n_measurements']}   leader: {summary['leader']}   "
           f"decisive: {summary['decisive']}   evidence ratio: {ratio}")
+    if summary.get("stop_reason"):
+        print(f"stopped: {summary['stop_reason']}" + (f" - {summary['stop_detail']}" if summary.get("stop_detail") else ""))
     t = summary["time"]
     print(f"time: science {t['science_s']:.0f} s, moves {t['move_s']:.0f} s, total {t['total_s']:.0f} s")
     for name, m in sorted(summary["models"].items(), key=lambda kv: -kv[1]["posterior"]):

@@ -6,7 +6,8 @@ It subscribes to ``{prefix}/{run_id}/events`` and ``{prefix}/{run_id}/measuremen
 liveliness tokens; it never sends anything to the instrument.  Every payload is schema-validated; an
 invalid one is shown as such.  On a terminal the view is redrawn in place; with ``--plain`` (or when
 stdout is not a terminal) one line per update is printed.  It ends at ``run_finished`` (unless
-``--follow``), after ``--timeout`` seconds without updates, or on Ctrl-C.
+``--follow``), after ``--timeout`` seconds without updates, or on Ctrl-C.  With nothing listening at the
+endpoint it gives up after ``--timeout`` seconds (default ``bus.timeout``) with one line and exit status 3.
 """
 from __future__ import annotations
 
@@ -159,7 +160,10 @@ def run(args) -> int:
         raise UsageError("--connect: give the endpoint of the instrument host, e.g. --connect tcp/127.0.0.1:7447")
     plain = args.plain or not sys.stdout.isatty()
     state = WatchState(args.run_id)
-    with Bus(bus_cfg, args.run_id, listen=[]) as bus:
+    if args.timeout is not None and args.timeout <= 0:
+        raise UsageError(f"--timeout: {args.timeout:g} s; give a positive number of seconds")
+    # --timeout also bounds the wait for the connection (default: bus.timeout)
+    with Bus(bus_cfg, args.run_id, listen=[], connect_timeout=args.timeout) as bus:
         w = Watcher(bus)
         print(f"WATCHING run={args.run_id} connect={','.join(bus.connect)}", flush=True)
         last = time.monotonic()

@@ -47,6 +47,7 @@ import numpy as np
 
 from ..backend import Modes, as_hkl
 from ..errors import ConfigError
+from ..interrupt import activity
 from ..observation import NUISANCE, ObservationModel
 from . import weights as W
 from .fitting import draw_starts, fit_from_starts, local_fit
@@ -656,8 +657,9 @@ class InferenceEngine:
 
         x = np.array([f.values[k] for k in m.free])
         why = reason or ("high reduced chi2" if f.redchi > self.cfg.escalate_chi2 else "parameters at bounds")
-        res = run_mcmc(self._objective(m, X), x, np.asarray(f.cov, float), lo, hi, self.rng, self.cfg.mcmc_walkers,
-                       self.cfg.mcmc_steps, self.cfg.mcmc_burn, vectorized=True)
+        with activity(f"MCMC for {m.name}"):
+            res = run_mcmc(self._objective(m, X), x, np.asarray(f.cov, float), lo, hi, self.rng,
+                           self.cfg.mcmc_walkers, self.cfg.mcmc_steps, self.cfg.mcmc_burn, vectorized=True)
         chi2, success, nfev = f.chi2 + self._pen(m, x), f.success, f.nfev + res["n_walkers"] * res["n_steps"]
         if res["best_chi2"] < chi2 - 1e-9:  # the chain found a better basin: polish there
             pol = local_fit(resid, m.free, res["best"], lo, hi, self.cfg.max_nfev)

@@ -15,6 +15,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import MissingDependencyError
+from ..interrupt import deferred
 
 
 def require_emcee():
@@ -76,7 +77,13 @@ def run_mcmc(chi2_fn: Callable[[np.ndarray], float | np.ndarray], x0: np.ndarray
     else:
         sampler = emcee.EnsembleSampler(n_walkers, p, logp)
     sampler.random_state = state.get_state()
-    sampler.run_mcmc(start, int(n_steps), progress=False)
+    # step by step (the same chain as sampler.run_mcmc): an interrupt waits for the step in progress and
+    # is raised here, not inside emcee, whose likelihood wrapper would print its arguments on the way out
+    steps = sampler.sample(start, iterations=int(n_steps), progress=False)
+    while True:
+        with deferred():
+            if next(steps, None) is None:
+                break
     nb = int(burn * n_steps)
     chain = sampler.get_chain(discard=nb, flat=True)
     lp = sampler.get_log_prob(discard=nb, flat=True)
