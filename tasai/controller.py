@@ -48,7 +48,7 @@ from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, 
                      RunEvent)
 from .plugins import Registry, call_factory as _call_factory, default_registry
 from .policy import Dataset, LoopContext, Proposal, auditor_problems
-from .runlog import CorruptLogError, RunLog, read_records
+from .runlog import RunLog, read_records
 from .window import Cut, grid_candidates
 
 
@@ -799,28 +799,15 @@ def _interrupted(ctl: Controller, folder: Path | None) -> Interrupted:
     return Interrupted(msg, interrupt.exit_status())
 
 
-def _progress_evidence(folder: Path) -> tuple[int, str] | None:
-    """The most measurements any checkpoint or summary of the folder says were made, and which file says so."""
-    best = None
-    for p in sorted((folder / "checkpoints").glob("*.json")) + [folder / "summary.json"]:
-        try:
-            n = int(json.loads(p.read_text()).get("n_measurements", 0))
-        except (OSError, ValueError, AttributeError, TypeError):
-            continue
-        if best is None or n > best[0]:
-            best = (n, str(p.relative_to(folder)))
-    return best
-
-
 def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
                       progress: Callable[[str], None] | None = None,
                       notify: Callable[[str], None] | None = None) -> RunResult:
     """Continue an interrupted run from its folder (replay; see module docstring).
 
-    The whole log is verified first (:meth:`RunLog.open`): a corrupt line is refused with its line number
-    (exit status 2), a torn last line is repaired.  A log with fewer measurements than a checkpoint or the
-    summary recorded (a truncated or emptied log) is refused; an empty log with no such trace starts the
-    run from its beginning, saying so.  A finished run is reported, not replayed (no instrument is
+    The whole log is verified first (:meth:`RunLog.open`): a corrupt line, a request answered twice, or
+    fewer measurements than a checkpoint or the summary recorded (a truncated or emptied log) is refused
+    with its line number (exit status 2); a torn last line is repaired.  An empty log with no such trace
+    starts the run from its beginning, saying so.  A finished run is reported, not replayed (no instrument is
     contacted).  ``notify`` (default: stderr) receives these one-line statements."""
     from .config import validate_config
     folder = Path(folder)
@@ -835,13 +822,7 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
         cfg = validate_config(raw)
         recs = log.check.records
         replay = _Replay(recs)
-        _check_replay(folder, recs, log.check.lines)
         n_done = len(replay.measurements)
-        seen = _progress_evidence(folder)
-        if seen is not None and seen[0] > n_done:
-            raise CorruptLogError(folder / "log.jsonl", len(recs) + 1,
-                                  f"the log holds {n_done} measurements but {seen[1]} was written after "
-                                  f"{seen[0]}: records are missing from the log (it was truncated or emptied)")
         events = [r["data"] for r in recs if r["kind"] == "event"]
         finished = next((e for e in reversed(events) if e.get("type") == "run_finished"), None)
         summary_path = folder / "summary.json"
@@ -877,26 +858,3 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
     finally:
         ctl.close()
         log.close()
-
-
-def _check_replay(folder: Path, recs: list[dict[str, Any]], lines: list[int]) -> None:
-    """A log the replay can trust: one request per id, at most one answer per request and only to a logged
-    request (else :class:`CorruptLogError` naming the line)."""
-    path = folder / "log.jsonl"
-    req_at: dict[str, int] = {}
-    ans_at: dict[str, int] = {}
-    for r, line in zip(recs, lines):
-        d = r["data"]
-        if r["kind"] == "request":
-            rid = d.get("id")
-            if rid in req_at:
-                raise CorruptLogError(path, line, f"request {rid!r} is logged twice (first at line {req_at[rid]})")
-            req_at[rid] = line
-        elif r["kind"] in ("measurement", "refusal"):
-            rid = d.get("request_id")
-            if rid in ans_at:
-                raise CorruptLogError(path, line, f"a second answer to request {rid!r} (the first is at line "
-                                                  f"{ans_at[rid]}): it was measured twice")
-            if rid not in req_at:
-                raise CorruptLogError(path, line, f"an answer to request {rid!r}, which is not logged before it")
-            ans_at[rid] = line

@@ -169,6 +169,45 @@ def verify_log(folder: str | Path) -> LogCheck:
     return out
 
 
+def check_consistency(folder: str | Path, chk: LogCheck) -> None:
+    """What a replay needs beyond intact lines: one request per id, at most one answer (measurement or refusal)
+    per request and only to a request logged before it, and no fewer measurements than any checkpoint or the
+    summary of the folder recorded (else the log was truncated or emptied).  Raises :class:`CorruptLogError`."""
+    folder = Path(folder)
+    path = folder / LOG
+    recs, lines = list(chk.records), list(chk.lines)
+    if chk.torn_record is not None:
+        recs.append(chk.torn_record)
+        lines.append(chk.torn_line)
+    req_at: dict[str, int] = {}
+    ans_at: dict[str, int] = {}
+    for r, line in zip(recs, lines):
+        d = r["data"]
+        if r["kind"] == "request":
+            rid = d.get("id")
+            if rid in req_at:
+                raise CorruptLogError(path, line, f"request {rid!r} is logged twice (first at line {req_at[rid]})")
+            req_at[rid] = line
+        elif r["kind"] in ("measurement", "refusal"):
+            rid = d.get("request_id")
+            if rid in ans_at:
+                raise CorruptLogError(path, line, f"a second answer to request {rid!r} (the first is at line "
+                                                  f"{ans_at[rid]}): it was measured twice")
+            if rid not in req_at:
+                raise CorruptLogError(path, line, f"an answer to request {rid!r}, which is not logged before it")
+            ans_at[rid] = line
+    n_meas = sum(r["kind"] == "measurement" for r in recs)
+    for p in sorted((folder / "checkpoints").glob("*.json")) + [folder / SUMMARY]:
+        try:
+            n = int(json.loads(p.read_text()).get("n_measurements", 0))
+        except (OSError, ValueError, AttributeError, TypeError):
+            continue
+        if n > n_meas:
+            raise CorruptLogError(path, (lines[-1] if lines else 0) + 1,
+                                  f"the log holds {n_meas} measurements but {p.relative_to(folder)} was written "
+                                  f"after {n}: records are missing from the log (it was truncated or emptied)")
+
+
 def read_records(folder: Path) -> list[dict[str, Any]]:
     """All verified records of a run log, in order, as ``{"kind", "data"}`` (an unfinished last line is
     ignored; a corrupt line elsewhere raises :class:`CorruptLogError`)."""
@@ -239,9 +278,11 @@ class RunLog:
         self._f = f
 
     def _repair(self) -> None:
-        """Verify the log; drop (or complete) a torn trailing line so appends start on a record boundary."""
+        """Verify the log (:func:`verify_log`, :func:`check_consistency`), then - only then - drop (or complete)
+        a torn trailing line so appends start on a record boundary."""
         path = self.folder / LOG
         chk = verify_log(self.folder)
+        check_consistency(self.folder, chk)
         self.check = chk
         if chk.torn is not None:
             if chk.torn_record is not None:
