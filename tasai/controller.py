@@ -20,12 +20,17 @@ equal H bins of the window (a fixed-Q window counts as covered), or when ``max_p
 points are spent.  At the handoff the background of every candidate model that lists it in
 ``frozen_after_discovery`` is frozen at b (paper section 3.3).
 
-**Stopping**: the budget, or - when ``stop.max_rel_stderr`` is set - decisive evidence (leader /
-runner-up >= ``stop.decisive_ratio``) with every free parameter of the leader at least that precise.
+**Stopping** (``stop_reason`` in the summary, a ``stopped`` event): ``budget``; ``decisive and precise`` -
+when ``stop.max_rel_stderr`` is set - decisive evidence (leader / runner-up >= ``stop.decisive_ratio``) with
+every free parameter of the leader at least that precise, checked before each physics batch; ``time limit`` -
+when ``stop.max_beam_time`` is set - no measurement starts once the instrument clock has reached it;
+``nothing left to measure``.  An interrupt (Ctrl-C, SIGTERM) is not a stop: it raises
+:class:`tasai.errors.Interrupted` (the log stays consistent, see :mod:`tasai.interrupt`) and resume continues.
 
-**Resume** is replay (see :mod:`tasai.runlog`): the run restarts from its config and seed; requests
-already answered in the log take the logged measurement, logged audit decisions are reused, and the
-instrument is synchronised to the last logged position and clock before the first live request.
+**Resume** is replay (see :mod:`tasai.runlog`): the whole log is verified first; the run restarts from its
+config and seed; requests already answered in the log take the logged measurement, logged audit decisions
+are reused, and the instrument is synchronised to the last logged position and clock before the first live
+request.  A finished run is reported, not replayed.
 """
 from __future__ import annotations
 

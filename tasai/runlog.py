@@ -337,11 +337,15 @@ class RunLog:
     def checkpoint(self, name: str, payload: dict[str, Any]) -> Path:
         n = len(list((self.folder / "checkpoints").glob("*.json")))
         path = self.folder / "checkpoints" / f"{n:03d}-{name}.json"
-        atomic_write(path, json.dumps(payload, indent=2, sort_keys=True, default=_json_default))
+        text = json.dumps(payload, indent=2, sort_keys=True, default=_json_default)
+        with deferred():
+            atomic_write(path, text)
         return path
 
     def write_summary(self, summary: dict[str, Any]) -> None:
-        atomic_write(self.folder / SUMMARY, json.dumps(summary, indent=2, sort_keys=True, default=_json_default))
+        text = json.dumps(summary, indent=2, sort_keys=True, default=_json_default)
+        with deferred():
+            atomic_write(self.folder / SUMMARY, text)
 
     def close(self) -> None:
         if self._f is not None:

@@ -1,7 +1,7 @@
 """Ordinary mishaps end in one line and a documented exit status (README "Exit statuses"), never a traceback:
 nothing listening at ``--connect`` (3, and ``watch --timeout`` bounds the wait), an output file in a missing
 directory (2), a distributed run interrupted while its instrument host hangs (130, resumable), resumed while the
-host is gone (3) or, once finished, resumed with the host gone (0: reported, not replayed)."""
+host is gone (3) and, once finished, resumed with the host gone (0: reported, not replayed)."""
 from __future__ import annotations
 
 import os
@@ -83,7 +83,8 @@ def _host(procs, ep):
 def test_distributed_interrupt_while_host_hangs_then_resume(procs, tcp_endpoint, tmp_path):
     """The instrument host is frozen (SIGSTOP) while the planner waits for request 8: Ctrl-C ends the planner with
     130 and one line.  With the host gone, resume says so in one line (3).  With a new host, resume finishes
-    equal to the one-process run, every measurement once."""
+    equal to the one-process run, every measurement once; resumed again with that host gone, the finished run
+    is reported, not replayed."""
     ref = tmp_path / "ref"
     r, _ = _cli(["run", str(PILOT), "--out", str(ref), "-q", *_sets(SETS)], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -117,19 +118,13 @@ def test_distributed_interrupt_while_host_hangs_then_resume(procs, tcp_endpoint,
     assert r.stderr.strip().splitlines()[-1].startswith(
         f"tasai: error: bus: could not connect to {tcp_endpoint} within 3 s")
     assert len(_meas(out)) == n                        # nothing logged by the failed attempt
-    _host(procs, tcp_endpoint)
+    host = _host(procs, tcp_endpoint)
     r, _ = _cli(["resume", str(out), "-q"], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     got = _meas(out)
     assert len({m["request_id"] for m in got}) == len(got) == BUDGET
     assert got == _meas(ref)
-
-
-def test_finished_distributed_run_resumed_without_its_host(procs, tcp_endpoint, tmp_path):
-    host = _host(procs, tcp_endpoint)
-    out = tmp_path / "dist"
-    r, _ = _cli(["run", str(PILOT), "--out", str(out), "-q", "--connect", tcp_endpoint, *_sets(SETS)], tmp_path)
-    assert r.returncode == 0, r.stderr[-3000:]
+    # finished, and its host gone for good: resume reports it (0) instead of waiting for the host
     procs.stop(host)
     before = (out / "log.jsonl").read_bytes()
     r, dt = _cli(["resume", str(out)], tmp_path)

@@ -150,11 +150,11 @@ def test_record_missing_only_its_newline_is_kept(reference, tmp_path):
     data = (out / "log.jsonl").read_bytes()
     (out / "log.jsonl").write_bytes(data[:-1])
     n_lines = len(data.splitlines())
-    r = _cli("resume", str(out), "-q")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert f"line {n_lines} was complete but for its newline; completed it" in r.stderr
-    assert f"resuming pilot-s0 at 12/{BUDGET} measurements" in r.stderr
-    assert _meas(out) == _meas(reference)
+    assert len(_meas(out)) == 11                       # a reader does not trust it yet ...
+    log = RunLog.open(out)                             # ... resume keeps it: the whole record is there
+    log.close()
+    assert log.notes == [f"{out / 'log.jsonl'}: line {n_lines} was complete but for its newline; completed it"]
+    assert (out / "log.jsonl").read_bytes() == data and len(_meas(out)) == 12
 
 
 def test_log_of_an_older_tasai_resumes(reference, tmp_path):

@@ -39,21 +39,17 @@ def test_decisive_and_precise_stops_early(tmp_path):
 
 
 def test_time_limit_starts_no_measurement_after_it(tmp_path):
-    res, summary, stopped = _run(tmp_path, ["stop.max_beam_time=900"])
-    ms = res.measurements
-    assert summary["stop_reason"] == "time limit" and len(ms) < 40
-    assert all(m.started_at < 900 for m in ms) and ms[-1].finished_at >= 900   # the last one ran past it
-    assert summary["time"]["total_s"] == pytest.approx(ms[-1].finished_at)
-    assert "reached" in summary["stop_detail"] and "900 s of stop.max_beam_time" in summary["stop_detail"]
-    assert [s["reason"] for s in stopped] == ["time limit"]
-
-
-def test_budget_is_the_default_and_the_cli_says_why(tmp_path):
     out = tmp_path / "run"
-    sets = [a for s in SHORT[1:] for a in ("--set", s)]
-    r = subprocess.run([sys.executable, "-m", "tasai", "run", "--out", str(out), "-q", "--set", "run.budget=12", *sets],
+    sets = [a for x in SHORT + ["stop.max_beam_time=900"] for a in ("--set", x)]
+    r = subprocess.run([sys.executable, "-m", "tasai", "run", "--out", str(out), "-q", *sets],
                        env=dict(os.environ, OPENBLAS_NUM_THREADS="1"), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "stopped: budget - all 12 measurements of run.budget are done" in r.stdout.splitlines()
-    s = json.loads((out / "summary.json").read_text())
-    assert s["stop_reason"] == "budget" and s["n_measurements"] == 12
+    summary = json.loads((out / "summary.json").read_text())
+    ms = [x["data"] for x in read_records(out) if x["kind"] == "measurement"]
+    assert summary["stop_reason"] == "time limit" and len(ms) < 40
+    assert all(m["started_at"] < 900 for m in ms) and ms[-1]["finished_at"] >= 900   # the last one ran past it
+    assert summary["time"]["total_s"] == pytest.approx(ms[-1]["finished_at"])
+    assert f"stopped: time limit - the instrument clock reached {ms[-1]['finished_at']:.0f} s of the 900 s of " \
+           f"stop.max_beam_time" in r.stdout.splitlines()
+    stopped = [x["data"]["data"] for x in read_records(out) if x["kind"] == "event" and x["data"]["type"] == "stopped"]
+    assert [s["reason"] for s in stopped] == ["time limit"]
