@@ -119,3 +119,5 @@ def handling(signals=(signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        _state.update(signal=None, count=0, depth=0, pending=False, raised=False)
+        _activity.clear()

@@ -130,3 +130,21 @@ def test_sigterm_stops_as_cleanly_with_143(tmp_path):
     out = tmp_path / "run"
     rc, _, err = _interrupt(out, lambda o: _n(o, "measurement") >= 3, 0.0, slow=True, sig=signal.SIGTERM)
     _check_clean_stop(out, rc, err, status=143, signame="SIGTERM")
+
+
+def test_deferred_block_holds_the_interrupt_until_it_ends():
+    import time
+    from tasai import interrupt
+    done = []
+    with interrupt.handling():
+        with pytest.raises(KeyboardInterrupt):
+            with interrupt.deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)                # the handler runs in here, and holds the interrupt
+                done.append("whole block")
+        assert done == ["whole block"]
+        assert interrupt.requested() == signal.SIGINT and interrupt.exit_status() == 130
+        with pytest.raises(KeyboardInterrupt):  # something swallowed it: the next check raises it again
+            interrupt.check()
+    assert interrupt.requested() is None        # nothing left behind for the next command in this process
+    interrupt.check()
