@@ -503,6 +503,8 @@ class Controller:
         finally:
             if self.phases:
                 self.phases[-1]["end"] = len(self.measurements)
+        # anything from here on is new, even when the replay never had to go live (killed after its last point)
+        self._replaying = False
         if self.stop_reason is None:
             if self._time_up():
                 self._stop("time limit", f"the instrument clock reached {self.clock:.0f} s of the "
@@ -511,6 +513,8 @@ class Controller:
                 self._stop("budget", f"all {cfg.run.budget} measurements of run.budget are done")
             else:
                 self._stop("nothing left to measure", f"{len(self.measurements)} of {cfg.run.budget} measurements")
+        self._event("stopped", {"reason": self.stop_reason, "detail": self.stop_detail,
+                                "n_measurements": len(self.measurements)})
         summary = self.summary()
         self._event("run_finished", {"n_measurements": len(self.measurements), "stop_reason": self.stop_reason})
         if self.log is not None:
@@ -526,9 +530,9 @@ class Controller:
         return len(self.measurements) < self.cfg.run.budget and not self._time_up()
 
     def _stop(self, reason: str, detail: str) -> None:
-        """Record why the run stops (summary ``stop_reason`` / ``stop_detail``, and a ``stopped`` event)."""
+        """Why the run stops: summary ``stop_reason`` / ``stop_detail`` and, at the end of the run, a ``stopped``
+        event."""
         self.stop_reason, self.stop_detail = reason, detail
-        self._event("stopped", {"reason": reason, "detail": detail, "n_measurements": len(self.measurements)})
 
     def _precise_detail(self) -> str:
         st, s = self.state, self.cfg.stop
@@ -833,7 +837,10 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
         summary_path = folder / "summary.json"
         if finished is not None and summary_path.is_file():
             summary = json.loads(summary_path.read_text())
-            reason = summary.get("stop_reason") or (finished.get("data") or {}).get("stop_reason") or "budget"
+            stops = [e["data"].get("reason") for e in events if e.get("type") == "stopped"
+                     and e.get("data", {}).get("reason") != "interrupted"]
+            reason = summary.get("stop_reason") or (stops[-1] if stops else None) or \
+                ("budget" if n_done >= cfg.run.budget else "unknown")
             notify(f"{folder} is a finished run ({n_done}/{cfg.run.budget} measurements, stopped: {reason}); "
                    f"nothing to resume")
             ms = [Measurement.model_validate(r["data"]) for r in recs if r["kind"] == "measurement"]

@@ -102,11 +102,15 @@ def test_sigint_while_waiting_for_the_instrument_twice(reference, tmp_path):
 
 
 def test_sigint_while_fitting(reference, tmp_path):
-    """Right after the 5th measurement the controller fits the four candidate models."""
-    out = tmp_path / "run"
-    rc, _, err = _interrupt(out, lambda o: _n(o, "measurement") >= 5, 0.0, slow=False)
-    n, phase = _check_clean_stop(out, rc, err)
-    assert "while fitting at 5/15" in err, err
+    """After the 5th measurement the controller fits the four candidate models (0.5-2 s, machine-dependent)."""
+    for delay in (0.2, 0.5, 0.05, 1.0):
+        out = tmp_path / f"run-{delay}"
+        rc, _, err = _interrupt(out, lambda o: _n(o, "measurement") >= 5, delay, slow=False)
+        n, phase = _check_clean_stop(out, rc, err)
+        if "while fitting at 5/15" in err:
+            break
+    else:
+        pytest.fail(f"no interrupt landed inside the fit; last: {err}")
     assert phase == "grid"
     _resume_equals_reference(out, reference, n, phase)
 
@@ -114,7 +118,7 @@ def test_sigint_while_fitting(reference, tmp_path):
 def test_sigint_during_mcmc(reference, tmp_path):
     """After the 10th measurement M4 escalates to emcee (~3 s): the interrupt waits for the step in progress and
     is raised outside emcee (no dump of the likelihood's arguments)."""
-    for delay in (1.0, 1.8, 0.6, 2.5):          # the fits before the MCMC take a machine-dependent moment
+    for delay in (1.5, 2.5, 0.8, 3.5):          # the fits before the MCMC take a machine-dependent moment
         out = tmp_path / f"run-{delay}"
         rc, _, err = _interrupt(out, lambda o: _n(o, "measurement") >= 10, delay, slow=False)
         n, phase = _check_clean_stop(out, rc, err)

@@ -212,3 +212,19 @@ def test_one_writer_at_a_time(reference, tmp_path):
     finally:
         log.close()
     RunLog.open(out).close()
+
+
+def test_killed_after_its_last_measurement_finishes_on_resume(reference, tmp_path):
+    """All points logged, killed before run_finished and the summary: resume measures nothing, writes the end of
+    the run (stopped, run_finished, summary.json) - and the next resume reports it finished."""
+    out = _cut(reference, tmp_path / "run", BUDGET)
+    n_lines = len(_lines(out))
+    r = _cli("resume", str(out), "-q")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"resuming pilot-s0 at {BUDGET}/{BUDGET} measurements" in r.stderr
+    assert _meas(out) == _meas(reference)
+    tail = [r["data"]["type"] for r in read_records(out)[n_lines:] if r["kind"] == "event"]
+    assert tail == ["run_resumed", "stopped", "run_finished"]
+    assert json.loads((out / "summary.json").read_text())["stop_reason"] == "budget"
+    r = _cli("resume", str(out), "-q")
+    assert r.returncode == 0 and "is a finished run" in r.stderr, r.stderr
