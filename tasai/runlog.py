@@ -9,7 +9,15 @@ A run folder holds
                     flushed and fsynced before anything acts on it (an interrupt waits for the whole line);
                     one process at a time appends (an exclusive lock on the file);
 * ``checkpoints/``  a JSON snapshot at every phase boundary;
-* ``summary.json``  written (atomically) at the end.
+* ``seed_data.json`` the points imported with ``tasai run --seed-data FILE`` (written with the folder; a
+                    resumed run takes them from here);
+* ``summary.json``  written (atomically) at the end;
+* ``run.nxs``       the NeXus NXtas file of the measurements, kept current by an observer
+                    (:class:`tasai.nexus.NexusObserver`) and completed with the summary.
+
+Observers (``RunLog.observe(obj)``) see every appended record (``obj.record(kind, data)``, after it is
+durable) and the summary (``obj.on_summary(summary)``, after it is written); they derive files from the log
+and must never fail the run.
 
 A run killed at any point is resumed by *replay*: the controller runs again from the start with the same
 seed, and every request whose record is already in the log takes the logged measurement instead of
@@ -38,6 +46,7 @@ from .interrupt import deferred
 LOG = "log.jsonl"
 CONFIG = "config.json"
 SUMMARY = "summary.json"
+SEED_DATA = "seed_data.json"
 KINDS = ("request", "measurement", "refusal", "audit", "event")
 
 
@@ -171,7 +180,7 @@ def verify_log(folder: str | Path) -> LogCheck:
 
 def check_consistency(folder: str | Path, chk: LogCheck) -> None:
     """What a replay needs beyond intact lines: one request per id, at most one answer (measurement or refusal)
-    per request and only to a request logged before it, and no fewer measurements than any checkpoint or the
+    per request and only to a request logged before it (or to a point of ``seed_data.json``), and no fewer measurements than any checkpoint or the
     summary of the folder recorded (else the log was truncated or emptied).  Raises :class:`CorruptLogError`."""
     folder = Path(folder)
     path = folder / LOG
@@ -181,6 +190,12 @@ def check_consistency(folder: str | Path, chk: LogCheck) -> None:
         lines.append(chk.torn_line)
     req_at: dict[str, int] = {}
     ans_at: dict[str, int] = {}
+    imported: set[str] = set()      # points of seed_data.json are logged as measurements, never requested
+    if (folder / SEED_DATA).is_file():
+        try:
+            imported = {m["request_id"] for m in json.loads((folder / SEED_DATA).read_text())["measurements"]}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise CorruptLogError(folder / SEED_DATA, 1, f"unreadable ({exc})") from None
     for r, line in zip(recs, lines):
         d = r["data"]
         if r["kind"] == "request":
@@ -193,7 +208,7 @@ def check_consistency(folder: str | Path, chk: LogCheck) -> None:
             if rid in ans_at:
                 raise CorruptLogError(path, line, f"a second answer to request {rid!r} (the first is at line "
                                                   f"{ans_at[rid]}): it was measured twice")
-            if rid not in req_at:
+            if rid not in req_at and not (r["kind"] == "measurement" and rid in imported):
                 raise CorruptLogError(path, line, f"an answer to request {rid!r}, which is not logged before it")
             ans_at[rid] = line
     n_meas = sum(r["kind"] == "measurement" for r in recs)
@@ -221,12 +236,18 @@ class RunLog:
         self._n = 0                         # number of the next record
         self.check: LogCheck | None = None  # what open() verified
         self.notes: list[str] = []          # what open() repaired or found, for the user
+        self.observers: list[Any] = []
+
+    def observe(self, observer: Any) -> None:
+        """Tell ``observer`` about every record appended (and the summary) from now on."""
+        self.observers.append(observer)
 
     # ------------------------------------------------------------------ creation
     @classmethod
     def create(cls, folder: str | Path, config: dict[str, Any], config_text: str | None = None,
-               exist_ok: bool = False) -> "RunLog":
-        """Create a run folder atomically: it appears complete (with its config) or not at all."""
+               exist_ok: bool = False, files: dict[str, str] | None = None) -> "RunLog":
+        """Create a run folder atomically: it appears complete (with its config and ``files``, name -> text,
+        e.g. the imported seed data) or not at all."""
         folder = Path(folder)
         if folder.exists() and any(folder.iterdir()):
             if not exist_ok:
@@ -238,6 +259,8 @@ class RunLog:
         atomic_write(tmp / CONFIG, json.dumps(config, indent=2, default=_json_default))
         if config_text is not None:
             atomic_write(tmp / "config.toml", config_text)
+        for name, text in (files or {}).items():
+            atomic_write(tmp / name, text)
         (tmp / LOG).touch()
         (tmp / "checkpoints").mkdir()
         if folder.exists():
@@ -325,6 +348,8 @@ class RunLog:
             self._f.write(line)
             os.fsync(self._f.fileno())
             self._n += 1
+        for obs in self.observers:
+            obs.record(kind, data)
 
     def records(self) -> list[dict[str, Any]]:
         return read_records(self.folder)
@@ -346,11 +371,16 @@ class RunLog:
         text = json.dumps(summary, indent=2, sort_keys=True, default=_json_default)
         with deferred():
             atomic_write(self.folder / SUMMARY, text)
+        for obs in self.observers:
+            obs.on_summary(summary)
 
     def close(self) -> None:
         if self._f is not None:
             self._f.close()     # releases the lock
             self._f = None
+        for obs in self.observers:
+            if hasattr(obs, "close"):
+                obs.close()
 
 
 def _json_default(o: Any):
