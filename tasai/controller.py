@@ -47,7 +47,7 @@ import numpy as np
 
 from . import interrupt
 from .config import ExperimentConfig
-from .errors import Interrupted, RequestRefused, TasaiError, UsageError
+from .errors import Interrupted, RequestRefused, TasaiError, TransportError, UsageError
 from .instrument import InstrumentDriver, Position
 from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
                      RunEvent)
@@ -829,10 +829,20 @@ def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, regi
         return ctl.run()
     except KeyboardInterrupt:
         raise _interrupted(ctl, log.folder if log is not None else None) from None
+    except TransportError as exc:
+        _resumable(exc, log.folder if log is not None else None)
+        raise
     finally:
         ctl.close()
         if log is not None:
             log.close()
+
+
+def _resumable(exc: Exception, folder: Path | None) -> None:
+    """A host lost mid-run: the log is consistent; say how to continue (in the error's one line)."""
+    if folder is not None and exc.args:
+        exc.args = (f"{exc.args[0]}; the run log is consistent - once the host is back, continue with: "
+                    f"tasai resume {folder}", *exc.args[1:])
 
 
 def _interrupted(ctl: Controller, folder: Path | None) -> Interrupted:
@@ -913,6 +923,9 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
         return ctl.run()
     except KeyboardInterrupt:
         raise _interrupted(ctl, folder) from None
+    except TransportError as exc:
+        _resumable(exc, folder)
+        raise
     finally:
         ctl.close()
         log.close()

@@ -23,7 +23,7 @@ PILOT = ROOT / "tasai" / "configs" / "pilot.toml"
 PY = sys.executable
 BUDGET = 15
 SETS = [f"run.budget={BUDGET}", "discovery.grid_points=10", "discovery.max_points=10", "window.n_h=31",
-        "window.n_e=30", "inference.mcmc=false", "bus.timeout=3", "bus.reconnect_timeout=120"]
+        "window.n_e=30", "inference.mcmc=false", "bus.timeout=3", "bus.reconnect_timeout=4"]
 
 
 def _sets(xs):
@@ -82,9 +82,10 @@ def _host(procs, ep):
 
 def test_distributed_interrupt_while_host_hangs_then_resume(procs, tcp_endpoint, tmp_path):
     """The instrument host is frozen (SIGSTOP) while the planner waits for request 8: Ctrl-C ends the planner with
-    130 and one line.  With the host gone, resume says so in one line (3).  With a new host, resume finishes
-    equal to the one-process run, every measurement once; resumed again with that host gone, the finished run
-    is reported, not replayed."""
+    130 and one line.  With the host gone, resume says so in one line (3); when the host dies in the middle of
+    the resumed run, so does the planner once bus.reconnect_timeout is over (3, and how to continue).  With a
+    new host, resume finishes equal to the one-process run, every measurement once; resumed again with that host
+    gone, the finished run is reported, not replayed."""
     ref = tmp_path / "ref"
     r, _ = _cli(["run", str(PILOT), "--out", str(ref), "-q", *_sets(SETS)], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -118,6 +119,26 @@ def test_distributed_interrupt_while_host_hangs_then_resume(procs, tcp_endpoint,
     assert r.stderr.strip().splitlines()[-1].startswith(
         f"tasai: error: bus: could not connect to {tcp_endpoint} within 3 s")
     assert len(_meas(out)) == n                        # nothing logged by the failed attempt
+    # the host dies for good in the middle of the resumed run: after bus.reconnect_timeout, one line (3)
+    host = _host(procs, tcp_endpoint)
+    p = subprocess.Popen([PY, "-m", "tasai", "resume", str(out), "-q"], cwd=tmp_path, env=_env(),
+                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.monotonic()
+        while len(_meas(out)) < n + 2 and p.poll() is None and time.monotonic() - t0 < 120:
+            time.sleep(0.01)
+        host.send_signal(signal.SIGKILL)
+        host.wait(10)
+        _, err = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 3 and "Traceback" not in err, err[-3000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"tasai: error: bus: instrument for run 'pilot-s0' did not return within 4 s"), last
+    assert last.endswith(f"; the run log is consistent - once the host is back, continue with: tasai resume {out}")
+    assert verify_log(out).torn is None
     host = _host(procs, tcp_endpoint)
     r, _ = _cli(["resume", str(out), "-q"], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
