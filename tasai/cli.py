@@ -8,7 +8,7 @@ import argparse
 import importlib
 import sys
 
-from .errors import UsageError
+from .errors import TasaiError, UsageError
 
 #: subcommand modules, in help order
 COMMANDS = ("run", "resume", "fit", "export", "plugins", "schema", "preview", "resolution", "report", "bench",

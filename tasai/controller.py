@@ -53,7 +53,9 @@ from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, 
                      RunEvent)
 from .plugins import Registry, call_factory as _call_factory, default_registry
 from .policy import Dataset, LoopContext, Proposal, auditor_problems
+from .progress import BatchStatus
 from .runlog import SEED_DATA, RunLog, read_records
+from .streams import RunStreams
 from .window import Cut, grid_candidates
 
 
@@ -83,6 +85,14 @@ class _Replay:
         return bool(self.requests)
 
 
+def _finite_or_none(x) -> float | None:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
 def _entropy(post: dict[str, float]) -> float:
     p = np.maximum(np.array(list(post.values()), float), 1e-12)
     p = p / p.sum()
@@ -96,13 +106,22 @@ class Controller:
     def __init__(self, cfg: ExperimentConfig, *, registry: Registry | None = None, log: RunLog | None = None,
                  replay: _Replay | None = None, progress: Callable[[str], None] | None = None,
                  instrument: InstrumentDriver | None = None, auditor=None, run_id: str | None = None):
+        # The planner's config never holds the simulated instrument's hidden truth: only the in-process
+        # driver is built from the full config (and keeps the truth to itself); in zenoh mode the planner's
+        # config may have no [truth] at all (the instrument host holds the full config).
+        full_cfg, cfg = cfg, cfg.without_truth()
         self.cfg = cfg
         self.reg = registry or default_registry()
         self.log = log
         self.replay = replay or _Replay([])
         self.progress = progress or (lambda msg: None)
         self.run_id = run_id or f"{cfg.run.name}-s{cfg.run.seed}"
-        self.rng = np.random.default_rng(cfg.run.seed)
+        # independent streams from one SeedSequence (tasai.streams): the planner's generator is never the
+        # noise's, nor the inference engine's; the controller keeps only its own two generators
+        streams = RunStreams(cfg.run.seed)
+        self.rng = streams.planner_rng()
+        inference_rng = streams.inference_rng()
+        del streams
         self.events: list[dict[str, Any]] = []
         self.history: list[dict[str, Any]] = []
         self.measurements: list[Measurement] = []
@@ -126,7 +145,9 @@ class Controller:
         self.stop_reason: str | None = None
         self.stop_detail: str | None = None
 
-        # ---- instrument (in zenoh mode the planner never builds the driver - nor sees a simulated truth)
+        # ---- instrument (in zenoh mode the planner never builds the driver, so it never loads a simulated
+        # truth; in-process the driver alone is built from the full config; the planner's instrument model is
+        # a TASModel of the truth-free config either way)
         self._publisher = None
         if instrument is None:
             if cfg.bus.mode == "zenoh":
@@ -140,7 +161,8 @@ class Controller:
                 except Exception:  # watchers are optional; the run log is the record
                     self._publisher = None
             else:
-                instrument = self._wrap_bus(build_instrument(cfg, self.reg))
+                instrument = self._wrap_bus(build_instrument(full_cfg, self.reg))
+        del full_cfg
         self.instrument = instrument
         self.model = instrument.model
         p = instrument.position()
@@ -157,7 +179,7 @@ class Controller:
             from .inference import InferenceEngine, build_candidates
             self.models = build_candidates(cfg, self.reg)
             ic = cfg.inference
-            self.engine = InferenceEngine(self.models, ic, np.random.default_rng([cfg.run.seed, 1]),
+            self.engine = InferenceEngine(self.models, ic, inference_rng,
                                           log=self._event, explore=ic.explore, explore_polish=ic.explore_polish,
                                           basin_dchi2=ic.basin_dchi2)
         # ---- policies
@@ -390,6 +412,11 @@ class Controller:
         else:
             self.points_since_loggp += len(done)
         st = self.state
+        # each model's free parameters as fitted at this boundary (the run log and tasai report carry them)
+        fits = {name: {"chi2": _finite_or_none(fit.chi2),
+                       "params": {p: [_finite_or_none(fit.values.get(p)), _finite_or_none(fit.stderr.get(p))]
+                                  for p in fit.free}}
+                for name, fit in st.fits.items()} if st is not None else {}
         entry = {"batch": self.batch, "n_measurements": len(self.measurements), "batch_size": len(done),
                  "phase": self.phase, "mode": mode, "injected": list(injected),
                  "falsification_probe": any(p.is_falsification_probe for p, _ in done),
@@ -397,21 +424,31 @@ class Controller:
                  "leader": st.leader if st is not None else None,
                  "runner_up": st.runner_up if st is not None else None,
                  "evidence_ratio": float(st.evidence_ratio) if st is not None else None,
-                 "map_error": self.map_error,
+                 "map_error": self.map_error, "fits": fits,
                  "points": [{"H": float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0]), "E": m.E,
                              "I": m.intensity, "sigma": m.sigma, "phase": m.provenance.phase,
                              "menu_id": m.provenance.menu_id,
                              "is_falsification_probe": m.provenance.is_falsification_probe} for _, m in done]}
         self.history.append(entry)
         if self.log is not None:
-            self._event("batch_planned", {k: entry[k] for k in ("batch", "n_measurements", "mode", "injected",
-                                                                 "posterior", "leader", "evidence_ratio")})
-        lead = ""
-        if st is not None:
-            top = sorted(st.posterior.items(), key=lambda kv: -kv[1])[:3]
-            lead = f"leader {st.leader}  " + " ".join(f"{k}={v:.3f}" for k, v in top) + \
-                   (f"  ratio {st.evidence_ratio:.3g}" if st.evidence_ratio is not None else "")
-        self.progress(f"[{self.phase:>9}] {len(self.measurements):4d}/{self.cfg.run.budget}  {mode:<12} {lead}")
+            data = {k: entry[k] for k in ("batch", "n_measurements", "phase", "mode", "injected", "posterior",
+                                          "leader", "evidence_ratio")}
+            if st is not None:
+                data["fits"] = fits
+                data["log10_odds"] = {n: _finite_or_none(v) for n, v in getattr(st, "log10_odds", {}).items()}
+            self._event("batch_planned", data)
+        status = BatchStatus(n=len(self.measurements), budget=self.cfg.run.budget, phase=self.phase, mode=mode,
+                             leader=st.leader if st is not None else None,
+                             posterior=dict(st.posterior) if st is not None else {},
+                             evidence_ratio=float(st.evidence_ratio) if st is not None and
+                             st.evidence_ratio is not None else None,
+                             beam_s=self.science_s + self.move_s, science_s=self.science_s,
+                             replayed=not self._live)
+        show = getattr(self.progress, "status", None)   # a tasai.progress sink draws it its own way
+        if show is not None:
+            show(status)
+        else:
+            self.progress(status.line())
 
     def _discovery_props(self, n: int, planned: list[Proposal]) -> list[Proposal]:
         props = self.discovery.suggest(self._ctx(planned), n)
