@@ -306,7 +306,7 @@ def test_zero_information_refinement_abstains(tmp_path):
     assert len(meas) == len(cfg.seeds) == 4              # the seeds only: no tie-break point measured
     assert all(abs(m["data"]["h"]) > 1e-9 or m["data"]["E"] > 0.2 for m in meas)
     stops = [r["data"]["data"] for r in recs if r["kind"] == "event" and r["data"]["type"] == "stopped"]
-    assert stops == [{"reason": "no_information"}]
+    assert len(stops) == 1 and stops[0]["reason"] == "no_information" and stops[0]["n_measurements"] == 4
     cfg, _ = load_config(data=load_example("trap", None), overrides=["refinement.options.contrast_weight=1.0",
                                                                       "audit.auditor=none"])
     res = run_experiment(cfg, out=tmp_path / "b")

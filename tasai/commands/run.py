@@ -41,6 +41,8 @@ def print_summary(summary: dict, folder, label: str = "run folder") -> None:
     ratio = f"{ratio:.3g}" if isinstance(ratio, (int, float)) else ratio
     print(f"measurements: {summary['n_measurements']}   leader: {summary['leader']}   "
           f"decisive: {summary['decisive']}   evidence ratio (leader/runner-up posterior): {ratio}")
+    if summary.get("stop_reason"):
+        print(f"stopped: {summary['stop_reason']}" + (f" - {summary['stop_detail']}" if summary.get("stop_detail") else ""))
     t = summary["time"]
     print(f"beam time: counting {t['science_s']:.0f} s, moves {t['move_s']:.0f} s, total {t['total_s']:.0f} s"
           f" ({fmt_duration(t['total_s'])})")
