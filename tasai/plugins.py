@@ -46,6 +46,7 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "llm_committee": "tasai_plugins.auditors.llm_committee",
     "providers_sdk": "tasai_plugins.providers.sdk",
     "providers_cli": "tasai_plugins.providers.cli",
+    "providers_gguf": "tasai_plugins.providers.gguf",
 }
 
 KIND_LABEL = {

@@ -1,0 +1,231 @@
+"""``gguf``: a GGUF language model run in-process on the CPU (optional extra ``local``: ``gpt4all``).
+
+For instrument networks without internet, and facilities that may not send data to a cloud API.  The
+runtime is gpt4all's prebuilt llama.cpp; the model is loaded from a local file with
+``GPT4All(model_name=FILE, model_path=DIR, allow_download=False, device="cpu")`` - nothing is ever
+downloaded at run time.
+
+Options: ``model`` (path of the ``.gguf`` file; required), ``context_length``, ``temperature``,
+``max_tokens``, ``threads``, ``chat_template`` (a preset - ``chatml`` (SmolLM2, Qwen), ``llama3``,
+``gemma``, ``phi3``, ``raw`` - or a user-turn template holding ``{prompt}``), ``system_template`` (holding
+``{system}``; default: the preset's), ``reply_prefix`` (text the assistant turn starts with, default
+``{``; it is part of the returned reply), ``stop_after_json`` and ``timeout``.
+
+gpt4all 2.8.2 has no constrained decoding (no grammar or JSON-schema sampling), so this provider does
+not constrain: it starts the reply with ``reply_prefix``, stops generating once the first JSON object
+is closed, and leaves the contract to the committee's parser and fallback.  :attr:`GGUFProvider.stats`
+counts the calls and the replies that held a complete JSON object; the committee's run log states, per
+call, whether the reply passed the contract.
+
+A missing runtime or model file is one line from :meth:`~GGUFProvider.preflight` naming what to install
+or set; generation that exceeds the timeout is stopped between tokens (``ProviderError("timeout")``).
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+import threading
+import time
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from tasai.api import ConfigError, hookimpl, LLMProviderSpec, Provider, ProviderError
+
+PROVIDER_NAME = "gguf"
+INSTALL_HINT = "pip install 'tasai[local]' (gpt4all 2.8.2)"
+
+#: (system turn holding {system}, user turn holding {prompt} and opening the assistant turn)
+CHAT_TEMPLATES: dict[str, tuple[str, str]] = {
+    "chatml": ("<|im_start|>system\n{system}<|im_end|>\n",
+               "<|im_start|>user\n{prompt}<|im_end|>\n<|im_start|>assistant\n"),
+    "llama3": ("<|start_header_id|>system<|end_header_id|>\n\n{system}<|eot_id|>",
+               "<|start_header_id|>user<|end_header_id|>\n\n{prompt}<|eot_id|>"
+               "<|start_header_id|>assistant<|end_header_id|>\n\n"),
+    "gemma": ("<start_of_turn>user\n{system}\n\n",
+              "{prompt}<end_of_turn>\n<start_of_turn>model\n"),
+    "phi3": ("<|system|>\n{system}<|end|>\n", "<|user|>\n{prompt}<|end|>\n<|assistant|>\n"),
+    "raw": ("{system}\n\n", "{prompt}\n"),
+}
+
+
+class GGUFOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    model: str = Field(description="path of the .gguf model file (never downloaded)")
+    context_length: int = Field(default=4096, ge=256, le=131072, description="context window in tokens (n_ctx)")
+    temperature: float = Field(default=0.2, ge=0, le=2)
+    max_tokens: int = Field(default=160, ge=1, le=8192, description="tokens generated per reply at most")
+    threads: int | None = Field(default=None, ge=1, le=256, description="CPU threads; None = the runtime's choice")
+    chat_template: str = Field(default="chatml", description=f"a preset ({', '.join(CHAT_TEMPLATES)}) or a user "
+                               "turn holding {prompt} that opens the assistant turn")
+    system_template: str | None = Field(default=None, description="system turn holding {system}; None = the "
+                                        "preset's (required with a custom chat_template)")
+    reply_prefix: str = Field(default="{", max_length=200, description="text the assistant turn starts with "
+                              "(returned as part of the reply)")
+    stop_after_json: bool = Field(default=True, description="stop generating when the first JSON object closes")
+    timeout: float = Field(default=120.0, gt=0, le=3600, description="seconds per call; generation stops after")
+
+
+def _runtime_installed() -> bool:
+    try:
+        return importlib.util.find_spec("gpt4all") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def _gpt4all_template(text: str) -> str:
+    """gpt4all formats templates with ``str.format`` ({0} = the message): escape every other brace."""
+    return text.replace("{", "{{").replace("}", "}}")
+
+
+class JSONEnd:
+    """Feed text pieces; :attr:`done` turns true when the first top-level JSON object is closed."""
+
+    def __init__(self):
+        self.depth = 0
+        self.in_str = False
+        self.esc = False
+        self.started = False
+        self.done = False
+
+    def feed(self, piece: str) -> bool:
+        for ch in piece:
+            if self.done:
+                break
+            if self.in_str:
+                if self.esc:
+                    self.esc = False
+                elif ch == "\\":
+                    self.esc = True
+                elif ch == '"':
+                    self.in_str = False
+            elif ch == '"' and self.started:
+                self.in_str = True
+            elif ch == "{":
+                self.depth += 1
+                self.started = True
+            elif ch == "}" and self.started:
+                self.depth -= 1
+                if self.depth == 0:
+                    self.done = True
+        return self.done
+
+
+class GGUFProvider(Provider):
+    name = PROVIDER_NAME
+
+    def __init__(self, *, model: str, context_length: int = 4096, temperature: float = 0.2, max_tokens: int = 160,
+                 threads: int | None = None, chat_template: str = "chatml", system_template: str | None = None,
+                 reply_prefix: str = "{", stop_after_json: bool = True, timeout: float = 120.0):
+        path = os.path.abspath(os.path.expanduser(str(model)))
+        super().__init__(os.path.basename(path) or str(model), timeout=timeout)
+        self.path = path
+        self.context_length = int(context_length)
+        self.temperature = float(temperature)
+        self.max_tokens = int(max_tokens)
+        self.threads = threads
+        if chat_template in CHAT_TEMPLATES:
+            sys_t, user_t = CHAT_TEMPLATES[chat_template]
+            sys_t = system_template if system_template is not None else sys_t
+        else:
+            if "{prompt}" not in chat_template:
+                raise ConfigError("chat_template", f"{chat_template[:60]!r} is neither a preset "
+                                  f"({', '.join(CHAT_TEMPLATES)}) nor a template holding {{prompt}}", chat_template)
+            if system_template is None:
+                raise ConfigError("system_template", "a custom chat_template needs a system_template holding "
+                                  "{system}")
+            user_t, sys_t = chat_template, system_template
+        if "{system}" not in sys_t:
+            raise ConfigError("system_template", f"{sys_t[:60]!r} must hold {{system}}", sys_t)
+        self.system_template = sys_t
+        self.user_template = user_t
+        self.reply_prefix = reply_prefix
+        self.stop_after_json = bool(stop_after_json)
+        self._gpt = None
+        self._lock = threading.Lock()
+        #: calls, replies holding a complete JSON object, timeouts, generated tokens
+        self.stats = {"calls": 0, "json_complete": 0, "timeouts": 0, "tokens": 0}
+
+    # -------------------------------------------------------------- availability
+
+    def preflight(self) -> None:
+        if not _runtime_installed():
+            raise ProviderError("unavailable", f"the gguf provider needs the gpt4all runtime: {INSTALL_HINT}",
+                                provider=self.name)
+        if not os.path.isfile(self.path):
+            raise ProviderError("unavailable", f"model file not found: {self.path!r} (set the provider option "
+                                "model to the path of a .gguf file)", provider=self.name)
+
+    def _load(self):
+        if self._gpt is None:
+            self.preflight()
+            from gpt4all import GPT4All
+            kw: dict[str, Any] = {"model_path": os.path.dirname(self.path), "allow_download": False,
+                                  "device": "cpu", "n_ctx": self.context_length, "verbose": False}
+            if self.threads is not None:
+                kw["n_threads"] = int(self.threads)
+            try:
+                self._gpt = GPT4All(model_name=os.path.basename(self.path), **kw)
+            except Exception as exc:  # noqa: BLE001 - the runtime raises ValueError/RuntimeError on a bad file
+                raise ProviderError("unavailable", f"the runtime could not load {self.path!r}: "
+                                    f"{type(exc).__name__}: {str(exc)[:200]}", provider=self.name) from None
+        return self._gpt
+
+    # -------------------------------------------------------------- calls
+
+    def _complete(self, prompt, *, system, timeout):
+        with self._lock:           # one generation at a time per loaded model
+            gpt = self._load()
+            deadline = time.monotonic() + timeout
+            end = JSONEnd()
+            end.feed(self.reply_prefix)
+            state = {"tokens": 0, "timed_out": False}
+
+            def on_token(_token_id: int, piece: str) -> bool:
+                state["tokens"] += 1
+                if time.monotonic() > deadline:
+                    state["timed_out"] = True
+                    return False
+                return not (self.stop_after_json and end.feed(piece))
+
+            sys_turn = self.system_template.replace("{system}", system or "")
+            user_t = self.user_template.split("{prompt}")
+            tmpl = "{0}".join(_gpt4all_template(part) for part in user_t) + _gpt4all_template(self.reply_prefix)
+            try:
+                with gpt.chat_session(system_prompt=sys_turn, prompt_template=tmpl):
+                    text = gpt.generate(prompt, max_tokens=self.max_tokens, temp=self.temperature,
+                                        callback=on_token)
+            except ProviderError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - e.g. a prompt longer than the context window
+                raise ProviderError("malformed", f"generation failed: {type(exc).__name__}: {str(exc)[:200]}",
+                                    provider=self.name) from None
+            self.stats["calls"] += 1
+            self.stats["tokens"] += state["tokens"]
+            if state["timed_out"]:
+                self.stats["timeouts"] += 1
+                raise ProviderError("timeout", f"generation exceeded {timeout:g} s after {state['tokens']} tokens",
+                                    provider=self.name)
+            reply = self.reply_prefix + (text or "")
+            if end.done:
+                self.stats["json_complete"] += 1
+            return reply, {"output_tokens": state["tokens"], "json_complete": end.done}
+
+    def close(self):
+        with self._lock:
+            g, self._gpt = self._gpt, None
+        if g is not None:
+            try:
+                g.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+SPEC = LLMProviderSpec(name=PROVIDER_NAME, factory=GGUFProvider, options=GGUFOptions,
+                       summary="a local GGUF model file run in-process on the CPU (gpt4all's llama.cpp; "
+                               "extra 'local'); never downloads")
+
+
+@hookimpl
+def tasai_llm_providers():
+    yield SPEC
