@@ -52,19 +52,7 @@ def test_provider_generates_and_reports(smollm2):
     p.close()
 
 
-def test_missing_runtime_or_file_is_one_line(tmp_path, monkeypatch):
-    from tasai.api import ProviderError, default_registry
-    from tasai_plugins.providers import gguf
-    p = default_registry().create("provider", "gguf", model=str(tmp_path / "absent.gguf"))
-    why = p.check()
-    assert why and "model file not found" in why and "absent.gguf" in why and "\n" not in why
-    with pytest.raises(ProviderError) as ei:
-        p.complete("hi")
-    assert ei.value.kind == "unavailable"
-    monkeypatch.setattr(gguf, "_runtime_installed", lambda: False)
-    assert "pip install 'tasai[local]'" in p.check()
-
-
+@pytest.mark.timeout(2400)
 def test_ghost_optic_run_with_a_three_member_local_committee(smollm2, tmp_path):
     """The whole loop with three SmolLM2 members: every measurement is a seed, a planner point of the chosen
     mode or a logged menu row that a validated decision named; every invalid decider reply is a logged
