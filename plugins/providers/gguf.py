@@ -9,7 +9,7 @@ Options: ``model`` (path of the ``.gguf`` file; required), ``context_length``, `
 ``max_tokens``, ``threads``, ``chat_template`` (a preset - ``chatml`` (SmolLM2, Qwen), ``llama3``,
 ``gemma``, ``phi3``, ``raw`` - or a user-turn template holding ``{prompt}``), ``system_template`` (holding
 ``{system}``; default: the preset's), ``reply_prefix`` (text the assistant turn starts with, default
-``{``; it is part of the returned reply), ``stop_after_json`` and ``timeout``.
+``{``; it is part of the returned reply), ``stop_after_json``, ``prompt_batch`` and ``timeout``.
 
 gpt4all 2.8.2 has no constrained decoding (no grammar or JSON-schema sampling), so this provider does
 not constrain: it starts the reply with ``reply_prefix``, stops generating once the first JSON object
@@ -63,6 +63,8 @@ class GGUFOptions(BaseModel):
     reply_prefix: str = Field(default="{", max_length=200, description="text the assistant turn starts with "
                               "(returned as part of the reply)")
     stop_after_json: bool = Field(default=True, description="stop generating when the first JSON object closes")
+    prompt_batch: int = Field(default=128, ge=1, le=4096,
+                              description="prompt tokens evaluated per step (n_batch; gpt4all's own default is 8)")
     timeout: float = Field(default=120.0, gt=0, le=3600, description="seconds per call; generation stops after")
 
 
@@ -116,7 +118,8 @@ class GGUFProvider(Provider):
 
     def __init__(self, *, model: str, context_length: int = 4096, temperature: float = 0.2, max_tokens: int = 160,
                  threads: int | None = None, chat_template: str = "chatml", system_template: str | None = None,
-                 reply_prefix: str = "{", stop_after_json: bool = True, timeout: float = 120.0):
+                 reply_prefix: str = "{", stop_after_json: bool = True, prompt_batch: int = 128,
+                 timeout: float = 120.0):
         path = os.path.abspath(os.path.expanduser(str(model)))
         super().__init__(os.path.basename(path) or str(model), timeout=timeout)
         self.path = path
@@ -141,6 +144,7 @@ class GGUFProvider(Provider):
         self.user_template = user_t
         self.reply_prefix = reply_prefix
         self.stop_after_json = bool(stop_after_json)
+        self.prompt_batch = int(prompt_batch)
         self._gpt = None
         self._lock = threading.Lock()
         #: calls, replies holding a complete JSON object, timeouts, generated tokens
@@ -194,7 +198,7 @@ class GGUFProvider(Provider):
             try:
                 with gpt.chat_session(system_prompt=sys_turn, prompt_template=tmpl):
                     text = gpt.generate(prompt, max_tokens=self.max_tokens, temp=self.temperature,
-                                        callback=on_token)
+                                        n_batch=self.prompt_batch, callback=on_token)
             except ProviderError:
                 raise
             except Exception as exc:  # noqa: BLE001 - e.g. a prompt longer than the context window

@@ -89,16 +89,25 @@ def llm_skip_reason(committee=None) -> str | None:
 def llm_stats(events: list[dict[str, Any]]) -> dict[str, Any]:
     """What an LLM row's committee did, from the run's events: the members that answered (``provider:model``,
     as the providers report them), the calls, the fraction of replies that passed the contract, the audited
-    batches and how many of them fell back to the deterministic rule."""
+    batches, how many of them fell back to the deterministic rule, and the seconds per decision (the slower
+    of the concurrent proposers plus the decider, averaged over the audited batches)."""
     calls = [e["data"] for e in events if e.get("type") == "llm_call"]
     audits = [e["data"] for e in events if e.get("type") == "audit"]
     members = sorted({f"{c.get('provider')}:{c.get('model')}" for c in calls})
+    per_batch: dict[Any, dict[str, float]] = {}
+    for c in calls:
+        b = per_batch.setdefault(c.get("batch"), {"proposer": 0.0, "decider": 0.0})
+        lat = float(c.get("latency_s") or 0.0)
+        role = "decider" if c.get("role") == "decider" else "proposer"
+        b[role] = (b[role] + lat) if role == "decider" else max(b[role], lat)
+    s_per = (sum(b["proposer"] + b["decider"] for b in per_batch.values()) / len(per_batch)) if per_batch else None
     return {"llm_members": ", ".join(members) or "none answered", "llm_calls": len(calls),
             "llm_valid_fraction": (sum(bool(c.get("valid")) for c in calls) / len(calls)) if calls else 0.0,
-            "llm_batches": len(audits), "llm_fallback_batches": sum(bool(a.get("fallback")) for a in audits)}
+            "llm_batches": len(audits), "llm_fallback_batches": sum(bool(a.get("fallback")) for a in audits),
+            "llm_s_per_decision": s_per}
 
 
-LLM_METRICS = ["llm_valid_fraction", "llm_fallback_batches"]
+LLM_METRICS = ["llm_valid_fraction", "llm_fallback_batches", "llm_s_per_decision"]
 
 
 def llm_notes(rows: list[dict[str, Any]]) -> list[str]:
@@ -110,8 +119,10 @@ def llm_notes(rows: list[dict[str, Any]]) -> list[str]:
     calls = sum(r["llm_calls"] for r in llm)
     valid = sum(r["llm_valid_fraction"] * r["llm_calls"] for r in llm)
     fb, nb = sum(r["llm_fallback_batches"] for r in llm), sum(r["llm_batches"] for r in llm)
+    spd = [r["llm_s_per_decision"] for r in llm if r.get("llm_s_per_decision") is not None]
+    per = f"; {float(np.median(spd)):.1f} s per decision (median over runs)" if spd else ""
     return [f"llm: providers/models {', '.join(members)}; {calls} calls, {valid / calls if calls else 0:.0%} valid "
-            f"replies; {fb} of {nb} audited batches fell back to the deterministic rule"]
+            f"replies; {fb} of {nb} audited batches fell back to the deterministic rule{per}"]
 
 
 def policy_setup(bench: str, protocol, raw: dict[str, Any], auditors: dict[str, str]
