@@ -112,3 +112,20 @@ def test_ghost_optic_run_with_a_three_member_local_committee(smollm2, tmp_path):
     for c in calls:
         print(f"  b{c['batch']} {c['role']:8s} T-member {c['member']} {c['latency_s']:.1f} s valid={c['valid']} "
               f"problem={c['problem']!r} reply={(c['reply'] or '')[:160]!r}")
+
+
+@pytest.mark.timeout(3600)
+def test_ghost_optic_bench_llm_row_with_the_local_committee(smollm2):
+    """The bench's llm row runs on the local committee and reports valid-reply share, fallback batches and
+    seconds per decision (budget 14: two audited batches at most, to keep the CI step bounded)."""
+    from tasai.bench import ghost_optic
+    out = ghost_optic.run(ghost_optic.Protocol(policies=["max_disagreement", "llm"], llm_members=members(smollm2),
+                                               budget=14, overrides=["audit.committee.timeout=400"]),
+                          [0], lambda s: None)
+    assert "llm" not in out.skipped
+    (row,) = [r for r in out.runs if r["policy"] == "llm"]
+    assert row["llm_members"] == f"gguf:{Path(smollm2).name}"
+    assert 1 <= row["llm_batches"] <= 2 and row["llm_calls"] == 3 * row["llm_batches"]
+    assert 0.0 <= row["llm_valid_fraction"] <= 1.0 and 0 <= row["llm_fallback_batches"] <= row["llm_batches"]
+    assert row["llm_s_per_decision"] > 0
+    assert any(n.startswith("llm: providers/models gguf:") and "s per decision" in n for n in out.notes)
