@@ -139,6 +139,10 @@ class InstrumentConfig(_Cfg):
     limits: dict[str, tuple[float, float]] = Field(default_factory=lambda: {
         "a1": (5.0, 85.0), "a2": (10.0, 170.0), "a3": (-180.0, 180.0), "a4": (-130.0, 130.0),
         "a5": (5.0, 85.0), "a6": (10.0, 170.0)})
+    min_abs_a4: float = Field(
+        default=4.0, ge=0.0, lt=180.0,
+        description="degrees: smallest |A4| (sample scattering angle) that can be measured; below it the "
+                    "analyser and detector sit in the direct beam")
     e_limits: tuple[float, float] = Field(default=(-20.0, 60.0), description="meV allowed energy transfer")
     count_time_limits: tuple[float, float] = Field(default=(0.1, 3600.0), description="s")
     motors: MotorConfig = Field(default_factory=MotorConfig)
@@ -146,8 +150,14 @@ class InstrumentConfig(_Cfg):
     kinematics: Literal["tas", "none"] = Field(
         default="tas", description="'none' only for abstract toy benchmarks with no spectrometer (fixed-Q toys)")
     start: tuple[float, float, float, float] = Field(default=(0.0, 0.0, 0.0, 5.0), description="h, k, l, E")
-    truth: TruthConfig | None = None
+    truth: TruthConfig | None = Field(default=None, description="the simulated instrument's hidden truth; only "
+                                      "the instrument driver holds it (never the planner's copy)")
     options: dict[str, Any] = Field(default_factory=dict)
+
+    def without_truth(self) -> "InstrumentConfig":
+        """The planner's instrument config: kinematics, resolution, motors, limits and the noise model - the
+        same config with ``truth = None``."""
+        return self if self.truth is None else self.model_copy(update={"truth": None})
 
 
 # ---------------------------------------------------------------------------------------------- planning
@@ -350,7 +360,8 @@ class ExperimentConfig(_Cfg):
     inference: InferenceConfig = Field(default_factory=InferenceConfig)
     bus: BusConfig = Field(default_factory=BusConfig)
     seeds: list[tuple[float, float]] = Field(default_factory=list, description="(H, E) points measured first")
-    # the truth is reachable as truth.params.<name> (an alias of instrument.truth)
+    # the truth is reachable as truth.params.<name> (an alias of instrument.truth); planner-side code gets
+    # without_truth(), the simulated driver alone the full config
 
     @model_validator(mode="after")
     def _check(self):
@@ -363,6 +374,14 @@ class ExperimentConfig(_Cfg):
                 if parent not in names:
                     raise ValueError(f"models.{m.name}.nested_in: unknown model {parent!r}; models are {names}")
         return self
+
+    def without_truth(self) -> "ExperimentConfig":
+        """The planner's config: everything but the simulated instrument's hidden truth
+        (``instrument.truth = None``).  The controller, the policies, the auditors and the run summary only
+        ever see this; the truth stays with the driver built from the full config."""
+        if self.instrument.truth is None:
+            return self
+        return self.model_copy(update={"instrument": self.instrument.without_truth()})
 
     def observation_for(self, overrides: dict[str, Any]) -> ObservationConfig:
         data = self.observation.model_dump()

@@ -21,7 +21,10 @@ points are spent.  At the handoff the background of every candidate model that l
 ``frozen_after_discovery`` is frozen at b (paper section 3.3).
 
 **Stopping**: the budget, or - when ``stop.max_rel_stderr`` is set - decisive evidence (leader /
-runner-up >= ``stop.decisive_ratio``) with every free parameter of the leader at least that precise.
+runner-up >= ``stop.decisive_ratio``) with every free parameter of the leader at least that precise; or a
+physics batch with nothing to measure - no audit injection, and zero information at every candidate for the
+refinement policy (fixed hypotheses without a contrast term): the planner abstains (a ``no_information``
+warning, then ``stopped`` with that reason) instead of letting a sequencer's tie-break pick points.
 
 **Resume** is replay (see :mod:`tasai.runlog`): the run restarts from its config and seed; requests
 already answered in the log take the logged measurement, logged audit decisions are reused, and the
@@ -47,7 +50,9 @@ from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, 
                      RunEvent)
 from .plugins import Registry, call_factory as _call_factory, default_registry
 from .policy import Dataset, LoopContext, Proposal, auditor_problems
+from .progress import BatchStatus
 from .runlog import RunLog, read_records
+from .streams import RunStreams
 from .window import Cut, grid_candidates
 
 
@@ -78,6 +83,14 @@ class _Replay:
         return bool(self.requests)
 
 
+def _finite_or_none(x) -> float | None:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
 def _entropy(post: dict[str, float]) -> float:
     p = np.maximum(np.array(list(post.values()), float), 1e-12)
     p = p / p.sum()
@@ -91,13 +104,22 @@ class Controller:
     def __init__(self, cfg: ExperimentConfig, *, registry: Registry | None = None, log: RunLog | None = None,
                  replay: _Replay | None = None, progress: Callable[[str], None] | None = None,
                  instrument: InstrumentDriver | None = None, auditor=None, run_id: str | None = None):
+        # The planner's config never holds the simulated instrument's hidden truth: only the in-process
+        # driver is built from the full config (and keeps the truth to itself); in zenoh mode the planner's
+        # config may have no [truth] at all (the instrument host holds the full config).
+        full_cfg, cfg = cfg, cfg.without_truth()
         self.cfg = cfg
         self.reg = registry or default_registry()
         self.log = log
         self.replay = replay or _Replay([])
         self.progress = progress or (lambda msg: None)
         self.run_id = run_id or f"{cfg.run.name}-s{cfg.run.seed}"
-        self.rng = np.random.default_rng(cfg.run.seed)
+        # independent streams from one SeedSequence (tasai.streams): the planner's generator is never the
+        # noise's, nor the inference engine's; the controller keeps only its own two generators
+        streams = RunStreams(cfg.run.seed)
+        self.rng = streams.planner_rng()
+        inference_rng = streams.inference_rng()
+        del streams
         self.events: list[dict[str, Any]] = []
         self.history: list[dict[str, Any]] = []
         self.measurements: list[Measurement] = []
@@ -118,8 +140,14 @@ class Controller:
         self._live = False
         self._replaying = bool(self.replay)  # events of the replayed part are already in the log
         self._menu_pref: str | None = None
+        # an outside executor of whole batches (tasai.bluesky.TasaiOptimizer: bluesky-adaptive acquires the points):
+        # called with the planned proposals and the mode, returns them in the order they were acquired (points
+        # it did not acquire last; the instrument refuses those).  None: the controller measures in plan order.
+        self.batch_executor: Callable[[list[Proposal], str], list[Proposal]] | None = None
 
-        # ---- instrument (in zenoh mode the planner never builds the driver - nor sees a simulated truth)
+        # ---- instrument (in zenoh mode the planner never builds the driver, so it never loads a simulated
+        # truth; in-process the driver alone is built from the full config; the planner's instrument model is
+        # a TASModel of the truth-free config either way)
         self._publisher = None
         if instrument is None:
             if cfg.bus.mode == "zenoh":
@@ -133,7 +161,8 @@ class Controller:
                 except Exception:  # watchers are optional; the run log is the record
                     self._publisher = None
             else:
-                instrument = self._wrap_bus(build_instrument(cfg, self.reg))
+                instrument = self._wrap_bus(build_instrument(full_cfg, self.reg))
+        del full_cfg
         self.instrument = instrument
         self.model = instrument.model
         p = instrument.position()
@@ -150,7 +179,7 @@ class Controller:
             from .inference import InferenceEngine, build_candidates
             self.models = build_candidates(cfg, self.reg)
             ic = cfg.inference
-            self.engine = InferenceEngine(self.models, ic, np.random.default_rng([cfg.run.seed, 1]),
+            self.engine = InferenceEngine(self.models, ic, inference_rng,
                                           log=self._event, explore=ic.explore, explore_polish=ic.explore_polish,
                                           basin_dchi2=ic.basin_dchi2)
         # ---- policies
@@ -342,6 +371,8 @@ class Controller:
         done = []
         # never past the budget: each proposal adds at most one measurement
         props = props[: max(0, self.cfg.run.budget - len(self.measurements))]
+        if self.batch_executor is not None and props:
+            props = list(self.batch_executor(props, mode))
         phases = ["audit" if p.menu_id else p.phase for p in props]
         # the queue a watcher shows: the batch as planned, before the first of its points is requested
         self._event("batch_queued", {"batch": self.batch, "mode": mode, "planned": [
@@ -373,6 +404,11 @@ class Controller:
         else:
             self.points_since_loggp += len(done)
         st = self.state
+        # each model's free parameters as fitted at this boundary (the run log and tasai report carry them)
+        fits = {name: {"chi2": _finite_or_none(fit.chi2),
+                       "params": {p: [_finite_or_none(fit.values.get(p)), _finite_or_none(fit.stderr.get(p))]
+                                  for p in fit.free}}
+                for name, fit in st.fits.items()} if st is not None else {}
         entry = {"batch": self.batch, "n_measurements": len(self.measurements), "batch_size": len(done),
                  "phase": self.phase, "mode": mode, "injected": list(injected),
                  "falsification_probe": any(p.is_falsification_probe for p, _ in done),
@@ -380,21 +416,32 @@ class Controller:
                  "leader": st.leader if st is not None else None,
                  "runner_up": st.runner_up if st is not None else None,
                  "evidence_ratio": float(st.evidence_ratio) if st is not None else None,
-                 "map_error": self.map_error,
+                 "map_error": self.map_error, "fits": fits,
                  "points": [{"H": float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0]), "E": m.E,
                              "I": m.intensity, "sigma": m.sigma, "phase": m.provenance.phase,
                              "menu_id": m.provenance.menu_id,
                              "is_falsification_probe": m.provenance.is_falsification_probe} for _, m in done]}
         self.history.append(entry)
         if self.log is not None:
-            self._event("batch_planned", {k: entry[k] for k in ("batch", "n_measurements", "mode", "injected",
-                                                                 "posterior", "leader", "evidence_ratio")})
-        lead = ""
-        if st is not None:
-            top = sorted(st.posterior.items(), key=lambda kv: -kv[1])[:3]
-            lead = f"leader {st.leader}  " + " ".join(f"{k}={v:.3f}" for k, v in top) + \
-                   (f"  ratio {st.evidence_ratio:.3g}" if st.evidence_ratio is not None else "")
-        self.progress(f"[{self.phase:>9}] {len(self.measurements):4d}/{self.cfg.run.budget}  {mode:<12} {lead}")
+            data = {k: entry[k] for k in ("batch", "n_measurements", "phase", "mode", "injected", "posterior",
+                                          "leader", "evidence_ratio")}
+            if st is not None:
+                data["fits"] = fits
+                data["log10_odds"] = {n: _finite_or_none(v) for n, v in getattr(st, "log10_odds", {}).items()}
+            data["leader_params"] = self._leader_params()
+            self._event("batch_planned", data)
+        status = BatchStatus(n=len(self.measurements), budget=self.cfg.run.budget, phase=self.phase, mode=mode,
+                             leader=st.leader if st is not None else None,
+                             posterior=dict(st.posterior) if st is not None else {},
+                             evidence_ratio=float(st.evidence_ratio) if st is not None and
+                             st.evidence_ratio is not None else None,
+                             beam_s=self.science_s + self.move_s, science_s=self.science_s,
+                             replayed=not self._live)
+        show = getattr(self.progress, "status", None)   # a tasai.progress sink draws it its own way
+        if show is not None:
+            show(status)
+        else:
+            self.progress(status.line())
 
     def _discovery_props(self, n: int, planned: list[Proposal]) -> list[Proposal]:
         props = self.discovery.suggest(self._ctx(planned), n)
@@ -492,7 +539,9 @@ class Controller:
                         self._event("stopped", {"reason": "decisive and precise"})
                         break
                     self._set_phase("physics")
-                    self._physics_batch(n)
+                    if not self._physics_batch(n):
+                        self._event("stopped", {"reason": "no_information"})
+                        break
             elif not self.discovery_enabled:
                 raise UsageError("models: no candidate models and discovery disabled: nothing to do")
             else:
@@ -508,7 +557,11 @@ class Controller:
             if self.phases:
                 self.phases[-1]["end"] = len(self.measurements)
         summary = self.summary()
-        self._event("run_finished", {"n_measurements": len(self.measurements)})
+        # the final figures travel with the event, so a watcher on the bus sees what summary.json holds
+        self._event("run_finished", {"n_measurements": len(self.measurements), "leader": summary["leader"],
+                                     "evidence_ratio": summary["evidence_ratio"],
+                                     "posterior": {n: m["posterior"] for n, m in summary["models"].items()},
+                                     "leader_params": self._leader_params()})
         if self.log is not None:
             self.log.write_summary(summary)
         return RunResult(summary, self.measurements, self.history, self.log.folder if self.log else None, self.events)
@@ -565,7 +618,10 @@ class Controller:
         self._run_batch(props, "mapping", [])
 
     # ------------------------------------------------------------------ physics + audit
-    def _physics_batch(self, n: int) -> None:
+    def _physics_batch(self, n: int) -> bool:
+        """Plan and measure one physics batch (audit injections + refinement fill); False when there was
+        nothing to measure (no injection, and the refinement policy sees no information anywhere: the planner
+        abstains and the run stops, event ``stopped`` with reason ``no_information``)."""
         mode, injected_props, injected_ids = "physics", [], []
         if self.auditor is not None and self.state is not None:
             decision, menu = self._audit()
@@ -590,16 +646,17 @@ class Controller:
             else:
                 ctx = self._ctx(props)
                 pool = self.refinement.score(ctx, self.candidates)
-                if not self._warned_no_info and not np.any(np.asarray(pool.info, float) > 0):
-                    # nothing to refine and nothing to discriminate: say so rather than let the tie-break
-                    # of the sequencer pass for a choice
+                no_info = not np.any(np.asarray(pool.info, float) > 0)
+                if no_info and not self._warned_no_info:
+                    # nothing to refine and nothing to discriminate: abstain rather than let the sequencer's
+                    # tie-break (the first candidate: a grid corner) pass for a choice
                     self._warned_no_info = True
                     msg = (f"the refinement policy {self.cfg.refinement.policy!r} sees zero information at every "
-                           f"candidate (no free parameter to refine and no contrast term); the "
-                           f"{self.cfg.sequencer.name!r} sequencer's tie-break picks the points")
+                           f"candidate (no free parameter to refine and no contrast term): the planner abstains "
+                           f"from refinement points (a tie-break would pick them by accident)")
                     self._event("warning", {"event": "no_information", "batch": self.batch, "detail": msg})
                     self.progress(f"warning: {msg}")
-                idx = self.sequencer.plan(ctx, pool, rest)
+                idx = [] if no_info else self.sequencer.plan(ctx, pool, rest)
                 c = pool.candidates
                 for i in idx:
                     props.append(Proposal(H=float(c.H[i]), E=float(c.E[i]), hkl=tuple(c.hkl[i]),
@@ -608,7 +665,10 @@ class Controller:
                                           count_time=float(pool.count_time[i]) if pool.count_time is not None else None,
                                           is_falsification_probe=bool(pool.extra.get("falsification", np.zeros(len(c), bool))[i])
                                           if isinstance(pool.extra.get("falsification"), np.ndarray) else False))
+        if not props:      # nothing injected and no information anywhere: measuring would be a tie-break
+            return False
         self._run_batch(props, mode, injected_ids)
+        return True
 
     def _audit(self):
         from .menu import build_menu
@@ -647,7 +707,9 @@ class Controller:
             self.log.append("audit", {"batch": self.batch, "menu": menu.model_dump(mode="json"),
                                       "decision": decision.model_dump(mode="json")})
         self._event("audit", {"batch": self.batch, "mode": decision.mode, "inject_ids": decision.inject_ids,
-                              "auditor": decision.auditor, "fallback": decision.fallback})
+                              "auditor": decision.auditor, "fallback": decision.fallback,
+                              "fallback_reason": decision.fallback_reason, "reason": decision.reason[:2000],
+                              "provider": decision.provider, "model": decision.model})
         return decision, menu
 
     def _audit_request(self, menu):
@@ -680,6 +742,19 @@ class Controller:
             entropy=_entropy(post), margin=float(margin), coverage=coverage, ambiguity=amb,
             scenario=cfg.audit.scenario, window={"H": list(self.cut.h_range), "E": list(self.cut.e_range)},
             recent=recent, menu=menu)
+
+    def _leader_params(self) -> dict[str, dict[str, Any]]:
+        """The leader's fitted parameters ``{name: {value, stderr (None if fixed or not finite), free}}``."""
+        st = self.state
+        if st is None or st.leader not in st.fits:
+            return {}
+        fit = st.fits[st.leader]
+        out = {}
+        for p, v in fit.values.items():
+            e = fit.stderr.get(p) if p in fit.free else None
+            out[p] = {"value": float(v), "free": p in fit.free,
+                      "stderr": float(e) if e is not None and math.isfinite(float(e)) else None}
+        return out
 
     # ------------------------------------------------------------------ summary
     def summary(self) -> dict[str, Any]:

@@ -15,6 +15,12 @@ Units and conventions
   ``A4 = s_S·2θ_S``.  ``A3`` (sample rotation) is the lab angle from k_i to Q minus the angle from
   ``orient1`` to Q in the sample frame, i.e. ``A3 = 0`` puts ``orient1`` along k_i; wrapped to (-180, 180].
   Angles are in degrees.
+* Reachable means: E within ``e_limits``, both Bragg conditions possible, Q in the scattering plane, the
+  scattering triangle closes, every angle within its ``limits`` and ``|A4| >= min_abs_a4`` (default 4°).
+  The last rule keeps the detector out of the direct beam: where the triangle barely closes
+  (|Q| ≈ |k_i - k_f|) A4 goes to 0 and the analyser would look straight into the unscattered beam.  With
+  the default 40'-40' collimation around the sample, the direct beam is ~1° FWHM in A4, and its wings
+  and the beam stop spoil a few degrees more; 4° is the default, and each instrument sets its own.
 
 Cooper-Nathans resolution
 -------------------------
@@ -128,8 +134,9 @@ class TASModel(InstrumentModel):
     """A triple-axis spectrometer built from :class:`tasai.config.InstrumentConfig` (see the module doc)."""
 
     def __init__(self, config: InstrumentConfig, cut_direction=None):
-        self.config = config
-        c = config
+        # the model is what a planner may compute with: never the simulated instrument's hidden truth
+        self.config = config.without_truth()
+        c = self.config
         self.kinematics_kind = c.kinematics
         self.efixed = float(c.efixed)
         self.fixed = c.fixed
@@ -153,6 +160,8 @@ class TASModel(InstrumentModel):
         if unknown:
             raise ConfigError(f"instrument.limits.{unknown[0]}", f"unknown motor; motors are {list(MOTORS)}")
         self.limits = lim
+        # the direct beam: no measurement with the detector at (nearly) zero scattering angle
+        self.min_abs_a4 = float(c.min_abs_a4)
         self.e_limits = tuple(float(x) for x in c.e_limits)
         # Cooper-Nathans constants
         f = ARCMIN / FWHM
@@ -255,6 +264,27 @@ class TASModel(InstrumentModel):
             return {m: np.full(len(E), np.nan) for m in MOTORS}
         return self._angles_from(self.kinematics(hkl, E))
 
+    def hkle_from_angles(self, angles) -> tuple[np.ndarray, np.ndarray]:
+        """The inverse of :meth:`angles`: (hkl (N, 3), E (N,)) at which the spectrometer stands for the given
+        angles (a mapping ``a1..a6`` -> degrees, scalars or (N,) arrays; the read-back of real motors).
+
+        k_i and k_f come from the monochromator and analyser *arms* (A2, A6: ``k = τ / (2 |sin(A/2)|)``), |Q| from
+        the sample arm A4 and the direction of Q in the sample frame from A3 (the convention of the module doc);
+        A1 and A5 (the crystal rotations) set the reflected intensity, not the wave vector.  The result lies in
+        the scattering plane."""
+        a = {m: np.atleast_1d(np.asarray(angles[m], float)) for m in ("a2", "a3", "a4", "a6")}
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ki = self.tau_m / (2 * np.abs(np.sin(np.radians(a["a2"]) / 2)))
+            kf = self.tau_a / (2 * np.abs(np.sin(np.radians(a["a6"]) / 2)))
+            tt = np.radians(a["a4"])
+            q = np.sqrt(np.maximum(ki ** 2 + kf ** 2 - 2 * ki * kf * np.cos(tt), 0.0))
+            phi = np.arctan2(-kf * np.sin(tt), ki - kf * np.cos(tt))
+            psi = phi - np.radians(a["a3"])
+        qf = np.stack([q * np.cos(psi), q * np.sin(psi), np.zeros_like(q)], axis=1)
+        hkl = np.linalg.solve(self.T, qf.T).T
+        E = HBAR2_2M * (ki ** 2 - kf ** 2)
+        return hkl, E
+
     def reachable(self, hkl, E) -> Reach:
         hkl, E = self._prep(hkl, E)
         n = len(E)
@@ -304,6 +334,10 @@ class TASModel(InstrumentModel):
                 bad = (a < lo_m - 1e-9) | (a > hi_m + 1e-9)
             fail(bad, lambda i, m=m, a=a, lo_m=lo_m, hi_m=hi_m:
                  f"{m.upper()}={a[i]:.4g}° outside [{lo_m:g}, {hi_m:g}]")
+        a4, a4_min = ang["a4"], self.min_abs_a4
+        with np.errstate(invalid="ignore"):
+            direct = np.abs(a4) < a4_min - 1e-9
+        fail(direct, lambda i: f"A4={a4[i]:.4g}° is in the direct beam: |A4| < instrument.min_abs_a4 = {a4_min:g}°")
         fail(~np.isfinite(kin.two_theta), lambda i: "scattering triangle does not close")
         return Reach(ok, reasons)
 
@@ -348,6 +382,7 @@ class TASModel(InstrumentModel):
             for m in MOTORS:
                 lo_m, hi_m = self.limits[m]
                 ok &= (ang[m] >= lo_m - 1e-9) & (ang[m] <= hi_m + 1e-9)
+            ok &= np.abs(ang["a4"]) >= self.min_abs_a4 - 1e-9
         return ok
 
     def sigma_e(self, hkl, E) -> np.ndarray:
@@ -406,7 +441,7 @@ class TASModel(InstrumentModel):
         return {"fixed": c.fixed, "efixed": c.efixed, "mono_d": c.mono_d, "ana_d": c.ana_d,
                 "mosaic": [c.mono_mosaic, c.sample_mosaic, c.ana_mosaic], "hcol": list(c.hcol),
                 "vcol": list(c.vcol), "senses": list(c.senses), "lattice": list(c.lattice),
-                "orient1": list(c.orient1), "orient2": list(c.orient2), "motors": c.motors.model,
+                "orient1": list(c.orient1), "orient2": list(c.orient2), "motors": c.motors.model, "min_abs_a4": c.min_abs_a4,
                 "kinematics": c.kinematics, "axes": list(AXES)}
 
 

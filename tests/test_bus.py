@@ -1,7 +1,7 @@
 """The zenoh bus: key layout, validated round trips, refusals, idempotency, auth, auditor fallback.
 
 ``TinyDriver`` is a small but honest :class:`InstrumentDriver` (limits, move time, clock, seeded noise from
-(seed, seq)), so these tests do not depend on the simulated TAS; the multi-process tests in
+the run seed's noise stream and seq, :mod:`tasai.streams`), so these tests do not depend on the simulated TAS; the multi-process tests in
 ``test_distributed.py`` use the real ``simulated_tas`` through ``tasai instrument serve``.
 """
 from __future__ import annotations
@@ -20,6 +20,7 @@ from tasai.instrument import InstrumentDriver, InstrumentModel, Position, Reach,
 from tasai.models import (AuditDecision, AuditRequest, CandidateMenu, Measurement, MeasurementRequest, MenuItem,
                           Provenance)
 from tasai.policy import Auditor
+from tasai.streams import RunStreams
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -55,7 +56,7 @@ class TinyModel(InstrumentModel):
 
 class TinyDriver(InstrumentDriver):
     """Counts a Gaussian peak at E = 10 meV; motor limit a4 <= 60 deg (h <= 1.5); count time 0.1-100 s.
-    Noise of request ``seq`` comes from ``default_rng([seed, seq])`` so a re-count is identical."""
+    Noise of request ``seq`` comes from ``RunStreams(seed).noise_rng(seq)`` so a re-count is identical."""
     name = "tiny"
 
     def __init__(self, seed: int = 0):
@@ -76,7 +77,7 @@ class TinyDriver(InstrumentDriver):
         t = req.count_time if req.count_time is not None else 1.0
         if not 0.1 <= t <= 100.0:
             raise RequestRefused(f"count_time: {t:g} s is outside [0.1, 100] s", req.id)
-        rng = np.random.default_rng([self.seed, req.seq])
+        rng = RunStreams(self.seed).noise_rng(req.seq)
         mv = float(self.model.move_time(self._pos, np.array([[req.h, req.k, req.l]]), np.array([req.E]))[0])
         rate = 5.0 + 100.0 * np.exp(-0.5 * ((req.E - 10.0) / 1.5) ** 2)
         counts = float(rng.poisson(rate * t))
@@ -252,6 +253,26 @@ def test_malformed_and_out_of_limit_requests_are_refused_nothing_moves(hub, plan
     # a reply that claims another schema is rejected by the client
     enc, _ = planner_bus.query(key, json.dumps(good), 5.0, encoding="application/json;audit-request")
     assert enc == "refusal"
+
+
+def test_instrument_host_refuses_the_direct_beam_whatever_the_planner_thinks(unix_endpoint):
+    """The host's own TAS model applies instrument.min_abs_a4, even for a planner whose model does not."""
+    from tasai.bus import Bus, InstrumentServer, RemoteInstrument
+    from tasai.config import InstrumentConfig
+    from tasai.tas import TASModel
+    from tasai_plugins.instruments.simulated_tas import make
+    truth = {"backend": "analytic", "model": "afm_square", "params": {"J1": 1.25, "J2": 0.2, "D": 0.02, "S": 2.5}}
+    drv = make(InstrumentConfig(truth=truth), seed=0)
+    with Bus(BusConfig(timeout=5.0), "r1", listen=[unix_endpoint]) as hb:
+        InstrumentServer(hb, drv)
+        with Bus(BusConfig(timeout=5.0), "r1", connect=[unix_endpoint]) as pb:
+            lax = TASModel(InstrumentConfig(min_abs_a4=0.0))
+            assert lax.reachable(np.array([[0.05, 0.0, 0.0]]), np.array([0.0])).ok[0]
+            ri = RemoteInstrument(pb, lax)
+            with pytest.raises(RequestRefused, match=r"A4=-1.69° is in the direct beam.*min_abs_a4 = 4°"):
+                ri.measure(make_request(0, h=0.05, E=0.0))
+            assert ri.measure(make_request(1, h=1.0, E=5.0)).counts >= 0
+    assert drv.clock() > 0
 
 
 def test_no_instrument_is_a_clear_error_not_a_hang(unix_endpoint):
@@ -543,7 +564,7 @@ def test_watch_command_shows_posterior_measurements_and_ends_at_run_finished(hub
     out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
     assert "event run_started" in out and "phase=physics" in out
-    assert "measured #0 (0.500, 0.000, 0.000) E=10.00" in out
+    assert "measured #0 (h, k, l)=(0.500, 0.000, 0.000) r.l.u. E=10.00 meV  I=" in out and " counts/s in 2 s" in out
     assert "leader=M4" in out and "event run_finished" in out
     assert "posterior M4=0.75 M1=0.25" in out                  # the plain line carries the posterior too
     from tasai.commands.watch import WatchState
@@ -553,16 +574,18 @@ def test_watch_command_shows_posterior_measurements_and_ends_at_run_finished(hub
     st.update("event", RunEvent(type="batch_planned", seq=5, t=1.0, data={"posterior": {"a": 0.9, "b": 0.1},
                                                                          "leader": "a", "queue": [{"H": 1.0}]}))
     view = st.render()
-    assert "instrument:up" in view and "posterior  a=0.9  b=0.1" in view and "queue (1): H=1" in view
+    assert "instrument:up" in view and "posterior  P(a)=0.9  P(b)=0.1" in view and "queue (1): H=1" in view
     # the planner's batch_queued event fills the queue; each measured point leaves it
     line = st.update("event", RunEvent(type="batch_queued", seq=5, t=1.0, data={"batch": 2, "mode": "physics", "planned": [
         {"h": 0.5, "k": 0.0, "l": 0.0, "E": 10.0, "phase": "audit", "menu_id": "D03"},
         {"h": 0.6, "k": 0.0, "l": 0.0, "E": 12.5, "phase": "physics"}]}))
-    assert "queued 2: (0.500,0.000,0.000) E=10.00 audit D03; (0.600,0.000,0.000) E=12.50 physics" in line
-    assert "queue (2): (0.500,0.000,0.000) E=10.00 audit D03" in st.render()
+    assert ("queued 2: (0.500,0.000,0.000) r.l.u. E=10.00 meV audit D03; (0.600,0.000,0.000) r.l.u. E=12.50 meV "
+            "physics") in line
+    assert "queue (2): (0.500,0.000,0.000) r.l.u. E=10.00 meV audit D03" in st.render()
     req = make_request(5, h=0.5, E=10.0)
     st.update("measurement", Measurement(request_id=req.id, seq=5, run_id="r1", h=0.5, k=0.0, l=0.0, E=10.0,
                                          counts=10.0, count_time=2.0, intensity=5.0, sigma=1.6, move_time=1.0,
                                          started_at=0.0, finished_at=3.0, instrument="t", provenance=req.provenance))
     view = st.render()
-    assert "queue (1): (0.600,0.000,0.000) E=12.50 physics" in view and "D03" not in view.split("latest")[0]
+    assert "queue (1): (0.600,0.000,0.000) r.l.u. E=12.50 meV physics" in view and "D03" not in view.split("latest")[0]
+    assert "#5    (h,k,l)=(0.500,0.000,0.000) r.l.u.  E= 10.00 meV  I=        5 ± 1.6 counts/s  grid" in view

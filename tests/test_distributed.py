@@ -2,7 +2,7 @@
 
 * kill -9 of the instrument host mid-run and restart: every measurement arrives exactly once and the run
   is identical to an uninterrupted embedded one (the restarted host gets the planner's view and the
-  simulated instrument's noise comes from (seed, seq));
+  simulated instrument's noise comes from the run seed's noise stream and seq);
 * the ``tasai instrument serve`` command: READY line, clean exit on SIGTERM and on stdin EOF;
 * the three-process pilot (instrument, auditor, planner) matches the embedded run with the same seed, and a
   ``tasai watch --plain`` attached to the hub shows the phases, batches, posterior/leader and measurements;
@@ -389,6 +389,7 @@ def _three_process_pilot(procs, tcp_endpoint, tmp_path, embedded_run, overrides:
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.slow  # ~50 s: four processes and an embedded reference run
 def test_three_processes_short_pilot_matches_embedded_and_watch_sees_it(procs, tcp_endpoint, tmp_path,
                                                                         embedded_run):
     _three_process_pilot(procs, tcp_endpoint, tmp_path, embedded_run, SHORT, SHORT_BUDGET)
@@ -401,6 +402,7 @@ def test_three_processes_full_pilot_matches_embedded(procs, tcp_endpoint, tmp_pa
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.slow  # ~50 s: three processes and fake LLM servers
 def test_llm_committee_on_the_auditor_host_with_its_keys(procs, tcp_endpoint, tmp_path, monkeypatch):
     """The committee runs on the auditor host, the only process with the API keys, against loopback Anthropic,
     OpenAI and Gemini servers; the planner's run log holds every decision and every LLM call record (prompt,
@@ -449,6 +451,7 @@ def test_llm_committee_on_the_auditor_host_with_its_keys(procs, tcp_endpoint, tm
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.slow  # ~50 s: three processes and a restarted auditor host
 def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(procs, tcp_endpoint, tmp_path,
                                                                            embedded_run):
     from tasai.bus import Bus, Watcher
@@ -525,8 +528,8 @@ def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(proc
     last = [e for e in _records(out_dir, "event") if e["type"] == "batch_planned"][-1]["data"]
     screen = view.render()
     assert f"phase physics   batch {last['batch']}   measurements {SHORT_BUDGET}/{SHORT_BUDGET}" in screen, screen
-    assert f"posterior  {last['leader']}=" in screen and f"leader {last['leader']}" in screen, screen
-    assert f"  #{SHORT_BUDGET - 1:<4} H,K,L=" in screen and "planner:" in screen, screen
+    assert f"posterior  P({last['leader']})=" in screen and f"leader {last['leader']}" in screen, screen
+    assert f"  #{SHORT_BUDGET - 1:<4} (h,k,l)=" in screen and "planner:" in screen, screen
     # the restarted host decided exactly the trailing remote decisions; the instrument counted each point once
     trailing = len(flags) - flags.rindex("F") - 1
     assert _stats_line(second)["decisions"] == trailing
@@ -535,6 +538,7 @@ def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(proc
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.slow  # ~60-110 s: three processes, a kill and a reconnect
 def test_planner_killed_and_resumed_reattaches_to_the_running_instrument(procs, tcp_endpoint, tmp_path,
                                                                          embedded_run):
     """kill -9 of the *planner* mid-run; `tasai resume DIR` re-attaches to the same (still running) instrument
@@ -562,3 +566,44 @@ def test_planner_killed_and_resumed_reattaches_to_the_running_instrument(procs, 
     # the host counted each request once: any in-flight request at the kill was answered from its table
     assert stats["counted"] == SHORT_BUDGET
     assert _shm() - shm0 == set()
+
+
+def _truth_free_pilot(path: Path) -> Path:
+    """The planner's copy of the pilot: the same TOML with its ``[instrument.truth]`` table left out."""
+    out, skip = [], False
+    for line in PILOT.read_text().splitlines():
+        if line.startswith("["):
+            head = line.split("#")[0].strip()
+            skip = head in ("[truth]", "[instrument.truth]") or head.startswith(("[truth.", "[instrument.truth."))
+        if not skip:
+            out.append(line)
+    path.write_text("\n".join(out) + "\n")
+    cfg, raw = load_config(path)
+    assert cfg.instrument.truth is None and "truth" not in raw and "truth" not in raw["instrument"]
+    return path
+
+
+@pytest.mark.timeout(400)
+def test_planner_with_a_truth_free_config_finishes_the_pilot_against_the_instrument_host(procs, tcp_endpoint,
+                                                                                        tmp_path):
+    """`tasai run --connect` with a planner config that has no [truth] at all: the instrument host holds the
+    full config; the pilot (as shipped) ends with M4 decisive and nothing of the truth is in the planner's
+    run folder.  Without an instrument host the same config is refused, naming the missing table."""
+    planner = _truth_free_pilot(tmp_path / "planner.toml")
+    alone = _run_cli(["run", str(planner), "--out", str(tmp_path / "alone"), "-q"], cwd=tmp_path)
+    assert alone.returncode == 2 and "instrument.truth" in alone.stderr and "Traceback" not in alone.stderr
+    assert not (tmp_path / "alone").exists()
+    inst = procs.start([PY, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", tcp_endpoint])
+    assert "run=pilot-s0" in procs.read_ready(inst)
+    out = tmp_path / "dist"
+    r = _run_cli(["run", str(planner), "--out", str(out), "-q", "--connect", tcp_endpoint], cwd=tmp_path,
+                 timeout=380)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["leader"] == "M4" and summary["decisive"] is True, summary["models"]["M4"]["posterior"]
+    assert "leader: M4   decisive: True" in r.stdout
+    _check_exactly_once(_records(out, "measurement"), summary["n_measurements"])
+    import tomllib
+    for saved in (json.loads((out / "config.json").read_text()), tomllib.loads((out / "config.toml").read_text())):
+        assert "truth" not in saved and not (saved.get("instrument") or {}).get("truth")
+    assert _stats_line(inst)["counted"] == summary["n_measurements"]

@@ -1,8 +1,9 @@
 """``tasai bench pilot``: the full hybrid loop on the AFM J1-J2-D system (paper Figs 9-10, Table 3, S5.4).
 
 Variants (rows): ``non-llm`` (the built-in pilot config), ``symmetry-seeded`` (the same plus three
-high-symmetry seed points H = 0.5, 1.0, 1.5 at the energy the M4 candidate predicts *at its prior
-means* - never the truth), ``equal-priors`` (S5.4: all model priors 0.25; the posterior is also reported
+high-symmetry seed points H = 0.5, 1.0, 1.5 at the energy the candidate with the highest prior (M4 at
+0.7 in the protocol) predicts *at its prior means* - chosen by its prior, never by the true model's name,
+and never at the truth), ``equal-priors`` (S5.4: all model priors 0.25; the posterior is also reported
 at 40, 60 and 90 measurements) and ``llm`` (the same loop with the LLM committee auditing every batch after
 discovery: ``--set 'llm_members=[{provider="anthropic"}, ...]'``; without members the row says "skipped").
 LLM rows state the providers and models that answered, the share of valid replies and the batches that fell
@@ -61,7 +62,9 @@ def _config(variant: str, seed: int, protocol: Protocol):
         raw["audit"].setdefault("committee", {})["members"] = protocol.llm_members
     cfg, raw = load_config(data=raw, overrides=ov)
     if variant == "symmetry-seeded":
-        m4 = next(m for m in cfg.models if m.name == TRUE_MODEL)
+        # the candidate the experimenter believes most before any data (highest prior; ties: the first
+        # listed) - chosen by its prior, never by the true model's name
+        m4 = max(cfg.models, key=lambda m: m.prior)
         from ..plugins import default_registry
         fm = default_registry().create("backend", m4.backend, m4.model, **m4.backend_options)
         p = {k: (v.value if v.fixed else v.prior_mean if v.prior_mean is not None else 0.5 * (v.min + v.max))
@@ -116,6 +119,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                 if h:
                     row[f"p_true_at_{n}"] = h[-1]["posterior"].get(TRUE_MODEL)
                     row[f"leader_at_{n}"] = h[-1]["leader"]
+            # the per-batch course of the run (what `--plot` draws: the paper's Figs 9-10)
+            row["trace"] = [{"n": e["n_measurements"], "posterior": e["posterior"],
+                             "params": (e.get("fits") or {}).get(TRUE_MODEL, {}).get("params", {})}
+                            for e in res.history if e.get("posterior")]
             runs.append(row)
             progress(f"pilot {variant} seed {seed}: leader {s['leader']} P(M4)={row['posterior']} "
                      f"J1={row['J1']} J2={row['J2']} D={row['D']} ({wall:.0f} s)")
@@ -126,3 +133,57 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                        metrics=["n_measurements", "posterior", "J1", "J1_stderr", "J2", "J2_stderr", "D", "D_stderr",
                                 "p_true_at_40", "p_true_at_60", "p_true_at_90", "wall_s", *LLM_METRICS],
                        skipped=skipped, notes=notes)
+
+
+def plot(output, path: str) -> None:
+    """Paper Figs 9-10: P(M4) on a log-odds axis and the M4 parameters with standard errors against the
+    number of measurements, every seed of every variant (the truth as a dashed line: a benchmark figure)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    runs = output["runs"] if isinstance(output, dict) else output.runs
+    cfg = output.get("config", {}) if isinstance(output, dict) else {}
+    runs = [r for r in runs if r.get("trace")]
+    if not runs:
+        raise UsageError("nothing to plot: no run has a trace (every variant skipped?)")
+    from ..config import builtin_config
+    truth = builtin_config("pilot")["instrument"]["truth"]["params"]
+    variants = list(dict.fromkeys(r["policy"] for r in runs))
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+    ax = axes[0, 0]
+    for k, v in enumerate(variants):
+        for j, r in enumerate(x for x in runs if x["policy"] == v):
+            n = [t["n"] for t in r["trace"]]
+            p = np.array([t["posterior"].get(TRUE_MODEL, np.nan) for t in r["trace"]], float)
+            lo = np.log10(np.clip(p, 1e-12, None) / np.clip(1 - p, 1e-12, None))
+            ax.plot(n, lo, "-", color=f"C{k}", alpha=0.75, lw=1.2, label=v if j == 0 else None)
+    ax.axhline(np.log10(999), color="black", ls=":", lw=0.8)
+    ax.text(1, np.log10(999) + 0.2, "P = 0.999 (paper)", fontsize=8)
+    ax.set_ylim(-6, 12.5)
+    ax.set_xlabel("measurements")
+    ax.set_ylabel(f"log10 odds of {TRUE_MODEL}, P/(1-P) (clipped at 12)")
+    ax.set_title(f"P({TRUE_MODEL}) per batch, {len(runs)} runs", fontsize=10)
+    for ax, p in zip([axes[0, 1], axes[1, 0], axes[1, 1]], ("J1", "J2", "D")):
+        for k, v in enumerate(variants):
+            for j, r in enumerate(x for x in runs if x["policy"] == v):
+                pts = [(t["n"], *t["params"][p]) for t in r["trace"] if p in t["params"]
+                       and t["params"][p][0] is not None and t["params"][p][1] is not None]
+                if not pts:
+                    continue
+                n, val, se = (np.array(c, float) for c in zip(*pts))
+                off = (k - (len(variants) - 1) / 2) * 0.6 + 0.15 * j
+                ax.errorbar(n + off, val, yerr=se, fmt="o", ms=2.5, color=f"C{k}", elinewidth=0.7, alpha=0.8,
+                            label=v if j == 0 else None)
+        t = float(truth[p])
+        ax.axhline(t, color="black", ls="--", lw=0.9)
+        ax.set_ylim(t * 0.9, t * 1.1)
+        ax.set_xlabel("measurements")
+        ax.set_ylabel(f"{p} of {TRUE_MODEL} (meV)")
+        ax.set_title(f"{p}: fit ± stderr per batch (dashed: truth {t:g} meV; axis ±10 %)", fontsize=10)
+    fig.suptitle(f"pilot bench: AFM J1-J2-D, budget {cfg.get('budget', '?')}, batch {cfg.get('batch_size', '?')}",
+                 fontsize=12)
+    handles = [plt.Line2D([], [], color=f"C{k}", lw=1.5, label=v) for k, v in enumerate(variants)]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False, fontsize=9)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
