@@ -31,7 +31,7 @@ def test_readme_snippets_are_real():
     blocks = re.findall(r"```toml\n(.*?)```", text, re.S)
     assert any("llm_committee" in b for b in blocks)
     audit_doc = re.findall(r"```toml\n(.*?)```", (root / "docs" / "audit.md").read_text(), re.S)
-    assert len(audit_doc) == 2
+    assert len(audit_doc) == 3
     blocks += audit_doc
     for b in blocks:
         doc = tomllib.loads(b)
