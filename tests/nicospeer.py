@@ -42,6 +42,9 @@ class PeerUnavailable(RuntimeError):
     """The peer environment could not be built or started (the reason says which step)."""
 
 
+MASTER_LOCK_TTL = 6.5    # s: NICOS's cache master lock (5 s) with a margin
+
+
 def cache_root() -> Path:
     root = os.environ.get("TASAI_TEST_PEERS") or os.path.join(os.path.expanduser("~"), ".cache",
                                                               "tasai-test-peers")
@@ -304,6 +307,12 @@ class NicosPeer:
         return self
 
     def start_daemon(self) -> None:
+        # a daemon killed with -9 leaves its master lock in the cache until the lock's TTL (NICOS's 5 s
+        # master timeout) runs out; a daemon started before then stays in slave mode and cannot create the TAS
+        # and detector devices - a restarted real NICOS waits the same way
+        wait = getattr(self, "_killed_at", 0.0) + MASTER_LOCK_TTL - time.time()
+        if wait > 0:
+            time.sleep(wait)
         t0 = time.time()
         self.daemon = self._spawn("daemon")
         self.daemon_starts += 1
@@ -315,6 +324,7 @@ class NicosPeer:
         if self.daemon is not None and self.daemon.poll() is None:
             os.killpg(self.daemon.pid, signal.SIGKILL)
             self.daemon.wait(10)
+            self._killed_at = time.time()
 
     def stop(self) -> None:
         for p in (self.daemon, self.cache):
