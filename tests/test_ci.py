@@ -20,7 +20,7 @@ def test_ci_runs_the_readme_commands_verbatim():
     ci = (ROOT / ".ci" / "run").read_text()
     lines = [ln.strip() for ln in ci.splitlines()]
     assert main_job in lines and tests in lines
-    assert lines.index(main_job) < lines.index(tests) < lines.index("python -m pytest -q -m slow")
+    assert lines.index(main_job) < lines.index(tests) < next(i for i, ln in enumerate(lines) if ln.startswith("python -m pytest -q -m 'slow"))
     # the main job runs in its own fresh venv (no --system-site-packages), before anything is installed
     assert 'python -m venv "$base_venv"' in ci and "system-site-packages" not in ci
     assert ci.index('python -m venv "$base_venv"') < ci.index(main_job) < ci.index(tests)
