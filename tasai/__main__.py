@@ -1,3 +1,3 @@
-from .cli import main
+from tasai.cli import main
 
 raise SystemExit(main())

@@ -7,7 +7,7 @@ from nowhere else in tasai::
 
 Every name in ``__all__`` is public and stable: it keeps its meaning and signature within a minor
 release, and a change goes through one release of ``DeprecationWarning`` first.  The modules these
-names are defined in (``tasai.backend``, ``tasai.policy``, ...) are internal and may be reorganised
+names are defined in (``tasai.physics.backend``, ``tasai.planning.policy``, ...) are internal and may be reorganised
 at any time; so is every name that is not listed here.  ``docs/plugin_hooks.md`` documents the
 contract of each plugin kind.
 
@@ -24,38 +24,38 @@ The names are grouped by what they are for:
 """
 from __future__ import annotations
 
-from . import bluesky as bluesky_tools  # ophyd/bluesky are imported only when its functions are called
-from . import noise
-from .audit import RULES, RouterOptions, RouterThresholds, decide_rule, deterministic_choice, validate_decision
-from .backend import ForwardModel, Modes, as_hkl
-from .config import (CommitteeConfig, InstrumentConfig, NoiseConfig, ObservationConfig, WindowConfig,
-                     validate_model, validate_options)
-from .discovery_grid import (boustrophedon_nodes, candidate_proposal, grid_shape, maximin_fill, nearest_candidates,
-                             snapped_sequence, taken_mask, window_normalised)
-from .errors import (ConfigError, MissingDependencyError, PluginError, RequestRefused, TasaiError, UsageError,
-                     ValidationError, did_you_mean)
-from .gp import LogGP, last_refit
-from .hookspecs import hookimpl
-from .instrument import InstrumentDriver, InstrumentModel, Position, Reach, Resolution
-from .magnet import MAGNET_PRESETS, MagnetDescription, MagnetPreset, magnet_preset, parse_magnet_description
-from .mapping import IDWMapState, map_reference, reference_sigma_e
-from .menu import contrast, near_measured
-from .models import (AuditDecision, AuditRequest, CandidateMenu, Measurement, MeasurementRequest, MenuItem,
-                     Provenance)
-from .noise import noise_from_context, predict_sigma
-from .observation import NUISANCE, ObservationModel
-from .plugins import Registry, default_registry, get_plugin_manager
-from .policy import (Auditor, Dataset, DiscoveryPolicy, LoopContext, Proposal, RefinementPolicy, ScoredPool,
-                     Sequencer)
-from .providers import Provider, ProviderError, ProviderReply, build_members, get_key
-from .sequencing import (candidate_position, greedy_rate_order, move_times_from, planning_length, scored_pool_arrays,
-                         tour_reorder)
-from .streams import RunStreams
-from .tas import TASModel
-from .tour import held_karp, improve_tour, move_time_matrix, path_cost
-from .types import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec, LLMProviderSpec, PluginSpec,
-                    RefinementPolicySpec, SequencerSpec)
-from .window import Candidates, Cut
+from tasai.config import (CommitteeConfig, InstrumentConfig, NoiseConfig, ObservationConfig, WindowConfig,
+                          validate_model, validate_options)
+from tasai.errors import (ConfigError, MissingDependencyError, PluginError, RequestRefused, TasaiError, UsageError,
+                          ValidationError, did_you_mean)
+from tasai.hookspecs import hookimpl
+from tasai.instrument import InstrumentDriver, InstrumentModel, Position, Reach, Resolution
+from tasai.integrations import bluesky as bluesky_tools  # ophyd/bluesky are imported only when its functions are called
+from tasai.messages import (AuditDecision, AuditRequest, CandidateMenu, Measurement, MeasurementRequest, MenuItem,
+                            Provenance)
+from tasai.physics import noise
+from tasai.physics.backend import ForwardModel, Modes, as_hkl
+from tasai.physics.magnet import MAGNET_PRESETS, MagnetDescription, MagnetPreset, magnet_preset, parse_magnet_description
+from tasai.physics.noise import noise_from_context, predict_sigma
+from tasai.physics.observation import NUISANCE, ObservationModel
+from tasai.physics.tas import TASModel
+from tasai.physics.window import Candidates, Cut
+from tasai.planning.audit import RULES, RouterOptions, RouterThresholds, decide_rule, deterministic_choice, validate_decision
+from tasai.planning.discovery_grid import (boustrophedon_nodes, candidate_proposal, grid_shape, maximin_fill, nearest_candidates,
+                                           snapped_sequence, taken_mask, window_normalised)
+from tasai.planning.gp import LogGP, last_refit
+from tasai.planning.mapping import IDWMapState, map_reference, reference_sigma_e
+from tasai.planning.menu import contrast, near_measured
+from tasai.planning.policy import (Auditor, Dataset, DiscoveryPolicy, LoopContext, Proposal, RefinementPolicy, ScoredPool,
+                                   Sequencer)
+from tasai.planning.providers import Provider, ProviderError, ProviderReply, build_members, get_key
+from tasai.planning.sequencing import (candidate_position, greedy_rate_order, move_times_from, planning_length, scored_pool_arrays,
+                                       tour_reorder)
+from tasai.planning.tour import held_karp, improve_tour, move_time_matrix, path_cost
+from tasai.plugins import Registry, default_registry, get_plugin_manager
+from tasai.run.streams import RunStreams
+from tasai.specs import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec, LLMProviderSpec, PluginSpec,
+                         RefinementPolicySpec, SequencerSpec)
 
 __all__ = [
     # registration

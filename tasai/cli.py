@@ -8,7 +8,7 @@ import argparse
 import importlib
 import sys
 
-from .errors import TasaiError, UsageError
+from tasai.errors import TasaiError, UsageError
 
 #: subcommand modules, in help order
 COMMANDS = ("run", "resume", "fit", "export", "plugins", "schema", "preview", "resolution", "report", "bench",
@@ -27,7 +27,7 @@ def _usage_exit(msg: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from tasai import __version__
     p = _Parser(prog="tasai", description="Autonomous triple-axis spin-wave experiments.")
     p.add_argument("--version", action="version", version=f"tasai {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from . import interrupt
+    from tasai import interrupt
     with interrupt.handling():
         try:
             return _main(argv)
@@ -53,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     import os
-    from . import interrupt
-    from .errors import Interrupted, TasaiError, TransportError
+    from tasai import interrupt
+    from tasai.errors import Interrupted, TasaiError, TransportError
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if not argv:
@@ -100,7 +100,7 @@ def _main(argv: list[str] | None) -> int:
 
 def _interrupted(exc) -> int:
     """One line for an interrupt; the status is 128 + the signal (130 for Ctrl-C)."""
-    from . import interrupt
+    from tasai import interrupt
     if exc is not None:
         print(f"tasai: {exc}", file=sys.stderr)
         return exc.status

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError, did_you_mean
+from tasai.errors import ConfigError, did_you_mean
 
 
 class _Cfg(BaseModel):
@@ -77,6 +77,19 @@ class CandidateModelConfig(_Cfg):
     observation: dict[str, Any] = Field(default_factory=dict, description="overrides of [observation]")
     frozen_after_discovery: list[str] = Field(
         default_factory=list, description="parameters (e.g. background) frozen at their discovery-phase value")
+
+    def start_values(self) -> tuple[dict[str, float], dict[str, str]]:
+        """A value for every parameter and where it came from: ``value``, else ``prior_mean``, else the
+        midpoint of the bounds (what a preview or the live page draws before any fit)."""
+        vals, src = {}, {}
+        for k, pc in self.params.items():
+            if pc.value is not None:
+                vals[k], src[k] = float(pc.value), "value"
+            elif pc.prior_mean is not None:
+                vals[k], src[k] = float(pc.prior_mean), "prior_mean"
+            else:
+                vals[k], src[k] = 0.5 * (float(pc.min) + float(pc.max)), "midpoint of bounds"
+        return vals, src
 
 
 class TruthConfig(_Cfg):
@@ -220,7 +233,7 @@ class CommitteeConfig(_Cfg):
     keys_file: str | None = None
     max_reply_chars: int = Field(default=20000, ge=100)
     fallback_rule: str = Field(default="max_disagreement",
-                               description="deterministic rule (tasai.audit) used when the committee gives no valid answer")
+                               description="deterministic rule (tasai.planning.audit) used when the committee gives no valid answer")
 
 
 class FamilyConfig(_Cfg):
@@ -266,7 +279,7 @@ class AuditConfig(_Cfg):
 
 
 class MappingConfig(_Cfg):
-    """The optional ``mapping`` phase (:mod:`tasai.mapping`): once the fitted model is decisive, fits the data
+    """The optional ``mapping`` phase (:mod:`tasai.planning.mapping`): once the fitted model is decisive, fits the data
     and predicts its map precisely (and, with ``stop.max_rel_stderr`` set, has that parameter precision), the
     rest of the budget goes to the map-aware policy ``policy`` instead of stopping."""
     policy: str | None = Field(default=None, description="refinement-kind plugin of the mapping phase (e.g. "
@@ -324,7 +337,7 @@ class BusConfig(_Cfg):
     tls_key: str | None = None
     timeout: float = Field(default=30.0, gt=0)
     prefix: str = "tasai"
-    # distributed runs (tasai.bus); additive fields
+    # distributed runs (tasai.run.bus); additive fields
     session_mode: Literal["auto", "peer", "client"] = Field(
         default="auto", description="zenoh mode: 'auto' = peer when listening, client when only connecting")
     password_file: str | None = Field(default=None, description="file whose first line is the password")

@@ -1,7 +1,7 @@
 """Hook specifications: the written contract between the tasai kernel and its plugins.
 
 Every hook is a *registration* hook: it is called once when the registry is built, takes no
-arguments, and returns an iterable of typed spec records from :mod:`tasai.types`.  All results are
+arguments, and returns an iterable of typed spec records from :mod:`tasai.specs`.  All results are
 collected; a name must be unique within its kind across every plugin (a clash is an error naming both
 plugins).  Build nothing heavy here: put imports of large packages inside the spec's ``factory``.
 
@@ -17,8 +17,8 @@ from typing import Iterable
 
 import pluggy
 
-from .types import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec, LLMProviderSpec,
-                    RefinementPolicySpec, SequencerSpec)
+from tasai.specs import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec, LLMProviderSpec,
+                         RefinementPolicySpec, SequencerSpec)
 
 hookspec = pluggy.HookspecMarker("tasai")
 hookimpl = pluggy.HookimplMarker("tasai")
@@ -33,11 +33,11 @@ def tasai_forward_backends() -> Iterable[BackendSpec]:
     """Register forward backends: calculators that turn parameters and (h, k, l) points into spin-wave
     modes (energies and spectral weights).
 
-    ``factory(model, **options)`` returns a :class:`tasai.backend.ForwardModel`.  ``models`` lists the
+    ``factory(model, **options)`` returns a :class:`tasai.physics.backend.ForwardModel`.  ``models`` lists the
     model names the backend offers; a config selects one with ``backend = "NAME"`` and
     ``model = "MODEL"``.
 
-    :return: An iterable of :class:`tasai.types.BackendSpec`.
+    :return: An iterable of :class:`tasai.specs.BackendSpec`.
 
     **Example:**
 
@@ -63,10 +63,10 @@ def tasai_forward_backends() -> Iterable[BackendSpec]:
 def tasai_discovery_policies() -> Iterable[DiscoveryPolicySpec]:
     """Register model-agnostic discovery policies (grid, random, Log-GP, ...).
 
-    ``factory(**options)`` returns a :class:`tasai.policy.DiscoveryPolicy`: it proposes points from the
+    ``factory(**options)`` returns a :class:`tasai.planning.policy.DiscoveryPolicy`: it proposes points from the
     data alone, never from a Hamiltonian.
 
-    :return: An iterable of :class:`tasai.types.DiscoveryPolicySpec`.
+    :return: An iterable of :class:`tasai.specs.DiscoveryPolicySpec`.
 
     **Example:**
 
@@ -84,10 +84,10 @@ def tasai_discovery_policies() -> Iterable[DiscoveryPolicySpec]:
 def tasai_refinement_policies() -> Iterable[RefinementPolicySpec]:
     """Register physics-informed refinement policies that score candidates using the live models.
 
-    ``factory(**options)`` returns a :class:`tasai.policy.RefinementPolicy`.  The same kind serves the optional
-    ``mapping`` phase (``[mapping] policy = NAME``; the built-in is ``map_idw``, :mod:`tasai.mapping`).
+    ``factory(**options)`` returns a :class:`tasai.planning.policy.RefinementPolicy`.  The same kind serves the optional
+    ``mapping`` phase (``[mapping] policy = NAME``; the built-in is ``map_idw``, :mod:`tasai.planning.mapping`).
 
-    :return: An iterable of :class:`tasai.types.RefinementPolicySpec`.
+    :return: An iterable of :class:`tasai.specs.RefinementPolicySpec`.
 
     **Example:**
 
@@ -105,9 +105,9 @@ def tasai_refinement_policies() -> Iterable[RefinementPolicySpec]:
 def tasai_sequencers() -> Iterable[SequencerSpec]:
     """Register sequencers that choose and order a batch from scored candidates, accounting for motion.
 
-    ``factory(**options)`` returns a :class:`tasai.policy.Sequencer`.
+    ``factory(**options)`` returns a :class:`tasai.planning.policy.Sequencer`.
 
-    :return: An iterable of :class:`tasai.types.SequencerSpec`.
+    :return: An iterable of :class:`tasai.specs.SequencerSpec`.
 
     **Example:**
 
@@ -131,18 +131,18 @@ def tasai_auditors() -> Iterable[AuditorSpec]:
     """Register auditors: components that, at batch boundaries, choose the next mode and may inject a few
     probes *from the vetted candidate menu only*.
 
-    ``factory(**options)`` returns a :class:`tasai.policy.Auditor`.  Auditors are selected in the config
+    ``factory(**options)`` returns a :class:`tasai.planning.policy.Auditor`.  Auditors are selected in the config
     (``[audit] auditor = "NAME"``); committees are configured in ``[audit.committee]``.
 
-    ``decide(request)`` gets a :class:`tasai.models.AuditRequest` (loop state only, never the truth) whose
+    ``decide(request)`` gets a :class:`tasai.messages.AuditRequest` (loop state only, never the truth) whose
     ``menu.items`` are the vetted probes; each row's ``G`` maps competitor -> falsification value in nats
     (the expected log-likelihood ratio if that competitor is right: the linear formula, or for a leader with
-    free parameters the refit-aware value - see :mod:`tasai.menu`).  It returns an
-    :class:`tasai.models.AuditDecision`; ids not on the menu are dropped and recorded as a fallback.
+    free parameters the refit-aware value - see :mod:`tasai.planning.menu`).  It returns an
+    :class:`tasai.messages.AuditDecision`; ids not on the menu are dropped and recorded as a fallback.
     ``check()`` (optional) lists problems known before the run that will make decisions fall back (the
     committee: a member without its key); the run reports each as a ``warning`` event when it starts.
 
-    :return: An iterable of :class:`tasai.types.AuditorSpec`.
+    :return: An iterable of :class:`tasai.specs.AuditorSpec`.
 
     **Example:**
 
@@ -160,12 +160,12 @@ def tasai_auditors() -> Iterable[AuditorSpec]:
 def tasai_llm_providers() -> Iterable[LLMProviderSpec]:
     """Register LLM providers used by the LLM committee auditor.
 
-    ``factory(**options)`` returns a :class:`tasai.providers.Provider` (implement ``_complete``; override
+    ``factory(**options)`` returns a :class:`tasai.planning.providers.Provider` (implement ``_complete``; override
     ``preflight()`` to raise ``ProviderError``, without calling out, when the provider cannot be called - a
     missing key or binary - so the run warns and a benchmark skips its LLM row with that reason).  ``key_env_var`` names the environment variable
     that holds the API key (``None`` for keyless providers).
 
-    :return: An iterable of :class:`tasai.types.LLMProviderSpec`.
+    :return: An iterable of :class:`tasai.specs.LLMProviderSpec`.
 
     **Example:**
 
@@ -193,7 +193,7 @@ def tasai_instrument_drivers() -> Iterable[InstrumentDriverSpec]:
     :class:`tasai.instrument.InstrumentDriver`.  A driver must re-validate every request it receives
     and refuse with :class:`tasai.errors.RequestRefused` naming the limit.
 
-    :return: An iterable of :class:`tasai.types.InstrumentDriverSpec`.
+    :return: An iterable of :class:`tasai.specs.InstrumentDriverSpec`.
 
     **Example:**
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .models import Measurement, MeasurementRequest
+from tasai.messages import Measurement, MeasurementRequest
 
 AXES = ("Qx", "Qy", "E", "Qz")  # the resolution-matrix axis order tasai reports (ResLib order)
 

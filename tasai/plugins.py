@@ -22,9 +22,9 @@ from typing import Any, Callable, Iterable
 
 import pluggy
 
-from . import hookspecs
-from .errors import PluginError, did_you_mean
-from .types import KINDS, SPEC_TYPES, PluginSpec
+from tasai import hookspecs
+from tasai.errors import PluginError, did_you_mean
+from tasai.specs import KINDS, SPEC_TYPES, PluginSpec
 
 ENTRY_POINT_GROUP = "tasai"
 PROJECT_DIST = "tasai"
@@ -132,7 +132,7 @@ def _version(dist: str) -> str:
     try:
         return md.version(dist)
     except md.PackageNotFoundError:
-        from . import __version__
+        from tasai import __version__
         return __version__
 
 
@@ -216,7 +216,7 @@ class Registry:
         """Validate ``options`` against the spec's options model (if any) and call the factory."""
         spec = self.get(kind, name)
         if spec.options is not None:
-            from .config import validate_options
+            from tasai.config import validate_options
             options = validate_options(spec.options, options, where=f"{kind}:{name}")
         return spec.factory(*args, **options)
 

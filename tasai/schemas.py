@@ -13,9 +13,9 @@ from typing import Any
 
 import jsonschema
 
-from .config import config_json_schema
-from .errors import UsageError, ValidationError
-from .models import MESSAGE_MODELS
+from tasai.config import config_json_schema
+from tasai.errors import UsageError, ValidationError
+from tasai.messages import MESSAGE_MODELS
 
 SCHEMA_NAMES = tuple(MESSAGE_MODELS) + ("experiment-config",)
 

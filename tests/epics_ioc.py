@@ -48,7 +48,7 @@ def build_ioc(cfg_path: str, prefix: str, velocity: float, time_scale: float, li
 
     from tasai.config import validate_config
     from tasai.errors import RequestRefused
-    from tasai.models import MeasurementRequest, Provenance
+    from tasai.messages import MeasurementRequest, Provenance
     from tasai_plugins.instruments.simulated_tas import make
 
     with open(cfg_path, "rb") as f:

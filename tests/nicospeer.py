@@ -139,7 +139,7 @@ class Oracle:
             self._rng = np.random.default_rng([self._seed, cfg.run.seed])
 
     def counts(self, h, k, l, E, t) -> int:
-        from tasai import noise
+        from tasai.physics import noise
         with self._lock:
             I = self._sim._truth(np.array([[h, k, l]], float), np.array([E], float))
             c, _, _ = noise.sample(np.nan_to_num(I, nan=0.0), t, self._noise, self._rng)
@@ -212,7 +212,7 @@ def peer_spec(cfg, *, cache: str, daemon: str, dataroot: str, statedir: str, ora
     (``limits`` overrides by NICOS motor name); motors start at the config's ``start`` point.  ``psi0`` = 90
     puts NICOS's sample rotation on tasai's a3 scale for orient1 along a* (NICOS's psi zero is 90 deg
     from tasai's), so NICOS's motor read-back equals tasai's a1..a6 and the motion models are comparable."""
-    from tasai.tas import TASModel
+    from tasai.physics.tas import TASModel
     ic = cfg.instrument
     k_fixed = float(np.sqrt(ic.efixed / 2.072124))
     motors = {}

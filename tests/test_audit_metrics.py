@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from tasai import audit
+from tasai.planning import audit
 from tasai.config import FamilyConfig
-from tasai.models import CandidateMenu
-from tasai.policy import Dataset
+from tasai.messages import CandidateMenu
+from tasai.planning.policy import Dataset
 
 
 def pt(E, phase="physics", fals=False, H=1.0):
@@ -294,8 +294,8 @@ def test_zero_information_refinement_abstains(tmp_path):
     for a choice.  With a contrast term the same run measures its whole budget."""
     from tasai.bench.ghost_optic import load_example
     from tasai.config import load_config
-    from tasai.controller import run_experiment
-    from tasai.runlog import read_records
+    from tasai.run.controller import run_experiment
+    from tasai.data.runlog import read_records
     cfg, _ = load_config(data=load_example("trap", None), overrides=["audit.auditor=none"])
     run_experiment(cfg, out=tmp_path / "a")
     warn = [r["data"] for r in read_records(tmp_path / "a") if r["kind"] == "event" and r["data"]["type"] == "warning"]

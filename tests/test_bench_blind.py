@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from tasai.streams import RunStreams
+from tasai.run.streams import RunStreams
 from tasai.bench.blind import (CANDIDATE_PRIORS, METHODS, SCENARIOS, Protocol, controller_config, make_world,
                                score_trace, seed_points)
 
@@ -141,7 +141,7 @@ def test_harness_rows_and_skips():
 def test_driver_counts_like_the_world_and_refuses_other_count_times():
     from tasai.bench.blind import COUNTS_PER_UNIT, WorldDriver
     from tasai.errors import RequestRefused
-    from tasai.models import MeasurementRequest, Provenance
+    from tasai.messages import MeasurementRequest, Provenance
     world = make_world("gap_mode", Protocol(**SMALL))
 
     def req(i, E, t=60.0, H=0.25):

@@ -1,7 +1,7 @@
 """The zenoh bus: key layout, validated round trips, refusals, idempotency, auth, auditor fallback.
 
 ``TinyDriver`` is a small but honest :class:`InstrumentDriver` (limits, move time, clock, seeded noise from
-the run seed's noise stream and seq, :mod:`tasai.streams`), so these tests do not depend on the simulated TAS; the multi-process tests in
+the run seed's noise stream and seq, :mod:`tasai.run.streams`), so these tests do not depend on the simulated TAS; the multi-process tests in
 ``test_distributed.py`` use the real ``simulated_tas`` through ``tasai instrument serve``.
 """
 from __future__ import annotations
@@ -17,10 +17,10 @@ import pytest
 from tasai.config import BusConfig
 from tasai.errors import ConfigError, RequestRefused
 from tasai.instrument import InstrumentDriver, InstrumentModel, Position, Reach, Resolution
-from tasai.models import (AuditDecision, AuditRequest, CandidateMenu, Measurement, MeasurementRequest, MenuItem,
-                          Provenance)
-from tasai.policy import Auditor
-from tasai.streams import RunStreams
+from tasai.messages import (AuditDecision, AuditRequest, CandidateMenu, Measurement, MeasurementRequest, MenuItem,
+                            Provenance)
+from tasai.planning.policy import Auditor
+from tasai.run.streams import RunStreams
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -124,7 +124,7 @@ def _shm_files() -> set[str]:
 def test_shared_memory_is_off_unless_asked_for():
     """The product default (the conftest also forces it off in this process, so the /dev/shm check below
     cannot see a wrong default; this reads the config tasai builds)."""
-    from tasai.bus import zenoh_config
+    from tasai.run.bus import zenoh_config
     for kw in ({}, {"listen": ["tcp/127.0.0.1:0"]}):
         c, _ = zenoh_config(BusConfig(**kw))
         assert c.get_json("transport/shared_memory/enabled") == "false"
@@ -142,7 +142,7 @@ def _no_shared_memory_files_left():
 @pytest.fixture
 def hub(unix_endpoint):
     """An instrument host (peer, listening on a private unix socket) with a TinyDriver."""
-    from tasai.bus import Bus, InstrumentServer
+    from tasai.run.bus import Bus, InstrumentServer
     cfg = BusConfig(timeout=5.0)
     with Bus(cfg, "r1", listen=[unix_endpoint]) as bus:
         drv = TinyDriver(seed=3)
@@ -152,7 +152,7 @@ def hub(unix_endpoint):
 
 @pytest.fixture
 def planner_bus(hub):
-    from tasai.bus import Bus
+    from tasai.run.bus import Bus
     with Bus(BusConfig(timeout=5.0), "r1", connect=[hub[3]]) as bus:
         yield bus
 
@@ -160,7 +160,7 @@ def planner_bus(hub):
 # ---------------------------------------------------------------------------------------------- layout/config
 
 def test_key_layout_and_bad_names():
-    from tasai.bus import Keys
+    from tasai.run.bus import Keys
     k = Keys("lab", "run-1")
     assert k.request == "lab/run-1/instrument/request"
     assert k.state == "lab/run-1/instrument/state"
@@ -175,7 +175,7 @@ def test_key_layout_and_bad_names():
 
 
 def test_config_errors_name_the_key(monkeypatch, tmp_path):
-    from tasai.bus import Bus, redact, zenoh_config
+    from tasai.run.bus import Bus, redact, zenoh_config
     with pytest.raises(ConfigError, match=r"bus.connect\[0\]"):
         zenoh_config(BusConfig(connect=["127.0.0.1:7447"]))
     with pytest.raises(ConfigError, match="bus.password_env.*NOPE_PW"):
@@ -198,7 +198,7 @@ def test_config_errors_name_the_key(monkeypatch, tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen(1)
         port = s.getsockname()[1]
-        from tasai.bus import BusError
+        from tasai.run.bus import BusError
         with pytest.raises(BusError, match="Address already in use"):
             Bus(BusConfig(), "r", listen=[f"tcp/127.0.0.1:{port}"])
 
@@ -206,7 +206,7 @@ def test_config_errors_name_the_key(monkeypatch, tmp_path):
 # ---------------------------------------------------------------------------------------------- round trips
 
 def test_round_trip_validated_both_sides(hub, planner_bus):
-    from tasai.bus import RemoteInstrument
+    from tasai.run.bus import RemoteInstrument
     bus, drv, server, _ = hub
     ri = RemoteInstrument(planner_bus, TinyModel())
     assert ri.position().as_tuple() == (0.0, 0.0, 0.0, 5.0) and ri.clock() == 0.0
@@ -224,7 +224,7 @@ def test_round_trip_validated_both_sides(hub, planner_bus):
 
 
 def test_malformed_and_out_of_limit_requests_are_refused_nothing_moves(hub, planner_bus):
-    from tasai.bus import RemoteInstrument
+    from tasai.run.bus import RemoteInstrument
     bus, drv, server, _ = hub
     ri = RemoteInstrument(planner_bus, TinyModel())
     ri.measure(make_request(0))
@@ -257,9 +257,9 @@ def test_malformed_and_out_of_limit_requests_are_refused_nothing_moves(hub, plan
 
 def test_instrument_host_refuses_the_direct_beam_whatever_the_planner_thinks(unix_endpoint):
     """The host's own TAS model applies instrument.min_abs_a4, even for a planner whose model does not."""
-    from tasai.bus import Bus, InstrumentServer, RemoteInstrument
+    from tasai.run.bus import Bus, InstrumentServer, RemoteInstrument
     from tasai.config import InstrumentConfig
-    from tasai.tas import TASModel
+    from tasai.physics.tas import TASModel
     from tasai_plugins.instruments.simulated_tas import make
     truth = {"backend": "analytic", "model": "afm_square", "params": {"J1": 1.25, "J2": 0.2, "D": 0.02, "S": 2.5}}
     drv = make(InstrumentConfig(truth=truth), seed=0)
@@ -276,7 +276,7 @@ def test_instrument_host_refuses_the_direct_beam_whatever_the_planner_thinks(uni
 
 
 def test_no_instrument_is_a_clear_error_not_a_hang(unix_endpoint):
-    from tasai.bus import Bus, BusError, RemoteInstrument
+    from tasai.run.bus import Bus, BusError, RemoteInstrument
     with Bus(BusConfig(), "r1", listen=[unix_endpoint]) as bus:
         with pytest.raises(BusError, match="no instrument serving run 'r1'"):
             RemoteInstrument(bus, TinyModel(), wait=0.3)
@@ -306,7 +306,7 @@ def _inet_socket_inodes() -> set[str]:
 
 
 def test_embedded_pair_round_trip_opens_no_network_socket():
-    from tasai.bus import embedded_pair
+    from tasai.run.bus import embedded_pair
     before = _inet_socket_inodes()
     ri, close = embedded_pair(TinyDriver(seed=7), run_id="emb")
     try:
@@ -327,7 +327,7 @@ def test_embedded_pair_round_trip_opens_no_network_socket():
 # ---------------------------------------------------------------------------------------------- access control
 
 def test_wrong_password_cannot_make_the_instrument_count(tmp_path, monkeypatch):
-    from tasai.bus import Bus, BusError, InstrumentServer, RemoteInstrument
+    from tasai.run.bus import Bus, BusError, InstrumentServer, RemoteInstrument
     users = tmp_path / "users.txt"
     users.write_text("planner:right-pw\n")
     ep = f"unixsock-stream/{tmp_path}/auth.sock"
@@ -353,7 +353,7 @@ def test_wrong_password_cannot_make_the_instrument_count(tmp_path, monkeypatch):
 
 
 def test_watch_only_user_cannot_make_the_instrument_count(tmp_path, monkeypatch):
-    from tasai.bus import Bus, BusError, InstrumentServer, RemoteInstrument, Watcher
+    from tasai.run.bus import Bus, BusError, InstrumentServer, RemoteInstrument, Watcher
     users = tmp_path / "users.txt"
     users.write_text("planner:p-pw\nviewer:v-pw\n")
     ep = f"unixsock-stream/{tmp_path}/acl.sock"
@@ -385,7 +385,7 @@ def _openssl(*args, cwd):
 @pytest.mark.skipif(not any(os.access(os.path.join(p, "openssl"), os.X_OK)
                             for p in os.environ.get("PATH", "").split(os.pathsep)), reason="needs openssl")
 def test_tls_with_a_private_ca(tmp_path, tcp_endpoint):
-    from tasai.bus import Bus, BusError, InstrumentServer, RemoteInstrument
+    from tasai.run.bus import Bus, BusError, InstrumentServer, RemoteInstrument
     d = tmp_path
     _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=testca",
              "-keyout", "ca.key", "-out", "ca.pem", cwd=d)
@@ -450,7 +450,7 @@ class FixedAuditor(Auditor):
 
 
 def test_remote_auditor_round_trip_and_fallbacks(unix_endpoint):
-    from tasai.bus import AuditorServer, Bus, RemoteAuditor
+    from tasai.run.bus import AuditorServer, Bus, RemoteAuditor
     req = _audit_request()
     fallback = FixedAuditor(ids=(), mode="physics")
     fallback.name = "deterministic"
@@ -475,7 +475,7 @@ def test_remote_auditor_round_trip_and_fallbacks(unix_endpoint):
 def test_remote_auditor_brings_back_the_hosts_llm_call_records(unix_endpoint):
     """What the host's auditor logged while deciding (an LLM committee's prompts, replies, latencies)
     travels back with the decision and reaches the planner's log callback - once, with that decision."""
-    from tasai.bus import AuditorServer, Bus, RemoteAuditor
+    from tasai.run.bus import AuditorServer, Bus, RemoteAuditor
     calls: list[dict] = []
 
     class Logging(FixedAuditor):
@@ -501,7 +501,7 @@ def test_remote_auditor_brings_back_the_hosts_llm_call_records(unix_endpoint):
 
 def test_remote_auditor_slow_falls_back(unix_endpoint):
     import threading
-    from tasai.bus import AuditorServer, Bus, RemoteAuditor
+    from tasai.run.bus import AuditorServer, Bus, RemoteAuditor
     gate = threading.Event()
 
     class Slow(FixedAuditor):
@@ -521,7 +521,7 @@ def test_remote_auditor_slow_falls_back(unix_endpoint):
 # ---------------------------------------------------------------------------------------------- events
 
 def test_events_and_measurements_reach_a_watcher(hub, planner_bus):
-    from tasai.bus import Bus, EventPublisher, RemoteInstrument, Watcher
+    from tasai.run.bus import Bus, EventPublisher, RemoteInstrument, Watcher
     bus, drv, server, ep = hub
     with Bus(BusConfig(timeout=5.0), "r1", connect=[ep]) as wbus:
         w = Watcher(wbus)
@@ -547,7 +547,7 @@ def test_events_and_measurements_reach_a_watcher(hub, planner_bus):
 
 def test_watch_command_shows_posterior_measurements_and_ends_at_run_finished(hub, planner_bus, procs):
     from conftest import wait_for
-    from tasai.bus import EventPublisher, RemoteInstrument
+    from tasai.run.bus import EventPublisher, RemoteInstrument
     bus, drv, server, ep = hub
     p = procs.start([sys.executable, "-m", "tasai", "watch", "--connect", ep, "--run-id", "r1", "--plain",
                      "--timeout", "30"])
@@ -568,7 +568,7 @@ def test_watch_command_shows_posterior_measurements_and_ends_at_run_finished(hub
     assert "leader=M4" in out and "event run_finished" in out
     assert "posterior M4=0.75 M1=0.25" in out                  # the plain line carries the posterior too
     from tasai.commands.watch import WatchState
-    from tasai.models import RunEvent
+    from tasai.messages import RunEvent
     st = WatchState("r1")
     st.update("alive", ("instrument", True))
     st.update("event", RunEvent(type="batch_planned", seq=5, t=1.0, data={"posterior": {"a": 0.9, "b": 0.1},

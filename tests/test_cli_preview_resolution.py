@@ -9,7 +9,7 @@ import pytest
 
 from tasai.cli import main
 from tasai.config import InstrumentConfig
-from tasai.tas import TASModel
+from tasai.physics.tas import TASModel
 
 SMALL = ["--set", "window.n_h=13", "--set", "window.n_e=12"]
 

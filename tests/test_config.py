@@ -113,7 +113,7 @@ def test_inference_exploration_is_configurable_and_reaches_the_engine(tmp_path):
     import subprocess
     import sys
     from tasai.config import load_config
-    from tasai.controller import Controller
+    from tasai.run.controller import Controller
     cfg, _ = load_config(None, ["inference.explore=40", "inference.explore_polish=3", "inference.basin_dchi2=4"])
     ctl = Controller(cfg)
     try:

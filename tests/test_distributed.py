@@ -29,7 +29,7 @@ import pytest
 from killing import kill_when
 
 from tasai.config import BusConfig, load_config
-from tasai.models import MeasurementRequest, Provenance
+from tasai.messages import MeasurementRequest, Provenance
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -63,7 +63,7 @@ def _requests(model, run_id: str, n: int) -> list[MeasurementRequest]:
 
 
 def _pilot_driver(seed: int = 0):
-    from tasai.controller import build_instrument
+    from tasai.run.controller import build_instrument
     cfg, _ = load_config(PILOT, [f"run.seed={seed}"])
     return build_instrument(cfg)
 
@@ -91,7 +91,7 @@ def test_instrument_serve_ready_and_clean_exit(procs, tcp_endpoint):
 
 
 def test_kill9_instrument_mid_run_every_measurement_exactly_once(procs, tcp_endpoint):
-    from tasai.bus import Bus, RemoteInstrument, embedded_pair
+    from tasai.run.bus import Bus, RemoteInstrument, embedded_pair
     shm0 = _shm()
     run_id = "kill-1"
     n, kill_after = 24, 8
@@ -154,7 +154,7 @@ def test_kill9_instrument_mid_run_every_measurement_exactly_once(procs, tcp_endp
 def test_hung_instrument_is_seen_through_the_lease_and_resumes(procs, tcp_endpoint):
     """SIGSTOP (a hung host, socket left open): the planner sees it lost when the lease expires, pauses,
     and after SIGCONT continues with the same host instance (no resync, nothing counted twice)."""
-    from tasai.bus import Bus, RemoteInstrument
+    from tasai.run.bus import Bus, RemoteInstrument
     run_id = "hang-1"
     n = 12
     ref_driver = _pilot_driver(0)
@@ -196,7 +196,7 @@ def test_hung_instrument_is_seen_through_the_lease_and_resumes(procs, tcp_endpoi
 
 
 def test_authenticated_host_cli_refuses_wrong_password_and_never_prints_secrets(procs, tcp_endpoint, tmp_path):
-    from tasai.bus import Bus, BusError, RemoteInstrument
+    from tasai.run.bus import Bus, BusError, RemoteInstrument
     users = tmp_path / "users.txt"
     users.write_text("planner:Plan-Secret-42\n")
     host = procs.start(_serve_cmd(tcp_endpoint, "auth-1", "--set", f'bus.users_file="{users}"'))
@@ -224,7 +224,7 @@ def test_authenticated_host_cli_refuses_wrong_password_and_never_prints_secrets(
 
 
 def test_simulated_tas_host_refuses_bad_requests_over_the_wire_and_nothing_moves(procs, tcp_endpoint):
-    from tasai.bus import Bus, RemoteInstrument
+    from tasai.run.bus import Bus, RemoteInstrument
     from tasai.errors import RequestRefused
     run_id = "refuse-1"
     host = procs.start(_serve_cmd(tcp_endpoint, run_id))
@@ -259,7 +259,7 @@ def test_simulated_tas_host_refuses_bad_requests_over_the_wire_and_nothing_moves
 
 
 def _audit_request(run_id: str):
-    from tasai.models import AuditRequest, CandidateMenu, MenuItem
+    from tasai.messages import AuditRequest, CandidateMenu, MenuItem
     items = [MenuItem(id=f"D{i:02d}", h=0.8 + 0.1 * i, k=0.8 + 0.1 * i, l=0.0, E=6.0 + 2 * i, family="midzone",
                       move_time=12.0, G={"M2": 0.5 * i}, score=1.0 + 0.2 * i, sigma=0.4,
                       predicted={"M4": 3.0, "M2": 2.0}, is_falsification_probe=(i == 2)) for i in range(4)]
@@ -271,7 +271,7 @@ def _audit_request(run_id: str):
 
 
 def test_auditor_serve_decides_remotely_and_a_dead_host_falls_back(procs, tcp_endpoint):
-    from tasai.bus import Bus, RemoteAuditor
+    from tasai.run.bus import Bus, RemoteAuditor
     from tasai.plugins import Registry
     run_id = "aud-1"
     host = procs.start([PY, "-m", "tasai", "auditor", "serve", str(PILOT), "--listen", tcp_endpoint, "--run-id",
@@ -313,7 +313,7 @@ def _sets(overrides: list[str]) -> list[str]:
 
 
 def _records(folder: Path, kind: str) -> list[dict]:
-    from tasai.runlog import read_records
+    from tasai.data.runlog import read_records
     return [r["data"] for r in read_records(folder) if r["kind"] == kind]
 
 
@@ -454,7 +454,7 @@ def test_llm_committee_on_the_auditor_host_with_its_keys(procs, tcp_endpoint, tm
 @pytest.mark.slow  # ~50 s: three processes and a restarted auditor host
 def test_kill9_auditor_mid_run_falls_back_and_the_restarted_host_takes_over(procs, tcp_endpoint, tmp_path,
                                                                            embedded_run):
-    from tasai.bus import Bus, Watcher
+    from tasai.run.bus import Bus, Watcher
     from tasai.commands.watch import WatchState
     shm0 = _shm()
     ref = embedded_run(SHORT)

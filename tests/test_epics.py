@@ -23,7 +23,7 @@ for _mod in ("caproto", "ophyd", "bluesky", "bluesky_adaptive", "event_model"):
 from epics_ioc import loopback_env  # noqa: E402
 
 from tasai.config import apply_overrides, validate_config  # noqa: E402
-from tasai.runlog import read_records  # noqa: E402
+from tasai.data.runlog import read_records  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 IOC_SCRIPT = ROOT / "tests" / "epics_ioc.py"
@@ -145,7 +145,7 @@ def _kind(folder: Path, kind: str):
 
 
 def _req(i, h, E, t=60.0):
-    from tasai.models import MeasurementRequest, Provenance
+    from tasai.messages import MeasurementRequest, Provenance
     return MeasurementRequest(id=f"r{i}", seq=i, run_id="t", h=h, k=h, l=0.0, E=E, count_time=t,
                               provenance=Provenance(phase="physics", policy="test"))
 
@@ -154,7 +154,7 @@ def _req(i, h, E, t=60.0):
 
 
 def test_driver_moves_counts_reads_back_and_refuses_limits(ioc):
-    from tasai.controller import build_instrument
+    from tasai.run.controller import build_instrument
     from tasai.errors import RequestRefused
     from tasai_plugins.instruments.simulated_tas import make as make_sim
 
@@ -326,7 +326,7 @@ def _optimize(cfg, peer, out: Path, iterations, n_points: int):
     from bluesky_adaptive.plans import optimize
     from bluesky_adaptive.protocols import OptimizationProblem, Optimizer
 
-    from tasai import bluesky as tb
+    from tasai.integrations import bluesky as tb
     motors, counter = tb.make_devices({m: f"{peer.prefix}{m}" for m in tb.MOTORS}, f"{peer.prefix}cnt:")
     RE = RunEngine({}, context_managers=[], call_returns_result=True)
     docs = tb.DocumentCollector()
@@ -349,7 +349,7 @@ def test_optimize_plan_drives_the_controller_in_acquisition_order(ioc, tmp_path)
     controller's grid -> discovery -> handoff -> physics with the max-disagreement auditor's injections, the run
     log in the order bluesky acquired the points (its router reorders them), and the posterior moving as in the
     native simulated run of the same experiment."""
-    from tasai.controller import run_experiment
+    from tasai.run.controller import run_experiment
 
     peer = ioc()
     small = ["run.budget=30", "discovery.grid_points=10", "discovery.max_points=15", "window.n_h=31", "window.n_e=30",

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from tasai.gp import LogGP, _nll_and_grad, lognormal_variance, matern52, refit_points, last_refit
+from tasai.planning.gp import LogGP, _nll_and_grad, lognormal_variance, matern52, refit_points, last_refit
 
 
 def _data(n, seed=0):

@@ -5,7 +5,7 @@ extra); the kernel never imports it."""
 import numpy as np
 import pytest
 
-from tasai.gp import LogGP, _nll_and_grad
+from tasai.planning.gp import LogGP, _nll_and_grad
 
 gaussian_process = pytest.importorskip("sklearn.gaussian_process", reason="scikit-learn (the dev extra) is not "
                                        "installed: pip install -e '.[dev]'")

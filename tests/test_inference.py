@@ -12,15 +12,15 @@ import sys
 import numpy as np
 import pytest
 
-from tasai.backend import ForwardModel, Modes
+from tasai.physics.backend import ForwardModel, Modes
 from tasai.config import InferenceConfig, ObservationConfig
 from tasai.errors import ConfigError, MissingDependencyError
 from tasai.inference import CandidateModel, FitResult, InferenceEngine, InferenceState
 from tasai.inference import weights as W
 from tasai.inference.fitting import draw_starts
 from tasai.inference.laplace import laplace_cov
-from tasai.observation import ObservationModel
-from tasai.policy import Dataset
+from tasai.physics.observation import ObservationModel
+from tasai.planning.policy import Dataset
 
 
 class FMToy(ForwardModel):
@@ -402,8 +402,8 @@ class TwoModeToy(ForwardModel):
 
 
 def test_walker_chi2_equals_per_vector_residuals():
-    from tasai.backend import as_hkl
-    from tasai.inference import walker_chi2
+    from tasai.physics.backend import as_hkl
+    from tasai.inference.engine import walker_chi2
     for fwd in (FMToy(), TwoModeToy()):
         obs = ObservationModel(fwd, OBS)
         d = synth(n=20, seed=2, obs=obs)
@@ -422,8 +422,8 @@ def test_walker_chi2_equals_per_vector_residuals():
 
 def test_vectorized_mcmc_gives_the_same_chain_as_per_walker():
     pytest.importorskip("emcee")
-    from tasai.backend import as_hkl
-    from tasai.inference import walker_chi2
+    from tasai.physics.backend import as_hkl
+    from tasai.inference.engine import walker_chi2
     from tasai.inference.mcmc import run_mcmc
     d = synth(n=24, seed=1)
     m = fm_model()

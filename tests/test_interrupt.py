@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from killing import signal_when
 
-from tasai.runlog import read_records, verify_log
+from tasai.data.runlog import read_records, verify_log
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable

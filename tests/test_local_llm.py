@@ -58,8 +58,8 @@ def test_ghost_optic_run_with_a_three_member_local_committee(smollm2, tmp_path):
     mode or a logged menu row that a validated decision named; every invalid decider reply is a logged
     fallback with its reason; the run log holds every prompt and reply."""
     from tasai.config import CommitteeConfig, load_config
-    from tasai.controller import run_experiment
-    from tasai.runlog import read_records
+    from tasai.run.controller import run_experiment
+    from tasai.data.runlog import read_records
     from tasai_plugins.auditors.llm_committee import extract_json_object
     cfg, _ = load_config(ROOT / "examples" / "ghost_optic.toml", overrides=["audit.auditor=llm_committee",
                                                                            "run.budget=19"])

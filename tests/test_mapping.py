@@ -1,4 +1,4 @@
-"""The map-aware planning of the ``mapping`` phase (tasai.mapping, the ``map_idw`` policy, the controller rule)."""
+"""The map-aware planning of the ``mapping`` phase (tasai.planning.mapping, the ``map_idw`` policy, the controller rule)."""
 from __future__ import annotations
 
 import json
@@ -14,11 +14,11 @@ from killing import kill_when
 from scipy import integrate, stats
 
 from tasai.config import load_config
-from tasai.controller import Controller, run_experiment
+from tasai.run.controller import Controller, run_experiment
 from tasai.errors import UsageError
-from tasai.mapping import IDWMapState, expected_abs, expected_model_map_error, map_reference
-from tasai.runlog import read_records
-from tasai.scoring import reconstruction_error
+from tasai.planning.mapping import IDWMapState, expected_abs, expected_model_map_error, map_reference
+from tasai.data.runlog import read_records
+from tasai.planning.scoring import reconstruction_error
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "blind_hybrid.toml"
@@ -56,7 +56,7 @@ def test_state_error_equals_the_blind_scorer_without_noise():
     for n in (3, 8, 40):     # fewer than k, exactly k, more than k points
         H, E, y = rng.random(n), 20 * rng.random(n), rng.random(n)
         st = IDWMapState.build(Hr, Er, T, H, E, y, np.zeros(n), k=8, power=2.0, e_scale=100.0)
-        # the independent scorer (tasai.scoring: argpartition, no state)
+        # the independent scorer (tasai.planning.scoring: argpartition, no state)
         assert st.error() == pytest.approx(reconstruction_error(H, E, y, T, Hr, Er, k=8, power=2.0, e_scale=100.0),
                                            rel=1e-10)
 
@@ -146,7 +146,7 @@ def test_mapping_lowers_the_true_reconstruction_error(short_run):
     """Scored against the hidden truth by the blind scorer (which the planner never sees), the same run with
     the mapping phase reconstructs the map better than the run that keeps refining to the budget."""
     from tasai.bench.blind import Protocol, make_world
-    from tasai.scoring import BlindScorer
+    from tasai.planning.scoring import BlindScorer
     cfg, res, out = short_run
     world = make_world("single_branch", Protocol())
     assert cfg.instrument.truth.model == "blind_single_branch"

@@ -6,9 +6,9 @@ import pytest
 
 from tasai.config import FamilyConfig, MenuConfig, NoiseConfig
 from tasai.instrument import InstrumentModel, Position, Reach, Resolution
-from tasai.menu import build_menu, competitor_names, menu_competitors, menu_point
-from tasai.policy import Dataset
-from tasai.window import Cut, make_candidates
+from tasai.planning.menu import build_menu, competitor_names, menu_competitors, menu_point
+from tasai.planning.policy import Dataset
+from tasai.physics.window import Cut, make_candidates
 
 
 class FakeInstrument(InstrumentModel):
@@ -70,7 +70,7 @@ def setup(n_e=401, e_max_reach=18.0, measured=(4.25, 4.75, 5.25, 5.75)):
 
 
 def sigma_of(I):
-    from tasai.menu import _predict_sigma
+    from tasai.planning.menu import _predict_sigma
     return _predict_sigma(I, 60.0, NOISE)
 
 
@@ -205,8 +205,8 @@ def test_menu_is_vectorised_fast():
 
 
 def test_contrast_is_the_menu_formula():
-    """tasai.menu.contrast (also used to label exploration picks) gives each menu row's G, prediction and sigma."""
-    from tasai.menu import contrast
+    """tasai.planning.menu.contrast (also used to label exploration picks) gives each menu row's G, prediction and sigma."""
+    from tasai.planning.menu import contrast
     cut, inst, cands, data = setup()
     st = FakeState({"A": 0.6, "B": 0.3, "C": 0.1})
     m = build_menu(st, cands, data, Position(1, 0, 0, 5), inst, MenuConfig(n_items=6, exclusion_e=0.35,
@@ -232,8 +232,8 @@ def _bilayer_after_seeds():
     from tasai.bench.ghost_optic import load_example
     from tasai.config import load_config
     from tasai.inference import InferenceEngine, build_candidates
-    from tasai.observation import truth_observation
-    from tasai.window import grid_candidates
+    from tasai.physics.observation import truth_observation
+    from tasai.physics.window import grid_candidates
     cfg, _ = load_config(data=load_example("bilayer", None))
     t = cfg.instrument.truth
     truth = truth_observation(cfg)
@@ -278,7 +278,7 @@ def test_added_point_chi2_is_the_refitted_minimum():
         assert got[i] > 0
     # the seeds alone cannot pin the monolayer's J_par - amplitude trade: at the low-H optic point the
     # refitted leader absorbs far more than the linear (Laplace) predictive variance says
-    from tasai.menu import contrast
+    from tasai.planning.menu import contrast
     G, _, _ = contrast(st, ["M_A", "M_B"], hkl[:1], E[:1], np.zeros(1), NOISE, 60.0)
     assert 0.5 * got[0] < 0.75 * G[0, 0]
     # fixed hypothesis: exact
@@ -289,7 +289,7 @@ def test_added_point_chi2_is_the_refitted_minimum():
 
 
 def test_menu_refit_rows_rescore_with_the_refitted_leader():
-    from tasai.menu import predictive_variance
+    from tasai.planning.menu import predictive_variance
     cfg, eng, st, data, cands, models = _bilayer_after_seeds()
     inst = FakeInstrument(e_max=100.0)
     calls = []

@@ -17,7 +17,7 @@ import pytest
 from killing import kill_when
 
 from tasai.cli import main
-from tasai.runlog import read_records
+from tasai.data.runlog import read_records
 
 ROOT = Path(__file__).parent.parent
 PILOT = str(ROOT / "examples" / "pilot.toml")
@@ -284,7 +284,7 @@ def test_fit_a_hand_made_csv(pilot, tmp_path):
     tsv = tmp_path / "measured.tsv"
     tsv.write_text("h\tk\tl\tenergy\tintensity\tsigma\tmonitor\n" + "".join(
         f"{m['h']}\t{m['k']}\t{m['l']}\t{m['E']}\t{m['intensity']}\t{m['sigma']}\t{60000}\n" for m in ms))
-    from tasai.datafile import load_points
+    from tasai.data.datafile import load_points
     ps = load_points(tsv)
     assert ps.format == "tsv" and [p["intensity"] for p in ps.points] == [m["intensity"] for m in ms]
 
@@ -428,7 +428,7 @@ def test_full_pilot_validates_and_round_trips(tmp_path):
 def test_an_nxtas_file_without_tasai_extras_reads_from_counts_and_monitor(pilot, tmp_path):
     """A file as another NeXus writer would leave it (no tasai intensity, no NXprocess): the intensity is the
     counts over the count time, sigma the detector errors over it; in monitor mode, over the monitor."""
-    from tasai.datafile import load_points
+    from tasai.data.datafile import load_points
     ms = _measurements(pilot)
     p = tmp_path / "foreign.nxs"
     shutil.copy(pilot / "run.nxs", p)
@@ -455,8 +455,8 @@ def test_an_nxtas_file_without_tasai_extras_reads_from_counts_and_monitor(pilot,
 def test_a_nexus_write_failure_never_stops_the_run(tmp_path, capsys):
     """run.nxs cannot be written (here: a folder is in the way): one warning on stderr and in the log, the run
     log goes on, and `tasai export` writes the file later."""
-    from tasai.nexus import NexusObserver
-    from tasai.runlog import RunLog
+    from tasai.data.nexus import NexusObserver
+    from tasai.data.runlog import RunLog
     log = RunLog.create(tmp_path / "run", {"run": {"name": "r"}, "instrument": {}})
     (log.folder / "run.nxs").mkdir()
     obs = NexusObserver(log)

@@ -78,7 +78,7 @@ def _driver(peer, *more):
 
 
 def _req(i, h, k, l, E, t=0.5, run="t"):
-    from tasai.models import MeasurementRequest, Provenance
+    from tasai.messages import MeasurementRequest, Provenance
     return MeasurementRequest(id=f"{run}-{i:05d}", seq=i, run_id=run, h=h, k=k, l=l, E=E, count_time=t,
                               provenance=Provenance(phase="grid", policy="test"))
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasai import noise
+from tasai.physics import noise
 from tasai.config import NoiseConfig
 from tasai.errors import ConfigError
 
@@ -96,7 +96,7 @@ def test_noise_from_context_order_and_error():
 
     from tasai.config import NoiseConfig
     from tasai.errors import UsageError
-    from tasai.noise import noise_from_context
+    from tasai.physics.noise import noise_from_context
     run = NoiseConfig(kind="poisson", counts_per_unit=7.0)
     inst = SimpleNamespace(config=SimpleNamespace(noise=NoiseConfig(kind="gaussian", gaussian_sigma=2.0)))
     ctx = SimpleNamespace(options={"noise": run}, instrument=inst)

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from tasai.backend import ForwardModel, Modes
+from tasai.physics.backend import ForwardModel, Modes
 from tasai.config import ObservationConfig
 from tasai.errors import ConfigError
-from tasai.formfactor import J0, j0, qmag
-from tasai.observation import KB, ObservationModel
+from tasai.physics.formfactor import J0, j0, qmag
+from tasai.physics.observation import KB, ObservationModel
 
 
 class OneMode(ForwardModel):
@@ -131,9 +131,9 @@ def test_intensity_and_gradients():
 
 def test_gradient_stays_inside_bounds_at_an_edge():
     """At a parameter's bound the finite difference is one-sided: the backend never sees a value outside."""
-    from tasai.backend import ForwardModel, Modes
+    from tasai.physics.backend import ForwardModel, Modes
     from tasai.config import ObservationConfig
-    from tasai.observation import ObservationModel
+    from tasai.physics.observation import ObservationModel
 
     seen = []
 

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from tasai.progress import BatchStatus, fmt_duration, make_progress
+from tasai.run.progress import BatchStatus, fmt_duration, make_progress
 
 pytestmark = pytest.mark.timeout(240)
 

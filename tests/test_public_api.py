@@ -85,7 +85,7 @@ def test_plugins_import_only_the_public_api():
 
 @pytest.mark.parametrize("source, expected", [
     ("from tasai.config import validate_options", "from tasai.config import validate_options"),
-    ("import tasai.backend", "import tasai.backend"),
+    ("import tasai.physics.backend", "import tasai.physics.backend"),
     ("from tasai import noise", "from tasai import noise"),
     ("def f():\n    from tasai.plugins import default_registry", "from tasai.plugins import default_registry"),
     ("from tasai.api import _raise_pydantic", "_raise_pydantic is not part of tasai.api.__all__"),

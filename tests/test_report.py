@@ -7,8 +7,8 @@ from tasai.bench.ghost_optic import load_example
 from tasai.cli import main
 from tasai.commands.report import audit_lines
 from tasai.config import load_config
-from tasai.controller import run_experiment
-from tasai.runlog import read_records
+from tasai.run.controller import run_experiment
+from tasai.data.runlog import read_records
 
 
 def test_report_lists_every_audited_batch_and_the_warnings(tmp_path):

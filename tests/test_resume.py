@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from killing import kill_when
 
-from tasai.runlog import read_records
+from tasai.data.runlog import read_records
 
 ROOT = Path(__file__).parent.parent
 SHORT = ["--set", "run.budget=40", "--set", "discovery.grid_points=10", "--set", "discovery.max_points=20",

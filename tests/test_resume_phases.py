@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from killing import kill_when
 
-from tasai.runlog import read_records
+from tasai.data.runlog import read_records
 
 # a shortened pilot (as tests/test_resume.py, with a 10-node coarse grid so that active discovery happens):
 # grid (10) -> active discovery (10, at least two batches) -> physics, budget 30

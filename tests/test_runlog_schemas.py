@@ -5,8 +5,8 @@ import json
 import pytest
 
 from tasai.errors import UsageError, ValidationError
-from tasai.models import Measurement, MeasurementRequest, Provenance
-from tasai.runlog import RunLog, read_records
+from tasai.messages import Measurement, MeasurementRequest, Provenance
+from tasai.data.runlog import RunLog, read_records
 from tasai.schemas import SCHEMA_NAMES, decode, encode, schema, validate
 
 
@@ -95,12 +95,12 @@ def test_config_key_order_survives_the_run_folder(tmp_path):
 def _wire_samples(tmp_path):
     """Real payloads of every schema: a short audited trap run's log, its menus and decisions, an audit
     request built from its state, and its config."""
-    from tasai import audit
+    from tasai.planning import audit
     from tasai.bench.ghost_optic import load_example
     from tasai.config import load_config
-    from tasai.controller import run_experiment
-    from tasai.models import CandidateMenu
-    from tasai.policy import Dataset
+    from tasai.run.controller import run_experiment
+    from tasai.messages import CandidateMenu
+    from tasai.planning.policy import Dataset
     cfg, _ = load_config(data=load_example("trap", None), overrides=["run.budget=6"])
     run_experiment(cfg, out=tmp_path / "run")
     recs = list(read_records(tmp_path / "run"))

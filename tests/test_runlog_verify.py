@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from tasai.errors import UsageError
-from tasai.runlog import CorruptLogError, RunLog, read_records, verify_log
+from tasai.data.runlog import CorruptLogError, RunLog, read_records, verify_log
 
 PY = sys.executable
 BUDGET = 15

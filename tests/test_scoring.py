@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from tasai.scoring import BlindScorer, idw_estimate, reconstruction_error, reference_grid
+from tasai.planning.scoring import BlindScorer, idw_estimate, reconstruction_error, reference_grid
 
 
 def test_reference_grid_includes_endpoints_h_major():

@@ -11,8 +11,8 @@ import sys
 import pytest
 
 from tasai.config import load_config
-from tasai.controller import run_experiment
-from tasai.runlog import read_records
+from tasai.run.controller import run_experiment
+from tasai.data.runlog import read_records
 
 SHORT = ["run.budget=40", "discovery.grid_points=10", "discovery.max_points=10", "window.n_h=31", "window.n_e=30",
          "inference.mcmc=false"]

@@ -1,9 +1,9 @@
 """Independent random streams: no planner generator may equal (or replay) a noise generator.
 
 Every generator made while a run executes is recorded at birth (its first raw draws, taken from a copy),
-then classified by where it is used: the generator of every :class:`tasai.policy.LoopContext` (what policies
+then classified by where it is used: the generator of every :class:`tasai.planning.policy.LoopContext` (what policies
 and sequencers draw from) and of every inference engine is *planner-side*; the generator handed to
-:func:`tasai.noise.sample` (the simulated instrument) or to the blind benchmark's ``World.measure`` is
+:func:`tasai.physics.noise.sample` (the simulated instrument) or to the blind benchmark's ``World.measure`` is
 *noise*.  For the pilot and for each benchmark that draws noise (blind, refinement, discrimination,
 coverage, ghost-optic, bilayer, trap - scheduling and mcts draw no noise), run on a tiny budget, no
 planner generator may be a noise generator or start with the same draws as one, and no noise generator may
@@ -16,7 +16,7 @@ import copy
 import numpy as np
 import pytest
 
-from tasai.streams import CHILDREN, RunStreams
+from tasai.run.streams import CHILDREN, RunStreams
 
 K = 4   # raw 64-bit draws compared per generator
 
@@ -30,8 +30,8 @@ class Streams:
 
     def __init__(self, monkeypatch):
         import tasai.inference as inf
-        import tasai.noise as noise_mod
-        import tasai.policy as pol
+        import tasai.physics.noise as noise_mod
+        import tasai.planning.policy as pol
         from tasai.bench import blind
 
         self.born: dict[int, tuple[np.random.Generator, tuple[int, ...]]] = {}
@@ -116,7 +116,7 @@ def test_run_streams_are_spawned_children_that_collide_with_no_integer_seed():
 
 def test_pilot_planner_and_noise_streams_are_independent(streams):
     from tasai.config import load_config
-    from tasai.controller import run_experiment
+    from tasai.run.controller import run_experiment
     cfg, _ = load_config(None, ["run.budget=12", "discovery.grid_points=6", "discovery.max_points=8",
                                 "discovery.min_active=1", "audit.auditor=\"max_disagreement\""])
     res = run_experiment(cfg)

@@ -7,7 +7,7 @@ import pytest
 from tasai.config import InstrumentConfig, MotorConfig
 from tasai.errors import ConfigError
 from tasai.instrument import AXES, Position
-from tasai.tas import HBAR2_2M, TASModel, b_matrix
+from tasai.physics.tas import HBAR2_2M, TASModel, b_matrix
 
 WIDE = {"a1": (-90, 90), "a2": (-180, 180), "a3": (-180, 180), "a4": (-180, 180), "a5": (-90, 90), "a6": (-180, 180)}
 PILOT = dict(hcol=(80, 40, 40, 80), mono_mosaic=30, ana_mosaic=30, sample_mosaic=30)

@@ -1,11 +1,11 @@
 """The inverse kinematics the EPICS driver uses (read-back angles -> h, k, l, E) and its counts -> intensity rule;
-both without the bluesky extra (tasai.bluesky imports nothing heavy at module level)."""
+both without the bluesky extra (tasai.integrations.bluesky imports nothing heavy at module level)."""
 from __future__ import annotations
 
 import numpy as np
 
 from tasai.config import InstrumentConfig, NoiseConfig
-from tasai.tas import TASModel
+from tasai.physics.tas import TASModel
 
 
 def test_hkle_from_angles_inverts_angles_over_reachable_points():
@@ -25,8 +25,8 @@ def test_hkle_from_angles_inverts_angles_over_reachable_points():
 
 
 def test_intensity_from_counts_is_the_poisson_rule_of_the_noise_model():
-    from tasai import noise
-    from tasai.bluesky import intensity_from_counts
+    from tasai.physics import noise
+    from tasai.integrations.bluesky import intensity_from_counts
     cfg = NoiseConfig(kind="poisson", counts_per_unit=2.0, systematic=0.03, floor=1e-4)
     rng = np.random.default_rng(0)
     counts, inten, sig = noise.sample(np.array([0.0, 0.3, 5.0, 80.0]), 30.0, cfg, rng)

@@ -1,7 +1,7 @@
 """The hidden truth stays with the simulated instrument driver: nothing planner-side holds it.
 
 In-process the controller builds the driver from the full config and keeps only the truth-free view
-(:meth:`tasai.config.ExperimentConfig.without_truth`); every :class:`tasai.policy.LoopContext`, the
+(:meth:`tasai.config.ExperimentConfig.without_truth`); every :class:`tasai.planning.policy.LoopContext`, the
 controller itself (its config, instrument model, engine, policies, sequencer, auditor) and every audit
 request are searched object by object for the truth (a :class:`tasai.config.TruthConfig`, or the truth's
 distinctive parameter values).  Only the driver behind the bus may hold it.
@@ -85,14 +85,14 @@ def test_without_truth_views():
     assert view.model_dump(exclude={"instrument"}) == cfg.model_dump(exclude={"instrument"})
     bare = ExperimentConfig.model_validate({"window": {"h_min": 0, "h_max": 1, "e_min": 1, "e_max": 5}})
     assert bare.without_truth() is bare and InstrumentConfig().without_truth().truth is None
-    from tasai.tas import TASModel
+    from tasai.physics.tas import TASModel
     assert TASModel(cfg.instrument).config.truth is None
 
 
 def test_nothing_planner_side_holds_the_truth_in_process(monkeypatch):
-    import tasai.policy as pol
-    from tasai.controller import Controller
-    from tasai.models import AuditRequest
+    import tasai.planning.policy as pol
+    from tasai.run.controller import Controller
+    from tasai.messages import AuditRequest
 
     ctxs, requests = [], []
     init = pol.LoopContext.__init__
@@ -132,7 +132,7 @@ def test_nothing_planner_side_holds_the_truth_in_process(monkeypatch):
 
 def test_truth_free_config_cannot_run_in_process(tmp_path):
     """Without [truth] the in-process simulated instrument has nothing to count: a clear error naming the table."""
-    from tasai.controller import run_experiment
+    from tasai.run.controller import run_experiment
     from tasai.errors import ConfigError
     cfg, _ = load_config(None, ["run.budget=5"])
     with pytest.raises(ConfigError, match="instrument.truth"):
@@ -144,7 +144,7 @@ def test_report_draws_the_truth_only_labelled_and_works_without_it():
     """`tasai report` may read the truth only to draw it, labelled; a truth-free run folder (a --connect
     planner) draws the leader's fitted map instead, without building the simulated instrument."""
     from tasai.commands.report import _Run
-    from tasai.controller import run_experiment
+    from tasai.run.controller import run_experiment
     cfg, raw = load_config(None, SHORT[:4] + ["run.budget=12"])
     res = run_experiment(cfg)
     meas = [m.model_dump(mode="json") for m in res.measurements]

@@ -68,7 +68,7 @@ def _get(url: str, headers: dict | None = None, method: str = "GET", timeout: fl
 
 
 def _records(folder: Path, kind: str) -> list[dict]:
-    from tasai.runlog import read_records
+    from tasai.data.runlog import read_records
     return [r["data"] for r in read_records(folder) if r["kind"] == kind]
 
 
@@ -170,7 +170,7 @@ def test_run_web_serves_the_run_live_and_stays_up(tmp_path, procs):
 
 def test_bus_view_shows_what_the_planner_publishes(hub, planner_bus, procs):
     from conftest import wait_for
-    from tasai.bus import EventPublisher, RemoteInstrument
+    from tasai.run.bus import EventPublisher, RemoteInstrument
     bus, drv, server, ep = hub
     p = procs.start([PY, "-m", "tasai", "watch", "--web", "--connect", ep, "--run-id", "r1", "--port", "0"])
     url = _web_url(procs, p)
@@ -201,7 +201,7 @@ def test_bus_view_shows_what_the_planner_publishes(hub, planner_bus, procs):
 
 
 def test_web_routes_are_get_only():
-    from tasai.web import build_app
+    from tasai.integrations.web import build_app
     app = build_app(lambda: None).app
     for r in app.routes:
         methods = getattr(r, "methods", None)

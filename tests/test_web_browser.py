@@ -129,7 +129,7 @@ class LogTail:
 
 
 def _records(folder: Path, kind: str) -> list[dict]:
-    from tasai.runlog import read_records
+    from tasai.data.runlog import read_records
     return [r["data"] for r in read_records(folder) if r["kind"] == kind]
 
 

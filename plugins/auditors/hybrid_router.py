@@ -9,7 +9,7 @@
 4. otherwise ``physics``.
 
 Its state (last mode, points since the last Log-GP batch, the current run length) is read from the
-:class:`~tasai.models.AuditRequest`, so decisions are deterministic and a resumed run repeats them.
+:class:`~tasai.messages.AuditRequest`, so decisions are deterministic and a resumed run repeats them.
 ``loggp_only`` always answers ``loggp_active`` (the bare Log-GP row of the ghost-optic ablation).
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The LLM committee auditor (paper §5.1, Supplementary S5).
 
-At a batch boundary the committee sees an :class:`tasai.models.AuditRequest` (loop state only, never the
+At a batch boundary the committee sees an :class:`tasai.messages.AuditRequest` (loop state only, never the
 truth), rendered into a prompt packet by Jinja2 templates (``prompts/``; a user folder may override any
 template).  Two members propose independently and concurrently; the third decides, seeing both proposals
 after validation.  The decider rotates by batch (``members[batch % n]``) unless pinned.
@@ -14,7 +14,7 @@ A reply is discarded when it is longer than ``max_reply_chars``, holds no JSON o
 breaks the schema (extra keys, off-menu or duplicate ids, too many ids, an unknown mode), writes raw
 coordinates anywhere (``H=0.3``, ``E: 2``, ``(0.3, 2)``) or carries an instruction-override phrase.  If the
 decider's reply is discarded, or its call fails (timeout, HTTP error, missing key, ...), the decision is
-the deterministic rule's choice (``tasai.audit.deterministic_choice``), recorded with ``fallback=True``
+the deterministic rule's choice (``tasai.planning.audit.deterministic_choice``), recorded with ``fallback=True``
 and a ``fallback_reason``.  The committee never emits a point that is not on the menu.
 
 Every call (prompt, reply, provider, model, latency, usage, problem) is handed to the ``log`` callable;
@@ -404,7 +404,7 @@ class LLMCommittee(Auditor):
             pool.shutdown(wait=False, cancel_futures=True)
 
     def check(self) -> list[str]:
-        """Members that cannot be called as configured (:meth:`tasai.providers.Provider.check`); their
+        """Members that cannot be called as configured (:meth:`tasai.planning.providers.Provider.check`); their
         calls will fail and be recorded, and a batch whose decider is among them falls back to the rule."""
         return [f"member {i} ({lab}): {why} - its calls will fail and fall back"
                 for i, (p, lab) in enumerate(zip(self.members, self.labels)) if (why := p.check())]

@@ -5,7 +5,7 @@ They share the audit action space of every auditor: a mode (``loggp_active`` or 
 ``max_inject`` ids of the vetted candidate menu, measured first.  Ranking (notes §7.6): falsification
 probes first, then the falsification value G = dI^2/(2 sigma^2) of the leader against the runner-up
 (or, for ``_all``, the largest G over the live competitors), then the row score.  The rules live in
-:mod:`tasai.audit`, so the LLM committee's fallback (:func:`tasai.audit.deterministic_choice`) is the same
+:mod:`tasai.planning.audit`, so the LLM committee's fallback (:func:`tasai.planning.audit.deterministic_choice`) is the same
 code.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ class NoneOptions(BaseModel):
 
 
 class RuleAuditor(Auditor):
-    """One deterministic rule of :mod:`tasai.audit` as an :class:`~tasai.policy.Auditor`."""
+    """One deterministic rule of :mod:`tasai.planning.audit` as an :class:`~tasai.planning.policy.Auditor`."""
 
     rule = "none"
     menu_competitors = "runner_up"

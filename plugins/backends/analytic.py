@@ -1,8 +1,8 @@
 """Analytic forward models: closed-form spin-wave dispersions and spectral weights, vectorised over points.
 
-Every model maps parameters and (N, 3) points ``hkl`` (r.l.u.) to :class:`tasai.backend.Modes`.  Bose factor,
+Every model maps parameters and (N, 3) points ``hkl`` (r.l.u.) to :class:`tasai.physics.backend.Modes`.  Bose factor,
 form factor, amplitude, background and the instrument's energy resolution are added by
-:class:`tasai.observation.ObservationModel`; the weights below are what multiplies an *area-normalised* line
+:class:`tasai.physics.observation.ObservationModel`; the weights below are what multiplies an *area-normalised* line
 shape there.
 
 Conventions (each model's ``conventions`` string repeats the part that concerns it)

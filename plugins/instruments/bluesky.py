@@ -4,7 +4,7 @@
 
 * ``prefix`` (``"tasai:"``), ``motors`` (``{a1 = "PV", ...}``; default ``PREFIX + "a1"`` ...), ``counter`` (the
   counter's PV prefix; default ``PREFIX + "cnt:"``): the six angles A1-A6 are ``ophyd.EpicsMotor`` s, the counter
-  a :class:`tasai.bluesky.TasCounter` (preset time or monitor, counts, monitor counts, counted seconds).
+  a :class:`tasai.integrations.bluesky.TasCounter` (preset time or monitor, counts, monitor counts, counted seconds).
 * ``epics_env``: ``EPICS_CA_*`` variables set before the first connection (else the process environment rules).
 * ``limits_from_epics`` (true): the planner's instrument model plans inside the limits the motors enforce (read
   once at connect, intersected with ``[instrument] limits``).  Either way every request is checked against the
@@ -17,12 +17,12 @@
 
 Behaviour
 
-* A measurement is :func:`tasai.bluesky.measure_plan` executed by the driver's ``RunEngine``: its own run with
+* A measurement is :func:`tasai.integrations.bluesky.measure_plan` executed by the driver's ``RunEngine``: its own run with
   start, descriptor, one ``primary`` event (counter and the six read-back angles) and stop.  The start document
   carries the request (``tasai_request``, ``seq``, ``run_id``, the asked ``h, k, l, E``).
 * The measurement reports the **read-back** angles and the (h, k, l, E) computed back from them
-  (:meth:`tasai.tas.TASModel.hkle_from_angles`), the counts, the monitor counts and the counted seconds; the
-  intensity and sigma follow from the counts with the configured noise model (:func:`tasai.bluesky.intensity_from_counts`).
+  (:meth:`tasai.physics.tas.TASModel.hkle_from_angles`), the counts, the monitor counts and the counted seconds; the
+  intensity and sigma follow from the counts with the configured noise model (:func:`tasai.integrations.bluesky.intensity_from_counts`).
 * The clock is the instrument's time: each measurement adds its move's wall time (timed by the plan) and
   the counted seconds the counter reports.
 * Idempotent by request id.  A lost IOC (disconnect, timeout) is waited for (``reconnect_timeout``) and the

@@ -13,12 +13,12 @@
 
 Behaviour
 
-* The instrument model is :class:`tasai.tas.TASModel`.  The truth intensity is the observation model with
+* The instrument model is :class:`tasai.physics.tas.TASModel`.  The truth intensity is the observation model with
   the Cooper-Nathans *projected* energy width at each point (``observation.resolution = "none"``: no
   broadening).
 * A virtual clock: each measurement advances it by move time + count time; nothing sleeps.
-* Counting noise comes from :mod:`tasai.noise` with a fresh generator per request: the ``seq``-th child of
-  the ``noise`` child of the run's SeedSequence (:class:`tasai.streams.RunStreams`), never the bare seed and
+* Counting noise comes from :mod:`tasai.physics.noise` with a fresh generator per request: the ``seq``-th child of
+  the ``noise`` child of the run's SeedSequence (:class:`tasai.run.streams.RunStreams`), never the bare seed and
   never a planner, inference or scenario stream; a resumed run that repeats a sequence number reproduces
   the same counts.
 * Idempotent by request id: a repeated id returns the stored measurement (no new count, no move); a

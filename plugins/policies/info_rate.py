@@ -6,7 +6,7 @@ For every candidate x and every *live* model m (posterior weight > ``live_thresh
   fit, Σ_m the fit's planning covariance (the escalated MCMC covariance, else the joint Laplace inverse,
   which keeps the correlated width of a parameter pinned at a bound - treating it as known would hide
   exactly the direction that needs data) and σ_m the predicted measurement uncertainty
-  at the predicted intensity I_m(x) for the count time (``tasai.noise.predict_sigma`` with the run's
+  at the predicted intensity I_m(x) for the count time (``tasai.physics.noise.predict_sigma`` with the run's
   noise model);
 * model contrast (falsification value):  G_c(x) = (I_L - I_c)² / (2 σ_Lc²) between the leader L and each
   live competitor c, with σ_Lc² = ½(σ_L² + σ_c²) (the expected log-likelihood ratio per point);

@@ -1,6 +1,6 @@
 """Log-GP discovery policies: ``loggp`` (bare) and ``enhanced_loggp`` (paper section 3.1, Supplementary S1).
 
-Both regress z = ln(I + eps) with :class:`tasai.gp.LogGP` (per-point noise, Matern-5/2, hyperparameters
+Both regress z = ln(I + eps) with :class:`tasai.planning.gp.LogGP` (per-point noise, Matern-5/2, hyperparameters
 refitted on a schedule, incremental Cholesky and candidate-cache updates in between) and choose from the
 reachable ``ctx.candidates``.  A batch of n picks is chosen sequentially; after each pick the GP
 variance is conditioned on the picked points (and on ``ctx.planned``) -- the exact posterior variance of
@@ -86,7 +86,7 @@ class BareOptions(_GPOptions):
     falsify_z: float | None = Field(
         default=None, gt=0, description="annotation only (the choice stays model-agnostic): flag a pick as a "
                                         "falsification probe when the leader-vs-runner-up contrast there, by the "
-                                        "menu's formula (tasai.menu.contrast), reaches z >= this; needs the "
+                                        "menu's formula (tasai.planning.menu.contrast), reaches z >= this; needs the "
                                         "inference state, so discovery-phase picks are never flagged")
 
 

@@ -1,4 +1,4 @@
-"""``map_idw``: the map-aware policy of the ``mapping`` phase (see :mod:`tasai.mapping`).
+"""``map_idw``: the map-aware policy of the ``mapping`` phase (see :mod:`tasai.planning.mapping`).
 
 It scores every candidate by the expected decrease of the map error of an inverse-distance interpolation of
 the raw data, with the posterior-mean fitted map of the live models standing in for the truth on an ``n_ref``

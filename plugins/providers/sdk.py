@@ -9,7 +9,7 @@
 Every provider takes ``model``, ``base_url``, ``timeout`` (seconds), ``max_retries`` (SDK retries; 0 in
 tests), ``max_tokens``, ``temperature``, ``key`` (explicit key; prefer the keys file or the environment)
 and ``keys_file``.  SDKs are imported inside the factories.  SDK exceptions are mapped onto
-:class:`tasai.providers.ProviderError` kinds; key material never enters a message.
+:class:`tasai.planning.providers.ProviderError` kinds; key material never enters a message.
 """
 from __future__ import annotations
 

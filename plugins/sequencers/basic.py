@@ -1,6 +1,6 @@
 """Motion-aware sequencers: ``greedy`` (information rate), ``nearest`` (nearest neighbour) and ``as_given``.
 
-All sequencers receive a :class:`tasai.policy.ScoredPool` and return indices into ``pool.candidates`` in
+All sequencers receive a :class:`tasai.planning.policy.ScoredPool` and return indices into ``pool.candidates`` in
 execution order.  Shared rules:
 
 * Candidates already in ``ctx.planned`` (same hkl and E) are never chosen again, nor is any candidate
@@ -24,7 +24,7 @@ evaluated in order of that bound and the search stops once no bound can beat the
 This is exact when ``gain_fn([c]) <= info[c]`` (as for the Laplace information) and otherwise a
 heuristic; ``lazy=False`` evaluates every candidate at every step.  With ``improve=True`` (default) the
 chosen set is then reordered to the shortest open path from the current position: exactly
-(:func:`tasai.tour.held_karp`) for at most 9 points, else by :func:`tasai.tour.improve_tour` (2-opt + Or-opt
+(:func:`tasai.planning.tour.held_karp`) for at most 9 points, else by :func:`tasai.planning.tour.improve_tour` (2-opt + Or-opt
 from the greedy order, ``tour_restarts`` starts and ``tour_kicks`` kicks each): the information of a set does not depend on its
 order, so the reordering only removes motor time and never lowers the batch's information rate.
 With ``horizon = h`` the sequencer plans ``max(n, min(h, budget_left))`` points and returns the first ``n``

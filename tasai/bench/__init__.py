@@ -25,8 +25,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..config import apply_overrides, validate_options
-from ..errors import UsageError
+from tasai.config import apply_overrides, validate_options
+from tasai.errors import UsageError
 
 #: benchmark name -> module
 BENCHMARKS = {
@@ -287,7 +287,7 @@ def run_benchmark(name: str, seeds: list[int], overrides: list[str], progress: C
 def dump_json(doc: dict[str, Any], path: str) -> None:
     """Write the result document atomically (a temporary file renamed over ``path``: never half-written)."""
     import os
-    from ..runlog import _json_default
+    from tasai.data.runlog import _json_default
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w") as f:
         json.dump(doc, f, indent=2, default=_json_default)

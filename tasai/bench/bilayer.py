@@ -38,11 +38,11 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import BenchOutput
-from ..streams import RunStreams
-from ..errors import UsageError
-from .ghost_optic import (LLM_METRICS, add_decisive_by, add_design_evidence, apply_seed_rule, llm_notes, load_example,
-                          none_notes, plot_traces, policy_setup, region_flagged, run_rows, seed_note, ttd_over_successes)
+from tasai.bench import BenchOutput
+from tasai.run.streams import RunStreams
+from tasai.errors import UsageError
+from tasai.bench.ghost_optic import (LLM_METRICS, add_decisive_by, add_design_evidence, apply_seed_rule, llm_notes, load_example,
+                                     none_notes, plot_traces, policy_setup, region_flagged, run_rows, seed_note, ttd_over_successes)
 
 NAME = "bilayer"
 TRUE_MODEL = "M_B"
@@ -102,8 +102,8 @@ def optic_region(truth_params: dict, cut, e_min: float, tol: float):
 def _grid_seeds_sigma(cfg):
     """The bench config's candidate grid, its seed points and sigma(I) of its noise model (for the diagnostics
     below, which measure the truth without noise)."""
-    from ..noise import predict_sigma
-    from ..window import Cut, grid_candidates, make_candidates
+    from tasai.physics.noise import predict_sigma
+    from tasai.physics.window import Cut, grid_candidates, make_candidates
     cut = Cut.from_config(cfg.window)
     cand = grid_candidates(cut, cfg.window.n_h, cfg.window.n_e, None)
     seeds = make_candidates(cut, np.asarray([s[0] for s in cfg.seeds], float),
@@ -132,8 +132,8 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200, d
     ratio reaches the decisive rule (with a 95 % Wilson upper bound when none does);
     ``refit_p_one_probe_enough`` is the normal approximation N(G, 2G), which overstates it.  None when a free
     parameter has no truth counterpart."""
-    from ..inference import InferenceEngine, build_candidates
-    from ..policy import Dataset
+    from tasai.inference import InferenceEngine, build_candidates
+    from tasai.planning.policy import Dataset
     obs_t = cfg.observation_for(cfg.instrument.truth.observation)
     shared = {**cfg.instrument.truth.params, "amplitude": obs_t.amplitude, "background": obs_t.background}
     models = build_candidates(cfg)
@@ -175,7 +175,7 @@ def one_probe_bound(cfg, true_model: str, ratio: float, max_probes: int = 200, d
         sampled = sampled_hi = None
         prof = ProfileRefit.build(cfg, m.name, true_model) if draws > 0 else None
         if prof is not None:
-            from . import wilson_interval
+            from tasai.bench import wilson_interval
             llr = prof.sample_llr([int(pool[rj])], draws, RunStreams(seed).rng("noise"))
             k = int(np.sum(llr >= need))
             sampled, sampled_hi = k / draws, wilson_interval(k, draws)[1]
@@ -199,7 +199,7 @@ class ProfileRefit:
 
     @classmethod
     def build(cls, cfg, leader: str, true_model: str):
-        from ..inference import build_candidates
+        from tasai.inference import build_candidates
         models = {m.name: m for m in build_candidates(cfg)}
         if set(models) != {leader, true_model} or any(sorted(m.free) != ["J_par", "amplitude"]
                                                       for m in models.values()):
@@ -261,8 +261,8 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
 
     ``p_decisive`` is the fraction of draws with ln(evidence ratio) >= ln(decisive ratio) + ln(prior odds).
     None when the candidates are not this two-parameter pair."""
-    from ..inference import InferenceEngine
-    from ..policy import Dataset
+    from tasai.inference import InferenceEngine
+    from tasai.planning.policy import Dataset
     P = ProfileRefit.build(cfg, leader, true_model)
     if P is None:
         return None
@@ -322,7 +322,7 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
     pair = list(best[1])
 
     need = P.need
-    rng = RunStreams(seed).rng("noise")   # the simulated noise draws of the Monte Carlo (tasai.streams)
+    rng = RunStreams(seed).rng("noise")   # the simulated noise draws of the Monte Carlo (tasai.run.streams)
 
     def evaluate(S):
         llr = P.sample_llr(S, draws, rng)
@@ -348,10 +348,10 @@ def first_batch_ceiling(cfg, leader: str = "M_A", true_model: str = "M_B", draws
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
-    from ..audit import audit_metrics, falsification_fraction, region_hit_fraction
-    from ..config import load_config
-    from ..noise import describe
-    from ..window import Cut
+    from tasai.planning.audit import audit_metrics, falsification_fraction, region_hit_fraction
+    from tasai.config import load_config
+    from tasai.physics.noise import describe
+    from tasai.physics.window import Cut
     if protocol.md_mode_rule not in ("hybrid_router", "physics"):
         raise UsageError(f"bench.bilayer.md_mode_rule: {protocol.md_mode_rule!r}; use hybrid_router or physics")
     raw = load_example("bilayer", protocol.config)
@@ -376,7 +376,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     rows, traces = run_rows(raw, pov, seeds, progress, metrics, common, skipped)
     ttd_over_successes(rows)
     notes = [
-        "every row runs tasai.controller.run_experiment on examples/bilayer.toml; rows differ only in the auditor",
+        "every row runs tasai.run.controller.run_experiment on examples/bilayer.toml; rows differ only in the auditor",
         f"max_disagreement mode rule: {protocol.md_mode_rule} (max_disagreement_router: hybrid_router); "
         "injections: top-two G rows of the vetted menu",
         f"optic hit: E >= {protocol.optic_e_min:g} meV and |E - omega_op(H)| <= {protocol.optic_tol:g} meV of the "

@@ -2,14 +2,14 @@
 
 Each method measures a scenario ``budget`` times (one point per suggestion, the same action space for
 every method: the reachable 101 x 101 candidate grid over the scenario window) and the reconstruction
-error of :mod:`tasai.scoring` is checked after every ``check_every`` measurements and at the end.
+error of :mod:`tasai.planning.scoring` is checked after every ``check_every`` measurements and at the end.
 
 Truth and noise
 ---------------
 * The five analytic scenarios use the ``analytic`` backend models ``blind_*`` through
-  :class:`tasai.observation.ObservationModel` (Lorentzian A gamma / pi / (x^2 + gamma^2) + background,
+  :class:`tasai.physics.observation.ObservationModel` (Lorentzian A gamma / pi / (x^2 + gamma^2) + background,
   no resolution broadening, as the paper's analytic columns).  They are fixed-Q toys with no real lattice:
-  the cut is Q = (H, 0, 0) and the instrument model is :class:`tasai.tas.TASModel` with
+  the cut is Q = (H, 0, 0) and the instrument model is :class:`tasai.physics.tas.TASModel` with
   ``kinematics = "none"`` (every point reachable, sigma_E = 0, simple motor model).
 * Counting noise: Poisson with 6000 counts per unit intensity (100 counts/s per unit, 60 s), the
   reference value: counts ~ Poisson(6000 I), I_obs = counts / 6000, sigma = sqrt(max(counts, 1)) / 6000,
@@ -18,7 +18,7 @@ Truth and noise
 * The PySpinW rows use the ``pyspinw`` backend presets ``blind_pyspinw_single`` (J1 = 2.5 meV) and
   ``blind_pyspinw_gapped`` (J1 = 3.5, easy-axis D = 0.3; the reference's SpinW anisotropy diag(0, 0, 0.3)
   read as a 0.3 meV easy-axis term in the preset's -D (n.S)^2 convention), S = 1 AFM chain, with Gaussian
-  Cooper-Nathans *projected* broadening from :class:`tasai.tas.TASModel` (Ef = 14.7 meV, PG(002), 30'
+  Cooper-Nathans *projected* broadening from :class:`tasai.physics.tas.TASModel` (Ef = 14.7 meV, PG(002), 30'
   mosaics, 40-40-40-40' / 120' collimation) and real fixed-Ef kinematics.  Decisions: the resolution and
   the kinematics use the *same* 3 x 3 x 6 A lattice as the spectrum (the reference evaluated the
   resolution on 4 x 4 x 10 A, a different sample); the cut is Q = (1 + H, 0, 0), H in [0, 0.5], E in
@@ -31,11 +31,11 @@ Methods
 ``METHODS`` maps a name to ``fn(scenario, seed, rng, budget, *, noise_rng) -> list[(H, E, I, sigma)]`` (a
 :class:`Trace`, a list that also carries the per-suggestion planner times).  grid, random and
 enhanced Log-GP are the discovery plugins of this package.  Each run derives two independent generators
-from the seed's SeedSequence (:class:`tasai.streams.RunStreams`): ``rng`` (its ``planner`` child) for the
+from the seed's SeedSequence (:class:`tasai.run.streams.RunStreams`): ``rng`` (its ``planner`` child) for the
 method, ``noise_rng`` (its ``noise`` child) for the counting noise - a method never shares, sees or can
 replay the noise generator.
 
-``physics`` and ``hybrid`` run the real controller (:func:`tasai.controller.run_experiment`) with the
+``physics`` and ``hybrid`` run the real controller (:func:`tasai.run.controller.run_experiment`) with the
 benchmark's world behind the instrument interface (:class:`WorldDriver`: the same truth, the same noise
 from the same ``noise_rng``; the config holds no truth), in batches of ``controller_batch`` (5) with 60 s counts:
 
@@ -50,7 +50,7 @@ from the same ``noise_rng``; the config holds no truth), in batches of ``control
 * ``hybrid``: the full loop - enhanced Log-GP coarse grid and active discovery, the automatic handoff
   (background frozen at the discovery estimate), then info_rate + greedy, and - once the fitted model is
   decisive, fits (reduced chi^2 <= 3) and predicts its map to an expected error of 2 % - the ``mapping``
-  phase to the budget (:mod:`tasai.mapping`, policy ``map_idw`` with the scorer's interpolation settings:
+  phase to the budget (:mod:`tasai.planning.mapping`, policy ``map_idw`` with the scorer's interpolation settings:
   the fitted map decides *where* to count, the score is still computed from the raw data).
   ``hybrid_mapping = false`` keeps info_rate + greedy to the budget (the previous hybrid column).
 
@@ -71,12 +71,12 @@ from typing import Any, Callable, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..errors import MissingDependencyError, RequestRefused
-from ..instrument import InstrumentDriver, Position
-from ..models import Measurement, MeasurementRequest
-from ..streams import RunStreams
-from ..scoring import BlindScorer
-from . import BenchOutput
+from tasai.errors import MissingDependencyError, RequestRefused
+from tasai.instrument import InstrumentDriver, Position
+from tasai.messages import Measurement, MeasurementRequest
+from tasai.run.streams import RunStreams
+from tasai.planning.scoring import BlindScorer
+from tasai.bench import BenchOutput
 
 NAME = "blind"
 
@@ -216,16 +216,16 @@ _REGISTRY = None
 def _registry():
     global _REGISTRY
     if _REGISTRY is None:
-        from ..plugins import default_registry
+        from tasai.plugins import default_registry
         _REGISTRY = default_registry()
     return _REGISTRY
 
 
 def make_world(name: str, protocol: Protocol) -> World:
-    from ..config import InstrumentConfig, ObservationConfig
-    from ..observation import ObservationModel
-    from ..tas import TASModel
-    from ..window import Cut, grid_candidates
+    from tasai.config import InstrumentConfig, ObservationConfig
+    from tasai.physics.observation import ObservationModel
+    from tasai.physics.tas import TASModel
+    from tasai.physics.window import Cut, grid_candidates
 
     if name in SPINW_SCENARIOS:
         return _spinw_world(SPINW_SCENARIOS[name], protocol)
@@ -245,11 +245,11 @@ def make_world(name: str, protocol: Protocol) -> World:
 
 
 def _spinw_world(sc: SpinWScenario, protocol: Protocol) -> World:
-    from ..config import InstrumentConfig, ObservationConfig
-    from ..errors import MissingDependencyError
-    from ..observation import ObservationModel
-    from ..tas import TASModel
-    from ..window import Cut, grid_candidates
+    from tasai.config import InstrumentConfig, ObservationConfig
+    from tasai.errors import MissingDependencyError
+    from tasai.physics.observation import ObservationModel
+    from tasai.physics.tas import TASModel
+    from tasai.physics.window import Cut, grid_candidates
 
     try:
         model = _registry().create("backend", "pyspinw", sc.preset)
@@ -281,8 +281,8 @@ def run_policy(world: World, policy, seed: int, rng: np.random.Generator, budget
                noise_rng: np.random.Generator) -> Trace:
     """Drive a discovery policy (its generator ``rng``): suggest, measure (noise from ``noise_rng``), append,
     until ``budget`` points."""
-    from ..instrument import Position
-    from ..policy import Dataset, LoopContext
+    from tasai.instrument import Position
+    from tasai.planning.policy import Dataset, LoopContext
 
     data = Dataset.empty()
     pos = Position(0.0, 0.0, 0.0, 5.0)
@@ -384,7 +384,7 @@ def candidate_models(world: World, which: str) -> list[dict[str, Any]]:
 def controller_config(world: World, method: str, seed: int, budget: int, protocol: Protocol):
     """The experiment config of a physics-only or hybrid run on ``world`` (no truth in it: the instrument is
     the benchmark's :class:`WorldDriver`)."""
-    from ..config import apply_overrides, validate_config
+    from tasai.config import apply_overrides, validate_config
     sc = world.scenario
     raw: dict[str, Any] = {
         "run": {"name": f"blind-{sc.name}-{method}", "seed": seed, "budget": budget,
@@ -481,8 +481,8 @@ def model_error(world: World, cfg, summary: dict[str, Any], protocol: Protocol) 
     """The scorer's error formula with the leader's *fitted model map* in place of the inverse-distance
     estimate from the raw data: err = sum |I_fit - I| I / sum I^2 on the same reference grid.  An extra metric
     (the physics columns reconstruct the map through their model); ``final_error`` is the common one."""
-    from ..inference import build_candidates
-    from ..scoring import reference_grid
+    from tasai.inference import build_candidates
+    from tasai.planning.scoring import reference_grid
     lead = summary.get("leader")
     if lead is None:
         return None
@@ -501,9 +501,9 @@ def model_error(world: World, cfg, summary: dict[str, Any], protocol: Protocol) 
 def _controller_method(method: str):
     def fn(scenario: str, seed: int, rng: np.random.Generator, budget: int, *, noise_rng: np.random.Generator,
            world: World | None = None, protocol: Protocol | None = None) -> Trace:
-        # the controller derives its planner and inference streams from the same run seed (tasai.streams);
+        # the controller derives its planner and inference streams from the same run seed (tasai.run.streams);
         # ``rng`` (that seed's planner child) is not needed here
-        from ..controller import run_experiment
+        from tasai.run.controller import run_experiment
         protocol = protocol or Protocol()
         world = world or make_world(scenario, protocol)
         cfg, _ = controller_config(world, method, seed, budget, protocol)
@@ -584,7 +584,7 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
         "broadening from the 3x3x6 A lattice of the spectrum, 40-40-40-40' collimation, real fixed-Ef kinematics, "
         "cut Q=(1+H,0,0), H in [0,0.5], E in [1,20] meV (the reference's window and normalisation are not "
         "recorded; these rows are not comparable number-for-number)",
-        f"physics / hybrid: tasai.controller.run_experiment on the same truth and noise (WorldDriver), batches of "
+        f"physics / hybrid: tasai.run.controller.run_experiment on the same truth and noise (WorldDriver), batches of "
         f"{protocol.controller_batch}, 60 s counts, candidates '{protocol.candidates}' (broad priors, never the "
         f"truth), info_rate + greedy; physics = {protocol.physics_seeds} uninformed Halton seed points then "
         "physics (discovery off); hybrid = enhanced_loggp grid + active discovery, automatic handoff, then "
@@ -598,7 +598,7 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     ]
     for sc in protocol.scenarios:
         if sc not in SCENARIOS and sc not in SPINW_SCENARIOS:
-            from ..errors import ConfigError
+            from tasai.errors import ConfigError
             raise ConfigError("bench.blind.scenarios", f"unknown scenario {sc!r}; choose from "
                                                        f"{list(SCENARIOS) + list(PYSPINW_SCENARIOS)}")
         try:
@@ -616,7 +616,7 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                 if m in UNAVAILABLE:
                     skipped[f"{sc}/{m}"] = f"skipped: {UNAVAILABLE[m]}"
                     continue
-                from ..errors import ConfigError
+                from tasai.errors import ConfigError
                 raise ConfigError("bench.blind.methods", f"unknown method {m!r}; choose from "
                                                          f"{list(METHODS) + list(UNAVAILABLE)}")
             for seed in seeds:

@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import BenchOutput
-from .refinement import PARAMS, Protocol as RefinementProtocol, Scenario, _chooser
+from tasai.bench import BenchOutput
+from tasai.bench.refinement import PARAMS, Protocol as RefinementProtocol, Scenario, _chooser
 
 NAME = "coverage"
 
@@ -63,7 +63,7 @@ def run_seed(proto: Protocol, seed: int, registry) -> dict[str, Any]:
         out["laplace"][p] = lap.interval(p, proto.level)
     if abs(proto.level - 0.90) > 1e-12:
         raise ValueError(f"level: the MCMC interval is the 5-95 % quantile range, so level must be 0.90 (got {proto.level})")
-    from ..errors import MissingDependencyError
+    from tasai.errors import MissingDependencyError
     try:
         sc.engine.cfg = sc.engine.cfg.model_copy(update={"mcmc": True})
         mc = sc.engine.escalate(sc.data, np.zeros(len(sc.data)), "fm")
@@ -77,9 +77,9 @@ def run_seed(proto: Protocol, seed: int, registry) -> dict[str, Any]:
 
 
 def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
-    from ..noise import describe
-    from ..plugins import default_registry
-    from .refinement import _noise
+    from tasai.physics.noise import describe
+    from tasai.plugins import default_registry
+    from tasai.bench.refinement import _noise
     reg = default_registry()
     per_seed = []
     for s in seeds:
@@ -116,7 +116,7 @@ def plot(output, path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from ..errors import UsageError
+    from tasai.errors import UsageError
     extra = output.get("extra", {}) if isinstance(output, dict) else output.extra
     cfg = output.get("config", {}) if isinstance(output, dict) else {}
     per_seed = extra.get("per_seed", [])

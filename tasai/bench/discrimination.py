@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import BenchOutput
-from .fm_scenario import FMScenario, noise_config, physics_chooser, run_policies
+from tasai.bench import BenchOutput
+from tasai.bench.fm_scenario import FMScenario, noise_config, physics_chooser, run_policies
 
 NAME = "discrimination"
 
@@ -79,8 +79,8 @@ class Scenario(FMScenario):
     NN / J1J2 candidates (equal priors, started from their priors)."""
 
     def __init__(self, proto: Protocol, seed: int, stream: int, registry):
-        from ..config import InferenceConfig, MotorConfig
-        from ..inference import CandidateModel
+        from tasai.config import InferenceConfig, MotorConfig
+        from tasai.inference import CandidateModel
         S = proto.truth.get("S", 1.0)
 
         def models(obs):
@@ -119,7 +119,7 @@ class Scenario(FMScenario):
 def end_to_end_config(proto: Protocol, seed: int):
     """The same scenario as a full hybrid run from nothing: discovery (registry ``enhanced_loggp``), the
     controller's automatic handoff, then info_rate + greedy batches (``e2e_batch`` points)."""
-    from ..config import validate_config
+    from tasai.config import validate_config
     pm = {"J1": 4.0, "J2": 0.0, "D": 0.1}
     ps = {"J1": 2.0, "J2": 0.5, "D": 0.1}
     b = {"J1": (2.0, 10.0), "J2": (-0.5, 2.0), "D": (0.0, 1.0)}
@@ -152,7 +152,7 @@ def end_to_end_config(proto: Protocol, seed: int):
 
 def run_end_to_end(proto: Protocol, seed: int, registry) -> dict[str, Any] | str:
     try:
-        from ..controller import run_experiment
+        from tasai.run.controller import run_experiment
     except ImportError as exc:
         return f"skipped: the hybrid controller is unavailable ({exc})"
     cfg = end_to_end_config(proto, seed)
@@ -214,8 +214,8 @@ def _log10_at(trace, n, truth):
 
 
 def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
-    from ..noise import describe
-    from ..plugins import default_registry
+    from tasai.physics.noise import describe
+    from tasai.plugins import default_registry
     reg = default_registry()
     runs, skipped = run_policies(protocol.policies, seeds, progress,
                                  lambda name, seed, k: run_policy(name, protocol, seed, reg, stream=k))
@@ -246,7 +246,7 @@ def plot(output, path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from ..errors import UsageError
+    from tasai.errors import UsageError
     runs = output["runs"] if isinstance(output, dict) else output.runs
     cfg = output.get("config", {}) if isinstance(output, dict) else {}
     thr = float(cfg.get("decisive_ratio", 100.0))

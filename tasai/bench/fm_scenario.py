@@ -27,16 +27,16 @@ class FMScenario:
         """``models(obs) -> [CandidateModel, ...]`` builds the candidates on the scenario's observation
         model; ``inference`` is an :class:`tasai.config.InferenceConfig`; ``motors`` a ``MotorConfig``;
         ``engine_options`` are keyword options of :class:`tasai.inference.InferenceEngine` (e.g. ``explore``)."""
-        from ..config import InstrumentConfig, NoiseConfig, ObservationConfig, TruthConfig, WindowConfig
-        from ..inference import InferenceEngine
-        from ..observation import ObservationModel
-        from ..policy import Dataset
-        from ..streams import RunStreams
-        from ..window import Cut, grid_candidates
+        from tasai.config import InstrumentConfig, NoiseConfig, ObservationConfig, TruthConfig, WindowConfig
+        from tasai.inference import InferenceEngine
+        from tasai.physics.observation import ObservationModel
+        from tasai.planning.policy import Dataset
+        from tasai.run.streams import RunStreams
+        from tasai.physics.window import Cut, grid_candidates
 
         self.proto = proto
         self.reg = registry
-        # independent streams of the run seed (tasai.streams): the driver counts with the seed's noise child
+        # independent streams of the run seed (tasai.run.streams): the driver counts with the seed's noise child
         # (shared by every policy: the same noise for each row), the policy and the engine get their own
         # children, one per policy ``stream``
         streams = RunStreams(seed)
@@ -74,7 +74,7 @@ class FMScenario:
 
     def request(self, hkl, E: float, t: float, phase: str, policy: str):
         """Measure at (hkl, E) for ``t`` s (sequence numbers count every request, so noise is reproducible)."""
-        from ..models import MeasurementRequest, Provenance
+        from tasai.messages import MeasurementRequest, Provenance
         req = MeasurementRequest(id=f"{self.run_id}-{self._seq}", seq=self._seq, run_id=self.run_id,
                                  h=float(hkl[0]), k=float(hkl[1]), l=float(hkl[2]), E=float(E), count_time=t,
                                  provenance=Provenance(phase=phase, policy=policy))
@@ -100,8 +100,8 @@ class FMScenario:
         return int(np.argmin(((c.H - H) / dh) ** 2 + ((c.E - E) / de) ** 2))
 
     def ctx(self):
-        from ..instrument import Position
-        from ..policy import LoopContext
+        from tasai.instrument import Position
+        from tasai.planning.policy import LoopContext
         p = self.driver.position()
         return LoopContext(cut=self.cut, data=self.data, instrument=self.driver.model,
                            position=Position(p.h, p.k, p.l, p.E), rng=self.rng, candidates=self.cands,
@@ -140,5 +140,5 @@ def run_policies(policies: list[str], seeds: list[int], progress, run_policy) ->
 
 
 def noise_config(proto):
-    from ..config import NoiseConfig
+    from tasai.config import NoiseConfig
     return NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)

@@ -1,7 +1,7 @@
 """``tasai bench ghost-optic``: posterior lock-in on a bright branch, weak optic falsifier (paper section 5.3.1,
 Table 4, Supplementary S4-S5 / Table S5).
 
-Every row runs the **real loop** (:func:`tasai.controller.run_experiment`) on ``examples/ghost_optic.toml``:
+Every row runs the **real loop** (:func:`tasai.run.controller.run_experiment`) on ``examples/ghost_optic.toml``:
 the same seed, candidates, refinement policy (pure Laplace refinement), sequencer, menu, batch size and
 budget for every policy.  Policies differ only in the auditor:
 
@@ -10,7 +10,7 @@ budget for every policy.  Policies differ only in the auditor:
 * ``max_disagreement`` the deterministic top-two falsification rule (2 menu probes injected per batch);
 * ``llm``              the LLM committee on the same menu - skipped unless ``llm_members`` is given.
 
-Metrics (notes section 7.7, :mod:`tasai.audit`): ``time_to_decisive`` (measurements incl. seeds at the first
+Metrics (notes section 7.7, :mod:`tasai.planning.audit`): ``time_to_decisive`` (measurements incl. seeds at the first
 batch end with leader = truth and leader/runner-up >= 100), ``wrong_leader_dwell``, ``falsification_fraction``
 (batches with >= 1 point in the falsification region E >= 11, reached by injection or by exploration),
 ``success`` (decisive for the truth at the end).  The summary median of ``time_to_decisive`` is over the
@@ -33,8 +33,8 @@ from typing import Any, Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import BenchOutput
-from ..errors import UsageError
+from tasai.bench import BenchOutput
+from tasai.errors import UsageError
 
 NAME = "ghost-optic"
 TRUE_MODEL = "M_B"
@@ -72,7 +72,7 @@ class Protocol(BaseModel):
 
 def load_example(name: str, path: str | None):
     """Raw TOML mapping of an example config (``path`` overrides the bundled example)."""
-    from ..config import read_toml
+    from tasai.config import read_toml
     p = Path(path) if path else EXAMPLES / f"{name}.toml"
     if not p.is_file():
         raise UsageError(f"bench config {p} not found (pass --set config=PATH)")
@@ -92,10 +92,10 @@ def prior_seed_energies(cfg, H: float, n: int, draws: int = 2000) -> list[float]
     values; each draw's predicted intensity over the window's energy grid at ``H`` gives its peak energy
     (the argmax), and the seeds sit at the (k - 1/2)/n quantiles of those peaks (k = 1..n): where the
     candidates, before any data, expect the bright branch, spread over their prior uncertainty."""
-    from ..inference import build_candidates
-    from ..window import Cut, make_candidates
+    from tasai.inference import build_candidates
+    from tasai.physics.window import Cut, make_candidates
     models = build_candidates(cfg)
-    from ..streams import RunStreams
+    from tasai.run.streams import RunStreams
     rng = RunStreams(PRIOR_SEED_ENTROPY).scenario_rng()
     cut = Cut.from_config(cfg.window)
     E = np.linspace(cfg.window.e_min, cfg.window.e_max, max(cfg.window.n_e, 2))
@@ -124,7 +124,7 @@ def apply_seed_rule(raw: dict[str, Any], rule: str, where: str) -> list[list[flo
     the paper placed them (on the true branch - a labelled variant).  ``prior``: the same number of points at
     the same H values (a column the experimenter chose, not the truth's), energies from the candidates'
     priors (:func:`prior_seed_energies`)."""
-    from ..config import load_config
+    from tasai.config import load_config
     paper = [list(map(float, s)) for s in raw.get("seeds", [])]
     if rule == "paper":
         return paper
@@ -142,12 +142,12 @@ def apply_seed_rule(raw: dict[str, Any], rule: str, where: str) -> list[list[flo
 
 def llm_skip_reason(committee=None) -> str | None:
     """Why an LLM row cannot run as configured (``committee``: the validated ``[audit.committee]``): no
-    members, or a member that reports it cannot be called (:meth:`tasai.providers.Provider.check`: a missing
+    members, or a member that reports it cannot be called (:meth:`tasai.planning.providers.Provider.check`: a missing
     API key names the variable to set, a missing CLI its executable) - a row whose every batch fell back to
     the deterministic rule would be that rule under another name.  None when the row can run."""
     if committee is None or not committee.members:
         return "skipped: no provider configured (pass --set 'llm_members=[{provider=\"anthropic\"}, ...]')"
-    from ..providers import build_members
+    from tasai.planning.providers import build_members
     providers, labels = build_members(committee)
     try:
         problems = [f"member {i} ({lab}): {why}" for i, (p, lab) in enumerate(zip(providers, labels))
@@ -212,7 +212,7 @@ def policy_setup(bench: str, protocol, raw: dict[str, Any], auditors: dict[str, 
         pov[pol] = [f"audit.auditor={auditors[pol]}"]
         if pol == "llm":
             if protocol.llm_members:   # validated like any config (errors name the member and key, exit 2)
-                from ..config import load_config
+                from tasai.config import load_config
                 raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
                 cfg, _ = load_config(data=raw, overrides=[*common, *pov[pol]])
                 why = llm_skip_reason(cfg.audit.committee)
@@ -227,8 +227,8 @@ def run_rows(raw: dict[str, Any], policy_overrides: dict[str, list[str]], seeds,
              metrics_fn: Callable[[list[dict], Any], dict[str, Any]], common: list[str],
              skipped: dict[str, str]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run every (policy, seed) through the controller; return metric rows and per-run traces."""
-    from ..config import load_config
-    from ..controller import run_experiment
+    from tasai.config import load_config
+    from tasai.run.controller import run_experiment
     rows, traces = [], {}
     for pol, ov in policy_overrides.items():
         if pol in skipped:
@@ -324,7 +324,7 @@ def plot_traces(output, path: str, truth: str, title: str) -> None:
 
 
 def _metrics(protocol: Protocol):
-    from ..audit import audit_metrics, falsification_fraction
+    from tasai.planning.audit import audit_metrics, falsification_fraction
 
     def region(H, E):
         return np.asarray(E) >= protocol.falsification_e_min
@@ -340,8 +340,8 @@ def _metrics(protocol: Protocol):
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
-    from ..noise import describe
-    from ..config import load_config
+    from tasai.physics.noise import describe
+    from tasai.config import load_config
     raw = load_example("ghost_optic", protocol.config)
     seed_pts = apply_seed_rule(raw, protocol.seeds, "bench.ghost-optic.seeds")
     common, pov, skipped = policy_setup("ghost-optic", protocol, raw, AUDITORS)
@@ -349,7 +349,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     ttd_over_successes(rows)
     cfg, _ = load_config(data=raw, overrides=common)
     notes = [
-        "every row runs tasai.controller.run_experiment on examples/ghost_optic.toml; policies differ only in the "
+        "every row runs tasai.run.controller.run_experiment on examples/ghost_optic.toml; policies differ only in the "
         "auditor (same seed points, models, refinement, sequencer, menu, batch size and budget)",
         "refinement = info_rate with contrast_weight 0 (pure Laplace refinement), so the audit channel is the only "
         "falsification mechanism compared",
@@ -375,11 +375,11 @@ def design_evidence(cfg, points, true_model: str) -> dict[str, float] | None:
     refitted by the run's inference engine, gain over competitor c = (chi2_c - chi2_true) / 2 nats - the
     expected log-likelihood ratio of that design.  A diagnostic that uses the truth (never seen by a planner).
     Returns ``{"nats": min over competitors, "needed": ln(ratio) + ln(prior odds) of that competitor}``."""
-    from ..inference import InferenceEngine, build_candidates
-    from ..noise import predict_sigma
-    from ..observation import truth_observation
-    from ..policy import Dataset
-    from ..window import Cut, make_candidates
+    from tasai.inference import InferenceEngine, build_candidates
+    from tasai.physics.noise import predict_sigma
+    from tasai.physics.observation import truth_observation
+    from tasai.planning.policy import Dataset
+    from tasai.physics.window import Cut, make_candidates
     if not points:
         return None
     models = build_candidates(cfg)
@@ -394,7 +394,7 @@ def design_evidence(cfg, points, true_model: str) -> dict[str, float] | None:
     data = Dataset.empty()
     for i in range(len(It)):
         data.append(c.H[i], c.hkl[i], c.E[i], It[i], sig[i], cfg.run.count_time, "x")
-    from ..streams import RunStreams
+    from tasai.run.streams import RunStreams
     engine = InferenceEngine(models, cfg.inference.model_copy(update={"mcmc": False}), RunStreams(0).inference_rng())
     st = engine.update(data, c.sigma_e)
     gains = {m.name: 0.5 * (st.fits[m.name].chi2 - st.fits[true_model].chi2) for m in models if m.name != true_model}

@@ -13,7 +13,7 @@ import importlib
 
 from pydantic import BaseModel, ConfigDict
 
-from . import BenchOutput
+from tasai.bench import BenchOutput
 
 NAME = "latency"
 MODULES = ("latency_physics", "latency_inference", "latency_discovery", "latency_bus", "latency_memory")
@@ -60,7 +60,7 @@ def plot(output, path: str) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
     from matplotlib.lines import Line2D
-    from ..errors import UsageError
+    from tasai.errors import UsageError
     runs = output["runs"] if isinstance(output, dict) else output.runs
     paper = output.get("paper", PAPER) if isinstance(output, dict) else PAPER
     t_rows = [r for r in runs if r.get("ms") is not None]

@@ -5,7 +5,7 @@ listening on a free loopback TCP port, connects a client-mode planner session an
 
 * the state-query round trip (the bus itself: query, schema-checked JSON reply);
 * the measurement round trip (request validated on both sides, the simulated instrument counts);
-* the same measurements through :func:`tasai.bus.embedded_pair` (one process, no port), and the embedded
+* the same measurements through :func:`tasai.run.bus.embedded_pair` (one process, no port), and the embedded
   overhead = median(embedded) - median(direct driver call) on the same requests.
 
 Most of a round trip is not the network: each measurement is JSON-Schema validated four times (request
@@ -34,7 +34,7 @@ def _pilot():
 
 
 def _requests(model, run_id: str, n: int):
-    from ..models import MeasurementRequest, Provenance
+    from tasai.messages import MeasurementRequest, Provenance
     H = np.linspace(0.55, 1.65, 4 * n)
     E = 2.0 + (np.arange(4 * n) * 7.3) % 26.0
     hkl = np.stack([H, H, np.zeros_like(H)], axis=1)
@@ -50,8 +50,8 @@ def _stats(ts) -> tuple[float, float]:
 
 
 def _driver():
-    from ..config import load_config
-    from ..controller import build_instrument
+    from tasai.config import load_config
+    from tasai.run.controller import build_instrument
     cfg, _ = load_config(_pilot())
     return build_instrument(cfg)
 
@@ -81,8 +81,8 @@ def _serve(run_id: str):
 
 
 def rows() -> list[dict]:
-    from ..bus import Bus, RemoteInstrument, embedded_pair
-    from ..config import BusConfig
+    from tasai.run.bus import Bus, RemoteInstrument, embedded_pair
+    from tasai.config import BusConfig
 
     out: list[dict] = []
     run_id = "latency"

@@ -29,12 +29,12 @@ PAPER_MS = 848.0     # paper Table S1, analytic enhanced Log-GP mean time per su
 
 
 def _problem(n: int = 300, seed: int = 0):
-    from .blind import Protocol, make_world
-    from ..streams import RunStreams
+    from tasai.bench.blind import Protocol, make_world
+    from tasai.run.streams import RunStreams
     world = make_world("single_branch", Protocol())
     streams = RunStreams(seed)   # planner, noise and the scenario's random points: independent streams
     rng, noise, place = streams.planner_rng(), streams.rng("noise"), streams.scenario_rng()
-    from ..policy import Dataset
+    from tasai.planning.policy import Dataset
     data = Dataset.empty()
     from tasai_plugins.policies.loggp import EnhancedLogGPPolicy
     g = EnhancedLogGPPolicy().grid_sequence(_ctx(world, data, rng))   # the policy's own 25 grid candidates
@@ -48,14 +48,14 @@ def _problem(n: int = 300, seed: int = 0):
 
 
 def _ctx(world, data, rng):
-    from ..instrument import Position
-    from ..policy import LoopContext
+    from tasai.instrument import Position
+    from tasai.planning.policy import LoopContext
     return LoopContext(cut=world.cut, data=data, instrument=world.instrument, position=Position(0, 0, 0, 5.0),
                        rng=rng, candidates=world.candidates, count_time=60.0)
 
 
 def tasai_timings(steps: int = 40, cold_repeats: int = 3):
-    from ..plugins import default_registry
+    from tasai.plugins import default_registry
     reg = default_registry()
     world, data, rng, noise = _problem()
     cold = []

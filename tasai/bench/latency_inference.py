@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from ..streams import RunStreams
+from tasai.run.streams import RunStreams
 
 
 def _stats(ts):
@@ -30,14 +30,14 @@ def _stats(ts):
 
 
 def _setup(equal_priors: bool = False, n_data: int = 60, seed: int = 0):
-    from ..config import load_config
-    from ..inference import build_candidates
-    from ..noise import sample
-    from ..observation import ObservationModel
-    from ..plugins import default_registry
-    from ..policy import Dataset
-    from ..tas import TASModel
-    from ..window import Cut, grid_candidates
+    from tasai.config import load_config
+    from tasai.inference import build_candidates
+    from tasai.physics.noise import sample
+    from tasai.physics.observation import ObservationModel
+    from tasai.plugins import default_registry
+    from tasai.planning.policy import Dataset
+    from tasai.physics.tas import TASModel
+    from tasai.physics.window import Cut, grid_candidates
 
     cfg, _ = load_config(None)
     reg = default_registry()
@@ -74,15 +74,15 @@ def _setup(equal_priors: bool = False, n_data: int = 60, seed: int = 0):
 
 
 def _slice(data, k):
-    from ..policy import Dataset
+    from tasai.planning.policy import Dataset
     return Dataset(data.H[:k], data.hkl[:k], data.E[:k], data.I[:k], data.sigma[:k], data.count_time[:k],
                    data.phase[:k], data.falsification[:k])
 
 
 def rows(repeats: int = 30) -> list[dict]:
-    from ..inference import InferenceEngine
-    from ..instrument import Position
-    from ..policy import LoopContext
+    from tasai.inference import InferenceEngine
+    from tasai.instrument import Position
+    from tasai.planning.policy import LoopContext
     out = []
     try:
         cfg, reg, models, inst, cut, cands, data, se, rng = _setup()

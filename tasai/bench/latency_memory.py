@@ -35,8 +35,8 @@ def _traced(fn) -> float:
 
 
 def _loggp():
-    from ..plugins import default_registry
-    from .latency_discovery import _ctx, _problem
+    from tasai.plugins import default_registry
+    from tasai.bench.latency_discovery import _ctx, _problem
     world, data, rng, noise = _problem()
     pol = default_registry().create("discovery", "enhanced_loggp")
 
@@ -50,8 +50,8 @@ def _loggp():
 
 
 def _resolution():
-    from ..config import builtin_config, validate_config
-    from ..tas import TASModel
+    from tasai.config import builtin_config, validate_config
+    from tasai.physics.tas import TASModel
     cfg = validate_config(builtin_config("pilot"))
     tas = TASModel(cfg.instrument, cut_direction=cfg.window.direction)
     H, E = np.meshgrid(np.linspace(0.5, 1.7, 100), np.linspace(2.0, 10.0, 100), indexing="ij")

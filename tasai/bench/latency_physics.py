@@ -32,7 +32,7 @@ def _time(fn: Callable[[], object], repeats: int, warmup: int = 2) -> tuple[floa
 
 
 def _points(n: int, seed: int = 0):
-    from ..streams import RunStreams
+    from tasai.run.streams import RunStreams
     rng = RunStreams(seed).scenario_rng()
     H = rng.uniform(0.5, 1.7, n)
     E = rng.uniform(0.5, 12.0, n)
@@ -51,10 +51,10 @@ def _row(component, fn, repeats, goal, paper, **extra):
 
 def rows(peer: bool = False) -> list[dict]:
     """The timing rows; ``peer=True`` adds rescalculator's CN on the same points (informational, no goal)."""
-    from ..config import builtin_config, validate_config
-    from ..observation import truth_observation
-    from ..plugins import default_registry
-    from ..tas import TASModel
+    from tasai.config import builtin_config, validate_config
+    from tasai.physics.observation import truth_observation
+    from tasai.plugins import default_registry
+    from tasai.physics.tas import TASModel
 
     cfg = validate_config(builtin_config("pilot"))
     tas = TASModel(cfg.instrument, cut_direction=cfg.window.direction)

@@ -1,7 +1,7 @@
 """``tasai bench mcts``: MCTS against greedy batch ordering, computed (paper Fig 8, which is hard-coded).
 
 Scenario (per seed): the square-lattice FM ``fm_square`` of the analytic backend, truth (J1, J2, D) = (5.0,
-0.8, 0.1), S = 1, along (H, H, 0), observed through :class:`tasai.observation.ObservationModel` (Gaussian
+0.8, 0.1), S = 1, along (H, H, 0), observed through :class:`tasai.physics.observation.ObservationModel` (Gaussian
 line of the instrument width ``sigma_e``, amplitude 1, background 0.01, Poisson at 20 counts/s per unit
 intensity, notes §2.4).  The planner's state is a Laplace posterior over (J1, J2, D, amplitude,
 background): a weak Gaussian prior updated with six 30 s measurements on the branch at H = 0.1, 0.2,
@@ -33,8 +33,8 @@ from typing import Callable, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import BenchOutput
-from ..streams import RunStreams
+from tasai.bench import BenchOutput
+from tasai.run.streams import RunStreams
 
 NAME = "mcts"
 
@@ -108,10 +108,10 @@ def laplace_gain(U: np.ndarray) -> tuple[np.ndarray, Callable[[Sequence[int]], f
 
 def scenario(p: Protocol, rng: np.random.Generator):
     """(observation model, truth params, names, hkl (N,3), E (N,), posterior covariance) for one seed."""
-    from ..config import NoiseConfig, ObservationConfig
-    from ..noise import predict_sigma
-    from ..observation import ObservationModel
-    from ..plugins import default_registry
+    from tasai.config import NoiseConfig, ObservationConfig
+    from tasai.physics.noise import predict_sigma
+    from tasai.physics.observation import ObservationModel
+    from tasai.plugins import default_registry
     fm = default_registry().create("backend", "analytic", "fm_square")
     t = dict(p.truth)
     obs = ObservationModel(fm, ObservationConfig(amplitude=t.get("amplitude", 1.0), background=t.get("background", 0.0),
@@ -142,9 +142,9 @@ def scenario(p: Protocol, rng: np.random.Generator):
 
 
 def pool_for(p: Protocol, obs, t, names, hkl, E, cov, noise, count_time: float):
-    from ..noise import predict_sigma
-    from ..policy import ScoredPool
-    from ..window import Candidates
+    from tasai.physics.noise import predict_sigma
+    from tasai.planning.policy import ScoredPool
+    from tasai.physics.window import Candidates
     sig_e = np.full(len(E), p.sigma_e)
     G = obs.gradient(t, hkl, E, sig_e, names=names)
     I = obs.intensity(t, hkl, E, sig_e)
@@ -173,19 +173,19 @@ def exhaustive_best(U: np.ndarray, count_time: float, D0: np.ndarray, D: np.ndar
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
-    from ..config import InstrumentConfig, MotorConfig
-    from ..instrument import Position
-    from ..plugins import default_registry
-    from ..policy import Dataset, LoopContext
-    from ..noise import describe
-    from ..tas import TASModel
-    from ..tour import move_time_matrix
-    from ..window import Cut
+    from tasai.config import InstrumentConfig, MotorConfig
+    from tasai.instrument import Position
+    from tasai.plugins import default_registry
+    from tasai.planning.policy import Dataset, LoopContext
+    from tasai.physics.noise import describe
+    from tasai.physics.tas import TASModel
+    from tasai.planning.tour import move_time_matrix
+    from tasai.physics.window import Cut
     from tasai_plugins.sequencers.basic import rate_of
     reg = default_registry()
     p = protocol
     if p.baseline not in p.policies:
-        from ..errors import ConfigError
+        from tasai.errors import ConfigError
         raise ConfigError("bench.mcts.baseline", f"{p.baseline!r} is not one of the policies {list(p.policies)}")
     model = TASModel(InstrumentConfig(kinematics="none", motors=MotorConfig(
         model="simple", v_h=p.v_h * p.speed_scale, v_e=p.v_e * p.speed_scale, overhead=p.overhead)),

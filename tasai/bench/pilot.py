@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import BenchOutput
-from ..errors import UsageError
+from tasai.bench import BenchOutput
+from tasai.errors import UsageError
 
 NAME = "pilot"
 TRUE_MODEL = "M4"
@@ -50,7 +50,7 @@ class Protocol(BaseModel):
 
 
 def _config(variant: str, seed: int, protocol: Protocol):
-    from ..config import builtin_config, load_config
+    from tasai.config import builtin_config, load_config
     raw = builtin_config("pilot")
     ov = [f"run.seed={seed}", f"run.budget={protocol.budget}", f"run.batch_size={protocol.batch_size}",
           *protocol.overrides]
@@ -65,7 +65,7 @@ def _config(variant: str, seed: int, protocol: Protocol):
         # the candidate the experimenter believes most before any data (highest prior; ties: the first
         # listed) - chosen by its prior, never by the true model's name
         m4 = max(cfg.models, key=lambda m: m.prior)
-        from ..plugins import default_registry
+        from tasai.plugins import default_registry
         fm = default_registry().create("backend", m4.backend, m4.model, **m4.backend_options)
         p = {k: (v.value if v.fixed else v.prior_mean if v.prior_mean is not None else 0.5 * (v.min + v.max))
              for k, v in m4.params.items() if k in fm.param_names}
@@ -78,8 +78,8 @@ def _config(variant: str, seed: int, protocol: Protocol):
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
-    from ..controller import run_experiment
-    from .ghost_optic import LLM_METRICS, llm_notes, llm_skip_reason, llm_stats
+    from tasai.run.controller import run_experiment
+    from tasai.bench.ghost_optic import LLM_METRICS, llm_notes, llm_skip_reason, llm_stats
     runs, skipped, notes = [], {}, []
     bad = [v for v in protocol.variants if v not in VARIANTS]
     if bad:
@@ -146,7 +146,7 @@ def plot(output, path: str) -> None:
     runs = [r for r in runs if r.get("trace")]
     if not runs:
         raise UsageError("nothing to plot: no run has a trace (every variant skipped?)")
-    from ..config import builtin_config
+    from tasai.config import builtin_config
     truth = builtin_config("pilot")["instrument"]["truth"]["params"]
     variants = list(dict.fromkeys(r["policy"] for r in runs))
     fig, axes = plt.subplots(2, 2, figsize=(12, 8))

@@ -57,8 +57,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import BenchOutput
-from .fm_scenario import FMScenario, noise_config, physics_chooser, run_policies
+from tasai.bench import BenchOutput
+from tasai.bench.fm_scenario import FMScenario, noise_config, physics_chooser, run_policies
 
 NAME = "refinement"
 
@@ -141,8 +141,8 @@ class Scenario(FMScenario):
     :mod:`tasai.bench.fm_scenario` with the simplified motors and the one-model (J1, J2, D) engine."""
 
     def __init__(self, proto: Protocol, seed: int, stream: int, registry, inference_overrides=None):
-        from ..config import InferenceConfig, MotorConfig
-        from ..inference import CandidateModel
+        from tasai.config import InferenceConfig, MotorConfig
+        from tasai.inference import CandidateModel
 
         def models(obs):
             return [CandidateModel(name="fm", obs=obs, free=list(PARAMS), bounds=dict(proto.bounds),
@@ -260,7 +260,7 @@ def run_policy(name: str, proto: Protocol, seed: int, registry, stream: int) -> 
 
 
 def _registry():
-    from ..plugins import default_registry
+    from tasai.plugins import default_registry
     return default_registry()
 
 
@@ -296,7 +296,7 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                 extra += f" ({row} {_s(_median([r['time_to_threshold_s'] for r in rr]))})"
         notes.append("median time to threshold (never = inf): tasai "
                      + _s(med_t) + extra + "; " + ", ".join(f"{k} {_s(v)}" for k, v in others.items()))
-    from ..noise import describe
+    from tasai.physics.noise import describe
     return BenchOutput(runs=runs, noise_model=describe(_noise(protocol)),
                        metrics=["measurements_to_threshold", "time_to_threshold_s", "final_rms"],
                        skipped=skipped, notes=notes)

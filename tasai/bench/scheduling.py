@@ -1,7 +1,7 @@
 """``tasai bench scheduling``: ordering a fixed candidate set (paper Table 2, Fig 7).
 
 Two fixed sets, 60 s counts, start at H = 0, E = 5 meV (``start``), each order executed on the TAS model
-(:class:`tasai.tas.TASModel`, the planner's own instrument model):
+(:class:`tasai.physics.tas.TASModel`, the planner's own instrument model):
 
 * ``table2``: 50 points on the square-lattice FM branch (J1, J2, D) = (5.0, 0.8, 0.1), S = 1, along
   (H, H, 0) at H = linspace(0.05, 0.45, 50), E = omega(H) = 2S[2J1(1 - cos 2piH) + 2J2(1 - cos^2 2piH)] +
@@ -14,9 +14,9 @@ Two fixed sets, 60 s counts, start at H = 0, E = 5 meV (``start``), each order e
   14.7 meV, PG(002), a = b = 4, c = 10 Å), with the angle-space motor model (per-motor speeds, parallel
   moves, settling per moving motor).
 
-Orders: ``random`` (a permutation from the seed's planner stream, :mod:`tasai.streams`), ``nearest`` (the ``nearest`` sequencer over the whole set: nearest
+Orders: ``random`` (a permutation from the seed's planner stream, :mod:`tasai.run.streams`), ``nearest`` (the ``nearest`` sequencer over the whole set: nearest
 neighbour in move time), ``tasai`` (the configured sequencer, default ``greedy`` with ``improve=True``) and
-``reference`` (:func:`tasai.tour.improve_tour` with a large budget, the best-known order).  For ordering a
+``reference`` (:func:`tasai.planning.tour.improve_tour` with a large budget, the best-known order).  For ordering a
 fixed set the information of every point is the same (``info = 1``), so the information-rate score
 ``info^gamma / (count + move)`` reduces to the move time and the greedy sequencer is nearest neighbour
 followed by its tour post-pass.  Metrics: ``science_min``, ``move_min``, ``total_min``, ``efficiency`` (%,
@@ -33,8 +33,8 @@ import time
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import BenchOutput
-from ..streams import RunStreams
+from tasai.bench import BenchOutput
+from tasai.run.streams import RunStreams
 
 NAME = "scheduling"
 
@@ -98,8 +98,8 @@ def fm_branch(H, p: Table2Set) -> np.ndarray:
 
 def table2_set(p: Table2Set, start):
     """(instrument model, hkl, E) of the Table 2 set."""
-    from ..config import InstrumentConfig, MotorConfig
-    from ..tas import TASModel
+    from tasai.config import InstrumentConfig, MotorConfig
+    from tasai.physics.tas import TASModel
     H = np.linspace(p.h_min, p.h_max, p.n_points)
     hkl = np.stack([H, H, np.zeros_like(H)], 1)
     E = fm_branch(H, p)
@@ -110,9 +110,9 @@ def table2_set(p: Table2Set, start):
 
 def scattered_set(p: ScatteredSet, start, rng: np.random.Generator):
     """(instrument model, hkl, E): reachable points on and off the AFM branch, drawn with ``rng``."""
-    from ..config import InstrumentConfig, MotorConfig
-    from ..plugins import default_registry
-    from ..tas import TASModel
+    from tasai.config import InstrumentConfig, MotorConfig
+    from tasai.plugins import default_registry
+    from tasai.physics.tas import TASModel
     cfg = InstrumentConfig(efixed=p.efixed, start=tuple(start), motors=MotorConfig(model="angles"))
     model = TASModel(cfg, cut_direction=(1.0, 1.0, 0.0))
     afm = default_registry().create("backend", "analytic", "afm_square")
@@ -144,9 +144,9 @@ def scattered_set(p: ScatteredSet, start, rng: np.random.Generator):
 
 
 def _ctx(model, hkl, E, start, count_time, rng):
-    from ..instrument import Position
-    from ..policy import Dataset, LoopContext, ScoredPool
-    from ..window import Candidates, Cut
+    from tasai.instrument import Position
+    from tasai.planning.policy import Dataset, LoopContext, ScoredPool
+    from tasai.physics.window import Candidates, Cut
     cut = Cut(np.zeros(3), np.array([1.0, 1.0, 0.0]), (float(hkl[:, 0].min()), float(hkl[:, 0].max())),
               (float(E.min()), float(E.max())))
     cands = Candidates(hkl[:, 0].copy(), E.copy(), hkl.copy(), np.zeros(len(E)))
@@ -157,7 +157,7 @@ def _ctx(model, hkl, E, start, count_time, rng):
 
 
 def _metrics(model, hkl, E, order, start, count_time) -> dict:
-    from ..instrument import Position
+    from tasai.instrument import Position
     order = np.asarray(order, int)
     legs = model.path_move_times(Position(*start), hkl[order], E[order])
     sci = count_time * len(order)
@@ -167,13 +167,13 @@ def _metrics(model, hkl, E, order, start, count_time) -> dict:
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
-    from ..instrument import Position
-    from ..plugins import default_registry
-    from ..tour import improve_tour, move_time_matrix
+    from tasai.instrument import Position
+    from tasai.plugins import default_registry
+    from tasai.planning.tour import improve_tour, move_time_matrix
     reg = default_registry()
     unknown = [s for s in protocol.sets if s not in ("table2", "scattered")]
     if unknown:
-        from ..errors import ConfigError
+        from tasai.errors import ConfigError
         raise ConfigError("bench.scheduling.sets", f"unknown set {unknown[0]!r}; choose from table2, scattered")
     runs = []
     t = protocol.count_time
@@ -224,7 +224,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "minimising motion; 'tasai' = sequencer "
         f"{protocol.tasai_sequencer!r} with {protocol.tasai_options}",
         "gap_pct: total time above the best order any method found for the same set and seed; 'reference' "
-        f"= tasai.tour.improve_tour(restarts={protocol.reference_restarts}, kicks={protocol.reference_kicks})",
+        f"= tasai.planning.tour.improve_tour(restarts={protocol.reference_restarts}, kicks={protocol.reference_kicks})",
         "table2: FM toy with kinematics='none' and the simplified (H,E) motors; scattered: pilot TAS "
         "(Ef 14.7 meV, PG(002), a=b=4, c=10 A), reachable points only, angle-space motors",
         f"success (every order, the goal is tasai's): gap <= {protocol.gap_goal_pct:g} %, and on table2 also efficiency >= "

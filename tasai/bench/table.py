@@ -19,8 +19,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
-from . import _fmt, seed_spec, wilson_interval
-from ..errors import UsageError
+from tasai.bench import _fmt, seed_spec, wilson_interval
+from tasai.errors import UsageError
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "benchmarks" / "results"

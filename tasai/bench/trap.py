@@ -31,8 +31,8 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import BenchOutput
-from .ghost_optic import LLM_METRICS, llm_notes, load_example, plot_traces, policy_setup, run_rows
+from tasai.bench import BenchOutput
+from tasai.bench.ghost_optic import LLM_METRICS, llm_notes, load_example, plot_traces, policy_setup, run_rows
 
 NAME = "trap"
 TRUE_MODEL = "M4"
@@ -68,10 +68,10 @@ def runner_up_switch(cfg, points, leader: str = TRUE_MODEL, a: str = "M2", b: st
     ``a`` (log p_b - log p_a = ln(prior_b / prior_a) + sum (I_b - I_a)(2 y - I_a - I_b) / (2 sigma^2) is Gaussian
     in the noise), and the expected log-likelihood gain of ``leader`` over each.  A diagnostic from the truth:
     no planner sees it."""
-    from ..inference import build_candidates
-    from ..noise import predict_sigma
-    from ..observation import truth_observation
-    from ..window import Cut, make_candidates
+    from tasai.inference import build_candidates
+    from tasai.physics.noise import predict_sigma
+    from tasai.physics.observation import truth_observation
+    from tasai.physics.window import Cut, make_candidates
     t = cfg.instrument.truth
     truth = truth_observation(cfg)
     models = {m.name: m for m in build_candidates(cfg)}
@@ -89,9 +89,9 @@ def runner_up_switch(cfg, points, leader: str = TRUE_MODEL, a: str = "M2", b: st
 
 
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
-    from ..audit import audit_metrics
-    from ..config import load_config
-    from ..noise import describe
+    from tasai.planning.audit import audit_metrics
+    from tasai.config import load_config
+    from tasai.physics.noise import describe
     raw = load_example("trap", protocol.config)
     common, pov, skipped = policy_setup("trap", protocol, raw, AUDITORS)
 
@@ -150,7 +150,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     rows, traces = run_rows(raw, pov, seeds, progress, metrics, common, skipped)
     cfg0, _ = load_config(data=raw, overrides=common)
     notes = [
-        "every row runs tasai.controller.run_experiment on examples/trap.toml; rows differ only in the auditor",
+        "every row runs tasai.run.controller.run_experiment on examples/trap.toml; rows differ only in the auditor",
         f"pocket probe: |h - {protocol.pocket_h:g}| <= {protocol.pocket_tol:g} and |E - {protocol.pocket_e:g}| <= "
         f"{protocol.pocket_tol:g}; decisive ratio {protocol.decisive_ratio:g}",
         "medians over seeds; the paper's numbers are one seed",

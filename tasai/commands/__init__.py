@@ -8,7 +8,7 @@ from pathlib import Path
 def check_output_path(path: str | os.PathLike, key: str) -> Path:
     """An output file the user named (``--plot``, ``--json``): fail early, in one line naming the option,
     if it cannot be written - before any work is done."""
-    from ..errors import UsageError
+    from tasai.errors import UsageError
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
     if p.is_dir():

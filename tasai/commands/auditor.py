@@ -1,7 +1,7 @@
 """``tasai auditor serve CONFIG (--listen ENDPOINT | --connect ENDPOINT) [--run-id ID] [--set k=v ...]``.
 
 Hosts the auditor (or LLM committee) configured in ``[audit]`` on ``{prefix}/{run_id}/auditor/decide``
-(:class:`tasai.bus.AuditorServer`).  Usually it connects to the instrument host (the hub) as a client; it
+(:class:`tasai.run.bus.AuditorServer`).  Usually it connects to the instrument host (the hub) as a client; it
 may also listen itself.  Prints ``READY auditor run=ID ...`` and serves until SIGTERM, SIGINT or end of
 stdin.  The planner falls back to its deterministic auditor whenever this host is dead or slow.
 CONFIG needs no ``[truth]``; if it has one (the same TOML as the instrument host's) it is dropped on load:
@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .instrument import Shutdown, add_bus_args, call_factory, load
+from tasai.commands.instrument import Shutdown, add_bus_args, call_factory, load
 
 
 def register(sub) -> None:
@@ -25,14 +25,14 @@ def register(sub) -> None:
 
 
 def _need_action(args) -> int:
-    from ..errors import UsageError
+    from tasai.errors import UsageError
     raise UsageError("auditor: give an action: `tasai auditor serve CONFIG --connect tcp/HOST:PORT`")
 
 
 def build_auditor(cfg, registry=None, log=None):
     """The auditor named in ``[audit] auditor``, built the way the controller builds it."""
-    from ..errors import ConfigError
-    from ..plugins import Registry
+    from tasai.errors import ConfigError
+    from tasai.plugins import Registry
     reg = registry or Registry()
     name = cfg.audit.auditor
     if name == "none" and "none" not in reg.names("auditor"):
@@ -46,7 +46,7 @@ def build_auditor(cfg, registry=None, log=None):
 
 
 def serve(args) -> int:
-    from ..bus import AuditorServer, Bus, redact
+    from tasai.run.bus import AuditorServer, Bus, redact
 
     cfg, buscfg, run_id = load(args, need_listen=False)
     cfg = cfg.without_truth()       # the auditor is planner-side: a simulated truth in its TOML is dropped at once
@@ -62,7 +62,7 @@ def serve(args) -> int:
             pass
 
     auditor = build_auditor(cfg, log=log)
-    from ..policy import auditor_problems
+    from tasai.planning.policy import auditor_problems
     for problem in auditor_problems(auditor):     # e.g. a committee member without its key
         print(f"tasai auditor: warning: {problem}", file=sys.stderr, flush=True)
     try:

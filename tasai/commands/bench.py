@@ -7,7 +7,7 @@ import sys
 
 
 def register(sub) -> None:
-    from ..bench import BENCHMARKS
+    from tasai.bench import BENCHMARKS
     names = [*BENCHMARKS, "table"]
     p = sub.add_parser("bench", help="run one of the paper's benchmarks, the paper's numbers beside "
                                      "(or 'table': README's benchmark table from benchmarks/results/)")
@@ -25,9 +25,9 @@ def register(sub) -> None:
 
 def run(args) -> int:
     if args.name == "table":
-        from ..bench.table import table_command
+        from tasai.bench.table import table_command
         return table_command(args.results, args.readme, args.check)
-    from ..bench import dump_json, format_table, parse_seeds, run_benchmark
+    from tasai.bench import dump_json, format_table, parse_seeds, run_benchmark
     seeds = parse_seeds(args.seeds)
     quiet = getattr(args, "quiet", False)
     progress = (lambda m: None) if quiet else (lambda m: print(f"  .. {m}", file=sys.stderr, flush=True))

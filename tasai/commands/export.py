@@ -1,6 +1,6 @@
 """``tasai export DIR --nexus [FILE]``: write a run folder's data in a facility format.
 
-``--nexus`` writes the NeXus NXtas file (:mod:`tasai.nexus`) from the folder's log and summary: to
+``--nexus`` writes the NeXus NXtas file (:mod:`tasai.data.nexus`) from the folder's log and summary: to
 ``DIR/run.nxs`` by default (the file a run keeps current), or to FILE.  Works on a finished run and on an
 interrupted one (then without the summary, status "running")."""
 from __future__ import annotations
@@ -15,8 +15,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..errors import UsageError
-    from ..nexus import export_run
+    from tasai.errors import UsageError
+    from tasai.data.nexus import export_run
     if args.nexus is None:
         raise UsageError("export: choose a format: --nexus [FILE] (NeXus NXtas)")
     path, n, complete = export_run(args.folder, args.nexus or None)

@@ -1,6 +1,6 @@
 """``tasai fit CONFIG --data FILE [--out DIR] [--set key=value ...]``: the inference engine alone on data
 measured elsewhere (an NXtas file such as a run's ``run.nxs``, or a CSV/TSV table; formats in
-:mod:`tasai.datafile`, the fitting sequence in :mod:`tasai.fit`).
+:mod:`tasai.data.datafile`, the fitting sequence in :mod:`tasai.data.fit`).
 
 Prints the summary a run prints (posterior per candidate, parameters +- stderr, AIC) and writes a fit folder
 ``DIR`` (default ``./tasai-fits/NAME-TIMESTAMP``) like a run folder: ``config.json``, ``log.jsonl`` (the
@@ -25,12 +25,12 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..config import load_config
-    from ..datafile import load_points, measurement_record
-    from ..fit import fit_points
-    from ..models import RunEvent
-    from ..runlog import RunLog
-    from .run import print_summary, progress_printer
+    from tasai.config import load_config
+    from tasai.data.datafile import load_points, measurement_record
+    from tasai.data.fit import fit_points
+    from tasai.messages import RunEvent
+    from tasai.data.runlog import RunLog
+    from tasai.commands.run import print_summary, progress_printer
     text = Path(args.config).read_text() if Path(args.config).is_file() else None
     cfg, raw = load_config(args.config, list(args.set))
     ps = load_points(args.data, count_time=cfg.run.count_time, run_id=f"fit-{cfg.run.name}")
@@ -60,8 +60,8 @@ def run(args) -> int:
     if not args.no_report:
         from argparse import Namespace
 
-        from ..errors import MissingDependencyError
-        from . import report
+        from tasai.errors import MissingDependencyError
+        from tasai.commands import report
         try:
             report.run(Namespace(folder=str(out), no_map=False))
         except MissingDependencyError as exc:

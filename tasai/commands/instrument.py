@@ -1,6 +1,6 @@
 """``tasai instrument serve CONFIG --listen tcp/HOST:PORT [--run-id ID] [--seed N] [--set k=v ...]``.
 
-Hosts the instrument driver named in ``[instrument] driver`` on the bus (:class:`tasai.bus.InstrumentServer`).
+Hosts the instrument driver named in ``[instrument] driver`` on the bus (:class:`tasai.run.bus.InstrumentServer`).
 Prints one line ``READY instrument run=ID listen=ENDPOINT[,..] instance=HEX`` once the queryables and the
 liveliness token are declared, then serves until SIGTERM, SIGINT or end of stdin (stdin is ignored when it
 is ``/dev/null``), closes the session and exits 0.  The run id defaults to ``{run.name}-s{seed}``, the
@@ -22,13 +22,13 @@ def register(sub) -> None:
     isub = p.add_subparsers(dest="action", metavar="ACTION")
     s = isub.add_parser("serve", help="serve the configured instrument until SIGTERM/SIGINT/stdin EOF")
     add_bus_args(s, listen_required=True)
-    s.add_argument("--seed", type=int, help="override run.seed (the simulated instrument derives its noise stream from it, tasai.streams)")
+    s.add_argument("--seed", type=int, help="override run.seed (the simulated instrument derives its noise stream from it, tasai.run.streams)")
     s.set_defaults(func=serve)
     p.set_defaults(func=lambda args: _need_action(p))
 
 
 def _need_action(p) -> int:
-    from ..errors import UsageError
+    from tasai.errors import UsageError
     raise UsageError("instrument: give an action: `tasai instrument serve CONFIG --listen tcp/HOST:PORT`")
 
 
@@ -46,8 +46,8 @@ def add_bus_args(s, listen_required: bool = False) -> None:
 
 def load(args, need_listen: bool):
     """Load the config with overrides; return (cfg, bus_cfg, run_id)."""
-    from ..config import load_config
-    from ..errors import UsageError
+    from tasai.config import load_config
+    from tasai.errors import UsageError
     overrides = list(args.set)
     if getattr(args, "seed", None) is not None:
         overrides.append(f"run.seed={args.seed}")
@@ -119,12 +119,12 @@ def wait_for_shutdown(watch_stdin: bool = True) -> str:
     return Shutdown(watch_stdin).wait()
 
 
-from ..plugins import call_factory  # noqa: E402,F401  (re-exported for the auditor host)
+from tasai.plugins import call_factory  # noqa: E402,F401  (re-exported for the auditor host)
 
 
 def serve(args) -> int:
-    from ..bus import Bus, InstrumentServer
-    from ..controller import build_instrument
+    from tasai.run.bus import Bus, InstrumentServer
+    from tasai.run.controller import build_instrument
     cfg, buscfg, run_id = load(args, need_listen=True)
     shutdown = Shutdown(not args.no_stdin)
     driver = build_instrument(cfg)

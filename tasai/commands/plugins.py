@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from ..types import KINDS
+from tasai.specs import KINDS
 
 
 def register(sub) -> None:
@@ -14,7 +14,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..plugins import Registry
+    from tasai.plugins import Registry
     reg = Registry()
     rows = reg.as_json(args.kind)
     if args.json:

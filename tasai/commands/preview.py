@@ -27,28 +27,15 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def candidate_params(mc) -> tuple[dict[str, float], dict[str, str]]:
-    """Parameter values of a candidate model config and where each came from."""
-    vals, src = {}, {}
-    for k, pc in mc.params.items():
-        if pc.value is not None:
-            vals[k], src[k] = float(pc.value), "value"
-        elif pc.prior_mean is not None:
-            vals[k], src[k] = float(pc.prior_mean), "prior_mean"
-        else:
-            vals[k], src[k] = 0.5 * (float(pc.min) + float(pc.max)), "midpoint of bounds"
-    return vals, src
-
-
 def build_map(cfg, model_name: str | None = None, registry=None) -> dict:
     """Compute the preview (plain Python containers plus numpy arrays under ``_arrays``)."""
     import numpy as np
-    from ..errors import ConfigError
-    from ..observation import NUISANCE, ObservationModel
-    from ..tas import TASModel
-    from ..window import Cut
+    from tasai.errors import ConfigError
+    from tasai.physics.observation import NUISANCE, ObservationModel
+    from tasai.physics.tas import TASModel
+    from tasai.physics.window import Cut
     if registry is None:
-        from ..plugins import default_registry
+        from tasai.plugins import default_registry
         registry = default_registry()
     if model_name is None:
         truth = cfg.instrument.truth
@@ -66,7 +53,7 @@ def build_map(cfg, model_name: str | None = None, registry=None) -> dict:
         mc = cfg.models[names.index(model_name)]
         fwd = registry.create("backend", mc.backend, mc.model, **mc.backend_options)
         obs_cfg = cfg.observation_for(mc.observation)
-        params, sources = candidate_params(mc)
+        params, sources = mc.start_values()
         label = f"model {model_name}"
     fwd.check_params({k: v for k, v in params.items() if k not in NUISANCE},
                      where="truth.params" if model_name is None else f"models.{model_name}.params")
@@ -122,7 +109,7 @@ def plot(p: dict, path: str) -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:  # pragma: no cover
-        from ..errors import MissingDependencyError
+        from tasai.errors import MissingDependencyError
         raise MissingDependencyError("--plot needs matplotlib (pip install matplotlib)") from None
     import numpy as np
     arr = p["_arrays"]
@@ -151,8 +138,8 @@ def plot(p: dict, path: str) -> None:
 
 def run(args) -> int:
     import numpy as np
-    from ..config import load_config
-    from . import check_output_path
+    from tasai.config import load_config
+    from tasai.commands import check_output_path
     for key, path in (("--plot", args.plot), ("--json", args.json)):
         if path and path != "-":
             check_output_path(path, key)

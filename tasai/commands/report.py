@@ -43,8 +43,8 @@ def register(sub) -> None:
 
 
 def _load(folder: Path):
-    from ..errors import UsageError
-    from ..runlog import read_records
+    from tasai.errors import UsageError
+    from tasai.data.runlog import read_records
     if not (folder / "config.json").is_file():
         raise UsageError(f"{folder}: not a tasai run folder (no config.json)")
     recs = read_records(folder)
@@ -141,11 +141,11 @@ class _Run:
     final leader's fitted observation model."""
 
     def __init__(self, raw: dict, meas: list[dict], summary: dict | None):
-        from ..config import validate_config
-        from ..inference import build_candidates
-        from ..plugins import default_registry
-        from ..tas import model_from_config
-        from ..window import Cut
+        from tasai.config import validate_config
+        from tasai.inference import build_candidates
+        from tasai.plugins import default_registry
+        from tasai.physics.tas import model_from_config
+        from tasai.physics.window import Cut
         self.cfg = validate_config(raw)
         self.reg = default_registry()
         self.cut = Cut.from_config(self.cfg.window)
@@ -201,7 +201,7 @@ class _Run:
         """The simulated instrument's hidden truth on the cut (None for a real instrument)."""
         if self.cfg.instrument.truth is None:
             return None
-        from ..observation import truth_observation
+        from tasai.physics.observation import truth_observation
         H, E, HH, EE, hkl, ok = self.grid(n_h, n_e)
         t = self.cfg.instrument.truth
         I = truth_observation(self.cfg, self.reg).intensity(dict(t.params), hkl, EE.ravel(), self.sigma_e(hkl, EE.ravel()))
@@ -270,7 +270,7 @@ def plot_scan(run: _Run, path: Path, plt) -> None:
         if np.isfinite(Ed[0]).any():
             extra.append(Line2D([], [], color="black", lw=0.8, ls=":", label="fitted mode energies"))
     if run.cfg.instrument.truth is not None:
-        from ..observation import truth_observation
+        from tasai.physics.observation import truth_observation
         t = run.cfg.instrument.truth
         It = truth_observation(run.cfg, run.reg).intensity(dict(t.params), hkl, Eg, run.sigma_e(hkl, Eg))
         ax.plot(Eg, It, color="tab:green", lw=1.2, ls="--", zorder=2)
@@ -519,7 +519,7 @@ def plot_posterior(run: _Run, batches: list[dict], path: Path, plt, decisive_rat
 
 def plot_params(run: _Run, batches: list[dict], path: Path, plt) -> bool:
     """The final leader's free parameters against the measurement count; False when the log has no fits."""
-    from ..units import param_unit
+    from tasai.physics.units import param_unit
     lead = run.leader
     rows = [(b["n_measurements"], b["fits"][lead]["params"]) for b in batches
             if isinstance(b.get("fits"), dict) and lead in b["fits"]]
@@ -584,7 +584,7 @@ def run(args) -> int:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        from ..errors import MissingDependencyError
+        from tasai.errors import MissingDependencyError
         raise MissingDependencyError("report: matplotlib is needed for figures: pip install matplotlib "
                                      "(part of tasai's base install)") from None
     rn = _Run(raw, meas, summary)
@@ -601,7 +601,7 @@ def run(args) -> int:
         files.append(("posterior.png", "Posterior of each model on a log-odds axis, phases and audit probes"))
         if rn.leader and plot_params(rn, batches, folder / "params.png", plt):
             files.append(("params.png", f"Parameters of {rn.leader} against the number of measurements"))
-    from ..units import param_unit, with_unit
+    from tasai.physics.units import param_unit, with_unit
     lines = [f"# Run report: {folder.name}", ""]
     if summary:
         t = summary["time"]

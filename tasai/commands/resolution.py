@@ -23,7 +23,7 @@ def register(sub) -> None:
 
 
 def parse_point(text: str) -> tuple[float, float, float, float]:
-    from ..errors import UsageError
+    from tasai.errors import UsageError
     parts = [s.strip() for s in str(text).split(",")]
     try:
         vals = tuple(float(s) for s in parts)
@@ -41,7 +41,7 @@ def _num(x):
 
 def evaluate(model, points) -> list[dict]:
     import numpy as np
-    from ..instrument import AXES
+    from tasai.instrument import AXES
     pts = np.asarray(points, float).reshape(-1, 4)
     hkl, E = pts[:, :3], pts[:, 3]
     reach = model.reachable(hkl, E)
@@ -65,9 +65,9 @@ def evaluate(model, points) -> list[dict]:
 
 
 def run(args) -> int:
-    from ..config import load_config
-    from ..errors import UsageError
-    from ..tas import TASModel
+    from tasai.config import load_config
+    from tasai.errors import UsageError
+    from tasai.physics.tas import TASModel
     if not args.at:
         raise UsageError("resolution: give at least one point with --at h,k,l,E")
     points = [parse_point(a) for a in args.at]

@@ -10,8 +10,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..controller import resume_experiment
-    from .run import print_summary, progress_printer
+    from tasai.run.controller import resume_experiment
+    from tasai.commands.run import print_summary, progress_printer
     progress = progress_printer(args.quiet)
     try:
         res = resume_experiment(args.folder, progress=progress)

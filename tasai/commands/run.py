@@ -21,21 +21,21 @@ def register(sub) -> None:
                    help="start from points measured elsewhere (NXtas file or CSV/TSV table; phase seed, "
                         "provenance imported, never re-measured; they count toward run.budget)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
-    from .watch import add_web_args
+    from tasai.commands.watch import add_web_args
     add_web_args(p, "serve a live page of this run in the browser (it stays up after the run until Ctrl-C)")
     p.set_defaults(func=run)
 
 
 def progress_printer(quiet: bool):
     """The progress sink: a bar on a terminal, one line per batch otherwise, nothing under --quiet
-    (:mod:`tasai.progress`).  Call ``.close()`` when the run ends."""
-    from ..progress import make_progress
+    (:mod:`tasai.run.progress`).  Call ``.close()`` when the run ends."""
+    from tasai.run.progress import make_progress
     return make_progress(quiet)
 
 
 def print_summary(summary: dict, folder, label: str = "run folder") -> None:
-    from ..progress import fmt_duration
-    from ..units import param_unit, with_unit
+    from tasai.run.progress import fmt_duration
+    from tasai.physics.units import param_unit, with_unit
     print(f"{label}: {folder}")
     ratio = summary["evidence_ratio"]
     ratio = f"{ratio:.3g}" if isinstance(ratio, (int, float)) else ratio
@@ -53,8 +53,8 @@ def print_summary(summary: dict, folder, label: str = "run folder") -> None:
 
 
 def run(args) -> int:
-    from ..config import load_config, read_toml
-    from ..controller import run_experiment
+    from tasai.config import load_config, read_toml
+    from tasai.run.controller import run_experiment
     overrides = list(args.set)
     if args.seed is not None:
         overrides.append(f"run.seed={args.seed}")
@@ -65,14 +65,14 @@ def run(args) -> int:
     cfg, raw = load_config(args.config, overrides)
     seed = None
     if getattr(args, "seed_data", None):
-        from ..datafile import load_points
+        from tasai.data.datafile import load_points
         seed = load_points(args.seed_data, count_time=cfg.run.count_time)
     out = Path(args.out) if args.out else Path("tasai-runs") / f"{cfg.run.name}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     srv = None
-    from .watch import check_web_args
+    from tasai.commands.watch import check_web_args
     check_web_args(args)
     if args.web:
-        from ..web import announce, folder_server
+        from tasai.integrations.web import announce, folder_server
         srv = folder_server(out, host=args.host, port=args.port, require_token=args.require_token, cfg=cfg)
         srv.start()
         announce(srv)
@@ -88,7 +88,7 @@ def run(args) -> int:
     if srv is None:
         print_summary(res.summary, res.folder)
         return 0
-    from ..web import serve_forever
+    from tasai.integrations.web import serve_forever
     try:            # the run is complete and logged: Ctrl-C from here on just closes the page
         print_summary(res.summary, res.folder)
         print(f"web: the run has finished; the page stays at {srv.url} until Ctrl-C", flush=True)

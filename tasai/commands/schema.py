@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from ..schemas import SCHEMA_NAMES
+from tasai.schemas import SCHEMA_NAMES
 
 
 def register(sub) -> None:
@@ -14,8 +14,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..errors import UsageError
-    from ..schemas import schema
+    from tasai.errors import UsageError
+    from tasai.schemas import schema
     if args.list or not args.name:
         if not args.list:
             raise UsageError(f"schema: give a NAME, one of: {', '.join(SCHEMA_NAMES)}")

@@ -1,7 +1,7 @@
 """``tasai watch --connect ENDPOINT --run-id ID [--config CONFIG] [--plain] [--follow] [--timeout S]``;
 ``tasai watch --web [--host H] [--port P] (--connect ENDPOINT --run-id ID [--config CONFIG] | --folder DIR)``.
 
-With ``--web`` the view is a live page in the browser (:mod:`tasai.web`) instead of the terminal: from the
+With ``--web`` the view is a live page in the browser (:mod:`tasai.integrations.web`) instead of the terminal: from the
 bus, or from a run folder (``--folder``, which also replays a finished run); it serves until Ctrl-C.
 
 A live terminal view of a distributed run: which hosts are alive, the phase, the queue (the batch the
@@ -49,7 +49,7 @@ def add_web_args(p, help_web: str) -> None:
 
 
 def check_web_args(args) -> None:
-    from ..errors import UsageError
+    from tasai.errors import UsageError
     if not args.web:
         for flag, val, dflt in (("--host", args.host, "127.0.0.1"), ("--port", args.port, 8765),
                                 ("--require-token", args.require_token, False)):
@@ -77,7 +77,7 @@ def _fmt_point(q: Any) -> str:
 
 
 class WatchState:
-    """What the view shows, updated item by item from a :class:`tasai.bus.Watcher`."""
+    """What the view shows, updated item by item from a :class:`tasai.run.bus.Watcher`."""
 
     def __init__(self, run_id: str, n_meas: int = 8, n_events: int = 8):
         self.run_id = run_id
@@ -176,9 +176,9 @@ class WatchState:
 
 
 def run(args) -> int:
-    from ..bus import Bus, Watcher
-    from ..config import BusConfig, load_config
-    from ..errors import UsageError
+    from tasai.run.bus import Bus, Watcher
+    from tasai.config import BusConfig, load_config
+    from tasai.errors import UsageError
     check_web_args(args)
     if args.folder is not None:
         if not args.web:
@@ -188,7 +188,7 @@ def run(args) -> int:
         folder = Path(args.folder)
         if not (folder / "config.json").is_file():
             raise UsageError(f"--folder: {folder} is not a tasai run folder (no config.json)")
-        from ..web import announce, folder_server, serve_forever
+        from tasai.integrations.web import announce, folder_server, serve_forever
         srv = folder_server(folder, host=args.host, port=args.port, require_token=args.require_token)
         srv.start()
         announce(srv)
@@ -208,7 +208,7 @@ def run(args) -> int:
     if not args.run_id:
         raise UsageError("--run-id: give the run id to watch on the bus (the planner's default is {run.name}-s{seed})")
     if args.web:
-        from ..web import announce, bus_server, serve_forever
+        from tasai.integrations.web import announce, bus_server, serve_forever
         srv = bus_server(bus_cfg, args.run_id, host=args.host, port=args.port, require_token=args.require_token,
                          cfg=cfg)
         srv.start()

@@ -14,8 +14,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import MissingDependencyError
-from ..interrupt import deferred
+from tasai.errors import MissingDependencyError
+from tasai.interrupt import deferred
 
 
 def require_emcee():

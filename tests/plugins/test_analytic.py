@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from tasai.backend import ForwardModel
+from tasai.physics.backend import ForwardModel
 from tasai.config import ObservationConfig
 from tasai.errors import ConfigError
-from tasai.observation import ObservationModel
+from tasai.physics.observation import ObservationModel
 from tasai.plugins import Registry
 
 PILOT = dict(J1=1.25, J2=0.20, D=0.020, S=2.5)

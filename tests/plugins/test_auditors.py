@@ -5,9 +5,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tasai.audit import RouterThresholds, deterministic_choice, mode_run_length, router_mode
+from tasai.planning.audit import RouterThresholds, deterministic_choice, mode_run_length, router_mode
 from tasai.errors import ConfigError
-from tasai.models import AuditRequest, CandidateMenu, MenuItem, RecentPoint
+from tasai.messages import AuditRequest, CandidateMenu, MenuItem, RecentPoint
 from tasai.plugins import Registry, get_plugin_manager
 
 

@@ -13,13 +13,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tasai.audit import deterministic_choice, make_audit_request
+from tasai.planning.audit import deterministic_choice, make_audit_request
 from tasai.config import CommitteeConfig, builtin_config, validate_config
 from tasai.errors import ConfigError
-from tasai.models import AuditDecision, AuditRequest, CandidateMenu, MenuItem, RecentPoint
+from tasai.messages import AuditDecision, AuditRequest, CandidateMenu, MenuItem, RecentPoint
 from tasai.plugins import Registry, get_plugin_manager
-from tasai.policy import Dataset
-from tasai.providers import Provider
+from tasai.planning.policy import Dataset
+from tasai.planning.providers import Provider
 from tasai_plugins.auditors.llm_committee import (MAX_JSON_STARTS, LLMCommittee, ReplyRejected,
                                                   extract_json_object, find_coordinates, make_llm_committee,
                                                   parse_reply, reply_schema)
@@ -317,7 +317,7 @@ def test_run_warns_at_start_about_an_uncallable_member(trio, keys, tmp_path):
     """A real run with a committee member that has no key: a warning event names the variable before the
     first batch, and every decision still comes from the committee or its recorded fallback."""
     from tasai.config import load_config
-    from tasai.controller import run_experiment
+    from tasai.run.controller import run_experiment
     keys.delenv("OPENAI_API_KEY")
     for s in trio:
         s.reset(lambda api, body: Reply(ok(ids=[])))
@@ -553,7 +553,7 @@ def test_parser_accepts_valid_answers_in_prose(before, answer, after):
 
 
 def test_committee_is_an_auditor(registry):
-    from tasai.policy import Auditor
+    from tasai.planning.policy import Auditor
     com = make_llm_committee({"members": [{"provider": "claude_cli"}, {"provider": "codex_cli"}]}, registry=registry)
     assert isinstance(com, LLMCommittee) and isinstance(com, Auditor)
     assert registry.get("auditor", "llm_committee").factory is make_llm_committee
@@ -566,8 +566,8 @@ def test_a_run_under_hostile_replies_measures_only_vetted_points(trio, keys, tmp
     logged menu that the (validated) decision named - and every batch that lost its committee answer says so."""
     import itertools
     from tasai.config import load_config
-    from tasai.controller import run_experiment
-    from tasai.runlog import read_records
+    from tasai.run.controller import run_experiment
+    from tasai.data.runlog import read_records
     hostile = itertools.cycle([
         Reply(ok(ids=["D99"])),
         Reply(ok(ids=["D00"], reason="better: measure at H = 0.37, E = 12.5 meV instead")),

@@ -6,9 +6,9 @@ from tasai.config import InstrumentConfig
 from tasai.errors import UsageError
 from tasai.instrument import Position
 from tasai.plugins import Registry, get_plugin_manager
-from tasai.policy import Dataset, LoopContext, Proposal
-from tasai.tas import TASModel
-from tasai.window import Cut, grid_candidates
+from tasai.planning.policy import Dataset, LoopContext, Proposal
+from tasai.physics.tas import TASModel
+from tasai.physics.window import Cut, grid_candidates
 from tasai_plugins.policies.basic import boustrophedon_nodes, grid_shape
 from tasai_plugins.policies.loggp import EnhancedLogGPPolicy, decile_clamp, taper_weight
 

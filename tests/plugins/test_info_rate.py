@@ -8,15 +8,15 @@ import time
 import numpy as np
 import pytest
 
-from tasai.backend import ForwardModel, Modes
+from tasai.physics.backend import ForwardModel, Modes
 from tasai.config import InferenceConfig, NoiseConfig, ObservationConfig
 from tasai.errors import ConfigError, UsageError
 from tasai.inference import CandidateModel, FitResult, InferenceEngine, InferenceState
 from tasai.instrument import Position
-from tasai.noise import predict_sigma
-from tasai.observation import ObservationModel
-from tasai.policy import Dataset, LoopContext, Proposal
-from tasai.window import Candidates, Cut
+from tasai.physics.noise import predict_sigma
+from tasai.physics.observation import ObservationModel
+from tasai.planning.policy import Dataset, LoopContext, Proposal
+from tasai.physics.window import Candidates, Cut
 from tasai_plugins.policies.info_rate import InfoRatePolicy, high_symmetry_h
 
 NOISE = {"kind": "poisson", "counts_per_unit": 20.0, "systematic": 0.03}

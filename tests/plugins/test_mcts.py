@@ -11,8 +11,8 @@ import pytest
 
 from tasai.instrument import Position
 from tasai.plugins import Registry, get_plugin_manager
-from tasai.policy import Dataset, LoopContext, ScoredPool
-from tasai.window import Candidates, Cut
+from tasai.planning.policy import Dataset, LoopContext, ScoredPool
+from tasai.physics.window import Candidates, Cut
 from tasai_plugins.sequencers.basic import rate_of
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -252,7 +252,7 @@ def test_gamma_use_gain_fn_and_improve_top_are_honoured(reg):
 
 
 def test_tour_settings_reach_the_improver(reg, monkeypatch):
-    import tasai.sequencing as tour   # the sequencers reorder with tasai.api.tour_reorder, defined here
+    import tasai.planning.sequencing as tour   # the sequencers reorder with tasai.api.tour_reorder, defined here
     seen = []
     real = tour.improve_tour
 

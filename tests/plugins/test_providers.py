@@ -12,8 +12,8 @@ import pytest
 
 from tasai.errors import ConfigError
 from tasai.plugins import Registry, get_plugin_manager
-from tasai.providers import ProviderError, ProviderReply, get_key
-from tasai.types import LLMProviderSpec
+from tasai.planning.providers import ProviderError, ProviderReply, get_key
+from tasai.specs import LLMProviderSpec
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from llm_servers import LLMServer, Raw, Reply, Sleep, Status  # noqa: E402

@@ -7,7 +7,7 @@ import pytest
 
 from tasai.config import ObservationConfig
 from tasai.errors import ConfigError
-from tasai.observation import ObservationModel
+from tasai.physics.observation import ObservationModel
 from tasai.plugins import Registry
 
 try:  # through the backend: it imports pyspinw's calculation without its Qt viewer when Qt is absent

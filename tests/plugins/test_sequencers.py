@@ -1,4 +1,4 @@
-"""Sequencers greedy / nearest / as_given and the tour improver (tasai.tour)."""
+"""Sequencers greedy / nearest / as_given and the tour improver (tasai.planning.tour)."""
 from __future__ import annotations
 
 import itertools
@@ -11,10 +11,10 @@ import pytest
 from tasai.errors import UsageError
 from tasai.instrument import Position
 from tasai.plugins import Registry, get_plugin_manager
-from tasai.policy import Dataset, LoopContext, Proposal, ScoredPool
-from tasai.tour import (held_karp, improve_tour, local_search, move_time_matrix, nearest_neighbour_order,
-                        path_cost)
-from tasai.window import Candidates, Cut
+from tasai.planning.policy import Dataset, LoopContext, Proposal, ScoredPool
+from tasai.planning.tour import (held_karp, improve_tour, local_search, move_time_matrix, nearest_neighbour_order,
+                                 path_cost)
+from tasai.physics.window import Candidates, Cut
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from motor_doubles import HEMotors  # noqa: E402

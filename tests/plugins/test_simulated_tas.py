@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 
 from tasai import BackendSpec, hookimpl
-from tasai.backend import ForwardModel, Modes
+from tasai.physics.backend import ForwardModel, Modes
 from tasai.config import InstrumentConfig, ObservationConfig, TruthConfig, WindowConfig
 from tasai.errors import ConfigError, RequestRefused
 from tasai.instrument import InstrumentDriver, Position
-from tasai.models import MeasurementRequest, Provenance
-from tasai.observation import ObservationModel
+from tasai.messages import MeasurementRequest, Provenance
+from tasai.physics.observation import ObservationModel
 from tasai.plugins import Registry, get_plugin_manager
-from tasai.tas import TASModel
+from tasai.physics.tas import TASModel
 
 
 class Flat(ForwardModel):
@@ -77,7 +77,7 @@ def test_truth_uses_cn_projected_width_and_counts_are_poisson(registry):
     assert 0.3 < sig < 1.5
     I_true = 0.5 + 50.0 / (sig * np.sqrt(2 * np.pi))
     # same generator as the driver documents: the seq-th child of the run seed's noise stream
-    from tasai.streams import RunStreams
+    from tasai.run.streams import RunStreams
     exp_counts = RunStreams(11).noise_rng(0).poisson(I_true * 100.0)
     assert m.counts == exp_counts
     assert m.intensity == pytest.approx(exp_counts / 100.0)

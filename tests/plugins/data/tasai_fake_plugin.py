@@ -5,9 +5,9 @@ import re
 import numpy as np
 
 from tasai import BackendSpec, DiscoveryPolicySpec, LLMProviderSpec, hookimpl
-from tasai.backend import ForwardModel, Modes
-from tasai.policy import DiscoveryPolicy, Proposal
-from tasai.providers import Provider
+from tasai.physics.backend import ForwardModel, Modes
+from tasai.planning.policy import DiscoveryPolicy, Proposal
+from tasai.planning.providers import Provider
 
 
 class FlatBand(ForwardModel):

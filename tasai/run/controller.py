@@ -10,7 +10,7 @@ Phases (each measurement's phase is in the run log):
                   (phase ``audit``) at every batch boundary;
 5. ``mapping``    optional (``[mapping] policy = "map_idw"``): once the leader is decisive, fits and predicts
                   its map precisely (:meth:`Controller._map_ready`), the rest of the budget goes to the map-aware
-                  policy (:mod:`tasai.mapping`); back to physics whenever the rule stops holding.
+                  policy (:mod:`tasai.planning.mapping`); back to physics whenever the rule stops holding.
 
 **Handoff rule** (``discovery.handoff = "auto"``): after each discovery batch, once the coarse grid is
 done and at least ``min_active`` active points were measured, estimate the background b as the median
@@ -30,7 +30,7 @@ contrast term): the planner abstains (a ``no_information`` warning) instead of l
 tie-break pick points.  An interrupt (Ctrl-C, SIGTERM) is not a stop: it raises
 :class:`tasai.errors.Interrupted` (the log stays consistent, see :mod:`tasai.interrupt`) and resume continues.
 
-**Resume** is replay (see :mod:`tasai.runlog`): the whole log is verified first; the run restarts from its
+**Resume** is replay (see :mod:`tasai.data.runlog`): the whole log is verified first; the run restarts from its
 config and seed; requests already answered in the log take the logged measurement, logged audit decisions
 are reused, and the instrument is synchronised to the last logged position and clock before the first live
 request.  A finished run is reported, not replayed.
@@ -48,18 +48,18 @@ from typing import Any, Callable, get_args
 
 import numpy as np
 
-from . import interrupt
-from .config import ExperimentConfig
-from .errors import Interrupted, RequestRefused, TasaiError, TransportError, UsageError
-from .instrument import InstrumentDriver, Position
-from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
-                     RunEvent)
-from .plugins import Registry, call_factory as _call_factory, default_registry
-from .policy import Dataset, LoopContext, Proposal, auditor_problems
-from .progress import BatchStatus
-from .runlog import SEED_DATA, RunLog, read_records
-from .streams import RunStreams
-from .window import Cut, grid_candidates
+from tasai import interrupt
+from tasai.config import ExperimentConfig
+from tasai.errors import Interrupted, RequestRefused, TasaiError, TransportError, UsageError
+from tasai.instrument import InstrumentDriver, Position
+from tasai.messages import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
+                            RunEvent)
+from tasai.plugins import Registry, call_factory as _call_factory, default_registry
+from tasai.planning.policy import Dataset, LoopContext, Proposal, auditor_problems
+from tasai.run.progress import BatchStatus
+from tasai.data.runlog import SEED_DATA, RunLog, read_records
+from tasai.run.streams import RunStreams
+from tasai.physics.window import Cut, grid_candidates
 
 
 EVENT_TYPES = frozenset(get_args(EventType))
@@ -119,7 +119,7 @@ class Controller:
         self.replay = replay or _Replay([])
         self.progress = progress or (lambda msg: None)
         self.run_id = run_id or f"{cfg.run.name}-s{cfg.run.seed}"
-        # independent streams from one SeedSequence (tasai.streams): the planner's generator is never the
+        # independent streams from one SeedSequence (tasai.run.streams): the planner's generator is never the
         # noise's, nor the inference engine's; the controller keeps only its own two generators
         streams = RunStreams(cfg.run.seed)
         self.rng = streams.planner_rng()
@@ -145,7 +145,7 @@ class Controller:
         self._live = False
         self._replaying = bool(self.replay)  # events of the replayed part are already in the log
         self._menu_pref: str | None = None
-        # an outside executor of whole batches (tasai.bluesky.TasaiOptimizer: bluesky-adaptive acquires the points):
+        # an outside executor of whole batches (tasai.integrations.bluesky.TasaiOptimizer: bluesky-adaptive acquires the points):
         # called with the planned proposals and the mode, returns them in the order they were acquired (points
         # it did not acquire last; the instrument refuses those).  None: the controller measures in plan order.
         self.batch_executor: Callable[[list[Proposal], str], list[Proposal]] | None = None
@@ -158,8 +158,8 @@ class Controller:
         self._publisher = None
         if instrument is None:
             if cfg.bus.mode == "zenoh":
-                from .bus import EventPublisher, connect_instrument
-                from .tas import model_from_config
+                from tasai.run.bus import EventPublisher, connect_instrument
+                from tasai.physics.tas import model_from_config
                 instrument = connect_instrument(cfg.bus, self.run_id, model_from_config(cfg.instrument, cfg.window),
                                                 on_event=self._event)
                 self._closers.append(instrument.close)
@@ -183,7 +183,7 @@ class Controller:
         # ---- inference
         self.engine = None
         if cfg.models:
-            from .inference import InferenceEngine, build_candidates
+            from tasai.inference import InferenceEngine, build_candidates
             self.models = build_candidates(cfg, self.reg)
             ic = cfg.inference
             self.engine = InferenceEngine(self.models, ic, inference_rng,
@@ -214,7 +214,7 @@ class Controller:
             self._menu_pref = getattr(self.auditor, "menu_competitors", None)
             if cfg.bus.mode == "zenoh":
                 # the auditor may live on its own host; the planner falls back to a deterministic rule
-                from .bus import connect_auditor
+                from tasai.run.bus import connect_auditor
                 fallback = self.auditor if cfg.audit.auditor != "llm_committee" else \
                     self._build_auditor(cfg.audit.committee.fallback_rule)
                 self.auditor = connect_auditor(cfg.bus, self.run_id, fallback, bus=self.instrument.bus,
@@ -230,7 +230,7 @@ class Controller:
         spec = self.reg.get("auditor", name)
         opts = dict(self.cfg.audit.options) if name == self.cfg.audit.auditor else {}
         if spec.options is not None:
-            from .config import validate_options
+            from tasai.config import validate_options
             opts = validate_options(spec.options, opts, where=f"audit.{name}")
         return _call_factory(spec.factory, log=self._llm_log, committee=self.cfg.audit.committee,
                              registry=self.reg, **opts)
@@ -246,7 +246,7 @@ class Controller:
 
     def _wrap_bus(self, driver):
         """The embedded default: the in-process driver behind the same bus code, no network port."""
-        from .bus import embedded_pair
+        from tasai.run.bus import embedded_pair
         remote, closer = embedded_pair(driver, run_id=self.run_id, cfg=self.cfg.bus, on_event=self._event)
         self._closers.append(closer)
         return remote
@@ -342,7 +342,7 @@ class Controller:
         return m
 
     def _import_seed_data(self) -> None:
-        """Points measured elsewhere (``tasai run --seed-data FILE``, :mod:`tasai.datafile`): one batch of phase
+        """Points measured elsewhere (``tasai run --seed-data FILE``, :mod:`tasai.data.datafile`): one batch of phase
         ``seed`` with provenance policy ``imported``, never requested from the instrument.  Each is logged as a
         measurement (taken from the log when the run is resumed); they count toward the budget, not the beam
         time, and do not move the instrument."""
@@ -454,7 +454,7 @@ class Controller:
                              st.evidence_ratio is not None else None,
                              beam_s=self.science_s + self.move_s, science_s=self.science_s,
                              replayed=not self._live)
-        show = getattr(self.progress, "status", None)   # a tasai.progress sink draws it its own way
+        show = getattr(self.progress, "status", None)   # a tasai.run.progress sink draws it its own way
         if show is not None:
             show(status)
         else:
@@ -656,7 +656,7 @@ class Controller:
             return False
         if self.cfg.stop.max_rel_stderr is not None and not self._leader_precise(self.cfg.stop.max_rel_stderr):
             return False        # the user asked for precise parameters: refine them first, then map
-        from .mapping import expected_model_map_error
+        from tasai.planning.mapping import expected_model_map_error
         self.map_error = expected_model_map_error(st, st.leader, self.cut, self.model, mc.n_ref)
         return self.map_error <= mc.map_error
 
@@ -727,10 +727,10 @@ class Controller:
         return True
 
     def _audit(self):
-        from .menu import build_menu
+        from tasai.planning.menu import build_menu
         st = self.state
         cfg = self.cfg
-        from .menu import menu_competitors
+        from tasai.planning.menu import menu_competitors
         competitors = menu_competitors(cfg.audit.menu, self)
         refit = None
         if self.engine is not None and cfg.audit.menu.refit_rows > 0 and len(self.data) > 0:
@@ -771,7 +771,7 @@ class Controller:
         return decision, menu
 
     def _audit_request(self, menu):
-        from .models import AuditRequest
+        from tasai.messages import AuditRequest
         st, cfg = self.state, self.cfg
         post = dict(st.posterior)
         ranked = sorted(post.values(), reverse=True)
@@ -867,8 +867,8 @@ def build_instrument(cfg: ExperimentConfig, registry: Registry | None = None) ->
 
 
 def _observe(log: RunLog) -> None:
-    """Files derived from the run log as it grows: ``run.nxs`` (NeXus NXtas, :mod:`tasai.nexus`)."""
-    from .nexus import NexusObserver
+    """Files derived from the run log as it grows: ``run.nxs`` (NeXus NXtas, :mod:`tasai.data.nexus`)."""
+    from tasai.data.nexus import NexusObserver
     log.observe(NexusObserver(log))
 
 
@@ -877,14 +877,14 @@ def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, regi
                    config_text: str | None = None, instrument: InstrumentDriver | None = None, auditor=None,
                    run_id: str | None = None, seed_data=None) -> RunResult:
     """Run one experiment.  With ``out`` the run folder and its durable log are written.  ``seed_data``: a
-    :class:`tasai.datafile.PointSet` of points measured elsewhere, imported as the first batch.  An interrupt
+    :class:`tasai.data.datafile.PointSet` of points measured elsewhere, imported as the first batch.  An interrupt
     (Ctrl-C, SIGTERM) raises :class:`tasai.errors.Interrupted` saying where the run stopped."""
     # Build everything first: a bad plugin name or option fails before any run folder exists.
     ctl = Controller(cfg, registry=registry, log=None, progress=progress, instrument=instrument, auditor=auditor,
                      run_id=run_id)
     files = None
     if seed_data is not None:
-        from .datafile import seed_records
+        from tasai.data.datafile import seed_records
         try:
             ctl.seed_data = seed_records(seed_data, ctl.run_id, cfg)
         except BaseException:
@@ -948,7 +948,7 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
     with its line number (exit status 2); a torn last line is repaired.  An empty log with no such trace
     starts the run from its beginning, saying so.  A finished run is reported, not replayed (no instrument is
     contacted).  ``notify`` (default: stderr) receives these one-line statements."""
-    from .config import validate_config
+    from tasai.config import validate_config
     folder = Path(folder)
     if notify is None:
         def notify(msg: str) -> None:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, TasaiError
+from tasai.errors import ConfigError, TasaiError
 
 #: environment variable naming the default keys file
 KEYS_FILE_ENV = "TASAI_KEYS_FILE"
@@ -142,7 +142,7 @@ def read_keys_file(path: str | Path, *, must_exist: bool) -> dict[str, str]:
 
 def get_key(spec: Any, explicit: str | None = None, keys_file: str | Path | None = None, *,
             required: bool | None = None, environ: dict[str, str] | None = None) -> str | None:
-    """The API key for provider ``spec`` (an :class:`tasai.types.LLMProviderSpec` or anything with
+    """The API key for provider ``spec`` (an :class:`tasai.specs.LLMProviderSpec` or anything with
     ``name``, ``needs_key`` and ``key_env_var``).
 
     Order: ``explicit``, then the keys file entry ``spec.needs_key`` (or ``spec.name``), then the
@@ -178,7 +178,7 @@ def build_members(committee, registry=None) -> tuple[list[Provider], list[str]]:
     :class:`tasai.config.CommitteeConfig`) through the plugin registry; their labels are the provider names.
     A bad member option is a :class:`~tasai.errors.ConfigError` naming ``audit.committee.members[i]``."""
     if registry is None:
-        from .plugins import default_registry
+        from tasai.plugins import default_registry
         registry = default_registry()
     members, labels = [], []
     for i, m in enumerate(committee.members):

@@ -22,8 +22,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import UsageError
-from .policy import Dataset
+from tasai.errors import UsageError
+from tasai.planning.policy import Dataset
 
 DISCOVERY_PHASES = ("seed", "grid", "discovery")
 
@@ -53,7 +53,7 @@ def batches(points: list[dict], batch_size: int) -> list[tuple[int, int]]:
 
 
 def summarise(state, cfg, data: Dataset, frozen: dict[str, float], extra: dict[str, Any]) -> dict[str, Any]:
-    """A run's summary (same keys as :meth:`tasai.controller.Controller.summary`) of a fitted state."""
+    """A run's summary (same keys as :meth:`tasai.run.controller.Controller.summary`) of a fitted state."""
     phases: list[dict[str, Any]] = []
     for i, ph in enumerate(data.phase):
         if not phases or phases[-1]["phase"] != ph:
@@ -90,10 +90,10 @@ def summarise(state, cfg, data: Dataset, frozen: dict[str, float], extra: dict[s
 def fit_points(cfg, points: list[dict], *, registry=None, progress: Callable[[str], None] | None = None,
                on_batch: Callable[[dict], None] | None = None, data_info: dict | None = None) -> dict[str, Any]:
     """Fit every candidate model to ``points`` (measurement records) as a run would; returns the summary."""
-    from .inference import InferenceEngine, build_candidates
-    from .plugins import default_registry
-    from .tas import model_from_config
-    from .window import Cut
+    from tasai.inference import InferenceEngine, build_candidates
+    from tasai.plugins import default_registry
+    from tasai.physics.tas import model_from_config
+    from tasai.physics.window import Cut
     if not cfg.models:
         raise UsageError("models: tasai fit needs candidate [[models]] in the config")
     if len(points) < 3:

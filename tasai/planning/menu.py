@@ -10,7 +10,7 @@ For each probe the menu states the **falsification value** of the current leader
     G_c = (I_c - I_leader)^2 / (2 (sigma^2 + v_leader + v_c)),      z_c = sqrt(2 G_c)
 
 with ``sigma`` the measurement uncertainty predicted *under the leader* (the hypothesis the probe tries to
-falsify): ``tasai.noise.predict_sigma(I_leader, count_time, noise_cfg)``, and v_m = g_m^T Sigma_m g_m the
+falsify): ``tasai.physics.noise.predict_sigma(I_leader, count_time, noise_cfg)``, and v_m = g_m^T Sigma_m g_m the
 predictive variance of model m's intensity from its fit covariance (``predictive_variance = true``, the
 default).  The variance terms keep a probe from looking decisive where two fits differ only because their
 parameters are still uncertain (far from the data): there a measurement would refine the parameters, not
@@ -47,9 +47,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .config import FamilyConfig, MenuConfig, NoiseConfig
-from .models import CandidateMenu, MenuItem
-from .noise import predict_sigma
+from tasai.config import FamilyConfig, MenuConfig, NoiseConfig
+from tasai.messages import CandidateMenu, MenuItem
+from tasai.physics.noise import predict_sigma
 
 DEFAULT_FAMILIES = (FamilyConfig(name="window", falsification=True),)
 
@@ -145,8 +145,8 @@ def build_menu(state, candidates, data, position, instrument, cfg: MenuConfig, n
     """Build the menu for the batch about to be planned (see the module docstring).
 
     ``state`` is the inference state (``.posterior``, ``.leader``, ``.runner_up``,
-    ``.predict(name, hkl, E, sigma_e)``), ``candidates`` the reachable :class:`tasai.window.Candidates`,
-    ``data`` the :class:`tasai.policy.Dataset` so far, ``position`` the instrument's current
+    ``.predict(name, hkl, E, sigma_e)``), ``candidates`` the reachable :class:`tasai.physics.window.Candidates`,
+    ``data`` the :class:`tasai.planning.policy.Dataset` so far, ``position`` the instrument's current
     :class:`tasai.instrument.Position`, ``instrument`` the :class:`tasai.instrument.InstrumentModel`.
     ``planned`` (H, E) points already chosen this batch are excluded like measured ones.  ``refit(name, hkl, E,
     y, sigma, sigma_e)`` (the inference engine's :meth:`~tasai.inference.InferenceEngine.added_point_chi2` on

@@ -41,7 +41,7 @@ from typing import Any, Callable, Literal, Mapping, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError, did_you_mean
+from tasai.errors import ConfigError, did_you_mean
 
 Vec3 = tuple[float, float, float]
 Int3 = tuple[int, int, int]

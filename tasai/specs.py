@@ -34,7 +34,7 @@ class PluginSpec:
 
 @dataclass(frozen=True)
 class BackendSpec(PluginSpec):
-    """A forward backend.  ``factory(model: str, **options) -> tasai.backend.ForwardModel``.
+    """A forward backend.  ``factory(model: str, **options) -> tasai.physics.backend.ForwardModel``.
 
     ``models`` lists the model names the backend provides (empty for general backends whose model is
     described by the user, like PySpinW)."""
@@ -44,31 +44,31 @@ class BackendSpec(PluginSpec):
 
 @dataclass(frozen=True)
 class DiscoveryPolicySpec(PluginSpec):
-    """``factory(**options) -> tasai.policy.DiscoveryPolicy``."""
+    """``factory(**options) -> tasai.planning.policy.DiscoveryPolicy``."""
     kind: ClassVar[str] = "discovery"
 
 
 @dataclass(frozen=True)
 class RefinementPolicySpec(PluginSpec):
-    """``factory(**options) -> tasai.policy.RefinementPolicy``."""
+    """``factory(**options) -> tasai.planning.policy.RefinementPolicy``."""
     kind: ClassVar[str] = "refinement"
 
 
 @dataclass(frozen=True)
 class SequencerSpec(PluginSpec):
-    """``factory(**options) -> tasai.policy.Sequencer``."""
+    """``factory(**options) -> tasai.planning.policy.Sequencer``."""
     kind: ClassVar[str] = "sequencer"
 
 
 @dataclass(frozen=True)
 class AuditorSpec(PluginSpec):
-    """``factory(**options) -> tasai.policy.Auditor``."""
+    """``factory(**options) -> tasai.planning.policy.Auditor``."""
     kind: ClassVar[str] = "auditor"
 
 
 @dataclass(frozen=True)
 class LLMProviderSpec(PluginSpec):
-    """``factory(**options) -> tasai.providers.Provider``.
+    """``factory(**options) -> tasai.planning.providers.Provider``.
 
     ``key_env_var`` is the environment variable holding the API key (None for keyless providers such as
     local CLIs or an on-site endpoint), ``needs_key`` the alias used in a keys file."""

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import UsageError
+from tasai.errors import UsageError
 
 PHASES = ("seed", "grid", "discovery", "physics", "audit", "refinement", "mapping")
 ALIASES = {
@@ -334,7 +334,7 @@ def _load_nxtas(path: Path) -> PointSet:
         badi = np.flatnonzero(~(np.isfinite(sigma) & (sigma > 0)))
         if len(badi):
             raise UsageError(f"{path}: point {badi[0]}: sigma {sigma[badi[0]]} must be finite and > 0")
-        from .nexus import ANGLE_PLACES
+        from tasai.data.nexus import ANGLE_PLACES
         angles = {}
         for m, (where, fname) in ANGLE_PLACES.items():
             g = entry.get(where)
@@ -388,7 +388,7 @@ def measurement_record(p: dict, i: int, source: str, **override) -> dict:
     """A point as a valid ``Measurement`` record (raises UsageError naming the point if it is not one)."""
     from pydantic import ValidationError
 
-    from .models import Measurement
+    from tasai.messages import Measurement
     rec = {"request_id": p["request_id"], "seq": p["seq"], "run_id": p["run_id"], "h": p["h"], "k": p["k"],
            "l": p["l"], "E": p["E"], "counts": p["counts"], "count_time": p["count_time"],
            "monitor": p.get("monitor"), "intensity": p["intensity"], "sigma": p["sigma"],
@@ -408,7 +408,7 @@ def seed_records(ps: PointSet, run_id: str, cfg) -> list[dict]:
     """The measurement records a run imports as its first batch (``tasai run --seed-data FILE``): phase
     ``seed``, policy ``imported``, batch 0, request ids ``RUNID-00000``... (the run's own requests follow).
     Points must lie on the configured cut, and the budget must leave room for new measurements."""
-    from .window import Cut
+    from tasai.physics.window import Cut
     if len(ps) >= cfg.run.budget:
         raise UsageError(f"--seed-data: {len(ps)} imported points count toward run.budget ({cfg.run.budget}); "
                          f"set run.budget above {len(ps)} to measure new points")

@@ -87,7 +87,7 @@ def public_config(raw: Mapping[str, Any]) -> tuple[dict[str, Any], bool]:
 
 def _instrument(raw: Mapping[str, Any]):
     """The validated instrument config: lattice, orientation, energies, crystals, collimation (never the truth)."""
-    from .config import InstrumentConfig
+    from tasai.config import InstrumentConfig
     inst = dict(raw.get("instrument") or {})
     inst.pop("truth", None)
     return InstrumentConfig.model_validate(inst)
@@ -100,7 +100,7 @@ def _energies(inst, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _ub(inst) -> np.ndarray:
-    from .tas import b_matrix, sample_frame
+    from tasai.physics.tas import b_matrix, sample_frame
     B = b_matrix(inst.lattice)
     return sample_frame(B, inst.orient1, inst.orient2) @ B
 
@@ -176,7 +176,7 @@ class NXtasImage:
     def __init__(self, raw: Mapping[str, Any], start_time: float, integral: bool = True):
         import h5py
 
-        from . import __version__
+        from tasai import __version__
         self.raw = raw
         self.inst = _instrument(raw)
         self.run = raw.get("run") or {}
@@ -429,8 +429,8 @@ def _start_time(folder: Path) -> float:
 def export_run(folder: str | Path, out: str | Path | None = None) -> tuple[Path, int, bool]:
     """Write the NXtas file of an existing run folder from its log (and summary, if the run finished).
     Returns (path, number of points, complete)."""
-    from .errors import UsageError
-    from .runlog import CONFIG, SUMMARY, read_records
+    from tasai.errors import UsageError
+    from tasai.data.runlog import CONFIG, SUMMARY, read_records
     folder = Path(folder)
     if not (folder / CONFIG).is_file():
         raise UsageError(f"{folder}: not a tasai run folder (no {CONFIG})")
@@ -443,7 +443,7 @@ def export_run(folder: str | Path, out: str | Path | None = None) -> tuple[Path,
 
 
 class NexusObserver:
-    """Keeps ``run.nxs`` of a run folder current: an observer of its :class:`tasai.runlog.RunLog`.  After
+    """Keeps ``run.nxs`` of a run folder current: an observer of its :class:`tasai.data.runlog.RunLog`.  After
     every logged measurement the point is added to the in-memory NXtas image and the file is replaced by
     rename (fsynced at most every ``SYNC_INTERVAL`` s: a killed process loses nothing that was renamed, and
     ``log.jsonl`` is the fsynced record); the summary completes it, durably.  A failure to write never stops the run (the log is the record): it

@@ -3,10 +3,10 @@ intensity map the fitted physics predicts?
 
 Once the physics phase knows the Hamiltonian (decisive and precise), a facility scientist usually still wants a
 *measured* map of the window - for the paper figure, or to see what the model does not contain.  The
-``mapping`` phase of :mod:`tasai.controller` spends the remaining budget on it, using the fitted model only to
+``mapping`` phase of :mod:`tasai.run.controller` spends the remaining budget on it, using the fitted model only to
 decide *where* to count; the map itself is the raw data.
 
-The map is the inverse-distance (IDW) estimate of :mod:`tasai.scoring` on an ``n x n`` reference grid over the
+The map is the inverse-distance (IDW) estimate of :mod:`tasai.planning.scoring` on an ``n x n`` reference grid over the
 window (k nearest points under d² = ΔH² + ΔE²/e_scale, weights 1/d^power).  With the fitted map T on that
 grid standing in for the truth, the expected map error is
 
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import erf
 
-from .scoring import reference_grid
+from tasai.planning.scoring import reference_grid
 
 __all__ = ["IDWMapState", "expected_abs", "expected_model_map_error", "map_reference"]
 

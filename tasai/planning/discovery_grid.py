@@ -1,6 +1,6 @@
 """Choosing among the window's candidates: window-normalised distances, what is taken, snapping, grid designs.
 
-Discovery policies pick from ``ctx.candidates`` (the reachable points of the cut, :class:`tasai.window.
+Discovery policies pick from ``ctx.candidates`` (the reachable points of the cut, :class:`tasai.physics.window.
 Candidates`), never re-propose a measured candidate or one already planned in the batch, and often start
 from a coarse grid of nodes over the window.  These are the pieces they share:
 
@@ -12,7 +12,7 @@ from a coarse grid of nodes over the window.  These are the pieces they share:
   snake (boustrophedon) order, so consecutive moves are short;
 * :func:`maximin_fill`: a space-filling continuation, each pick the candidate farthest from everything
   measured, planned or already picked;
-* :func:`candidate_proposal`: candidate ``j`` as a :class:`tasai.policy.Proposal`.
+* :func:`candidate_proposal`: candidate ``j`` as a :class:`tasai.planning.policy.Proposal`.
 
 All are vectorised over the candidates (chunked where an (n, m) distance matrix would be large) and pure
 functions of their arguments, so a resumed run replays the same choices.
@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from .policy import LoopContext, Proposal
+from tasai.planning.policy import LoopContext, Proposal
 
 __all__ = ["window_normalised", "taken_mask", "nearest_candidates", "snapped_sequence", "grid_shape",
            "boustrophedon_nodes", "maximin_fill", "candidate_proposal"]

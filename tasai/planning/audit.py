@@ -1,5 +1,5 @@
 """Shared audit helpers: posterior summaries, the deterministic audit rules, the loop-state ->
-:class:`~tasai.models.AuditRequest` builder, and the audit-benchmark metrics.
+:class:`~tasai.messages.AuditRequest` builder, and the audit-benchmark metrics.
 
 Everything here is a pure function of its arguments (no clock, no randomness), so an audit decision is
 reproducible from the logged request alone and a resumed run makes the same choices.
@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .models import AuditDecision, AuditRequest, CandidateMenu, MenuItem, RecentPoint
+from tasai.messages import AuditDecision, AuditRequest, CandidateMenu, MenuItem, RecentPoint
 
 ENTROPY_FLOOR = 1e-12
 LOGGP_PHASES = frozenset({"discovery", "grid"})
@@ -286,7 +286,7 @@ def make_audit_request(*, run_id: str, batch: int, batch_size: int, data, budget
                        last_mode: str | None = None, last_reason: str | None = None,
                        points_since_loggp: int = 0, scenario: str = "generic", n_recent: int = 20,
                        last_violation: str | None = None, decisive_ratio: float = 100.0) -> AuditRequest:
-    """Build the request an auditor sees from loop state (``data`` is a :class:`tasai.policy.Dataset`).
+    """Build the request an auditor sees from loop state (``data`` is a :class:`tasai.planning.policy.Dataset`).
 
     ``max_inject`` is capped at the batch size.  The request holds no truth: only measured data, the
     posterior, the menu and the limits."""

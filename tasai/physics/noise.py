@@ -30,8 +30,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import NoiseConfig
-from .errors import ConfigError
+from tasai.config import NoiseConfig
+from tasai.errors import ConfigError
 
 
 def _rt(count_time, cfg: NoiseConfig) -> np.ndarray:
@@ -112,7 +112,7 @@ def noise_from_context(ctx, override: dict | None = None, field: str = "options.
     plugin's options) if given, else the run's (``ctx.options["noise"]``, set by the controller), else the
     instrument model's ``config.noise``.  Raises a :class:`tasai.errors.UsageError` naming ``field`` when none
     is known (never a silently assumed noise model)."""
-    from .errors import UsageError
+    from tasai.errors import UsageError
     if override is not None:
         return NoiseConfig.model_validate(override)
     opt = getattr(ctx, "options", {}) or {}

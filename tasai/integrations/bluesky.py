@@ -7,14 +7,14 @@ Two directions:
   the six angles, count, read counter and motors into one event of a run of its own).  The ``bluesky`` instrument
   driver (:mod:`tasai_plugins.instruments.bluesky`) executes it with a ``RunEngine``.
 * **a facility's bluesky-adaptive loop drives tasai**: :class:`TasaiOptimizer` implements bluesky-adaptive 1.0's
-  ``Optimizer`` protocol on top of tasai's :class:`tasai.controller.Controller` (discovery -> physics handoff,
+  ``Optimizer`` protocol on top of tasai's :class:`tasai.run.controller.Controller` (discovery -> physics handoff,
   audit injections, the run log), and :class:`TasaiEvaluation` is the matching evaluation function; use them with
   ``bluesky_adaptive.plans.optimize(OptimizationProblem(...))``.
 
 Channel Access configuration is the process environment (``EPICS_CA_*``); :func:`configure_epics` applies a
 mapping of such variables before the first connection and selects ophyd's caproto control layer.
 
-Counts -> intensity (:func:`intensity_from_counts`) is the Poisson rule of :mod:`tasai.noise` with the configured
+Counts -> intensity (:func:`intensity_from_counts`) is the Poisson rule of :mod:`tasai.physics.noise` with the configured
 ``counts_per_unit``, systematic fraction and floor: a real counter gives counts, never a true intensity.
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import ConfigError
+from tasai.errors import ConfigError
 
 os.environ.setdefault("OPHYD_CONTROL_LAYER", "caproto")
 
@@ -58,7 +58,7 @@ def _import():
 
 def intensity_from_counts(counts, count_time, noise) -> tuple[np.ndarray, np.ndarray]:
     """(intensity, sigma) from detector counts: ``I = counts / (r t)``,
-    ``sigma = max(sqrt(max(counts, 1) / (r t)^2 + (s I)^2), floor)`` (:mod:`tasai.noise`, Poisson)."""
+    ``sigma = max(sqrt(max(counts, 1) / (r t)^2 + (s I)^2), floor)`` (:mod:`tasai.physics.noise`, Poisson)."""
     c = np.asarray(counts, float)
     rt = noise.counts_per_unit * np.asarray(count_time, float)
     inten = c / rt
@@ -276,15 +276,15 @@ class _BridgeInstrument:
         self.model = model
         self.cfg = cfg
         h, k, l, E = cfg.instrument.start
-        from .instrument import Position
+        from tasai.instrument import Position
         self._pos = Position(float(h), float(k), float(l), float(E))
         self._clock = 0.0
         self.answers: list[tuple[Any, dict | str]] = []   # (proposal, outcome or refusal reason), acquisition order
 
     def measure(self, req):
-        from .errors import RequestRefused
-        from .instrument import Position
-        from .models import Measurement
+        from tasai.errors import RequestRefused
+        from tasai.instrument import Position
+        from tasai.messages import Measurement
         if not self.answers:
             raise RequestRefused("no acquisition was reported for this point", req.id)
         prop, out = self.answers.pop(0)
@@ -327,7 +327,7 @@ class TasaiOptimizer:
     """tasai's hybrid planner as a bluesky-adaptive 1.0 ``Optimizer`` (also ``SupportsStoppingCriteria``,
     ``Checkpointable`` and ``TrialFaultAware``).
 
-    The :class:`tasai.controller.Controller` of the experiment ``cfg`` runs in a worker thread exactly as in
+    The :class:`tasai.run.controller.Controller` of the experiment ``cfg`` runs in a worker thread exactly as in
     ``tasai run`` - grid, discovery, handoff, physics batches, audit injections, stopping, the run log in ``out`` -
     except that each planned batch is handed to bluesky instead of an instrument driver:
 
@@ -352,9 +352,9 @@ class TasaiOptimizer:
     def __init__(self, cfg, *, out=None, limits: Mapping[str, tuple[float, float]] | None = None,
                  plan_within_limits: bool = True, count_time_key: str | None = "counter_preset_time",
                  registry=None, progress=None, config_text: str | None = None):
-        from .controller import Controller
-        from .runlog import RunLog
-        from .tas import model_from_config
+        from tasai.run.controller import Controller
+        from tasai.data.runlog import RunLog
+        from tasai.physics.tas import model_from_config
         self.cfg = cfg
         self.limits = {m: (float(lo), float(hi)) for m, (lo, hi) in (limits or {}).items()}
         inst = cfg.instrument
@@ -409,7 +409,7 @@ class TasaiOptimizer:
         """Controller side (worker thread): publish the batch, wait for bluesky to acquire it, return it in the
         acquisition order (then the points not acquired)."""
         if self._closing:
-            from .errors import TasaiError
+            from tasai.errors import TasaiError
             raise TasaiError("the bluesky-adaptive loop ended before the tasai run did (close() was called)")
         hkl = np.array([p.hkl for p in props], float)
         E = np.array([p.E for p in props], float)

@@ -62,9 +62,9 @@ from typing import Iterable
 
 import numpy as np
 
-from .config import InstrumentConfig
-from .errors import ConfigError
-from .instrument import AXES, InstrumentModel, Position, Reach, Resolution
+from tasai.config import InstrumentConfig
+from tasai.errors import ConfigError
+from tasai.instrument import AXES, InstrumentModel, Position, Reach, Resolution
 
 HBAR2_2M = 2.072142          # meV Å², hbar^2 / (2 m_n)
 FWHM = 2.0 * np.sqrt(2.0 * np.log(2.0))   # 2.35482...

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import ConfigError
+from tasai.errors import ConfigError
 
 J0 = {
     "Mn2+": (0.4220, 17.684, 0.5948, 6.005, 0.0043, -0.609, -0.0219),

@@ -13,7 +13,7 @@ A run folder holds
                     resumed run takes them from here);
 * ``summary.json``  written (atomically) at the end;
 * ``run.nxs``       the NeXus NXtas file of the measurements, kept current by an observer
-                    (:class:`tasai.nexus.NexusObserver`) and completed with the summary.
+                    (:class:`tasai.data.nexus.NexusObserver`) and completed with the summary.
 
 Observers (``RunLog.observe(obj)``) see every appended record (``obj.record(kind, data)``, after it is
 durable) and the summary (``obj.on_summary(summary)``, after it is written); they derive files from the log
@@ -40,8 +40,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-from .errors import UsageError
-from .interrupt import deferred
+from tasai.errors import UsageError
+from tasai.interrupt import deferred
 
 LOG = "log.jsonl"
 CONFIG = "config.json"

@@ -44,7 +44,7 @@ Semantics
   truth**.  When an instrument host is restarted it comes up with an empty table and a new *instance* id;
   :class:`RemoteInstrument` notices the new instance, sends it the planner's view (position, clock and
   every measurement received so far, :meth:`InstrumentDriver.sync`) and resends the in-flight request with
-  the *same* id.  The simulated instrument derives the noise of request ``seq`` from the run seed and ``seq`` (tasai.streams), so
+  the *same* id.  The simulated instrument derives the noise of request ``seq`` from the run seed and ``seq`` (tasai.run.streams), so
   the re-count of a request whose reply was lost is identical to the lost one: the planner receives every
   measurement exactly once and the run matches an uninterrupted one.  (A real instrument re-counts.)
 * **Dead peers are seen through liveliness.**  Killing a host (even ``kill -9``) drops its token within
@@ -89,12 +89,12 @@ from typing import Any, Callable, Iterable
 
 import jsonschema
 
-from .config import BusConfig
-from .errors import ConfigError, RequestRefused, TransportError, ValidationError
-from .instrument import InstrumentDriver, InstrumentModel, Position
-from .models import AuditDecision, AuditReply, AuditRequest, Measurement, MeasurementRequest, Refusal, RunEvent
-from .policy import Auditor
-from .schemas import decode, decode_obj, encode, validate
+from tasai.config import BusConfig
+from tasai.errors import ConfigError, RequestRefused, TransportError, ValidationError
+from tasai.instrument import InstrumentDriver, InstrumentModel, Position
+from tasai.messages import AuditDecision, AuditReply, AuditRequest, Measurement, MeasurementRequest, Refusal, RunEvent
+from tasai.planning.policy import Auditor
+from tasai.schemas import decode, decode_obj, encode, validate
 
 __all__ = [
     "BusError", "Keys", "Bus", "InstrumentServer", "RemoteInstrument", "AuditorServer", "RemoteAuditor",

@@ -1,7 +1,7 @@
 """Building blocks of motion-aware sequencers: a scored pool as arrays, moves, the planning length, the
 shortest-path reordering of a chosen set, and the greedy information-rate order.
 
-A sequencer (:class:`tasai.policy.Sequencer`) orders the candidates of a :class:`tasai.policy.ScoredPool`
+A sequencer (:class:`tasai.planning.policy.Sequencer`) orders the candidates of a :class:`tasai.planning.policy.ScoredPool`
 for execution.  The rules these functions share: candidates already in ``ctx.planned`` (same hkl and E)
 are never chosen, nor is a candidate whose gain or count time is not finite, or whose move time from the
 simulated position is not finite (unreachable); move times come from ``ctx.instrument.move_time``,
@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .instrument import Position
-from .policy import LoopContext, ScoredPool
-from .tour import held_karp, improve_tour, move_time_matrix, path_cost
+from tasai.instrument import Position
+from tasai.planning.policy import LoopContext, ScoredPool
+from tasai.planning.tour import held_karp, improve_tour, move_time_matrix, path_cost
 
 __all__ = ["scored_pool_arrays", "candidate_position", "move_times_from", "planning_length", "tour_reorder",
            "greedy_rate_order"]

@@ -46,7 +46,7 @@ def _need_web():
         import starlette  # noqa: F401
         import uvicorn  # noqa: F401
     except ImportError:
-        from .errors import MissingDependencyError
+        from tasai.errors import MissingDependencyError
         raise MissingDependencyError("--web needs starlette and uvicorn: pip install 'tasai[web]'") from None
     plotly_js()
 
@@ -59,7 +59,7 @@ def plotly_js() -> Path:
         p = Path(loc) / "package_data" / "plotly.min.js"
         if p.is_file():
             return p
-    from .errors import MissingDependencyError
+    from tasai.errors import MissingDependencyError
     raise MissingDependencyError("--web needs the plotly package for its local plotly.min.js: pip install 'tasai[web]'")
 
 
@@ -89,11 +89,11 @@ class MapMaker:
     truth).  The grid, mask and widths are computed once."""
 
     def __init__(self, cfg, registry=None):
-        from .observation import ObservationModel
-        from .tas import TASModel
-        from .window import Cut
+        from tasai.physics.observation import ObservationModel
+        from tasai.physics.tas import TASModel
+        from tasai.physics.window import Cut
         if registry is None:
-            from .plugins import default_registry
+            from tasai.plugins import default_registry
             registry = default_registry()
         w = cfg.window
         self.cut = Cut.from_config(w)
@@ -114,11 +114,10 @@ class MapMaker:
 
     def compute(self, name: str, values: dict[str, float] | None) -> dict[str, Any] | None:
         """``{"H", "E", "z": log10 I [i_E][i_H] (None where unreachable), "label"}``."""
-        from .commands.preview import candidate_params
         if name not in self._models:
             return None
         mc, obs, res = self._models[name]
-        params, _ = candidate_params(mc)
+        params, _ = mc.start_values()
         params.update({k: float(v) for k, v in (values or {}).items() if k in params or k in ("amplitude", "background")})
         inten = np.full(len(self._e), np.nan)
         if self._ok.any():
@@ -144,7 +143,7 @@ class WebState:
         self.window = None
         self.budget = cfg.run.budget if cfg is not None else None
         if cfg is not None:
-            from .window import Cut
+            from tasai.physics.window import Cut
             self.cut = Cut.from_config(cfg.window)
             self.window = {"H": list(self.cut.h_range), "E": list(self.cut.e_range)}
         self.points: list[dict] = []
@@ -418,7 +417,7 @@ class BusSource(_Source):
 
     def __init__(self, bus_cfg, run_id: str, state: WebState, mapper: MapMaker | None):
         super().__init__(state, mapper)
-        from .bus import Bus, Watcher
+        from tasai.run.bus import Bus, Watcher
         self.bus = Bus(bus_cfg, run_id, listen=[])
         self.watcher = Watcher(self.bus)
 
@@ -592,7 +591,7 @@ class WebServer:
 
     def start(self, timeout: float = 30.0) -> str:
         import socket
-        from .errors import UsageError
+        from tasai.errors import UsageError
         fam = socket.AF_INET6 if ":" in self.host.strip("[]") else socket.AF_INET
         sock = socket.socket(fam, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -655,7 +654,7 @@ def folder_server(folder: Path, *, host: str, port: int, require_token: bool = F
     def make():
         c = cfg
         if c is None and (Path(folder) / "config.json").is_file():
-            from .config import validate_config
+            from tasai.config import validate_config
             c = validate_config(json.loads((Path(folder) / "config.json").read_text()))
         state = WebState(None, f"folder {folder}", c)
         return FolderSource(Path(folder), state, _mapper(c))

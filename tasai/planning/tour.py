@@ -291,7 +291,7 @@ def move_time_matrix(instrument, start, hkl, E) -> tuple[np.ndarray, np.ndarray]
     """(D0, D): start -> point and point -> point move times from an InstrumentModel's ``move_time``.
 
     One vectorised ``move_time`` call per row (N + 1 calls for N points)."""
-    from .instrument import Position
+    from tasai.instrument import Position
     hkl = np.asarray(hkl, float).reshape(-1, 3)
     E = np.asarray(E, float).reshape(-1)
     n = len(E)

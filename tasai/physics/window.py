@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import WindowConfig
+from tasai.config import WindowConfig
 
 
 @dataclass

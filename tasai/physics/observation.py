@@ -17,9 +17,9 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy.special import voigt_profile
 
-from .backend import ForwardModel, as_hkl
-from .config import ObservationConfig
-from .formfactor import j0, qmag
+from tasai.physics.backend import ForwardModel, as_hkl
+from tasai.config import ObservationConfig
+from tasai.physics.formfactor import j0, qmag
 
 KB = 0.08617333262  # meV/K
 NUISANCE = ("amplitude", "background")
@@ -112,10 +112,10 @@ def truth_observation(cfg, registry=None) -> ObservationModel:
     run's ``[observation]`` with the truth's own overrides) - what the simulated instrument counts."""
     t = cfg.instrument.truth
     if t is None:
-        from .errors import ConfigError
+        from tasai.errors import ConfigError
         raise ConfigError("instrument.truth", "this config has no hidden truth ([instrument.truth] table)")
     if registry is None:
-        from .plugins import default_registry
+        from tasai.plugins import default_registry
         registry = default_registry()
     return ObservationModel(registry.create("backend", t.backend, t.model, **t.backend_options),
                             cfg.observation_for(t.observation))

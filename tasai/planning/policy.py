@@ -1,8 +1,8 @@
 """Interfaces of the planning plugins and the loop state they receive.
 
 Data flows one way: the controller builds a :class:`LoopContext`, policies and sequencers *propose*
-(they never talk to the instrument), auditors *decide* from an :class:`tasai.models.AuditRequest`, the
-controller turns proposals into :class:`tasai.models.MeasurementRequest` s, the instrument measures,
+(they never talk to the instrument), auditors *decide* from an :class:`tasai.messages.AuditRequest`, the
+controller turns proposals into :class:`tasai.messages.MeasurementRequest` s, the instrument measures,
 and the run log records.  Every random choice uses ``ctx.rng`` (one ``numpy.random.Generator`` per run).
 """
 from __future__ import annotations
@@ -13,9 +13,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .instrument import InstrumentModel, Position
-from .models import AuditDecision, AuditRequest
-from .window import Candidates, Cut
+from tasai.instrument import InstrumentModel, Position
+from tasai.messages import AuditDecision, AuditRequest
+from tasai.physics.window import Candidates, Cut
 
 
 @dataclass
@@ -67,8 +67,8 @@ class Proposal:
 @dataclass
 class LoopContext:
     """What a policy or sequencer sees of the loop.  ``instrument`` is the planner's instrument model
-    (kinematics, resolution, motors; a :class:`tasai.tas.TASModel` holds no hidden truth); ``rng`` is the
-    run's ``planner`` stream (:mod:`tasai.streams`), independent of the instrument's noise."""
+    (kinematics, resolution, motors; a :class:`tasai.physics.tas.TASModel` holds no hidden truth); ``rng`` is the
+    run's ``planner`` stream (:mod:`tasai.run.streams`), independent of the instrument's noise."""
     cut: Cut
     data: Dataset
     instrument: InstrumentModel    # never holds the simulated instrument's truth

@@ -1,0 +1,2 @@
+"""Integrations: tasai inside other tools - a bluesky-adaptive optimizer and the live web view.
+"""

@@ -1,0 +1,3 @@
+"""Run: one experiment - the controller loop, the zenoh bus, seed streams
+and progress.
+"""
