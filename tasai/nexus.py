@@ -53,12 +53,13 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import numpy as np
+
+from .runlog import atomic_write
 
 NXS = "run.nxs"
 SYNC_INTERVAL = 1.0       # s: the longest run.nxs goes without an fsync while a run measures
@@ -379,40 +380,13 @@ def _json_default(o):
     raise TypeError(type(o).__name__)
 
 
-def _replace(path: Path, data: bytes, durable: bool) -> None:
-    """Write ``data`` to ``path`` by rename: readers see the old file or the new one, never a partial one.
-    ``durable`` also fsyncs the file and its folder (survives a power cut, not only a killed process)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            if durable:
-                os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-        if durable:
-            dfd = os.open(str(path.parent), os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def write_nxtas(path: str | Path, raw: Mapping[str, Any], points: list[dict], summary: dict | None = None,
                 start_time: float | None = None, end_time: float | None = None) -> Path:
     """Write an NXtas file of ``points`` (measurement records) atomically and durably."""
     path = Path(path)
     img = build_image(raw, points, time.time() if start_time is None else start_time, summary, end_time)
     try:
-        _replace(path, img.image(), durable=True)
+        atomic_write(path, img.image(), durable=True, mode=0o644)
     finally:
         img.close()
     return path
@@ -491,7 +465,7 @@ class NexusObserver:
         """Replace run.nxs by the image; fsync when asked or when the last fsync is a second old."""
         now = time.monotonic()
         durable = durable or now - self._synced >= SYNC_INTERVAL
-        _replace(self.path, self.img.image(), durable=durable)
+        atomic_write(self.path, self.img.image(), durable=durable, mode=0o644)
         if durable:
             self._synced = now
 
