@@ -36,7 +36,8 @@ from .errors import (ConfigError, MissingDependencyError, PluginError, RequestRe
                      ValidationError, did_you_mean)
 from .gp import LogGP, last_refit
 from .hookspecs import hookimpl
-from .instrument import InstrumentDriver, InstrumentModel, Position, Reach, Resolution
+from .instrument import (InstrumentDriver, InstrumentModel, Position, Reach, Resolution, StatefulDriver,
+                         measurements_by_id)
 from .magnet import MAGNET_PRESETS, MagnetDescription, MagnetPreset, magnet_preset, parse_magnet_description
 from .mapping import IDWMapState, map_reference, reference_sigma_e
 from .menu import contrast, near_measured
@@ -78,7 +79,8 @@ __all__ = [
     "Provider", "ProviderReply", "get_key", "build_members", "CommitteeConfig",
     # instruments
     "InstrumentDriver", "InstrumentModel", "Position", "Reach", "Resolution", "Measurement", "MeasurementRequest",
-    "Provenance", "InstrumentConfig", "ObservationConfig", "WindowConfig", "NoiseConfig",
+    "Provenance", "InstrumentConfig", "ObservationConfig", "WindowConfig", "NoiseConfig", "StatefulDriver",
+    "measurements_by_id",
     # building blocks
     "LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference", "reference_sigma_e",
     "noise", "noise_from_context", "predict_sigma", "NUISANCE", "ObservationModel", "TASModel", "held_karp",

@@ -105,3 +105,33 @@ class InstrumentDriver(ABC):
 
     def close(self) -> None:
         pass
+
+
+def measurements_by_id(done: dict[str, Any]) -> dict[str, Measurement]:
+    """A run log's table of measurements by request id as :class:`Measurement` records (dicts are validated)."""
+    return {k: (v if isinstance(v, Measurement) else Measurement.model_validate(v)) for k, v in done.items()}
+
+
+class StatefulDriver(InstrumentDriver):
+    """An :class:`InstrumentDriver` that keeps its state in three attributes its ``__init__`` and ``measure``
+    set: ``_pos`` (the :class:`Position`), ``_clock`` (instrument time, s) and ``_done`` (the measurements by
+    request id, for idempotency).  It implements ``position()``, ``clock()`` and ``sync()`` from them; a
+    driver whose spectrometer cannot be moved by a resume (a real one) overrides ``sync``."""
+
+    _pos: Position
+    _clock: float
+    _done: dict[str, Measurement]
+
+    def position(self) -> Position:
+        p = self._pos
+        return Position(p.h, p.k, p.l, p.E, dict(p.angles) if p.angles else None)
+
+    def clock(self) -> float:
+        return self._clock
+
+    def sync(self, position: Position, clock: float, done: dict[str, Measurement] | None = None) -> None:
+        self._pos = Position(float(position.h), float(position.k), float(position.l), float(position.E),
+                             position.angles)
+        self._clock = float(clock)
+        if done is not None:
+            self._done = measurements_by_id(done)

@@ -36,8 +36,8 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriver, InstrumentDriverSpec, Measurement,
-                       MeasurementRequest, Position, RequestRefused, TasaiError, validate_options, WindowConfig)
+from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriverSpec, Measurement, MeasurementRequest,
+                       Position, RequestRefused, StatefulDriver, TasaiError, validate_options, WindowConfig)
 
 MOTORS = ("a1", "a2", "a3", "a4", "a5", "a6")
 
@@ -57,7 +57,7 @@ class BlueskyOptions(BaseModel):
     documents: str | None = None
 
 
-class BlueskyTAS(InstrumentDriver):
+class BlueskyTAS(StatefulDriver):
     name = "bluesky"
 
     def __init__(self, config: InstrumentConfig, observation=None, seed: int = 0, registry=None,
@@ -209,21 +209,6 @@ class BlueskyTAS(InstrumentDriver):
         self._done[req.id] = m
         self._pos = Position(m.h, m.k, m.l, m.E, rb)
         return m
-
-    def position(self) -> Position:
-        p = self._pos
-        return Position(p.h, p.k, p.l, p.E, dict(p.angles) if p.angles else None)
-
-    def clock(self) -> float:
-        return self._clock
-
-    def sync(self, position: Position, clock: float, done: dict[str, Measurement] | None = None) -> None:
-        self._pos = Position(float(position.h), float(position.k), float(position.l), float(position.E),
-                             position.angles)
-        self._clock = float(clock)
-        if done is not None:
-            self._done = {k: (v if isinstance(v, Measurement) else Measurement.model_validate(v))
-                          for k, v in done.items()}
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, "instrument": self.config.name, "motors": dict(self.pvs),

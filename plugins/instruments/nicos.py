@@ -46,9 +46,9 @@ from typing import Any, Literal, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriver, InstrumentDriverSpec, Measurement,
-                       MeasurementRequest, MissingDependencyError, Position, RequestRefused, TasaiError, UsageError,
-                       validate_options)
+from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriverSpec, Measurement, MeasurementRequest,
+                       measurements_by_id, MissingDependencyError, Position, RequestRefused, StatefulDriver, TasaiError,
+                       UsageError, validate_options)
 
 ERROR = 40           # NICOS (python logging) level of an ERROR message
 TAG = "tasai "       # count info = TAG + request id
@@ -159,7 +159,7 @@ class _Link:
             pass
 
 
-class NicosTAS(InstrumentDriver):
+class NicosTAS(StatefulDriver):
     name = "nicos"
 
     def __init__(self, config: InstrumentConfig, window=None):
@@ -460,19 +460,11 @@ if _tasai['allowed'][0]:
 
     # ------------------------------------------------------------------------------------ interface
 
-    def position(self) -> Position:
-        p = self._pos
-        return Position(p.h, p.k, p.l, p.E, dict(p.angles) if p.angles else None)
-
-    def clock(self) -> float:
-        return self._clock
-
     def sync(self, position: Position, clock: float, done: dict[str, Measurement] | None = None) -> None:
         # the real spectrometer stands where it stands: keep NICOS's read-back, adopt the run's clock
         self._clock = max(self._clock, float(clock))
         if done is not None:
-            self._done.update({k: (v if isinstance(v, Measurement) else Measurement.model_validate(v))
-                               for k, v in done.items()})
+            self._done.update(measurements_by_id(done))
 
     def describe(self) -> dict[str, Any]:
         o = self.opts

@@ -35,8 +35,8 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriver, InstrumentDriverSpec, Measurement,
-                       MeasurementRequest, noise as _noise, ObservationConfig, Position, RequestRefused, RunStreams,
+from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriverSpec, Measurement, MeasurementRequest,
+                       noise as _noise, ObservationConfig, Position, RequestRefused, RunStreams, StatefulDriver,
                        validate_options, WindowConfig)
 
 
@@ -46,7 +46,7 @@ class SimulatedTASOptions(BaseModel):
     monitor_rate: float = Field(default=1000.0, gt=0, description="monitor counts per second (monitor requests)")
 
 
-class SimulatedTAS(InstrumentDriver):
+class SimulatedTAS(StatefulDriver):
     name = "simulated_tas"
 
     def __init__(self, config: InstrumentConfig, observation: ObservationConfig | Mapping | None = None,
@@ -157,21 +157,6 @@ class SimulatedTAS(InstrumentDriver):
                         angles=ang, instrument=self.config.name, provenance=req.provenance)
         self._done[req.id] = m
         return m
-
-    def position(self) -> Position:
-        p = self._pos
-        return Position(p.h, p.k, p.l, p.E, dict(p.angles) if p.angles else None)
-
-    def clock(self) -> float:
-        return self._clock
-
-    def sync(self, position: Position, clock: float, done: dict[str, Measurement] | None = None) -> None:
-        self._pos = Position(float(position.h), float(position.k), float(position.l), float(position.E),
-                             position.angles)
-        self._clock = float(clock)
-        if done is not None:
-            self._done = {k: (v if isinstance(v, Measurement) else Measurement.model_validate(v))
-                          for k, v in done.items()}
 
     def describe(self) -> dict[str, Any]:
         """What the instrument is (never the truth)."""
