@@ -51,6 +51,7 @@ import numpy as np
 from . import interrupt
 from .config import ExperimentConfig
 from .errors import Interrupted, RequestRefused, TasaiError, TransportError, UsageError
+from .fit import phase_counts, state_summary
 from .instrument import InstrumentDriver, Position
 from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
                      RunEvent)
@@ -816,29 +817,13 @@ class Controller:
 
     # ------------------------------------------------------------------ summary
     def summary(self) -> dict[str, Any]:
-        st = self.state
         out: dict[str, Any] = {"run_id": self.run_id, "seed": self.cfg.run.seed, "n_measurements": len(self.measurements),
-                               "leader": None, "decisive": False, "evidence_ratio": None, "models": {},
+                               **state_summary(self.state, self.cfg.stop.decisive_ratio),
                                "time": {"science_s": self.science_s, "move_s": self.move_s,
                                         "total_s": self.clock},
                                "phases": self.phases, "frozen": self.frozen,
-                               "stop_reason": self.stop_reason, "stop_detail": self.stop_detail}
-        counts: dict[str, int] = {}
-        for ph in self.data.phase:
-            counts[ph] = counts.get(ph, 0) + 1
-        out["phase_counts"] = counts
-        if st is not None:
-            out["leader"] = st.leader
-            out["decisive"] = bool(st.decisive(self.cfg.stop.decisive_ratio))
-            out["evidence_ratio"] = float(st.evidence_ratio) if st.evidence_ratio is not None and \
-                math.isfinite(st.evidence_ratio) else (None if st.evidence_ratio is None else 1e300)
-            for name, fit in st.fits.items():
-                out["models"][name] = {
-                    "posterior": float(st.posterior.get(name, 0.0)), "aic": float(st.aic.get(name, float("nan"))),
-                    "chi2": float(fit.chi2), "redchi": float(fit.redchi), "method": fit.method,
-                    "params": {p: {"value": float(fit.values[p]),
-                                   "stderr": float(fit.stderr.get(p, float("nan"))) if p in fit.free else 0.0,
-                                   "free": p in fit.free} for p in fit.values}}
+                               "stop_reason": self.stop_reason, "stop_detail": self.stop_detail,
+                               "phase_counts": phase_counts(self.data.phase)}
         return out
 
     def close(self) -> None:

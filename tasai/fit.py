@@ -52,6 +52,35 @@ def batches(points: list[dict], batch_size: int) -> list[tuple[int, int]]:
     return [(a, z) for a, z in zip(cuts[:-1], cuts[1:]) if z > a]
 
 
+def phase_counts(phase: list[str]) -> dict[str, int]:
+    """How many points each phase measured, in the order the phases first appear."""
+    counts: dict[str, int] = {}
+    for ph in phase:
+        counts[ph] = counts.get(ph, 0) + 1
+    return counts
+
+
+def state_summary(state, decisive_ratio: float) -> dict[str, Any]:
+    """The summary's ``leader``, ``decisive``, ``evidence_ratio`` and per-model ``models`` (posterior, AIC,
+    chi2, fitted parameters) of a fitted state; the empty values before any fit (``state`` None).  An
+    infinite evidence ratio is written as 1e300 (JSON has no infinity)."""
+    out: dict[str, Any] = {"leader": None, "decisive": False, "evidence_ratio": None, "models": {}}
+    if state is None:
+        return out
+    out["leader"] = state.leader
+    out["decisive"] = bool(state.decisive(decisive_ratio))
+    r = state.evidence_ratio
+    out["evidence_ratio"] = float(r) if r is not None and math.isfinite(r) else (None if r is None else 1e300)
+    for name, fit in state.fits.items():
+        out["models"][name] = {
+            "posterior": float(state.posterior.get(name, 0.0)), "aic": float(state.aic.get(name, float("nan"))),
+            "chi2": float(fit.chi2), "redchi": float(fit.redchi), "method": fit.method,
+            "params": {p: {"value": float(fit.values[p]),
+                           "stderr": float(fit.stderr.get(p, float("nan"))) if p in fit.free else 0.0,
+                           "free": p in fit.free} for p in fit.values}}
+    return out
+
+
 def summarise(state, cfg, data: Dataset, frozen: dict[str, float], extra: dict[str, Any]) -> dict[str, Any]:
     """A run's summary (same keys as :meth:`tasai.controller.Controller.summary`) of a fitted state."""
     phases: list[dict[str, Any]] = []
@@ -62,27 +91,11 @@ def summarise(state, cfg, data: Dataset, frozen: dict[str, float], extra: dict[s
             phases.append({"phase": ph, "start": i, "end": None})
     if phases:
         phases[-1]["end"] = len(data)
-    counts: dict[str, int] = {}
-    for ph in data.phase:
-        counts[ph] = counts.get(ph, 0) + 1
     out: dict[str, Any] = {"run_id": extra.get("run_id"), "seed": cfg.run.seed, "n_measurements": len(data),
-                           "leader": None, "decisive": False, "evidence_ratio": None, "models": {},
+                           **state_summary(state, cfg.stop.decisive_ratio),
                            "time": extra.get("time", {"science_s": float(np.sum(data.count_time)), "move_s": 0.0,
                                                       "total_s": float(np.sum(data.count_time))}),
-                           "phases": phases, "frozen": frozen, "phase_counts": counts}
-    if state is not None:
-        st = state
-        out["leader"] = st.leader
-        out["decisive"] = bool(st.decisive(cfg.stop.decisive_ratio))
-        r = st.evidence_ratio
-        out["evidence_ratio"] = float(r) if r is not None and math.isfinite(r) else (None if r is None else 1e300)
-        for name, fit in st.fits.items():
-            out["models"][name] = {
-                "posterior": float(st.posterior.get(name, 0.0)), "aic": float(st.aic.get(name, float("nan"))),
-                "chi2": float(fit.chi2), "redchi": float(fit.redchi), "method": fit.method,
-                "params": {p: {"value": float(fit.values[p]),
-                               "stderr": float(fit.stderr.get(p, float("nan"))) if p in fit.free else 0.0,
-                               "free": p in fit.free} for p in fit.values}}
+                           "phases": phases, "frozen": frozen, "phase_counts": phase_counts(data.phase)}
     out.update({k: v for k, v in extra.items() if k not in ("time",)})
     return out
 
