@@ -189,26 +189,33 @@ def _coverage(R: Results) -> str:
     return "; ".join(out) + f" (J1 / J2 / D, intervals containing the truth; {seeds(d)})"
 
 
+def _seeds_from_priors(R: Results, name: str, middle: Callable[[dict], str], paper_tail: Callable[[dict], str]) -> str:
+    """The row of a benchmark run with seeds from the priors, its first-batch variant ``NAME-batch1`` and the
+    paper's truth-placed seeds ``NAME-paper-seeds``; ``middle`` and ``paper_tail`` add the benchmark's own
+    figures of the main result and of the paper-seeds result."""
+    d, pap, b1 = R(name), R(f"{name}-paper-seeds"), R(f"{name}-batch1")
+    md = "max_disagreement"
+    return (f"seeds from the priors: max-disagreement {med(d, md, 'time_to_decisive')}, first batch "
+            f"{count(d, md, 'decisive_first_batch')}, {middle(d)}; batch 1 {med(b1, md, 'time_to_decisive')}; "
+            f"{seeds(d)}. The paper's truth-placed seeds (`--set seeds=paper`): {med(pap, md, 'time_to_decisive')}, "
+            f"{paper_tail(pap)}")
+
+
 def _ghost(R: Results) -> str:
-    d, pap, b1 = R("ghost-optic"), R("ghost-optic-paper-seeds"), R("ghost-optic-batch1")
-    return (f"seeds from the priors: max-disagreement {med(d, 'max_disagreement', 'time_to_decisive')}, first batch "
-            f"{count(d, 'max_disagreement', 'decisive_first_batch')}, dwell "
-            f"{med(d, 'max_disagreement', 'wrong_leader_dwell')}; none {med(d, 'none', 'time_to_decisive')} "
-            f"({count(d, 'none')}); bare Log-GP {med(d, 'loggp', 'time_to_decisive')}; batch 1 "
-            f"{med(b1, 'max_disagreement', 'time_to_decisive')}; {seeds(d)}. The paper's truth-placed seeds "
-            f"(`--set seeds=paper`): {med(pap, 'max_disagreement', 'time_to_decisive')}, "
-            f"{count(pap, 'max_disagreement')}")
+    return _seeds_from_priors(
+        R, "ghost-optic",
+        lambda d: (f"dwell {med(d, 'max_disagreement', 'wrong_leader_dwell')}; none "
+                   f"{med(d, 'none', 'time_to_decisive')} ({count(d, 'none')}); bare Log-GP "
+                   f"{med(d, 'loggp', 'time_to_decisive')}"),
+        lambda pap: count(pap, 'max_disagreement'))
 
 
 def _bilayer(R: Results) -> str:
-    d, pap, b1 = R("bilayer"), R("bilayer-paper-seeds"), R("bilayer-batch1")
-    return (f"seeds from the priors: max-disagreement {med(d, 'max_disagreement', 'time_to_decisive')}, first batch "
-            f"{count(d, 'max_disagreement', 'decisive_first_batch')}, {count(d, 'max_disagreement')}; hybrid router "
-            f"{med(d, 'hybrid', 'time_to_decisive')} ({count(d, 'hybrid')}); none "
-            f"{med(d, 'none', 'time_to_decisive')} ({count(d, 'none')}); batch 1 "
-            f"{med(b1, 'max_disagreement', 'time_to_decisive')}; {seeds(d)}. The paper's truth-placed seeds "
-            f"(`--set seeds=paper`): {med(pap, 'max_disagreement', 'time_to_decisive')}, first batch "
-            f"{count(pap, 'max_disagreement', 'decisive_first_batch')}")
+    return _seeds_from_priors(
+        R, "bilayer",
+        lambda d: (f"{count(d, 'max_disagreement')}; hybrid router {med(d, 'hybrid', 'time_to_decisive')} "
+                   f"({count(d, 'hybrid')}); none {med(d, 'none', 'time_to_decisive')} ({count(d, 'none')})"),
+        lambda pap: f"first batch {count(pap, 'max_disagreement', 'decisive_first_batch')}")
 
 
 def _trap(R: Results) -> str:
