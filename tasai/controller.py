@@ -126,6 +126,15 @@ class Controller:
         self.rng = streams.planner_rng()
         inference_rng = streams.inference_rng()
         del streams
+        self._init_run_state()
+        self._attach_instrument(instrument, full_cfg)
+        del full_cfg
+        self._build_inference(inference_rng)
+        self._build_planners()
+        self._attach_auditor(auditor)
+
+    def _init_run_state(self) -> None:
+        """What the run has measured and decided so far: empty at the start (a resume replays into it)."""
         self.events: list[dict[str, Any]] = []
         self.history: list[dict[str, Any]] = []
         self.measurements: list[Measurement] = []
@@ -153,9 +162,11 @@ class Controller:
         self.stop_reason: str | None = None
         self.stop_detail: str | None = None
 
-        # ---- instrument (in zenoh mode the planner never builds the driver, so it never loads a simulated
-        # truth; in-process the driver alone is built from the full config; the planner's instrument model is
-        # a TASModel of the truth-free config either way)
+    def _attach_instrument(self, instrument: InstrumentDriver | None, full_cfg: ExperimentConfig) -> None:
+        """The instrument, its position and the window's reachable candidates.  In zenoh mode the planner never
+        builds the driver, so it never loads a simulated truth; in-process the driver alone is built from the
+        full config; the planner's instrument model is a TASModel of the truth-free config either way."""
+        cfg = self.cfg
         self._publisher = None
         if instrument is None:
             if cfg.bus.mode == "zenoh":
@@ -170,7 +181,6 @@ class Controller:
                     self._publisher = None
             else:
                 instrument = self._wrap_bus(build_instrument(full_cfg, self.reg))
-        del full_cfg
         self.instrument = instrument
         self.model = instrument.model
         p = instrument.position()
@@ -181,7 +191,9 @@ class Controller:
             raise UsageError("window: no candidate point in the window is reachable by the instrument "
                              "(check [window] ranges and [instrument] limits with `tasai resolution`)")
 
-        # ---- inference
+    def _build_inference(self, inference_rng) -> None:
+        """The inference engine over the candidate models (None without [[models]])."""
+        cfg = self.cfg
         self.engine = None
         if cfg.models:
             from .inference import InferenceEngine, build_candidates
@@ -190,7 +202,10 @@ class Controller:
             self.engine = InferenceEngine(self.models, ic, inference_rng,
                                           log=self._event, explore=ic.explore, explore_polish=ic.explore_polish,
                                           basin_dchi2=ic.basin_dchi2)
-        # ---- policies
+
+    def _build_planners(self) -> None:
+        """The discovery and refinement policies, the sequencer and the mapping policy."""
+        cfg = self.cfg
         d = cfg.discovery
         self.discovery_enabled = (d.grid_points > 0 or d.max_points > 0)
         self.discovery = self.reg.create("discovery", d.policy, **d.options)
@@ -209,6 +224,10 @@ class Controller:
                 raise UsageError("mapping.policy: the mapping phase maps with a fitted model - add candidate "
                                  "[[models]] or remove mapping.policy")
             self.mapper = self.reg.create("refinement", cfg.mapping.policy, **cfg.mapping.options)
+
+    def _attach_auditor(self, auditor) -> None:
+        """The auditor given, or the configured one; in zenoh mode behind a bus link with a local fallback."""
+        cfg = self.cfg
         self.auditor = auditor
         if self.auditor is None and cfg.audit.auditor != "none":
             self.auditor = self._build_auditor(cfg.audit.auditor)
@@ -497,97 +516,134 @@ class Controller:
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> RunResult:
-        cfg = self.cfg
-        bs = cfg.run.batch_size
-        self._event("run_resumed" if self.replay else "run_started",
-                    {"run_id": self.run_id, "seed": cfg.run.seed, "budget": cfg.run.budget})
-        for problem in auditor_problems(self.auditor):
-            msg = f"auditor {cfg.audit.auditor}: {problem}"
-            self._event("warning", {"event": "auditor_unavailable", "detail": msg})
-            self.progress(f"warning: {msg}")
+        self._announce_start()
         try:
-            # 1. seeds (points imported from a file first)
-            if self.seed_data:
-                self._import_seed_data()
-            if cfg.seeds:
-                self._set_phase("seed")
-                props = [Proposal(H=h, E=e, hkl=tuple(self.cut.hkl([h])[0]), phase="seed", policy="seed")
-                         for h, e in cfg.seeds]
-                self._run_batch(props, "seed", [])
-            # 2-3. discovery
+            self._seed_phase()
             if self.discovery_enabled and self._can_continue():
-                n_grid = n_active = 0
-                grid_target = min(cfg.discovery.grid_points, cfg.discovery.max_points)
-                while self._can_continue():
-                    if self._handoff_ready(n_grid, n_active):
-                        break
-                    n = min(bs, cfg.run.budget - len(self.measurements), cfg.discovery.max_points - n_grid - n_active)
-                    if n <= 0:
-                        break
-                    props = self._discovery_props(n, [])
-                    if not props:
-                        break
-                    self._set_phase("grid" if props[0].phase == "grid" else "discovery")
-                    got = self._run_batch(props, "loggp_active", [])
-                    for m in got:
-                        if m.provenance.phase == "grid":
-                            n_grid += 1
-                        else:
-                            n_active += 1
-                    if len(got) == 0:
-                        break
-                    if n_grid < grid_target and all(p.phase != "grid" for p in props):
-                        n_grid = grid_target  # the policy has no (more) grid points
-                if self.engine is not None and len(self.data):
-                    b = self._background_estimate()
-                    self.frozen = {"background": b}
-                    self.engine.freeze(self.frozen)
-                    self._event("phase_changed", {"phase": "handoff", "background": b,
-                                                  "n_discovery": n_grid + n_active})
-                    self._update_inference()
-            # 4. physics (5. mapping, when configured and the model is ready for it)
+                self._discovery_phase()
             if self.engine is not None:
-                while self._can_continue():
-                    n = min(bs, cfg.run.budget - len(self.measurements))
-                    if self.mapper is not None and self._map_ready():
-                        self._set_phase("mapping")
-                        self._mapping_batch(n)
-                        continue
-                    if self._should_stop():
-                        self._stop("decisive and precise", self._precise_detail())
-                        break
-                    self._set_phase("physics")
-                    if not self._physics_batch(n):
-                        self._stop("no_information", "the refinement policy sees zero information at every "
-                                                     "candidate and nothing was injected: the planner abstains")
-                        break
+                self._physics_phase()
             elif not self.discovery_enabled:
                 raise UsageError("models: no candidate models and discovery disabled: nothing to do")
             else:
-                # discovery-only run: keep discovering to the budget
-                while self._can_continue():
-                    props = self._discovery_props(min(bs, cfg.run.budget - len(self.measurements)), [])
-                    if not props:
-                        self._stop("nothing left to measure", f"the discovery policy {cfg.discovery.policy!r} "
-                                                              f"proposed no further point")
-                        break
-                    self._set_phase("discovery")
-                    if not self._run_batch(props, "loggp_active", []):
-                        self._stop("nothing left to measure", "every point of the last batch was refused")
-                        break
+                self._discovery_only_phase()
         finally:
             if self.phases:
                 self.phases[-1]["end"] = len(self.measurements)
         # anything from here on is new, even when the replay never had to go live (killed after its last point)
         self._replaying = False
         if self.stop_reason is None:
-            if self._time_up():
-                self._stop("time limit", f"the instrument clock reached {self.clock:.0f} s of the "
-                                         f"{cfg.stop.max_beam_time:g} s of stop.max_beam_time")
-            elif len(self.measurements) >= cfg.run.budget:
-                self._stop("budget", f"all {cfg.run.budget} measurements of run.budget are done")
-            else:
-                self._stop("nothing left to measure", f"{len(self.measurements)} of {cfg.run.budget} measurements")
+            self._stop_at_limit()
+        return self._finish_run()
+
+    def _announce_start(self) -> None:
+        cfg = self.cfg
+        self._event("run_resumed" if self.replay else "run_started",
+                    {"run_id": self.run_id, "seed": cfg.run.seed, "budget": cfg.run.budget})
+        for problem in auditor_problems(self.auditor):
+            msg = f"auditor {cfg.audit.auditor}: {problem}"
+            self._event("warning", {"event": "auditor_unavailable", "detail": msg})
+            self.progress(f"warning: {msg}")
+
+    def _seed_phase(self) -> None:
+        """Phase 1: the points imported from a file, then the configured seeds."""
+        if self.seed_data:
+            self._import_seed_data()
+        if self.cfg.seeds:
+            self._set_phase("seed")
+            props = [Proposal(H=h, E=e, hkl=tuple(self.cut.hkl([h])[0]), phase="seed", policy="seed")
+                     for h, e in self.cfg.seeds]
+            self._run_batch(props, "seed", [])
+
+    def _discovery_phase(self) -> None:
+        """Phases 2-3: grid and active discovery until the hand-off test passes, then the hand-off to physics."""
+        n_grid, n_active = self._discovery_batches()
+        if self.engine is not None and len(self.data):
+            self._hand_off(n_grid + n_active)
+
+    def _discovery_batches(self) -> tuple[int, int]:
+        """Discovery batches until the hand-off is ready, the budget is spent or the policy has nothing left;
+        returns how many grid and how many active points were measured."""
+        cfg = self.cfg
+        bs = cfg.run.batch_size
+        n_grid = n_active = 0
+        grid_target = min(cfg.discovery.grid_points, cfg.discovery.max_points)
+        while self._can_continue():
+            if self._handoff_ready(n_grid, n_active):
+                break
+            n = min(bs, cfg.run.budget - len(self.measurements), cfg.discovery.max_points - n_grid - n_active)
+            if n <= 0:
+                break
+            props = self._discovery_props(n, [])
+            if not props:
+                break
+            self._set_phase("grid" if props[0].phase == "grid" else "discovery")
+            got = self._run_batch(props, "loggp_active", [])
+            for m in got:
+                if m.provenance.phase == "grid":
+                    n_grid += 1
+                else:
+                    n_active += 1
+            if len(got) == 0:
+                break
+            if n_grid < grid_target and all(p.phase != "grid" for p in props):
+                n_grid = grid_target  # the policy has no (more) grid points
+        return n_grid, n_active
+
+    def _hand_off(self, n_discovery: int) -> None:
+        """Freeze the background at its estimate from the discovery data and fit the candidate models."""
+        b = self._background_estimate()
+        self.frozen = {"background": b}
+        self.engine.freeze(self.frozen)
+        self._event("phase_changed", {"phase": "handoff", "background": b, "n_discovery": n_discovery})
+        self._update_inference()
+
+    def _physics_phase(self) -> None:
+        """Phase 4, physics batches (and phase 5, mapping, when configured and the model is ready for it) until
+        the run is decisive and precise, the planner abstains or the budget or beam time is spent."""
+        cfg = self.cfg
+        while self._can_continue():
+            n = min(cfg.run.batch_size, cfg.run.budget - len(self.measurements))
+            if self.mapper is not None and self._map_ready():
+                self._set_phase("mapping")
+                self._mapping_batch(n)
+                continue
+            if self._should_stop():
+                self._stop("decisive and precise", self._precise_detail())
+                break
+            self._set_phase("physics")
+            if not self._physics_batch(n):
+                self._stop("no_information", "the refinement policy sees zero information at every "
+                                             "candidate and nothing was injected: the planner abstains")
+                break
+
+    def _discovery_only_phase(self) -> None:
+        """A run without candidate models: keep discovering to the budget."""
+        cfg = self.cfg
+        while self._can_continue():
+            props = self._discovery_props(min(cfg.run.batch_size, cfg.run.budget - len(self.measurements)), [])
+            if not props:
+                self._stop("nothing left to measure", f"the discovery policy {cfg.discovery.policy!r} "
+                                                      f"proposed no further point")
+                break
+            self._set_phase("discovery")
+            if not self._run_batch(props, "loggp_active", []):
+                self._stop("nothing left to measure", "every point of the last batch was refused")
+                break
+
+    def _stop_at_limit(self) -> None:
+        """The stop reason of a run whose phases ended without one: beam time, budget or nothing left."""
+        cfg = self.cfg
+        if self._time_up():
+            self._stop("time limit", f"the instrument clock reached {self.clock:.0f} s of the "
+                                     f"{cfg.stop.max_beam_time:g} s of stop.max_beam_time")
+        elif len(self.measurements) >= cfg.run.budget:
+            self._stop("budget", f"all {cfg.run.budget} measurements of run.budget are done")
+        else:
+            self._stop("nothing left to measure", f"{len(self.measurements)} of {cfg.run.budget} measurements")
+
+    def _finish_run(self) -> RunResult:
+        """The ``stopped`` and ``run_finished`` events, summary.json, and the run's result."""
         self._event("stopped", {"reason": self.stop_reason, "detail": self.stop_detail,
                                 "n_measurements": len(self.measurements)})
         summary = self.summary()
