@@ -266,19 +266,7 @@ def zenoh_config(cfg: BusConfig, *, listen: list[str] | None = None, connect: li
     embedded mode).  Returns ``(config, mode)``."""
     import zenoh
 
-    listen = list(cfg.listen if listen is None else listen)
-    connect = list(cfg.connect if connect is None else connect)
-    for i, ep in enumerate(listen):
-        check_endpoint(ep, f"bus.listen[{i}]")
-    for i, ep in enumerate(connect):
-        check_endpoint(ep, f"bus.connect[{i}]")
-    if embedded:
-        listen, connect = [], []
-    mode = cfg.session_mode
-    if mode == "auto":
-        mode = "peer" if (listen or not connect) else "client"
-    if mode == "client" and not connect:
-        raise ConfigError("bus.connect", "client mode needs at least one endpoint to connect to")
+    listen, connect, mode = _session_endpoints(cfg, listen, connect, embedded)
     c = zenoh.Config()
 
     def put(key: str, value: Any) -> None:
@@ -297,6 +285,37 @@ def zenoh_config(cfg: BusConfig, *, listen: list[str] | None = None, connect: li
     put("connect/retry", {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2})
     if embedded:
         return c, mode
+    for key, value in _access_settings(cfg, listen).items():
+        put(key, value)
+    tls = _tls_settings(cfg, listen, connect)
+    if tls is not None:
+        put("transport/link/tls", tls)
+    return c, mode
+
+
+def _session_endpoints(cfg: BusConfig, listen: list[str] | None, connect: list[str] | None,
+                       embedded: bool) -> tuple[list[str], list[str], str]:
+    """The checked listen and connect endpoints (the config's unless given; none embedded) and the session
+    mode (``auto``: peer when it listens or has nothing to connect to, else client)."""
+    listen = list(cfg.listen if listen is None else listen)
+    connect = list(cfg.connect if connect is None else connect)
+    for i, ep in enumerate(listen):
+        check_endpoint(ep, f"bus.listen[{i}]")
+    for i, ep in enumerate(connect):
+        check_endpoint(ep, f"bus.connect[{i}]")
+    if embedded:
+        listen, connect = [], []
+    mode = cfg.session_mode
+    if mode == "auto":
+        mode = "peer" if (listen or not connect) else "client"
+    if mode == "client" and not connect:
+        raise ConfigError("bus.connect", "client mode needs at least one endpoint to connect to")
+    return listen, connect, mode
+
+
+def _access_settings(cfg: BusConfig, listen: list[str]) -> dict[str, Any]:
+    """The zenoh settings of user/password authentication and, on a listening host, the access control."""
+    out: dict[str, Any] = {}
     pw = read_password(cfg)
     usrpwd: dict[str, str] = {}
     if cfg.user:
@@ -305,37 +324,43 @@ def zenoh_config(cfg: BusConfig, *, listen: list[str] | None = None, connect: li
         _check_file(cfg.users_file, "bus.users_file")
         usrpwd["dictionary_file"] = cfg.users_file
     if usrpwd:
-        put("transport/auth/usrpwd", usrpwd)
+        out["transport/auth/usrpwd"] = usrpwd
     if cfg.instrument_users is not None and listen:
         acl = instrument_acl(cfg)
         if acl is not None:
-            put("access_control", acl)
+            out["access_control"] = acl
+    return out
+
+
+def _tls_settings(cfg: BusConfig, listen: list[str], connect: list[str]) -> dict[str, Any] | None:
+    """The zenoh ``transport/link/tls`` settings (None when no endpoint uses TLS and none is configured); a
+    missing file or a certificate without its key is a ConfigError naming the field."""
     uses_tls = any(ep.startswith(("tls/", "quic/")) for ep in listen + connect)
-    if uses_tls or cfg.tls_root_ca or cfg.tls_cert:
-        tls: dict[str, Any] = {}
-        for key in ("tls_root_ca", "tls_cert", "tls_key"):
-            _check_file(getattr(cfg, key), f"bus.{key}")
-        if (cfg.tls_cert is None) != (cfg.tls_key is None):
-            raise ConfigError("bus.tls_key" if cfg.tls_key is None else "bus.tls_cert",
-                              "tls_cert and tls_key must be given together")
-        if cfg.tls_root_ca:
-            tls["root_ca_certificate"] = cfg.tls_root_ca
-        if any(ep.startswith(("tls/", "quic/")) for ep in listen):
-            if not cfg.tls_cert:
-                raise ConfigError("bus.tls_cert", "a tls/ or quic/ listen endpoint needs tls_cert and tls_key")
-            tls["listen_certificate"] = cfg.tls_cert
-            tls["listen_private_key"] = cfg.tls_key
-        if any(ep.startswith(("tls/", "quic/")) for ep in connect) and not cfg.tls_root_ca:
-            raise ConfigError("bus.tls_root_ca", "a tls/ or quic/ connect endpoint needs tls_root_ca "
-                                                 "(the CA that signed the host's certificate)")
-        if cfg.tls_mtls:
-            if not cfg.tls_cert:
-                raise ConfigError("bus.tls_cert", "tls_mtls = true needs tls_cert and tls_key")
-            tls["enable_mtls"] = True
-            tls["connect_certificate"] = cfg.tls_cert
-            tls["connect_private_key"] = cfg.tls_key
-        put("transport/link/tls", tls)
-    return c, mode
+    if not (uses_tls or cfg.tls_root_ca or cfg.tls_cert):
+        return None
+    tls: dict[str, Any] = {}
+    for key in ("tls_root_ca", "tls_cert", "tls_key"):
+        _check_file(getattr(cfg, key), f"bus.{key}")
+    if (cfg.tls_cert is None) != (cfg.tls_key is None):
+        raise ConfigError("bus.tls_key" if cfg.tls_key is None else "bus.tls_cert",
+                          "tls_cert and tls_key must be given together")
+    if cfg.tls_root_ca:
+        tls["root_ca_certificate"] = cfg.tls_root_ca
+    if any(ep.startswith(("tls/", "quic/")) for ep in listen):
+        if not cfg.tls_cert:
+            raise ConfigError("bus.tls_cert", "a tls/ or quic/ listen endpoint needs tls_cert and tls_key")
+        tls["listen_certificate"] = cfg.tls_cert
+        tls["listen_private_key"] = cfg.tls_key
+    if any(ep.startswith(("tls/", "quic/")) for ep in connect) and not cfg.tls_root_ca:
+        raise ConfigError("bus.tls_root_ca", "a tls/ or quic/ connect endpoint needs tls_root_ca "
+                                             "(the CA that signed the host's certificate)")
+    if cfg.tls_mtls:
+        if not cfg.tls_cert:
+            raise ConfigError("bus.tls_cert", "tls_mtls = true needs tls_cert and tls_key")
+        tls["enable_mtls"] = True
+        tls["connect_certificate"] = cfg.tls_cert
+        tls["connect_private_key"] = cfg.tls_key
+    return tls
 
 
 def _usernames(path: str) -> list[str]:
@@ -928,21 +953,26 @@ class RemoteInstrument(InstrumentDriver):
                 self.live.lost.wait(backoff)
                 backoff = min(backoff * 2, 0.5)
                 continue
-            if enc == "refusal":
-                ref: Refusal = decode("refusal", reply)
-                if ref.request_id != request.id:
-                    raise BusError(f"bus: refusal for {ref.request_id!r} in reply to {request.id!r}")
-                raise RequestRefused(ref.reason, request.id)
-            if enc != "measurement":
-                raise BusError(f"bus: reply to {request.id} has schema {enc!r}; expected measurement or refusal")
-            m: Measurement = decode("measurement", reply)
-            if m.request_id != request.id or m.seq != request.seq or m.run_id != request.run_id:
-                raise BusError(f"bus: measurement {m.request_id!r}/seq {m.seq} does not answer request "
-                               f"{request.id!r}/seq {request.seq}")
-            self.done[m.request_id] = m
-            self._pos = Position(m.h, m.k, m.l, m.E)
-            self._clock = float(m.finished_at)
-            return m
+            return self._accept_reply(request, enc, reply)
+
+    def _accept_reply(self, request: MeasurementRequest, enc: str, reply) -> Measurement:
+        """The host's answer to ``request``: a refusal is raised as RequestRefused; a measurement that answers
+        it is stored and moves the position and the clock; anything else is a BusError."""
+        if enc == "refusal":
+            ref: Refusal = decode("refusal", reply)
+            if ref.request_id != request.id:
+                raise BusError(f"bus: refusal for {ref.request_id!r} in reply to {request.id!r}")
+            raise RequestRefused(ref.reason, request.id)
+        if enc != "measurement":
+            raise BusError(f"bus: reply to {request.id} has schema {enc!r}; expected measurement or refusal")
+        m: Measurement = decode("measurement", reply)
+        if m.request_id != request.id or m.seq != request.seq or m.run_id != request.run_id:
+            raise BusError(f"bus: measurement {m.request_id!r}/seq {m.seq} does not answer request "
+                           f"{request.id!r}/seq {request.seq}")
+        self.done[m.request_id] = m
+        self._pos = Position(m.h, m.k, m.l, m.E)
+        self._clock = float(m.finished_at)
+        return m
 
     def _expected_duration(self, request: MeasurementRequest) -> float:
         """Seconds a real instrument may need: count time plus the model's move time (0 if unknown).
