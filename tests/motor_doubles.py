@@ -1,4 +1,4 @@
-"""Test doubles of instrument models shared by the sequencer tests."""
+"""Test doubles shared by the sequencer tests: an instrument model and a Laplace (log-det) batch gain."""
 from __future__ import annotations
 
 import numpy as np
@@ -32,3 +32,17 @@ class HEMotors(InstrumentModel):
         for h, e in self.blocked:
             t = np.where((np.abs(hkl[:, 0] - h) < 1e-12) & (np.abs(E - e) < 1e-12), np.inf, t)
         return t
+
+
+def laplace(U):
+    """Per-point information ``0.5 log(1 + |u|^2)`` of the rows of ``U`` and the batch gain
+    ``g(idx) = 0.5 log det(I + U_idx U_idx^T)`` (submodular: the sequencers' set-aware gain)."""
+    U = np.asarray(U, float)
+
+    def g(idx):
+        idx = list(idx)
+        if not idx:
+            return 0.0
+        A = U[idx]
+        return 0.5 * float(np.linalg.slogdet(np.eye(len(idx)) + A @ A.T)[1])
+    return 0.5 * np.log1p((U * U).sum(1)), g

@@ -16,24 +16,12 @@ from tasai.window import Candidates, Cut
 from tasai_plugins.sequencers.basic import rate_of
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from motor_doubles import HEMotors  # noqa: E402
+from motor_doubles import HEMotors, laplace  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def reg():
     return Registry(get_plugin_manager(load_entrypoints=False))
-
-
-def laplace(U):
-    U = np.asarray(U, float)
-
-    def g(idx):
-        idx = list(idx)
-        if not idx:
-            return 0.0
-        A = U[idx]
-        return 0.5 * float(np.linalg.slogdet(np.eye(len(idx)) + A @ A.T)[1])
-    return 0.5 * np.log1p((U * U).sum(1)), g
 
 
 def make(H, E, info, count_time=2.0, gain_fn=None, seed=0, overhead=0.0):

@@ -17,7 +17,7 @@ from tasai.tour import (held_karp, improve_tour, local_search, move_time_matrix,
 from tasai.window import Candidates, Cut
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from motor_doubles import HEMotors  # noqa: E402
+from motor_doubles import HEMotors, laplace  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -38,18 +38,6 @@ def make(H, E, info, count_time=10.0, start=(0.0, 5.0), gain_fn=None, gamma=0.7,
     pool = ScoredPool(candidates=c, info=np.asarray(info, float), count_time=np.full(len(H), count_time),
                       gamma=gamma, gain_fn=gain_fn, bonus=None if bonus is None else np.asarray(bonus, float))
     return ctx, pool
-
-
-def laplace(U):
-    U = np.asarray(U, float)
-
-    def g(idx):
-        idx = list(idx)
-        if not idx:
-            return 0.0
-        A = U[idx]
-        return 0.5 * float(np.linalg.slogdet(np.eye(len(idx)) + A @ A.T)[1])
-    return 0.5 * np.log1p((U * U).sum(1)), g
 
 
 def total_move(ctx, pool, order):
