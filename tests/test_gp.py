@@ -4,14 +4,7 @@ import pytest
 
 from tasai.gp import LogGP, _nll_and_grad, lognormal_variance, matern52, refit_points, last_refit
 
-
-def _data(n, seed=0):
-    rng = np.random.default_rng(seed)
-    H = rng.uniform(0, 0.5, n)
-    E = rng.uniform(0, 40, n)
-    lam = (0.01 + 0.5 / np.pi / ((E - 10 * (1 - np.cos(2 * np.pi * H))) ** 2 + 0.25)) * 6000
-    c = rng.poisson(lam)
-    return H, E, c / 6000, np.sqrt(np.maximum(c, 1)) / 6000
+from gp_data import spin_wave_data as _data
 
 
 def _dense(gp, H, E, I, S, Hs, Es):

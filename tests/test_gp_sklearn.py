@@ -7,18 +7,11 @@ import pytest
 
 from tasai.gp import LogGP, _nll_and_grad
 
+from gp_data import spin_wave_data as _data
+
 gaussian_process = pytest.importorskip("sklearn.gaussian_process", reason="scikit-learn (the dev extra) is not "
                                        "installed: pip install -e '.[dev]'")
 kernels = gaussian_process.kernels
-
-
-def _data(n, seed=0):
-    rng = np.random.default_rng(seed)
-    H = rng.uniform(0, 0.5, n)
-    E = rng.uniform(0, 40, n)
-    lam = (0.01 + 0.5 / np.pi / ((E - 10 * (1 - np.cos(2 * np.pi * H))) ** 2 + 0.25)) * 6000
-    c = rng.poisson(lam)
-    return H, E, c / 6000, np.sqrt(np.maximum(c, 1)) / 6000
 
 
 def _sklearn_gp(gp: LogGP, *, s2, l, tau2, optimizer=None, tau_in_alpha=True):
