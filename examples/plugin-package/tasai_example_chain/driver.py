@@ -3,22 +3,23 @@ resolution - the smallest complete implementation of the instrument contract.
 
 * :class:`BoxModel` (an ``InstrumentModel``) is what the planner may compute locally: which (Q, E) points
   are reachable and why not, a (constant) resolution, and how long a move takes.
-* :class:`BoxTAS` (an ``InstrumentDriver``) counts.  It re-validates every request, refuses with
-  ``RequestRefused`` naming the limit (nothing moves), is idempotent by request id, and keeps a virtual
-  clock.  Being a *simulated* instrument, it is the one place that reads the config's hidden truth.
+* :class:`BoxTAS` (an ``InstrumentDriver``, built on ``StatefulDriver``, which implements ``position``,
+  ``clock`` and ``sync`` from its ``_pos``, ``_clock`` and ``_done``) counts.  It re-validates every
+  request, refuses with ``RequestRefused`` naming the limit (nothing moves), is idempotent by request id,
+  and keeps a virtual clock.  Being a *simulated* instrument, it is the one place that reads the config's hidden truth.
 
 Options (``[instrument.options]``): ``fwhm_e`` (meV), ``q_max`` (r.l.u.), ``seed`` (overrides run.seed).
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (ConfigError, InstrumentConfig, InstrumentDriver, InstrumentDriverSpec, InstrumentModel,
-                       Measurement, MeasurementRequest, ObservationConfig, ObservationModel, Position, Reach,
-                       RequestRefused, Resolution, default_registry, hookimpl, validate_options)
+from tasai.api import (ConfigError, InstrumentConfig, InstrumentDriverSpec, InstrumentModel, Measurement,
+                       MeasurementRequest, ObservationConfig, ObservationModel, Position, Reach, RequestRefused,
+                       Resolution, StatefulDriver, default_registry, hookimpl, validate_options)
 
 FWHM_TO_SIGMA = 1.0 / 2.354820045
 
@@ -68,7 +69,7 @@ class BoxModel(InstrumentModel):
         return m.overhead + np.maximum(dq / m.v_h, np.abs(E - start.E) / m.v_e)
 
 
-class BoxTAS(InstrumentDriver):
+class BoxTAS(StatefulDriver):
     name = "box_tas"
 
     def __init__(self, config: InstrumentConfig, observation: ObservationConfig | None = None, seed: int = 0,
@@ -122,19 +123,6 @@ class BoxTAS(InstrumentDriver):
                         provenance=req.provenance)
         self._done[req.id] = m
         return m
-
-    def position(self) -> Position:
-        return Position(self._pos.h, self._pos.k, self._pos.l, self._pos.E)
-
-    def clock(self) -> float:
-        return self._clock
-
-    def sync(self, position: Position, clock: float, done: Mapping[str, Any] | None = None) -> None:
-        self._pos = Position(position.h, position.k, position.l, position.E)
-        self._clock = float(clock)
-        if done is not None:
-            self._done = {k: v if isinstance(v, Measurement) else Measurement.model_validate(v)
-                          for k, v in done.items()}
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, "instrument": self.config.name, "fwhm_e": self.model.fwhm_e}
