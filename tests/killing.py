@@ -11,6 +11,19 @@ from typing import Callable, Sequence
 import pytest
 
 
+def _wait_for(p: subprocess.Popen, condition: Callable[[], bool], what: str, timeout: float, poll: float) -> None:
+    """Poll ``condition()`` until it holds; fail the test (with the end of the process's stderr) if the process
+    exits first, or if ``what`` is not reached within ``timeout`` s."""
+    t0 = time.time()
+    while not condition():
+        if p.poll() is not None:
+            err = p.stderr.read()
+            pytest.fail(f"run ended before {what}: {(err.decode() if isinstance(err, bytes) else err)[-2000:]}")
+        if time.time() - t0 > timeout:
+            pytest.fail(f"{what} not reached within {timeout:.0f} s")
+        time.sleep(poll)
+
+
 def kill_when(args: Sequence[str], env: dict, condition: Callable[[], bool], what: str,
               timeout: float = 240.0, poll: float = 0.005, cwd=None) -> None:
     """Run ``args`` (in ``cwd``); as soon as ``condition()`` is true, kill -9 the process and wait for it.  Fails
@@ -19,13 +32,7 @@ def kill_when(args: Sequence[str], env: dict, condition: Callable[[], bool], wha
     p = subprocess.Popen(list(args), env=env, cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE)
     try:
-        t0 = time.time()
-        while not condition():
-            if p.poll() is not None:
-                pytest.fail(f"run ended before {what}: {p.stderr.read().decode()[-2000:]}")
-            if time.time() - t0 > timeout:
-                pytest.fail(f"{what} not reached within {timeout:.0f} s")
-            time.sleep(poll)
+        _wait_for(p, condition, what, timeout, poll)
         os.kill(p.pid, signal.SIGKILL)
         p.wait(10)
     finally:
@@ -44,13 +51,7 @@ def signal_when(args: Sequence[str], env: dict, condition: Callable[[], bool], w
     p = subprocess.Popen(list(args), env=env, cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     try:
-        t0 = time.time()
-        while not condition():
-            if p.poll() is not None:
-                pytest.fail(f"run ended before {what}: {p.stderr.read()[-2000:]}")
-            if time.time() - t0 > timeout:
-                pytest.fail(f"{what} not reached within {timeout:.0f} s")
-            time.sleep(poll)
+        _wait_for(p, condition, what, timeout, poll)
         if on_reached is not None:
             on_reached()
         if delay:

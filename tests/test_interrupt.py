@@ -75,6 +75,19 @@ def _check_clean_stop(out: Path, rc: int, err: str, status: int = 130, signame: 
     return len(meas), phase
 
 
+def _interrupt_lands(tmp_path: Path, after: int, delays, marker: str, where: str) -> tuple[Path, int, str]:
+    """Interrupt a fresh run ``delay`` s after its ``after``-th measurement, for each delay in turn, until the
+    message shows ``marker`` (the interrupt landed ``where``); returns the run folder, its measurements and
+    phase.  Fails the test when no delay lands there."""
+    for delay in delays:
+        out = tmp_path / f"run-{delay}"
+        rc, _, err = _interrupt(out, lambda o: _n(o, "measurement") >= after, delay, slow=False)
+        n, phase = _check_clean_stop(out, rc, err)
+        if marker in err:
+            return out, n, phase
+    pytest.fail(f"no interrupt landed {where}; last: {err}")
+
+
 def _resume_equals_reference(out: Path, reference: Path, n: int, phase: str) -> None:
     r = subprocess.run([PY, "-m", "tasai", "resume", str(out), "-q"], env=_env(), capture_output=True, text=True,
                        timeout=300)
@@ -103,14 +116,7 @@ def test_sigint_while_waiting_for_the_instrument_twice(reference, tmp_path):
 
 def test_sigint_while_fitting(reference, tmp_path):
     """After the 5th measurement the controller fits the four candidate models (0.5-2 s, machine-dependent)."""
-    for delay in (0.2, 0.5, 0.05, 1.0):
-        out = tmp_path / f"run-{delay}"
-        rc, _, err = _interrupt(out, lambda o: _n(o, "measurement") >= 5, delay, slow=False)
-        n, phase = _check_clean_stop(out, rc, err)
-        if "while fitting at 5/15" in err:
-            break
-    else:
-        pytest.fail(f"no interrupt landed inside the fit; last: {err}")
+    out, n, phase = _interrupt_lands(tmp_path, 5, (0.2, 0.5, 0.05, 1.0), "while fitting at 5/15", "inside the fit")
     assert phase == "grid"
     _resume_equals_reference(out, reference, n, phase)
 
@@ -118,14 +124,8 @@ def test_sigint_while_fitting(reference, tmp_path):
 def test_sigint_during_mcmc(reference, tmp_path):
     """After the 10th measurement M4 escalates to emcee (~3 s): the interrupt waits for the step in progress and
     is raised outside emcee (no dump of the likelihood's arguments)."""
-    for delay in (1.5, 2.5, 0.8, 3.5):          # the fits before the MCMC take a machine-dependent moment
-        out = tmp_path / f"run-{delay}"
-        rc, _, err = _interrupt(out, lambda o: _n(o, "measurement") >= 10, delay, slow=False)
-        n, phase = _check_clean_stop(out, rc, err)
-        if "while MCMC for M4" in err:
-            break
-    else:
-        pytest.fail(f"no interrupt landed inside the MCMC; last: {err}")
+    # the fits before the MCMC take a machine-dependent moment
+    out, n, phase = _interrupt_lands(tmp_path, 10, (1.5, 2.5, 0.8, 3.5), "while MCMC for M4", "inside the MCMC")
     assert n == 10
     _resume_equals_reference(out, reference, n, phase)
 
