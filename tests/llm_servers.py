@@ -260,5 +260,23 @@ def servers(n: int, default: Any = None) -> list[LLMServer]:
     return [LLMServer(default) for _ in range(n)]
 
 
+#: API keys for the one process of a distributed test that should hold them (the servers accept any key)
+FAKE_KEYS = {"ANTHROPIC_API_KEY": "sk-ant-test", "OPENAI_API_KEY": "sk-oai-test", "GEMINI_API_KEY": "g-test"}
+
+
+def without_keys(monkeypatch, tmp_path) -> None:
+    """No provider key in this process's environment (nor in a keys file): processes it starts inherit none."""
+    for k in (*FAKE_KEYS, "GOOGLE_API_KEY"):
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("TASAI_KEYS_FILE", str(tmp_path / "absent.json"))
+
+
+def committee_members(anthropic: LLMServer, openai: LLMServer, gemini: LLMServer) -> str:
+    """The members of ``audit.committee.members`` (a TOML array's contents) on these three servers."""
+    return ", ".join(
+        f'{{provider="{n}", model="{n}-test", options={{base_url="{s.url}{"/v1" if n == "openai" else ""}", '
+        f'max_retries=0}}}}' for n, s in zip(("anthropic", "openai", "gemini"), (anthropic, openai, gemini)))
+
+
 Behaviour = Reply | Status | Sleep | Raw
 ScriptFn = Callable[[str, Any], Any]

@@ -407,20 +407,16 @@ def test_llm_committee_on_the_auditor_host_with_its_keys(procs, tcp_endpoint, tm
     """The committee runs on the auditor host, the only process with the API keys, against loopback Anthropic,
     OpenAI and Gemini servers; the planner's run log holds every decision and every LLM call record (prompt,
     reply, provider, model, latency) the host made, as an embedded committee's log would."""
-    from llm_servers import LLMServer, Reply
+    from llm_servers import FAKE_KEYS, LLMServer, Reply, committee_members, without_keys
 
     def first_row(api, body):
         ids = re.findall(r"(D\d{2}) \| ", json.dumps(body))
         return Reply(json.dumps({"mode": "physics", "inject_ids": ids[:1], "reason": "the planner's top row"}))
-    keys = {"ANTHROPIC_API_KEY": "sk-ant-test", "OPENAI_API_KEY": "sk-oai-test", "GEMINI_API_KEY": "g-test"}
-    for k in (*keys, "GOOGLE_API_KEY"):
-        monkeypatch.delenv(k, raising=False)          # neither the planner nor the instrument host has a key
-    monkeypatch.setenv("TASAI_KEYS_FILE", str(tmp_path / "absent.json"))
+    keys = dict(FAKE_KEYS)
+    without_keys(monkeypatch, tmp_path)  # neither the planner nor the instrument host has a key
     servers = [LLMServer(first_row) for _ in range(3)]
     try:
-        members = ", ".join(
-            f'{{provider="{n}", model="{n}-test", options={{base_url="{s.url}{"/v1" if n == "openai" else ""}", '
-            f'max_retries=0}}}}' for n, s in zip(("anthropic", "openai", "gemini"), servers))
+        members = committee_members(*servers)
         overrides = [o for o in SHORT if not o.startswith("audit.auditor")] + [
             'audit.auditor="llm_committee"', f"audit.committee.members=[{members}]", "audit.committee.timeout=10"]
         sets = _sets(overrides)

@@ -330,21 +330,17 @@ def test_bus_view_of_a_distributed_run_with_an_llm_committee(browser, procs, tmp
     Anthropic/OpenAI/Gemini servers, planner) and ``tasai watch --web --connect``: the page shows the points
     as the instrument host publishes them, and the committee's decision - decider, injected ids, rationale -
     and its calls; at the end the posterior equals the planner's summary.json (it travels in run_finished)."""
-    from llm_servers import LLMServer, Reply
+    from llm_servers import FAKE_KEYS, LLMServer, Reply, committee_members, without_keys
 
     def first_row(api, body):
         ids = re.findall(r"(D\d{2}) \| ", json.dumps(body))
         return Reply(json.dumps({"mode": "physics", "inject_ids": ids[:1],
                                  "reason": f"row {ids[0] if ids else '-'} splits the leader from the runner-up"}))
-    keys = {"ANTHROPIC_API_KEY": "sk-ant-test", "OPENAI_API_KEY": "sk-oai-test", "GEMINI_API_KEY": "g-test"}
-    for k in (*keys, "GOOGLE_API_KEY"):
-        monkeypatch.delenv(k, raising=False)
-    monkeypatch.setenv("TASAI_KEYS_FILE", str(tmp_path / "absent.json"))
+    keys = dict(FAKE_KEYS)
+    without_keys(monkeypatch, tmp_path)
     servers = [LLMServer(first_row) for _ in range(3)]
     try:
-        members = ", ".join(
-            f'{{provider="{n}", model="{n}-test", options={{base_url="{s.url}{"/v1" if n == "openai" else ""}", '
-            f'max_retries=0}}}}' for n, s in zip(("anthropic", "openai", "gemini"), servers))
+        members = committee_members(*servers)
         sets = [a for o in ["run.budget=40", "discovery.grid_points=10", "discovery.max_points=15",
                             "discovery.min_active=3", 'audit.auditor="llm_committee"',
                             f"audit.committee.members=[{members}]", "audit.committee.timeout=10"]
