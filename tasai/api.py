@@ -29,7 +29,8 @@ from tasai.config import (CommitteeConfig, InstrumentConfig, NoiseConfig, Observ
 from tasai.errors import (ConfigError, MissingDependencyError, PluginError, RequestRefused, TasaiError, UsageError,
                           ValidationError, did_you_mean)
 from tasai.hookspecs import hookimpl
-from tasai.instrument import InstrumentDriver, InstrumentModel, Position, Reach, Resolution
+from tasai.instrument import (InstrumentDriver, InstrumentModel, Position, Reach, Resolution, StatefulDriver,
+                              measurements_by_id)
 from tasai.integrations import bluesky as bluesky_tools  # ophyd/bluesky are imported only when its functions are called
 from tasai.messages import (AuditDecision, AuditRequest, CandidateMenu, Measurement, MeasurementRequest, MenuItem,
                             Provenance)
@@ -78,7 +79,8 @@ __all__ = [
     "Provider", "ProviderReply", "get_key", "build_members", "CommitteeConfig",
     # instruments
     "InstrumentDriver", "InstrumentModel", "Position", "Reach", "Resolution", "Measurement", "MeasurementRequest",
-    "Provenance", "InstrumentConfig", "ObservationConfig", "WindowConfig", "NoiseConfig",
+    "Provenance", "InstrumentConfig", "ObservationConfig", "WindowConfig", "NoiseConfig", "StatefulDriver",
+    "measurements_by_id",
     # building blocks
     "LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference", "reference_sigma_e",
     "noise", "noise_from_context", "predict_sigma", "NUISANCE", "ObservationModel", "TASModel", "held_karp",
