@@ -147,3 +147,31 @@ def test_latency_rows_have_the_contract_keys():
     for r in rs:
         assert {"component", "ms", "p90", "goal_ms", "paper_ms"} <= set(r)
         assert r["ms"] is None or r["ms"] > 0
+
+
+def _default_refinement_row(seeds):
+    """The refinement bench's headline row as shipped (``Protocol()`` defaults: the protocol's fixed 10 s) over
+    ``seeds``: (median time to threshold with never = inf, successes)."""
+    from tasai.bench.refinement import Protocol, run
+    p = Protocol(policies=["tasai"])
+    out = run(p, list(seeds), lambda m: None)
+    t = [math.inf if r["time_to_threshold_s"] is None else r["time_to_threshold_s"] for r in out.runs]
+    assert all(y["count"] == p.count_time for r in out.runs for y in r["trace"])      # fixed 10 s, every point
+    return float(np.median(t)), sum(r["success"] for r in out.runs)
+
+
+def test_refinement_default_row_reaches_the_threshold_on_every_seed_0_4_within_170_s():
+    """Issue 20: the default refinement planner (A-optimal info_rate, greedy, fixed 10 s) reaches RMS <= 0.05 meV
+    on all of seeds 0-4 with a median <= 170 s of instrument time (the paper's d_optimal default: 4/5, seed 2
+    never)."""
+    from tasai.bench.refinement import Protocol
+    assert Protocol().policy_options.get("criterion") == "a_optimal"
+    m, k = _default_refinement_row(range(5))
+    assert k == 5 and m <= 170.0
+
+
+@pytest.mark.slow
+def test_refinement_default_row_on_seeds_0_19_within_170_s():
+    """The same target judged on seeds 0-19 (the d_optimal default: 178 s, 16/20)."""
+    m, k = _default_refinement_row(range(20))
+    assert k >= 19 and m <= 170.0

@@ -22,23 +22,30 @@ covariance already used.  With 3-6 points the maximum-likelihood fit sits in far
 bound) and the planner chases them; the prior keeps the early estimates physical.  ``--set
 prior_in_fit=false`` gives the maximum-likelihood rows.  Policies:
 
-* ``tasai``: registry refinement policy ``info_rate`` + registry sequencer ``greedy`` (α = InfoGain^γ /
-  (count + move), γ = 0.7);
+* ``tasai`` (the headline row): registry refinement policy ``info_rate`` with the A-optimal criterion +
+  registry sequencer ``greedy`` (α = info^γ / (count + move), γ = 0.7), at the protocol's fixed 10 s.  The
+  criterion follows the bench's goal: the target is the RMS error of (J1, J2, D), three energies in meV, i.e.
+  the trace of their error covariance, and ``a_optimal`` scores a point by the share of tr Σ it removes; the
+  paper's log-det InfoGain (``d_optimal``, the policy's own default, scale-free and so the right choice when
+  the free parameters mix units, as in the pilot) also rewards shrinking directions that are already known.
+  ``--set policy_options.criterion=d_optimal`` gives the paper's row.  Median time to threshold (never =
+  inf), successes, MAP fits: seeds 0-4 105 s 5/5, seeds 0-19 146 s 20/20, seeds 20-39 164 s 20/20 (d_optimal:
+  144 s 4/5, 178 s 16/20, 210 s 16/20);
+* ``tasai_adaptive`` (a default row): the same planner with adaptive count time - a menu of count times
+  (``count_times`` = 5, 10, 20, 40 s, on top of ``policy_options``: each candidate gets the time with the
+  best information rate info(t)^γ/(t + move) from the current position, and the instrument counts for it);
+  options ``adaptive_policy_options``; paired with the ``tasai`` row's random stream, so the two rows
+  differ only in the count time.  Not the headline: the protocol fixes 10 s counts (the paper's setting,
+  Supplementary "Fixed count time"), and over the fixed-time A-optimal row it gains little: seeds 0-4 100 s
+  5/5, seeds 0-19 145 s 20/20, seeds 20-39 154 s 20/20 (with ``d_optimal`` it gains more, 158 s 16/20 on
+  seeds 0-19);
 * ``tasai_lookahead`` (opt-in, add it to ``policies``): the non-myopic variant - ``info_rate`` with the
-  A-optimal criterion (the share of tr Σ a point removes: the RMS target) and the ``mcts`` sequencer as a
-  receding-horizon planner (``horizon`` = 8 points, ``n_informative`` = 5 far-away informative children per
-  node), executing the first point of the best 8-point sequence; options ``lookahead_policy_options`` /
-  ``lookahead_sequencer_options``; it uses the ``tasai`` row's random stream (a paired comparison).  Not the default: on seeds 0-4 it is faster on every seed (median
-  144 s vs 200 s, 5/5 vs 3/5) but on seeds 5-9 slower (median 208 s vs 170 s, 5/5 vs 4/5);
-* ``tasai_adaptive`` (a default row): the adaptive-count-time variant - ``info_rate`` with a menu of count
-  times (``count_times`` = 5, 10, 20, 40 s: each candidate gets the time with the best information rate
-  info(t)^γ/(t + move) from the current position, and the instrument counts for it) and the A-optimal
-  criterion, same greedy sequencer; options ``adaptive_policy_options``; paired with the ``tasai`` row's
-  random stream.  The ``tasai`` row keeps the protocol's fixed 10 s (the paper's setting).  Measured
-  (median time to threshold, never = inf, successes), MAP fits: seeds 0-4 156 s 5/5 (tasai 196 s 4/5,
-  random 316 s 5/5), seeds 5-9 124 s 5/5 (tasai 172 s 3/5), seeds 10-39 162 s 30/30 (tasai 197 s 23/30),
-  seeds 40-79 138 s 40/40 (tasai 187 s 30/40); maximum-likelihood fits: 233 s 5/5 (tasai 200 s 3/5), 154 s
-  5/5 (170 s 4/5), seeds 0-79 196 s 79/80 (202 s 51/80);
+  A-optimal criterion and the ``mcts`` sequencer as a receding-horizon planner (``horizon`` = 8 points,
+  ``n_informative`` = 5 far-away informative children per node), executing the first point of the best
+  8-point sequence; options ``lookahead_policy_options`` / ``lookahead_sequencer_options``; it uses the
+  ``tasai`` row's random stream (a paired comparison).  Not the default: when it was added (before the
+  independent random streams and the MAP fits) it was faster than the then-default d_optimal greedy row on
+  seeds 0-4 but slower on seeds 5-9;
 * ``random``: H uniform in the window, E = ω_fit(H) + U(-2, 2), snapped to the nearest candidate
   (the reference baseline);
 * ``grid``: 60 H values across the window visited in order, E = ω_fit(H), snapped;
@@ -103,12 +110,15 @@ class Protocol(BaseModel):
     policies: list[str] = Field(default_factory=lambda: ["tasai", "random", "grid", "loggp", "tasai_adaptive"])
     gamma: float = Field(default=0.7, gt=0)
     sequencer: str = "greedy"
-    policy_options: dict = Field(default_factory=dict, description="options of the info_rate policy (tasai row)")
+    policy_options: dict = Field(default_factory=lambda: {"criterion": "a_optimal"},
+                                 description="options of the info_rate policy (tasai row): the A-optimal criterion "
+                                 "(the bench's target is the RMS error of J1, J2, D, all in meV); "
+                                 "policy_options.criterion=d_optimal gives the paper's log-det InfoGain row")
     sequencer_options: dict = Field(default_factory=dict, description="options of the sequencer (tasai row)")
     lookahead_policy_options: dict = Field(default_factory=lambda: {"criterion": "a_optimal"},
                                            description="info_rate options of the tasai_lookahead row")
     adaptive_policy_options: dict = Field(
-        default_factory=lambda: {"count_times": [5.0, 10.0, 20.0, 40.0], "criterion": "a_optimal"},
+        default_factory=lambda: {"count_times": [5.0, 10.0, 20.0, 40.0]},
         description="info_rate options of the tasai_adaptive row (on top of policy_options): adaptive count time")
     lookahead_sequencer: str = "mcts"
     lookahead_sequencer_options: dict = Field(default_factory=lambda: {"horizon": 8, "n_informative": 5},
@@ -280,7 +290,13 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
              "time_to_threshold_s in the rows is the median over the runs that reached it (see success); the "
              "line below counts a run that never reaches it as infinite",
              "time = instrument clock (move + count); the paper's 170 s is one searched seed, its five-seed "
-             "median 205 s"]
+             "median 205 s",
+             f"tasai row: info_rate criterion {protocol.policy_options.get('criterion', 'd_optimal')}, sequencer "
+             f"{protocol.sequencer}, the protocol's fixed {protocol.count_time:g} s per point"
+             + ("; tasai_adaptive: the same with count times "
+                + ", ".join(f"{t:g}" for t in {**protocol.policy_options, **protocol.adaptive_policy_options}
+                            .get("count_times") or []) + " s"
+                if "tasai_adaptive" in protocol.policies else "")]
     tas = [r for r in runs if r["policy"] == "tasai"]
     if tas:
         med_t = _median([r["time_to_threshold_s"] for r in tas])

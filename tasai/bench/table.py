@@ -147,7 +147,7 @@ def _blind(R: Results) -> str:
 
 def _refinement(R: Results) -> str:
     d = R("refinement")
-    rows = [("tasai_adaptive", "adaptive count time"), ("tasai", "fixed 10 s"), ("random", "random")]
+    rows = [("tasai", "default (fixed 10 s)"), ("tasai_adaptive", "adaptive count time"), ("random", "random")]
     return "; ".join(f"{lab} {med(d, p, 'time_to_threshold_s', unit=' s')}, {count(d, p)}" for p, lab in rows) + \
         f" (median over the runs that reach it; {seeds(d)})"
 
@@ -302,7 +302,22 @@ def _t_trap(R):
     return text, int(c.split("/")[0]) >= 39 and k == n
 
 
+def _t_refinement(R):
+    """The default refinement row (``tasai``: the protocol's fixed 10 s) on seeds 0-4 and on seeds 0-19: median
+    time to threshold over all runs (a run that never gets there counts as infinitely late) <= 170 s."""
+    parts, ok = [], True
+    for stem in ("refinement", "refinement-seeds0-19"):
+        d = R(stem)
+        m, _ = _censored_median(d, "tasai", "time_to_threshold_s")
+        parts.append(f"{seeds(d)}: {_fmt(m) + ' s' if math.isfinite(m) else 'never'} over all "
+                     f"{sum(r['policy'] == 'tasai' for r in d['runs'])} runs (never = inf), {count(d, 'tasai')}")
+        ok = ok and m <= 170
+    return "; ".join(parts), ok
+
+
 TARGETS: list[tuple[str, Callable[[Results], tuple[str, bool]]]] = [
+    ("refinement, default row (fixed 10 s): median time to RMS <= 0.05 meV <= 170 s on seeds 0-4 and on seeds "
+     "0-19", _t_refinement),
     ("ghost-optic batch 5: decisive by 9 in >= 39/40, dwell 0", _t_ghost),
     ("bilayer batch 5: success 40/40 by N = 30, median <= 8, first batch >= 25/40", _t_bilayer),
     ("bilayer batch 1: median <= 7, decisive by N = 8 in >= 30/40", _t_bilayer1),
@@ -426,7 +441,7 @@ def render(folder: str | Path | None = None) -> str:
     lines = ["| bench | tasai (from `benchmarks/results/`) | paper |", "|---|---|---|"]
     for label, fn, paper in ROWS:
         lines.append(f"| {label} | {_cell(fn, R)} | {paper} |")
-    lines += ["", "Restated audit targets, seeds 0-39:", "",
+    lines += ["", "Restated targets (the audit rows over seeds 0-39):", "",
               "| target | measured | met |", "|---|---|---|"]
     for label, fn in TARGETS:
         try:
