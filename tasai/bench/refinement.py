@@ -43,9 +43,9 @@ prior_in_fit=false`` gives the maximum-likelihood rows.  Policies:
   A-optimal criterion and the ``mcts`` sequencer as a receding-horizon planner (``horizon`` = 8 points,
   ``n_informative`` = 5 far-away informative children per node), executing the first point of the best
   8-point sequence; options ``lookahead_policy_options`` / ``lookahead_sequencer_options``; it uses the
-  ``tasai`` row's random stream (a paired comparison).  Not the default: when it was added (before the
-  independent random streams and the MAP fits) it was faster than the then-default d_optimal greedy row on
-  seeds 0-4 but slower on seeds 5-9;
+  ``tasai`` row's random stream (a paired comparison).  Not the default: against the A-optimal greedy row it
+  is slower on seeds 0-4 (128 s 5/5 vs 105 s) and level on seeds 0-19 (144 s 20/20 vs 146 s) for far more
+  planning (229 s wall for its 5 runs at load ~8; medians never = inf, measured at 3fc9578);
 * ``random``: H uniform in the window, E = ω_fit(H) + U(-2, 2), snapped to the nearest candidate
   (the reference baseline);
 * ``grid``: 60 H values across the window visited in order, E = ω_fit(H), snapped;
