@@ -172,24 +172,35 @@ def test_ghost_optic_first_batch_falsifies_only_with_the_audit():
 
 @pytest.mark.timeout(120)
 def test_bilayer_hybrid_explores_with_the_reference_bilayer_explorer():
-    """The hybrid row's first batch is bare Log-GP with the example's options: taper (never an E edge),
-    box exclusions from the seed (0.03, 0.4) and within the batch (0.03, 0.5), and a motion term that keeps
-    it near the seed instead of the window corners; labels only where the hypotheses differ (z >= 0.316)."""
+    """The hybrid row's first batch is a Log-GP batch with the example's options: taper (never an E edge),
+    box exclusions from the seed (0.03, 0.4) and within the batch (0.03, 0.5), aimed where the leader and
+    the runner-up disagree (``target = "disagreement"``: every pick has z >= 0.316, the label the router's
+    coverage counts), and it is decisive for the bilayer at the first batch end (8 measurements) in seeds
+    0 and 1.  The bare explorer (target "none", the old behaviour) stays on the bright acoustic branch next
+    to the seeds, where the two models agree: in neither seed is it decisive at 8."""
     from tasai.bench import bilayer
-    out = bilayer.run(bilayer.Protocol(policies=["hybrid"], budget=8, bound=False), [0], lambda m: None)
-    tr = out.extra["traces"]["hybrid"]["0"]
-    seeds = np.array([[H, E] for H, E, _ in tr[0]["points"]])
-    first = tr[1]
-    assert first["mode"] == "loggp_active" and not first["injected"]
-    pts = np.array([[H, E] for H, E, _ in first["points"]])
-    assert len(pts) == 5
-    assert np.all((pts[:, 1] > 0.0) & (pts[:, 1] < 22.0))
-    for H, E in pts:
-        assert not np.any((np.abs(seeds[:, 0] - H) < 0.03) & (np.abs(seeds[:, 1] - E) < 0.4))
-    for a in range(5):
-        for b in range(a + 1, 5):
-            assert not (abs(pts[a, 0] - pts[b, 0]) < 0.03 and abs(pts[a, 1] - pts[b, 1]) < 0.5)
-    assert np.all(np.abs(pts[:, 0] - 0.24) <= 0.1) and np.all(np.abs(pts[:, 1] - 7.6) <= 3.0)
+    proto = dict(policies=["hybrid"], budget=8, bound=False, ceiling_draws=0)
+    out = bilayer.run(bilayer.Protocol(**proto), [0, 1], lambda m: None)
+    for seed in ("0", "1"):
+        tr = out.extra["traces"]["hybrid"][seed]
+        seeds = np.array([[H, E] for H, E, _ in tr[0]["points"]])
+        first = tr[1]
+        assert first["mode"] == "loggp_active" and not first["injected"]
+        pts = np.array([[H, E] for H, E, _ in first["points"]])
+        assert len(pts) == 5
+        assert np.all((pts[:, 1] > 0.0) & (pts[:, 1] < 22.0))
+        for H, E in pts:
+            assert not np.any((np.abs(seeds[:, 0] - H) < 0.03) & (np.abs(seeds[:, 1] - E) < 0.4))
+        for a in range(5):
+            for b in range(a + 1, 5):
+                assert not (abs(pts[a, 0] - pts[b, 0]) < 0.03 and abs(pts[a, 1] - pts[b, 1]) < 0.5)
+    assert [r["time_to_decisive"] for r in out.runs] == [8, 8]
+    bare = bilayer.run(bilayer.Protocol(**proto, overrides=['discovery.options.target="none"']), [0, 1],
+                       lambda m: None)
+    assert [r["time_to_decisive"] for r in bare.runs] == [None, None]
+    for seed in ("0", "1"):     # the bare picks hug the seeds (motion term, sigma_I^2 of the bright branch)
+        pts = np.array([[H, E] for H, E, _ in bare.extra["traces"]["hybrid"][seed][1]["points"]])
+        assert np.all(np.abs(pts[:, 0] - 0.24) <= 0.1) and np.all(np.abs(pts[:, 1] - 7.6) <= 3.0)
 
 
 @pytest.mark.timeout(120)

@@ -11,7 +11,13 @@ never re-proposing a measured or planned candidate (the ghost-optic ablation's e
 reference's 2-D bilayer explorer (notes section 5.4): ``score="delta_variance"`` (the linearised
 sigma_I^2 = s^2 (I + eps)^2), the energy ``taper``, a ``motion_weight`` term and box exclusions from
 measured points (``exclusion_h``/``exclusion_e``) and within the batch (``batch_exclusion_h``/``_e``);
-``falsify_z`` only annotates picks (never changes them) for the falsification coverage.
+``falsify_z`` only annotates picks (never changes them) for the falsification coverage.  ``target="disagreement"``
+(off by default) aims a batch the mode router sends to ``loggp_active`` at where the leader and the runner-up
+disagree: score = G x s^2 / s0^2 (then taper and motion), G the leader-vs-runner-up contrast of one measurement
+(the menu's formula, from the inference state: never the truth), s^2 / s0^2 the latent variance over its prior
+value, so the GP still spreads the batch.  G already carries the intensity scale, so sigma_I^2 is not used there
+(it would count brightness twice and pull the batch back to the bright branch both models fit).  Without a
+leader and a runner-up (discovery) the choice is the bare explorer's.
 
 ``enhanced_loggp``, what is adopted:
 
@@ -83,6 +89,12 @@ class BareOptions(_GPOptions):
     batch_exclusion_h: float = Field(default=0.0, ge=0, description="the same box around the batch's own picks "
                                                                   "and planned points ...")
     batch_exclusion_e: float = Field(default=0.0, ge=0, description="... (active when both are > 0)")
+    target: Literal["none", "disagreement"] = Field(
+        default="none", description="'disagreement': when the loop has a leader and a runner-up (the batches a "
+                                    "mode router sends to loggp_active), score = G x s^2 / s0^2 (x taper, "
+                                    "motion): G the leader-vs-runner-up contrast of one measurement (the "
+                                    "menu's formula, tasai.menu.contrast), s^2 / s0^2 the GP's latent variance "
+                                    "over its prior value (1 far from data, -> 0 at measured and picked points)")
     falsify_z: float | None = Field(
         default=None, gt=0, description="annotation only (the choice stays model-agnostic): flag a pick as a "
                                         "falsification probe when the leader-vs-runner-up contrast there, by the "
@@ -218,10 +230,14 @@ class LogGPPolicy(DiscoveryPolicy):
         chosen: list[int] = []
         out: list[Proposal] = []
         pos = ctx.position
+        G = self.target_weight(ctx)
         for k in range(n):
             fantasy = fixed + chosen
             var = cache.conditioned_variance(fantasy) if fantasy else cache.latent()[1]
-            score = self.base_score(ctx, cache, var)
+            if G is not None:     # targeted: what is left of the GP's prior uncertainty x the disagreement
+                score = G * var / max(float(gp.hyper.s2), 1e-300)
+            else:
+                score = self.base_score(ctx, cache, var)
             score = self.modulate(ctx, score, pos)
             taken_now = taken.copy()
             if chosen:
@@ -236,6 +252,19 @@ class LogGPPolicy(DiscoveryPolicy):
             pos = Position(*[float(v) for v in c.hkl[j]], float(c.E[j]))
             self.last_info = {"exclusion": how, "n_data": len(ctx.data), "n_fit": gp.n_fit, "hyper": gp.hyper.as_dict()}
         return out
+
+    def target_weight(self, ctx: LoopContext) -> np.ndarray | None:
+        """G per candidate of the leader against the runner-up (``target="disagreement"``), or None."""
+        st = ctx.inference
+        if getattr(self.opt, "target", "none") != "disagreement" or st is None or getattr(st, "runner_up", None) is None \
+                or st.runner_up == st.leader:
+            return None
+        from tasai.api import contrast
+        c = ctx.candidates
+        G, _, _ = contrast(st, [st.leader, st.runner_up], c.hkl, c.E, np.asarray(c.sigma_e, float),
+                           ctx.options.get("noise"), ctx.count_time)
+        G = np.nan_to_num(np.asarray(G[0], float), nan=0.0, posinf=0.0)
+        return G if np.any(G > 0) else None
 
     def modulate(self, ctx: LoopContext, score: np.ndarray, pos: Position) -> np.ndarray:
         o = self.opt

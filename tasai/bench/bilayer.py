@@ -6,9 +6,11 @@ Log-GP remapping (``loggp_active``) and ``physics`` refinement, with the same me
 
 * ``none``             no audit: physics every batch;
 * ``hybrid``           the deterministic ``hybrid_router`` (mode only, no injections); its ``loggp_active``
-                       batches use the bare Log-GP with the reference's bilayer options (the example's
-                       ``[discovery.options]``: sigma_I^2 x energy taper / (1 + MoveTime), box exclusions),
-                       which also labels its picks for the router's falsification coverage;
+                       batches use the Log-GP with the example's ``[discovery.options]``: the reference's
+                       energy taper, motion term and box exclusions, aimed at the leader-vs-runner-up
+                       disagreement (``target = "disagreement"``: G x s^2/s0^2 instead of the reference's
+                       bare sigma_I^2, which stays next to the seeds where the models agree); it also labels
+                       its picks for the router's falsification coverage;
 * ``max_disagreement`` top-two max-disagreement injections (2 per batch) with ``physics`` filling the batch
                        (``md_mode_rule = "physics"``, what the reference runner actually did);
 * ``max_disagreement_router`` the same injections with the hybrid router choosing the mode (the paper's
@@ -382,8 +384,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         f"optic hit: E >= {protocol.optic_e_min:g} meV and |E - omega_op(H)| <= {protocol.optic_tol:g} meV of the "
         "true optic branch (metric only)",
         "time_to_decisive is the median over successful runs (Supplementary S5 convention)",
-        "loggp_active batches: bare Log-GP with the reference's bilayer options (examples/bilayer.toml "
-        "[discovery.options]); its coverage labels (leader-vs-runner-up z >= falsify_z) feed the router only",
+        "loggp_active batches: Log-GP with the reference's taper, motion and box options aimed at the "
+        "leader-vs-runner-up disagreement (examples/bilayer.toml [discovery.options], target = disagreement: "
+        "score G x s^2/s0^2, not the reference's bare sigma_I^2); its coverage labels (z >= falsify_z) feed "
+        "the router only",
         seed_note(protocol.seeds, seed_pts),
     ]
     add_design_evidence(rows, traces, cfg0, TRUE_MODEL)

@@ -68,6 +68,9 @@ def test_registered_with_options(reg):
     assert reg.create("discovery", "loggp").opt.taper == "none"
     with pytest.raises(UsageError, match="taper"):
         reg.create("discovery", "loggp", taper="sideways")
+    assert reg.create("discovery", "loggp").opt.target == "none"       # targeting is opt-in
+    with pytest.raises(UsageError, match="target"):
+        reg.create("discovery", "loggp", target="truth")
     with pytest.raises(UsageError):
         reg.create("discovery", "loggp", clamp="decile")     # the bare variant has no clamp
     with pytest.raises(UsageError):
@@ -354,3 +357,11 @@ def test_bare_falsify_z_labels_without_moving_picks(reg, world):
         assert p.is_falsification_probe == (z >= 2.0)
     flags = [p.is_falsification_probe for p in labelled]
     assert any(flags) and not all(flags)                               # both outcomes are exercised
+
+
+def test_targeted_loggp_is_the_bare_explorer_without_a_runner_up(reg, world):
+    """``target = "disagreement"`` needs a leader and a runner-up; in discovery (no inference state) the
+    choices are the bare explorer's, bit for bit."""
+    _, p_bare = drive(world, reg.create("discovery", "loggp"), 20, seed=4, batch=4)
+    _, p_tgt = drive(world, reg.create("discovery", "loggp", target="disagreement"), 20, seed=4, batch=4)
+    assert [(p.H, p.E) for p in p_tgt] == [(p.H, p.E) for p in p_bare]
