@@ -174,12 +174,12 @@ def test_ghost_optic_first_batch_falsifies_only_with_the_audit():
 def test_bilayer_hybrid_explores_with_the_reference_bilayer_explorer():
     """The hybrid row's first batch is a Log-GP batch with the example's options: taper (never an E edge),
     box exclusions from the seed (0.03, 0.4) and within the batch (0.03, 0.5), aimed where the leader and
-    the runner-up disagree (``target = "disagreement"``: every pick has z >= 0.316, the label the router's
-    coverage counts), and it is decisive for the bilayer at the first batch end (8 measurements) in seeds
-    0 and 1.  The bare explorer (target "none", the old behaviour) stays on the bright acoustic branch next
-    to the seeds, where the two models agree: in neither seed is it decisive at 8."""
+    the runner-up disagree (``target = "disagreement"``): after it P(M_B) > 0.5 from the prior's 0.008, and
+    the run is decisive for the bilayer by 13 measurements, in seeds 0 and 1.  The bare explorer (target
+    "none", the old behaviour) stays on the bright acoustic branch next to the seeds, where the two models
+    agree: P(M_B) < 0.1 after it and not decisive by 13 in either seed."""
     from tasai.bench import bilayer
-    proto = dict(policies=["hybrid"], budget=8, bound=False, ceiling_draws=0)
+    proto = dict(policies=["hybrid"], budget=13, bound=False, ceiling_draws=0)
     out = bilayer.run(bilayer.Protocol(**proto), [0, 1], lambda m: None)
     for seed in ("0", "1"):
         tr = out.extra["traces"]["hybrid"][seed]
@@ -194,10 +194,12 @@ def test_bilayer_hybrid_explores_with_the_reference_bilayer_explorer():
         for a in range(5):
             for b in range(a + 1, 5):
                 assert not (abs(pts[a, 0] - pts[b, 0]) < 0.03 and abs(pts[a, 1] - pts[b, 1]) < 0.5)
-    assert [r["time_to_decisive"] for r in out.runs] == [8, 8]
+        assert first["posterior"]["M_B"] > 0.5
+    assert all(r["time_to_decisive"] is not None and r["time_to_decisive"] <= 13 for r in out.runs)
     bare = bilayer.run(bilayer.Protocol(**proto, overrides=['discovery.options.target="none"']), [0, 1],
                        lambda m: None)
     assert [r["time_to_decisive"] for r in bare.runs] == [None, None]
+    assert all(bare.extra["traces"]["hybrid"][s][1]["posterior"]["M_B"] < 0.1 for s in ("0", "1"))
     for seed in ("0", "1"):     # the bare picks hug the seeds (motion term, sigma_I^2 of the bright branch)
         pts = np.array([[H, E] for H, E, _ in bare.extra["traces"]["hybrid"][seed][1]["points"]])
         assert np.all(np.abs(pts[:, 0] - 0.24) <= 0.1) and np.all(np.abs(pts[:, 1] - 7.6) <= 3.0)

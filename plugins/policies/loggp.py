@@ -13,11 +13,15 @@ sigma_I^2 = s^2 (I + eps)^2), the energy ``taper``, a ``motion_weight`` term and
 measured points (``exclusion_h``/``exclusion_e``) and within the batch (``batch_exclusion_h``/``_e``);
 ``falsify_z`` only annotates picks (never changes them) for the falsification coverage.  ``target="disagreement"``
 (off by default) aims a batch the mode router sends to ``loggp_active`` at where the leader and the runner-up
-disagree: score = G x s^2 / s0^2 (then taper and motion), G the leader-vs-runner-up contrast of one measurement
-(the menu's formula, from the inference state: never the truth), s^2 / s0^2 the latent variance over its prior
-value, so the GP still spreads the batch.  G already carries the intensity scale, so sigma_I^2 is not used there
-(it would count brightness twice and pull the batch back to the bright branch both models fit).  Without a
-leader and a runner-up (discovery) the choice is the bare explorer's.
+disagree: score = dG x s^2 / s0^2 (then taper and motion).  dG is what the pick adds to the contrast of the batch
+so far (planned points included), G(S) = d^T (diag sigma^2 + U U^T)^-1 d / 2 with d the runner-up's minus the
+leader's predicted intensity and U U^T their predictive covariance across the points (gradients x fit
+covariances: both models may move within their fit uncertainty, so five points that one shift of the leader's
+parameters would explain count once); for a single point G is the menu's contrast.  Everything comes from the
+inference state, never the truth.  s^2 / s0^2 (the latent variance over its prior value) keeps the GP spreading
+the batch.  G already carries the intensity scale, so sigma_I^2 is not used there (it would count brightness
+twice and pull the batch back to the bright branch both models fit).  Without a leader and a runner-up
+(discovery) the choice is the bare explorer's.
 
 ``enhanced_loggp``, what is adopted:
 
@@ -91,10 +95,11 @@ class BareOptions(_GPOptions):
     batch_exclusion_e: float = Field(default=0.0, ge=0, description="... (active when both are > 0)")
     target: Literal["none", "disagreement"] = Field(
         default="none", description="'disagreement': when the loop has a leader and a runner-up (the batches a "
-                                    "mode router sends to loggp_active), score = G x s^2 / s0^2 (x taper, "
-                                    "motion): G the leader-vs-runner-up contrast of one measurement (the "
-                                    "menu's formula, tasai.menu.contrast), s^2 / s0^2 the GP's latent variance "
-                                    "over its prior value (1 far from data, -> 0 at measured and picked points)")
+                                    "mode router sends to loggp_active), score = dG x s^2 / s0^2 (x taper, "
+                                    "motion): dG what a point adds to the batch's leader-vs-runner-up contrast "
+                                    "with both models free to move within their fit covariance (linearised; "
+                                    "one point alone: the menu's G), s^2 / s0^2 the GP's latent variance over "
+                                    "its prior value (1 far from data, -> 0 at measured and picked points)")
     falsify_z: float | None = Field(
         default=None, gt=0, description="annotation only (the choice stays model-agnostic): flag a pick as a "
                                         "falsification probe when the leader-vs-runner-up contrast there, by the "
@@ -230,12 +235,12 @@ class LogGPPolicy(DiscoveryPolicy):
         chosen: list[int] = []
         out: list[Proposal] = []
         pos = ctx.position
-        G = self.target_weight(ctx)
+        joint = self.joint_contrast(ctx)
         for k in range(n):
             fantasy = fixed + chosen
             var = cache.conditioned_variance(fantasy) if fantasy else cache.latent()[1]
-            if G is not None:     # targeted: what is left of the GP's prior uncertainty x the disagreement
-                score = G * var / max(float(gp.hyper.s2), 1e-300)
+            if joint is not None:     # targeted: what the point adds to the batch's contrast x the GP's share left
+                score = joint.gain(fantasy) * var / max(float(gp.hyper.s2), 1e-300)
             else:
                 score = self.base_score(ctx, cache, var)
             score = self.modulate(ctx, score, pos)
@@ -253,18 +258,34 @@ class LogGPPolicy(DiscoveryPolicy):
             self.last_info = {"exclusion": how, "n_data": len(ctx.data), "n_fit": gp.n_fit, "hyper": gp.hyper.as_dict()}
         return out
 
-    def target_weight(self, ctx: LoopContext) -> np.ndarray | None:
-        """G per candidate of the leader against the runner-up (``target="disagreement"``), or None."""
+    def joint_contrast(self, ctx: LoopContext) -> "_JointContrast | None":
+        """The leader-vs-runner-up batch contrast over the candidates (``target="disagreement"``), or None
+        (target off, or no leader and runner-up: discovery).  From the inference state only."""
         st = ctx.inference
-        if getattr(self.opt, "target", "none") != "disagreement" or st is None or getattr(st, "runner_up", None) is None \
+        if getattr(self.opt, "target", "none") == "none" or st is None or getattr(st, "runner_up", None) is None \
                 or st.runner_up == st.leader:
             return None
         from tasai.api import contrast
         c = ctx.candidates
-        G, _, _ = contrast(st, [st.leader, st.runner_up], c.hkl, c.E, np.asarray(c.sigma_e, float),
-                           ctx.options.get("noise"), ctx.count_time)
-        G = np.nan_to_num(np.asarray(G[0], float), nan=0.0, posinf=0.0)
-        return G if np.any(G > 0) else None
+        names = [st.leader, st.runner_up]
+        _, pred, sigma = contrast(st, names, c.hkl, c.E, np.asarray(c.sigma_e, float), ctx.options.get("noise"),
+                                  ctx.count_time)
+        U = []
+        for nm in names:
+            fit = st.fits.get(nm)
+            g = np.asarray(st.gradient(nm, c.hkl, c.E, np.asarray(c.sigma_e, float)), float)
+            if fit is None or g.ndim != 2 or g.shape[1] == 0:
+                continue
+            cov = np.asarray(fit.planning_cov(), float)
+            if cov.shape != (g.shape[1], g.shape[1]) or not np.all(np.isfinite(cov)):
+                continue
+            w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+            U.append(g @ (V * np.sqrt(np.maximum(w, 0.0))))
+        U = np.hstack(U) if U else np.zeros((len(c), 0))
+        d = np.nan_to_num(np.asarray(pred[1] - pred[0], float), nan=0.0, posinf=0.0, neginf=0.0)
+        if not np.any(d != 0):
+            return None
+        return _JointContrast(d, np.asarray(sigma, float), np.nan_to_num(U, nan=0.0, posinf=0.0, neginf=0.0))
 
     def modulate(self, ctx: LoopContext, score: np.ndarray, pos: Position) -> np.ndarray:
         o = self.opt
@@ -312,6 +333,34 @@ class LogGPPolicy(DiscoveryPolicy):
         # nothing to restore: hyperparameters are a deterministic function of data[:r] (r = the last
         # scheduled refit count) and are recomputed on the first suggest()
         pass
+
+
+class _JointContrast:
+    """G of a set S of points, the leader and the runner-up linearised in their free parameters with their
+    fit covariances: G(S) = d^T (diag sigma^2 + U U^T)^-1 d / 2, d = I_runner - I_leader, U = [g_A L_A, g_B L_B]
+    (L L^T = cov); for one point the menu's G.  ``gain(S)`` is G(S + x) - G(S) for every candidate x (Woodbury
+    in the q = p_A + p_B parameter directions, vectorised)."""
+
+    def __init__(self, d, sigma, U):
+        self.d, self.w, self.U = d, 1.0 / np.maximum(sigma, 1e-12) ** 2, U
+
+    def _g(self, a, b, M):
+        return 0.5 * (a - np.einsum("...i,...i->...", b, np.linalg.solve(M, b[..., None])[..., 0]))
+
+    def gain(self, S) -> np.ndarray:
+        S = np.asarray(S, int)
+        d, w, U = self.d, self.w, self.U
+        q = U.shape[1]
+        a = float(np.sum(w[S] * d[S] ** 2)) if len(S) else 0.0
+        b = (U[S].T @ (w[S] * d[S])) if len(S) else np.zeros(q)
+        M = np.eye(q) + ((U[S].T * w[S]) @ U[S] if len(S) else 0.0)
+        g0 = self._g(a, b, M) if q else 0.5 * a
+        if q == 0:
+            return 0.5 * w * d ** 2
+        a1 = a + w * d ** 2
+        b1 = b[None, :] + U * (w * d)[:, None]
+        M1 = M[None] + np.einsum("ni,nj->nij", U * w[:, None], U)
+        return np.maximum(self._g(a1, b1, M1) - g0, 0.0)
 
 
 class EnhancedLogGPPolicy(LogGPPolicy):

@@ -8,8 +8,9 @@ Log-GP remapping (``loggp_active``) and ``physics`` refinement, with the same me
 * ``hybrid``           the deterministic ``hybrid_router`` (mode only, no injections); its ``loggp_active``
                        batches use the Log-GP with the example's ``[discovery.options]``: the reference's
                        energy taper, motion term and box exclusions, aimed at the leader-vs-runner-up
-                       disagreement (``target = "disagreement"``: G x s^2/s0^2 instead of the reference's
-                       bare sigma_I^2, which stays next to the seeds where the models agree); it also labels
+                       disagreement (``target = "disagreement"``: the batch contrast gain x s^2/s0^2 instead
+                       of the reference's bare sigma_I^2, which stays next to the seeds where the models
+                       agree); it also labels
                        its picks for the router's falsification coverage;
 * ``max_disagreement`` top-two max-disagreement injections (2 per batch) with ``physics`` filling the batch
                        (``md_mode_rule = "physics"``, what the reference runner actually did);
@@ -375,6 +376,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                                             or [0.0]))
         return m
 
+    target = str((cfg0.discovery.options or {}).get("target", "none"))
     rows, traces = run_rows(raw, pov, seeds, progress, metrics, common, skipped)
     ttd_over_successes(rows)
     notes = [
@@ -384,10 +386,10 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         f"optic hit: E >= {protocol.optic_e_min:g} meV and |E - omega_op(H)| <= {protocol.optic_tol:g} meV of the "
         "true optic branch (metric only)",
         "time_to_decisive is the median over successful runs (Supplementary S5 convention)",
-        "loggp_active batches: Log-GP with the reference's taper, motion and box options aimed at the "
-        "leader-vs-runner-up disagreement (examples/bilayer.toml [discovery.options], target = disagreement: "
-        "score G x s^2/s0^2, not the reference's bare sigma_I^2); its coverage labels (z >= falsify_z) feed "
-        "the router only",
+        "loggp_active batches: Log-GP with the reference's taper, motion and box options "
+        + (f"aimed at the leader-vs-runner-up disagreement (target = {target}: score = batch contrast gain x s^2/s0^2, "
+           "not the reference's bare sigma_I^2)" if target != "none" else "and the reference's bare sigma_I^2 (target = none)")
+        + "; its coverage labels (z >= falsify_z) feed the router only",
         seed_note(protocol.seeds, seed_pts),
     ]
     add_design_evidence(rows, traces, cfg0, TRUE_MODEL)

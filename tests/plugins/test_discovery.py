@@ -365,3 +365,18 @@ def test_targeted_loggp_is_the_bare_explorer_without_a_runner_up(reg, world):
     _, p_bare = drive(world, reg.create("discovery", "loggp"), 20, seed=4, batch=4)
     _, p_tgt = drive(world, reg.create("discovery", "loggp", target="disagreement"), 20, seed=4, batch=4)
     assert [(p.H, p.E) for p in p_tgt] == [(p.H, p.E) for p in p_bare]
+
+
+def test_joint_contrast_gain():
+    """The batch contrast of the targeted Log-GP: one point alone gives the menu's G = d^2 / 2 (sigma^2 + u^2);
+    a second point whose disagreement one parameter shift explains adds little; an independent one adds its G."""
+    from tasai_plugins.policies.loggp import _JointContrast
+    d = np.array([2.0, 2.0, 2.0])
+    sigma = np.array([1.0, 1.0, 1.0])
+    U = np.array([[3.0, 0.0], [3.0, 0.0], [0.0, 0.0]])     # points 0 and 1 share a parameter direction
+    jc = _JointContrast(d, sigma, U)
+    g0 = jc.gain([])
+    assert np.allclose(g0, d ** 2 / (2 * (sigma ** 2 + (U ** 2).sum(1))))
+    g = jc.gain([0])
+    assert g[1] < 0.5 * g0[1] and np.isclose(g[2], g0[2])
+    assert np.all(jc.gain([0, 1, 2]) >= 0)
