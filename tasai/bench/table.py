@@ -275,6 +275,21 @@ def _t_bilayer(R, stem="bilayer-seeds0-39"):
     return f"success by N = 30 {s}; median {med(d, 'max_disagreement', 'time_to_decisive')}; first batch {fb}", ok
 
 
+def _t_hybrid(R):
+    """The deterministic hybrid router (no injections): median <= 8 and 5/5 on seeds 0-4 (the paper's 8 (8-13),
+    5/5), reported with the 0-39 rows of none / hybrid / max-disagreement beside it."""
+    d5, d40 = R("bilayer"), R("bilayer-seeds0-39")
+    m5 = _summary(d5, "hybrid")["time_to_decisive"]["median"]
+    ok = count(d5, "hybrid").startswith("5/5") and m5 is not None and m5 <= 8
+    rows = []
+    for pol in ("none", "hybrid", "max_disagreement"):
+        if any(r.get("policy") == pol for r in d40["runs"]):
+            rows.append(f"{pol} {med(d40, pol, 'time_to_decisive')} ({count(d40, pol)}, first batch "
+                        f"{count(d40, pol, 'decisive_first_batch')})")
+    return (f"seeds 0-4: hybrid {med(d5, 'hybrid', 'time_to_decisive')}, {count(d5, 'hybrid')}; "
+            f"{seeds(d40)}: " + "; ".join(rows)), ok
+
+
 def _censored_median(d: dict, pol: str, metric: str = "time_to_decisive") -> tuple[float, str]:
     """The median over *all* runs of a row, a run that never got there counting as infinitely late (so a
     shorter budget cannot flatter it): (value, text)."""
@@ -328,6 +343,7 @@ TARGETS: list[tuple[str, Callable[[Results], tuple[str, bool]]]] = [
     ("ghost-optic batch 5: decisive by 9 in >= 39/40, dwell 0", _t_ghost),
     ("bilayer batch 5: success 40/40 by N = 30, median <= 8, first batch >= 25/40", _t_bilayer),
     ("bilayer batch 1: median <= 7, decisive by N = 8 in >= 30/40", _t_bilayer1),
+    ("bilayer hybrid router (no injections): median <= 8, 5/5 on seeds 0-4; seeds 0-39 reported", _t_hybrid),
     ("trap: all-competitor eliminates M3 (P < 0.01) by N = 6 in >= 39/40; pocket whenever M4 leads with M2 "
      "runner-up", _t_trap),
 ]
