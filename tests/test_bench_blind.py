@@ -174,3 +174,14 @@ def test_pyspinw_physics_column_fits_the_chain():
     cfg, _ = controller_config(world, "physics", 0, 20, p)
     assert model_error(world, cfg, _truth_summary(world, "pyspinw_single"), p) < 1e-9
     assert trace.model_error < 0.2
+
+
+@pytest.mark.slow  # ~1 min: one full N = 300 hybrid run
+def test_hybrid_maps_the_single_branch_below_the_threshold():
+    """Issue 20 item 3: the hybrid's map of the single branch stalled at error 0.245 for seed 1 (one-point map
+    gains); with the two-point lookahead of map_idw it maps below 0.20 within the 300-point budget."""
+    p = Protocol()
+    world, trace = _run("hybrid", "single_branch", 1, p)
+    row = score_trace(world, trace, p)
+    assert row["n_measurements"] == 300
+    assert row["success"] and row["final_error"] < 0.16, row["final_error"]

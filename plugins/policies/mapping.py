@@ -6,13 +6,24 @@ x ``n_ref`` reference grid over the window.  Measured points count with their ob
 planned for this batch (``ctx.planned``) and the candidate itself with the model's prediction and the predicted
 measurement variance at the run's count time (so noisy, weak regions ask for more points, bright ones for
 fewer).  The pool's ``marginal_gain(S)`` re-evaluates every candidate after a set S has joined (a greedy
-sequencer builds the batch with it), and ``info`` is the one-point gain.  The gain is a fraction of the map
+sequencer builds the batch with it), and ``info`` is the one-point gain, raised by the two-point lookahead below.  The gain is a fraction of the map
 error (dimensionless), not nats; the sequencer still divides gain^γ by count + move time.
 
 The interpolation settings (``k``, ``power``, ``e_scale``, ``n_ref``) are those of the blind-benchmark scorer
 by default (paper Supplementary S2.1); a facility's own map grid or metric is one option away.  With more than
 ``max_candidates`` candidates the pool is the nearest candidate of every reference node plus a random fill
 (``ctx.rng``) up to that number.
+
+Two-point lookahead.  The one-point gain is myopic for an interpolated map: a node of the map on the flank of a
+sharp ridge sits between candidate rows, and one point beside it pulls its estimate to that point's (biased)
+value - often a loss - while two points bracketing it, or a point plus the neighbour that balances its weight,
+fix it.  Greedy one-point planning therefore stalls (measured on the blind benchmark's single-branch map with
+the *true* map standing in for the model: a one-point greedy plan from the hybrid's first 35 points reaches an
+error of 0.34 at 100 and 0.28 at 300 points and stops improving).  So each candidate ``s`` near the
+``lookahead_nodes`` nodes of largest expected error contribution (its ``lookahead_near`` nearest candidates)
+is also valued as the first of a pair: the mean per-point gain of ``s`` plus its best partner given ``s``,
+``(g(s) + max_j g(j | s)) / 2``, when that beats its own one-point gain.  The greedy sequencer then takes
+``s`` and, with the set-aware ``marginal_gain``, the partner next (in the same batch or the next one).
 """
 from __future__ import annotations
 
@@ -35,6 +46,13 @@ class MapIDWOptions(BaseModel):
     live_threshold: float = Field(default=1e-3, ge=0, lt=1, description="models above this posterior form the map")
     max_candidates: int = Field(default=3000, ge=10, description="candidates scored per batch (see the module doc)")
     noise: dict | None = Field(default=None, description="a [instrument.noise] table overriding the instrument's")
+    lookahead_nodes: int = Field(default=12, ge=0, le=500, description="two-point lookahead (see the module doc): "
+                                 "the reference nodes of largest expected error whose near candidates are tried "
+                                 "as the first of a pair; 0 = one-point gains only")
+    lookahead_near: int = Field(default=4, ge=1, le=64, description="...the nearest pool candidates of each such node "
+                                "tried as the first point")
+    lookahead_partners: int = Field(default=32, ge=1, le=512, description="...and the nearest pool candidates of "
+                                    "that node searched for its partner")
 
 
 class MapIDWPolicy(RefinementPolicy):
@@ -95,17 +113,54 @@ class MapIDWPolicy(RefinementPolicy):
             return float(state.error() - _with(indices).error())
 
         raw = state.gains(c.H, c.E, yc, vc, d2=D)
-        info = np.maximum(raw, 0.0)
+        # the nearest pool candidates of every reference node, nearest first (the lookahead's pairs)
+        P = min(max(o.lookahead_partners, o.lookahead_near), len(c))
+        if o.lookahead_nodes > 0:
+            near = np.argpartition(D, P - 1, axis=1)[:, :P] if P < len(c) else np.tile(np.arange(len(c)), (len(Hr), 1))
+            near = np.take_along_axis(near, np.argsort(np.take_along_axis(D, near, axis=1), axis=1, kind="stable"), axis=1)
+
+        def _marginal_raw(base: IDWMapState, g: np.ndarray, new: IDWMapState, cols=None) -> np.ndarray:
+            # the gain is a sum over reference nodes: only the nodes ``new`` changed need recomputing
+            # (``cols``: only these candidates)
+            nodes = new.changed_nodes(base)
+            cols = np.arange(len(c)) if cols is None else np.asarray(cols, int)
+            if nodes.size == 0:
+                return g[cols].copy()
+            dd = D if len(cols) == len(c) else D[:, cols]
+            args = (c.H[cols], c.E[cols], yc[cols], vc[cols])
+            return g[cols] - base.gains(*args, d2=dd, nodes=nodes) + new.gains(*args, d2=dd, nodes=nodes)
+
+        def _lookahead(st: IDWMapState, g: np.ndarray, taken: Sequence[int]) -> np.ndarray:
+            """One-point gains ``g`` (given state ``st``) raised to the two-point value where that is larger."""
+            out = g.copy()
+            if o.lookahead_nodes <= 0:
+                return out
+            used = np.zeros(len(c), bool)
+            used[np.asarray(list(taken), int)] = True
+            worst = np.argsort(-(st.node_error() * st.T), kind="stable")[: o.lookahead_nodes]
+            tried = used.copy()
+            for node in worst:
+                partners = near[node][~used[near[node]]]
+                for s in near[node, : o.lookahead_near]:
+                    if tried[s]:
+                        continue
+                    tried[s] = True
+                    cols = partners[partners != s]
+                    if cols.size == 0:
+                        continue
+                    g2 = _marginal_raw(st, g, st.extended(c.H[[s]], c.E[[s]], yc[[s]], vc[[s]]), cols)
+                    pair = 0.5 * (g[s] + float(np.max(g2)))
+                    if pair > out[s]:
+                        out[s] = pair
+            return out
+
+        info = np.maximum(_lookahead(state, raw, []), 0.0)
 
         def marginal_gain(indices: Sequence[int]) -> np.ndarray:
-            # the gain is a sum over reference nodes: only the nodes the set S changed need recomputing
-            new = _with(indices)
-            nodes = new.changed_nodes(state)
-            if nodes.size == 0:
+            if len(indices) == 0:
                 return info.copy()
-            g = (raw - state.gains(c.H, c.E, yc, vc, d2=D, nodes=nodes)
-                 + new.gains(c.H, c.E, yc, vc, d2=D, nodes=nodes))
-            return np.maximum(g, 0.0)
+            new = _with(indices)
+            return np.maximum(_lookahead(new, _marginal_raw(state, raw, new), indices), 0.0)
 
         extra = {"predicted": yc, "sigma": np.sqrt(vc), "live": list(live), "leader": st.leader,
                  "map_error": state.error(), "marginal_gain": marginal_gain}

@@ -51,7 +51,9 @@ from the same ``noise_rng``; the config holds no truth), in batches of ``control
   (background frozen at the discovery estimate), then info_rate + greedy, and - once the fitted model is
   decisive, fits (reduced chi^2 <= 3) and predicts its map to an expected error of 2 % - the ``mapping``
   phase to the budget (:mod:`tasai.mapping`, policy ``map_idw`` with the scorer's interpolation settings:
-  the fitted map decides *where* to count, the score is still computed from the raw data).
+  the fitted map decides *where* to count, the score is still computed from the raw data; map_idw values a
+  point near the worst-mapped nodes also as the first of a pair - one-point map gains are myopic on a sharp
+  ridge, and with them the hybrid's map stalled at an error of about 0.22).
   ``hybrid_mapping = false`` keeps info_rate + greedy to the budget (the previous hybrid column).
 
 On the PySpinW rows the candidate is the scenario's PySpinW preset (S = 1 AFM chain) with J1 (and D), the
@@ -591,7 +593,7 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
         "physics" + ("; then, once the fitted model is decisive, fits and predicts its map to 2 %, the mapping "
                      "phase (map_idw: points where an IDW interpolation of the raw data best reproduces the "
                      "fitted map, with the scorer's k, power, metric and grid; the fitted map only decides where "
-                     "to count, the score is still the raw data's)" if protocol.hybrid_mapping else
+                     "to count, the score is still the raw data's; two-point lookahead near the worst-mapped nodes)" if protocol.hybrid_mapping else
                      " to the budget (hybrid_mapping = false)") + "; ms_per_suggestion of these columns is the planner time per batch (inference update + "
         "scoring + sequencing); model_error = the same error formula with the leader's fitted map in place "
         "of the IDW estimate (extra, not in the paper)",

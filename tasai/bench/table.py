@@ -123,26 +123,29 @@ def _median_of(vals: list[float]) -> str:
 
 
 def _blind(R: Results) -> str:
-    try:
-        d = R("blind")
-    except Missing:
-        raise Optional("no result at this commit (the full blind table takes about an hour on this machine: "
-                       "`tasai bench blind --seeds 0-4 --json benchmarks/results/blind.json`)") from None
+    d = R("blind")
     scen = list(dict.fromkeys(r["scenario"] for r in d["runs"]))
-    agn = ("grid", "random", "enhanced_loggp")
-    parts, wins = [], 0
+    names = {"grid": "grid", "enhanced_loggp": "enhanced Log-GP", "random": "random", "physics": "physics-only",
+             "hybrid": "hybrid"}
+    parts = []
     for sc in scen:
-        def m(meth):
-            v = d["summary"].get(f"{sc}/{meth}", {}).get("final_error", {})
-            return v.get("median")
-        h = m("hybrid")
-        best = min((m(a), a) for a in agn if m(a) is not None)
-        wins += int(h is not None and h < best[0])
-        parts.append(f"{sc} {_fmt(h)} ({best[1]} {_fmt(best[0])})")
-    spinw = any(sc.startswith("pyspinw") for sc in scen)
-    return (f"hybrid final map error below the best agnostic method (grid, random, enhanced Log-GP) on {wins} of "
-            f"{len(scen)} scenarios: " + ", ".join(parts) + f"; {seeds(d)}"
-            + ("" if spinw else "; the PySpinW scenarios are not in this result"))
+        cells = []
+        for meth in ("grid", "enhanced_loggp", "hybrid"):
+            pol = f"{sc}/{meth}"
+            s = d["summary"].get(pol)
+            if s is None:
+                continue
+            if "skipped" in s:
+                cells.append(f"{names[meth]} skipped")
+                continue
+            v = s.get("measurements_to_threshold") or {}
+            mtt = "never" if v.get("median") is None else (
+                f"{_fmt(v['median'])} (seeds {seed_spec(v['seeds'])})")
+            cells.append(f"{names[meth]} {count(d, pol)} by {mtt}, error {med(d, pol, 'final_error', iqr=False)}")
+        parts.append(f"**{sc}**: " + "; ".join(cells))
+    thr = d["config"]["threshold"]
+    return (f"error < {_fmt(thr)} within N = {d['config']['budget']}: k/n, median measurements to it (over the seeds "
+            f"that reach it), median final error. " + ". ".join(parts) + f"; {seeds(d)}")
 
 
 def _refinement(R: Results) -> str:
@@ -233,7 +236,7 @@ def _latency(R: Results) -> str:
 
 
 ROWS: list[tuple[str, Callable[[Results], str], str]] = [
-    ("`blind` (N = 300, final map error)", _blind, "Table 1, printed per row"),
+    ("`blind` (N = 300, map error < 0.20)", _blind, "Table 1, printed per row by `tasai bench blind`"),
     ("`refinement` (time to RMS <= 0.05 meV)", _refinement, "205 s"),
     ("`discrimination` (NN vs J1-J2)", _discrimination, "8 (after its seeds; locating not counted)"),
     ("`scheduling`", _scheduling, "60 min, 83 %"),
