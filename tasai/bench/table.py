@@ -122,30 +122,37 @@ def _median_of(vals: list[float]) -> str:
 # ---------------------------------------------------------------------------------------------- the rows
 
 
-def _blind(R: Results) -> str:
-    d = R("blind")
-    scen = list(dict.fromkeys(r["scenario"] for r in d["runs"]))
-    names = {"grid": "grid", "enhanced_loggp": "enhanced Log-GP", "random": "random", "physics": "physics-only",
-             "hybrid": "hybrid"}
+def _blind_parts(d: dict) -> list[str]:
+    names = {"grid": "grid", "enhanced_loggp": "enhanced Log-GP", "hybrid": "hybrid"}
     parts = []
-    for sc in scen:
+    for sc in dict.fromkeys(r["scenario"] for r in d["runs"]):
         cells = []
-        for meth in ("grid", "enhanced_loggp", "hybrid"):
+        for meth in names:
             pol = f"{sc}/{meth}"
             s = d["summary"].get(pol)
             if s is None:
                 continue
             if "skipped" in s:
-                cells.append(f"{names[meth]} skipped")
+                cells.append(f"{names[meth]} {s['skipped']}")
                 continue
             v = s.get("measurements_to_threshold") or {}
-            mtt = "never" if v.get("median") is None else (
-                f"{_fmt(v['median'])} (seeds {seed_spec(v['seeds'])})")
+            mtt = "never" if v.get("median") is None else f"{_fmt(v['median'])} (seeds {seed_spec(v['seeds'])})"
             cells.append(f"{names[meth]} {count(d, pol)} by {mtt}, error {med(d, pol, 'final_error', iqr=False)}")
         parts.append(f"**{sc}**: " + "; ".join(cells))
-    thr = d["config"]["threshold"]
-    return (f"error < {_fmt(thr)} within N = {d['config']['budget']}: k/n, median measurements to it (over the seeds "
-            f"that reach it), median final error. " + ". ".join(parts) + f"; {seeds(d)}")
+    return parts
+
+
+def _blind(R: Results) -> str:
+    d = R("blind")
+    parts = _blind_parts(d)
+    try:
+        s = R("blind-pyspinw")
+        parts += _blind_parts(s)
+        tail = f"; {seeds(d)} (PySpinW rows: {seeds(s)}, `blind-pyspinw.json`)"
+    except Missing:
+        tail = f"; {seeds(d)}; the PySpinW rows are not in these results"
+    return (f"error < {_fmt(d['config']['threshold'])} within N = {d['config']['budget']}: k/n, median measurements "
+            f"to it (over the seeds that reach it), median final error. " + ". ".join(parts) + tail)
 
 
 def _refinement(R: Results) -> str:
