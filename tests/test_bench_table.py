@@ -101,8 +101,8 @@ def test_table_says_when_a_result_is_missing(tmp_path):
     (tmp_path / "r").mkdir()
     block = table.render(tmp_path / "r")
     assert "NO RESULT (ghost-optic.json missing)" in block
-    assert "blind" in block and "no result at this commit" in block       # the one optional row says so
-    assert len(table.missing(tmp_path / "r")) == len(table.ROWS) - 1 + len(table.TARGETS)
+    assert "NO RESULT (blind.json missing)" in block       # the blind row is a result like the others now
+    assert len(table.missing(tmp_path / "r")) == len(table.ROWS) + len(table.TARGETS)
     assert not math.isnan(len(block))
 
 
