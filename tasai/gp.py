@@ -31,8 +31,9 @@ appended one at a time, rebuilding the model from the same data reproduces the s
 bit (what resume needs).
 
 Numerics: Cholesky with relative jitter (raised tenfold on failure), ``cho_solve``/``solve_triangular``
-everywhere; the only full inverse is the ``K^-1`` in the hyperparameter *gradient* trace, obtained by
-``cho_solve`` against the identity.  Prediction over many candidates is chunked.
+everywhere; the only full inverse is the ``K^-1`` in the hyperparameter *gradient* trace, obtained from
+the Cholesky factor by LAPACK ``potri`` (one triangle, in place in buffers reused by every evaluation of a
+fit).  Prediction over many candidates is chunked.
 """
 from __future__ import annotations
 
@@ -41,6 +42,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import cho_solve, cholesky, solve_triangular
+from scipy.linalg.blas import dsyr as _syr
+from scipy.linalg.lapack import dpotrf as _potrf, dpotri as _potri, dpotrs as _potrs
 from scipy.optimize import minimize
 
 SQRT5 = math.sqrt(5.0)
@@ -95,33 +98,66 @@ class Hyper:
         return cls(float(d["s2"]), np.asarray(d["l"], float), float(d["tau2"]), float(d["mean"]), float(d["eps"]))
 
 
-def _nll_and_grad(theta, D2h, D2e, y, sz2, jitter):
-    """Negative log marginal likelihood and its gradient in theta = ln(s2, l_H, l_E, tau2)."""
+class _Work:
+    """Buffers of one hyperparameter fit (N x N each), reused by every likelihood evaluation: fresh N^2
+    allocations page-fault and cost as much as the arithmetic on them."""
+
+    def __init__(self, n: int):
+        tri = np.tri(n, n, -1).T * 2.0               # 2 above the diagonal, 1 on it, 0 below
+        tri[np.diag_indices(n)] = 1.0
+        self.tri = tri
+        self.a, self.ex, self.R, self.K = (np.empty((n, n)) for _ in range(4))
+
+
+def _nll_and_grad(theta, D2h, D2e, y, sz2, jitter, work=None):
+    """Negative log marginal likelihood and its gradient in theta = ln(s2, l_H, l_E, tau2).
+
+    One Cholesky factorisation and the inverse from it (LAPACK potrf + potri, N^3 flops together) per
+    evaluation, in place in ``work`` (:class:`_Work`, made once per fit by the caller).  The gradient
+    1/2 tr(W dK/dtheta), W = K^-1 - alpha alpha^T, needs one triangle of the symmetric W: weighted by
+    ``work.tri`` each trace is one dot product over N^2 numbers."""
     s2, lh, le, tau2 = np.exp(theta)
     n = len(y)
-    qh = D2h / (lh * lh)
-    qe = D2e / (le * le)
-    a = SQRT5 * np.sqrt(qh + qe)
-    ex = np.exp(-a)
-    R = (1.0 + a + a * a / 3.0) * ex
-    K = s2 * R
-    K[np.diag_indices(n)] += sz2 + tau2 + jitter * s2
-    try:
-        L = cholesky(K, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:
+    w = work if work is not None and work.K.shape[0] == n else _Work(n)
+    a, ex, R, K = w.a, w.ex, w.R, w.K
+    np.multiply(D2h, 1.0 / (lh * lh), out=a)
+    np.multiply(D2e, 1.0 / (le * le), out=ex)
+    a += ex
+    np.sqrt(a, out=a)
+    a *= SQRT5                                      # a = sqrt(5) r
+    np.negative(a, out=ex)
+    np.exp(ex, out=ex)
+    np.multiply(a, a, out=R)
+    R *= 1.0 / 3.0
+    R += a
+    R += 1.0
+    R *= ex                                         # R: the unit Matern-5/2 correlation
+    np.multiply(R, s2, out=K)
+    K.flat[::n + 1] += sz2 + tau2 + jitter * s2
+    # K is symmetric, so K.T (Fortran order, no copy) is the same matrix in LAPACK's layout; all in place
+    L, info = _potrf(K.T, lower=1, clean=0, overwrite_a=1)
+    if info != 0:
         return 1e25, np.zeros(4)
-    alpha = cho_solve((L, True), y, check_finite=False)
-    nll = 0.5 * float(y @ alpha) + float(np.log(np.diag(L)).sum()) + 0.5 * n * LOG2PI
-    W = cho_solve((L, True), np.eye(n), check_finite=False)
-    W -= np.outer(alpha, alpha)
-    common = s2 * (5.0 / 3.0) * (1.0 + a) * ex
-    g = np.empty(4)
-    g[0] = 0.5 * float(np.sum(W * (s2 * R))) + 0.5 * jitter * s2 * float(np.trace(W))
-    g[1] = 0.5 * float(np.sum(W * (common * qh)))
-    g[2] = 0.5 * float(np.sum(W * (common * qe)))
-    g[3] = 0.5 * tau2 * float(np.trace(W))
+    alpha, _ = _potrs(L, y, lower=1)
+    nll = 0.5 * float(y @ alpha) + float(np.log(np.diagonal(L)).sum()) + 0.5 * n * LOG2PI
     if not np.isfinite(nll):
         return 1e25, np.zeros(4)
+    Wf, info = _potri(L, lower=1, overwrite_c=1)    # the lower triangle of K^-1; the rest is stale
+    if info != 0:
+        return 1e25, np.zeros(4)
+    Wf = _syr(-1.0, alpha, a=Wf, lower=1, overwrite_a=1)   # W = K^-1 - alpha alpha^T, same triangle
+    W = Wf.T                                        # C order: the valid triangle is the upper one
+    W *= w.tri                                      # sum(W * X) = sum(W_upper * X) for symmetric X
+    trW = float(np.trace(W))
+    g = np.empty(4)
+    g[0] = 0.5 * s2 * (float(np.vdot(W, R)) + jitter * trW)
+    a += 1.0
+    ex *= a
+    ex *= s2 * (5.0 / 3.0)                          # dK/d ln l_d = s2 5/3 (1 + a) e^-a q_d
+    W *= ex
+    g[1] = 0.5 / (lh * lh) * float(np.vdot(W, D2h))
+    g[2] = 0.5 / (le * le) * float(np.vdot(W, D2e))
+    g[3] = 0.5 * tau2 * trW
     return nll, g
 
 
@@ -251,9 +287,10 @@ class LogGP:
             v = float(np.clip(np.var(y) if len(y) > 1 else 1.0, math.exp(lo[0]), math.exp(hi[0])))
             starts = [np.log([v, 0.2, 0.2, 1e-3]), np.log([v, 0.05, 0.1, 1e-3])]
             best = None
+            work = _Work(len(y))            # N x N buffers shared by every evaluation of this fit
             for t0 in starts:
                 t0 = np.clip(t0, lo, hi)
-                res = minimize(_nll_and_grad, t0, args=(D2h, D2e, y, sz2, self.jitter), jac=True,
+                res = minimize(_nll_and_grad, t0, args=(D2h, D2e, y, sz2, self.jitter, work), jac=True,
                                method="L-BFGS-B", bounds=list(zip(lo, hi)), options={"maxiter": self.maxiter})
                 if best is None or res.fun < best.fun:
                     best = res

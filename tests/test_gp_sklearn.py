@@ -83,3 +83,66 @@ def test_fitted_hyperparameters_are_as_good_as_sklearns_optimiser():
     theirs, _ = _nll_and_grad(np.log([s2_sk, l_sk[0], l_sk[1], tau2_sk]), D2h, D2e, y, sz2, gp.jitter)
     assert ours <= theirs + 0.05, (ours, theirs, h, sk)
     assert theirs == pytest.approx(-reg.log_marginal_likelihood_value_, abs=1e-6)
+
+
+def _reference_nll_and_grad(theta, D2h, D2e, y, sz2, jitter, work=None):
+    """The textbook evaluation (dense K^-1 by solving against the identity, full N x N products): what
+    the in-place LAPACK evaluation replaced; kept here as the reference it must agree with."""
+    from scipy.linalg import cho_solve, cholesky
+    s2, lh, le, tau2 = np.exp(theta)
+    n = len(y)
+    qh, qe = D2h / lh ** 2, D2e / le ** 2
+    a = np.sqrt(5.0) * np.sqrt(qh + qe)
+    R = (1.0 + a + a * a / 3.0) * np.exp(-a)
+    K = s2 * R + np.diag(sz2 + tau2 + jitter * s2)
+    L = cholesky(K, lower=True)
+    alpha = cho_solve((L, True), y)
+    nll = 0.5 * y @ alpha + np.log(np.diag(L)).sum() + 0.5 * n * np.log(2 * np.pi)
+    W = cho_solve((L, True), np.eye(n)) - np.outer(alpha, alpha)
+    common = s2 * (5.0 / 3.0) * (1.0 + a) * np.exp(-a)
+    g = 0.5 * np.array([np.sum(W * s2 * R) + jitter * s2 * np.trace(W), np.sum(W * common * qh),
+                        np.sum(W * common * qe), tau2 * np.trace(W)])
+    return nll, g
+
+
+@pytest.mark.parametrize("n", [7, 150])
+def test_likelihood_and_gradient_equal_the_reference_evaluation(n):
+    from tasai.gp import _Work
+    H, E, I, S = _data(n, seed=n + 1)
+    gp = LogGP((0, 0.5), (0, 40))
+    X = gp.normalise(H, E)
+    y = np.log(I + 0.01)
+    y = y - y.mean()
+    sz2 = (S / (I + 0.01)) ** 2
+    D2h = (X[:, None, 0] - X[None, :, 0]) ** 2
+    D2e = (X[:, None, 1] - X[None, :, 1]) ** 2
+    work = _Work(n)
+    for theta in (np.log([0.5, 0.1, 0.07, 1e-3]), np.log([2.0, 0.6, 0.02, 1e-5]), np.log([1e-2, 0.01, 3.0, 0.3])):
+        ref, gref = _reference_nll_and_grad(theta, D2h, D2e, y, sz2, 1e-8)
+        for w in (None, work, work):        # fresh buffers, and the same buffers reused
+            nll, g = _nll_and_grad(theta, D2h, D2e, y, sz2, 1e-8, w)
+            assert nll == pytest.approx(ref, rel=1e-10, abs=1e-9)
+            np.testing.assert_allclose(g, gref, rtol=1e-8, atol=1e-9 * np.abs(gref).max())
+        # and the gradient is the derivative of the likelihood (central differences)
+        fd = np.array([(_nll_and_grad(theta + d, D2h, D2e, y, sz2, 1e-8)[0]
+                        - _nll_and_grad(theta - d, D2h, D2e, y, sz2, 1e-8)[0]) / 2e-6 for d in np.eye(4) * 1e-6])
+        np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(g).max()))
+
+
+def test_fit_on_all_points_equals_the_fit_with_the_reference_evaluation(monkeypatch):
+    """The hyperparameters of a full-data fit (fit_max raised; the last scheduled refit below N = 260 is at
+    243 points) are those the reference evaluation gives from the same two starts, to round-off."""
+    import tasai.gp as G
+    H, E, I, S = _data(260, seed=11)
+    fits = []
+    for fn in (G._nll_and_grad, _reference_nll_and_grad):
+        monkeypatch.setattr(G, "_nll_and_grad", fn)
+        gp = LogGP((0, 0.5), (0, 40), fit_max=10_000)
+        gp.update(H, E, I, S)
+        assert gp.n_fit == 243
+        fits.append(np.array([gp.hyper.s2, *gp.hyper.l, gp.hyper.tau2]))
+    np.testing.assert_allclose(fits[0], fits[1], rtol=1e-6)
+    # a non-positive-definite covariance is reported as an infinite cost, never raised
+    D2 = np.zeros((3, 3))
+    nll, g = G._nll_and_grad(np.log([1.0, 0.1, 0.1, 1e-6]), D2, D2, np.ones(3), -np.ones(3) * 2, 0.0)
+    assert nll == 1e25 and not g.any()
