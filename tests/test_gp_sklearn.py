@@ -135,7 +135,8 @@ def test_fit_on_all_points_equals_the_fit_with_the_reference_evaluation(monkeypa
     import tasai.gp as G
     H, E, I, S = _data(260, seed=11)
     fits = []
-    for fn in (G._nll_and_grad, _reference_nll_and_grad):
+    fast = G._nll_and_grad
+    for fn in (fast, _reference_nll_and_grad):
         monkeypatch.setattr(G, "_nll_and_grad", fn)
         gp = LogGP((0, 0.5), (0, 40), fit_max=10_000)
         gp.update(H, E, I, S)
@@ -144,5 +145,5 @@ def test_fit_on_all_points_equals_the_fit_with_the_reference_evaluation(monkeypa
     np.testing.assert_allclose(fits[0], fits[1], rtol=1e-6)
     # a non-positive-definite covariance is reported as an infinite cost, never raised
     D2 = np.zeros((3, 3))
-    nll, g = G._nll_and_grad(np.log([1.0, 0.1, 0.1, 1e-6]), D2, D2, np.ones(3), -np.ones(3) * 2, 0.0)
+    nll, g = fast(np.log([1.0, 0.1, 0.1, 1e-6]), D2, D2, np.ones(3), -np.ones(3) * 2, 0.0)
     assert nll == 1e25 and not g.any()
