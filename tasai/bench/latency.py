@@ -5,7 +5,11 @@ Rows come from component modules, each with ``rows() -> list[dict]`` of
 ``latency_physics`` (intensity, Cooper-Nathans), ``latency_inference`` (physics suggestion, local fit),
 ``latency_discovery`` (enhanced Log-GP vs gpCAM), ``latency_bus`` (zenoh round trip) and ``latency_memory``
 (allocation and resident-set peaks, ``{"peak_mb", "goal_mb"}`` instead of ``ms``).
-Medians over repeats are measured in this process with one BLAS thread.
+Medians over repeats are measured in this process with one BLAS/OpenMP thread, enforced with
+``threadpoolctl`` when it is installed (whatever ``OPENBLAS_NUM_THREADS`` says) and recorded in the notes with
+the load average at the start and the end; most compute rows also carry ``cpu_ms``, the median thread CPU
+time of the same calls, which other processes on the machine do not inflate (wall ``ms`` they do: compare
+the two before reading a slow row as slow code) and ``min_ms``.
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ MODULES = ("latency_physics", "latency_inference", "latency_discovery", "latency
 PAPER = {
     "physics suggestion (1000 candidates)": {"ms": 16.0},
     "local fit": {"ms": 100.0},
-    "enhanced Log-GP suggestion (N=300)": {"ms": 848.0},
+    "enhanced Log-GP run mean per suggestion (300-point run, refits included)": {"ms": 848.0},
     "dispersion, 100 points": {"ms": 0.5},
     "intensity": {"ms": 2.0},
 }
@@ -31,8 +35,44 @@ class Protocol(BaseModel):
     components: list[str] = list(MODULES)
 
 
+def _threads():
+    """A context limiting BLAS/OpenMP pools to one thread (threadpoolctl when installed) and a description of
+    the pools as they are inside it."""
+    import contextlib
+    import os
+    try:
+        from threadpoolctl import threadpool_info, threadpool_limits
+    except ImportError:
+        env = ", ".join(f"{v}={os.environ.get(v)}" for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"))
+        return contextlib.nullcontext(), lambda: f"thread pools: threadpoolctl not installed; {env}"
+
+    def describe():
+        pools = sorted({f"{i.get('internal_api')} {i.get('num_threads')}" for i in threadpool_info()})
+        return "thread pools (threadpoolctl): " + (", ".join(pools) or "none loaded")
+    return threadpool_limits(limits=1), describe
+
+
+def _load() -> str:
+    import os
+    try:
+        return "/".join(f"{v:.2f}" for v in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
 def run(protocol: Protocol, seeds, progress) -> BenchOutput:
-    runs, skipped, notes = [], {}, []
+    runs, skipped, notes = [], {}, [f"load average (1/5/15 min) at the start: {_load()}"]
+    limit, describe = _threads()
+    with limit:
+        _run(protocol, progress, runs, skipped)
+        notes.append(describe())
+    notes.append(f"load average at the end: {_load()}")
+    return BenchOutput(runs=runs, noise_model="n/a (timing and memory only)",
+                       metrics=["ms", "min_ms", "cpu_ms", "p90", "p99", "goal_ms", "peak_mb", "goal_mb"],
+                       skipped=skipped, notes=notes, success_key="meets_goal")
+
+
+def _run(protocol: Protocol, progress, runs, skipped) -> None:
     for name in protocol.components:
         progress(f"latency: {name}")
         try:
@@ -47,9 +87,6 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             if r.get("peak_mb") is not None and r.get("goal_mb") is not None:
                 r["meets_goal"] = bool(r["peak_mb"] <= r["goal_mb"])
             runs.append(r)
-    return BenchOutput(runs=runs, noise_model="n/a (timing and memory only)",
-                       metrics=["ms", "p90", "p99", "goal_ms", "peak_mb", "goal_mb"],
-                       skipped=skipped, notes=notes, success_key="meets_goal")
 
 
 def plot(output, path: str) -> None:

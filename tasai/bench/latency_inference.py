@@ -24,9 +24,25 @@ import numpy as np
 from ..streams import RunStreams
 
 
-def _stats(ts):
-    ts = np.asarray(ts) * 1e3
-    return float(np.median(ts)), float(np.percentile(ts, 90))
+class _Timer:
+    """Wall-clock and thread-CPU samples of repeated calls: ``with t: ...`` records one."""
+
+    def __init__(self):
+        self.wall, self.cpu = [], []
+
+    def __enter__(self):
+        self._t = (time.perf_counter(), time.thread_time())
+        return self
+
+    def __exit__(self, *exc):
+        self.cpu.append(time.thread_time() - self._t[1])
+        self.wall.append(time.perf_counter() - self._t[0])
+        return False
+
+    def row(self) -> dict:
+        w = np.asarray(self.wall) * 1e3
+        return {"ms": float(np.median(w)), "p90": float(np.percentile(w, 90)), "min_ms": float(w.min()),
+                "cpu_ms": float(np.median(self.cpu) * 1e3), "repeats": len(w)}
 
 
 def _setup(equal_priors: bool = False, n_data: int = 60, seed: int = 0):
@@ -95,25 +111,23 @@ def rows(repeats: int = 30) -> list[dict]:
     m4 = [m for m in models if m.name == max(models, key=lambda m: len(m.free)).name]
     eng = InferenceEngine(m4, icfg, RunStreams(0).inference_rng(1))
     eng.update(_slice(data, n0), se[:n0])
-    ts = []
+    t = _Timer()
     for k in range(n0 + 1, len(data) + 1):
-        t0 = time.perf_counter()
-        eng.update(_slice(data, k), se[:k], batch_boundary=False)
-        ts.append(time.perf_counter() - t0)
-    ms, p90 = _stats(ts)
-    out.append({"component": "local fit", "ms": ms, "p90": p90, "goal_ms": 20.0, "paper_ms": 100.0,
-                "repeats": len(ts), "n_points": int(len(data)), "model": m4[0].name})
+        d = _slice(data, k)
+        with t:
+            eng.update(d, se[:k], batch_boundary=False)
+    out.append({"component": "local fit", **t.row(), "goal_ms": 20.0, "paper_ms": 100.0,
+                "n_points": int(len(data)), "model": m4[0].name})
     # ---- full update, all candidates
     eng = InferenceEngine(models, icfg, RunStreams(0).inference_rng(2))
     eng.update(_slice(data, n0), se[:n0])
-    ts = []
+    t = _Timer()
     for k in range(n0 + 1, len(data) + 1):
-        t0 = time.perf_counter()
-        st = eng.update(_slice(data, k), se[:k], batch_boundary=False)
-        ts.append(time.perf_counter() - t0)
-    ms, p90 = _stats(ts)
-    out.append({"component": f"inference update ({len(models)} models)", "ms": ms, "p90": p90, "goal_ms": None,
-                "paper_ms": None, "repeats": len(ts)})
+        d = _slice(data, k)
+        with t:
+            st = eng.update(d, se[:k], batch_boundary=False)
+    out.append({"component": f"inference update ({len(models)} models)", **t.row(), "goal_ms": None,
+                "paper_ms": None})
     # ---- physics suggestion
     pol = reg.create("refinement", "info_rate", gamma=cfg.refinement.gamma)
     seq = reg.create("sequencer", cfg.sequencer.name)
@@ -130,14 +144,12 @@ def rows(repeats: int = 30) -> list[dict]:
                                   ("physics suggestion (1000 candidates)", suggest, 2.0, 16.0)):
         for _ in range(2):
             fn()
-        ts = []
+        t = _Timer()
         for _ in range(repeats):
-            t0 = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t0)
-        ms, p90 = _stats(ts)
-        out.append({"component": name, "ms": ms, "p90": p90, "goal_ms": goal, "paper_ms": paper,
-                    "repeats": repeats, "live_models": len(score().extra["live"]), "n_candidates": len(cands)})
+            with t:
+                fn()
+        out.append({"component": name, **t.row(), "goal_ms": goal, "paper_ms": paper,
+                    "live_models": len(score().extra["live"]), "n_candidates": len(cands)})
     # ---- two live models
     cfg2, reg2, models2, inst2, cut2, cands2, data2, se2, rng2 = _setup(equal_priors=True)
     eng = InferenceEngine(models2, icfg, RunStreams(0).inference_rng(3))
@@ -148,12 +160,10 @@ def rows(repeats: int = 30) -> list[dict]:
             break
     ctx2 = LoopContext(cut=cut2, data=_slice(data2, k2), instrument=inst2, position=Position(1.0, 1.0, 0.0, 5.0),
                        rng=rng2, candidates=cands2, count_time=cfg2.run.count_time, inference=st2)
-    ts = []
+    t = _Timer()
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        pool = pol.score(ctx2, cands2)
-        ts.append(time.perf_counter() - t0)
-    ms, p90 = _stats(ts)
-    out.append({"component": f"info_rate score, {len(pool.extra['live'])} live models", "ms": ms, "p90": p90,
-                "goal_ms": None, "paper_ms": None, "repeats": repeats, "n_candidates": len(cands2)})
+        with t:
+            pool = pol.score(ctx2, cands2)
+    out.append({"component": f"info_rate score, {len(pool.extra['live'])} live models", **t.row(),
+                "goal_ms": None, "paper_ms": None, "n_candidates": len(cands2)})
     return out

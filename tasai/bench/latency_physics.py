@@ -8,7 +8,8 @@
   the paper gives no number) and the reachability mask (goal ≤ 1 ms); with ``rows(peer=True)`` also the
   peer rescalculator 2.0.1 NumPy backend on the same points, for reference.
 
-Each row: ``{"component", "ms" (median), "p90", "goal_ms", "paper_ms", "repeats"}``; a component that
+Each row: ``{"component", "ms" (median), "p90", "min_ms", "cpu_ms" (median thread CPU time), "goal_ms",
+"paper_ms", "repeats"}``; a component that
 cannot run has ``ms = None`` and ``skipped`` naming the reason.  Timings use one BLAS thread (set by
 ``import tasai``) and ``time.perf_counter``.
 """
@@ -20,15 +21,19 @@ from typing import Callable
 import numpy as np
 
 
-def _time(fn: Callable[[], object], repeats: int, warmup: int = 2) -> tuple[float, float]:
+def _time(fn: Callable[[], object], repeats: int, warmup: int = 2) -> dict:
+    """Wall-clock median (``ms``), 90th percentile, minimum and median thread CPU time of ``fn``, in ms."""
     for _ in range(warmup):
         fn()
     ts = np.empty(repeats)
+    cpu = np.empty(repeats)
     for i in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         fn()
+        cpu[i] = time.thread_time() - c0
         ts[i] = time.perf_counter() - t0
-    return float(np.median(ts) * 1e3), float(np.percentile(ts, 90) * 1e3)
+    return {"ms": float(np.median(ts) * 1e3), "p90": float(np.percentile(ts, 90) * 1e3),
+            "min_ms": float(ts.min() * 1e3), "cpu_ms": float(np.median(cpu) * 1e3)}
 
 
 def _points(n: int, seed: int = 0):
@@ -41,12 +46,11 @@ def _points(n: int, seed: int = 0):
 
 def _row(component, fn, repeats, goal, paper, **extra):
     try:
-        ms, p90 = _time(fn, repeats)
+        t = _time(fn, repeats)
     except Exception as exc:  # a component that cannot run is reported, not hidden
         return {"component": component, "ms": None, "p90": None, "goal_ms": goal, "paper_ms": paper,
                 "skipped": f"skipped: {type(exc).__name__}: {exc}"}
-    return {"component": component, "ms": ms, "p90": p90, "goal_ms": goal, "paper_ms": paper,
-            "repeats": repeats, **extra}
+    return {"component": component, **t, "goal_ms": goal, "paper_ms": paper, "repeats": repeats, **extra}
 
 
 def rows(peer: bool = False) -> list[dict]:

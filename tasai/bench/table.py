@@ -228,8 +228,10 @@ def _latency(R: Results) -> str:
         if pol is None:
             raise Missing(f"latency: no component {prefix!r}")
         return med(d, pol, "ms", iqr=False, unit=" ms")
-    return (f"physics suggestion {ms('physics suggestion')}, enhanced Log-GP suggestion "
-            f"{ms('enhanced Log-GP suggestion')} (N = 300), local fit {ms('local fit')} (medians of repeats)")
+    return (f"physics suggestion {ms('physics suggestion')}, local fit {ms('local fit')} (medians of repeats); "
+            f"enhanced Log-GP {ms('enhanced Log-GP run mean')} per suggestion over a whole 300-point run, refits "
+            f"included (the paper's metric; the steady-state step at N = 300: "
+            f"{ms('enhanced Log-GP suggestion')} median)")
 
 
 ROWS: list[tuple[str, Callable[[Results], str], str]] = [
@@ -242,7 +244,7 @@ ROWS: list[tuple[str, Callable[[Results], str], str]] = [
     ("`ghost-optic` (time to decisive)", _ghost, "9; none 30 (2/5)"),
     ("`bilayer` (time to decisive)", _bilayer, "8 (5/5); hybrid 8; none 23 (5/5)"),
     ("`trap` (final P(true))", _trap, "0.843; 0.668; none 0.663"),
-    ("`latency`", _latency, "16 ms, 848 ms, ~100 ms"),
+    ("`latency`", _latency, "16 ms, ~100 ms; 848 ms (run mean)"),
 ]
 
 
