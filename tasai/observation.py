@@ -46,8 +46,9 @@ class ObservationModel:
             pre = pre / -np.expm1(-x)
         return pre
 
-    def spectrum(self, params: Mapping[str, float], hkl, E, sigma_e=None, modes=None) -> np.ndarray:
-        """The magnetic part without amplitude and background, per point (N,)."""
+    def spectrum(self, params: Mapping[str, float], hkl, E, sigma_e=None, modes=None, prefactor=None) -> np.ndarray:
+        """The magnetic part without amplitude and background, per point (N,).  ``prefactor``: this
+        ``(hkl, E)``'s form-factor/Bose factor when the caller has it already (it does not depend on params)."""
         hkl = as_hkl(hkl)
         E = np.asarray(E, float).reshape(-1)
         phys = {k: params[k] for k in self.model.param_names}
@@ -68,7 +69,8 @@ class ObservationModel:
         else:
             s2 = np.where((s <= 0) & (gam <= 0), 1e-6, s)
             prof = voigt_profile(x, s2, gam)
-        return self._prefactor(hkl, E) * np.sum(m.weights * prof, axis=1)
+        pre = self._prefactor(hkl, E) if prefactor is None else prefactor
+        return pre * np.sum(m.weights * prof, axis=1)
 
     def intensity(self, params: Mapping[str, float], hkl, E, sigma_e=None) -> np.ndarray:
         p = self.full_params(params)
@@ -87,12 +89,13 @@ class ObservationModel:
         E = np.asarray(E, float).reshape(-1)
         out = np.empty((len(E), len(names)))
         spec = None
+        pre = self._prefactor(hkl, E)            # parameter-free: once for every difference below
         for j, n in enumerate(names):
             if n == "background":
                 out[:, j] = 1.0
             elif n == "amplitude":
                 if spec is None:
-                    spec = self.spectrum(p, hkl, E, sigma_e)
+                    spec = self.spectrum(p, hkl, E, sigma_e, prefactor=pre)
                 out[:, j] = spec
             else:
                 h = rel_step * max(abs(p[n]), 1e-2)
@@ -103,7 +106,8 @@ class ObservationModel:
                     continue
                 up, dn = dict(p), dict(p)
                 up[n], dn[n] = b, a
-                out[:, j] = p["amplitude"] * (self.spectrum(up, hkl, E, sigma_e) - self.spectrum(dn, hkl, E, sigma_e)) / (b - a)
+                out[:, j] = p["amplitude"] * (self.spectrum(up, hkl, E, sigma_e, prefactor=pre)
+                                              - self.spectrum(dn, hkl, E, sigma_e, prefactor=pre)) / (b - a)
         return out
 
 

@@ -160,3 +160,21 @@ def test_gradient_stays_inside_bounds_at_an_edge():
     g2 = obs.gradient({"w": 0.3}, hkl, E, names=["w"])  # interior: central difference, unchanged
     assert min(seen) < 0.3 < max(seen)
     np.testing.assert_allclose(g2[:, 0], expect, rtol=1e-6)
+
+
+def test_gradient_with_the_prefactor_computed_once_is_the_same_numbers():
+    """gradient() computes the parameter-free form-factor/Bose prefactor once for all its differences: the
+    result is the difference of full spectrum() calls, bit for bit."""
+    m = om(widths=[0.5, 0.5], amplitude=100.0, background=0.5, temperature=5.0, form_factor="Fe3+",
+           lattice=(4.0, 4.0, 10.0))
+    E = np.linspace(1, 10, 19)
+    sig = np.full(19, 0.4)
+    q = np.column_stack([np.linspace(0.2, 1.4, 19), np.linspace(0.2, 1.4, 19), np.zeros(19)])
+    p = m.full_params(P)
+    g = m.gradient(P, q, E, sig, names=["E0", "amplitude"])
+    h = 1e-4 * 5.0
+    up, dn = dict(p, E0=5.0 + h), dict(p, E0=5.0 - h)
+    expect = 100.0 * (m.spectrum(up, q, E, sig) - m.spectrum(dn, q, E, sig)) / ((5.0 + h) - (5.0 - h))
+    assert np.array_equal(g[:, 0], expect)
+    assert np.array_equal(g[:, 1], m.spectrum(p, q, E, sig))
+    assert not np.allclose(m._prefactor(q, E), 1.0)      # the prefactor is not trivial here
