@@ -28,7 +28,8 @@ the same process, one BLAS thread.
   take: the log-space posterior mean and variance in chunks of 500 and the lognormal-variance argmax.
 
 Each row: ``{"component", "ms", "p90", "goal_ms", "paper_ms", ...}``; ``cpu_ms`` is the median thread CPU
-time of the same calls (what load on other cores does not inflate); ``speedup`` = gpCAM ms / tasai ms.
+time of the same calls (what load on other cores does not inflate; process CPU time for gpCAM's ``ask``);
+``speedup`` = gpCAM ms / tasai ms.
 """
 from __future__ import annotations
 
@@ -189,14 +190,13 @@ def gpcam_timings(repeats: int = 5, chunk: int = 500, ask_repeats: int = 1):
     cands = list(C)
     ask, ask_cpu = [], []
     for _ in range(ask_repeats):
-        t0 = _clock()
+        t0, c0 = time.perf_counter(), time.process_time()    # process CPU: gpCAM may use worker threads
         tell()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             gp.ask(cands, acquisition_function="variance", n=1, vectorized=True)
-        w, c = _since(t0)
-        ask.append(w)
-        ask_cpu.append(c)
+        ask_cpu.append(time.process_time() - c0)
+        ask.append(time.perf_counter() - t0)
     return np.array(ts) * 1e3, np.array(ask) * 1e3, np.array(ask_cpu) * 1e3, t_train
 
 
