@@ -22,13 +22,17 @@ for py in "$before" "$after"; do
     fi
 done
 mkdir -p "$out"
+out=$(cd "$out" && pwd)
+# run from the output folder: `python -m` puts the working directory first on sys.path, so started inside a
+# checkout it would import that checkout's tasai instead of the one installed in the given environment
+cd "$out"
 export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 for round in 1 2; do
     for side in before after; do
         if [ "$side" = before ]; then py=$before; else py=$after; fi
         log="$out/$side-$round.txt"
         {
-            echo "== $side (round $round): $("$py" -c 'import tasai, pathlib; print(pathlib.Path(tasai.__file__).parent.parent)')"
+            echo "== $side (round $round): tasai from $("$py" -c 'import tasai, pathlib; print(pathlib.Path(tasai.__file__).parent.parent)')"
             echo "uptime before: $(uptime)"
             "$py" -m tasai bench latency --seeds 0 --json "$out/$side-$round.json"
             echo "uptime after: $(uptime)"
