@@ -31,6 +31,7 @@ def test_full_fit_rows_fit_on_every_point():
 
 
 def test_latency_run_records_load_threads_and_cpu_time():
+    """Each component in its own interpreter: the rows, the load average and the thread pools come back."""
     from tasai.bench import latency
     out = latency.run(latency.Protocol(components=["latency_physics"]), [0], lambda msg: None)
     assert {"ms", "min_ms", "cpu_ms", "p90"} <= set(out.metrics)
@@ -38,14 +39,22 @@ def test_latency_run_records_load_threads_and_cpu_time():
     assert timed and all(r["min_ms"] <= r["ms"] and r["cpu_ms"] > 0 for r in timed)
     assert out.notes[0].startswith("load average (1/5/15 min) at the start: ")
     assert out.notes[-1].startswith("load average at the end: ")
-    pools = next(n for n in out.notes if n.startswith("thread pools"))
+    pools = next(n for n in out.notes if n.startswith("each component in its own process; thread pools: "))
     try:
         import threadpoolctl  # noqa: F401
     except ImportError:
         assert "threadpoolctl not installed" in pools
     else:
         # inside the bench every BLAS/OpenMP pool runs one thread, whatever the environment said
-        assert "threadpoolctl" in pools and all(p.split()[-1] == "1" for p in pools.split(": ", 1)[1].split(", "))
+        listed = pools.split("threadpoolctl: ", 1)[1].split(", ")
+        assert listed and all(p.split()[-1] == "1" for p in listed), pools
+
+
+def test_component_rows_report_a_missing_module_and_a_failing_child():
+    from tasai.bench import latency
+    assert latency.component_rows("latency_no_such_module")["skipped"].startswith("skipped: ")
+    out = latency.run(latency.Protocol(components=["latency_no_such_module"]), [0], lambda msg: None)
+    assert out.runs == [] and "latency_no_such_module" in out.skipped
 
 
 def test_paper_figure_sits_on_the_run_mean_row():

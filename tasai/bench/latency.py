@@ -5,7 +5,8 @@ Rows come from component modules, each with ``rows() -> list[dict]`` of
 ``latency_physics`` (intensity, Cooper-Nathans), ``latency_inference`` (physics suggestion, local fit),
 ``latency_discovery`` (enhanced Log-GP vs gpCAM), ``latency_bus`` (zenoh round trip) and ``latency_memory``
 (allocation and resident-set peaks, ``{"peak_mb", "goal_mb"}`` instead of ``ms``).
-Medians over repeats are measured in this process with one BLAS/OpenMP thread, enforced with
+Each component runs in its own fresh interpreter (so none is timed on the heap, thread pools or bus sessions
+another left behind); medians over repeats are measured there with one BLAS/OpenMP thread, enforced with
 ``threadpoolctl`` when it is installed (whatever ``OPENBLAS_NUM_THREADS`` says) and recorded in the notes with
 the load average at the start and the end; most compute rows also carry ``cpu_ms``, the median thread CPU
 time of the same calls, which other processes on the machine do not inflate (wall ``ms`` they do: compare
@@ -44,11 +45,11 @@ def _threads():
         from threadpoolctl import threadpool_info, threadpool_limits
     except ImportError:
         env = ", ".join(f"{v}={os.environ.get(v)}" for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"))
-        return contextlib.nullcontext(), lambda: f"thread pools: threadpoolctl not installed; {env}"
+        return contextlib.nullcontext(), lambda: f"threadpoolctl not installed; {env}"
 
     def describe():
         pools = sorted({f"{i.get('internal_api')} {i.get('num_threads')}" for i in threadpool_info()})
-        return "thread pools (threadpoolctl): " + (", ".join(pools) or "none loaded")
+        return "threadpoolctl: " + (", ".join(pools) or "no pool loaded")
     return threadpool_limits(limits=1), describe
 
 
@@ -60,33 +61,63 @@ def _load() -> str:
         return "n/a"
 
 
-def run(protocol: Protocol, seeds, progress) -> BenchOutput:
-    runs, skipped, notes = [], {}, [f"load average (1/5/15 min) at the start: {_load()}"]
+def component_rows(name: str) -> dict:
+    """One component's rows, measured in this process under one BLAS/OpenMP thread:
+    ``{"rows": [...], "threads": "..."}`` or ``{"skipped": reason}`` when its module cannot be imported."""
+    import gc
     limit, describe = _threads()
     with limit:
-        _run(protocol, progress, runs, skipped)
-        notes.append(describe())
-    notes.append(f"load average at the end: {_load()}")
-    return BenchOutput(runs=runs, noise_model="n/a (timing and memory only)",
-                       metrics=["ms", "min_ms", "cpu_ms", "p90", "p99", "goal_ms", "peak_mb", "goal_mb"],
-                       skipped=skipped, notes=notes, success_key="meets_goal")
-
-
-def _run(protocol: Protocol, progress, runs, skipped) -> None:
-    for name in protocol.components:
-        progress(f"latency: {name}")
         try:
             mod = importlib.import_module(f"tasai.bench.{name}")
         except ModuleNotFoundError as exc:
-            skipped[name] = f"skipped: {exc}"
+            return {"skipped": f"skipped: {exc}"}
+        gc.collect()
+        rows = mod.rows()
+        return {"rows": rows, "threads": describe()}
+
+
+def _child(name: str) -> dict:
+    """:func:`component_rows` in a fresh interpreter (this Python, one BLAS/OpenMP thread), so that no
+    component is timed on a heap, thread pools or sessions another one left behind: measured in one process
+    after the discovery rows (a 300-point run, gpCAM's 800 MB ask) the embedded bus overhead read 5-7 ms
+    instead of 1.1 ms."""
+    import json
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    code = ("import json, sys; from tasai.bench.latency import component_rows; "
+            "json.dump(component_rows(sys.argv[1]), sys.stdout, default=lambda o: o.item() if hasattr(o, 'item') "
+            "else str(o))")
+    p = subprocess.run([sys.executable, "-c", code, name], capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        raise RuntimeError(f"latency component {name} failed (exit {p.returncode}): {p.stderr.strip()[-1500:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def run(protocol: Protocol, seeds, progress) -> BenchOutput:
+    runs, skipped, notes = [], {}, [f"load average (1/5/15 min) at the start: {_load()}"]
+    threads = {}
+    for name in protocol.components:
+        progress(f"latency: {name}")
+        got = _child(name)
+        if "skipped" in got:
+            skipped[name] = got["skipped"]
             continue
-        for row in mod.rows():
+        threads[name] = got["threads"]
+        for row in got["rows"]:
             r = {"policy": row["component"], "seed": 0, **{k: v for k, v in row.items() if k != "component"}}
             if r.get("ms") is not None and r.get("goal_ms") is not None:
                 r["meets_goal"] = bool(r["ms"] <= r["goal_ms"])
             if r.get("peak_mb") is not None and r.get("goal_mb") is not None:
                 r["meets_goal"] = bool(r["peak_mb"] <= r["goal_mb"])
             runs.append(r)
+    pools = sorted(set(threads.values()))
+    notes.append("each component in its own process; thread pools: " + ("; ".join(pools) or "n/a"))
+    notes.append(f"load average at the end: {_load()}")
+    return BenchOutput(runs=runs, noise_model="n/a (timing and memory only)",
+                       metrics=["ms", "min_ms", "cpu_ms", "p90", "p99", "goal_ms", "peak_mb", "goal_mb"],
+                       skipped=skipped, notes=notes, success_key="meets_goal")
 
 
 def plot(output, path: str) -> None:

@@ -33,6 +33,7 @@ time of the same calls (what load on other cores does not inflate; process CPU t
 """
 from __future__ import annotations
 
+import gc
 import time
 
 import numpy as np
@@ -76,6 +77,7 @@ def _since(t):
 
 
 def tasai_timings(steps: int = 40, cold_repeats: int = 3):
+    gc.collect()
     from ..plugins import default_registry
     reg = default_registry()
     world, data, rng, noise = _problem()
@@ -104,6 +106,7 @@ def tasai_timings(steps: int = 40, cold_repeats: int = 3):
 def run_timings(n: int = 300, seed: int = 0):
     """Every ``suggest`` of one whole enhanced Log-GP run from no data to ``n`` measurements (the paper's
     Table S1 protocol): (wall ms, thread CPU ms) per suggestion, the refit count and the picks."""
+    gc.collect()
     from ..plugins import default_registry
     from ..policy import Dataset
     from ..streams import RunStreams
@@ -129,7 +132,8 @@ def run_timings(n: int = 300, seed: int = 0):
 
 def full_fit_timings(sizes=(100, 300, 1000), repeats=(3, 2, 1)):
     """Cold start of a LogGP whose hyperparameters are fitted on all N points (``fit_max`` above N), at each
-    N: (N, wall ms, thread CPU ms, fit-only wall ms, the number of candidates)."""
+    N: (N, wall ms, thread CPU ms, fit-only wall ms, the number of candidates, repeats)."""
+    gc.collect()
     from ..gp import LogGP
     world, data, _, _ = _problem(max(sizes))
     c = world.candidates
@@ -160,6 +164,7 @@ def growth_exponent(ns, ms) -> float:
 def gpcam_timings(repeats: int = 5, chunk: int = 500, ask_repeats: int = 1):
     """gpCAM on the same problem: (chunked-posterior ms per suggestion, ask() ms per suggestion, ask() thread
     CPU ms, train ms)."""
+    gc.collect()
     import warnings
     from gpcam import LogGPOptimizer
     world, data, rng, noise = _problem()
