@@ -78,9 +78,8 @@ def component_rows(name: str) -> dict:
 
 def _child(name: str) -> dict:
     """:func:`component_rows` in a fresh interpreter (this Python, one BLAS/OpenMP thread), so that no
-    component is timed on a heap, thread pools or sessions another one left behind: measured in one process
-    after the discovery rows (a 300-point run, gpCAM's 800 MB ask) the embedded bus overhead read 5-7 ms
-    instead of 1.1 ms."""
+    component is timed on a heap, thread pools or bus sessions another one left behind (gpCAM's ask alone
+    allocates 800 MB)."""
     import json
     import os
     import subprocess

@@ -5,8 +5,9 @@ listening on a free loopback TCP port, connects a client-mode planner session an
 
 * the state-query round trip (the bus itself: query, schema-checked JSON reply);
 * the measurement round trip (request validated on both sides, the simulated instrument counts);
-* the same measurements through :func:`tasai.bus.embedded_pair` (one process, no port), and the embedded
-  overhead = median(embedded) - median(direct driver call) on the same requests.
+* the same measurements through :func:`tasai.bus.embedded_pair` (one process, no port), in ``SESSIONS``
+  fresh pairs, and the embedded overhead = median of (embedded - direct driver call) on the same requests,
+  pooled over the sessions; ``session_ms`` keeps each session's median and ``min_ms`` the lowest.
 
 Most of a round trip is not the network: each measurement is JSON-Schema validated four times (request
 and reply, on both sides; jsonschema, roughly 0.3-1 ms each) and the simulated TAS computes the
@@ -26,6 +27,7 @@ import numpy as np
 
 N_STATE = 400
 N_MEAS = 200
+SESSIONS = 3      # fresh embedded pairs for the embedded rows (medians pooled; per-session medians kept)
 
 
 def _pilot():
@@ -123,27 +125,35 @@ def rows() -> list[dict]:
             except Exception:
                 pass
     # direct driver calls and embedded-bus calls interleaved on the same requests, so machine load
-    # drifts cancel in the overhead
-    direct = _driver()
-    emb, close = embedded_pair(_driver(), run_id=run_id)
-    t_direct, t_emb = [], []
-    try:
-        for r in reqs:
-            t0 = time.perf_counter()
-            direct.measure(r)
-            t1 = time.perf_counter()
-            emb.measure(r)
-            t2 = time.perf_counter()
-            t_direct.append(t1 - t0)
-            t_emb.append(t2 - t1)
-    finally:
-        close()
+    # drifts cancel in the overhead; in SESSIONS fresh embedded pairs, because on a loaded machine a whole
+    # session is either fast or slow (~1 ms or ~5 ms overhead: where the scheduler put its threads), which one
+    # session's median hides
+    t_direct, t_emb, per = [], [], []
+    for _ in range(SESSIONS):
+        direct = _driver()
+        emb, close = embedded_pair(_driver(), run_id=run_id)
+        d, e = [], []
+        try:
+            for r in reqs:
+                t0 = time.perf_counter()
+                direct.measure(r)
+                t1 = time.perf_counter()
+                emb.measure(r)
+                t2 = time.perf_counter()
+                d.append(t1 - t0)
+                e.append(t2 - t1)
+        finally:
+            close()
+        t_direct += d
+        t_emb += e
+        per.append(float(np.median(np.asarray(e) - np.asarray(d)) * 1e3))
     med_e, p99_e = _stats(t_emb)
     out.append({"component": "embedded bus measurement (one process, no port)", "ms": med_e, "p99": p99_e,
-                "goal_ms": 10.0, "paper_ms": None})
+                "goal_ms": 10.0, "paper_ms": None, "sessions": SESSIONS})
     diff = np.asarray(t_emb) - np.asarray(t_direct)
     out.append({"component": "embedded bus overhead per measurement (vs direct driver call)",
                 "ms": float(np.median(diff) * 1e3), "p99": float(np.percentile(diff, 99) * 1e3),
+                "min_ms": float(min(per)), "session_ms": per, "sessions": SESSIONS,
                 "goal_ms": 2.0, "paper_ms": None})
     return out
 
