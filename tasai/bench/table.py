@@ -223,15 +223,21 @@ def _trap(R: Results) -> str:
 def _latency(R: Results) -> str:
     d = R("latency")
 
-    def ms(prefix: str) -> str:
+    def ms(prefix: str, metric: str = "ms") -> str:
         pol = next((p for p in d["summary"] if p.startswith(prefix)), None)
         if pol is None:
             raise Missing(f"latency: no component {prefix!r}")
-        return med(d, pol, "ms", iqr=False, unit=" ms")
-    return (f"physics suggestion {ms('physics suggestion')}, local fit {ms('local fit')} (medians of repeats); "
-            f"enhanced Log-GP {ms('enhanced Log-GP run mean')} per suggestion over a whole 300-point run, refits "
-            f"included (the paper's metric; the steady-state step at N = 300: "
-            f"{ms('enhanced Log-GP suggestion')} median)")
+        return med(d, pol, metric, iqr=False, unit=" ms")
+
+    def both(prefix: str) -> str:
+        return f"{ms(prefix)} (CPU {ms(prefix, 'cpu_ms')})"
+    load = next((n.split(": ", 1)[1].split("/")[0] for n in d.get("notes", []) if n.startswith("load average (")),
+                None)
+    return (f"physics suggestion {both('physics suggestion')}, local fit {both('local fit')} (medians of "
+            f"repeats); enhanced Log-GP {both('enhanced Log-GP run mean')} per suggestion over a whole 300-point "
+            f"run, refits included (the paper's metric; the steady-state step at N = 300: "
+            f"{ms('enhanced Log-GP suggestion')} median); wall clock"
+            + (f" at load average {load}" if load else ""))
 
 
 ROWS: list[tuple[str, Callable[[Results], str], str]] = [
