@@ -6,8 +6,11 @@
 # BEFORE_PYTHON / AFTER_PYTHON: the python of a venv with that checkout installed (pip install -e), e.g. a
 # `git worktree add` of the old commit.  Runs before, after, before, after (pairs cancel slow drifts of the
 # machine's load), prints `uptime` beside each table and keeps every table and JSON document in OUTDIR
-# (default ./latency-before-after).  One BLAS/OpenMP thread, as the README asks.
+# (default ./latency-before-after).  One BLAS/OpenMP thread, as the README asks.  Then, for both, the rows the
+# old bench lacks (latency-ab-extra.py: a whole 300-point run's CPU per suggestion and a digest of its picks,
+# the full-data fit at N = 100/300/1000) into OUTDIR/extra.txt.
 set -eu
+here=$(cd "$(dirname "$0")" && pwd)
 if [ $# -lt 2 ]; then
     echo "usage: $0 BEFORE_PYTHON AFTER_PYTHON [OUTDIR]" >&2
     exit 2
@@ -40,3 +43,9 @@ for round in 1 2; do
         grep -v '^  \.\. ' "$log"
     done
 done
+extra="$here/latency-ab-extra.py"
+for side in before after; do
+    if [ "$side" = before ]; then py=$before; else py=$after; fi
+    echo "uptime: $(uptime)"
+    "$py" "$extra" "$side"
+done | tee "$out/extra.txt"
