@@ -11,10 +11,16 @@ import numpy as np
 
 from tasai.bench.blind import Protocol, make_world
 from tasai.bench.latency_discovery import _ctx, _problem
-from tasai.gp import LogGP
 from tasai.plugins import default_registry
-from tasai.policy import Dataset
-from tasai.streams import RunStreams
+
+try:                                        # the layer folders (tasai.planning, tasai.run) ...
+    from tasai.planning.gp import LogGP
+    from tasai.planning.policy import Dataset
+    from tasai.run.streams import RunStreams
+except ImportError:                         # ... or a checkout from before them
+    from tasai.gp import LogGP
+    from tasai.policy import Dataset
+    from tasai.streams import RunStreams
 
 label = sys.argv[1] if len(sys.argv) > 1 else "?"
 world = make_world("single_branch", Protocol())

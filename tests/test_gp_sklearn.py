@@ -5,20 +5,13 @@ extra); the kernel never imports it."""
 import numpy as np
 import pytest
 
-from tasai.gp import LogGP, _nll_and_grad
+from tasai.planning.gp import LogGP, _nll_and_grad
+
+from gp_data import spin_wave_data as _data
 
 gaussian_process = pytest.importorskip("sklearn.gaussian_process", reason="scikit-learn (the dev extra) is not "
                                        "installed: pip install -e '.[dev]'")
 kernels = gaussian_process.kernels
-
-
-def _data(n, seed=0):
-    rng = np.random.default_rng(seed)
-    H = rng.uniform(0, 0.5, n)
-    E = rng.uniform(0, 40, n)
-    lam = (0.01 + 0.5 / np.pi / ((E - 10 * (1 - np.cos(2 * np.pi * H))) ** 2 + 0.25)) * 6000
-    c = rng.poisson(lam)
-    return H, E, c / 6000, np.sqrt(np.maximum(c, 1)) / 6000
 
 
 def _sklearn_gp(gp: LogGP, *, s2, l, tau2, optimizer=None, tau_in_alpha=True):
@@ -107,7 +100,7 @@ def _reference_nll_and_grad(theta, D2h, D2e, y, sz2, jitter, work=None):
 
 @pytest.mark.parametrize("n", [7, 150])
 def test_likelihood_and_gradient_equal_the_reference_evaluation(n):
-    from tasai.gp import _Work
+    from tasai.planning.gp import _Work
     H, E, I, S = _data(n, seed=n + 1)
     gp = LogGP((0, 0.5), (0, 40))
     X = gp.normalise(H, E)
@@ -132,7 +125,7 @@ def test_likelihood_and_gradient_equal_the_reference_evaluation(n):
 def test_fit_on_all_points_equals_the_fit_with_the_reference_evaluation(monkeypatch):
     """The hyperparameters of a full-data fit (fit_max raised; the last scheduled refit below N = 260 is at
     243 points) are those the reference evaluation gives from the same two starts, to round-off."""
-    import tasai.gp as G
+    import tasai.planning.gp as G
     H, E, I, S = _data(260, seed=11)
     fits = []
     fast = G._nll_and_grad

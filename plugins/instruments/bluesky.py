@@ -4,7 +4,7 @@
 
 * ``prefix`` (``"tasai:"``), ``motors`` (``{a1 = "PV", ...}``; default ``PREFIX + "a1"`` ...), ``counter`` (the
   counter's PV prefix; default ``PREFIX + "cnt:"``): the six angles A1-A6 are ``ophyd.EpicsMotor`` s, the counter
-  a :class:`tasai.bluesky.TasCounter` (preset time or monitor, counts, monitor counts, counted seconds).
+  a :class:`tasai.integrations.bluesky.TasCounter` (preset time or monitor, counts, monitor counts, counted seconds).
 * ``epics_env``: ``EPICS_CA_*`` variables set before the first connection (else the process environment rules).
 * ``limits_from_epics`` (true): the planner's instrument model plans inside the limits the motors enforce (read
   once at connect, intersected with ``[instrument] limits``).  Either way every request is checked against the
@@ -17,12 +17,12 @@
 
 Behaviour
 
-* A measurement is :func:`tasai.bluesky.measure_plan` executed by the driver's ``RunEngine``: its own run with
+* A measurement is :func:`tasai.integrations.bluesky.measure_plan` executed by the driver's ``RunEngine``: its own run with
   start, descriptor, one ``primary`` event (counter and the six read-back angles) and stop.  The start document
   carries the request (``tasai_request``, ``seq``, ``run_id``, the asked ``h, k, l, E``).
 * The measurement reports the **read-back** angles and the (h, k, l, E) computed back from them
-  (:meth:`tasai.tas.TASModel.hkle_from_angles`), the counts, the monitor counts and the counted seconds; the
-  intensity and sigma follow from the counts with the configured noise model (:func:`tasai.bluesky.intensity_from_counts`).
+  (:meth:`tasai.physics.tas.TASModel.hkle_from_angles`), the counts, the monitor counts and the counted seconds; the
+  intensity and sigma follow from the counts with the configured noise model (:func:`tasai.integrations.bluesky.intensity_from_counts`).
 * The clock is the instrument's time: each measurement adds its move's wall time (timed by the plan) and
   the counted seconds the counter reports.
 * Idempotent by request id.  A lost IOC (disconnect, timeout) is waited for (``reconnect_timeout``) and the
@@ -36,8 +36,8 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriver, InstrumentDriverSpec, Measurement,
-                       MeasurementRequest, Position, RequestRefused, TasaiError, validate_options, WindowConfig)
+from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriverSpec, Measurement, MeasurementRequest,
+                       Position, RequestRefused, StatefulDriver, TasaiError, validate_options, WindowConfig)
 
 MOTORS = ("a1", "a2", "a3", "a4", "a5", "a6")
 
@@ -57,7 +57,7 @@ class BlueskyOptions(BaseModel):
     documents: str | None = None
 
 
-class BlueskyTAS(InstrumentDriver):
+class BlueskyTAS(StatefulDriver):
     name = "bluesky"
 
     def __init__(self, config: InstrumentConfig, observation=None, seed: int = 0, registry=None,
@@ -209,21 +209,6 @@ class BlueskyTAS(InstrumentDriver):
         self._done[req.id] = m
         self._pos = Position(m.h, m.k, m.l, m.E, rb)
         return m
-
-    def position(self) -> Position:
-        p = self._pos
-        return Position(p.h, p.k, p.l, p.E, dict(p.angles) if p.angles else None)
-
-    def clock(self) -> float:
-        return self._clock
-
-    def sync(self, position: Position, clock: float, done: dict[str, Measurement] | None = None) -> None:
-        self._pos = Position(float(position.h), float(position.k), float(position.l), float(position.E),
-                             position.angles)
-        self._clock = float(clock)
-        if done is not None:
-            self._done = {k: (v if isinstance(v, Measurement) else Measurement.model_validate(v))
-                          for k, v in done.items()}
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, "instrument": self.config.name, "motors": dict(self.pvs),

@@ -13,12 +13,12 @@
 
 Behaviour
 
-* The instrument model is :class:`tasai.tas.TASModel`.  The truth intensity is the observation model with
+* The instrument model is :class:`tasai.physics.tas.TASModel`.  The truth intensity is the observation model with
   the Cooper-Nathans *projected* energy width at each point (``observation.resolution = "none"``: no
   broadening).
 * A virtual clock: each measurement advances it by move time + count time; nothing sleeps.
-* Counting noise comes from :mod:`tasai.noise` with a fresh generator per request: the ``seq``-th child of
-  the ``noise`` child of the run's SeedSequence (:class:`tasai.streams.RunStreams`), never the bare seed and
+* Counting noise comes from :mod:`tasai.physics.noise` with a fresh generator per request: the ``seq``-th child of
+  the ``noise`` child of the run's SeedSequence (:class:`tasai.run.streams.RunStreams`), never the bare seed and
   never a planner, inference or scenario stream; a resumed run that repeats a sequence number reproduces
   the same counts.
 * Idempotent by request id: a repeated id returns the stored measurement (no new count, no move); a
@@ -35,8 +35,8 @@ from typing import Any, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriver, InstrumentDriverSpec, Measurement,
-                       MeasurementRequest, noise as _noise, ObservationConfig, Position, RequestRefused, RunStreams,
+from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriverSpec, Measurement, MeasurementRequest,
+                       noise as _noise, ObservationConfig, Position, RequestRefused, RunStreams, StatefulDriver,
                        validate_options, WindowConfig)
 
 
@@ -46,7 +46,7 @@ class SimulatedTASOptions(BaseModel):
     monitor_rate: float = Field(default=1000.0, gt=0, description="monitor counts per second (monitor requests)")
 
 
-class SimulatedTAS(InstrumentDriver):
+class SimulatedTAS(StatefulDriver):
     name = "simulated_tas"
 
     def __init__(self, config: InstrumentConfig, observation: ObservationConfig | Mapping | None = None,
@@ -157,21 +157,6 @@ class SimulatedTAS(InstrumentDriver):
                         angles=ang, instrument=self.config.name, provenance=req.provenance)
         self._done[req.id] = m
         return m
-
-    def position(self) -> Position:
-        p = self._pos
-        return Position(p.h, p.k, p.l, p.E, dict(p.angles) if p.angles else None)
-
-    def clock(self) -> float:
-        return self._clock
-
-    def sync(self, position: Position, clock: float, done: dict[str, Measurement] | None = None) -> None:
-        self._pos = Position(float(position.h), float(position.k), float(position.l), float(position.E),
-                             position.angles)
-        self._clock = float(clock)
-        if done is not None:
-            self._done = {k: (v if isinstance(v, Measurement) else Measurement.model_validate(v))
-                          for k, v in done.items()}
 
     def describe(self) -> dict[str, Any]:
         """What the instrument is (never the truth)."""

@@ -17,7 +17,7 @@ the same process, one BLAS thread.
   active picks), every ``suggest`` timed, scheduled hyperparameter refits included; ``ms`` is that mean,
   beside ``std_ms``, the median, p90, max and the number of refits.  (The reference code refits its
   scikit-learn GP, three restarts, on every suggestion; tasai refits on a schedule, which is the design.)
-* ``Log-GP cold start, fit on all N points (N=...)`` at N = 100, 300, 1000: a fresh :class:`tasai.gp.LogGP`
+* ``Log-GP cold start, fit on all N points (N=...)`` at N = 100, 300, 1000: a fresh :class:`tasai.planning.gp.LogGP`
   with ``fit_max`` above N (the hyperparameters fitted on every point, not the policy's 200-point
   subsample), given N points: fit + dense factorisation + the candidate cache; ``fit_ms`` is the
   hyperparameter fit alone.  ``growth_exponent`` is the least-squares slope of log ms against log N.
@@ -43,12 +43,12 @@ PAPER_MS = 848.0     # paper Table S1, analytic enhanced Log-GP mean time per su
 
 
 def _problem(n: int = 300, seed: int = 0):
-    from .blind import Protocol, make_world
-    from ..streams import RunStreams
+    from tasai.bench.blind import Protocol, make_world
+    from tasai.run.streams import RunStreams
     world = make_world("single_branch", Protocol())
     streams = RunStreams(seed)   # planner, noise and the scenario's random points: independent streams
     rng, noise, place = streams.planner_rng(), streams.rng("noise"), streams.scenario_rng()
-    from ..policy import Dataset
+    from tasai.planning.policy import Dataset
     data = Dataset.empty()
     from tasai_plugins.policies.loggp import EnhancedLogGPPolicy
     g = EnhancedLogGPPolicy().grid_sequence(_ctx(world, data, rng))   # the policy's own 25 grid candidates
@@ -62,8 +62,8 @@ def _problem(n: int = 300, seed: int = 0):
 
 
 def _ctx(world, data, rng):
-    from ..instrument import Position
-    from ..policy import LoopContext
+    from tasai.instrument import Position
+    from tasai.planning.policy import LoopContext
     return LoopContext(cut=world.cut, data=data, instrument=world.instrument, position=Position(0, 0, 0, 5.0),
                        rng=rng, candidates=world.candidates, count_time=60.0)
 
@@ -78,7 +78,7 @@ def _since(t):
 
 def tasai_timings(steps: int = 40, cold_repeats: int = 3):
     gc.collect()
-    from ..plugins import default_registry
+    from tasai.plugins import default_registry
     reg = default_registry()
     world, data, rng, noise = _problem()
     cold, cold_cpu = [], []
@@ -107,10 +107,10 @@ def run_timings(n: int = 300, seed: int = 0):
     """Every ``suggest`` of one whole enhanced Log-GP run from no data to ``n`` measurements (the paper's
     Table S1 protocol): (wall ms, thread CPU ms) per suggestion, the refit count and the picks."""
     gc.collect()
-    from ..plugins import default_registry
-    from ..policy import Dataset
-    from ..streams import RunStreams
-    from .blind import Protocol, make_world
+    from tasai.bench.blind import Protocol, make_world
+    from tasai.planning.policy import Dataset
+    from tasai.plugins import default_registry
+    from tasai.run.streams import RunStreams
     world = make_world("single_branch", Protocol())
     streams = RunStreams(seed)
     rng, noise = streams.planner_rng(), streams.rng("noise")
@@ -134,7 +134,7 @@ def full_fit_timings(sizes=(100, 300, 1000), repeats=(3, 2, 1)):
     """Cold start of a LogGP whose hyperparameters are fitted on all N points (``fit_max`` above N), at each
     N: (N, wall ms, thread CPU ms, fit-only wall ms, the number of candidates, repeats)."""
     gc.collect()
-    from ..gp import LogGP
+    from tasai.planning.gp import LogGP
     world, data, _, _ = _problem(max(sizes))
     c = world.candidates
     out = []

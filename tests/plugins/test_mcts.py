@@ -11,29 +11,17 @@ import pytest
 
 from tasai.instrument import Position
 from tasai.plugins import Registry, get_plugin_manager
-from tasai.policy import Dataset, LoopContext, ScoredPool
-from tasai.window import Candidates, Cut
+from tasai.planning.policy import Dataset, LoopContext, ScoredPool
+from tasai.physics.window import Candidates, Cut
 from tasai_plugins.sequencers.basic import rate_of
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from motor_doubles import HEMotors  # noqa: E402
+from motor_doubles import HEMotors, laplace  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def reg():
     return Registry(get_plugin_manager(load_entrypoints=False))
-
-
-def laplace(U):
-    U = np.asarray(U, float)
-
-    def g(idx):
-        idx = list(idx)
-        if not idx:
-            return 0.0
-        A = U[idx]
-        return 0.5 * float(np.linalg.slogdet(np.eye(len(idx)) + A @ A.T)[1])
-    return 0.5 * np.log1p((U * U).sum(1)), g
 
 
 def make(H, E, info, count_time=2.0, gain_fn=None, seed=0, overhead=0.0):
@@ -252,7 +240,7 @@ def test_gamma_use_gain_fn_and_improve_top_are_honoured(reg):
 
 
 def test_tour_settings_reach_the_improver(reg, monkeypatch):
-    import tasai.sequencing as tour   # the sequencers reorder with tasai.api.tour_reorder, defined here
+    import tasai.planning.sequencing as tour   # the sequencers reorder with tasai.api.tour_reorder, defined here
     seen = []
     real = tour.improve_tour
 

@@ -53,12 +53,13 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import numpy as np
+
+from tasai.data.runlog import atomic_write
 
 NXS = "run.nxs"
 SYNC_INTERVAL = 1.0       # s: the longest run.nxs goes without an fsync while a run measures
@@ -87,7 +88,7 @@ def public_config(raw: Mapping[str, Any]) -> tuple[dict[str, Any], bool]:
 
 def _instrument(raw: Mapping[str, Any]):
     """The validated instrument config: lattice, orientation, energies, crystals, collimation (never the truth)."""
-    from .config import InstrumentConfig
+    from tasai.config import InstrumentConfig
     inst = dict(raw.get("instrument") or {})
     inst.pop("truth", None)
     return InstrumentConfig.model_validate(inst)
@@ -100,7 +101,7 @@ def _energies(inst, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _ub(inst) -> np.ndarray:
-    from .tas import b_matrix, sample_frame
+    from tasai.physics.tas import b_matrix, sample_frame
     B = b_matrix(inst.lattice)
     return sample_frame(B, inst.orient1, inst.orient2) @ B
 
@@ -176,7 +177,7 @@ class NXtasImage:
     def __init__(self, raw: Mapping[str, Any], start_time: float, integral: bool = True):
         import h5py
 
-        from . import __version__
+        from tasai import __version__
         self.raw = raw
         self.inst = _instrument(raw)
         self.run = raw.get("run") or {}
@@ -379,40 +380,13 @@ def _json_default(o):
     raise TypeError(type(o).__name__)
 
 
-def _replace(path: Path, data: bytes, durable: bool) -> None:
-    """Write ``data`` to ``path`` by rename: readers see the old file or the new one, never a partial one.
-    ``durable`` also fsyncs the file and its folder (survives a power cut, not only a killed process)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            if durable:
-                os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-        if durable:
-            dfd = os.open(str(path.parent), os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def write_nxtas(path: str | Path, raw: Mapping[str, Any], points: list[dict], summary: dict | None = None,
                 start_time: float | None = None, end_time: float | None = None) -> Path:
     """Write an NXtas file of ``points`` (measurement records) atomically and durably."""
     path = Path(path)
     img = build_image(raw, points, time.time() if start_time is None else start_time, summary, end_time)
     try:
-        _replace(path, img.image(), durable=True)
+        atomic_write(path, img.image(), durable=True, mode=0o644)
     finally:
         img.close()
     return path
@@ -429,8 +403,8 @@ def _start_time(folder: Path) -> float:
 def export_run(folder: str | Path, out: str | Path | None = None) -> tuple[Path, int, bool]:
     """Write the NXtas file of an existing run folder from its log (and summary, if the run finished).
     Returns (path, number of points, complete)."""
-    from .errors import UsageError
-    from .runlog import CONFIG, SUMMARY, read_records
+    from tasai.errors import UsageError
+    from tasai.data.runlog import CONFIG, SUMMARY, read_records
     folder = Path(folder)
     if not (folder / CONFIG).is_file():
         raise UsageError(f"{folder}: not a tasai run folder (no {CONFIG})")
@@ -443,7 +417,7 @@ def export_run(folder: str | Path, out: str | Path | None = None) -> tuple[Path,
 
 
 class NexusObserver:
-    """Keeps ``run.nxs`` of a run folder current: an observer of its :class:`tasai.runlog.RunLog`.  After
+    """Keeps ``run.nxs`` of a run folder current: an observer of its :class:`tasai.data.runlog.RunLog`.  After
     every logged measurement the point is added to the in-memory NXtas image and the file is replaced by
     rename (fsynced at most every ``SYNC_INTERVAL`` s: a killed process loses nothing that was renamed, and
     ``log.jsonl`` is the fsynced record); the summary completes it, durably.  A failure to write never stops the run (the log is the record): it
@@ -491,7 +465,7 @@ class NexusObserver:
         """Replace run.nxs by the image; fsync when asked or when the last fsync is a second old."""
         now = time.monotonic()
         durable = durable or now - self._synced >= SYNC_INTERVAL
-        _replace(self.path, self.img.image(), durable=durable)
+        atomic_write(self.path, self.img.image(), durable=durable, mode=0o644)
         if durable:
             self._synced = now
 

@@ -13,7 +13,7 @@ A run folder holds
                     resumed run takes them from here);
 * ``summary.json``  written (atomically) at the end;
 * ``run.nxs``       the NeXus NXtas file of the measurements, kept current by an observer
-                    (:class:`tasai.nexus.NexusObserver`) and completed with the summary.
+                    (:class:`tasai.data.nexus.NexusObserver`) and completed with the summary.
 
 Observers (``RunLog.observe(obj)``) see every appended record (``obj.record(kind, data)``, after it is
 durable) and the summary (``obj.on_summary(summary)``, after it is written); they derive files from the log
@@ -40,8 +40,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-from .errors import UsageError
-from .interrupt import deferred
+from tasai.errors import UsageError
+from tasai.interrupt import deferred
 
 LOG = "log.jsonl"
 CONFIG = "config.json"
@@ -50,21 +50,28 @@ SEED_DATA = "seed_data.json"
 KINDS = ("request", "measurement", "refusal", "audit", "event")
 
 
-def atomic_write(path: Path, text: str) -> None:
+def atomic_write(path: Path, data: str | bytes, durable: bool = True, mode: int | None = None) -> None:
+    """Write ``data`` to ``path`` by rename: readers see the old file or the new one, never a partial one.
+    ``durable`` also fsyncs the file and its folder (survives a power cut, not only a killed process);
+    ``mode`` sets the file's permissions (None keeps the temporary file's owner-only 0600)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=str(path.parent))
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as f:
+            f.write(data)
             f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                os.fsync(f.fileno())
+        if mode is not None:
+            os.chmod(tmp, mode)
         os.replace(tmp, path)
-        dfd = os.open(str(path.parent), os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+        if durable:
+            dfd = os.open(str(path.parent), os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
     except BaseException:
         try:
             os.unlink(tmp)

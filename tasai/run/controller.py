@@ -10,7 +10,7 @@ Phases (each measurement's phase is in the run log):
                   (phase ``audit``) at every batch boundary;
 5. ``mapping``    optional (``[mapping] policy = "map_idw"``): once the leader is decisive, fits and predicts
                   its map precisely (:meth:`Controller._map_ready`), the rest of the budget goes to the map-aware
-                  policy (:mod:`tasai.mapping`); back to physics whenever the rule stops holding.
+                  policy (:mod:`tasai.planning.mapping`); back to physics whenever the rule stops holding.
 
 **Handoff rule** (``discovery.handoff = "auto"``): after each discovery batch, once the coarse grid is
 done and at least ``min_active`` active points were measured, estimate the background b as the median
@@ -30,7 +30,7 @@ contrast term): the planner abstains (a ``no_information`` warning) instead of l
 tie-break pick points.  An interrupt (Ctrl-C, SIGTERM) is not a stop: it raises
 :class:`tasai.errors.Interrupted` (the log stays consistent, see :mod:`tasai.interrupt`) and resume continues.
 
-**Resume** is replay (see :mod:`tasai.runlog`): the whole log is verified first; the run restarts from its
+**Resume** is replay (see :mod:`tasai.data.runlog`): the whole log is verified first; the run restarts from its
 config and seed; requests already answered in the log take the logged measurement, logged audit decisions
 are reused, and the instrument is synchronised to the last logged position and clock before the first live
 request.  A finished run is reported, not replayed.
@@ -48,18 +48,19 @@ from typing import Any, Callable, get_args
 
 import numpy as np
 
-from . import interrupt
-from .config import ExperimentConfig
-from .errors import Interrupted, RequestRefused, TasaiError, TransportError, UsageError
-from .instrument import InstrumentDriver, Position
-from .models import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
-                     RunEvent)
-from .plugins import Registry, call_factory as _call_factory, default_registry
-from .policy import Dataset, LoopContext, Proposal, auditor_problems
-from .progress import BatchStatus
-from .runlog import SEED_DATA, RunLog, read_records
-from .streams import RunStreams
-from .window import Cut, grid_candidates
+from tasai import interrupt
+from tasai.config import ExperimentConfig
+from tasai.errors import Interrupted, RequestRefused, TasaiError, TransportError, UsageError
+from tasai.data.fit import phase_counts, state_summary
+from tasai.instrument import InstrumentDriver, Position
+from tasai.messages import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
+                            RunEvent)
+from tasai.plugins import Registry, call_factory as _call_factory, default_registry
+from tasai.planning.policy import Dataset, LoopContext, Proposal, auditor_problems
+from tasai.run.progress import BatchStatus
+from tasai.data.runlog import SEED_DATA, RunLog, read_records
+from tasai.run.streams import RunStreams
+from tasai.physics.window import Cut, grid_candidates
 
 
 EVENT_TYPES = frozenset(get_args(EventType))
@@ -119,12 +120,21 @@ class Controller:
         self.replay = replay or _Replay([])
         self.progress = progress or (lambda msg: None)
         self.run_id = run_id or f"{cfg.run.name}-s{cfg.run.seed}"
-        # independent streams from one SeedSequence (tasai.streams): the planner's generator is never the
+        # independent streams from one SeedSequence (tasai.run.streams): the planner's generator is never the
         # noise's, nor the inference engine's; the controller keeps only its own two generators
         streams = RunStreams(cfg.run.seed)
         self.rng = streams.planner_rng()
         inference_rng = streams.inference_rng()
         del streams
+        self._init_run_state()
+        self._attach_instrument(instrument, full_cfg)
+        del full_cfg
+        self._build_inference(inference_rng)
+        self._build_planners()
+        self._attach_auditor(auditor)
+
+    def _init_run_state(self) -> None:
+        """What the run has measured and decided so far: empty at the start (a resume replays into it)."""
         self.events: list[dict[str, Any]] = []
         self.history: list[dict[str, Any]] = []
         self.measurements: list[Measurement] = []
@@ -145,21 +155,23 @@ class Controller:
         self._live = False
         self._replaying = bool(self.replay)  # events of the replayed part are already in the log
         self._menu_pref: str | None = None
-        # an outside executor of whole batches (tasai.bluesky.TasaiOptimizer: bluesky-adaptive acquires the points):
+        # an outside executor of whole batches (tasai.integrations.bluesky.TasaiOptimizer: bluesky-adaptive acquires the points):
         # called with the planned proposals and the mode, returns them in the order they were acquired (points
         # it did not acquire last; the instrument refuses those).  None: the controller measures in plan order.
         self.batch_executor: Callable[[list[Proposal], str], list[Proposal]] | None = None
         self.stop_reason: str | None = None
         self.stop_detail: str | None = None
 
-        # ---- instrument (in zenoh mode the planner never builds the driver, so it never loads a simulated
-        # truth; in-process the driver alone is built from the full config; the planner's instrument model is
-        # a TASModel of the truth-free config either way)
+    def _attach_instrument(self, instrument: InstrumentDriver | None, full_cfg: ExperimentConfig) -> None:
+        """The instrument, its position and the window's reachable candidates.  In zenoh mode the planner never
+        builds the driver, so it never loads a simulated truth; in-process the driver alone is built from the
+        full config; the planner's instrument model is a TASModel of the truth-free config either way."""
+        cfg = self.cfg
         self._publisher = None
         if instrument is None:
             if cfg.bus.mode == "zenoh":
-                from .bus import EventPublisher, connect_instrument
-                from .tas import model_from_config
+                from tasai.run.bus import EventPublisher, connect_instrument
+                from tasai.physics.tas import model_from_config
                 instrument = connect_instrument(cfg.bus, self.run_id, model_from_config(cfg.instrument, cfg.window),
                                                 on_event=self._event)
                 self._closers.append(instrument.close)
@@ -169,7 +181,6 @@ class Controller:
                     self._publisher = None
             else:
                 instrument = self._wrap_bus(build_instrument(full_cfg, self.reg))
-        del full_cfg
         self.instrument = instrument
         self.model = instrument.model
         p = instrument.position()
@@ -180,16 +191,21 @@ class Controller:
             raise UsageError("window: no candidate point in the window is reachable by the instrument "
                              "(check [window] ranges and [instrument] limits with `tasai resolution`)")
 
-        # ---- inference
+    def _build_inference(self, inference_rng) -> None:
+        """The inference engine over the candidate models (None without [[models]])."""
+        cfg = self.cfg
         self.engine = None
         if cfg.models:
-            from .inference import InferenceEngine, build_candidates
+            from tasai.inference import InferenceEngine, build_candidates
             self.models = build_candidates(cfg, self.reg)
             ic = cfg.inference
             self.engine = InferenceEngine(self.models, ic, inference_rng,
                                           log=self._event, explore=ic.explore, explore_polish=ic.explore_polish,
                                           basin_dchi2=ic.basin_dchi2)
-        # ---- policies
+
+    def _build_planners(self) -> None:
+        """The discovery and refinement policies, the sequencer and the mapping policy."""
+        cfg = self.cfg
         d = cfg.discovery
         self.discovery_enabled = (d.grid_points > 0 or d.max_points > 0)
         self.discovery = self.reg.create("discovery", d.policy, **d.options)
@@ -208,13 +224,17 @@ class Controller:
                 raise UsageError("mapping.policy: the mapping phase maps with a fitted model - add candidate "
                                  "[[models]] or remove mapping.policy")
             self.mapper = self.reg.create("refinement", cfg.mapping.policy, **cfg.mapping.options)
+
+    def _attach_auditor(self, auditor) -> None:
+        """The auditor given, or the configured one; in zenoh mode behind a bus link with a local fallback."""
+        cfg = self.cfg
         self.auditor = auditor
         if self.auditor is None and cfg.audit.auditor != "none":
             self.auditor = self._build_auditor(cfg.audit.auditor)
             self._menu_pref = getattr(self.auditor, "menu_competitors", None)
             if cfg.bus.mode == "zenoh":
                 # the auditor may live on its own host; the planner falls back to a deterministic rule
-                from .bus import connect_auditor
+                from tasai.run.bus import connect_auditor
                 fallback = self.auditor if cfg.audit.auditor != "llm_committee" else \
                     self._build_auditor(cfg.audit.committee.fallback_rule)
                 self.auditor = connect_auditor(cfg.bus, self.run_id, fallback, bus=self.instrument.bus,
@@ -230,7 +250,7 @@ class Controller:
         spec = self.reg.get("auditor", name)
         opts = dict(self.cfg.audit.options) if name == self.cfg.audit.auditor else {}
         if spec.options is not None:
-            from .config import validate_options
+            from tasai.config import validate_options
             opts = validate_options(spec.options, opts, where=f"audit.{name}")
         return _call_factory(spec.factory, log=self._llm_log, committee=self.cfg.audit.committee,
                              registry=self.reg, **opts)
@@ -246,7 +266,7 @@ class Controller:
 
     def _wrap_bus(self, driver):
         """The embedded default: the in-process driver behind the same bus code, no network port."""
-        from .bus import embedded_pair
+        from tasai.run.bus import embedded_pair
         remote, closer = embedded_pair(driver, run_id=self.run_id, cfg=self.cfg.bus, on_event=self._event)
         self._closers.append(closer)
         return remote
@@ -342,7 +362,7 @@ class Controller:
         return m
 
     def _import_seed_data(self) -> None:
-        """Points measured elsewhere (``tasai run --seed-data FILE``, :mod:`tasai.datafile`): one batch of phase
+        """Points measured elsewhere (``tasai run --seed-data FILE``, :mod:`tasai.data.datafile`): one batch of phase
         ``seed`` with provenance policy ``imported``, never requested from the instrument.  Each is logged as a
         measurement (taken from the log when the run is resumed); they count toward the budget, not the beam
         time, and do not move the instrument."""
@@ -454,7 +474,7 @@ class Controller:
                              st.evidence_ratio is not None else None,
                              beam_s=self.science_s + self.move_s, science_s=self.science_s,
                              replayed=not self._live)
-        show = getattr(self.progress, "status", None)   # a tasai.progress sink draws it its own way
+        show = getattr(self.progress, "status", None)   # a tasai.run.progress sink draws it its own way
         if show is not None:
             show(status)
         else:
@@ -496,97 +516,134 @@ class Controller:
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> RunResult:
-        cfg = self.cfg
-        bs = cfg.run.batch_size
-        self._event("run_resumed" if self.replay else "run_started",
-                    {"run_id": self.run_id, "seed": cfg.run.seed, "budget": cfg.run.budget})
-        for problem in auditor_problems(self.auditor):
-            msg = f"auditor {cfg.audit.auditor}: {problem}"
-            self._event("warning", {"event": "auditor_unavailable", "detail": msg})
-            self.progress(f"warning: {msg}")
+        self._announce_start()
         try:
-            # 1. seeds (points imported from a file first)
-            if self.seed_data:
-                self._import_seed_data()
-            if cfg.seeds:
-                self._set_phase("seed")
-                props = [Proposal(H=h, E=e, hkl=tuple(self.cut.hkl([h])[0]), phase="seed", policy="seed")
-                         for h, e in cfg.seeds]
-                self._run_batch(props, "seed", [])
-            # 2-3. discovery
+            self._seed_phase()
             if self.discovery_enabled and self._can_continue():
-                n_grid = n_active = 0
-                grid_target = min(cfg.discovery.grid_points, cfg.discovery.max_points)
-                while self._can_continue():
-                    if self._handoff_ready(n_grid, n_active):
-                        break
-                    n = min(bs, cfg.run.budget - len(self.measurements), cfg.discovery.max_points - n_grid - n_active)
-                    if n <= 0:
-                        break
-                    props = self._discovery_props(n, [])
-                    if not props:
-                        break
-                    self._set_phase("grid" if props[0].phase == "grid" else "discovery")
-                    got = self._run_batch(props, "loggp_active", [])
-                    for m in got:
-                        if m.provenance.phase == "grid":
-                            n_grid += 1
-                        else:
-                            n_active += 1
-                    if len(got) == 0:
-                        break
-                    if n_grid < grid_target and all(p.phase != "grid" for p in props):
-                        n_grid = grid_target  # the policy has no (more) grid points
-                if self.engine is not None and len(self.data):
-                    b = self._background_estimate()
-                    self.frozen = {"background": b}
-                    self.engine.freeze(self.frozen)
-                    self._event("phase_changed", {"phase": "handoff", "background": b,
-                                                  "n_discovery": n_grid + n_active})
-                    self._update_inference()
-            # 4. physics (5. mapping, when configured and the model is ready for it)
+                self._discovery_phase()
             if self.engine is not None:
-                while self._can_continue():
-                    n = min(bs, cfg.run.budget - len(self.measurements))
-                    if self.mapper is not None and self._map_ready():
-                        self._set_phase("mapping")
-                        self._mapping_batch(n)
-                        continue
-                    if self._should_stop():
-                        self._stop("decisive and precise", self._precise_detail())
-                        break
-                    self._set_phase("physics")
-                    if not self._physics_batch(n):
-                        self._stop("no_information", "the refinement policy sees zero information at every "
-                                                     "candidate and nothing was injected: the planner abstains")
-                        break
+                self._physics_phase()
             elif not self.discovery_enabled:
                 raise UsageError("models: no candidate models and discovery disabled: nothing to do")
             else:
-                # discovery-only run: keep discovering to the budget
-                while self._can_continue():
-                    props = self._discovery_props(min(bs, cfg.run.budget - len(self.measurements)), [])
-                    if not props:
-                        self._stop("nothing left to measure", f"the discovery policy {cfg.discovery.policy!r} "
-                                                              f"proposed no further point")
-                        break
-                    self._set_phase("discovery")
-                    if not self._run_batch(props, "loggp_active", []):
-                        self._stop("nothing left to measure", "every point of the last batch was refused")
-                        break
+                self._discovery_only_phase()
         finally:
             if self.phases:
                 self.phases[-1]["end"] = len(self.measurements)
         # anything from here on is new, even when the replay never had to go live (killed after its last point)
         self._replaying = False
         if self.stop_reason is None:
-            if self._time_up():
-                self._stop("time limit", f"the instrument clock reached {self.clock:.0f} s of the "
-                                         f"{cfg.stop.max_beam_time:g} s of stop.max_beam_time")
-            elif len(self.measurements) >= cfg.run.budget:
-                self._stop("budget", f"all {cfg.run.budget} measurements of run.budget are done")
-            else:
-                self._stop("nothing left to measure", f"{len(self.measurements)} of {cfg.run.budget} measurements")
+            self._stop_at_limit()
+        return self._finish_run()
+
+    def _announce_start(self) -> None:
+        cfg = self.cfg
+        self._event("run_resumed" if self.replay else "run_started",
+                    {"run_id": self.run_id, "seed": cfg.run.seed, "budget": cfg.run.budget})
+        for problem in auditor_problems(self.auditor):
+            msg = f"auditor {cfg.audit.auditor}: {problem}"
+            self._event("warning", {"event": "auditor_unavailable", "detail": msg})
+            self.progress(f"warning: {msg}")
+
+    def _seed_phase(self) -> None:
+        """Phase 1: the points imported from a file, then the configured seeds."""
+        if self.seed_data:
+            self._import_seed_data()
+        if self.cfg.seeds:
+            self._set_phase("seed")
+            props = [Proposal(H=h, E=e, hkl=tuple(self.cut.hkl([h])[0]), phase="seed", policy="seed")
+                     for h, e in self.cfg.seeds]
+            self._run_batch(props, "seed", [])
+
+    def _discovery_phase(self) -> None:
+        """Phases 2-3: grid and active discovery until the hand-off test passes, then the hand-off to physics."""
+        n_grid, n_active = self._discovery_batches()
+        if self.engine is not None and len(self.data):
+            self._hand_off(n_grid + n_active)
+
+    def _discovery_batches(self) -> tuple[int, int]:
+        """Discovery batches until the hand-off is ready, the budget is spent or the policy has nothing left;
+        returns how many grid and how many active points were measured."""
+        cfg = self.cfg
+        bs = cfg.run.batch_size
+        n_grid = n_active = 0
+        grid_target = min(cfg.discovery.grid_points, cfg.discovery.max_points)
+        while self._can_continue():
+            if self._handoff_ready(n_grid, n_active):
+                break
+            n = min(bs, cfg.run.budget - len(self.measurements), cfg.discovery.max_points - n_grid - n_active)
+            if n <= 0:
+                break
+            props = self._discovery_props(n, [])
+            if not props:
+                break
+            self._set_phase("grid" if props[0].phase == "grid" else "discovery")
+            got = self._run_batch(props, "loggp_active", [])
+            for m in got:
+                if m.provenance.phase == "grid":
+                    n_grid += 1
+                else:
+                    n_active += 1
+            if len(got) == 0:
+                break
+            if n_grid < grid_target and all(p.phase != "grid" for p in props):
+                n_grid = grid_target  # the policy has no (more) grid points
+        return n_grid, n_active
+
+    def _hand_off(self, n_discovery: int) -> None:
+        """Freeze the background at its estimate from the discovery data and fit the candidate models."""
+        b = self._background_estimate()
+        self.frozen = {"background": b}
+        self.engine.freeze(self.frozen)
+        self._event("phase_changed", {"phase": "handoff", "background": b, "n_discovery": n_discovery})
+        self._update_inference()
+
+    def _physics_phase(self) -> None:
+        """Phase 4, physics batches (and phase 5, mapping, when configured and the model is ready for it) until
+        the run is decisive and precise, the planner abstains or the budget or beam time is spent."""
+        cfg = self.cfg
+        while self._can_continue():
+            n = min(cfg.run.batch_size, cfg.run.budget - len(self.measurements))
+            if self.mapper is not None and self._map_ready():
+                self._set_phase("mapping")
+                self._mapping_batch(n)
+                continue
+            if self._should_stop():
+                self._stop("decisive and precise", self._precise_detail())
+                break
+            self._set_phase("physics")
+            if not self._physics_batch(n):
+                self._stop("no_information", "the refinement policy sees zero information at every "
+                                             "candidate and nothing was injected: the planner abstains")
+                break
+
+    def _discovery_only_phase(self) -> None:
+        """A run without candidate models: keep discovering to the budget."""
+        cfg = self.cfg
+        while self._can_continue():
+            props = self._discovery_props(min(cfg.run.batch_size, cfg.run.budget - len(self.measurements)), [])
+            if not props:
+                self._stop("nothing left to measure", f"the discovery policy {cfg.discovery.policy!r} "
+                                                      f"proposed no further point")
+                break
+            self._set_phase("discovery")
+            if not self._run_batch(props, "loggp_active", []):
+                self._stop("nothing left to measure", "every point of the last batch was refused")
+                break
+
+    def _stop_at_limit(self) -> None:
+        """The stop reason of a run whose phases ended without one: beam time, budget or nothing left."""
+        cfg = self.cfg
+        if self._time_up():
+            self._stop("time limit", f"the instrument clock reached {self.clock:.0f} s of the "
+                                     f"{cfg.stop.max_beam_time:g} s of stop.max_beam_time")
+        elif len(self.measurements) >= cfg.run.budget:
+            self._stop("budget", f"all {cfg.run.budget} measurements of run.budget are done")
+        else:
+            self._stop("nothing left to measure", f"{len(self.measurements)} of {cfg.run.budget} measurements")
+
+    def _finish_run(self) -> RunResult:
+        """The ``stopped`` and ``run_finished`` events, summary.json, and the run's result."""
         self._event("stopped", {"reason": self.stop_reason, "detail": self.stop_detail,
                                 "n_measurements": len(self.measurements)})
         summary = self.summary()
@@ -656,7 +713,7 @@ class Controller:
             return False
         if self.cfg.stop.max_rel_stderr is not None and not self._leader_precise(self.cfg.stop.max_rel_stderr):
             return False        # the user asked for precise parameters: refine them first, then map
-        from .mapping import expected_model_map_error
+        from tasai.planning.mapping import expected_model_map_error
         self.map_error = expected_model_map_error(st, st.leader, self.cut, self.model, mc.n_ref)
         return self.map_error <= mc.map_error
 
@@ -727,10 +784,10 @@ class Controller:
         return True
 
     def _audit(self):
-        from .menu import build_menu
+        from tasai.planning.menu import build_menu
         st = self.state
         cfg = self.cfg
-        from .menu import menu_competitors
+        from tasai.planning.menu import menu_competitors
         competitors = menu_competitors(cfg.audit.menu, self)
         refit = None
         if self.engine is not None and cfg.audit.menu.refit_rows > 0 and len(self.data) > 0:
@@ -771,7 +828,7 @@ class Controller:
         return decision, menu
 
     def _audit_request(self, menu):
-        from .models import AuditRequest
+        from tasai.messages import AuditRequest
         st, cfg = self.state, self.cfg
         post = dict(st.posterior)
         ranked = sorted(post.values(), reverse=True)
@@ -816,29 +873,13 @@ class Controller:
 
     # ------------------------------------------------------------------ summary
     def summary(self) -> dict[str, Any]:
-        st = self.state
         out: dict[str, Any] = {"run_id": self.run_id, "seed": self.cfg.run.seed, "n_measurements": len(self.measurements),
-                               "leader": None, "decisive": False, "evidence_ratio": None, "models": {},
+                               **state_summary(self.state, self.cfg.stop.decisive_ratio),
                                "time": {"science_s": self.science_s, "move_s": self.move_s,
                                         "total_s": self.clock},
                                "phases": self.phases, "frozen": self.frozen,
-                               "stop_reason": self.stop_reason, "stop_detail": self.stop_detail}
-        counts: dict[str, int] = {}
-        for ph in self.data.phase:
-            counts[ph] = counts.get(ph, 0) + 1
-        out["phase_counts"] = counts
-        if st is not None:
-            out["leader"] = st.leader
-            out["decisive"] = bool(st.decisive(self.cfg.stop.decisive_ratio))
-            out["evidence_ratio"] = float(st.evidence_ratio) if st.evidence_ratio is not None and \
-                math.isfinite(st.evidence_ratio) else (None if st.evidence_ratio is None else 1e300)
-            for name, fit in st.fits.items():
-                out["models"][name] = {
-                    "posterior": float(st.posterior.get(name, 0.0)), "aic": float(st.aic.get(name, float("nan"))),
-                    "chi2": float(fit.chi2), "redchi": float(fit.redchi), "method": fit.method,
-                    "params": {p: {"value": float(fit.values[p]),
-                                   "stderr": float(fit.stderr.get(p, float("nan"))) if p in fit.free else 0.0,
-                                   "free": p in fit.free} for p in fit.values}}
+                               "stop_reason": self.stop_reason, "stop_detail": self.stop_detail,
+                               "phase_counts": phase_counts(self.data.phase)}
         return out
 
     def close(self) -> None:
@@ -867,8 +908,8 @@ def build_instrument(cfg: ExperimentConfig, registry: Registry | None = None) ->
 
 
 def _observe(log: RunLog) -> None:
-    """Files derived from the run log as it grows: ``run.nxs`` (NeXus NXtas, :mod:`tasai.nexus`)."""
-    from .nexus import NexusObserver
+    """Files derived from the run log as it grows: ``run.nxs`` (NeXus NXtas, :mod:`tasai.data.nexus`)."""
+    from tasai.data.nexus import NexusObserver
     log.observe(NexusObserver(log))
 
 
@@ -877,14 +918,14 @@ def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, regi
                    config_text: str | None = None, instrument: InstrumentDriver | None = None, auditor=None,
                    run_id: str | None = None, seed_data=None) -> RunResult:
     """Run one experiment.  With ``out`` the run folder and its durable log are written.  ``seed_data``: a
-    :class:`tasai.datafile.PointSet` of points measured elsewhere, imported as the first batch.  An interrupt
+    :class:`tasai.data.datafile.PointSet` of points measured elsewhere, imported as the first batch.  An interrupt
     (Ctrl-C, SIGTERM) raises :class:`tasai.errors.Interrupted` saying where the run stopped."""
     # Build everything first: a bad plugin name or option fails before any run folder exists.
     ctl = Controller(cfg, registry=registry, log=None, progress=progress, instrument=instrument, auditor=auditor,
                      run_id=run_id)
     files = None
     if seed_data is not None:
-        from .datafile import seed_records
+        from tasai.data.datafile import seed_records
         try:
             ctl.seed_data = seed_records(seed_data, ctl.run_id, cfg)
         except BaseException:
@@ -948,7 +989,7 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
     with its line number (exit status 2); a torn last line is repaired.  An empty log with no such trace
     starts the run from its beginning, saying so.  A finished run is reported, not replayed (no instrument is
     contacted).  ``notify`` (default: stderr) receives these one-line statements."""
-    from .config import validate_config
+    from tasai.config import validate_config
     folder = Path(folder)
     if notify is None:
         def notify(msg: str) -> None:
