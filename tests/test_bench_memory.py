@@ -21,6 +21,7 @@ def test_resolution_memory_row_and_goal_bookkeeping(monkeypatch):
     monkeypatch.setattr(latency_memory, "rows", lambda: [
         {"component": "a", "peak_mb": 10.0, "goal_mb": 20.0},
         {"component": "b", "peak_mb": 30.0, "goal_mb": 20.0}])
+    monkeypatch.setattr(latency, "_child", latency.component_rows)   # in this process, so the stub rows count
     out = latency.run(latency.Protocol(components=["latency_memory"]), [0], lambda m: None)
     assert [r["meets_goal"] for r in out.runs] == [True, False]
     assert "peak_mb" in out.metrics and "goal_mb" in out.metrics

@@ -20,7 +20,9 @@ the same process, one BLAS thread.
 * ``Log-GP cold start, fit on all N points (N=...)`` at N = 100, 300, 1000: a fresh :class:`tasai.planning.gp.LogGP`
   with ``fit_max`` above N (the hyperparameters fitted on every point, not the policy's 200-point
   subsample), given N points: fit + dense factorisation + the candidate cache; ``fit_ms`` is the
-  hyperparameter fit alone.  ``growth_exponent`` is the least-squares slope of log ms against log N.
+  hyperparameter fit alone.  ``growth_exponent`` is the least-squares slope of log ms against log N
+  (``cpu_growth_exponent`` of the thread CPU time, the one load does not scatter; ``fit_growth_exponent``
+  of the fit alone).
 * ``gpCAM LogGPOptimizer ask() (N=300)``: ``tell`` one new point, then gpCAM's own
   ``ask(candidates, acquisition_function="variance", n=1)`` over the same 10 201 candidates (a list, the
   vectorised evaluation); hyperparameters trained once beforehand (``train(method="local")``, its own
@@ -229,10 +231,12 @@ def rows() -> list[dict]:
                 "candidates": m, "repeats": len(cold), "note": "the policy's own fit (200-point subsample)"})
     full = full_fit_timings()
     k = growth_exponent([f[0] for f in full], [f[1] for f in full])
+    k_cpu = growth_exponent([f[0] for f in full], [f[2] for f in full])
     k_fit = growth_exponent([f[0] for f in full], [f[3] for f in full])
     for n, wall, cp, fit, mc, rep in full:
         out.append({"component": f"Log-GP cold start, fit on all N points (N={n})", "ms": wall, "p90": None,
-                    "cpu_ms": cp, "fit_ms": fit, "growth_exponent": k, "fit_growth_exponent": k_fit,
+                    "cpu_ms": cp, "fit_ms": fit, "growth_exponent": k, "cpu_growth_exponent": k_cpu,
+                    "fit_growth_exponent": k_fit,
                     "goal_ms": None, "paper_ms": None, "n_points": n, "candidates": mc, "repeats": rep})
     try:
         g, ask, ask_cpu, t_train = gpcam_timings()

@@ -240,11 +240,16 @@ def _latency(R: Results) -> str:
         return f"{ms(prefix)} (CPU {ms(prefix, 'cpu_ms')})"
     load = next((n.split(": ", 1)[1].split("/")[0] for n in d.get("notes", []) if n.startswith("load average (")),
                 None)
+    full = "Log-GP cold start, fit on all N points (N=1000)"
+    k = next((r.get("cpu_growth_exponent") for r in d["runs"] if r.get("policy") == full), None)
+    if k is None:
+        raise Missing(f"latency: no cpu_growth_exponent on row {full!r}")
     return (f"physics suggestion {both('physics suggestion')}, local fit {both('local fit')} (medians of "
             f"repeats); enhanced Log-GP {both('enhanced Log-GP run mean')} per suggestion over a whole 300-point "
             f"run, refits included (the paper's metric; the steady-state step at N = 300: "
-            f"{ms('enhanced Log-GP suggestion')} median); wall clock"
-            + (f" at load average {load}" if load else ""))
+            f"{ms('enhanced Log-GP suggestion')} median); cold start with the fit on all points at N = 1000 "
+            f"{ms(full, 'cpu_ms')} CPU, growing as N^{_fmt(k)} over N = 100-1000; "
+            f"wall clock" + (f" at load average {load}" if load else ""))
 
 
 ROWS: list[tuple[str, Callable[[Results], str], str]] = [
