@@ -240,13 +240,26 @@ def _trap(R: Results) -> str:
 def _latency(R: Results) -> str:
     d = R("latency")
 
-    def ms(prefix: str) -> str:
+    def ms(prefix: str, metric: str = "ms") -> str:
         pol = next((p for p in d["summary"] if p.startswith(prefix)), None)
         if pol is None:
             raise Missing(f"latency: no component {prefix!r}")
-        return med(d, pol, "ms", iqr=False, unit=" ms")
-    return (f"physics suggestion {ms('physics suggestion')}, enhanced Log-GP suggestion "
-            f"{ms('enhanced Log-GP suggestion')} (N = 300), local fit {ms('local fit')} (medians of repeats)")
+        return med(d, pol, metric, iqr=False, unit=" ms")
+
+    def both(prefix: str) -> str:
+        return f"{ms(prefix)} (CPU {ms(prefix, 'cpu_ms')})"
+    load = next((n.split(": ", 1)[1].split("/")[0] for n in d.get("notes", []) if n.startswith("load average (")),
+                None)
+    full = "Log-GP cold start, fit on all N points (N=1000)"
+    k = next((r.get("cpu_growth_exponent") for r in d["runs"] if r.get("policy") == full), None)
+    if k is None:
+        raise Missing(f"latency: no cpu_growth_exponent on row {full!r}")
+    return (f"physics suggestion {both('physics suggestion')}, local fit {both('local fit')} (medians of "
+            f"repeats); enhanced Log-GP {both('enhanced Log-GP run mean')} per suggestion over a whole 300-point "
+            f"run, refits included (the paper's metric; the steady-state step at N = 300: "
+            f"{ms('enhanced Log-GP suggestion')} median); cold start with the fit on all points at N = 1000 "
+            f"{ms(full, 'cpu_ms')} CPU, growing as N^{_fmt(k)} over N = 100-1000; "
+            f"wall clock" + (f" at load average {load}" if load else ""))
 
 
 ROWS: list[tuple[str, Callable[[Results], str], str]] = [
@@ -259,7 +272,7 @@ ROWS: list[tuple[str, Callable[[Results], str], str]] = [
     ("`ghost-optic` (time to decisive)", _ghost, "9; none 30 (2/5)"),
     ("`bilayer` (time to decisive)", _bilayer, "8 (5/5); hybrid 8; none 23 (5/5)"),
     ("`trap` (final P(true))", _trap, "0.843; 0.668; none 0.663"),
-    ("`latency`", _latency, "16 ms, 848 ms, ~100 ms"),
+    ("`latency`", _latency, "16 ms, ~100 ms; 848 ms (run mean)"),
 ]
 
 
