@@ -18,9 +18,9 @@ try:                                        # the layer folders (tasai.planning,
     from tasai.planning.policy import Dataset
     from tasai.run.streams import RunStreams
 except ImportError:                         # ... or a checkout from before them
-    from tasai.planning.gp import LogGP
-    from tasai.planning.policy import Dataset
-    from tasai.run.streams import RunStreams
+    from tasai.gp import LogGP
+    from tasai.policy import Dataset
+    from tasai.streams import RunStreams
 
 label = sys.argv[1] if len(sys.argv) > 1 else "?"
 world = make_world("single_branch", Protocol())
