@@ -4,7 +4,7 @@ import pytest
 
 from tasai.planning.gp import LogGP, _nll_and_grad, lognormal_variance, matern52, refit_points, last_refit
 
-from gp_data import spin_wave_data as _data
+from gp_data import nll_inputs, spin_wave_data as _data
 
 
 def _dense(gp, H, E, I, S, Hs, Es):
@@ -99,13 +99,7 @@ def test_bad_measurements_are_named():
 
 def test_nll_gradient_matches_finite_differences():
     H, E, I, S = _data(40, seed=3)
-    gp = LogGP((0, 0.5), (0, 40))
-    X = gp.normalise(H, E)
-    z = np.log(I + 0.01)
-    y = z - z.mean()
-    sz2 = (S / (I + 0.01)) ** 2
-    D2h = (X[:, None, 0] - X[None, :, 0]) ** 2
-    D2e = (X[:, None, 1] - X[None, :, 1]) ** 2
+    y, sz2, D2h, D2e = nll_inputs(LogGP((0, 0.5), (0, 40)), H, E, I, S)
     th = np.log([0.7, 0.1, 0.07, 1e-3])
     f, g = _nll_and_grad(th, D2h, D2e, y, sz2, 1e-8)
     for j in range(4):

@@ -7,7 +7,7 @@ import pytest
 
 from tasai.planning.gp import LogGP, _nll_and_grad
 
-from gp_data import spin_wave_data as _data
+from gp_data import nll_inputs, spin_wave_data as _data
 
 gaussian_process = pytest.importorskip("sklearn.gaussian_process", reason="scikit-learn (the dev extra) is not "
                                        "installed: pip install -e '.[dev]'")
@@ -102,13 +102,7 @@ def _reference_nll_and_grad(theta, D2h, D2e, y, sz2, jitter, work=None):
 def test_likelihood_and_gradient_equal_the_reference_evaluation(n):
     from tasai.planning.gp import _Work
     H, E, I, S = _data(n, seed=n + 1)
-    gp = LogGP((0, 0.5), (0, 40))
-    X = gp.normalise(H, E)
-    y = np.log(I + 0.01)
-    y = y - y.mean()
-    sz2 = (S / (I + 0.01)) ** 2
-    D2h = (X[:, None, 0] - X[None, :, 0]) ** 2
-    D2e = (X[:, None, 1] - X[None, :, 1]) ** 2
+    y, sz2, D2h, D2e = nll_inputs(LogGP((0, 0.5), (0, 40)), H, E, I, S)
     work = _Work(n)
     for theta in (np.log([0.5, 0.1, 0.07, 1e-3]), np.log([2.0, 0.6, 0.02, 1e-5]), np.log([1e-2, 0.01, 3.0, 0.3])):
         ref, gref = _reference_nll_and_grad(theta, D2h, D2e, y, sz2, 1e-8)

@@ -95,6 +95,17 @@ def _slice(data, k):
                    data.phase[:k], data.falsification[:k])
 
 
+def _timed_updates(eng, data, se, n0: int):
+    """Fit the first ``n0`` points, then time one warm update per further point: (timer, last state)."""
+    eng.update(_slice(data, n0), se[:n0])
+    t, st = _Timer(), None
+    for k in range(n0 + 1, len(data) + 1):
+        d = _slice(data, k)
+        with t:
+            st = eng.update(d, se[:k], batch_boundary=False)
+    return t, st
+
+
 def rows(repeats: int = 30) -> list[dict]:
     from tasai.inference import InferenceEngine
     from tasai.instrument import Position
@@ -110,22 +121,12 @@ def rows(repeats: int = 30) -> list[dict]:
     # ---- local fit: warm M4 fit after each new point
     m4 = [m for m in models if m.name == max(models, key=lambda m: len(m.free)).name]
     eng = InferenceEngine(m4, icfg, RunStreams(0).inference_rng(1))
-    eng.update(_slice(data, n0), se[:n0])
-    t = _Timer()
-    for k in range(n0 + 1, len(data) + 1):
-        d = _slice(data, k)
-        with t:
-            eng.update(d, se[:k], batch_boundary=False)
+    t, _ = _timed_updates(eng, data, se, n0)
     out.append({"component": "local fit", **t.row(), "goal_ms": 20.0, "paper_ms": 100.0,
                 "n_points": int(len(data)), "model": m4[0].name})
     # ---- full update, all candidates
     eng = InferenceEngine(models, icfg, RunStreams(0).inference_rng(2))
-    eng.update(_slice(data, n0), se[:n0])
-    t = _Timer()
-    for k in range(n0 + 1, len(data) + 1):
-        d = _slice(data, k)
-        with t:
-            st = eng.update(d, se[:k], batch_boundary=False)
+    t, st = _timed_updates(eng, data, se, n0)
     out.append({"component": f"inference update ({len(models)} models)", **t.row(), "goal_ms": None,
                 "paper_ms": None})
     # ---- physics suggestion
