@@ -6,8 +6,9 @@ x ``n_ref`` reference grid over the window.  Measured points count with their ob
 planned for this batch (``ctx.planned``) and the candidate itself with the model's prediction and the predicted
 measurement variance at the run's count time (so noisy, weak regions ask for more points, bright ones for
 fewer).  The pool's ``marginal_gain(S)`` re-evaluates every candidate after a set S has joined (a greedy
-sequencer builds the batch with it), and ``info`` is the one-point gain, raised by the two-point lookahead below.  The gain is a fraction of the map
-error (dimensionless), not nats; the sequencer still divides gain^γ by count + move time.
+sequencer builds the batch with it), and ``info`` is the one-point gain, raised by the two-point lookahead
+below.  The gain is a fraction of the map error (dimensionless), not nats; the sequencer still divides gain^γ
+by count + move time.
 
 The interpolation settings (``k``, ``power``, ``e_scale``, ``n_ref``) are those of the blind-benchmark scorer
 by default (paper Supplementary S2.1); a facility's own map grid or metric is one option away.  With more than
