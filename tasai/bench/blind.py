@@ -74,7 +74,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from tasai.errors import MissingDependencyError, RequestRefused
-from tasai.instrument import InstrumentDriver, Position
+from tasai.instrument import Position, StatefulDriver
 from tasai.messages import Measurement, MeasurementRequest
 from tasai.run.streams import RunStreams
 from tasai.planning.scoring import BlindScorer
@@ -421,7 +421,7 @@ def controller_config(world: World, method: str, seed: int, budget: int, protoco
     return validate_config(raw), raw
 
 
-class WorldDriver(InstrumentDriver):
+class WorldDriver(StatefulDriver):
     """The benchmark's world behind the controller's instrument interface: the same truth and the same
     noise (:meth:`World.measure`, from the run's ``noise_rng``) as every other column; the virtual clock uses the
     scenario instrument's motor model.  It also records when each request arrived and returned, so the
@@ -462,12 +462,6 @@ class WorldDriver(InstrumentDriver):
         self._done[req.id] = m
         self.stamps.append((req.provenance.batch, t_in, time.perf_counter()))
         return m
-
-    def position(self) -> Position:
-        return Position(self._pos.h, self._pos.k, self._pos.l, self._pos.E)
-
-    def clock(self) -> float:
-        return self._clock
 
     def planner_ms(self) -> list[float]:
         """Planner time of each batch after the first (ms): the gaps between a request's return and the next
