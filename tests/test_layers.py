@@ -59,17 +59,18 @@ def violations() -> list[str]:
     bad = []
     for path in sorted(KERNEL.rglob("*.py")):
         rel = path.relative_to(ROOT).with_suffix("")
-        module = ".".join(rel.parts)
-        here = layer_of(module.removesuffix(".__init__")) if rel.name != "__init__" or len(rel.parts) > 2 else None
+        here = layer_of(".".join(rel.parts).removesuffix(".__init__"))
         if here is None or here == "commands":
             continue
         for line, target in imports(path):
-            there = layer_of(target)
-            if there is None or there == here:
-                if target.startswith("tasai.") and target.split(".")[1] in FACES - {"__init__"}:
-                    bad.append(f"{rel}.py:{line} ({here}) imports {target} (a face)")
+            parts = target.split(".")
+            if parts[0] != "tasai" or len(parts) == 1:
                 continue
-            if there not in BELOW.get(here, set()):
+            if parts[1] in FACES:
+                bad.append(f"{rel}.py:{line} ({here}) imports {target} (a face)")
+                continue
+            there = layer_of(target)
+            if there != here and there not in BELOW.get(here, set()):
                 bad.append(f"{rel}.py:{line} ({here}) imports {target} ({there})")
     return bad
 
