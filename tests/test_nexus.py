@@ -406,7 +406,7 @@ def test_seed_data_errors_exit_2(pilot, tmp_path):
     off = tmp_path / "off.csv"
     off.write_text("h,k,l,E,counts,count_time\n0.8,0.8,0,5,10,60\n0.8,0.7,0,5,10,60\n")
     r = _tasai("run", PILOT, "--out", str(tmp_path / "b"), "-q", "--seed-data", str(off), check=False)
-    assert r.returncode == 2 and "point 1" in r.stderr and "off the cut" in r.stderr
+    assert r.returncode == 2 and "point 1: (h, k, l, E) = (0.8, 0.7, 0, 5) is on no part of the candidate set" in r.stderr
     assert not (tmp_path / "b").exists()
 
 

@@ -1,4 +1,14 @@
-"""Data measured elsewhere: read an NXtas file or a plain table into tasai's points.
+"""Data measured elsewhere: read facility scan files, an NXtas file or a plain table into tasai's points.
+
+``load_data(paths, ...)`` reads any number of files and folders of every format: the facility formats
+(HFIR SPICE, ILL, NICOS, NIST ICE and ICP, and any ``reader`` plugin's, found by content:
+:mod:`tasai.data.readers`), NXtas and tables.  The facility files of one call share one normalisation
+(:func:`tasai.data.readers.common_normalisation`: counts per the preset the files name), alignment scans
+(a motor scan) are skipped with a note, and a file in a folder that no reader claims is listed as refused.
+Facility formats and NXtas/tables cannot be mixed in one call (their intensities are in different units).
+``load_points(path, ...)`` is the same for one path.  Every point keeps the file's (h, k, l, E) as
+recorded - nothing is projected here - and its raw counts with the normaliser (``monitor`` or
+``count_time``, and ``source["norm"]``).
 
 ``load_points(path, cfg)`` returns a :class:`PointSet` whose ``points`` are measurement records (the
 ``Measurement`` fields: h, k, l, E, counts, count_time, monitor, intensity, sigma, angles, provenance, ...).
@@ -65,26 +75,195 @@ HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 class PointSet:
     points: list[dict[str, Any]]
     source: str
-    format: str                      # "nxtas" | "csv" | "tsv"
+    format: str                      # "nxtas" | "csv" | "tsv" | a reader's name ("spice", ...) | "mixed"
     notes: list[str] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)       # every file the points came from
+    scans: list[Any] = field(default_factory=list)       # the facility files read (tasai.data.readers.ScanFile)
+    refused: list[Any] = field(default_factory=list)     # files of a folder that no reader claimed, with reasons
+    norm: Any = None                                     # the shared Normalisation of the facility files
+    unit: str | None = None                              # the intensities' unit, when known
 
     def __len__(self) -> int:
         return len(self.points)
 
 
-def load_points(path: str | Path, count_time: float = 60.0, run_id: str = "imported") -> PointSet:
-    """Read ``path`` (NXtas or CSV/TSV).  ``count_time``: the nominal count time of rows without one."""
-    path = Path(path)
-    if not path.is_file():
-        raise UsageError(f"--data: {path}: no such file")
+def _fill_exposures(points: list[dict]) -> None:
+    """Points that state neither an exposure nor its absence (tasai's own NXtas intensities, a table with both
+    counts and intensity) get the one their integer counts imply over the whole file
+    (:func:`tasai.inference.likelihood.infer_exposure`), so the record written from them keeps it."""
+    idx = [i for i, p in enumerate(points) if "exposure" not in p]
+    if not idx:
+        return
+    from tasai.inference.likelihood import infer_exposure
+    c = np.array([points[i]["counts"] for i in idx], float)
+    integer = np.abs(c - np.round(c)) <= 1e-9
+    e = infer_exposure(np.where(integer, c, np.nan), [points[i]["intensity"] for i in idx],
+                       [points[i]["count_time"] or np.nan for i in idx])
+    for i, v in zip(idx, e):
+        if math.isfinite(v):
+            points[i]["exposure"] = float(v)
+
+
+def _all_numbers(cells: list[str]) -> bool:
+    try:
+        [float(c) for c in cells if c]
+    except ValueError:
+        return False
+    return True
+
+
+def _is_hdf5(path: Path) -> bool:
     with open(path, "rb") as f:
-        head = f.read(8)
-    if head == HDF5_SIGNATURE:
-        ps = _load_nxtas(path)
+        return f.read(8) == HDF5_SIGNATURE
+
+
+def _looks_like_table(path: Path, strict: bool = False) -> bool:
+    """A delimited text table (tasai's CSV/TSV): a header row with commas or tabs naming at least one column
+    tasai knows (or a first row of numbers, which the table reader then names as a missing header).
+    ``strict`` (a file found in a folder): the header must name h, k, l and E columns."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            for ln in f:
+                if ln.strip() and not ln.lstrip().startswith("#"):
+                    if not ("," in ln or "\t" in ln):
+                        return False
+                    cells = [c.strip() for c in ln.replace("\t", ",").split(",")]
+                    names = {_norm_name(c) for c in cells}
+                    if strict:
+                        return all(names & set(ALIASES[k]) for k in ("h", "k", "l", "E"))
+                    known = {a for v in ALIASES.values() for a in v}
+                    return bool(names & known) or _all_numbers(cells)
+    except OSError:
+        return False
+    return not strict            # only comments (or nothing): the table reader names it an empty table
+
+
+def read_any(paths, count_time: float = 60.0, registry=None) -> tuple[list, list[PointSet], list]:
+    """Every file of ``paths`` (folders expanded) read as what it is: facility scan files (a reader claims
+    them by content) as :class:`tasai.data.readers.ScanFile`, NXtas files and tables as :class:`PointSet`;
+    files of a folder that nothing claims are refused with the reason.  A named file nothing claims is an
+    error (one line, exit 2)."""
+    from tasai.data.readers import DataFileError, Refused, expand_paths, sniff, unknown_format
+    for p in paths:
+        if not Path(p).exists():
+            raise UsageError(f"--data: {p}: no such file or folder")
+    scans, sets, refused = [], [], []
+    for path, named in expand_paths(paths):
+        if _is_hdf5(path):
+            sets.append(_load_nxtas(path))
+            continue
+        r = sniff(path, registry)
+        if r is not None:
+            sc = r.read(path)
+            sc.provenance.setdefault("file", str(path))
+            sc.provenance.setdefault("format", sc.format)
+            scans.append(sc)
+        elif _looks_like_table(path, strict=not named):
+            sets.append(_load_table(path, count_time))
+        elif named:
+            raise DataFileError(path, unknown_format(path, registry))
+        else:
+            refused.append(Refused(str(path), unknown_format(path, registry)))
+    return scans, sets, refused
+
+
+def config_overrides(ps: PointSet, cfg) -> list[str]:
+    """Where the config's ``[instrument]`` differs from what the facility files say (the config wins for the
+    fit's physics - |Q|, the resolution, the energies - and the files' values are kept with the points):
+    one line each, for the fit's and the run's output."""
+    out: list[str] = []
+    tas = [s for s in ps.scans if s.is_tas]
+    if not tas:
+        return out
+    inst = cfg.instrument
+    lats = {tuple(round(s.lattice[k], 4) for k in ("a", "b", "c", "alpha", "beta", "gamma")) for s in tas if s.lattice}
+    mine = tuple(round(float(x), 4) for x in inst.lattice)
+    for lat in sorted(lats):
+        if lat != mine:
+            n = sum(1 for s in tas if s.lattice and tuple(round(s.lattice[k], 4) for k in
+                                                            ("a", "b", "c", "alpha", "beta", "gamma")) == lat)
+            out.append(f"the config's lattice {list(mine)} overrides the lattice {list(lat)} of {n} file"
+                       f"{'s' if n > 1 else ''}")
+    for s in tas:
+        fx, e = s.instrument.get("fixed"), s.instrument.get("fixed_energy")
+        if fx and e and (fx.lower() != inst.fixed or abs(float(e) - inst.efixed) > 1e-3):
+            out.append(f"the config's fixed {inst.fixed.capitalize()} = {inst.efixed:g} meV overrides {s.path}'s "
+                       f"{fx} = {e:g} meV")
+            break
+    return out
+
+
+def load_points(path: str | Path, count_time: float = 60.0, run_id: str = "imported", norm: str | None = None,
+                registry=None) -> PointSet:
+    """Read ``path`` (a facility scan file, NXtas, CSV/TSV, or a folder of them).  ``count_time``: the
+    nominal count time of rows without one."""
+    return load_data([path], count_time=count_time, run_id=run_id, norm=norm, registry=registry)
+
+
+def load_data(paths, count_time: float = 60.0, run_id: str = "imported", norm: str | None = None,
+              registry=None) -> PointSet:
+    """Read every file and folder of ``paths`` (see the module doc) into one :class:`PointSet`.
+
+    ``norm``: ``CHANNEL[:VALUE]`` to choose the facility files' shared normalisation."""
+    from tasai.data.readers import common_normalisation, scan_points
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    paths = list(paths)
+    if not paths:
+        raise UsageError("--data: no file given")
+    scans, sets, refused = read_any(paths, count_time, registry)
+    if scans and sets:
+        raise UsageError(f"{scans[0].path} ({scans[0].format}) and {sets[0].source} ({sets[0].format}) cannot be "
+                         "read together: facility files give counts per monitor preset, NXtas and tables their own "
+                         "intensities; read them in separate calls")
+    notes: list[str] = []
+    shared = None
+    points: list[dict] = []
+    files: list[str] = []
+    if scans:
+        tas = [s for s in scans if s.is_tas]
+        skipped = [s for s in scans if not s.is_tas]
+        if skipped:
+            notes.append(f"skipped {len(skipped)} alignment scan{'s' if len(skipped) > 1 else ''} ("
+                         + ", ".join(f"{Path(s.path).name}: {s.reason}" for s in skipped[:3])
+                         + (" ..." if len(skipped) > 3 else "") + ")")
+        if not tas:
+            raise UsageError(f"{scans[0].path}: {scans[0].reason}; no triple-axis scan with (h, k, l, E) points among "
+                             f"the {len(scans)} file{'s' if len(scans) > 1 else ''} read")
+        shared = common_normalisation(tas, norm)
+        for s in tas:
+            pts = scan_points(s, shared, nominal_time=count_time)
+            inst = s.instrument.get("name") or s.format
+            for q in pts:
+                q["instrument"] = f"{inst} ({s.format})"
+            points += pts
+            files.append(s.path)
+            if any(q["source"].get("count_time_nominal") for q in pts):
+                notes.append(f"{s.path}: no count time recorded; the nominal {count_time:g} s stands in")
+        notes.insert(0, f"intensity in {shared.unit} ({shared.origin})")
+        if refused:
+            notes.append(f"refused {len(refused)} file{'s' if len(refused) > 1 else ''} no reader claims: "
+                         + ", ".join(Path(r.path).name for r in refused[:5]) + (" ..." if len(refused) > 5 else ""))
+        formats = sorted({s.format for s in tas})
+        fmt = formats[0] if len(formats) == 1 else "mixed"
+        source = tas[0].path if len(tas) == 1 else f"{len(tas)} files ({', '.join(formats)})"
+        ps = PointSet(points, source, fmt, notes, files, scans, refused, shared, shared.unit)
     else:
-        ps = _load_table(path, count_time)
+        if not sets:
+            raise UsageError(f"--data: no data file among {', '.join(map(str, paths))}"
+                             + (f" ({len(refused)} files no reader claims)" if refused else ""))
+        for st in sets:
+            points += st.points
+            files.append(st.source)
+            notes += st.notes if len(sets) == 1 else [f"{st.source}: {n}" for n in st.notes]
+        formats = sorted({st.format for st in sets})
+        fmt = formats[0] if len(formats) == 1 else "mixed"
+        source = sets[0].source if len(sets) == 1 else f"{len(sets)} files ({', '.join(formats)})"
+        units = {st.unit for st in sets}
+        ps = PointSet(points, source, fmt, notes, files, [], refused, None, units.pop() if len(units) == 1 else None)
     if not ps.points:
-        raise UsageError(f"{path}: no data points")
+        raise UsageError(f"{ps.source}: no data points")
+    _fill_exposures(ps.points)
     for i, p in enumerate(ps.points):
         p.setdefault("request_id", f"{run_id}-import-{i:05d}")
         p.setdefault("run_id", run_id)
@@ -213,9 +392,16 @@ def _point(vals: dict[str, Any], at: str, cols: list[str], where: dict[str, int]
             sigma = math.sqrt(max(counts, 1.0)) / norm
     else:
         raise UsageError(f"{at}: neither counts nor an intensity")
+    # the exposure (counts per unit intensity) tells the likelihood how many counts the intensity was made
+    # of: the normaliser when the intensity is counts / normaliser; inferred from counts / intensity when the
+    # file gives both (key left out); None (the Gaussian path) when the file has no counts
+    expo: dict[str, Any] = {}
     if counts is None:
         counts = max(inten, 0.0) * norm
-    return {"h": vals["h"], "k": vals["k"], "l": vals["l"], "E": vals["E"], "counts": float(counts),
+        expo = {"exposure": None}
+    elif "intensity" not in vals:
+        expo = {"exposure": float(norm)}
+    return {"h": vals["h"], "k": vals["k"], "l": vals["l"], "E": vals["E"], "counts": float(counts), **expo,
             "count_time": float(t if t is not None else nominal_time), "monitor": mon,
             "intensity": float(inten), "sigma": float(sigma), "angles": None,
             "provenance": {"phase": vals.get("phase") or "seed", "policy": "imported"}}
@@ -308,9 +494,26 @@ def _load_nxtas(path: Path) -> PointSet:
             if a is not None and len(a) != n:
                 raise UsageError(f"{path}: {mon.name}/{name} has {len(a)} points but {det.name}/data has {n}")
         data = _child(entry, "NXdata", "data")
+        unit = None
+        point_norm = None
+        expo_arr = None       # tasai's own intensities: the exposure is inferred from counts / intensity
         if data is not None and "intensity" in data and "intensity_errors" in data:
             inten, sigma = arr(data, "intensity"), arr(data, "intensity_errors")
             src = f"{data.name}/intensity"
+            u = data["intensity"].attrs.get("units")
+            unit = u.decode() if isinstance(u, bytes) else (str(u) if u is not None else None)
+            how = data["intensity"].attrs.get("normalisation", "")
+            how = how.decode() if isinstance(how, bytes) else str(how)
+            # a file tasai wrote from facility files: the normaliser of each point comes back (source.norm)
+            if mon is not None and "preset" in mon and "normalised to" in how and unit and unit != "counts/s":
+                ref = float(np.asarray(mon["preset"][()]).reshape(-1)[0])
+                chan = mon["preset"].attrs.get("channel", "")
+                chan = chan.decode() if isinstance(chan, bytes) else str(chan)
+                value = monitor if mode == "monitor" else t
+                if value is not None and ref > 0:
+                    point_norm = ({"mode": "monitor" if mode == "monitor" else "time",
+                                   "channel": chan or ("time" if mode != "monitor" else "monitor"), "reference": ref,
+                                   "unit": unit}, value)
         else:
             if mode == "monitor":
                 if monitor is None or not np.all(monitor > 0):
@@ -326,6 +529,7 @@ def _load_nxtas(path: Path) -> PointSet:
             if err is None and data is not None:
                 err = arr(data, "errors", required=False)
             inten = cols["counts"] / norm
+            expo_arr = np.broadcast_to(np.asarray(norm, float), (n,))
             sigma = (err / norm) if err is not None else np.sqrt(np.maximum(cols["counts"], 1.0)) / norm
             src = f"{det.name}/data / {'monitor' if mode == 'monitor' else 'count time'}"
         for name, a in (("intensity", inten), ("sigma", sigma)):
@@ -351,11 +555,18 @@ def _load_nxtas(path: Path) -> PointSet:
                  "monitor": float(monitor[i]) if monitor is not None and np.isfinite(monitor[i]) else None,
                  "intensity": float(inten[i]), "sigma": float(sigma[i]), "angles": ang,
                  "provenance": {"phase": "seed", "policy": "imported"}}
+            if expo_arr is not None:
+                p["exposure"] = float(expo_arr[i])
             if prov is not None:
                 p.update(prov[i])
+            if point_norm is not None:
+                nd, value = point_norm
+                p["source"] = {"file": str(path), "format": "nxtas",
+                               "norm": {**nd, "value": float(value[i]), "exposure": float(value[i]) / nd["reference"]}}
+                p["exposure"] = float(value[i]) / nd["reference"]
             points.append(p)
-    notes = [f"intensity from {src}"]
-    return PointSet(points, str(path), "nxtas", notes)
+    notes = [f"intensity from {src}" + (f" ({unit})" if unit else "")]
+    return PointSet(points, str(path), "nxtas", notes, unit=unit)
 
 
 def _provenance(proc, n: int) -> list[dict] | None:
@@ -394,7 +605,14 @@ def measurement_record(p: dict, i: int, source: str, **override) -> dict:
            "monitor": p.get("monitor"), "intensity": p["intensity"], "sigma": p["sigma"],
            "move_time": float(p.get("move_time") or 0.0), "started_at": float(p.get("started_at") or 0.0),
            "finished_at": float(p.get("finished_at") or 0.0), "angles": p.get("angles"),
-           "instrument": "imported", "provenance": p["provenance"]}
+           "instrument": p.get("instrument") or "imported", "provenance": p["provenance"], "source": p.get("source")}
+    if "exposure" in p:
+        rec["exposure"] = p["exposure"]
+    else:            # a facility reader's point keeps it in source.norm (tasai.data.readers.scan_points)
+        from tasai.inference.likelihood import record_counts
+        e = record_counts(p)[1]
+        if math.isfinite(e):
+            rec["exposure"] = e
     rec.update(override)
     try:
         return Measurement.model_validate(rec).model_dump(mode="json")
@@ -407,20 +625,14 @@ def measurement_record(p: dict, i: int, source: str, **override) -> dict:
 def seed_records(ps: PointSet, run_id: str, cfg) -> list[dict]:
     """The measurement records a run imports as its first batch (``tasai run --seed-data FILE``): phase
     ``seed``, policy ``imported``, batch 0, request ids ``RUNID-00000``... (the run's own requests follow).
-    Points must lie on the configured cut, and the budget must leave room for new measurements."""
-    from tasai.physics.window import Cut
+    Points must lie on the config's candidate set (:mod:`tasai.data.domain`: the same rule as ``tasai fit``),
+    and the budget must leave room for new measurements."""
+    from tasai.data.domain import experiment_domain, require_on_domain
     if len(ps) >= cfg.run.budget:
         raise UsageError(f"--seed-data: {len(ps)} imported points count toward run.budget ({cfg.run.budget}); "
                          f"set run.budget above {len(ps)} to measure new points")
-    cut = Cut.from_config(cfg.window)
-    hkl = np.array([[p["h"], p["k"], p["l"]] for p in ps.points], float)
-    H = cut.H_of(hkl)
-    off = np.linalg.norm(hkl - cut.hkl(H), axis=1)
-    for i in np.flatnonzero(off > 1e-3)[:1]:
-        p = ps.points[i]
-        raise UsageError(f"{ps.source}: point {i}: Q = ({p['h']:g}, {p['k']:g}, {p['l']:g}) is {off[i]:.3g} r.l.u. "
-                         f"off the cut {tuple(cfg.window.origin)} + H*{tuple(cfg.window.direction)} ([window]); "
-                         "seed points must lie on it")
+    hkl = np.array([[p["h"], p["k"], p["l"]] for p in ps.points], float).reshape(-1, 3)
+    require_on_domain(experiment_domain(cfg), hkl, [p["E"] for p in ps.points], ps.source)
     out = []
     for i, p in enumerate(ps.points):
         out.append(measurement_record(p, i, ps.source, request_id=f"{run_id}-{i:05d}", seq=i, run_id=run_id,

@@ -174,7 +174,7 @@ class NXtasImage:
     of the complete file.  Per-point datasets are chunked and resized, so adding a point costs a few
     milliseconds whatever the run's length; everything else is written once."""
 
-    def __init__(self, raw: Mapping[str, Any], start_time: float, integral: bool = True):
+    def __init__(self, raw: Mapping[str, Any], start_time: float, integral: bool = True, ub=None):
         import h5py
 
         from tasai import __version__
@@ -185,6 +185,7 @@ class NXtasImage:
         self.n = 0
         self.monitor_all = True
         self.run_id: str | None = None
+        self.norms: dict[tuple, int] = {}      # (unit, mode, reference, channel) of points' source.norm -> count
         self.f = h5py.File(f"tasai-nxtas-{os.getpid()}-{next(_serial)}.nxs", "w", driver="core",
                            backing_store=False)
         f, inst, run = self.f, self.inst, self.run
@@ -227,9 +228,13 @@ class NXtasImage:
         self._set(smp, "unit_cell_alphabetagamma", np.asarray(inst.lattice[3:], float), "degree")
         # 3 x 3 as the NXsample base class (and readers such as scippnexus) have it; NXtas lists the same nine
         # numbers as [9]
-        self._set(smp, "orientation_matrix", _ub(inst), "1/Angstrom",
-                  description="UB (Busing-Levy, reciprocal lengths without 2 pi): hkl -> sample frame "
-                              "(x along plane_vector_1, z normal to the scattering plane)")
+        if ub is not None:
+            self._set(smp, "orientation_matrix", np.asarray(ub, float), "1/Angstrom",
+                      description="UB from the data file (reciprocal lengths without 2 pi): hkl -> sample frame")
+        else:
+            self._set(smp, "orientation_matrix", _ub(inst), "1/Angstrom",
+                      description="UB (Busing-Levy, reciprocal lengths without 2 pi): hkl -> sample frame "
+                                  "(x along plane_vector_1, z normal to the scattering plane)")
         self._set(smp, "plane_vector_1", np.asarray(inst.orient1, float), "rlu")
         self._set(smp, "plane_vector_2", np.asarray(inst.orient2, float), "rlu")
         self._set(smp, "mosaic_horizontal", float(inst.sample_mosaic), "arcmin")
@@ -305,28 +310,53 @@ class NXtasImage:
         self.n = n1
         monitor_all = self.monitor_all and all(p.get("monitor") is not None for p in points)
         run_id = self.run_id or next((p.get("run_id") for p in points if p.get("run_id")), None)
-        if n0 == 0 or monitor_all != self.monitor_all or run_id != self.run_id:
-            self.monitor_all, self.run_id = monitor_all, run_id
+        norms = dict(self.norms)
+        for p in points:
+            nd = (p.get("source") or {}).get("norm")
+            key = (nd["unit"], nd["mode"], float(nd["reference"]), nd.get("channel")) if isinstance(nd, dict) \
+                and nd.get("unit") else ("", "", 0.0, None)
+            norms[key] = norms.get(key, 0) + 1
+        if n0 == 0 or monitor_all != self.monitor_all or run_id != self.run_id or set(norms) != set(self.norms):
+            self.monitor_all, self.run_id, self.norms = monitor_all, run_id, norms
             self._derived(None, None)
-        elif self.monitor_all:
+        elif self.monitor_all and not any(k[0] for k in norms):
             self._set(self.e["control"], "preset", float(np.median(self.e["control/data"][...])), "counts")
+        self.norms = norms
 
     def _derived(self, summary: dict | None, end_time: float | None) -> None:
         """The few scalars that depend on all points (rewritten at every add)."""
         e, run = self.e, self.run
         mode = "monitor" if self.n and self.monitor_all else "timer"
-        self._set(e, "title", f"tasai run {run.get('name', 'run')} (seed {run.get('seed', 0)})")
+        files = (self.raw.get("data_files") or {}).get("files")
+        self._set(e, "title", f"{run.get('name', 'data')}: {self.n} points read by tasai from {len(files)} file"
+                              f"{'s' if len(files) != 1 else ''}" if files else
+                  f"tasai run {run.get('name', 'run')} (seed {run.get('seed', 0)})")
         self._set(e, "entry_identifier", self.run_id or f"{run.get('name', 'run')}-s{run.get('seed', 0)}")
         mon = e["control"]
-        self._set(mon, "mode", mode)
-        if mode == "monitor":
-            self._set(mon, "preset", float(np.median(mon["data"][...])), "counts")
+        unit, how = self._intensity_unit()
+        facility = self.norms and all(k[0] for k in self.norms) and len(self.norms) == 1
+        if facility:
+            # points read from facility files: the normalisation they share (tasai.data.readers)
+            (_u, nmode, ref, chan), = self.norms
+            mode = "monitor" if nmode == "monitor" else "timer"
+            self._set(mon, "mode", mode)
+            if mode == "monitor":
+                self._set(mon, "preset", ref, "counts", channel=str(chan or ""),
+                          description=f"the monitor preset the intensities are normalised to ({chan}); data holds "
+                                      "each point's monitor")
+            else:
+                self._set(mon, "preset", ref, "s", description="the count time the intensities are normalised to; "
+                                                               "count_time holds each point's")
         else:
-            self._set(mon, "preset", float(run.get("count_time", 60.0)), "s",
-                      description="the run's default count time; count_time holds each point's")
-        unit = "counts/s" if mode == "timer" else "counts/monitor"
-        e["data/intensity"].attrs["units"] = unit
-        e["data/intensity_errors"].attrs["units"] = unit
+            self._set(mon, "mode", mode)
+            if mode == "monitor":
+                self._set(mon, "preset", float(np.median(mon["data"][...])), "counts")
+            else:
+                self._set(mon, "preset", float(run.get("count_time", 60.0)), "s",
+                          description="the run's default count time; count_time holds each point's")
+        for name in ("data/intensity", "data/intensity_errors"):
+            e[name].attrs["units"] = unit
+            e[name].attrs["normalisation"] = how
         proc = e["tasai"]
         self._set(proc, "status", "complete" if summary is not None else "running")
         if end_time is not None:
@@ -339,6 +369,27 @@ class NXtasImage:
             self._set(note, "type", "application/json")
             self._set(note, "data", json.dumps(summary, indent=1, sort_keys=True, default=_json_default))
             self._set(note, "description", "the run's summary.json")
+
+    def _intensity_unit(self) -> tuple[str, str]:
+        """The intensities' unit and how they were normalised: a facility file's normalisation (its points
+        carry ``source.norm``), else tasai's instruments' counts / (counts_per_unit * count time)."""
+        cpu = float(((self.raw.get("instrument") or {}).get("noise") or {}).get("counts_per_unit", 1.0) or 1.0)
+        own = "counts/s" if cpu == 1.0 else f"counts / {1.0 / cpu:.6g} s"
+        units: dict[str, int] = {}
+        for k, n in (self.norms or {("", "", 0.0, None): 1}).items():
+            units[k[0] or own] = units.get(k[0] or own, 0) + n
+        facility = [k for k in self.norms if k[0]]
+        if len(units) > 1:
+            top = max(units, key=units.get)
+            return top, "mixed normalisations: " + ", ".join(f"{n} points in {u}" for u, n in units.items())
+        (u,) = units
+        if len(facility) == 1 and len(self.norms) == 1:
+            _u, mode, ref, chan = facility[0]
+            if mode == "monitor":
+                return u, f"counts * {ref:g} / monitor ({chan}): normalised to the monitor preset"
+            return u, f"counts * {ref:g} / count_time: normalised to {ref:g} s"
+        return u, (f"counts / (count_time * {cpu:g}): the instrument's counts_per_unit" if cpu != 1.0
+                   else "counts / count_time")
 
     def finish(self, summary: dict, end_time: float) -> None:
         self._derived(summary, end_time)
@@ -359,13 +410,13 @@ class _NeedsFloat(Exception):
 
 
 def build_image(raw: Mapping[str, Any], points: list[dict], start_time: float, summary: dict | None = None,
-                end_time: float | None = None) -> NXtasImage:
-    img = NXtasImage(raw, start_time)
+                end_time: float | None = None, ub=None) -> NXtasImage:
+    img = NXtasImage(raw, start_time, ub=ub)
     try:
         img.add(points)
     except _NeedsFloat:
         img.close()
-        img = NXtasImage(raw, start_time, integral=False)
+        img = NXtasImage(raw, start_time, integral=False, ub=ub)
         img.add(points)
     if summary is not None:
         img.finish(summary, end_time if end_time is not None else time.time())
@@ -381,12 +432,12 @@ def _json_default(o):
 
 
 def write_nxtas(path: str | Path, raw: Mapping[str, Any], points: list[dict], summary: dict | None = None,
-                start_time: float | None = None, end_time: float | None = None) -> Path:
+                start_time: float | None = None, end_time: float | None = None, ub=None) -> Path:
     """Write an NXtas file of ``points`` (measurement records) atomically and durably."""
     path = Path(path)
-    img = build_image(raw, points, time.time() if start_time is None else start_time, summary, end_time)
+    img = build_image(raw, points, time.time() if start_time is None else start_time, summary, end_time, ub)
     try:
-        atomic_write(path, img.image(), durable=True, mode=0o644)
+        atomic_write(path, img.image(), durable=True)   # the umask decides, as for every run file
     finally:
         img.close()
     return path
@@ -414,6 +465,70 @@ def export_run(folder: str | Path, out: str | Path | None = None) -> tuple[Path,
     end = (folder / SUMMARY).stat().st_mtime if summary is not None else None
     path = write_nxtas(Path(out) if out else folder / NXS, raw, points, summary, _start_time(folder), end)
     return path, len(points), summary is not None
+
+
+def instrument_from_scan(scan) -> tuple[dict[str, Any], list[str]]:
+    """An ``[instrument]`` table (InstrumentConfig fields) from what a facility file says, and notes for what
+    it does not say (tasai's defaults stand in)."""
+    i, notes = scan.instrument, []
+    inst: dict[str, Any] = {"name": i.get("name") or scan.format,
+                            "lattice": [scan.lattice[k] for k in ("a", "b", "c", "alpha", "beta", "gamma")]}
+    if i.get("fixed_energy"):
+        inst["efixed"] = float(i["fixed_energy"])
+        inst["fixed"] = "ei" if i.get("fixed") == "Ei" else "ef"
+        if not i.get("fixed"):
+            notes.append("the fixed side (Ei or Ef) is not in the file: written as Ef")
+    else:
+        notes.append("no fixed energy in the file: NXtas's ei/ef use tasai's default 14.7 meV Ef")
+    for k in ("mono_d", "ana_d"):
+        if i.get(k):
+            inst[k] = float(i[k])
+    if isinstance(i.get("senses"), list) and len(i["senses"]) == 3:
+        inst["senses"] = [int(x) for x in i["senses"]]
+    col = i.get("collimation")
+    if isinstance(col, list) and len(col) == 4 and all(isinstance(c, (int, float)) and c > 0 for c in col):
+        inst["hcol"] = [float(c) for c in col]
+    vcol = i.get("collimation_vertical")
+    if isinstance(vcol, list) and len(vcol) == 4 and all(isinstance(c, (int, float)) and c > 0 for c in vcol):
+        inst["vcol"] = [float(c) for c in vcol]
+    for k, f in (("mono", "mono_mosaic"), ("sample", "sample_mosaic"), ("ana", "ana_mosaic")):
+        v = (i.get("mosaic") or {}).get(k)
+        if v:
+            inst[f] = float(v)
+    o = scan.orientation or {}
+    if o.get("a_vector") and o.get("b_vector"):
+        inst["orient1"], inst["orient2"] = list(o["a_vector"])[:3], list(o["b_vector"])[:3]
+    elif scan.ub is not None:
+        inv = np.linalg.inv(np.asarray(scan.ub, float))
+        v1, v2 = inv @ [1.0, 0.0, 0.0], inv @ [0.0, 1.0, 0.0]
+        inst["orient1"] = (v1 / np.max(np.abs(v1))).round(6).tolist()
+        inst["orient2"] = (v2 / np.max(np.abs(v2))).round(6).tolist()
+    return inst, notes
+
+
+def export_data(paths, out: str | Path, norm: str | None = None, registry=None) -> tuple[Path, Any, list[str]]:
+    """Write facility scan files (or a folder of them) as one NXtas file: (h, k, l, E) as recorded, the raw
+    counts, the per-point monitor and count time, the intensity in the files' shared normalisation with its
+    unit, the instrument, lattice and UB of the first file.  Returns (path, the PointSet, notes)."""
+    from tasai.errors import UsageError
+    from tasai.data.datafile import load_data
+    ps = load_data(paths, norm=norm, registry=registry, run_id="export")
+    if not ps.scans:
+        raise UsageError(f"export --data: {ps.source} is {ps.format}, not a facility scan file (NXtas and tables "
+                         "are already in tasai's formats)")
+    tas = [s for s in ps.scans if s.is_tas]
+    first = next((s for s in tas if s.instrument.get("fixed")), tas[0])     # the one that says most
+    inst, notes = instrument_from_scan(first)
+    for s in tas[1:]:
+        if s.lattice != first.lattice:
+            raise UsageError(f"{s.path}: lattice {s.lattice} differs from {first.path}'s {first.lattice}; export "
+                             "files of one sample together")
+    name = Path(first.path).stem if len(tas) == 1 else f"{Path(first.path).parent.name or 'data'}-{len(tas)}-scans"
+    raw = {"run": {"name": name}, "instrument": inst,
+           "data_files": {"files": ps.files, "normalisation": ps.norm.as_dict() if ps.norm else None,
+                          "provenance": [s.provenance for s in tas], "notes": ps.notes + notes}}
+    path = write_nxtas(Path(out), raw, ps.points, ub=first.ub)
+    return path, ps, notes
 
 
 class NexusObserver:
@@ -465,7 +580,7 @@ class NexusObserver:
         """Replace run.nxs by the image; fsync when asked or when the last fsync is a second old."""
         now = time.monotonic()
         durable = durable or now - self._synced >= SYNC_INTERVAL
-        atomic_write(self.path, self.img.image(), durable=durable, mode=0o644)
+        atomic_write(self.path, self.img.image(), durable=durable)
         if durable:
             self._synced = now
 

@@ -52,6 +52,7 @@ from tasai.physics.observation import NUISANCE, ObservationModel
 from tasai.inference import weights as W
 from tasai.inference.fitting import draw_starts, fit_from_starts, local_fit
 from tasai.inference.laplace import laplace_cov
+from tasai.inference.likelihood import CountData, infer_exposure
 
 __all__ = ["CandidateModel", "build_candidates", "FitResult", "InferenceState", "InferenceEngine"]
 
@@ -72,6 +73,8 @@ class CandidateModel:
     prior_sigma: dict[str, float] = field(default_factory=dict)
     start: dict[str, float] = field(default_factory=dict)      # user start hints for free parameters
     frozen_after_discovery: list[str] = field(default_factory=list)
+    #: per free parameter: its prior enters the fitted objective (True/False), else inference.prior_in_fit
+    prior_in_fit: dict[str, bool] = field(default_factory=dict)
 
     def __post_init__(self):
         self.free = list(self.free)
@@ -121,6 +124,25 @@ class CandidateModel:
         return out
 
 
+def _create_backend(registry, i: int, m):
+    """The forward model of the ``i``-th ``[[models]]`` entry; a bad backend, model or option name is one line
+    naming that entry (``models[1] (M2).model: unknown analytic model ...``)."""
+    from tasai.errors import ConfigError, PluginError
+    where = f"models[{i}] ({m.name})"
+    try:
+        return registry.create("backend", m.backend, m.model, **m.backend_options)
+    except ConfigError as exc:
+        msg = str(exc)[len(exc.key) + 2:] if str(exc).startswith(f"{exc.key}: ") else str(exc)
+        key = exc.key
+        opts = f"backend:{m.backend}.options"
+        if key.startswith(opts):          # the registry names the options table by plugin: name the config's
+            key = "backend_options" + key[len(opts):]
+        key = key if key.startswith("models") else f"{where}.{key}"
+        raise ConfigError(key, msg, exc.value) from None
+    except PluginError as exc:
+        raise ConfigError(f"{where}.backend", str(exc), m.backend) from None
+
+
 def build_candidates(cfg, registry=None) -> list[CandidateModel]:
     """Candidate models of an :class:`tasai.config.ExperimentConfig` (backends from the registry)."""
     if registry is None:
@@ -129,16 +151,23 @@ def build_candidates(cfg, registry=None) -> list[CandidateModel]:
     if not cfg.models:
         raise ConfigError("models", "no candidate models: add at least one [[models]] table")
     out = []
-    for m in cfg.models:
-        fwd = registry.create("backend", m.backend, m.model, **m.backend_options)
-        obs = ObservationModel(fwd, cfg.observation_for(m.observation))
-        free, fixed, bounds, pmean, psig, start = [], {}, {}, {}, {}, {}
+    inst = None                    # the planner's instrument model: only the 4-D resolution forms need it
+    for i, m in enumerate(cfg.models):
+        fwd = _create_backend(registry, i, m)
+        ocfg = cfg.observation_for(m.observation)
+        if ocfg.resolution in ("linearised", "sampled") and inst is None:
+            from tasai.physics.tas import model_from_config
+            inst = model_from_config(cfg.instrument, cfg.window)
+        obs = ObservationModel(fwd, ocfg, instrument=inst)
+        free, fixed, bounds, pmean, psig, start, pin = [], {}, {}, {}, {}, {}, {}
         for k, pc in m.params.items():
             if pc.fixed:
                 fixed[k] = float(pc.value)
                 continue
             free.append(k)
             bounds[k] = (float(pc.min), float(pc.max))
+            if getattr(pc, "prior_in_fit", None) is not None:
+                pin[k] = bool(pc.prior_in_fit)
             if pc.prior_mean is not None:
                 pmean[k] = float(pc.prior_mean)
                 psig[k] = float(pc.prior_sigma) if pc.prior_sigma is not None else (pc.max - pc.min) / 4.0
@@ -151,7 +180,7 @@ def build_candidates(cfg, registry=None) -> list[CandidateModel]:
                 start[k] = float(pc.value)
         out.append(CandidateModel(name=m.name, obs=obs, free=free, bounds=bounds, fixed=fixed, prior=m.prior,
                                   nested_in=list(m.nested_in), prior_mean=pmean, prior_sigma=psig, start=start,
-                                  frozen_after_discovery=list(m.frozen_after_discovery)))
+                                  frozen_after_discovery=list(m.frozen_after_discovery), prior_in_fit=pin))
     return out
 
 
@@ -183,6 +212,14 @@ class FitResult:
     #: without exploration.  Planners use them as within-model competitors (the likelihood is multimodal
     #: while few points are measured).
     basins: list[dict[str, Any]] = field(default_factory=list)
+    #: the statistic ``chi2`` holds: "deviance" (Poisson / negative-binomial, every point has counts), "chi2"
+    #: (Gaussian, no counts) or "mixed" (see :mod:`tasai.inference.likelihood`)
+    statistic: str = "chi2"
+    #: how far to believe the fit (see :func:`fit_quality`): expected statistic and its sd under the model,
+    #: points outside the model's reach, parameters at their bounds
+    quality: dict[str, Any] = field(default_factory=dict)
+    #: per-point contributions to ``chi2`` (not serialised; for the leave-one-scan-out check)
+    terms: np.ndarray | None = field(default=None, repr=False)
 
     def planning_cov(self) -> np.ndarray:
         return np.asarray(self.cov if self.cov_plan is None else self.cov_plan, float)
@@ -202,7 +239,9 @@ class FitResult:
              "free": list(self.free), "chi2": _fin(self.chi2), "n": int(self.n), "redchi": _fin(self.redchi),
              "aic": _fin(self.aic), "at_bounds": list(self.at_bounds), "method": self.method,
              "success": bool(self.success), "nfev": int(self.nfev), "needs_escalation": bool(self.needs_escalation),
-             "ms": float(self.ms)}
+             "ms": float(self.ms), "statistic": self.statistic}
+        if self.quality:
+            d["quality"] = dict(self.quality)
         if self.cov_plan is not None:
             d["cov_plan"] = np.asarray(self.cov_plan).tolist()
         if self.basins:
@@ -228,7 +267,8 @@ class FitResult:
                    cov_plan=(np.asarray(d["cov_plan"], float).reshape(len(free), len(free))
                              if d.get("cov_plan") is not None else None),
                    basins=[{"values": {k: float(v) for k, v in b["values"].items()}, "chi2": float(b["chi2"])}
-                           for b in d.get("basins", [])])
+                           for b in d.get("basins", [])],
+                   statistic=str(d.get("statistic", "chi2")), quality=dict(d.get("quality") or {}))
 
 
 #: AIC units added in the weights of a model with a parameter at a bound when inference.bound_penalty is on
@@ -311,7 +351,7 @@ class InferenceEngine:
 
     def __init__(self, models: list[CandidateModel], cfg, rng: np.random.Generator,
                  log: Callable[[str, dict], None] | None = None, *, explore: int = 0, explore_polish: int = 6,
-                 basin_dchi2: float = 9.0, basin_sep: float = 0.02):
+                 basin_dchi2: float = 9.0, basin_sep: float = 0.02, systematic: float = 0.0):
         if not models:
             raise ConfigError("models", "the inference engine needs at least one candidate model")
         names = [m.name for m in models]
@@ -332,6 +372,13 @@ class InferenceEngine:
         self.explore_polish = int(explore_polish)
         self.basin_dchi2 = float(basin_dchi2)
         self.basin_sep = float(basin_sep)
+        # the fractional systematic of the count likelihood: inference.systematic when the config sets it, else
+        # what the caller passes (a run: its instrument's noise.systematic)
+        cs = getattr(cfg, "systematic", None)
+        self.systematic = float(cs if cs is not None else systematic)
+        if not (math.isfinite(self.systematic) and self.systematic >= 0):
+            raise ConfigError("inference.systematic", f"must be a finite fraction >= 0, got {self.systematic!r}")
+        self.likelihood = str(getattr(cfg, "likelihood", "auto"))
         self.models = list(models)
         self._by_name = {m.name: m for m in self.models}
         self.cfg = cfg
@@ -367,7 +414,11 @@ class InferenceEngine:
             self.log("freeze", {"values": dict(values),
                                 "models": [m.name for m in self.models if set(values) & set(m.frozen_after_discovery)]})
 
-    def update(self, data, sigma_e, *, batch_boundary: bool = True) -> InferenceState:
+    def count_data(self, data) -> CountData:
+        """The likelihood's view of a data set (:func:`count_data`) with this engine's systematic."""
+        return count_data(data, self.systematic, self.likelihood)
+
+    def _X(self, data, sigma_e):
         n = len(data)
         if n == 0:
             raise ValueError("InferenceEngine.update needs at least one measurement")
@@ -377,7 +428,11 @@ class InferenceEngine:
         sigma = np.asarray(data.sigma, float)
         if np.any(~np.isfinite(sigma)) or np.any(sigma <= 0):
             raise ValueError("every measurement needs a finite sigma > 0")
-        X = (as_hkl(data.hkl), np.asarray(data.E, float), np.asarray(data.I, float), sigma, sig_e)
+        cd = self.count_data(data)
+        return (as_hkl(data.hkl), np.asarray(data.E, float), np.asarray(data.I, float), sigma, sig_e, cd)
+
+    def update(self, data, sigma_e, *, batch_boundary: bool = True) -> InferenceState:
+        X = self._X(data, sigma_e)
         if batch_boundary:
             self._n_boundary += 1
         for m in self.models:
@@ -400,9 +455,7 @@ class InferenceEngine:
         """Run the MCMC stage for one model now (e.g. offline validation); updates the current state."""
         if self.state is None:
             self.update(data, sigma_e)
-        n = len(data)
-        sig_e = np.zeros(n) if sigma_e is None else np.asarray(sigma_e, float).reshape(-1)
-        X = (as_hkl(data.hkl), np.asarray(data.E, float), np.asarray(data.I, float), np.asarray(data.sigma, float), sig_e)
+        X = self._X(data, sigma_e)
         m = self._by_name[name]
         self._fits[name] = self._escalate(m, X, self._fits[name], reason="requested")
         self.state = InferenceState(dict(self._fits), self.models, self.cfg.bound_penalty)
@@ -428,10 +481,7 @@ class InferenceEngine:
         f = self._fits.get(name)
         if f is None or any(k not in f.values for k in m.free):
             raise ValueError(f"added_point_chi2: model {name!r} has no fit yet (call update first)")
-        n = len(data)
-        sig_e = np.zeros(n) if sigma_e is None else np.asarray(sigma_e, float).reshape(-1)
-        X = (as_hkl(data.hkl), np.asarray(data.E, float), np.asarray(data.I, float),
-             np.asarray(data.sigma, float), sig_e)
+        X = self._X(data, sigma_e)
         lo, hi, _, _ = m.arrays()
         cap = int(max_nfev if max_nfev is not None else self.cfg.multistart_nfev)
         # the reference objective is a local optimum of the data alone from the same start (a fit reported
@@ -440,10 +490,49 @@ class InferenceEngine:
         x0, base = start.x, start.chi2
         out = np.empty(len(E))
         for i in range(len(E)):
+            # the hypothetical point has no counts: its term is Gaussian, (y - I)/sigma
             Xi = (np.vstack([X[0], hkl[i:i + 1]]), np.append(X[1], E[i]), np.append(X[2], y[i]),
-                  np.append(X[3], sigma[i]), np.append(X[4], se_new[i]))
+                  np.append(X[3], sigma[i]), np.append(X[4], se_new[i]), X[5].extend(y[i:i + 1], sigma[i:i + 1]))
             fit = local_fit(self._resid(m, Xi), m.free, x0, lo, hi, cap)
             out[i] = max(fit.chi2 - base, 0.0) if math.isfinite(fit.chi2) else math.inf
+        return out
+
+    def log_ratio_without(self, data, sigma_e, groups, names: tuple[str, str] | None = None) -> dict[str, float]:
+        """For each group label of ``groups`` (one per point: the scan or batch it belongs to), ln of the
+        evidence ratio of ``names`` = (leader, runner-up) (default: the current state's) on the data without
+        that group's points, both models refitted (warm local fits from their current estimates, at most
+        ``max_nfev`` evaluations each; weights as in :class:`InferenceState`).  A group holding every point
+        is left out of the map (nothing would be left to fit)."""
+        st = self.state
+        if st is None:
+            raise ValueError("log_ratio_without: no fit yet (call update first)")
+        a, b = names or (st.leader, st.runner_up)
+        if b is None:
+            return {}
+        X = self._X(data, sigma_e)
+        g = np.asarray(list(groups), dtype=object)
+        if len(g) != len(X[2]):
+            raise ValueError(f"groups has {len(g)} labels for {len(X[2])} points")
+        pri = {m.name: m.prior for m in self.models}
+        tot = sum(pri.values())
+        out: dict[str, float] = {}
+        for lab in dict.fromkeys(g.tolist()):
+            keep = np.flatnonzero(g != lab)
+            if len(keep) == 0:
+                continue
+            Xk = (X[0][keep], X[1][keep], X[2][keep], X[3][keep], X[4][keep], X[5].subset(keep))
+            aic = {}
+            for name in (a, b):
+                m = self._by_name[name]
+                if m.p == 0:
+                    r = self._resid(m, Xk)(np.zeros(0))
+                    aic[name] = W.aic(float(r @ r), 0)
+                    continue
+                lo, hi, _, _ = m.arrays()
+                x0 = np.array([self._fits[name].values[k] for k in m.free])
+                f = local_fit(self._resid(m, Xk), m.free, x0, lo, hi, self.cfg.max_nfev)
+                aic[name] = W.aic(float(f.chi2 - self._pen(m, f.x)), m.p)
+            out[str(lab)] = float((-0.5 * aic[a] + math.log(pri[a] / tot)) - (-0.5 * aic[b] + math.log(pri[b] / tot)))
         return out
 
     def state_dict(self) -> dict[str, Any]:
@@ -462,7 +551,9 @@ class InferenceEngine:
     # ------------------------------------------------------------------------------------- internals
 
     def _resid(self, m: CandidateModel, X):
-        hkl, E, I, sigma, sig_e = X
+        if len(X) == 5:   # (hkl, E, I, sigma, sigma_e): Gaussian data
+            X = (*X, CountData.build(X[2], X[3]))
+        hkl, E, I, sigma, sig_e, cd = X
         base = dict(m.fixed)
         free = m.free
         obs = m.obs
@@ -472,7 +563,7 @@ class InferenceEngine:
         def resid(x):
             p = dict(base)
             p.update(zip(free, map(float, x)))
-            r = (I - obs.intensity(p, hkl, E, sig_e)) / sigma
+            r = cd.residuals(obs.intensity(p, hkl, E, sig_e))
             if prior is None:
                 return r
             mu, s, has = prior
@@ -480,11 +571,16 @@ class InferenceEngine:
         return resid
 
     def _prior_terms(self, m: CandidateModel):
-        """(mu, s, mask) of the free parameters with a Gaussian prior when ``prior_in_fit``, else None."""
-        if not getattr(self.cfg, "prior_in_fit", False) or m.p == 0:
+        """(mu, s, mask) of the free parameters whose Gaussian prior enters the fit (the parameter's own
+        ``prior_in_fit``, else ``inference.prior_in_fit``), else None."""
+        if m.p == 0:
+            return None
+        glob = bool(getattr(self.cfg, "prior_in_fit", False))
+        use = np.array([m.prior_in_fit.get(k, glob) for k in m.free], bool)
+        if not use.any():
             return None
         _, _, pm, ps = m.arrays()
-        has = np.isfinite(pm) & np.isfinite(ps) & (ps > 0)
+        has = np.isfinite(pm) & np.isfinite(ps) & (ps > 0) & use
         if not has.any():
             return None
         return np.where(has, pm, 0.0), np.where(has, ps, 1.0), has
@@ -513,8 +609,11 @@ class InferenceEngine:
         if m.p == 0:
             r = resid(np.zeros(0))
             chi2 = float(r @ r) if np.all(np.isfinite(r)) else math.inf
-            return FitResult({}, {}, np.zeros((0, 0)), [], chi2, n, chi2 / max(n, 1), W.aic(chi2, 0), [],
-                             "laplace", math.isfinite(chi2), 1, False, None, (time.perf_counter() - t0) * 1e3)
+            out = FitResult({}, {}, np.zeros((0, 0)), [], chi2, n, chi2 / max(n, 1), W.aic(chi2, 0), [],
+                            "laplace", math.isfinite(chi2), 1, False, None, (time.perf_counter() - t0) * 1e3)
+            Ifit = m.obs.intensity(dict(m.fixed), X[0], X[1], X[4])
+            self._annotate(out, m, X, Ifit)
+            return out
         lo, hi, pm, ps = m.arrays()
         prev = self._fits.get(m.name)
         nfev = 0
@@ -606,13 +705,16 @@ class InferenceEngine:
 
     def _result(self, m: CandidateModel, X, x, chi2, success, nfev, t0, method="laplace", mcmc=None,
                 cov=None) -> FitResult:
-        hkl, E, I, sigma, sig_e = X
+        hkl, E, I, sigma, sig_e, cd = X
         n = len(I)
         lo, hi, pm, ps = m.arrays()
         chi2 = float(chi2 - self._pen(m, x))      # ``chi2`` arrives as the fitted objective
         values = dict(zip(m.free, map(float, x)))
         G = m.obs.gradient(m.params(values), hkl, E, sig_e, names=m.free, bounds=m.bounds)
-        lcov, pin, jcov = laplace_cov(G, sigma, np.asarray(x, float), lo, hi, self.cfg.bound_tol, ps, joint=True)
+        Ifit = m.obs.intensity(m.params(values), hkl, E, sig_e)
+        # the expected Fisher information of the likelihood at the fit (Poisson / NB on the count path)
+        lcov, pin, jcov = laplace_cov(G, cd.fisher_sigma(Ifit), np.asarray(x, float), lo, hi, self.cfg.bound_tol,
+                                      ps, joint=True)
         if cov is None:
             cov = lcov
             plan = jcov
@@ -623,9 +725,18 @@ class InferenceEngine:
         redchi = chi2 / max(n - m.p, 1)
         needs = (method == "laplace" and n >= m.p + 2
                  and ((redchi > self.cfg.escalate_chi2) or bool(at_bounds)))
-        return FitResult(values, stderr, cov, list(m.free), float(chi2), n, float(redchi), W.aic(chi2, m.p),
-                         at_bounds, method, bool(success), int(nfev), bool(needs), mcmc,
-                         (time.perf_counter() - t0) * 1e3, plan)
+        out = FitResult(values, stderr, cov, list(m.free), float(chi2), n, float(redchi), W.aic(chi2, m.p),
+                        at_bounds, method, bool(success), int(nfev), bool(needs), mcmc,
+                        (time.perf_counter() - t0) * 1e3, plan)
+        self._annotate(out, m, X, Ifit)
+        return out
+
+    def _annotate(self, f: FitResult, m: CandidateModel, X, Ifit) -> None:
+        """The fit's statistic name, per-point terms and quality (:func:`fit_quality`)."""
+        cd = X[5]
+        f.statistic = {"poisson": "deviance", "gaussian": "chi2", "mixed": "mixed"}[cd.kind]
+        f.terms = cd.terms(Ifit)
+        f.quality = fit_quality(cd, Ifit, f, m)
 
     def _nested_repair(self, X) -> None:
         for child in self.models:
@@ -693,8 +804,70 @@ def _stack_modes(modes: list) -> Modes | None:
                  np.concatenate([m.weights for m in modes], axis=0), widths, shape_kind)
 
 
+def count_data(data, systematic: float = 0.0, likelihood: str = "auto") -> CountData:
+    """The likelihood's view of a data set (:class:`tasai.inference.likelihood.CountData`): the count path
+    for every point with raw counts and an exposure (an exposure the record lacks is inferred from its
+    counts / intensity, :func:`tasai.inference.likelihood.infer_exposure`), Gaussian elsewhere."""
+    n = len(data)
+    I = np.asarray(data.I, float)
+    counts = getattr(data, "counts", None)
+    counts = np.full(n, np.nan) if counts is None else np.asarray(counts, float).reshape(-1)
+    expo = getattr(data, "exposure", None)
+    expo = np.full(n, np.nan) if expo is None else np.asarray(expo, float).reshape(-1)
+    miss = ~np.isfinite(expo) & np.isfinite(counts)
+    if miss.any():
+        # only raw detector counts (integers) say how many counts an intensity was made of; the equivalent
+        # counts of a Gaussian simulation or a table do not
+        integer = miss & (np.abs(counts - np.round(counts)) <= 1e-9)
+        if integer.any():
+            ct = np.asarray(getattr(data, "count_time", np.full(n, np.nan)), float)
+            guess = infer_exposure(np.where(integer, counts, np.nan), I, ct)
+            expo = np.where(integer, guess, expo)
+    return CountData.build(I, np.asarray(data.sigma, float), counts, expo, systematic, likelihood)
+
+
+#: |signed residual| above which a point counts as outside the model's reach (``FitResult.quality``)
+OUTLIER_RESIDUAL = 3.0
+
+
+def fit_quality(cd: CountData, Ifit: np.ndarray, f: FitResult, m: CandidateModel) -> dict[str, Any]:
+    """How far to believe a fit, from the data and the fitted intensities alone:
+
+    * ``per_dof``: the statistic (deviance or χ²) over n - p, with ``expected_per_dof`` and the 2-sd
+      ``range`` it would have if the model were right: per count point the exact Poisson mean and variance
+      of the deviance at the fitted expected counts (below ~1 count per point the mean is well under 1; the
+      systematic floor, which lowers the deviance of high-count points, is not included), 1 and 2 per
+      Gaussian point; the p fitted parameters take p off the mean;
+    * ``verdict``: "consistent", "above" (the model misses structure in the data, or the errors are too
+      small) or "below" (the errors - e.g. the systematic floor - are larger than the scatter);
+    * ``n_outliers``: points whose signed residual exceeds :data:`OUTLIER_RESIDUAL` (outside the model's
+      reach), beside ``expected_outliers`` (the Gaussian tail fraction, 0.27 %, of n) and the ``worst``
+      three (index, residual);
+    * ``at_bounds``: free parameters pinned at a bound (their interval is one-sided)."""
+    n = len(cd)
+    dof = max(n - m.p, 1)
+    mean, var = cd.expected(Ifit)
+    exp = (mean - m.p) / dof if n > m.p else float("nan")
+    sd = math.sqrt(var) / dof
+    per = float(f.chi2) / dof if math.isfinite(f.chi2) else float("inf")
+    lo, hi = exp - 2 * sd, exp + 2 * sd
+    verdict = ("consistent" if lo <= per <= hi else ("above" if per > hi else "below")) if n > m.p else "no dof"
+    r = cd.residuals(Ifit)
+    r = np.where(np.isfinite(r), r, np.inf)
+    big = np.abs(r) > OUTLIER_RESIDUAL
+    worst = np.argsort(-np.abs(r), kind="stable")[:3]
+    fin = lambda v: float(v) if math.isfinite(v) else None  # noqa: E731  (JSON has no inf / nan)
+    return {"statistic": {"poisson": "deviance", "gaussian": "chi2", "mixed": "mixed"}[cd.kind],
+            "n": n, "dof": dof, "n_counts": int(np.sum(cd.poisson)), "per_dof": fin(per),
+            "expected_per_dof": fin(exp), "range": [fin(lo), fin(hi)], "verdict": verdict,
+            "n_outliers": int(big.sum()), "expected_outliers": float(0.0027 * n),
+            "worst": [{"index": int(i), "residual": fin(r[i])} for i in worst if big[i]],
+            "at_bounds": list(f.at_bounds)}
+
+
 def walker_chi2(m: CandidateModel, X):
-    """χ²(θ) of model ``m`` on data ``X`` for a whole set of parameter vectors θ (W, p) -> (W,).
+    """The statistic (deviance / χ², :class:`tasai.inference.likelihood.CountData`) of model ``m`` on data
+    ``X`` = (hkl, E, I, sigma, sigma_e[, count data]) for a whole set of parameter vectors θ (W, p) -> (W,).
 
     The backend is asked for the modes once per parameter vector (any :class:`tasai.physics.backend.ForwardModel`
     takes scalar parameters); the line shapes, thermal and form factors, amplitude, background and χ² of all
@@ -702,11 +875,11 @@ def walker_chi2(m: CandidateModel, X):
     times (the observation model is evaluated point by point, so this equals W separate
     ``intensity`` calls).  Mode sets that cannot be stacked (different mode counts or line shapes between
     walkers) are evaluated with one ``spectrum`` call each - the same numbers, only slower."""
-    hkl, E, I, sigma, sig_e = X
+    if len(X) == 5:   # (hkl, E, I, sigma, sigma_e): Gaussian data
+        X = (*X, CountData.build(X[2], X[3]))
+    hkl, E, I, sigma, sig_e, cd = X
     hkl = as_hkl(hkl)
     E = np.asarray(E, float).reshape(-1)
-    I = np.asarray(I, float).reshape(-1)
-    sigma = np.asarray(sigma, float).reshape(-1)
     n = len(E)
     obs = m.obs
     names = list(obs.model.param_names)
@@ -733,6 +906,6 @@ def walker_chi2(m: CandidateModel, X):
                                 modes=stacked).reshape(W, n)
         amp = np.array([p["amplitude"] for p in ps])
         bkg = np.array([p["background"] for p in ps])
-        r = (I[None, :] - (bkg[:, None] + amp[:, None] * pred)) / sigma[None, :]
-        return np.einsum("ij,ij->i", r, r)
+        slope = np.array([p["background_slope"] for p in ps])
+        return cd.statistic(bkg[:, None] + slope[:, None] * E[None, :] + amp[:, None] * pred)
     return chi2

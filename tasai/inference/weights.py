@@ -98,3 +98,36 @@ def margin(weights: Mapping[str, float]) -> float:
     if not v:
         return 0.0
     return float(v[0] - (v[1] if len(v) > 1 else 0.0))
+
+
+#: evidence ratios above 10^LOG10_TEXT_CAP are written "log10 ratio > 10" in text (the JSON keeps the float)
+LOG10_TEXT_CAP = 10.0
+
+
+def ratio_text(log_ratio: float | None, cap: float = LOG10_TEXT_CAP) -> str:
+    """The evidence ratio for people: ``log10 ratio 2.31`` or, beyond ``cap``, ``log10 ratio > 10`` - never
+    1.09e+259.  ``log_ratio`` is the natural log (:func:`log_evidence_ratio`); None or +inf: no runner-up."""
+    if log_ratio is None or (isinstance(log_ratio, float) and math.isnan(log_ratio)):
+        return "no runner-up"
+    if math.isinf(log_ratio):
+        return "no runner-up" if log_ratio > 0 else f"log10 ratio < -{cap:g}"
+    x = float(log_ratio) / math.log(10.0)
+    if x > cap:
+        return f"log10 ratio > {cap:g}"
+    if x < -cap:
+        return f"log10 ratio < -{cap:g}"
+    return f"log10 ratio {x:.2f}"
+
+
+def ratio_text_of(ratio=None, log10_ratio=None) -> str:
+    """:func:`ratio_text` from what a record holds: a log10 ratio when given (exact), else the (capped) float
+    ratio; ``RATIO_CAP`` means beyond any cap."""
+    if isinstance(log10_ratio, (int, float)) and math.isfinite(log10_ratio):
+        return ratio_text(float(log10_ratio) * math.log(10.0))
+    if not isinstance(ratio, (int, float)) or ratio != ratio:
+        return "n/a"
+    if ratio <= 0:
+        return f"log10 ratio < -{LOG10_TEXT_CAP:g}"
+    if ratio >= RATIO_CAP:
+        return f"log10 ratio > {LOG10_TEXT_CAP:g}"
+    return ratio_text(math.log(ratio))

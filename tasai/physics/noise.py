@@ -63,6 +63,36 @@ def predict_sigma(I, count_time, cfg: NoiseConfig, I_ref=None) -> np.ndarray:
     return np.maximum(sig, cfg.floor)
 
 
+def expected_llr(I_a, I_b, count_time, cfg: NoiseConfig, systematic: float | None = None) -> np.ndarray:
+    """The expected log-likelihood ratio one point carries between two predicted intensities, symmetrised:
+    ½ [KL(a‖b) + KL(b‖a)] (vectorised; nats).
+
+    Count noise (``kind`` poisson or none): the counts law of :mod:`tasai.inference.likelihood` - negative
+    binomial with mean μ = I·r·t and shape 1/s² (Poisson at s = 0) - whose log-likelihood is linear in n, so
+    KL(a‖b) = a ln(a/b) - (a + k) ln((a + k)/(b + k)) exactly (a ln(a/b) - a + b for Poisson), with the expected
+    counts floored at 1e-9.  Its small-difference limit is the Gaussian (ΔI)²/(2σ²) with σ² = I/(r t) + (s I)².
+    Gaussian noise: (I_a - I_b)² / (2 σ̄²), σ̄² = ½(σ_a² + σ_b²) from :func:`predict_sigma`."""
+    Ia = np.asarray(I_a, float)
+    Ib = np.asarray(I_b, float)
+    s = cfg.systematic if systematic is None else float(systematic)
+    if cfg.kind == "gaussian":
+        sa, sb = predict_sigma(Ia, count_time, cfg), predict_sigma(Ib, count_time, cfg)
+        return (Ia - Ib) ** 2 / (sa ** 2 + sb ** 2)
+    rt = _rt(count_time, cfg)
+    a = np.maximum(np.maximum(Ia, 0.0) * rt, 1e-9)
+    b = np.maximum(np.maximum(Ib, 0.0) * rt, 1e-9)
+    la = np.log(a / b)
+    if s > 0:
+        k = 1.0 / (s * s)
+        lk = np.log((a + k) / (b + k))
+        kl_ab = a * la - (a + k) * lk
+        kl_ba = -b * la + (b + k) * lk
+    else:
+        kl_ab = a * la - a + b
+        kl_ba = -b * la - b + a
+    return np.maximum(0.5 * (kl_ab + kl_ba), 0.0)
+
+
 def sample(I_true, count_time, cfg: NoiseConfig, rng: np.random.Generator, I_ref=None):
     """Draw a measurement at true intensity ``I_true``: returns ``(counts, intensity, sigma)`` arrays."""
     I = np.asarray(I_true, float)

@@ -16,14 +16,15 @@ _ENERGY = re.compile(r"^(J|D|K|Delta|E_|gamma|gap)")
 _DIMENSIONLESS = re.compile(r"^(S|z_|w_|A\d|ratio)")
 
 
-def param_unit(name: str, declared: Mapping[str, str] | None = None) -> str:
-    """The unit of parameter ``name`` ('' = dimensionless or unknown)."""
+def param_unit(name: str, declared: Mapping[str, str] | None = None, intensity: str | None = None) -> str:
+    """The unit of parameter ``name`` ('' = dimensionless or unknown).  ``intensity``: the data's intensity
+    unit when it is not tasai's counts/s (facility files: counts per their monitor preset, ``counts / 60 mcu``)."""
     if declared and name in declared:
         return declared[name]
     if name == "background":
-        return INTENSITY
+        return intensity or INTENSITY
     if name == "amplitude":
-        return "counts/s·meV"
+        return f"({intensity})·meV" if intensity and " " in intensity else f"{intensity or INTENSITY}·meV"
     if _DIMENSIONLESS.match(name):
         return ""
     if _ENERGY.match(name):

@@ -1,0 +1,1 @@
+"""Built-in tasai plugins: readers of facility scan files."""
