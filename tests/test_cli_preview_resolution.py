@@ -90,3 +90,26 @@ def test_preview_candidate_and_errors(tmp_path, capsys):
     assert main(["preview", *SMALL, "--model", "NOPE"]) == 2
     assert "NOPE" in capsys.readouterr().err
     assert main(["preview", *SMALL, "--set", "window.n_h=0"]) == 2
+
+
+def test_resolution_plot_and_preview_either_convolution(tmp_path, capsys):
+    png = tmp_path / "ell.png"
+    assert main(["resolution", "--at", "1.2,1.2,0,8", "--at", "0.05,0,0,0", "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "wrote" in out and "(1 point)" in out and png.stat().st_size > 10000     # the unreachable one skipped
+    assert main(["resolution", "--at", "1.2,1.2,0,8", "--plot", str(tmp_path / "nodir" / "x.png")]) == 2
+    assert main(["resolution", "--at", "0.05,0,0,0", "--plot", str(png)]) == 2       # nothing reachable
+    # preview: the same map convolved either way; a steep mode's 4-D convolution moves intensity
+    maps = {}
+    for form in ("projected", "linearised"):
+        js = tmp_path / f"{form}.json"
+        assert main(["preview", *SMALL, "--resolution", form, "--json", str(js)]) == 0
+        d = json.loads(js.read_text())
+        assert d["resolution"] == form
+        maps[form] = np.array([[np.nan if v is None else v for v in row] for row in d["intensity"]])
+    a, b = maps["projected"], maps["linearised"]
+    assert np.array_equal(np.isfinite(a), np.isfinite(b))
+    assert np.nanmax(np.abs(a - b)) > 0.05 * np.nanmax(a)
+    with pytest.raises(SystemExit) as e:
+        main(["preview", *SMALL, "--resolution", "bogus"])
+    assert e.value.code == 2

@@ -84,7 +84,10 @@ def test_bose_factor():
     warm = om(lineshape="gaussian", temperature=T).spectrum(P, q_of(4), E, sigma_e=np.full(4, 1.0))
     kb = 8.617333262e-5 * 1e3   # CODATA Boltzmann constant, meV/K
     assert KB == pytest.approx(kb, rel=1e-12)
-    np.testing.assert_allclose(warm / cold, 1 / (1 - np.exp(-E / (kb * T))), rtol=1e-12)
+    # detailed balance: [n(E) + 1] (V(E - w) - V(E + w)) against the cold V(E - w) (tests/test_detailed_balance.py)
+    gau = lambda x: np.exp(-0.5 * x ** 2) / np.sqrt(2 * np.pi)  # noqa: E731
+    mirror = (gau(E - 5.0) - gau(E + 5.0)) / gau(E - 5.0)
+    np.testing.assert_allclose(warm / cold, mirror / (1 - np.exp(-E / (kb * T))), rtol=1e-12)
     z = om(lineshape="gaussian", temperature=T).spectrum(P, q_of(1), np.array([0.0]), sigma_e=np.array([1.0]))
     assert np.isfinite(z).all()
 
@@ -107,7 +110,9 @@ def test_form_factor_values():
     sig = np.ones(3)
     np.testing.assert_allclose(m.spectrum(P, hkl, E, sig) / bare.spectrum(P, hkl, E, sig), ref ** 2, rtol=1e-12)
     with pytest.raises(ConfigError, match=r"observation\.form_factor: unknown ion 'Xx9\+'"):
-        om(form_factor="Xx9+").spectrum(P, hkl, E, sig)
+        om(form_factor="Xx9+", lattice=lat).spectrum(P, hkl, E, sig)
+    with pytest.raises(ConfigError, match=r"instrument\.lattice: observation\.form_factor = 'Fe3\+' needs the crystal's lattice"):
+        om(form_factor="Fe3+")                       # never a made-up 1 A cubic cell
 
 
 def test_intensity_and_gradients():

@@ -2,7 +2,8 @@
 
 Rows come from component modules, each with ``rows() -> list[dict]`` of
 ``{"component", "ms" (median), "p90" or "p99", "goal_ms", "paper_ms"}``:
-``latency_physics`` (intensity, Cooper-Nathans), ``latency_inference`` (physics suggestion, local fit),
+``latency_physics`` (intensity, Cooper-Nathans), ``latency_resolution`` (the 4-D convolution beside
+rescalculator's), ``latency_inference`` (physics suggestion, local fit),
 ``latency_discovery`` (enhanced Log-GP vs gpCAM), ``latency_bus`` (zenoh round trip) and ``latency_memory``
 (allocation and resident-set peaks, ``{"peak_mb", "goal_mb"}`` instead of ``ms``).
 Each component runs in its own fresh interpreter (so none is timed on the heap, thread pools or bus sessions
@@ -21,7 +22,8 @@ from pydantic import BaseModel, ConfigDict
 from tasai.bench import BenchOutput
 
 NAME = "latency"
-MODULES = ("latency_physics", "latency_inference", "latency_discovery", "latency_bus", "latency_memory")
+MODULES = ("latency_physics", "latency_resolution", "latency_inference", "latency_discovery", "latency_bus",
+           "latency_memory")
 PAPER = {
     "physics suggestion (1000 candidates)": {"ms": 16.0},
     "local fit": {"ms": 100.0},

@@ -60,7 +60,9 @@ def rows(peer: bool = False) -> list[dict]:
     from tasai.plugins import default_registry
     from tasai.physics.tas import TASModel
 
-    cfg = validate_config(builtin_config("pilot"))
+    raw = builtin_config("pilot")
+    raw["instrument"]["truth"]["resolution"] = "projected"   # the intensity row times the projected form
+    cfg = validate_config(raw)
     tas = TASModel(cfg.instrument, cut_direction=cfg.window.direction)
     hkl, E = _points(1000)
     ok = tas.reachable_mask(hkl, E)

@@ -65,6 +65,7 @@ import numpy as np
 from tasai.config import InstrumentConfig
 from tasai.errors import ConfigError
 from tasai.instrument import AXES, InstrumentModel, Position, Reach, Resolution
+from tasai.physics.lattice import b_matrix as _b_matrix
 
 HBAR2_2M = 2.072142          # meV Å², hbar^2 / (2 m_n)
 FWHM = 2.0 * np.sqrt(2.0 * np.log(2.0))   # 2.35482...
@@ -77,27 +78,8 @@ _PLANE_TOL = 1e-6            # Å⁻¹, largest out-of-plane Q component still t
 
 
 def b_matrix(lattice: Iterable[float]) -> np.ndarray:
-    """Busing-Levy B matrix (1/Å, no 2π): columns map (h, k, l) to a Cartesian reciprocal vector."""
-    a, b, c, al, be, ga = [float(x) for x in lattice]
-    if min(a, b, c) <= 0:
-        raise ConfigError("instrument.lattice", f"lattice lengths must be > 0, got {(a, b, c)}")
-    al, be, ga = np.radians([al, be, ga])
-    ca, cb, cg = np.cos([al, be, ga])
-    sa, sb, sg = np.sin([al, be, ga])
-    vol2 = 1 - ca ** 2 - cb ** 2 - cg ** 2 + 2 * ca * cb * cg
-    if vol2 <= 0:
-        raise ConfigError("instrument.lattice", f"lattice angles {np.degrees([al, be, ga]).round(3).tolist()} "
-                                                "do not form a cell (zero or negative volume)")
-    V = a * b * c * np.sqrt(vol2)
-    ast, bst, cst = b * c * sa / V, a * c * sb / V, a * b * sg / V
-    cos_ast = (cb * cg - ca) / (sb * sg)
-    cos_bst = (ca * cg - cb) / (sa * sg)
-    cos_gst = (ca * cb - cg) / (sa * sb)
-    sin_bst = np.sqrt(1 - cos_bst ** 2)
-    sin_gst = np.sqrt(1 - cos_gst ** 2)
-    return np.array([[ast, bst * cos_gst, cst * cos_bst],
-                     [0.0, bst * sin_gst, -cst * sin_bst * ca],
-                     [0.0, 0.0, 1.0 / c]])
+    """Busing-Levy B matrix (1/Å, no 2π) of ``instrument.lattice`` (:func:`tasai.physics.lattice.b_matrix`)."""
+    return _b_matrix(tuple(lattice), key="instrument.lattice")
 
 
 def sample_frame(Bm: np.ndarray, orient1, orient2) -> np.ndarray:
