@@ -59,7 +59,7 @@ from __future__ import annotations
 
 from abc import abstractmethod
 
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -73,6 +73,8 @@ SQRT_2PI = np.sqrt(2.0 * np.pi)
 class AnalyticOptions(BaseModel):
     """Options of the analytic backend (each applies only to the models listed in its description)."""
     model_config = ConfigDict(extra="forbid")
+    description: Any = Field(default=None, description="not taken: the analytic backend refuses a magnet "
+                                                        "description with the reason (use pyspinw)")
     lattice: tuple[float, float, float] | None = Field(
         default=None, description="fm_square, afm_square: a, b, c (A) to include the polarisation factor "
                                   "1 + Qz^2/Q^2 of moments along c; None = Q in the HK0 plane")
@@ -486,8 +488,19 @@ MODEL_OPTIONS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: what the analytic backend does not do, said where someone asks it to
+NO_DESCRIPTION = ("the analytic backend has closed forms of its built-in models only ({models}); it takes no "
+                  "magnet description (no custom cells or bonds, exchange matrices, DM, single-ion tensors, space "
+                  "groups, spirals or minimised ground states): use backend = 'pyspinw' for any description, or "
+                  "'two_sublattice' for a collinear two-sublattice magnet")
+
+
 def make(model: str, **options) -> AnalyticModel:
     """Build analytic model ``model``; ``options`` are the backend_options (see :class:`AnalyticOptions`)."""
+    if model == "custom" or options.get("description") is not None:
+        raise ConfigError("backend_options.description" if options.get("description") is not None else "model",
+                          NO_DESCRIPTION.format(models=", ".join(sorted(MODELS))), value=model)
+    options.pop("description", None)
     try:
         cls = MODELS[model]
     except KeyError:

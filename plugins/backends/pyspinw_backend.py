@@ -16,19 +16,27 @@ the sunny backend; ``examples/descriptions/pyspinw_afm.toml`` is a worked exampl
 
 Conventions
 -----------
-* H = sum_bonds J S_i.S_j - sum_i D_i (n_i.S_i)^2: J > 0 antiferromagnetic (PySpinW and Sunny agree), every
-  bond listed once (pyspinw adds the reverse bond).  The presets map tasai's model signs onto this
-  (``fm_square`` uses J = -J1, -J2).
-* Gap convention: tasai's renormalised D(2S-1); the backend passes pyspinw a = -D (1 - 1/(2S)) (pyspinw's
-  own convention is plain LSWT, a gap 2SD).
-* Ordered state: the moments are placed as described, cell R of the supercell gets direction *
-  cos(2 pi k.R) (so k components must be 0 or 1/2: collinear commensurate order, computed in a
-  ``DirectSupercell``; the rotating frame is never used, because pyspinw's rotating-frame intensities
-  are 1.25x too large for k = 1/2).  The state is taken as given, not minimised: for ``custom`` it is
-  the user's responsibility that it is the ground state.  The presets check stability like the
-  analytic models (zero weight when unstable).
+* H = sum_bonds S_i^T M S_j + sum_i S_i^T A_i S_i (tasai's description conventions): J > 0
+  antiferromagnetic (PySpinW and Sunny agree), every bond listed once (pyspinw adds the reverse bond);
+  a scalar J becomes a ``HeisenbergExchange``, J + DM + G or a matrix a general ``Exchange`` (3x3, Cartesian
+  x along a, z along a x b: pyspinw's frame); bonds of a distance shell are expanded by the description.
+  The presets map tasai's model signs onto this (``fm_square`` uses J = -J1, -J2).
+* Single-ion terms: each anisotropy becomes pyspinw's ``Anisotropy(site, A)``.  With the description's
+  default ``single_ion = "renormalized"`` A is multiplied by 1 - 1/(2S), so -D (n.S)^2 has tasai's gap
+  D(2S-1) (pyspinw's own convention is plain LSWT, gap 2SD: ``single_ion = "classical"``).
+* Ordered state (the description's ``order``, docs/magnets.md): collinear commensurate (cell R of the
+  supercell gets direction * cos(2 pi k.R)) or explicit ``[[moments]]``, computed in a ``DirectSupercell``;
+  a spiral (``order = "spiral"``) in pyspinw's rotating frame (``helical_supercell``) only where that is
+  exact - every coupling and single-ion matrix symmetric about the spiral axis and 2k != G, because for
+  2k = G pyspinw's rotating-frame intensities are wrong (1.25x for k = 1/2) and it does not warn; asking
+  for the rotating frame there warns - else in the commensurate supercell of k.  ``ground_state =
+  "given"`` takes the moments as described (for ``custom`` it is the user's responsibility that they are
+  the ground state); ``"minimize"`` uses :func:`tasai.api.minimise_ground_state` at each parameter set
+  (cached like the Hamiltonian).  The presets check stability like the analytic models (zero weight when
+  unstable).
 * Modes: the E > 0 half of the spectrum (the largest half of the sorted eigenvalues), as many modes as
-  magnetic sites in the supercell (folded copies carry ~zero weight).  Weights: the S_perp correlation
+  magnetic sites in the supercell (folded copies carry ~zero weight); in the rotating frame three per site
+  (omega(q), omega(q + k), omega(q - k)).  Weights: the S_perp correlation
   per spin (pyspinw ``intensity_unit='spin'``, ``components='Sperp'``), or S_perp/(S/2) with
   ``weight_unit = "spin/(S/2)"`` (the ``fm_square`` preset, matching the analytic weight 1).  No Bose
   factor, form factor or resolution: tasai's ObservationModel adds them.
@@ -128,6 +136,15 @@ class PySpinWModel(ForwardModel):
                  stability: Callable[[Mapping[str, float]], tuple[str, str] | None] | None = None,
                  floor: Callable[[Mapping[str, float]], float] | None = None, conventions: str = ""):
         self._ps = _import_pyspinw()
+        from pyspinw.exchange import Exchange   # the general 3x3 exchange (not exported at the top level)
+        self._exchange_class = Exchange
+        self._rotating = description.uses_rotating_frame()
+        self._gs_cache: dict[tuple, dict] = {}
+        if description.order == "spiral" and description.frame == "rotating" and description.two_k_is_G():
+            import warnings
+            warnings.warn(f"{name}: spiral with 2k = G (k = {list(description.propagation)}) in the rotating "
+                          f"frame: PySpinW's energies are right but its intensities are not (the in-plane "
+                          f"component comes out 1.5x); use frame = 'supercell'", stacklevel=2)
         self.desc = description
         self.name = name
         self.param_names = tuple(description.params)
@@ -137,8 +154,8 @@ class PySpinWModel(ForwardModel):
         self._floor = floor
         self.n_modes = description.n_magnetic()
         self.conventions = conventions or (
-            "H = sum_bonds J S_i.S_j - sum D (n.S)^2, J > 0 AFM, bonds once; gap D(2S-1) (pyspinw "
-            "a = -D(1-1/(2S))); E > 0 modes; weight = S_perp per spin" +
+            "H = sum_bonds S_i^T M S_j + sum S^T A S, J > 0 AFM, bonds once; single-ion " + description.single_ion +
+            " (renormalized: gap D(2S-1)); E > 0 modes; weight = S_perp per spin" +
             (" / (S/2)" if description.weight_unit != "spin" else "") + " (no Bose, no form factor)")
         self.builds = 0
 
@@ -152,7 +169,7 @@ class PySpinWModel(ForwardModel):
         for n, v in p.items():
             if not np.isfinite(v):
                 raise ConfigError(f"{where}.{n}", f"{n} = {v!r} must be finite", value=v)
-        for s in self.desc.sites:
+        for s in self.desc.magnetic_sites():
             S = self.desc.value(s.S, p)
             if S <= 0:
                 key = f"{where}.{s.S}" if isinstance(s.S, str) else "description.sites.S"
@@ -182,36 +199,55 @@ class PySpinWModel(ForwardModel):
             self._cache.popitem(last=False)
         return ham
 
+    def ground_state(self, p: Mapping[str, float]) -> dict | None:
+        """The classical ground state used at ``p`` (``ground_state = "minimize"``), else None."""
+        if self.desc.ground_state != "minimize":
+            return None
+        key = tuple(p[n] for n in self.param_names)
+        gs = self._gs_cache.get(key)
+        if gs is None:
+            from tasai.api import minimise_ground_state
+            gs = self._gs_cache[key] = minimise_ground_state(self.desc, p)
+            if len(self._gs_cache) > self.cache_size:
+                self._gs_cache.pop(next(iter(self._gs_cache)))
+        return gs
+
     def _build(self, p):
         ps = self._ps
         d = self.desc
         lat = tuple(d.lattice) + ((90.0, 90.0, 90.0) if len(d.lattice) == 3 else ())
         cell = ps.UnitCell(*lat)
         size = d.supercell_size()
-        pattern = d.moment_pattern(p)
-        sites, spin = {}, {}
-        for s in d.sites:
-            S = d.value(s.S, p)
+        gs = self.ground_state(p)
+        pattern = d.moment_pattern(p, None if gs is None else gs["directions"])
+        msites = d.magnetic_sites()
+        sites = {}
+        for s in msites:
             m0 = pattern[s.name][0, 0, 0]
             sites[s.name] = ps.Site(*s.position, *m0, name=s.name)
-            spin[s.name] = S
         supercell = None
-        if size != (1, 1, 1):
+        if self._rotating:
+            k = np.asarray(d.propagation if gs is None or gs["k"] is None else gs["k"], float)
+            supercell = ps.helical_supercell(np.asarray(d.spiral_axis_unit(), float), k)
+        elif size != (1, 1, 1):
             supercell = ps.DirectSupercell(*size)
-            for s in d.sites:
+            for s in msites:
                 setter = supercell.spins_for(sites[s.name])
                 pat = pattern[s.name]
                 for idx in np.ndindex(*size):
                     setter[idx] = tuple(pat[idx])
         structure = ps.Structure(list(sites.values()), cell, supercell=supercell)
-        exchanges = [ps.HeisenbergExchange(sites[c.sites[0]], sites[c.sites[1]], j=d.value(c.J, p),
-                                           cell_offset=tuple(int(x) for x in c.offset)) for c in d.couplings]
-        anis = []
-        for a in d.anisotropy:
-            S = spin[a.site]
-            ax = np.asarray(a.axis, float)
-            anis.append(ps.AxisMagnitudeAnisotropy(sites[a.site], a=-d.value(a.D, p) * (1 - 1 / (2 * S)),
-                                                   direction=ax / np.linalg.norm(ax)))
+        names = [s.name for s in msites]
+        exchanges = []
+        for b in d.bonds():
+            s1, s2 = sites[names[b.i]], sites[names[b.j]]
+            if d.is_heisenberg(b.entry):
+                exchanges.append(ps.HeisenbergExchange(s1, s2, j=d.value(d.couplings[b.entry].J, p),
+                                                       cell_offset=b.offset))
+            else:
+                exchanges.append(self._exchange_class(s1, s2, b.offset, d.bond_matrix(b, p)))
+        anis = [ps.Anisotropy(sites[s.name], d.site_anisotropy(i, p, "classical"))
+                for i, s in enumerate(msites) if d.has_single_ion(i)]
         return ps.Hamiltonian(structure, exchanges, anis)
 
     # ---- evaluation
@@ -225,7 +261,8 @@ class PySpinWModel(ForwardModel):
             unstable = False
         ham = self.hamiltonian(p)
         E, I = ham._energies_and_intensities(q_vectors=np.ascontiguousarray(q), use_rust=True,
-                                             use_rotating=False, intensity_unit="spin", components="Sperp")
+                                             use_rotating=self._rotating, intensity_unit="spin",
+                                             components="Sperp")
         E = np.real(np.asarray(E))
         I = np.real(np.asarray(I))
         if E.ndim == 1:

@@ -64,15 +64,23 @@ def sunny_commands(desc: MagnetDescription, params: Mapping[str, float]) -> list
     strings (``{"julia": "..."}`` marks a Julia expression such as a closure or a symbol)."""
     p = {k: float(v) for k, v in params.items()}
     lat = list(desc.lattice) + ([90.0, 90.0, 90.0] if len(desc.lattice) == 3 else [])
-    names = [s.name for s in desc.sites]
-    spins = [desc.value(s.S, p) for s in desc.sites]
-    for s, S in zip(desc.sites, spins):
+    if desc.uses_rotating_frame():
+        raise ConfigError("backend_options.description.frame", "the sunny backend computes spirals in a "
+                                                               "commensurate supercell only: set frame = 'supercell'")
+    if desc.ground_state != "given":
+        raise ConfigError("backend_options.description.ground_state", "the sunny backend takes the ordered state "
+                                                                      "as given; use pyspinw for ground_state = "
+                                                                      "'minimize'")
+    msites = desc.magnetic_sites()
+    names = [s.name for s in msites]
+    spins = [desc.value(s.S, p) for s in msites]
+    for s, S in zip(msites, spins):
         if S <= 0:
             raise ConfigError("params", f"spin length of site {s.name!r} must be > 0, got {S}")
     size = list(desc.supercell_size())
     cmds: list[dict] = [
         {"fn": "lattice_vectors", "args": lat, "kwargs": {}, "out": "latvecs"},
-        {"fn": "Crystal", "args": [{"julia": "latvecs"}, [list(map(float, s.position)) for s in desc.sites], 1],
+        {"fn": "Crystal", "args": [{"julia": "latvecs"}, [list(map(float, s.position)) for s in msites], 1],
          "kwargs": {"types": names}, "out": "cryst"},
         {"fn": "System", "args": [{"julia": "cryst"},
                                   {"julia": "[" + ", ".join(f"{i + 1} => Moment(s={S!r}, g=2)"
@@ -81,29 +89,46 @@ def sunny_commands(desc: MagnetDescription, params: Mapping[str, float]) -> list
          "kwargs": {"dims": tuple(size)}, "out": "sys"},
     ]
     pattern = desc.moment_pattern(p)
-    for a, s in enumerate(desc.sites):
+    for a, s in enumerate(msites):
         pat = pattern[s.name]
         for idx in np.ndindex(*size):
             v = pat[idx]
             cmds.append({"fn": "set_dipole!", "args": [{"julia": "sys"}, [float(x) for x in v / np.linalg.norm(v)],
                                                        (idx[0] + 1, idx[1] + 1, idx[2] + 1, a + 1)], "kwargs": {}})
-    for c in desc.couplings:
-        cmds.append({"fn": "set_exchange!", "args": [{"julia": "sys"}, desc.value(c.J, p),
-                                                     {"julia": f"Bond({names.index(c.sites[0]) + 1}, "
-                                                               f"{names.index(c.sites[1]) + 1}, "
-                                                               f"[{', '.join(str(int(x)) for x in c.offset)}])"}],
+    for b in desc.bonds():
+        J = (desc.value(desc.couplings[b.entry].J, p) if desc.is_heisenberg(b.entry)
+             else {"julia": _jl_matrix(desc.bond_matrix(b, p))})
+        cmds.append({"fn": "set_exchange!", "args": [{"julia": "sys"}, J,
+                                                     {"julia": f"Bond({b.i + 1}, {b.j + 1}, "
+                                                               f"[{', '.join(str(int(x)) for x in b.offset)}])"}],
                      "kwargs": {}})
-    for an in desc.anisotropy:
-        n = np.asarray(an.axis, float)
-        n = n / np.linalg.norm(n)
-        D = desc.value(an.D, p)
-        dot = " + ".join(f"{float(n[i])!r}*S[{i + 1}]" for i in range(3))
+    for i, ms in enumerate(msites):
+        if not desc.has_single_ion(i):
+            continue
+        axis_only = [desc.anisotropy[k] for k in desc.single_ion_entries(i)]
+        if (desc.single_ion == "renormalized" and len(axis_only) == 1 and axis_only[0].axis is not None
+                and desc.spacegroup is None):
+            an = axis_only[0]
+            n = np.asarray(an.axis, float)
+            n = n / np.linalg.norm(n)
+            D = desc.value(an.D, p)
+            dot = " + ".join(f"{float(n[c])!r}*S[{c + 1}]" for c in range(3))
+            op = f"S -> {-D!r}*({dot})^2"
+        else:   # Sunny's :dipole mode renormalises S^T A S itself: pass A in that convention
+            A = desc.site_anisotropy(i, p, "renormalized")
+            terms = [f"{float(A[a, c])!r}*S[{a + 1}]*S[{c + 1}]" for a in range(3) for c in range(3) if A[a, c] != 0.0]
+            op = "S -> " + (" + ".join(terms) if terms else "0.0*S[3]")
         cmds.append({"fn": "set_onsite_coupling!",
-                     "args": [{"julia": "sys"}, {"julia": f"S -> {-D!r}*({dot})^2"}, names.index(an.site) + 1],
+                     "args": [{"julia": "sys"}, {"julia": op}, i + 1],
                      "kwargs": {}})
     cmds.append({"fn": "SpinWaveTheory", "args": [{"julia": "sys"}], "kwargs": {"measure": {"julia": "ssf_perp(sys)"}},
                  "out": "swt"})
     return cmds
+
+
+def _jl_matrix(m) -> str:
+    """A 3x3 numpy matrix as a Julia matrix literal."""
+    return "[" + "; ".join(" ".join(repr(float(x)) for x in row) for row in np.asarray(m)) + "]"
 
 
 def _jl(v) -> str:

@@ -133,3 +133,34 @@ def test_sunny_matches_pyspinw_and_analytic():
     np.testing.assert_allclose((s.weights * on).sum(1), a.weights[:, 0], rtol=1e-6)
     f = reg.create("backend", "sunny", "custom", description=str(ROOT / "examples" / "descriptions" / "pyspinw_afm.toml"))
     np.testing.assert_allclose(np.sort(f.modes(PILOT, q).energies, 1), np.sort(s.energies, 1), atol=1e-9)
+
+
+def test_grown_description_translation_matrices_symmetry_and_conventions():
+    """Exchange matrices (with the space group's images), plane / K / matrix single-ion terms and the
+    classical convention reach Sunny as 3x3 matrices and explicit quadratic forms."""
+    root = Path(__file__).resolve().parents[2]
+    d, _, _ = sb.resolve("custom", description=str(root / "examples" / "descriptions" / "tutorials" / "sw09_kagome_dm.toml"))
+    with pytest.raises(ConfigError, match="ground_state"):
+        sb.sunny_commands(d, {"J": 1.0, "Dz": -0.08})        # Sunny takes the order as given
+    desc = d.model_dump()
+    desc.update(ground_state="given")
+    d, _, _ = sb.resolve("custom", description=desc)
+    cmds = sb.sunny_commands(d, {"J": 1.0, "Dz": -0.08})
+    ex = [c for c in cmds if c["fn"] == "set_exchange!"]
+    assert len(ex) == 6                                       # every image of the representative, in P1
+    for c, b in zip(ex, d.bonds()):
+        M = np.array([[float(x) for x in row.split()] for row in c["args"][1]["julia"].strip("[]").split(";")])
+        np.testing.assert_allclose(M, d.bond_matrix(b, {"J": 1.0, "Dz": -0.08}), atol=1e-15)
+    # classical YVO3: -K1 S_x^2 goes to Sunny's :dipole divided by (1 - 1/(2S)) (S = 1/2: refused, no quadrupole)
+    y, _, _ = sb.resolve("custom", description=str(root / "examples" / "descriptions" / "tutorials" / "sw14_yvo3.toml"))
+    ydesc = y.model_dump()
+    ydesc.update(ground_state="given", sites=[dict(s, S=1.5) for s in ydesc["sites"]])
+    y, _, _ = sb.resolve("custom", description=ydesc)
+    p = dict(Jab=2.6, Jc=3.1, delta=0.35, K1=0.90, K2=0.97, d=1.15)
+    on = [c for c in sb.sunny_commands(y, p) if c["fn"] == "set_onsite_coupling!"]
+    f = 1 - 1 / 3
+    assert [c["args"][1]["julia"] for c in on] == [f"S -> {-0.9 / f!r}*S[1]*S[1]"] * 2
+    ydesc.update(sites=[dict(s, S=0.5) for s in ydesc["sites"]])
+    y, _, _ = sb.resolve("custom", description=ydesc)
+    with pytest.raises(ConfigError, match="no quadrupolar single-ion term"):
+        sb.sunny_commands(y, p)
