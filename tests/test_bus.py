@@ -239,7 +239,8 @@ def test_malformed_and_out_of_limit_requests_are_refused_nothing_moves(hub, plan
         "negative count time": json.dumps({**good, "count_time": -1.0}),
     }
     for what, text in cases.items():
-        enc, reply = planner_bus.query(key, text, 5.0, encoding="application/json;measurement-request")
+        enc, reply = planner_bus.query(key, text, 5.0, encoding="application/json;measurement-request",
+                                       attachment=ri._token, verify=True)
         assert enc == "refusal", what
         ref = json.loads(reply)
         assert "measurement-request" in ref["reason"], (what, ref)
@@ -251,8 +252,13 @@ def test_malformed_and_out_of_limit_requests_are_refused_nothing_moves(hub, plan
             ri.measure(req)
     assert drv.position() == pos and drv.clock() == clock and drv.counts_made == 1
     # a reply that claims another schema is rejected by the client
-    enc, _ = planner_bus.query(key, json.dumps(good), 5.0, encoding="application/json;audit-request")
+    enc, _ = planner_bus.query(key, json.dumps(good), 5.0, encoding="application/json;audit-request",
+                               attachment=ri._token)
     assert enc == "refusal"
+    # without the lease secret nothing is even parsed: refused, nothing moves
+    enc, reply = planner_bus.query(key, json.dumps(good), 5.0, encoding="application/json;measurement-request")
+    assert enc == "refusal" and "lease" in json.loads(reply)["reason"]
+    assert drv.position() == pos and drv.clock() == clock and drv.counts_made == 1
 
 
 def test_instrument_host_refuses_the_direct_beam_whatever_the_planner_thinks(unix_endpoint):
@@ -367,10 +373,12 @@ def test_watch_only_user_cannot_make_the_instrument_count(tmp_path, monkeypatch)
         monkeypatch.setenv("PLAN_PW", "p-pw")
         with Bus(BusConfig(user="viewer", password_env="VIEW_PW", timeout=5.0), "r1", connect=[ep]) as vb:
             Watcher(vb)                                   # watching is allowed
-            ri = RemoteInstrument(vb, TinyModel())        # state queries are allowed...
-            ri.max_silent = 4
-            with pytest.raises(BusError, match="instrument_users"):
-                ri.measure(make_request(0))               # ...requests are dropped by the host's ACL
+            # ...claiming the run (and so any request) is not: the host's ACL drops the query (no reply)
+            with pytest.raises(BusError, match="no reply"):
+                RemoteInstrument(vb, TinyModel(), wait=2.0)
+            with pytest.raises(BusError, match="no reply"):
+                vb.query(vb.keys.request, make_request(0).model_dump_json(), 2.0,
+                         encoding="application/json;measurement-request")
         assert drv.counts_made == 0
         with Bus(BusConfig(user="planner", password_env="PLAN_PW", timeout=5.0), "r1", connect=[ep]) as pb:
             RemoteInstrument(pb, TinyModel()).measure(make_request(0))
@@ -397,11 +405,14 @@ def test_tls_with_a_private_ca(tmp_path, tcp_endpoint):
     port = tcp_endpoint.rsplit(":", 1)[1]
     ep_listen, ep_connect = f"tls/127.0.0.1:{port}", f"tls/localhost:{port}"
     drv = TinyDriver()
+    from tasai.run.bus import run_lease
+    lease = {"token": run_lease(None)["token"], "nonce": None}   # one planner throughout (the second host
+    # restores its lease); no id nonce: these ids are r1-SEQ
     with Bus(BusConfig(tls_cert=str(d / "instr.pem"), tls_key=str(d / "instr.key")), "r1",
              listen=[ep_listen]) as host:
         InstrumentServer(host, drv)
         with Bus(BusConfig(tls_root_ca=str(d / "ca.pem"), timeout=5.0), "r1", connect=[ep_connect]) as b:
-            RemoteInstrument(b, TinyModel()).measure(make_request(0))
+            RemoteInstrument(b, TinyModel(), lease=lease).measure(make_request(0))
         # a client that trusts another CA cannot connect
         _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=other",
                  "-keyout", "o.key", "-out", "other.pem", cwd=d)
@@ -422,7 +433,7 @@ def test_tls_with_a_private_ca(tmp_path, tcp_endpoint):
         mine = BusConfig(tls_root_ca=str(d / "ca.pem"), tls_cert=str(d / "pl.pem"), tls_key=str(d / "pl.key"),
                          tls_mtls=True, timeout=5.0)
         with Bus(mine, "r1", connect=[ep_connect]) as b:
-            RemoteInstrument(b, TinyModel()).measure(make_request(1))
+            RemoteInstrument(b, TinyModel(), lease=lease).measure(make_request(1))
     assert drv.counts_made == 2
 
 

@@ -237,8 +237,11 @@ def test_simulated_tas_host_refuses_bad_requests_over_the_wire_and_nothing_moves
         before = json.loads(bus.query(bus.keys.state, None, 5.0)[1])
         raw = json.loads(good[1].model_dump_json())
         for text in ("[]", json.dumps({**raw, "E": "NaN"}), json.dumps({**raw, "count_time": 0})):
-            enc, reply = bus.query(bus.keys.request, text, 5.0)
+            enc, reply = bus.query(bus.keys.request, text, 5.0, attachment=ri._token, verify=True)
             assert enc == "refusal" and "measurement-request" in json.loads(reply)["reason"]
+        # without the run's lease secret a request is not even read
+        enc, reply = bus.query(bus.keys.request, json.dumps(raw), 5.0, verify=True)
+        assert enc == "refusal" and "lease" in json.loads(reply)["reason"]
         bad = [good[1].model_copy(update={"E": 500.0}),                               # energy limits
                good[1].model_copy(update={"h": 1.0, "k": 0.2}),                        # off the (H, H, 0) cut
                good[1].model_copy(update={"count_time": 99999.0})]                     # count-time bounds
@@ -255,7 +258,7 @@ def test_simulated_tas_host_refuses_bad_requests_over_the_wire_and_nothing_moves
     host.stdin.close()
     assert host.wait(10) == 0
     stats = json.loads(host.stderr.read().strip().splitlines()[-1])
-    assert stats["counted"] == 2 and stats["refused"] == 6
+    assert stats["counted"] == 2 and stats["refused"] == 7, stats
 
 
 def _audit_request(run_id: str):
@@ -312,9 +315,23 @@ def _sets(overrides: list[str]) -> list[str]:
     return [a for s in overrides for a in ("--set", s)]
 
 
+_NONCE = re.compile(r"^(.*)-[0-9a-f]{16}-(\d{5})$")
+
+
 def _records(folder: Path, kind: str) -> list[dict]:
+    """The records of ``kind``, request ids without the run nonce a distributed run puts in them
+    (``R-NONCE-SEQ`` -> ``R-SEQ``), so a distributed run compares with an embedded one."""
     from tasai.data.runlog import read_records
-    return [r["data"] for r in read_records(folder) if r["kind"] == kind]
+    out = []
+    for r in read_records(folder):
+        if r["kind"] != kind:
+            continue
+        d = dict(r["data"])
+        for k in ("id", "request_id"):
+            if isinstance(d.get(k), str):
+                d[k] = _NONCE.sub(r"\1-\2", d[k])
+        out.append(d)
+    return out
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import sys
 
-from tasai.commands.instrument import Shutdown, add_bus_args, call_factory, load
+from tasai.commands.instrument import Shutdown, add_bus_args, announce_security, call_factory, load
 
 
 def register(sub) -> None:
@@ -66,8 +66,9 @@ def serve(args) -> int:
     for problem in auditor_problems(auditor):     # e.g. a committee member without its key
         print(f"tasai auditor: warning: {problem}", file=sys.stderr, flush=True)
     try:
-        with Bus(buscfg, run_id) as bus:
+        with Bus(buscfg, run_id, role="auditor") as bus:
             server = AuditorServer(bus, auditor, calls=calls)
+            announce_security(bus, "auditor")
             where = (f"listen={','.join(bus.listen)}" if bus.listen else "") + \
                     (f" connect={','.join(bus.connect)}" if bus.connect else "")
             print(f"READY auditor run={run_id} {where.strip()} auditor={cfg.audit.auditor}", flush=True)

@@ -2,10 +2,10 @@
 
 Key-expression layout (``P`` = ``[bus] prefix``, default ``tasai``; ``R`` = the run id)::
 
-    P/R/instrument/request   queryable  measurement-request in  ->  measurement | refusal out
+    P/R/instrument/request   queryable  measurement-request in  ->  measurement | refusal out (signed)
     P/R/instrument/state     queryable  (no payload)           ->  instrument state (position, clock, instance)
-    P/R/instrument/sync      queryable  sync document in       ->  instrument state
-    P/R/measurements         publications (BLOCK): every *new* measurement the instrument host counted
+    P/R/instrument/claim     queryable  {"op": "claim"|"release", "nonce"} + lease secret -> state | refusal
+    P/R/measurements         publications (BLOCK): every *new* measurement the instrument host counted (signed)
     P/R/events               publications (BLOCK): run-event messages from the planner
     P/R/auditor/decide       queryable  audit-request in       ->  audit-decision out
     P/alive/instrument/R     liveliness token of the instrument host serving run R
@@ -14,21 +14,27 @@ Key-expression layout (``P`` = ``[bus] prefix``, default ``tasai``; ``R`` = the 
 
 Topology: the instrument host is the hub.  It listens (peer mode); the planner, the auditor host and any
 ``tasai watch`` connect to it in client mode, and zenoh routes between the clients through the hub
-(peers do not forward for other peers, so the clients must not be peers)::
+(peers do not forward for other peers, so the clients must not be peers).  On one machine nothing needs
+configuring: the host listens on loopback and writes generated credentials (mode 0600) that the others find::
 
-    tasai instrument serve run.toml --listen tcp/0.0.0.0:7447           # prints READY ...
-    tasai auditor serve run.toml --connect tcp/instr-host:7447
-    tasai run run.toml --connect tcp/instr-host:7447
-    tasai watch --connect tcp/instr-host:7447 --run-id pilot-s0
+    tasai instrument serve run.toml                      # tcp/127.0.0.1:7447; prints READY ... and the credential file
+    tasai auditor serve run.toml --connect tcp/127.0.0.1:7447
+    tasai run run.toml --connect tcp/127.0.0.1:7447
+    tasai watch --connect tcp/127.0.0.1:7447 --run-id pilot-s0
 
-with, for access control, in the TOML::
+Across machines the host needs users, roles and TLS (it refuses to listen off loopback without them, unless
+``--insecure``; docs/security.md has the whole recipe)::
 
+    tasai instrument serve run.toml --listen tls/0.0.0.0:7447     # with, in its TOML:
     [bus]
-    users_file = "/etc/tasai/users.txt"     # instrument host: 'user:password' lines
-    instrument_users = ["planner"]          # only these may send requests; others may watch
-    user = "planner"                        # connecting sides
-    password_env = "TASAI_BUS_PASSWORD"     # or password_file = "..."
-    tls_root_ca = "ca.pem"                  # with tls/HOST:PORT endpoints; tls_cert/tls_key on the host
+    users_file = "/etc/tasai/users.txt"     # 'user:password' lines; every peer authenticates
+    roles = { planner = ["alice"], auditor = ["llm-host"], watcher = ["viewer"] }   # deny by default
+    tls_cert = "instr.pem"                  # tls_key = "instr.key"; tls_root_ca for mutual TLS
+    host_key = "/etc/tasai/host.key"        # Ed25519: the host signs every reply
+    # and on the planner's side:
+    user = "alice"                          # password_env = "TASAI_BUS_PASSWORD" (or password_file)
+    tls_root_ca = "ca.pem"                  # connect to tls/instr-host:7447
+    host_public_key = "host.pub"            # replies not signed by this key are ignored
 
 Every payload is JSON validated against its schema (:mod:`tasai.schemas`) on *both* sides.  The reply
 encoding names the schema (``application/json;measurement``, ``application/json;refusal``, ...), so a
@@ -38,15 +44,28 @@ Semantics
 ---------
 * **Timeouts everywhere.**  Every query carries an explicit timeout; "no ok reply" (no replier, a denied
   query, a replier killed mid-request, an expired lease) is a failure, never a result.
-* **Idempotent by request id.**  :class:`InstrumentServer` keeps a table ``id -> reply``; a repeated id
-  returns the stored measurement (or refusal) and never counts again; the same id with a different request
-  is refused.  The table lives in the server process only: **the planner's run log is the source of
-  truth**.  When an instrument host is restarted it comes up with an empty table and a new *instance* id;
-  :class:`RemoteInstrument` notices the new instance, sends it the planner's view (position, clock and
-  every measurement received so far, :meth:`InstrumentDriver.sync`) and resends the in-flight request with
-  the *same* id.  The simulated instrument derives the noise of request ``seq`` from the run seed and ``seq`` (tasai.run.streams), so
-  the re-count of a request whose reply was lost is identical to the lost one: the planner receives every
-  measurement exactly once and the run matches an uninterrupted one.  (A real instrument re-counts.)
+* **One owner per run.**  The planner claims the run with a secret (kept in its run folder,
+  ``bus-lease.json``, mode 0600, so ``tasai resume`` is the same owner); the first claim holds the run (a
+  lease the host keeps in its record) until the planner releases it when the run finishes.  A request
+  without the holder's secret is refused; another planner's claim is refused with a line saying so
+  (:class:`RunOwned`).  Request ids carry the run's nonce (``R-NONCE-SEQ``), derived from the secret.
+* **Idempotent by request id; the host's record is authoritative.**  :class:`InstrumentServer` keeps
+  ``id -> reply`` for the last ``bus.table_size`` requests in memory and every measurement in its own
+  record on disk (appended and fsynced before the reply leaves); a repeated id returns the stored reply and
+  never counts again; the same id with a different request is refused; a refused request's payload is never
+  kept.  A restarted host restores its lease, its table and the instrument's position and clock from that
+  record; :class:`RemoteInstrument` notices the new instance, claims the run again and resends the
+  in-flight request with the *same* id.  No client can hand the host a measurement, a position or a clock.
+  The simulated instrument derives the noise of request ``seq`` from the run seed and ``seq``
+  (tasai.run.streams), so a re-count of a request whose reply was never recorded is identical to the lost
+  one: the planner receives every measurement exactly once and the run matches an uninterrupted one.
+* **Replies the planner can trust.**  The host signs every reply and every published measurement with its
+  Ed25519 key (over the key expression, the schema, the request's digest and the text); the planner (and
+  ``tasai watch``) use only what verifies against the host's public key, and only a measurement that is
+  finite, schema-valid, at most ``bus.max_message_bytes`` and whose read-back (h, k, l, E) is within
+  ``bus.readback_tolerance_*`` of the request; anything else is ignored with the reason
+  (``reply_rejected``) and the request resent, and after ``bus.reply_attempts`` such replies the point is
+  logged as refused.
 * **Dead peers are seen through liveliness.**  Killing a host (even ``kill -9``) drops its token within
   milliseconds (the OS closes the socket); a hung host is detected when the link lease expires
   (``[bus] lease``, default 2 s).  :class:`RemoteInstrument` then pauses, reports ``instrument_lost`` /
@@ -54,14 +73,16 @@ Semantics
   ``[bus] reconnect_timeout``).  :class:`RemoteAuditor` falls back to a deterministic auditor when the
   remote one is dead, slow (``[bus] audit_timeout``) or replies with an invalid decision, and marks the
   decision ``fallback=True`` with the reason.
-* **Access control.**  A listening host with ``users_file`` only accepts peers that authenticate with
-  zenoh's usrpwd (challenge/response: the password never crosses the wire).  Connecting sides run in
-  client mode by default, so a wrong password makes the connection fail instead of silently opening an
-  isolated session.  TLS (``tls/HOST:PORT`` endpoints) and mutual TLS come from ``[bus] tls_*``.  Whoever
-  sent a request, the instrument host re-validates it: schema, run id, reachability with the driver's own
-  model, then the driver's own limits (kinematics, motor limits, count-time bounds).  Passwords are read
-  from ``password_env`` or ``password_file`` at open time, never stored in a printed config
-  (:func:`redact`).
+* **Access control** (:func:`access_control`): every peer authenticates (zenoh usrpwd: challenge/response,
+  the password never crosses the wire); the listening host denies by default and allows each role exactly
+  the operations on exactly the keys it needs; a wildcard key expression is allowed only where every key it
+  covers is, so ``P/R/instrument/*``, ``P/**`` or ``**`` reach nothing.  Whoever sent a request, the
+  instrument host re-validates it: size, lease, schema, run id, reachability with the driver's own model, then
+  the driver's own limits (kinematics, motor limits, count-time bounds).  Passwords are read from
+  ``password_env`` or ``password_file`` at open time, never stored in a printed config (:func:`redact`).
+* **Bounded.**  zenoh reassembles no message above ``max(bus.max_audit_bytes, bus.max_message_bytes)``; a
+  queryable answers an oversized payload with an error without reading it; subscribers drop oversized
+  samples.
 * **Embedded default.**  :func:`embedded_pair` runs the instrument server and its client on *one* zenoh
   session with no listen and no connect endpoints (peer mode, scouting off): no network port is opened,
   yet every measurement goes through the same queryable, schema validation and idempotency code as a
@@ -75,22 +96,29 @@ Semantics
 from __future__ import annotations
 
 import atexit
+import collections
+import hashlib
+import ipaddress
 import json
+import math
 import os
 import queue
 import re
+import secrets
 import socket
+import sys
 import threading
 import time
 import uuid
 import weakref
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import jsonschema
 
 from tasai.config import BusConfig
-from tasai.errors import ConfigError, RequestRefused, TransportError, ValidationError
+from tasai.errors import ConfigError, RequestRefused, TransportError, UsageError, ValidationError
 from tasai.instrument import InstrumentDriver, InstrumentModel, Position
 from tasai.messages import AuditDecision, AuditReply, AuditRequest, Measurement, MeasurementRequest, Refusal, RunEvent
 from tasai.planning.policy import Auditor
@@ -99,12 +127,18 @@ from tasai.schemas import decode, decode_obj, encode, validate
 __all__ = [
     "BusError", "Keys", "Bus", "InstrumentServer", "RemoteInstrument", "AuditorServer", "RemoteAuditor",
     "EventPublisher", "Watcher", "watch", "embedded_pair", "connect_instrument", "connect_auditor",
-    "zenoh_config", "redact", "read_password", "check_endpoint", "free_tcp_port",
+    "zenoh_config", "redact", "read_password", "check_endpoint", "free_tcp_port", "RunOwned", "is_loopback",
+    "load_credentials", "access_control", "check_listen_security", "run_lease",
 ]
 
 
 class BusError(TransportError):
     """The bus could not deliver: no peer, a timeout, an invalid reply, a peer error."""
+
+
+class RunOwned(UsageError):
+    """Another planner holds the run's lease on the instrument host (one owner per run; exit 2 like another
+    process writing the run folder)."""
 
 
 # ---------------------------------------------------------------------------------------------- layout
@@ -142,8 +176,8 @@ class Keys:
         return f"{self.base}/instrument/state"
 
     @property
-    def sync(self) -> str:
-        return f"{self.base}/instrument/sync"
+    def claim(self) -> str:
+        return f"{self.base}/instrument/claim"
 
     @property
     def measurements(self) -> str:
@@ -258,12 +292,368 @@ def _check_file(path: str | None, key: str) -> None:
         raise ConfigError(key, f"file {path!r} not found")
 
 
+# ---------------------------------------------------------------------------------------------- security
+
+def _host_of(ep: str) -> str | None:
+    m = _ENDPOINT.match(ep) if isinstance(ep, str) else None
+    if not m or m.group(1) == "unixsock-stream":
+        return None
+    return m.group(2).split("#", 1)[0].rpartition(":")[0].strip("[]")
+
+
+def is_loopback(ep: str) -> bool:
+    """True for endpoints only this machine can reach: unix sockets and 127.0.0.0/8, ::1, ``localhost``."""
+    if isinstance(ep, str) and ep.startswith("unixsock-stream/"):
+        return True
+    host = _host_of(ep)
+    if host is None:
+        return False
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _normal_ep(ep: str) -> str:
+    """The endpoint as a host names it (``localhost`` and any 127.x address are 127.0.0.1)."""
+    m = _ENDPOINT.match(ep)
+    host = _host_of(ep)
+    if m is None or host is None:
+        return ep
+    port = m.group(2).split("#", 1)[0].rpartition(":")[2]
+    if host == "localhost" or (host.count(".") == 3 and host.startswith("127.")):
+        host = "127.0.0.1"
+    elif ":" in host:
+        host = f"[{host}]"
+    return f"{m.group(1)}/{host}:{port}"
+
+
+def _tag(ep: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", _normal_ep(ep)).strip("_")[:180]
+
+
+def bus_dir(cfg: BusConfig | None = None, create: bool = False) -> Path:
+    """Where hosts keep generated credentials, keys and their record: ``bus.credentials_dir``, else
+    ``$TASAI_BUS_DIR``, else ``~/.local/share/tasai/bus`` (mode 0700)."""
+    d = (cfg.credentials_dir if cfg is not None and cfg.credentials_dir else None) or os.environ.get("TASAI_BUS_DIR") \
+        or os.path.join(os.path.expanduser("~"), ".local", "share", "tasai", "bus")
+    p = Path(d)
+    if create:
+        p.mkdir(parents=True, exist_ok=True, mode=0o700)
+        try:
+            os.chmod(p, 0o700)
+        except OSError:
+            pass
+    return p
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` with mode 0600 (created so: never readable by others, not even briefly)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.write(fd, text.encode())
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.chmod(tmp, 0o600)
+    os.replace(tmp, path)
+
+
+def _private_key_pem(key) -> str:
+    from cryptography.hazmat.primitives import serialization
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption()).decode()
+
+
+def _public_key_pem(key) -> str:
+    from cryptography.hazmat.primitives import serialization
+    return key.public_key().public_bytes(serialization.Encoding.PEM,
+                                         serialization.PublicFormat.SubjectPublicKeyInfo).decode()
+
+
+def _load_private_key(path: str, field: str):
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+    try:
+        key = serialization.load_pem_private_key(Path(path).read_bytes(), password=None)
+    except OSError as exc:
+        raise ConfigError(field, f"cannot read {path!r}: {exc.strerror}") from None
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(field, f"{path!r} is not an unencrypted PEM private key ({exc})") from None
+    if not isinstance(key, Ed25519PrivateKey):
+        raise ConfigError(field, f"{path!r} is not an Ed25519 key (make one with `openssl genpkey -algorithm "
+                                 f"ed25519 -out host.key`)")
+    return key
+
+
+def _load_public_key(pem: str | bytes, field: str, where: str):
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+    try:
+        key = serialization.load_pem_public_key(pem.encode() if isinstance(pem, str) else pem)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(field, f"{where} is not a PEM public key ({exc})") from None
+    if not isinstance(key, Ed25519PublicKey):
+        raise ConfigError(field, f"{where} is not an Ed25519 public key")
+    return key
+
+
+def host_signing_key(cfg: BusConfig, listen: list[str]):
+    """The host's Ed25519 key: ``bus.host_key``, else the one generated (once) beside the credentials of its
+    first listen endpoint.  Returns ``(key, path or None)``."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+    if cfg.host_key:
+        return _load_private_key(cfg.host_key, "bus.host_key"), Path(cfg.host_key)
+    if not listen:
+        return None, None
+    d = bus_dir(cfg, create=True)
+    path = d / f"{_tag(listen[0])}.key"
+    if path.exists():
+        return _load_private_key(str(path), "bus.host_key"), path
+    key = Ed25519PrivateKey.generate()
+    _write_private(path, _private_key_pem(key))
+    return key, path
+
+
+GENERATED_ROLES = ("planner", "auditor", "watcher")
+
+
+def host_credentials(cfg: BusConfig, listen: list[str], key) -> tuple[Path, dict[str, Any]]:
+    """Write (or reuse) the credential file of a listening host: ``DIR/<endpoint>.json``, mode 0600, with the
+    host's public key and - when the host has no ``users_file`` and is not insecure - one generated password
+    per role (planner, auditor, watcher) and their ``user:password`` dictionary ``DIR/<endpoint>.users``.
+    A restarted host reuses the passwords, so connected clients get back in."""
+    d = bus_dir(cfg, create=True)
+    path = d / f"{_tag(listen[0])}.json"
+    old: dict[str, Any] = {}
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError):
+            old = {}
+    generate = not cfg.users_file and not cfg.insecure
+    users: dict[str, str] = {}
+    if generate:
+        prev = old.get("users") if isinstance(old.get("users"), dict) else {}
+        users = {r: (prev.get(r) if isinstance(prev.get(r), str) and len(prev.get(r)) >= 20
+                     else secrets.token_urlsafe(24)) for r in GENERATED_ROLES}
+    doc = {"endpoints": [_normal_ep(e) for e in listen], "host_public_key": _public_key_pem(key) if key else None,
+           "users": users, "written_by": f"tasai pid {os.getpid()}"}
+    if generate:
+        upath = d / f"{_tag(listen[0])}.users"
+        _write_private(upath, "".join(f"{u}:{pw}\n" for u, pw in users.items()))
+        doc["users_file"] = str(upath)
+    _write_private(path, json.dumps(doc, indent=1) + "\n")
+    if key is not None:
+        pub = d / f"{_tag(listen[0])}.pub"
+        pub.write_text(_public_key_pem(key))
+    return path, doc
+
+
+def load_credentials(ep: str, cfg: BusConfig | None = None) -> dict[str, Any] | None:
+    """The credential file for connecting to ``ep``: ``bus.credentials`` if given, else the one a host on this
+    machine wrote for that endpoint (None if there is none)."""
+    if cfg is not None and cfg.credentials:
+        try:
+            doc = json.loads(Path(cfg.credentials).read_text())
+        except OSError as exc:
+            raise ConfigError("bus.credentials", f"cannot read {cfg.credentials!r}: {exc.strerror}") from None
+        except ValueError:
+            raise ConfigError("bus.credentials", f"{cfg.credentials!r} is not a tasai credential file (JSON)") from None
+        if not isinstance(doc, dict):
+            raise ConfigError("bus.credentials", f"{cfg.credentials!r} is not a tasai credential file")
+        return doc
+    path = bus_dir(cfg) / f"{_tag(ep)}.json"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def check_listen_security(cfg: BusConfig, listen: list[str]) -> list[str]:
+    """Refuse an unsafe listen endpoint (ConfigError naming it) or, with ``bus.insecure``, return the loud
+    warnings to print.  A non-loopback endpoint needs ``users_file`` and TLS (``tls/`` or ``quic/`` with
+    ``tls_cert``); a loopback one is authenticated with generated credentials unless ``users_file`` is given."""
+    warnings: list[str] = []
+    for i, ep in enumerate(listen):
+        if is_loopback(ep):
+            if cfg.insecure and not cfg.users_file:
+                warnings.append(f"INSECURE: {ep} accepts anyone on this machine without authentication "
+                                f"(bus.insecure / --insecure)")
+            continue
+        missing = []
+        if not cfg.users_file:
+            missing.append("authentication (bus.users_file)")
+        if not (ep.startswith(("tls/", "quic/")) and cfg.tls_cert):
+            missing.append("TLS (a tls/HOST:PORT endpoint with bus.tls_cert and bus.tls_key)")
+        if not missing:
+            continue
+        if not cfg.insecure:
+            raise ConfigError(f"bus.listen[{i}]", f"{ep} is reachable from other machines and has no "
+                                                  f"{' and no '.join(missing)}; configure them (docs/security.md), "
+                                                  f"listen on loopback (tcp/127.0.0.1:PORT), or pass --insecure "
+                                                  f"to run an open instrument host anyway")
+        warnings.append(f"INSECURE: {ep} is reachable from other machines with no {' and no '.join(missing)}: "
+                        f"anyone who can reach it may move the motors and count (--insecure)")
+    return warnings
+
+
+def _role_users(cfg: BusConfig, users_file: str, generated: bool) -> dict[str, list[str]]:
+    """Users per role on a listening host (deny by default: a user in no role may do nothing)."""
+    known = _usernames(users_file)
+    if generated:
+        return {r: [r] for r in GENERATED_ROLES if r in known}
+    if cfg.roles is not None:
+        out = {r: list(u) for r, u in cfg.roles.items()}
+        for r, us in out.items():
+            unknown = [u for u in us if u not in known]
+            if unknown:
+                raise ConfigError(f"bus.roles.{r}", f"{unknown} are not in users_file {users_file!r} "
+                                                    f"(users there: {known})")
+        return out
+    if cfg.instrument_users is not None:
+        unknown = [u for u in cfg.instrument_users if u not in known]
+        if unknown:
+            raise ConfigError("bus.instrument_users", f"{unknown} are not in users_file {users_file!r} "
+                                                      f"(users there: {known})")
+        return {"planner": list(cfg.instrument_users),
+                "watcher": [u for u in known if u not in cfg.instrument_users]}
+    out: dict[str, list[str]] = {}
+    nameless = []
+    for u in known:
+        if u in ("planner", "instrument", "auditor", "watcher"):
+            out.setdefault(u, []).append(u)
+        else:
+            nameless.append(u)
+    if nameless:
+        raise ConfigError("bus.roles", f"users {nameless} of {users_file!r} have no role; give "
+                                       f"[bus.roles] planner = [...], auditor = [...], watcher = [...] "
+                                       f"(users named after a role get that role)")
+    return out
+
+
+def access_control(prefix: str, roles: dict[str, list[str]]) -> dict[str, Any]:
+    """zenoh access control of a listening host: **deny by default**; each role is allowed exactly the
+    messages it needs on exactly its keys.  zenoh allows a message only if an allow rule's key expression
+    *includes* the message's key expression, so a wildcard query, subscription or queryable
+    (``P/R/instrument/*``, ``P/**``, ``**``) is denied unless the role may use every key it covers
+    (``tests/test_bus.py::test_acl_*`` checks this against zenoh with real sessions)."""
+    P = prefix
+    inst = [f"{P}/*/instrument/request", f"{P}/*/instrument/state", f"{P}/*/instrument/claim"]
+    decide = [f"{P}/*/auditor/decide"]
+    watched = [f"{P}/*/events", f"{P}/*/measurements"]
+    alive = [f"{P}/alive/*/*"]
+    R = {
+        # planner: asks the instrument and the auditor, publishes events, watches its run
+        "planner-asks": (["query"], ["ingress"], inst + decide),
+        "planner-answers": (["reply"], ["egress"], inst + decide),
+        "planner-sees-queryables": (["declare_queryable"], ["egress"], inst + decide),
+        "planner-publishes": (["put"], ["ingress"], [f"{P}/*/events"]),
+        "planner-sees-subscribers": (["declare_subscriber"], ["egress"], [f"{P}/*/events"]),
+        "planner-token": (["liveliness_token"], ["ingress"], [f"{P}/alive/planner/*"]),
+        # watcher: subscribes to events and measurements
+        "watch-subscribe": (["declare_subscriber"], ["ingress"], watched),
+        "watch-receive": (["put"], ["egress"], watched),
+        "alive-watch": (["declare_liveliness_subscriber", "liveliness_query"], ["ingress"], alive),
+        "alive-receive": (["liveliness_token", "reply"], ["egress"], alive),
+        # auditor host: serves decide
+        "auditor-serves": (["declare_queryable"], ["ingress"], decide),
+        "auditor-asked": (["query"], ["egress"], decide),
+        "auditor-answers": (["reply"], ["ingress"], decide),
+        "auditor-token": (["liveliness_token"], ["ingress"], [f"{P}/alive/auditor/*"]),
+        # a remote instrument host (when the hub is another process)
+        "instrument-serves": (["declare_queryable"], ["ingress"], inst),
+        "instrument-asked": (["query"], ["egress"], inst),
+        "instrument-answers": (["reply"], ["ingress"], inst),
+        "instrument-publishes": (["put"], ["ingress"], [f"{P}/*/measurements"]),
+        "instrument-sees-subscribers": (["declare_subscriber"], ["egress"], [f"{P}/*/measurements"]),
+        "instrument-token": (["liveliness_token"], ["ingress"], [f"{P}/alive/instrument/*"]),
+    }
+    by_role = {
+        "planner": ["planner-asks", "planner-answers", "planner-sees-queryables", "planner-publishes",
+                    "planner-sees-subscribers", "planner-token", "watch-subscribe", "watch-receive", "alive-watch",
+                    "alive-receive"],
+        "watcher": ["watch-subscribe", "watch-receive", "alive-watch", "alive-receive"],
+        "auditor": ["auditor-serves", "auditor-asked", "auditor-answers", "auditor-token", "alive-watch",
+                    "alive-receive"],
+        "instrument": ["instrument-serves", "instrument-asked", "instrument-answers", "instrument-publishes",
+                       "instrument-sees-subscribers", "instrument-token", "alive-watch", "alive-receive"],
+    }
+    rules = [{"id": rid, "messages": m, "flows": f, "permission": "allow", "key_exprs": k}
+             for rid, (m, f, k) in R.items()]
+    subjects, policies = [], []
+    for role, users in roles.items():
+        if not users:
+            continue
+        subjects.append({"id": f"role-{role}", "usernames": list(users)})
+        policies.append({"rules": by_role[role], "subjects": [f"role-{role}"]})
+    if not subjects:      # nobody may do anything; zenoh wants at least one subject per policy list
+        return {"enabled": True, "default_permission": "deny", "rules": [], "subjects": [], "policies": []}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+# signatures: the host signs every reply (and every measurement it publishes) with Ed25519 over the key, the
+# schema, the digest of the request it answers and the reply text; the planner verifies before it logs
+_SIG_DOMAIN = b"tasai-bus-signature-1\n"
+
+
+def signed_bytes(key: str, schema: str, request: bytes | None, text: str) -> bytes:
+    return b"".join([_SIG_DOMAIN, key.encode(), b"\n", schema.encode(), b"\n",
+                     hashlib.sha256(request or b"").digest(), b"\n", text.encode()])
+
+
+def _strict_json(text: str) -> Any:
+    """JSON without NaN/Infinity (Python's json accepts them; the run log and the physics must never)."""
+    def bad(c):
+        raise ValidationError(f"non-finite number {c} in a message")
+    return json.loads(text, parse_constant=bad)
+
+
+def run_lease(folder: Path | None) -> dict[str, str]:
+    """The planner's lease secret and run nonce for a distributed run: kept in ``folder/bus-lease.json``
+    (mode 0600) so ``tasai resume`` re-attaches as the same owner; a new pair when there is no folder.
+    The nonce (public: it is in every request id) is derived from the secret (never sent)."""
+    if folder is not None:
+        path = Path(folder) / "bus-lease.json"
+        try:
+            doc = json.loads(path.read_text())
+            if isinstance(doc.get("token"), str) and len(doc["token"]) >= 32:
+                return {"token": doc["token"], "nonce": _nonce_of(doc["token"])}
+        except (OSError, ValueError, AttributeError):
+            pass
+    token = secrets.token_hex(32)
+    lease = {"token": token, "nonce": _nonce_of(token)}
+    if folder is not None:
+        save_run_lease(folder, lease)
+    return lease
+
+
+def save_run_lease(folder: Path, lease: dict[str, str]) -> None:
+    """Keep the lease secret in the run folder (``bus-lease.json``, mode 0600) for ``tasai resume``."""
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    _write_private(Path(folder) / "bus-lease.json", json.dumps({"token": lease["token"]}) + "\n")
+
+
+def _nonce_of(token: str) -> str:
+    return hashlib.sha256(b"tasai-run-nonce\n" + token.encode()).hexdigest()[:16]
+
+
+def _sha(b: bytes | str) -> str:
+    return hashlib.sha256(b.encode() if isinstance(b, str) else b).hexdigest()
+
+
 def zenoh_config(cfg: BusConfig, *, listen: list[str] | None = None, connect: list[str] | None = None,
-                 embedded: bool = False):
+                 embedded: bool = False, role: str = "planner", security: dict[str, Any] | None = None):
     """The ``zenoh.Config`` for a session (see the module docstring for the choices).
 
     Multicast and gossip scouting are always off; a session listens only on the given endpoints (none in
-    embedded mode).  Returns ``(config, mode)``."""
+    embedded mode).  ``security`` is :func:`session_security`'s result (computed here when not given: for a
+    listening host that may write its generated credentials).  Returns ``(config, mode)``."""
     import zenoh
 
     listen, connect, mode = _session_endpoints(cfg, listen, connect, embedded)
@@ -285,8 +675,13 @@ def zenoh_config(cfg: BusConfig, *, listen: list[str] | None = None, connect: li
     put("connect/retry", {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2})
     if embedded:
         return c, mode
-    for key, value in _access_settings(cfg, listen).items():
-        put(key, value)
+    # no message larger than the largest tasai payload (plus framing) is reassembled at all
+    put("transport/link/rx/max_message_size", int(max(cfg.max_audit_bytes, cfg.max_message_bytes) + 65536))
+    sec = security if security is not None else session_security(cfg, listen, connect, role)
+    if sec.get("usrpwd"):
+        put("transport/auth/usrpwd", sec["usrpwd"])
+    if sec.get("acl"):
+        put("access_control", sec["acl"])
     tls = _tls_settings(cfg, listen, connect)
     if tls is not None:
         put("transport/link/tls", tls)
@@ -313,22 +708,57 @@ def _session_endpoints(cfg: BusConfig, listen: list[str] | None, connect: list[s
     return listen, connect, mode
 
 
-def _access_settings(cfg: BusConfig, listen: list[str]) -> dict[str, Any]:
-    """The zenoh settings of user/password authentication and, on a listening host, the access control."""
-    out: dict[str, Any] = {}
+def session_security(cfg: BusConfig, listen: list[str], connect: list[str], role: str = "planner") -> dict[str, Any]:
+    """Authentication, access control and signing keys of a session.
+
+    A listening host: refuses unsafe endpoints (:func:`check_listen_security`), loads or generates its
+    Ed25519 key, writes its credential file, authenticates every peer (``users_file``, or the generated
+    per-role passwords on loopback) and applies :func:`access_control`.  A connecting side: ``bus.user`` and
+    its password, else the credential file of the endpoint (``bus.credentials`` or the one a host on this
+    machine wrote) for ``role``; the host's public key from ``bus.host_public_key`` or that file."""
+    out: dict[str, Any] = {"usrpwd": None, "acl": None, "signer": None, "verifier": None, "warnings": [],
+                           "credential_file": None, "generated": False, "key_file": None}
     pw = read_password(cfg)
     usrpwd: dict[str, str] = {}
     if cfg.user:
         usrpwd.update(user=cfg.user, password=pw or "")
-    if cfg.users_file:
-        _check_file(cfg.users_file, "bus.users_file")
-        usrpwd["dictionary_file"] = cfg.users_file
+    if listen:
+        out["warnings"] = check_listen_security(cfg, listen)
+        if cfg.users_file:
+            _check_file(cfg.users_file, "bus.users_file")
+        if cfg.instrument_users is not None and not cfg.users_file:
+            raise ConfigError("bus.instrument_users", "restricting who may send requests needs bus.users_file "
+                                                      "(the 'user:password' lines of the listening host)")
+        key, key_path = host_signing_key(cfg, listen)
+        cred_path, doc = host_credentials(cfg, listen, key)
+        # a host verifies what it serves itself (one session) with its own key, unless told another one
+        out.update(signer=key, verifier=key.public_key() if key is not None else None,
+                   key_file=str(key_path) if key_path else None, credential_file=str(cred_path))
+        users_file = cfg.users_file or doc.get("users_file")
+        out["generated"] = bool(doc.get("users"))
+        if users_file:
+            usrpwd["dictionary_file"] = users_file
+            out["acl"] = access_control(cfg.prefix, _role_users(cfg, users_file, out["generated"]))
+    else:
+        if cfg.host_key:
+            out["signer"] = _load_private_key(cfg.host_key, "bus.host_key")
+        doc = load_credentials(connect[0], cfg) if connect else None
+        if doc is not None:
+            out["credential_file"] = cfg.credentials or str(bus_dir(cfg) / f"{_tag(connect[0])}.json")
+            users = doc.get("users") if isinstance(doc.get("users"), dict) else {}
+            if not cfg.user and isinstance(users.get(role), str):
+                usrpwd.update(user=role, password=users[role])
+            if doc.get("host_public_key"):
+                out["verifier"] = _load_public_key(doc["host_public_key"], "bus.credentials",
+                                                   out["credential_file"])
+    if cfg.host_public_key:
+        try:
+            pem = Path(cfg.host_public_key).read_bytes()
+        except OSError as exc:
+            raise ConfigError("bus.host_public_key", f"cannot read {cfg.host_public_key!r}: {exc.strerror}") from None
+        out["verifier"] = _load_public_key(pem, "bus.host_public_key", repr(cfg.host_public_key))
     if usrpwd:
-        out["transport/auth/usrpwd"] = usrpwd
-    if cfg.instrument_users is not None and listen:
-        acl = instrument_acl(cfg)
-        if acl is not None:
-            out["access_control"] = acl
+        out["usrpwd"] = usrpwd
     return out
 
 
@@ -373,30 +803,6 @@ def _usernames(path: str) -> list[str]:
     return names
 
 
-def instrument_acl(cfg: BusConfig) -> dict[str, Any] | None:
-    """zenoh access control for an instrument host: users outside ``instrument_users`` may not query
-    ``P/*/instrument/request`` or ``P/*/instrument/sync`` (their queries are dropped at ingress); everything
-    else (state, events, measurements, liveliness, the auditor) stays open to authenticated users."""
-    if not cfg.users_file:
-        raise ConfigError("bus.instrument_users", "restricting who may send requests needs bus.users_file "
-                                                  "(the 'user:password' lines of the listening host)")
-    _check_file(cfg.users_file, "bus.users_file")
-    known = _usernames(cfg.users_file)
-    unknown = [u for u in cfg.instrument_users or [] if u not in known]
-    if unknown:
-        raise ConfigError("bus.instrument_users", f"{unknown} are not in users_file {cfg.users_file!r} "
-                                                  f"(users there: {known})")
-    others = [u for u in known if u not in (cfg.instrument_users or [])]
-    if not others:
-        return None
-    return {"enabled": True, "default_permission": "allow",
-            "rules": [{"id": "no-instrument-requests", "messages": ["query"], "flows": ["ingress"],
-                       "permission": "deny",
-                       "key_exprs": [f"{cfg.prefix}/*/instrument/request", f"{cfg.prefix}/*/instrument/sync"]}],
-            "subjects": [{"id": "watch-only", "usernames": others}],
-            "policies": [{"rules": ["no-instrument-requests"], "subjects": ["watch-only"]}]}
-
-
 # ---------------------------------------------------------------------------------------------- session
 
 _OPEN_BUSES: "weakref.WeakSet[Bus]" = weakref.WeakSet()
@@ -419,16 +825,30 @@ class Bus:
     ``cfg.timeout`` and then raises :class:`BusError` (nothing listening, or wrong credentials)."""
 
     def __init__(self, cfg: BusConfig | None = None, run_id: str = "run", *, listen: list[str] | None = None,
-                 connect: list[str] | None = None, embedded: bool = False, connect_timeout: float | None = None):
+                 connect: list[str] | None = None, embedded: bool = False, connect_timeout: float | None = None,
+                 role: str = "planner"):
         import zenoh
 
         self.cfg = cfg if cfg is not None else BusConfig()
         self.keys = Keys(self.cfg.prefix, run_id)
         self.embedded = embedded
+        self.role = role
         listen = resolve_port0(self.cfg.listen if listen is None else listen) if not embedded else []
         self.listen = listen
         self.connect = [] if embedded else list(self.cfg.connect if connect is None else connect)
-        zcfg, self.mode = zenoh_config(self.cfg, listen=self.listen, connect=self.connect, embedded=embedded)
+        _, _, mode = _session_endpoints(self.cfg, self.listen, self.connect, embedded)
+        sec = {} if embedded else session_security(self.cfg, self.listen if mode != "client" else [],
+                                                    self.connect, role)
+        self.signer = sec.get("signer")
+        self.verifier = sec.get("verifier")
+        self.security_warnings: list[str] = list(sec.get("warnings") or [])
+        self.credential_file: str | None = sec.get("credential_file")
+        self.key_file: str | None = sec.get("key_file")
+        self.generated_credentials = bool(sec.get("generated"))
+        self.authenticated = bool(sec.get("usrpwd"))
+        self.access_control = bool(sec.get("acl"))
+        zcfg, self.mode = zenoh_config(self.cfg, listen=self.listen, connect=self.connect, embedded=embedded,
+                                       role=role, security=sec)
         self._closed = False
         self._lock = threading.Lock()
         self._entities: list[Any] = []
@@ -445,9 +865,11 @@ class Bus:
                 if "Address already in use" in msg or "listener" in msg.lower() or self.mode != "client":
                     raise BusError(f"bus: cannot open a zenoh session ({self._where()}): {msg}") from None
                 if time.monotonic() >= deadline:
+                    who = (f"user {sec['usrpwd'].get('user')!r}" if sec.get("usrpwd") and sec["usrpwd"].get("user")
+                           else "no credentials (none configured and no credential file of this endpoint)")
                     raise BusError(f"bus: could not connect to {', '.join(self.connect)} within {wait:g} s "
-                                   f"(nothing listening, or the host refused our credentials; is the instrument "
-                                   f"host running?)") from None
+                                   f"(nothing listening, or the host refused our credentials: {who}; is the "
+                                   f"instrument host running?)") from None
                 pause.wait(0.05)
         _OPEN_BUSES.add(self)
 
@@ -501,59 +923,140 @@ class Bus:
         """A printable summary (no secrets)."""
         return {"mode": "embedded" if self.embedded else self.mode, "listen": self.listen,
                 "connect": self.connect, "run_id": self.keys.run_id, "prefix": self.keys.prefix,
-                "user": self.cfg.user, "auth": bool(self.cfg.user or self.cfg.users_file),
+                "user": self.cfg.user, "auth": self.authenticated, "acl": self.access_control,
+                "signed": self.signer is not None, "verifies": self.verifier is not None,
                 "tls": any(e.startswith(("tls/", "quic/")) for e in self.listen + self.connect)}
 
-    # ------------------------------------------------------------------ primitives
-    def query(self, key: str, payload: str | None, timeout: float, encoding: str | None = None):
-        """One query; returns ``(encoding_name, text)`` of the first ok reply.
+    def limit(self, key: str) -> int:
+        """The largest payload accepted on ``key`` (audit messages may be larger than the rest)."""
+        return self.cfg.max_audit_bytes if key.endswith("/auditor/decide") else self.cfg.max_message_bytes
 
-        Raises :class:`BusError` with ``.kind`` = 'empty' (no reply at all), 'timeout' or 'error'."""
+    # ------------------------------------------------------------------ primitives
+    def query_all(self, key: str, payload: str | None, timeout: float, encoding: str | None = None,
+                  attachment: bytes | None = None) -> list[tuple[str | None, str, bytes | None]]:
+        """One query; every ok reply as ``(encoding_name, text, attachment)``, in arrival order.
+
+        Raises :class:`BusError` with ``.kind`` = 'empty' (no reply at all), 'timeout' or 'error' when there
+        is no ok reply."""
         import zenoh
 
         if self._closed:
             raise _bus_error("closed", "bus: session is closed")
-        kw: dict[str, Any] = {"timeout": float(timeout)}
+        kw: dict[str, Any] = {"timeout": float(timeout), "consolidation": zenoh.ConsolidationMode.NONE}
         if payload is not None:
             kw["payload"] = payload
             kw["encoding"] = encoding or "application/json"
+        if attachment is not None:
+            kw["attachment"] = attachment
+        t0 = time.monotonic()
         try:
             replies = list(self.session.get(key, **kw))
         except zenoh.ZError as exc:
             raise _bus_error("error", f"bus: query {key} failed: {exc}") from None
-        errors = []
+        if not replies and time.monotonic() - t0 >= 0.95 * float(timeout):
+            # a replier that never finalised within the timeout (zenoh does not always add its Timeout reply
+            # when replies are not consolidated)
+            raise _bus_error("timeout", f"bus: no reply on {key} within {timeout:g} s")
+        errors, oks = [], []
         for r in replies:
             if r.ok is not None:
-                return _enc_name(r.ok.encoding), r.ok.payload.to_string()
+                try:
+                    if len(r.ok.payload) > self.limit(key):
+                        errors.append(f"reply of {len(r.ok.payload)} bytes exceeds the limit of "
+                                      f"{self.limit(key)} (bus.max_message_bytes)")
+                        continue
+                    att = r.ok.attachment.to_bytes() if r.ok.attachment is not None else None
+                    oks.append((_enc_name(r.ok.encoding), r.ok.payload.to_string(), att))
+                except (ValueError, UnicodeDecodeError):
+                    errors.append("reply is not UTF-8 text")
+                continue
             try:
-                errors.append(r.err.payload.to_string())
+                errors.append(r.err.payload.to_string()[:500])
             except Exception:
                 errors.append("unreadable error reply")
+        if oks:
+            return oks
         if not errors:
             raise _bus_error("empty", f"bus: no reply on {key}")
         if all(e == "Timeout" for e in errors):
             raise _bus_error("timeout", f"bus: no reply on {key} within {timeout:g} s")
         raise _bus_error("error", f"bus: {key}: {'; '.join(e for e in errors if e != 'Timeout')[:500]}")
 
-    def serve(self, key: str, handler: Callable[[str | None, str | None], tuple[str, str]],
-              name: str = "serve") -> None:
-        """Declare a queryable on ``key``; ``handler(encoding_name, text) -> (schema_name, reply_text)``.
+    def verified(self, key: str, payload: str | None, replies, required: bool | None = None):
+        """The first of ``replies`` signed by the instrument host's key over (key, schema, request, text);
+        with no key known, the first reply (only when unsigned replies are allowed: ``bus.insecure``)."""
+        if self.verifier is None:
+            if required is None:
+                required = not (self.embedded or self.cfg.insecure)
+            if required:
+                raise ConfigError("bus.host_public_key", "no public key of the instrument host is known, so its "
+                                                         "replies cannot be verified: set bus.host_public_key (or "
+                                                         "bus.credentials), or bus.insecure = true")
+            return replies[0][0], replies[0][1]
+        from cryptography.exceptions import InvalidSignature
+        req = payload.encode() if payload is not None else None
+        bad = 0
+        for enc, text, att in replies:
+            if not att or len(att) != 64:
+                bad += 1
+                continue
+            try:
+                self.verifier.verify(att, signed_bytes(key, enc or "", req, text))
+            except InvalidSignature:
+                bad += 1
+                continue
+            return enc, text
+        raise _bus_error("unsigned", f"bus: {bad} repl{'y' if bad == 1 else 'ies'} on {key} not signed by the "
+                                     f"instrument host's key (forged or corrupted); ignored")
+
+    def query(self, key: str, payload: str | None, timeout: float, encoding: str | None = None,
+              attachment: bytes | None = None, verify: bool = False):
+        """One query; returns ``(encoding_name, text)`` of the first ok reply (with ``verify``: the first one
+        the instrument host signed, :meth:`verified`).
+
+        Raises :class:`BusError` with ``.kind`` = 'empty' (no reply at all), 'timeout', 'error' or
+        'unsigned'."""
+        replies = self.query_all(key, payload, timeout, encoding, attachment)
+        if verify:
+            return self.verified(key, payload, replies)
+        return replies[0][0], replies[0][1]
+
+    def serve(self, key: str, handler: Callable[..., tuple[str, str]], name: str = "serve",
+              with_attachment: bool = False) -> None:
+        """Declare a queryable on ``key``; ``handler(encoding_name, text[, attachment]) -> (schema_name,
+        reply_text)``.
 
         The handler runs on a daemon worker thread (one per queryable, so requests are serialised); an
-        exception becomes an error reply (never a silent empty reply)."""
+        exception becomes an error reply (never a silent empty reply).  A payload larger than the key's limit
+        is answered with an error and never parsed.  With a signing key every reply carries its signature
+        (attachment) over the key, the schema, the request and the reply text."""
         import zenoh
 
         q = self._track(self.session.declare_queryable(key, zenoh.handlers.FifoChannel(64)))
+        limit = self.limit(key)
 
         def loop():
             try:
                 for query in q:
                     with query:
                         try:
-                            text = query.payload.to_string() if query.payload is not None else None
-                            enc = _enc_name(query.encoding) if query.payload is not None else None
-                            rname, rtext = handler(enc, text)
-                            query.reply(key, rtext, encoding=_enc(rname))
+                            raw = query.payload.to_bytes() if query.payload is not None else None
+                            if raw is not None and len(raw) > limit:
+                                self.oversized += 1
+                                query.reply_err(f"payload of {len(raw)} bytes exceeds the limit of {limit} bytes "
+                                                f"(bus.max_message_bytes); not read")
+                                continue
+                            text = raw.decode() if raw is not None else None
+                            enc = _enc_name(query.encoding) if raw is not None else None
+                            if with_attachment:
+                                att = query.attachment.to_bytes() if query.attachment is not None else None
+                                rname, rtext = handler(enc, text, att)
+                            else:
+                                rname, rtext = handler(enc, text)
+                            sig = None
+                            if self.signer is not None:
+                                sig = self.signer.sign(signed_bytes(key, rname, raw, rtext))
+                            query.reply(key, rtext, encoding=_enc(rname), attachment=sig)
                         except Exception as exc:  # noqa: BLE001  -> an explicit error reply
                             try:
                                 query.reply_err(f"{type(exc).__name__}: {exc}"[:2000])
@@ -566,19 +1069,34 @@ class Bus:
         self._threads.append(th)
         th.start()
 
+    oversized = 0
+
     def publisher(self, key: str, schema_name: str):
         import zenoh
 
         return self._track(self.session.declare_publisher(
             key, encoding=_enc(schema_name), congestion_control=zenoh.CongestionControl.BLOCK))
 
-    def subscribe(self, key: str, callback: Callable[[str | None, str], None]) -> None:
-        """Callback ``(schema_name, text)`` on zenoh's own thread; keep it short (e.g. put into a queue)."""
+    def publish(self, pub, key: str, schema_name: str, text: str) -> None:
+        """Put ``text`` on a publisher of ``key``, signed when this session has the host's key."""
+        sig = self.signer.sign(signed_bytes(key, schema_name, None, text)) if self.signer is not None else None
+        pub.put(text, attachment=sig)
+
+    def subscribe(self, key: str, callback: Callable[..., None], with_attachment: bool = False) -> None:
+        """Callback ``(schema_name, text[, attachment])`` on zenoh's own thread for samples on exactly ``key``
+        (a sample on another key, e.g. a wildcard put, or larger than the limit is dropped); keep it short."""
         import zenoh
+        limit = self.limit(key)
 
         def cb(sample):
             try:
-                callback(_enc_name(sample.encoding), sample.payload.to_string())
+                if str(sample.key_expr) != key or len(sample.payload) > limit:
+                    return
+                if with_attachment:
+                    att = sample.attachment.to_bytes() if sample.attachment is not None else None
+                    callback(_enc_name(sample.encoding), sample.payload.to_string(), att)
+                else:
+                    callback(_enc_name(sample.encoding), sample.payload.to_string())
             except Exception:
                 pass
 
@@ -649,17 +1167,15 @@ _STATE_SCHEMA = {
     },
     "additionalProperties": False,
 }
-_SYNC_SCHEMA = {
+_CLAIM_SCHEMA = {
     "type": "object",
-    "required": ["position", "clock", "done"],
+    "required": ["op"],
     "properties": {
-        "position": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
-        "clock": {"type": "number"},
-        "done": {"type": "array", "items": {"type": "object"}},
+        "op": {"enum": ["claim", "release"]},
+        "nonce": {"type": ["string", "null"], "pattern": "^[0-9a-f]{16}$"},
     },
     "additionalProperties": False,
 }
-
 
 _VALIDATORS: dict[int, Any] = {}
 
@@ -677,71 +1193,189 @@ def _check(schema: dict, payload: Any, name: str) -> Any:
     return payload
 
 
+def _finite_or_reason(obj: Any, where: str = "") -> str | None:
+    """Where a non-finite number sits in ``obj`` (None when every number is finite)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return f"{where or 'value'} is {obj}"
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            r = _finite_or_reason(v, f"{where}.{k}" if where else str(k))
+            if r:
+                return r
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            r = _finite_or_reason(v, f"{where}[{i}]")
+            if r:
+                return r
+    return None
+
+
 class InstrumentServer:
     """Hosts an :class:`InstrumentDriver` on the bus.
 
-    Every request is re-validated: JSON Schema, pydantic model, run id, reachability with the driver's own
-    model, then the driver's own checks (kinematics, motor limits, count-time bounds).  A refused request
-    moves nothing.  Replies are stored by request id (idempotency)."""
+    Every request is re-validated: size, lease (the first planner to claim the run holds it; a request
+    without the holder's secret is refused), JSON Schema, pydantic model, run id, reachability with the
+    driver's own model, then the driver's own checks (kinematics, motor limits, count-time bounds).  A refused
+    request moves nothing and its payload is never kept.  The replies exactly-once needs are kept by request
+    id: the last ``bus.table_size`` in memory and every measurement in the host's own record on disk
+    (``state_dir``, appended and fsynced before the reply leaves), from which a restarted host restores its
+    lease, its table and the instrument's position and clock.  The host's record is authoritative: nothing a
+    client sends becomes a measurement."""
 
     def __init__(self, bus: Bus, driver: InstrumentDriver, *, publish: bool = True,
-                 on_measure: Callable[[Measurement], None] | None = None):
+                 on_measure: Callable[[Measurement], None] | None = None, state_dir: str | Path | None = None,
+                 fresh: bool = False):
         self.bus = bus
         self.driver = driver
         self.instance = uuid.uuid4().hex
-        self.table: dict[str, tuple[str | None, str, str]] = {}   # id -> (request json, schema name, reply)
+        # id -> (sha256 of the canonical request, schema name, reply text); bounded, oldest dropped first
+        self.table: "collections.OrderedDict[str, tuple[str, str, str]]" = collections.OrderedDict()
+        self.table_size = int(bus.cfg.table_size)
+        self.max_seq = -1
         self.counted = 0          # measurements counted by the driver in this process
         self.refused = 0
+        self.answered = 0         # resent ids answered from the table (no new count)
+        self.restored = 0         # measurements restored from the host's record at start
+        self.lease: dict[str, Any] | None = None
         self._lock = threading.Lock()
         self._on_measure = on_measure
+        self._record: Path | None = None
+        if state_dir is None and not bus.embedded and (bus.listen or bus.connect):
+            state_dir = bus_dir(bus.cfg, create=True) / "state"
+        if state_dir is not None:
+            d = Path(state_dir)
+            d.mkdir(parents=True, exist_ok=True, mode=0o700)
+            where = _tag((bus.listen or bus.connect)[0]) if (bus.listen or bus.connect) else "local"
+            self._record = d / f"{where}--{bus.keys.prefix.replace('/', '_')}--{bus.keys.run_id}.jsonl"
+            if fresh and self._record.exists():
+                self._record.unlink()
+            self._restore()
         self._pub = bus.publisher(bus.keys.measurements, "measurement") if publish else None
-        bus.serve(bus.keys.request, self._on_request, "instrument-request")
+        bus.serve(bus.keys.request, self._on_request, "instrument-request", with_attachment=True)
         bus.serve(bus.keys.state, self._on_state, "instrument-state")
-        bus.serve(bus.keys.sync, self._on_sync, "instrument-sync")
+        bus.serve(bus.keys.claim, self._on_claim, "instrument-claim", with_attachment=True)
         bus.token("instrument")   # last: the queryables exist before anyone sees us alive
 
-    # -- handlers
-    def _refuse(self, rid: str, reason: str) -> tuple[str, str]:
-        self.refused += 1
-        return "refusal", encode("refusal", Refusal(request_id=rid, reason=reason))
+    # -- the host's own record
+    def _append(self, rec: dict[str, Any]) -> None:
+        if self._record is None:
+            return
+        line = json.dumps(rec, sort_keys=True) + "\n"
+        fd = os.open(self._record, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+        try:
+            os.write(fd, line.encode())
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
-    def _on_request(self, enc: str | None, text: str | None) -> tuple[str, str]:
+    def _restore(self) -> None:
+        try:
+            lines = self._record.read_text().splitlines()
+        except OSError:
+            return
+        last: Measurement | None = None
+        done: dict[str, Measurement] = {}
+        for line in lines:
+            try:
+                rec = _strict_json(line)
+            except (ValueError, ValidationError):
+                continue          # a torn last line (killed mid-write): that reply never left
+            if "lease" in rec and isinstance(rec["lease"], dict):
+                self.lease = rec["lease"]
+            elif rec.get("release"):
+                self.lease = None
+                self.table.clear()
+                last, done = None, {}
+            elif isinstance(rec.get("reply"), dict):
+                r = rec["reply"]
+                try:
+                    m = Measurement.model_validate_json(r["text"])
+                except Exception:
+                    continue
+                self._remember(r["id"], r["sha"], "measurement", r["text"], m.seq)
+                done[m.request_id] = m
+                last = m
+        self.restored = len(done)
+        if last is not None:
+            keep = dict(list(done.items())[-self.table_size:])
+            self.driver.sync(Position(last.h, last.k, last.l, last.E), last.finished_at, keep)
+
+    def _remember(self, rid: str, sha: str, schema: str, text: str, seq: int) -> None:
+        self.table[rid] = (sha, schema, text)
+        self.table.move_to_end(rid)
+        while len(self.table) > self.table_size:
+            self.table.popitem(last=False)
+        self.max_seq = max(self.max_seq, seq)
+
+    def adopt(self, position: Position, clock: float, done: dict[str, Measurement] | None) -> None:
+        """Embedded runs only (one process, the planner's log is the record): take the planner's position,
+        clock and measurements, as a resumed run needs.  A host on a network never takes them from a client."""
+        if not self.bus.embedded:
+            raise BusError("adopt: only an embedded instrument takes the planner's record")
         with self._lock:
-            return self._handle(enc, text)
+            self.driver.sync(Position(*position.as_tuple()), float(clock), done)
+            for rid, m in (done or {}).items():
+                self._remember(rid, "", "measurement", encode("measurement", m), m.seq)
 
-    def handle(self, text: str) -> tuple[str, str]:
+    # -- handlers
+    def _refuse(self, rid: str, reason: str, limits: dict | None = None) -> tuple[str, str]:
+        self.refused += 1
+        lim = {str(k)[:16]: (float(lo), float(hi)) for k, (lo, hi) in list((limits or {}).items())[:8]} or None
+        return "refusal", encode("refusal", Refusal(request_id=str(rid)[:200], reason=reason[:1000], limits=lim))
+
+    def _on_request(self, enc: str | None, text: str | None, token: bytes | None = None) -> tuple[str, str]:
+        with self._lock:
+            return self._handle(enc, text, token)
+
+    def handle(self, text: str, token: bytes | None = None) -> tuple[str, str]:
         """Handle one request text (the wire path, callable directly)."""
         with self._lock:
-            return self._handle("measurement-request", text)
+            return self._handle("measurement-request", text, token)
 
-    def _handle(self, enc: str | None, text: str | None) -> tuple[str, str]:
+    def _lease_problem(self, token: bytes | None, rid: str) -> str | None:
+        if self.bus.embedded:
+            return None
+        if self.lease is None:
+            return (f"lease: run {self.bus.keys.run_id!r} is not claimed; a planner claims it first "
+                    f"(RemoteInstrument does)")
+        if token is None or _sha(token) != self.lease.get("token_sha256"):
+            return (f"lease: run {self.bus.keys.run_id!r} is held by another planner (since "
+                    f"{time.strftime('%Y-%m-%d %H:%M:%S', time.gmtime(self.lease.get('since', 0)))} UTC); "
+                    f"request refused")
+        nonce = self.lease.get("nonce")
+        if nonce and not rid.startswith(f"{self.bus.keys.run_id}-{nonce}-"):
+            return f"id: {rid!r} does not carry this run's nonce ({self.bus.keys.run_id}-{nonce}-SEQ)"
+        return None
+
+    def _handle(self, enc: str | None, text: str | None, token: bytes | None = None) -> tuple[str, str]:
         if text is None:
             return self._refuse("?", "measurement-request: empty payload")
         rid = "?"
         try:
-            raw = json.loads(text)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            return self._refuse(rid, f"measurement-request: not valid JSON: {exc}")
+            raw = _strict_json(text)
+        except (json.JSONDecodeError, UnicodeDecodeError, ValidationError) as exc:
+            return self._refuse(rid, f"measurement-request: not valid JSON: {str(exc)[:200]}")
         if isinstance(raw, dict) and isinstance(raw.get("id"), str):
             rid = raw["id"][:200]
+        problem = self._lease_problem(token, rid)
+        if problem:
+            return self._refuse(rid, problem)
         if enc not in (None, "measurement-request"):
             return self._refuse(rid, f"payload encoding names schema {enc!r}; expected measurement-request")
         try:
             req: MeasurementRequest = decode_obj("measurement-request", raw)
         except ValidationError as exc:
             return self._refuse(rid, str(exc))
-        canon = json.dumps(req.model_dump(mode="json"), sort_keys=True)
+        sha = _sha(json.dumps(req.model_dump(mode="json"), sort_keys=True))
         have = self.table.get(req.id)
         if have is not None:
-            if have[0] is not None and have[0] != canon:
+            if have[0] and have[0] != sha:      # "" = adopted from an embedded planner's log: no request kept
                 return self._refuse(req.id, f"id: request id {req.id!r} was already used for a different request")
-            if have[1] == "measurement":
-                # answering a resent id: the instrument stands where that count left it (a planner that
-                # re-attached after a restart synced us back to its last *logged* point, before this one)
-                m = Measurement.model_validate_json(have[2])
-                if m.finished_at > float(self.driver.clock()):
-                    self.driver.sync(Position(m.h, m.k, m.l, m.E), m.finished_at, None)
+            self.answered += 1
             return have[1], have[2]
+        if req.seq <= self.max_seq - self.table_size:
+            return self._refuse(req.id, f"seq: {req.seq} is older than the last {self.table_size} requests this "
+                                        f"host remembers (latest seq {self.max_seq}); ids are never reused")
         if req.run_id != self.bus.keys.run_id:
             return self._refuse(req.id, f"run_id: request is for run {req.run_id!r}; this instrument serves run "
                                         f"{self.bus.keys.run_id!r}")
@@ -758,22 +1392,33 @@ class InstrumentServer:
                 if reach is not None:
                     reason = reach.reasons[0] or "kinematics: point not reachable"
                 out = self._refuse(req.id, reason)
-                self.table[req.id] = (canon, out[0], out[1])
+                self._remember(req.id, sha, out[0], out[1], req.seq)
                 return out
         try:
             m = self.driver.measure(req)
         except RequestRefused as exc:
-            out = self._refuse(req.id, exc.reason)
-            self.table[req.id] = (canon, out[0], out[1])
+            out = self._refuse(req.id, exc.reason, getattr(exc, "limits", None))
+            self._remember(req.id, sha, out[0], out[1], req.seq)
             return out
-        text_out = encode("measurement", m)
         if m.request_id != req.id:
             raise BusError(f"driver returned measurement {m.request_id!r} for request {req.id!r}")
+        bad = _finite_or_reason(m.model_dump(mode="python"))
+        if bad:
+            out = self._refuse(req.id, f"instrument: the driver's measurement has {bad}; not a measurement")
+            self._remember(req.id, sha, out[0], out[1], req.seq)
+            return out
+        text_out = encode("measurement", m)
+        if len(text_out) > self.bus.cfg.max_message_bytes:
+            out = self._refuse(req.id, f"instrument: the driver's measurement is {len(text_out)} bytes, over "
+                                       f"bus.max_message_bytes = {self.bus.cfg.max_message_bytes}")
+            self._remember(req.id, sha, out[0], out[1], req.seq)
+            return out
         self.counted += 1
-        self.table[req.id] = (canon, "measurement", text_out)
+        self._append({"reply": {"id": req.id, "sha": sha, "text": text_out}})
+        self._remember(req.id, sha, "measurement", text_out, req.seq)
         if self._pub is not None:
             try:
-                self._pub.put(text_out)
+                self.bus.publish(self._pub, self.bus.keys.measurements, "measurement", text_out)
             except Exception:
                 pass
         if self._on_measure is not None:
@@ -794,39 +1439,56 @@ class InstrumentServer:
         with self._lock:
             return "instrument-state", json.dumps(_check(_STATE_SCHEMA, self.state(), "instrument-state"))
 
-    def _on_sync(self, enc, text) -> tuple[str, str]:
+    def _on_claim(self, enc, text, token: bytes | None = None) -> tuple[str, str]:
+        """``{"op": "claim", "nonce": HEX}`` with the planner's secret as attachment: the first claim of the run
+        holds it (a lease kept in the host's record); the holder may claim again (resume, reconnect) and
+        ``release`` it at the end of the run.  Anyone else gets a refusal naming the reason."""
         if text is None:
-            raise ValidationError("instrument-sync: empty payload")
-        doc = _check(_SYNC_SCHEMA, json.loads(text), "instrument-sync")
-        done: dict[str, Measurement] = {}
-        for i, d in enumerate(doc["done"]):
-            try:
-                validate("measurement", d)
-            except ValidationError as exc:
-                raise ValidationError(f"instrument-sync: done[{i}]: {exc}") from None
-            m = Measurement.model_validate(d)
-            if m.run_id != self.bus.keys.run_id:
-                raise ValidationError(f"instrument-sync: done[{i}].run_id: {m.run_id!r} is not this run")
-            done[m.request_id] = m
-        h, k, l, E = doc["position"]
+            raise ValidationError("instrument-claim: empty payload")
+        doc = _check(_CLAIM_SCHEMA, _strict_json(text), "instrument-claim")
+        if not token or len(token) < 16:
+            return self._refuse("claim", "lease: a claim needs the planner's lease secret")
         with self._lock:
-            self.driver.sync(Position(h, k, l, E), float(doc["clock"]), done)
-            for rid, m in done.items():
-                self.table.setdefault(rid, (None, "measurement", encode("measurement", m)))
+            sha = _sha(token)
+            if self.lease is not None and self.lease.get("token_sha256") != sha:
+                return self._refuse("claim", (
+                    f"lease: run {self.bus.keys.run_id!r} is held by another planner since "
+                    f"{time.strftime('%Y-%m-%d %H:%M:%S', time.gmtime(self.lease.get('since', 0)))} UTC; "
+                    f"give this run another id (run.name or run.seed), or wait until that run finishes (or "
+                    f"restart the host with --drop-lease if it will never resume)"))
+            if doc["op"] == "release":
+                if self.lease is not None:
+                    self.lease = None
+                    self.table.clear()
+                    self.max_seq = -1
+                    if self._record is not None:
+                        try:
+                            self._record.unlink()
+                        except OSError:
+                            pass
+                return "instrument-state", json.dumps(self.state())
+            if self.lease is None:
+                self.lease = {"token_sha256": sha, "nonce": doc.get("nonce"), "since": time.time()}
+                self._append({"lease": self.lease})
             return "instrument-state", json.dumps(self.state())
 
 
 class RemoteInstrument(InstrumentDriver):
     """The planner's :class:`InstrumentDriver` for an instrument host on the bus.
 
-    ``measure`` sends the request as a query (timeout ``cfg.timeout`` + the count time), treats "no ok
-    reply" as a failure, waits while the instrument's liveliness token is gone, and resends the *same*
-    request id until it gets the measurement (or a refusal, raised as :class:`RequestRefused`).
-    ``on_event(type, data)`` is told ``instrument_lost`` / ``instrument_back``."""
+    It first claims the run (:meth:`InstrumentServer._on_claim`; another planner's lease is a
+    :class:`RunOwned` error).  ``measure`` sends the request as a query (timeout ``cfg.timeout`` + the count
+    time) with the lease secret, treats "no ok reply" as a failure, waits while the instrument's liveliness
+    token is gone, and resends the *same* request id until it gets the measurement (or a refusal, raised as
+    :class:`RequestRefused`).  A reply is used only if the host signed it and it is finite, schema-valid, of
+    bounded size and answers the request with a read-back position within ``bus.readback_tolerance_*``;
+    otherwise it is ignored with the reason (``on_event('reply_rejected', ...)``) and the request resent; after
+    ``bus.reply_attempts`` invalid replies the point counts as refused.  ``on_event(type, data)`` is also told
+    ``instrument_lost`` / ``instrument_back``."""
 
     def __init__(self, bus: Bus, model: InstrumentModel | None, *, timeout: float | None = None,
                  reconnect_timeout: float | None = None, on_event: Callable[[str, dict], None] | None = None,
-                 wait: float | None = None, owns_bus: bool = False):
+                 wait: float | None = None, owns_bus: bool = False, lease: dict[str, str] | None = None):
         self.bus = bus
         self.model = model
         self.timeout = float(timeout if timeout is not None else bus.cfg.timeout)
@@ -834,9 +1496,12 @@ class RemoteInstrument(InstrumentDriver):
                                        else bus.cfg.reconnect_timeout)
         self.on_event = on_event
         self.owns_bus = owns_bus
+        self.lease = dict(lease) if lease else {"token": secrets.token_hex(32), "nonce": None}
+        self._token = self.lease["token"].encode()
         self.live = bus.track_alive("instrument")
         self.done: dict[str, Measurement] = {}
         self.retries = 0          # resends of an in-flight request
+        self.rejected = 0         # replies refused by the checks (signature, finiteness, schema, read-back)
         self.max_silent = 25      # empty replies in a row from a live host before giving up (ACL denial)
         self.outages = 0
         self._pause = threading.Event()
@@ -844,7 +1509,12 @@ class RemoteInstrument(InstrumentDriver):
         if not self.live.wait_alive(w):
             raise BusError(f"bus: no instrument serving run {bus.keys.run_id!r} appeared within {w:g} s "
                            f"({bus._where()})")
-        st = self._state(w)
+        if bus.verifier is None and not (bus.embedded or bus.cfg.insecure):
+            raise ConfigError("bus.host_public_key", f"no public key of the instrument host at "
+                                                     f"{', '.join(bus.connect or bus.listen)} is known, so its "
+                                                     f"measurements cannot be verified: set bus.host_public_key "
+                                                     f"(the host prints where its key is), or bus.credentials")
+        st = self._claim(w)
         self.instance = st["instance"]
         self.name = st["name"]
         self._describe = st.get("describe") or {"name": self.name}
@@ -852,14 +1522,39 @@ class RemoteInstrument(InstrumentDriver):
         self._clock = float(st["clock"])
 
     # -- state
+    def _verified_query(self, key: str, payload: str | None, timeout: float, encoding: str | None = None):
+        return self.bus.query(key, payload, timeout, encoding=encoding, attachment=self._token,
+                              verify=not self.bus.embedded)
+
+    def _state_doc(self, enc: str | None, text: str) -> dict[str, Any]:
+        if enc == "refusal":
+            raise RunOwned(decode("refusal", text).reason)
+        if enc != "instrument-state":
+            raise BusError(f"bus: state reply has schema {enc!r}")
+        return _check(_STATE_SCHEMA, _strict_json(text), "instrument-state")
+
+    def _claim(self, timeout: float, op: str = "claim") -> dict[str, Any]:
+        """Claim (or release) the run on the host; the host's state.  Another planner's lease: RunOwned."""
+        deadline = time.monotonic() + timeout
+        doc = json.dumps({"op": op, "nonce": self.lease.get("nonce")})
+        while True:
+            try:
+                enc, text = self._verified_query(self.bus.keys.claim, doc,
+                                                 min(self.timeout, max(0.05, deadline - time.monotonic())),
+                                                 encoding=_enc("instrument-claim"))
+                return self._state_doc(enc, text)
+            except BusError as exc:
+                if getattr(exc, "kind", "") == "error" or time.monotonic() >= deadline:
+                    raise
+                self._pause.wait(0.02)
+
     def _state(self, timeout: float) -> dict[str, Any]:
         deadline = time.monotonic() + timeout
         while True:
             try:
-                enc, text = self.bus.query(self.bus.keys.state, None, min(self.timeout, max(0.05, deadline - time.monotonic())))
-                if enc != "instrument-state":
-                    raise BusError(f"bus: state reply has schema {enc!r}")
-                return _check(_STATE_SCHEMA, json.loads(text), "instrument-state")
+                enc, text = self._verified_query(self.bus.keys.state, None,
+                                                 min(self.timeout, max(0.05, deadline - time.monotonic())))
+                return self._state_doc(enc, text)
             except BusError as exc:
                 if getattr(exc, "kind", "") == "error" or time.monotonic() >= deadline:
                     raise
@@ -875,18 +1570,27 @@ class RemoteInstrument(InstrumentDriver):
         return dict(self._describe, remote=True, run_id=self.bus.keys.run_id)
 
     def sync(self, position: Position, clock: float, done: dict[str, Measurement] | None = None) -> None:
-        self._pos = Position(*position.as_tuple())
-        self._clock = float(clock)
+        """A resumed planner re-attaches: it re-claims the run and adopts the host's state.  Nothing is sent
+        to the host but the claim: the host's own record is authoritative (it never takes measurements,
+        a position or a clock from a client)."""
         if done:
             self.done.update(done)
-        self._send_sync(self.timeout)
-
-    def _send_sync(self, timeout: float) -> None:
-        doc = {"position": [float(x) for x in self._pos.as_tuple()], "clock": self._clock,
-               "done": [m.model_dump(mode="json") for m in self.done.values()]}
-        enc, text = self.bus.query(self.bus.keys.sync, json.dumps(doc), timeout, encoding=_enc("instrument-sync"))
-        st = _check(_STATE_SCHEMA, json.loads(text), "instrument-state")
+        server = getattr(self, "server", None)
+        if self.bus.embedded and server is not None:
+            # one process, no network: the planner's log is the record, so the in-process driver adopts it
+            # (a resumed embedded run continues exactly where the log ends)
+            server.adopt(position, clock, done)
+        st = self._claim(self.timeout)
         self.instance = st["instance"]
+        self._pos = Position(*st["position"])
+        self._clock = float(st["clock"])
+
+    def release(self) -> None:
+        """The run is finished: give the lease back (the host forgets the run's table and record)."""
+        try:
+            self._claim(min(self.timeout, 5.0), op="release")
+        except (BusError, RunOwned, ConfigError):
+            pass
 
     def _event(self, kind: str, data: dict) -> None:
         if self.on_event is not None:
@@ -904,6 +1608,8 @@ class RemoteInstrument(InstrumentDriver):
         lost_reported = False
         attempt = 0
         empties = 0
+        unsigned = 0
+        invalid: list[str] = []
         while True:
             if not self.live.alive.is_set():
                 if not lost_reported:
@@ -917,11 +1623,15 @@ class RemoteInstrument(InstrumentDriver):
                     raise BusError(f"bus: instrument for run {self.bus.keys.run_id!r} did not return within "
                                    f"{self.reconnect_timeout:g} s (request {request.id} not measured)")
             if attempt > 0:
-                # a restarted host has an empty table and a new instance id: give it our view first
+                # a restarted host is a new instance: claim the run again before resending
                 if not self._resync_if_new():
-                    if give_up is not None and time.monotonic() > give_up:
+                    if give_up is None:
+                        give_up = time.monotonic() + self.reconnect_timeout
+                    if time.monotonic() > give_up:
                         raise BusError(f"bus: instrument for run {self.bus.keys.run_id!r} did not answer for "
                                        f"{self.reconnect_timeout:g} s (request {request.id} not measured)")
+                    self.live.lost.wait(backoff)
+                    backoff = min(backoff * 2, 0.5)
                     continue
                 if lost_reported:
                     self._event("instrument_back", {"request_id": request.id, "seq": request.seq,
@@ -929,47 +1639,104 @@ class RemoteInstrument(InstrumentDriver):
                     lost_reported = False
             attempt += 1
             try:
-                enc, reply = self.bus.query(self.bus.keys.request, text, timeout,
-                                            encoding=_enc("measurement-request"))
+                enc, reply = self._verified_query(self.bus.keys.request, text, timeout,
+                                                  encoding=_enc("measurement-request"))
+                return self._accept_reply(request, enc, reply)
+            except _Rejected as exc:
+                why = str(exc)
             except BusError as exc:
                 if getattr(exc, "kind", "") in ("error", "closed"):
                     raise
-                self.retries += 1
-                if exc.kind == "empty" and self.live.alive.is_set():
-                    empties += 1
-                    if empties >= self.max_silent:   # ~10 s of silence from a host that answers state queries
-                        raise BusError(f"bus: the instrument host of run {self.bus.keys.run_id!r} is alive but "
-                                       f"does not answer measurement requests (is user {self.bus.cfg.user!r} "
-                                       f"allowed to send them? see bus.instrument_users)") from None
+                if exc.kind == "unsigned":
+                    # no reply the host signed: forged, or the planner trusts another key than the host's. Not
+                    # a verdict on this point (nothing is logged for it): resend, then stop the run, resumable
+                    unsigned += 1
+                    if unsigned >= self.bus.cfg.reply_attempts:
+                        raise BusError(f"bus: {unsigned} replies to {request.id} were not signed by the instrument "
+                                       f"host's key (bus.host_public_key / the credential file): forged, or the "
+                                       f"host has another key; request not measured") from None
+                    self._event("reply_rejected", {"request_id": request.id, "seq": request.seq,
+                                                   "reason": str(exc)[:500], "attempt": unsigned})
+                    self.rejected += 1
+                    self.live.lost.wait(backoff)
+                    backoff = min(backoff * 2, 0.5)
+                    continue
                 else:
-                    empties = 0
-                if give_up is None:
-                    give_up = time.monotonic() + self.reconnect_timeout
-                if time.monotonic() > give_up:
-                    raise BusError(f"bus: request {request.id} got no reply for {self.reconnect_timeout:g} s: "
-                                   f"{exc}") from None
-                # a dead host drops its token at once; no reply while it looks alive is a declaration race or
-                # a transient link drop: back off a little and resend the same id
-                self.live.lost.wait(backoff)
-                backoff = min(backoff * 2, 0.5)
-                continue
-            return self._accept_reply(request, enc, reply)
+                    self.retries += 1
+                    if exc.kind == "empty" and self.live.alive.is_set():
+                        empties += 1
+                        if empties >= self.max_silent:   # ~10 s of silence from a host that answers state queries
+                            raise BusError(f"bus: the instrument host of run {self.bus.keys.run_id!r} is alive but "
+                                           f"does not answer measurement requests (is user "
+                                           f"{self.bus.cfg.user or self.bus.role!r} allowed to send them? see "
+                                           f"bus.roles; or its replies are larger than zenoh accepts, "
+                                           f"bus.max_message_bytes)") from None
+                    else:
+                        empties = 0
+                    if give_up is None:
+                        give_up = time.monotonic() + self.reconnect_timeout
+                    if time.monotonic() > give_up:
+                        raise BusError(f"bus: request {request.id} got no reply for {self.reconnect_timeout:g} s: "
+                                       f"{exc}") from None
+                    # a dead host drops its token at once; no reply while it looks alive is a declaration race
+                    # or a transient link drop: back off a little and resend the same id
+                    self.live.lost.wait(backoff)
+                    backoff = min(backoff * 2, 0.5)
+                    continue
+            # a reply that failed the checks: say why, resend the same id; in the end it is a refusal
+            self.rejected += 1
+            invalid.append(why)
+            self._event("reply_rejected", {"request_id": request.id, "seq": request.seq, "reason": why[:500],
+                                           "attempt": len(invalid)})
+            if len(invalid) >= self.bus.cfg.reply_attempts:
+                raise RequestRefused(f"bus: {len(invalid)} replies to {request.id} were rejected; the last: "
+                                     f"{why}"[:1000], request.id)
+            self.live.lost.wait(backoff)
+            backoff = min(backoff * 2, 0.5)
 
-    def _accept_reply(self, request: MeasurementRequest, enc: str, reply) -> Measurement:
+    def _accept_reply(self, request: MeasurementRequest, enc: str, reply: str) -> Measurement:
         """The host's answer to ``request``: a refusal is raised as RequestRefused; a measurement that answers
-        it is stored and moves the position and the clock; anything else is a BusError."""
+        it is stored and moves the position and the clock; a reply that fails a check raises _Rejected."""
+        if len(reply) > self.bus.cfg.max_message_bytes:
+            raise _Rejected(f"reply of {len(reply)} bytes exceeds bus.max_message_bytes = "
+                            f"{self.bus.cfg.max_message_bytes}")
+        try:
+            raw = _strict_json(reply)
+        except (ValueError, ValidationError) as exc:
+            raise _Rejected(f"reply to {request.id} is not finite JSON: {str(exc)[:200]}") from None
         if enc == "refusal":
-            ref: Refusal = decode("refusal", reply)
+            try:
+                ref: Refusal = decode_obj("refusal", raw)
+            except ValidationError as exc:
+                raise _Rejected(f"invalid refusal: {exc}") from None
             if ref.request_id != request.id:
-                raise BusError(f"bus: refusal for {ref.request_id!r} in reply to {request.id!r}")
-            raise RequestRefused(ref.reason, request.id)
+                raise _Rejected(f"refusal for {ref.request_id!r} in reply to {request.id!r}")
+            raise RequestRefused(ref.reason, request.id, limits=ref.limits)
         if enc != "measurement":
-            raise BusError(f"bus: reply to {request.id} has schema {enc!r}; expected measurement or refusal")
-        m: Measurement = decode("measurement", reply)
+            raise _Rejected(f"reply to {request.id} has schema {enc!r}; expected measurement or refusal")
+        try:
+            m: Measurement = decode_obj("measurement", raw)
+        except ValidationError as exc:
+            raise _Rejected(f"invalid measurement: {exc}") from None
         if m.request_id != request.id or m.seq != request.seq or m.run_id != request.run_id:
-            raise BusError(f"bus: measurement {m.request_id!r}/seq {m.seq} does not answer request "
-                           f"{request.id!r}/seq {request.seq}")
+            raise _Rejected(f"measurement {m.request_id!r}/seq {m.seq} does not answer request "
+                            f"{request.id!r}/seq {request.seq}")
+        bad = _finite_or_reason(raw)
+        if bad:
+            raise _Rejected(f"measurement {m.request_id}: {bad}")
+        th, tE = self.bus.cfg.readback_tolerance_hkl, self.bus.cfg.readback_tolerance_E
+        for name, got, want, tol in (("h", m.h, request.h, th), ("k", m.k, request.k, th), ("l", m.l, request.l, th),
+                                     ("E", m.E, request.E, tE)):
+            if abs(got - want) > tol:
+                raise _Rejected(f"measurement {m.request_id}: read-back {name} = {got:g} is {abs(got - want):.3g} "
+                                f"from the requested {want:g} (tolerance {tol:g}, "
+                                f"bus.readback_tolerance_{'E' if name == 'E' else 'hkl'})")
+        if request.count_time is not None and not m.count_time <= 1.5 * request.count_time + 1.0:
+            raise _Rejected(f"measurement {m.request_id}: count_time {m.count_time:g} s for a request of "
+                            f"{request.count_time:g} s")
         self.done[m.request_id] = m
+        while len(self.done) > self.bus.cfg.table_size:
+            self.done.pop(next(iter(self.done)))
         self._pos = Position(m.h, m.k, m.l, m.E)
         self._clock = float(m.finished_at)
         return m
@@ -990,22 +1757,28 @@ class RemoteInstrument(InstrumentDriver):
         return t
 
     def _resync_if_new(self) -> bool:
-        """After an outage or a failed attempt: if the host is a new instance (restarted, empty table), send
-        it the planner's view before resending.  Returns False if the host vanished again meanwhile."""
+        """After an outage or a failed attempt: if the host is a new instance (restarted), claim the run
+        again (a host that restored its record knows our lease) before resending.  Returns False if the host
+        vanished again meanwhile."""
         try:
             st = self._state(min(self.timeout, 5.0))
         except BusError:
             return False
         if st["instance"] != self.instance:
             try:
-                self._send_sync(self.timeout)
+                st = self._claim(self.timeout)
             except BusError:
                 return False
+            self.instance = st["instance"]
         return True
 
     def close(self) -> None:
         if self.owns_bus:
             self.bus.close()
+
+
+class _Rejected(Exception):
+    """A reply that fails the planner's checks (the request is resent)."""
 
 
 # ---------------------------------------------------------------------------------------------- auditor
@@ -1128,7 +1901,11 @@ class EventPublisher:
 
     def publish(self, event: RunEvent | dict[str, Any]) -> None:
         ev = event if isinstance(event, RunEvent) else RunEvent.model_validate(event)
-        self._events.put(encode("run-event", ev))
+        text = encode("run-event", ev)
+        if len(text) > self.bus.cfg.max_message_bytes:     # watchers drop it anyway; send a note instead
+            text = encode("run-event", RunEvent(type=ev.type, seq=ev.seq, t=ev.t, data={
+                "truncated": f"{len(text)} bytes > bus.max_message_bytes; see the run log"}))
+        self.bus.publish(self._events, self.bus.keys.events, "run-event", text)
 
     def event(self, type: str, seq: int, t: float, **data: Any) -> None:
         self.publish(RunEvent(type=type, seq=seq, t=t, data=json.loads(json.dumps(data, default=str))))
@@ -1153,18 +1930,35 @@ class Watcher:
 
         def on_event(enc, text):
             try:
-                put(("event", decode("run-event", text)))
-            except ValidationError as exc:
-                put(("invalid", str(exc)))
+                put(("event", decode_obj("run-event", _strict_json(text))))
+            except (ValueError, ValidationError) as exc:
+                put(("invalid", str(exc)[:300]))
 
-        def on_meas(enc, text):
+        key = bus.keys.measurements
+
+        def on_meas(enc, text, att):
+            # only what the instrument host signed (when its key is known), and only this run's
+            if bus.verifier is not None:
+                from cryptography.exceptions import InvalidSignature
+                try:
+                    if not att:
+                        raise InvalidSignature()
+                    bus.verifier.verify(att, signed_bytes(key, enc or "", None, text))
+                except InvalidSignature:
+                    put(("invalid", "measurement not signed by the instrument host; ignored"))
+                    return
             try:
-                put(("measurement", decode("measurement", text)))
-            except ValidationError as exc:
-                put(("invalid", str(exc)))
+                m = decode_obj("measurement", _strict_json(text))
+            except (ValueError, ValidationError) as exc:
+                put(("invalid", str(exc)[:300]))
+                return
+            if m.run_id != bus.keys.run_id:
+                put(("invalid", f"measurement of run {m.run_id!r} on run {bus.keys.run_id!r}; ignored"))
+                return
+            put(("measurement", m))
 
         bus.subscribe(bus.keys.events, on_event)
-        bus.subscribe(bus.keys.measurements, on_meas)
+        bus.subscribe(bus.keys.measurements, on_meas, with_attachment=True)
 
         def on_alive(sample):
             comp = str(sample.key_expr).split("/")[-2]
@@ -1213,16 +2007,18 @@ def embedded_pair(driver: InstrumentDriver, *, run_id: str = "embedded", cfg: Bu
 
 
 def connect_instrument(cfg: BusConfig, run_id: str, model: InstrumentModel | None, *,
-                       on_event: Callable[[str, dict], None] | None = None) -> RemoteInstrument:
-    """The planner side of a distributed run: connect to the instrument host serving ``run_id``.
-    The returned instrument owns its session (``close()`` closes it)."""
+                       on_event: Callable[[str, dict], None] | None = None,
+                       lease: dict[str, str] | None = None) -> RemoteInstrument:
+    """The planner side of a distributed run: connect to the instrument host serving ``run_id`` and claim
+    the run with ``lease`` (:func:`run_lease`).  The returned instrument owns its session (``close()``
+    closes it)."""
     if not cfg.connect and not cfg.listen:
         raise ConfigError("bus.connect", "a distributed run needs bus.connect (e.g. ['tcp/127.0.0.1:7447']) "
                                          "or bus.listen")
     # a planner that connects does not also listen (a TOML shared with the host may list bus.listen)
     bus = Bus(cfg, run_id, listen=[] if cfg.connect else None)
     try:
-        return RemoteInstrument(bus, model, on_event=on_event, owns_bus=True)
+        return RemoteInstrument(bus, model, on_event=on_event, owns_bus=True, lease=lease)
     except BaseException:
         bus.close()
         raise
