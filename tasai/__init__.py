@@ -14,8 +14,9 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 __version__ = "0.1.0"
 
 from tasai.hookspecs import hookimpl, hookspec  # noqa: E402
-from tasai.specs import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec,  # noqa: E402
-                         LLMProviderSpec, PluginSpec, RefinementPolicySpec, SequencerSpec)
+from tasai.specs import (AuditorSpec, BackendSpec, DataReaderSpec, DiscoveryPolicySpec,  # noqa: E402
+                         InstrumentDriverSpec, LLMProviderSpec, PluginSpec, RefinementPolicySpec, SequencerSpec)
 
 __all__ = ["hookimpl", "hookspec", "PluginSpec", "BackendSpec", "DiscoveryPolicySpec", "RefinementPolicySpec",
-           "SequencerSpec", "AuditorSpec", "LLMProviderSpec", "InstrumentDriverSpec", "__version__"]
+           "SequencerSpec", "AuditorSpec", "LLMProviderSpec", "InstrumentDriverSpec", "DataReaderSpec",
+           "__version__"]

@@ -1,3 +1,3 @@
-from tasai.cli import main
+from tasai.cli import entry
 
-raise SystemExit(main())
+entry()

@@ -20,12 +20,16 @@ The names are grouped by what they are for:
 * building blocks: kernel computations the built-in plugins are made of, offered to plugin authors
   (the Log-GP, the candidate-menu contrast, the IDW map, tour optimisation, the counting-noise model,
   the TAS kinematics and resolution, the plugin registry, the magnet description format and presets of
-  the LSWT backends, choosing among the window's candidates, motion-aware sequencing).
+  the LSWT backends, choosing among the window's candidates, motion-aware sequencing, reading facility
+  scan files).
 """
 from __future__ import annotations
 
 from tasai.config import (CommitteeConfig, InstrumentConfig, NoiseConfig, ObservationConfig, WindowConfig,
                           validate_model, validate_options)
+from tasai.data.readers import (CRYSTAL_D, DataFileError, DataReader, Normalisation, ScanFile, common_normalisation,
+                                constant, crystal_d, energy_from_k, energy_from_wavelength, find_column,
+                                infer_normalisation, lattice_dict, mixed_table, numeric_table, read_paths, read_scan, scan_points)
 from tasai.errors import (ConfigError, MissingDependencyError, PluginError, RequestRefused, TasaiError, UsageError,
                           ValidationError, did_you_mean)
 from tasai.hookspecs import hookimpl
@@ -36,9 +40,10 @@ from tasai.messages import (AuditDecision, AuditRequest, CandidateMenu, Measurem
                             Provenance)
 from tasai.physics import noise
 from tasai.physics.backend import ForwardModel, Modes, as_hkl
+from tasai.physics.groundstate import minimise as minimise_ground_state
 from tasai.physics.magnet import MAGNET_PRESETS, MagnetDescription, MagnetPreset, magnet_preset, parse_magnet_description
-from tasai.physics.noise import noise_from_context, predict_sigma
-from tasai.physics.observation import NUISANCE, ObservationModel
+from tasai.physics.noise import expected_llr, noise_from_context, predict_sigma
+from tasai.physics.observation import NUISANCE, ObservationModel, truth_observation_config
 from tasai.physics.tas import TASModel
 from tasai.physics.window import Candidates, Cut
 from tasai.planning.audit import RULES, RouterOptions, RouterThresholds, decide_rule, deterministic_choice, validate_decision
@@ -55,13 +60,13 @@ from tasai.planning.sequencing import (candidate_position, greedy_rate_order, mo
 from tasai.planning.tour import held_karp, improve_tour, move_time_matrix, path_cost
 from tasai.plugins import Registry, default_registry, get_plugin_manager
 from tasai.run.streams import RunStreams
-from tasai.specs import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec, LLMProviderSpec, PluginSpec,
-                         RefinementPolicySpec, SequencerSpec)
+from tasai.specs import (AuditorSpec, BackendSpec, DataReaderSpec, DiscoveryPolicySpec, InstrumentDriverSpec,
+                         LLMProviderSpec, PluginSpec, RefinementPolicySpec, SequencerSpec)
 
 __all__ = [
     # registration
     "hookimpl", "PluginSpec", "BackendSpec", "DiscoveryPolicySpec", "RefinementPolicySpec", "SequencerSpec",
-    "AuditorSpec", "LLMProviderSpec", "InstrumentDriverSpec",
+    "AuditorSpec", "LLMProviderSpec", "InstrumentDriverSpec", "DataReaderSpec",
     # errors
     "TasaiError", "UsageError", "ConfigError", "PluginError", "MissingDependencyError", "RequestRefused",
     "ValidationError", "ProviderError", "did_you_mean",
@@ -83,15 +88,21 @@ __all__ = [
     "measurements_by_id",
     # building blocks
     "LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference", "reference_sigma_e",
-    "noise", "noise_from_context", "predict_sigma", "NUISANCE", "ObservationModel", "TASModel", "held_karp",
-    "improve_tour", "move_time_matrix", "path_cost", "Registry", "default_registry", "get_plugin_manager",
+    "noise", "noise_from_context", "predict_sigma", "expected_llr", "NUISANCE", "ObservationModel",
+    "truth_observation_config", "TASModel", "held_karp", "improve_tour", "move_time_matrix", "path_cost", "Registry",
+    "default_registry", "get_plugin_manager",
     "RunStreams", "bluesky_tools",
     # building blocks: the magnet description format and presets of the LSWT backends
     "MagnetDescription", "parse_magnet_description", "MagnetPreset", "magnet_preset", "MAGNET_PRESETS",
+    "minimise_ground_state",
     # building blocks: choosing among the window's candidates (discovery policies)
     "window_normalised", "taken_mask", "nearest_candidates", "snapped_sequence", "grid_shape",
     "boustrophedon_nodes", "maximin_fill", "candidate_proposal",
     # building blocks: motion-aware sequencing
     "scored_pool_arrays", "candidate_position", "move_times_from", "planning_length", "tour_reorder",
     "greedy_rate_order",
+    # facility data files: the reader contract, reading by content, and building blocks for readers
+    "DataReader", "ScanFile", "Normalisation", "DataFileError", "read_scan", "read_paths", "scan_points",
+    "common_normalisation", "numeric_table", "mixed_table", "find_column", "lattice_dict", "crystal_d", "CRYSTAL_D",
+    "energy_from_k", "energy_from_wavelength", "constant", "infer_normalisation",
 ]

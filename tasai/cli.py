@@ -11,8 +11,8 @@ import sys
 from tasai.errors import TasaiError, UsageError
 
 #: subcommand modules, in help order
-COMMANDS = ("run", "resume", "fit", "export", "plugins", "schema", "preview", "resolution", "report", "bench",
-            "instrument", "auditor", "watch")
+COMMANDS = ("run", "resume", "fit", "data", "export", "plugins", "schema", "preview", "resolution", "report", "bench",
+            "instrument", "auditor", "watch", "magnet", "ariane")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -42,8 +42,46 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line_plugin_warnings() -> None:
+    """A skipped plugin (:class:`tasai.errors.PluginWarning`) is one line on stderr, ``tasai: warning: ...``
+    (not Python's two-line ``file:line: UserWarning`` with the source line); other warnings keep their form."""
+    import warnings
+    from tasai.errors import PluginWarning
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if isinstance(category, type) and issubclass(category, PluginWarning):
+            print(f"tasai: warning: {message}", file=file or sys.stderr, flush=True)
+            return
+        shown(message, category, filename, lineno, file, line)
+    warnings.showwarning = show
+
+
+def entry() -> None:
+    """The ``tasai`` program (console script and ``python -m tasai``): :func:`main`, then the exit.
+
+    After an interrupt (exit 130 / 143: the run log is closed and fsynced, the one line printed) the process
+    ends with ``os._exit`` instead of a normal interpreter shutdown: a zenoh reply or callback still in flight
+    from the interrupted query would otherwise reach Python from one of zenoh's Rust threads while the
+    interpreter finalises; the thread is then unwound by force (``pthread_exit``) through Rust frames, and
+    libgcc prints ``FATAL: exception not rethrown`` after the clean line and aborts (seen in 3 of ~30 double
+    SIGTERMs).  Nothing is lost: the standard streams are flushed first, and no run file is open any more."""
+    import os
+    rc = main()
+    from tasai import interrupt
+    if interrupt.was_interrupted():
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:
+                pass
+        os._exit(rc)
+    raise SystemExit(rc)
+
+
 def main(argv: list[str] | None = None) -> int:
     from tasai import interrupt
+    _one_line_plugin_warnings()
     with interrupt.handling():
         try:
             return _main(argv)
@@ -86,8 +124,8 @@ def _main(argv: list[str] | None) -> int:
             print(f"tasai: error: {exc}", file=sys.stderr)
             return 3
         if isinstance(exc, OSError) and not isinstance(exc, TasaiError):
-            where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
-            print(f"tasai: error:{where}: {exc.strerror or exc}", file=sys.stderr)
+            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+            print(f"tasai: error: {where}{exc.strerror or exc}", file=sys.stderr)
             return 1
         print(f"tasai: error: {exc}", file=sys.stderr)
         return 1

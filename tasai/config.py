@@ -20,24 +20,90 @@ from tasai.errors import ConfigError, did_you_mean
 
 
 class _Cfg(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # every number of a config is finite: NaN would silently switch a limit check off (NaN compares false),
+    # and an infinite count time, bound or limit is never what an experimenter means
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+#: the largest count time a measurement request may carry (s; :class:`tasai.messages.MeasurementRequest`)
+MAX_COUNT_TIME = 1e5
+#: motor limits beyond one full turn either way are not an angle any spectrometer axis can be set to (degrees)
+MAX_MOTOR_ANGLE = 360.0
 
 
 # ---------------------------------------------------------------------------------------------- physics
+
+
+def check_lattice(v: Any) -> tuple[float, float, float, float, float, float]:
+    """A crystal cell as six numbers (a, b, c in A, alpha, beta, gamma in degrees) from three (orthogonal axes)
+    or six; ``ValueError`` says what is wrong (inside pydantic it becomes a line naming the key)."""
+    if isinstance(v, (str, bytes)) or not hasattr(v, "__len__"):
+        raise ValueError(f"a lattice is 3 numbers (a, b, c) or 6 (a, b, c, alpha, beta, gamma), got {v!r}")
+    try:
+        vals = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"a lattice is 3 or 6 numbers (a, b, c [, alpha, beta, gamma]), got {v!r}") from None
+    if len(vals) == 3:
+        vals = vals + (90.0, 90.0, 90.0)
+    if len(vals) != 6:
+        raise ValueError(f"a lattice is 3 numbers (a, b, c in A; orthogonal axes) or 6 (a, b, c, alpha, beta, gamma "
+                         f"in A and degrees), got {len(vals)}: {list(vals)}")
+    if not all(math.isfinite(x) for x in vals):
+        raise ValueError(f"lattice values must be finite, got {list(vals)}")
+    if min(vals[:3]) <= 0:
+        raise ValueError(f"lattice lengths must be > 0 A, got {list(vals[:3])}")
+    if not all(0.0 < x < 180.0 for x in vals[3:]):
+        raise ValueError(f"lattice angles must be in (0, 180) degrees, got {list(vals[3:])}")
+    ca, cb, cg = (math.cos(math.radians(x)) for x in vals[3:])
+    if 1 - ca * ca - cb * cb - cg * cg + 2 * ca * cb * cg <= 1e-12:
+        raise ValueError(f"lattice angles {list(vals[3:])} do not form a cell (zero or negative volume)")
+    return vals  # type: ignore[return-value]
+
 
 
 class ObservationConfig(_Cfg):
     """How modes become counts-per-second: I = background + amplitude * |F(Q)|^2 * n(E,T)+1 * sum_m w_m L_m(E)."""
     amplitude: float = Field(default=1.0, ge=0)
     background: float = Field(default=0.0, ge=0)
-    temperature: float | None = Field(default=None, ge=0, description="K; None = no Bose factor")
+    background_slope: float = Field(default=0.0, description="counts per meV: the background is background + "
+                                    "background_slope * E (free it in a model for a linear-in-E background)")
+    temperature: float | None = Field(default=None, ge=0, description="K: detailed balance on both sides of the "
+                                      "spectrum, [n(E)+1] chi''(E) with the signed E (0 = no energy gain); None = "
+                                      "the paper's model: no Bose factor, energy-loss modes only")
     form_factor: str | None = Field(default=None, description="magnetic ion, e.g. 'Fe3+'; None = 1")
-    lattice: tuple[float, float, float] | None = Field(
-        default=None, description="a, b, c in Angstrom for |Q| (form factor); orthogonal axes assumed")
+    form_factor_approx: Literal["j0", "dipole"] = Field(
+        default="j0", description="'j0' = <j0>; 'dipole' = <j0> + (1 - 2/g) <j2> with g = lande_g")
+    lande_g: float = Field(default=2.0, gt=0, description="Lande g of the ion (dipole form factor); 2 = spin only")
+    lattice: tuple[float, float, float, float, float, float] | None = Field(
+        default=None, description="the crystal's cell for |Q| (form factor): a, b, c (A; orthogonal) or a, b, c, "
+                                  "alpha, beta, gamma (A, degrees).  The same cell as instrument.lattice: give it "
+                                  "once (either fills the other; two different cells are an error)")
+
+    @field_validator("lattice", mode="before")
+    @classmethod
+    def _lattice(cls, v):
+        return None if v is None else check_lattice(v)
     linewidth: float = Field(default=0.0, ge=0, description="intrinsic HWHM (meV) if the model gives none")
     lineshape: Literal["lorentzian", "gaussian"] = "lorentzian"
-    resolution: Literal["instrument", "none"] = Field(
-        default="instrument", description="'instrument' = Cooper-Nathans projected energy width")
+    resolution: Literal["instrument", "projected", "linearised", "sampled", "none"] = Field(
+        default="instrument", description="'projected' (alias 'instrument') = Cooper-Nathans projected energy "
+        "width; 'linearised' = 4-D convolution with the dispersion linearised at the point; 'sampled' = 4-D "
+        "convolution by Gauss-Hermite over the ellipsoid (tasai.physics.resolution_convolution)")
+    resolution_norm: Literal["area", "r0"] = Field(
+        default="area", description="linearised/sampled: 'area' keeps each mode's integrated intensity (as "
+        "'projected'); 'r0' = ResLib's ConvRes normalisation, resolution function R0 exp(-X'MX/2), per monitor count")
+    resolution_order: tuple[int, int, int] = Field(
+        default=(6, 6, 1), description="sampled: Gauss-Hermite nodes along the whitened Qx, Qy, Qz axes (an axis "
+        "with one node is covered by the second-order expansion alone)")
+    resolution_mixture: float = Field(
+        default=0.65, ge=0.0, lt=1.0, description="sampled: share lambda of the Q covariance carried by the nodes")
+
+    @field_validator("resolution_order")
+    @classmethod
+    def _check_order(cls, v):
+        if min(v) < 1 or max(v) > 15:
+            raise ValueError(f"each of the three Gauss-Hermite node counts must be in 1..15, got {tuple(v)}")
+        return v
     min_sigma_e: float = Field(default=0.0, ge=0, description="meV floor on the Gaussian resolution sigma")
 
 
@@ -49,6 +115,8 @@ class ParamConfig(_Cfg):
     prior_mean: float | None = None
     prior_sigma: float | None = Field(default=None, gt=0)
     fixed: bool = False
+    prior_in_fit: bool | None = Field(default=None, description="the Gaussian prior enters the fitted objective "
+                                      "(MAP) for this parameter; None = inference.prior_in_fit")
 
     @model_validator(mode="after")
     def _check(self):
@@ -99,6 +167,11 @@ class TruthConfig(_Cfg):
     backend_options: dict[str, Any] = Field(default_factory=dict)
     params: dict[str, float]
     observation: dict[str, Any] = Field(default_factory=dict, description="overrides of [observation]")
+    resolution: Literal["sampled", "linearised", "projected", "observation"] = Field(
+        default="sampled", description="how the simulated instrument resolves the truth: the full 4-D "
+        "convolution ('sampled', default, or 'linearised'), the projected energy width ('projected'), or the "
+        "truth's [observation] setting ('observation'); an explicit truth.observation.resolution wins, and with "
+        "kinematics = 'none' (no resolution matrix) the observation's setting applies")
 
 
 # ---------------------------------------------------------------------------------------------- instrument
@@ -146,7 +219,10 @@ class InstrumentConfig(_Cfg):
     hcol: tuple[float, float, float, float] = (80.0, 40.0, 40.0, 80.0)
     vcol: tuple[float, float, float, float] = (120.0, 120.0, 120.0, 120.0)
     senses: tuple[int, int, int] = Field(default=(1, -1, 1), description="mono, sample, analyser scattering senses")
-    lattice: tuple[float, float, float, float, float, float] = (4.0, 4.0, 10.0, 90.0, 90.0, 90.0)
+    lattice: tuple[float, float, float, float, float, float] = Field(
+        default=(4.0, 4.0, 10.0, 90.0, 90.0, 90.0),
+        description="the sample's cell: a, b, c (A; orthogonal) or a, b, c, alpha, beta, gamma (A, degrees); the one "
+                    "lattice of the experiment (kinematics, resolution and the form factor's |Q|)")
     orient1: tuple[float, float, float] = (1.0, 0.0, 0.0)
     orient2: tuple[float, float, float] = (0.0, 1.0, 0.0)
     limits: dict[str, tuple[float, float]] = Field(default_factory=lambda: {
@@ -166,6 +242,40 @@ class InstrumentConfig(_Cfg):
     truth: TruthConfig | None = Field(default=None, description="the simulated instrument's hidden truth; only "
                                       "the instrument driver holds it (never the planner's copy)")
     options: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("e_limits")
+    @classmethod
+    def _e_limits(cls, v):
+        lo, hi = v
+        if not lo < hi:
+            raise ValueError(f"[{lo:g}, {hi:g}] meV: the lower limit must be below the upper one")
+        return v
+
+    @field_validator("count_time_limits")
+    @classmethod
+    def _count_time_limits(cls, v):
+        lo, hi = v
+        if not 0 < lo <= hi <= MAX_COUNT_TIME:
+            raise ValueError(f"[{lo:g}, {hi:g}] s: need 0 < lower <= upper <= {MAX_COUNT_TIME:g} s (the largest "
+                             f"count time a request may carry)")
+        return v
+
+    @field_validator("limits")
+    @classmethod
+    def _motor_limits(cls, v):
+        for m, (lo, hi) in v.items():
+            if not lo < hi:
+                raise _LimitError(m, f"[{lo:g}, {hi:g}] degrees: the lower limit must be below the upper one",
+                                  [lo, hi])
+            if max(abs(lo), abs(hi)) > MAX_MOTOR_ANGLE:
+                raise _LimitError(m, f"[{lo:g}, {hi:g}] degrees: a motor limit must lie within "
+                                     f"[-{MAX_MOTOR_ANGLE:g}, {MAX_MOTOR_ANGLE:g}] degrees", [lo, hi])
+        return v
+
+    @field_validator("lattice", mode="before")
+    @classmethod
+    def _lattice(cls, v):
+        return check_lattice(v)
 
     def without_truth(self) -> "InstrumentConfig":
         """The planner's instrument config: kinematics, resolution, motors, limits and the noise model - the
@@ -193,6 +303,77 @@ class WindowConfig(_Cfg):
             raise ValueError(f"h_max ({self.h_max}) must be >= h_min ({self.h_min})")
         if not self.e_max > self.e_min:
             raise ValueError(f"e_max ({self.e_max}) must be > e_min ({self.e_min})")
+        return self
+
+
+class CutConfig(_Cfg):
+    """One cut of a ``[domain]``: Q = origin + H * direction, H in [h_min, h_max], E in [e_min, e_max].
+    ``h_min = h_max`` is a constant-Q cut (an energy scan), ``e_min = e_max`` a constant-E cut."""
+    name: str | None = Field(default=None, max_length=64, description="a label (default 'cut N')")
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    direction: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    h_min: float = 0.0
+    h_max: float = 0.0
+    e_min: float
+    e_max: float
+    n_h: int = Field(default=61, ge=1, le=5000, description="candidate points along H (1 for a constant-Q cut)")
+    n_e: int = Field(default=60, ge=1, le=5000, description="candidate points along E (1 for a constant-E cut)")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.h_max < self.h_min:
+            raise ValueError(f"h_max ({self.h_max}) must be >= h_min ({self.h_min})")
+        if self.e_max < self.e_min:
+            raise ValueError(f"e_max ({self.e_max}) must be >= e_min ({self.e_min})")
+        if self.h_max > self.h_min and not any(abs(x) > 0 for x in self.direction):
+            raise ValueError(f"direction {list(self.direction)} must be non-zero for a cut with h_max > h_min")
+        return self
+
+
+class PlaneConfig(_Cfg):
+    """A region of a scattering plane: Q = origin + U * u + V * v (U in [u_min, u_max], V in [v_min, v_max]) at every E
+    in [e_min, e_max].  It enters the domain as ``n_v`` rows along u, visited in boustrophedon order (the path runs
+    along a row and steps by the row spacing to the next: docs/geometry.md)."""
+    name: str | None = Field(default=None, max_length=64)
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    u: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    v: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    u_min: float
+    u_max: float
+    v_min: float
+    v_max: float
+    e_min: float
+    e_max: float
+    n_u: int = Field(default=21, ge=1, le=5000)
+    n_v: int = Field(default=11, ge=1, le=500)
+    n_e: int = Field(default=30, ge=1, le=5000)
+
+    @model_validator(mode="after")
+    def _check(self):
+        for lo, hi in (("u_min", "u_max"), ("v_min", "v_max"), ("e_min", "e_max")):
+            if getattr(self, hi) < getattr(self, lo):
+                raise ValueError(f"{hi} ({getattr(self, hi)}) must be >= {lo} ({getattr(self, lo)})")
+        cross = (self.u[1] * self.v[2] - self.u[2] * self.v[1], self.u[2] * self.v[0] - self.u[0] * self.v[2],
+                 self.u[0] * self.v[1] - self.u[1] * self.v[0])
+        if not any(abs(x) > 1e-12 for x in cross):
+            raise ValueError(f"u {list(self.u)} and v {list(self.v)} must be non-zero and not parallel")
+        return self
+
+
+class DomainConfig(_Cfg):
+    """The candidate set of an experiment when it is more than one cut: several cuts (each with its own
+    origin, direction and ranges; constant-Q and constant-E included) and/or the recorded (h, k, l, E) points of
+    data files or folders.  No point is ever moved: a candidate is a point of a cut or a recorded point."""
+    cuts: list[CutConfig] = Field(default_factory=list)
+    planes: list[PlaneConfig] = Field(default_factory=list, description="regions of a scattering plane (as rows)")
+    points: list[str] = Field(default_factory=list, description="data files, folders or glob patterns (any format "
+                              "tasai reads) whose recorded (h, k, l, E) points are candidates")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if not self.cuts and not self.points and not self.planes:
+            raise ValueError("a domain needs cuts ([[domain.cuts]]), planes ([[domain.planes]]) or points (data "
+                             "files or folders)")
         return self
 
 
@@ -324,6 +505,13 @@ class InferenceConfig(_Cfg):
                          "once, the best distinct ones polished; other optima kept as FitResult.basins; 0 = off")
     explore_polish: int = Field(default=6, ge=1, le=1000, description="exploration: distinct vectors polished")
     basin_dchi2: float = Field(default=9.0, gt=0, description="exploration: keep optima within this chi2 of the best")
+    likelihood: Literal["auto", "poisson", "gaussian"] = Field(
+        default="auto", description="'auto': Poisson (negative binomial with the systematic) where a point has raw "
+        "counts and an exposure, Gaussian where it has not; 'poisson' requires counts everywhere; 'gaussian' is "
+        "the old weighted least squares on (I, sigma) (tasai.inference.likelihood)")
+    systematic: float | None = Field(
+        default=None, ge=0, le=1, description="fractional systematic of the count likelihood (Var n = mu + "
+        "(s mu)^2); None = the instrument's noise.systematic")
 
 
 class BusConfig(_Cfg):
@@ -352,6 +540,31 @@ class BusConfig(_Cfg):
     instrument_users: list[str] | None = Field(
         default=None, description="listening side with users_file: only these users may send measurement "
                                   "requests (others may watch); None = every authenticated user")
+    # security (issue 28; tasai.run.bus and docs/security.md)
+    insecure: bool = Field(default=False, description="allow a listen endpoint without authentication (and a "
+                                                      "non-loopback one without TLS), and unsigned replies")
+    roles: dict[Literal["planner", "instrument", "auditor", "watcher"], list[str]] | None = Field(
+        default=None, description="listening side with users_file: the users of each role (deny by default)")
+    credentials: str | None = Field(default=None, description="connecting side: the credential file a host "
+                                                              "generated (JSON; user, password, host key)")
+    credentials_dir: str | None = Field(default=None, description="where hosts write generated credentials, keys "
+                                                                  "and their record (default $TASAI_BUS_DIR or "
+                                                                  "~/.local/share/tasai/bus)")
+    host_key: str | None = Field(default=None, description="instrument host: its Ed25519 private key (PEM)")
+    host_public_key: str | None = Field(default=None, description="planner/watcher: the instrument host's "
+                                                                  "Ed25519 public key (PEM)")
+    max_message_bytes: int = Field(default=65536, ge=4096, le=64 * 2**20,
+                                   description="largest request, measurement, state or event payload")
+    max_audit_bytes: int = Field(default=2**20, ge=65536, le=256 * 2**20,
+                                 description="largest audit request or decision payload")
+    readback_tolerance_hkl: float = Field(default=0.05, gt=0, le=1.0,
+                                          description="r.l.u.; largest |read-back - requested| of h, k, l")
+    readback_tolerance_E: float = Field(default=0.5, gt=0, le=10.0,
+                                        description="meV; largest |read-back - requested| of E")
+    reply_attempts: int = Field(default=3, ge=1, le=100,
+                                description="invalid replies to one request before it is logged as refused")
+    table_size: int = Field(default=256, ge=8, le=100000,
+                            description="replies the host keeps in memory for resent ids (all are on disk)")
 
 
 class RunConfig(_Cfg):
@@ -359,14 +572,17 @@ class RunConfig(_Cfg):
     seed: int = Field(default=0, ge=0)
     budget: int = Field(default=90, ge=1, le=100000)
     batch_size: int = Field(default=5, ge=1, le=1000)
-    count_time: float = Field(default=60.0, gt=0)
+    count_time: float = Field(default=60.0, gt=0, description="s per point; within instrument.count_time_limits "
+                              "(checked with the instrument's table)")
 
 
 class ExperimentConfig(_Cfg):
     run: RunConfig = Field(default_factory=RunConfig)
     instrument: InstrumentConfig = Field(default_factory=InstrumentConfig)
     observation: ObservationConfig = Field(default_factory=ObservationConfig)
-    window: WindowConfig
+    window: WindowConfig | None = Field(default=None, description="the one cut of a one-cut experiment")
+    domain: DomainConfig | None = Field(default=None, description="several cuts and/or recorded points "
+                                        "(instead of [window])")
     models: list[CandidateModelConfig] = Field(default_factory=list)
     discovery: DiscoveryConfig = Field(default_factory=DiscoveryConfig)
     refinement: RefinementConfig = Field(default_factory=RefinementConfig)
@@ -376,7 +592,9 @@ class ExperimentConfig(_Cfg):
     mapping: MappingConfig = Field(default_factory=MappingConfig)
     inference: InferenceConfig = Field(default_factory=InferenceConfig)
     bus: BusConfig = Field(default_factory=BusConfig)
-    seeds: list[tuple[float, float]] = Field(default_factory=list, description="(H, E) points measured first")
+    seeds: list[tuple[float, float] | tuple[float, float, float, float]] = Field(
+        default_factory=list, description="points measured first: (H, E) on the cut (a domain: H = its path "
+                                          "coordinate) or (h, k, l, E) on the candidate set")
     # the truth is reachable as truth.params.<name> (an alias of instrument.truth); planner-side code gets
     # without_truth(), the simulated driver alone the full config
 
@@ -390,7 +608,40 @@ class ExperimentConfig(_Cfg):
             for parent in m.nested_in:
                 if parent not in names:
                     raise ValueError(f"models.{m.name}.nested_in: unknown model {parent!r}; models are {names}")
+        if (self.window is None) == (self.domain is None):
+            if self.window is None:
+                raise ConfigError("window", "required key is missing: the candidate set is a [window] (one cut) or a "
+                                            "[domain] (several cuts and/or recorded points)")
+            raise ConfigError("domain", "give either [window] (one cut) or [domain] (several cuts and/or recorded "
+                                        "points), not both")
+        # the limits the instrument host enforces on every request, checked here before anything moves
+        lo, hi = self.instrument.count_time_limits
+        t = self.run.count_time
+        if not lo <= t <= hi:
+            raise _LimitError("run.count_time", f"{t:g} s is outside instrument.count_time_limits [{lo:g}, {hi:g}] s "
+                              f"(the instrument would refuse every request)", t)
+        self._one_lattice()
         return self
+
+    def _one_lattice(self) -> None:
+        """The crystal has one cell: ``instrument.lattice`` (kinematics, resolution) and ``observation.lattice``
+        (the form factor's |Q|) are the same numbers.  Given in one place it fills the other; given in both they
+        must agree; given in neither, the form factor has no lattice and says so (never a made-up cell)."""
+        inst_set = "lattice" in self.instrument.model_fields_set
+        obs = self.observation.lattice
+        if obs is not None and inst_set:
+            if any(abs(x - y) > 1e-9 * max(1.0, abs(y)) for x, y in zip(obs, self.instrument.lattice)):
+                raise ConfigError("observation.lattice", f"{list(obs)} differs from instrument.lattice "
+                                  f"{list(self.instrument.lattice)}: the crystal has one cell - give it once, as "
+                                  "instrument.lattice", value=list(obs))
+        elif obs is None and inst_set:
+            self.observation = self.observation.model_copy(update={"lattice": self.instrument.lattice})
+        elif obs is not None:
+            self.instrument = self.instrument.model_copy(update={"lattice": obs})
+        if self.observation.form_factor and self.observation.lattice is None:
+            raise ConfigError("instrument.lattice", f"observation.form_factor = {self.observation.form_factor!r} "
+                              "needs the crystal's lattice for |Q|: set instrument.lattice = [a, b, c, alpha, beta, "
+                              "gamma] (A, degrees; three numbers for orthogonal axes)")
 
     def without_truth(self) -> "ExperimentConfig":
         """The planner's config: everything but the simulated instrument's hidden truth
@@ -454,13 +705,33 @@ def _keys_at(model: type[BaseModel] | None, loc: tuple) -> list[str]:
     return keys
 
 
+class _LimitError(ValueError):
+    """A check naming its own dotted key below the validated model's location (a cross-field check of
+    :class:`ExperimentConfig` names e.g. ``run.count_time``, a motor check ``a1`` below ``instrument.limits``)."""
+
+    def __init__(self, key: str, message: str, value: Any = None):
+        self.key, self.message, self.value = key, message, value
+        super().__init__(message)
+
+
 def _raise_pydantic(exc: ValidationError, prefix: str = "", data: Any = None, model: type[BaseModel] | None = None,
                     hint: str = "see `tasai schema experiment-config`", top_level: tuple[str, ...] = ()) -> None:
     err = exc.errors()[0]
+    cause = (err.get("ctx") or {}).get("error")
+    if isinstance(cause, _LimitError):
+        key = ".".join([prefix] * bool(prefix) + [_fmt_loc(tuple(err.get("loc", ())))] * bool(err.get("loc"))
+                       + [cause.key])
+        raise ConfigError(key, cause.message, cause.value) from None
     raw_loc = tuple(err.get("loc", ()))
     loc = _fmt_loc(raw_loc)
     key = f"{prefix}.{loc}" if prefix and loc != "(top level)" else (prefix or loc)
     msg = err.get("msg", "invalid value")
+    if err.get("type") == "value_error" and msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+        if isinstance(cause, ValueError):   # our own validators' messages already quote the value
+            raise ConfigError(key, msg, err.get("input")) from None
+    if err.get("type") == "finite_number":
+        msg = "must be a finite number"
     if err.get("type") == "extra_forbidden":
         valid = _keys_at(model, raw_loc) + (list(top_level) if len(raw_loc) == 1 else [])
         guess = did_you_mean(str(raw_loc[-1]) if raw_loc else "", valid)
@@ -612,3 +883,75 @@ def finite(x: float) -> bool:
 
 def dumps(data: Any) -> str:
     return json.dumps(data, indent=2, sort_keys=True, default=str)
+
+
+# ---------------------------------------------------------------------------------------------- TOML out
+
+
+def _toml_key(k: str) -> str:
+    import re
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)   # a JSON string is a TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v if x is not None) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_toml_key(str(k))} = {_toml_value(x)}" for k, x in v.items()
+                                if x is not None) + " }" if v else "{}"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def to_toml(data: dict[str, Any], header: str = "") -> str:
+    """A mapping as TOML text (tables, arrays of tables, inline values; ``None`` is left out, as TOML has no
+    null).  ``tomllib.loads(to_toml(d))`` gives ``d`` back without its ``None`` values."""
+    out: list[str] = [f"# {ln}" if ln else "#" for ln in header.splitlines()]
+
+    def table(d: dict, path: list[str], array: bool = False) -> None:
+        scalars = [(k, v) for k, v in d.items() if v is not None and not _is_table(v) and not _is_table_array(v)]
+        subs = [(k, v) for k, v in d.items() if _is_table(v) or _is_table_array(v)]
+        if path:
+            name = ".".join(_toml_key(p) for p in path)
+            if scalars or array or not subs:
+                out.append("")
+                out.append(f"[[{name}]]" if array else f"[{name}]")
+        for k, v in scalars:
+            out.append(f"{_toml_key(str(k))} = {_toml_value(v)}")
+        for k, v in subs:
+            if _is_table(v):
+                table(v, path + [str(k)])
+            else:
+                for item in v:
+                    table(item, path + [str(k)], array=True)
+
+    table(data, [])
+    return "\n".join(out).lstrip("\n") + "\n"
+
+
+def _is_table(v: Any) -> bool:
+    return isinstance(v, dict) and bool(v)
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def resolved_toml(cfg: ExperimentConfig, *, truth: bool = True) -> str:
+    """``config.toml`` of a run folder: the resolved config (every default filled in, ``--set`` overrides
+    applied) as TOML; ``truth=False`` leaves the hidden truth out (a planner host never writes it)."""
+    data = cfg.model_dump(mode="json", by_alias=True, exclude_none=True)
+    if not truth:
+        data.get("instrument", {}).pop("truth", None)
+    return to_toml(data, header="The resolved configuration of this run: the config file with every --set override "
+                                "applied and every\ndefault filled in (`tasai run config.toml` repeats the run)."
+                                + ("" if truth else "\nThe hidden truth is not here: only the instrument host holds it."))

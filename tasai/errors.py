@@ -53,12 +53,28 @@ class MissingDependencyError(UsageError):
     """An optional dependency needed by the chosen plugin is not installed."""
 
 
-class RequestRefused(TasaiError):
-    """The instrument refused a measurement request; ``reason`` says which limit or check failed."""
+class PluginContractError(TasaiError):
+    """A plugin returned something its contract forbids (a backend's NaN energies, modes of the wrong shape):
+    the message names the plugin, what it returned and for which input (exit status 1)."""
 
-    def __init__(self, reason: str, request_id: str | None = None):
+
+class PluginWarning(UserWarning):
+    """A third-party plugin is skipped (it failed to load or breaks the hook contract).  The CLI prints it as
+    one line, ``tasai: warning: ...``, naming the plugin, its distribution and what is wrong."""
+
+
+class RequestRefused(TasaiError):
+    """The instrument refused a measurement request; ``reason`` says which limit or check failed.
+
+    ``limits`` (optional): what the refusal showed about the instrument, as the allowed range of each motor it
+    names, in the instrument model's motor names (``{"a4": (-110.0, 110.0)}``).  The controller then drops every
+    candidate outside them, so the planner stops proposing points the instrument refuses for the same reason."""
+
+    def __init__(self, reason: str, request_id: str | None = None,
+                 limits: dict[str, tuple[float, float]] | None = None):
         self.reason = reason
         self.request_id = request_id
+        self.limits = {str(m): (float(lo), float(hi)) for m, (lo, hi) in (limits or {}).items()} or None
         super().__init__(reason)
 
 

@@ -17,8 +17,8 @@ from typing import Iterable
 
 import pluggy
 
-from tasai.specs import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec, LLMProviderSpec,
-                         RefinementPolicySpec, SequencerSpec)
+from tasai.specs import (AuditorSpec, BackendSpec, DataReaderSpec, DiscoveryPolicySpec, InstrumentDriverSpec,
+                         LLMProviderSpec, RefinementPolicySpec, SequencerSpec)
 
 hookspec = pluggy.HookspecMarker("tasai")
 hookimpl = pluggy.HookimplMarker("tasai")
@@ -207,6 +207,37 @@ def tasai_instrument_drivers() -> Iterable[InstrumentDriverSpec]:
     """
 
 
+# --------------------------------------------------------------------------------------------------
+# data
+# --------------------------------------------------------------------------------------------------
+
+
+@hookspec
+def tasai_data_readers() -> Iterable[DataReaderSpec]:
+    """Register readers of facility scan files (the built-ins read HFIR SPICE, ILL ASCII, NICOS, NIST ICE
+    and NIST ICP); ``tasai data``, ``tasai fit --data``, ``tasai run --seed-data`` and ``tasai export``
+    use every registered reader.
+
+    ``factory()`` returns a :class:`tasai.data.readers.DataReader`: ``sniff(path, head)`` says from the
+    file's first 8 kB of text whether the file is of its format (cheap, never raises; the extension alone
+    is never enough), ``read(path)`` returns a :class:`tasai.data.readers.ScanFile` or raises
+    :class:`tasai.data.readers.DataFileError` naming the line and what was expected.
+
+    :return: An iterable of :class:`tasai.specs.DataReaderSpec`.
+
+    **Example:**
+
+    .. code-block:: python
+
+        from tasai.api import hookimpl, DataReaderSpec
+
+        @hookimpl
+        def tasai_data_readers():
+            yield DataReaderSpec(name="mylab", factory=MyLabReader, summary="MyLab TAS scan files",
+                                 extensions=(".scn",))
+    """
+
+
 HOOK_KINDS = {
     "tasai_forward_backends": "backend",
     "tasai_discovery_policies": "discovery",
@@ -215,4 +246,5 @@ HOOK_KINDS = {
     "tasai_auditors": "auditor",
     "tasai_llm_providers": "provider",
     "tasai_instrument_drivers": "instrument",
+    "tasai_data_readers": "reader",
 }

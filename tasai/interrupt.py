@@ -25,6 +25,14 @@ _state = {"signal": None, "count": 0, "depth": 0, "pending": False, "raised": Fa
 _activity: list[str] = []
 
 
+_seen = {"interrupted": False}
+
+
+def was_interrupted() -> bool:
+    """A signal ended the last :func:`handling` block (kept after the block: the CLI's exit path asks)."""
+    return _seen["interrupted"]
+
+
 def requested() -> int | None:
     """The signal number of an interrupt seen since :func:`handling` began, else None."""
     return _state["signal"]
@@ -42,6 +50,7 @@ def signal_name() -> str:
 
 def _handler(signum, frame):
     _state["count"] += 1
+    _seen["interrupted"] = True
     if _state["signal"] is None:
         _state["signal"] = signum
     if _state["count"] >= 3:

@@ -64,6 +64,10 @@ class Measurement(_Msg):
     count_time: float = Field(gt=0, description="seconds actually counted")
     monitor: float | None = None
     intensity: float = Field(description="counts per second (or per monitor unit)")
+    exposure: float | None = Field(default=None, gt=0, description="counts per unit of intensity, so that "
+                                   "intensity = counts / exposure (count_time x counts_per_unit, or the monitor "
+                                   "over the monitor unit); None when counts are not raw detector counts (a "
+                                   "Gaussian-noise simulation, a table of intensities): the fit is then Gaussian")
     sigma: float = Field(gt=0, description="one-sigma uncertainty of intensity, incl. systematic floor")
     move_time: float = Field(ge=0, description="seconds spent moving to the point")
     started_at: float = Field(description="instrument clock (s) when the move began")
@@ -79,6 +83,9 @@ class Refusal(_Msg):
     """The instrument's refusal of a request, with the reason naming the check or limit."""
     request_id: str
     reason: str
+    limits: dict[str, tuple[float, float]] | None = Field(
+        default=None, description="motor -> allowed (low, high) the refusal showed (the planner drops candidates "
+                                  "outside them)")
 
 
 class MenuItem(_Msg):

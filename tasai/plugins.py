@@ -23,7 +23,7 @@ from typing import Any, Callable, Iterable
 import pluggy
 
 from tasai import hookspecs
-from tasai.errors import PluginError, did_you_mean
+from tasai.errors import PluginError, PluginWarning, did_you_mean
 from tasai.specs import KINDS, SPEC_TYPES, PluginSpec
 
 ENTRY_POINT_GROUP = "tasai"
@@ -33,8 +33,10 @@ PROJECT_DIST = "tasai"
 BUILTIN_PLUGINS: dict[str, str] = {
     "analytic": "tasai_plugins.backends.analytic",
     "pyspinw": "tasai_plugins.backends.pyspinw_backend",
+    "two_sublattice": "tasai_plugins.backends.two_sublattice",
     "sunny": "tasai_plugins.backends.sunny_backend",
     "simulated_tas": "tasai_plugins.instruments.simulated_tas",
+    "replay": "tasai_plugins.instruments.replay",
     "nicos": "tasai_plugins.instruments.nicos",
     "bluesky": "tasai_plugins.instruments.bluesky",
     "discovery_basic": "tasai_plugins.policies.basic",
@@ -49,6 +51,11 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "providers_sdk": "tasai_plugins.providers.sdk",
     "providers_cli": "tasai_plugins.providers.cli",
     "providers_gguf": "tasai_plugins.providers.gguf",
+    "spice": "tasai_plugins.readers.spice",
+    "ill": "tasai_plugins.readers.ill",
+    "nicos_files": "tasai_plugins.readers.nicos",
+    "ice": "tasai_plugins.readers.ice",
+    "icp": "tasai_plugins.readers.icp",
 }
 
 KIND_LABEL = {
@@ -59,6 +66,7 @@ KIND_LABEL = {
     "auditor": "auditor",
     "provider": "LLM provider",
     "instrument": "instrument driver",
+    "reader": "data reader",
 }
 
 
@@ -102,10 +110,23 @@ def load_entry_points(pm: pluggy.PluginManager, group: str = ENTRY_POINT_GROUP) 
         if pm.is_blocked(ep.name) or pm.has_plugin(ep.name):
             if pm.has_plugin(ep.name) and ep.name in BUILTIN_PLUGINS:
                 warnings.warn(f'plugin "{ep.name}" from distribution {dist} is skipped: the name belongs to a '
-                              f"built-in plugin", stacklevel=2)
+                              f"built-in plugin", PluginWarning, stacklevel=2)
             continue
         try:
             plugin = ep.load()
+        except Exception as exc:
+            warnings.warn(f'plugin "{ep.name}" from distribution {dist} is skipped: importing {ep.value} failed: '
+                          f"{type(exc).__name__}: {exc}", PluginWarning, stacklevel=2)
+            continue
+        bad = unknown_hooks(plugin)
+        if bad:
+            name = bad[0]
+            warnings.warn(f'plugin "{ep.name}" from distribution {dist} is skipped: {ep.value} implements '
+                          f"{name!r}, which is not a tasai hook.{did_you_mean(name, hookspecs.HOOK_KINDS)}"
+                          + (f" (and {len(bad) - 1} more unknown hooks)" if len(bad) > 1 else ""),
+                          PluginWarning, stacklevel=2)
+            continue
+        try:
             pm.register(plugin, name=ep.name)
             pm.check_pending()
         except Exception as exc:
@@ -114,14 +135,25 @@ def load_entry_points(pm: pluggy.PluginManager, group: str = ENTRY_POINT_GROUP) 
                     pm.unregister(name=ep.name)
             except Exception:
                 pass
-            warnings.warn(f'Error loading plugin "{ep.name}" from distribution {dist} ({ep.value}): {exc}; '
-                          f"skipped", stacklevel=2)
+            warnings.warn(f'plugin "{ep.name}" from distribution {dist} is skipped: registering {ep.value} '
+                          f"failed: {exc}", PluginWarning, stacklevel=2)
             continue
         version = ep.dist.version if getattr(ep, "dist", None) is not None else "?"
         pm._tasai_dists[ep.name] = (dist, version)
         seen_dists[ep.name] = dist
         loaded.append(ep.name)
     return loaded
+
+
+def unknown_hooks(plugin: Any) -> list[str]:
+    """Names of the functions of ``plugin`` marked ``@hookimpl`` that are not tasai hooks (a misspelled
+    ``tasai_forward_backend``, say): pluggy would only say "unknown hook" with the module's repr."""
+    out = []
+    for attr in dir(plugin):
+        fn = getattr(plugin, attr, None)
+        if callable(fn) and hasattr(fn, f"{hookspecs.hookimpl.project_name}_impl") and attr not in hookspecs.HOOK_KINDS:
+            out.append(attr)
+    return out
 
 
 def _canon(name: str) -> str:
@@ -218,7 +250,13 @@ class Registry:
         if spec.options is not None:
             from tasai.config import validate_options
             options = validate_options(spec.options, options, where=f"{kind}:{name}")
-        return spec.factory(*args, **options)
+        obj = spec.factory(*args, **options)
+        if kind == "backend":
+            try:        # the kernel's contract checks name the backend a bad result came from
+                obj.tasai_backend = name
+            except Exception:
+                pass
+        return obj
 
     def as_json(self, kind: str | None = None) -> list[dict]:
         out = []
@@ -227,6 +265,8 @@ class Registry:
                    "version": e.version, "summary": e.spec.summary}
             if e.kind == "backend":
                 row["models"] = list(getattr(e.spec, "models", ()))
+            if e.kind == "reader":
+                row["extensions"] = list(getattr(e.spec, "extensions", ()))
             if e.kind == "provider":
                 row["key_env_var"] = getattr(e.spec, "key_env_var", None)
             opts = options_summary(getattr(e.spec, "options", None))

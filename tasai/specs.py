@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar
 
-KINDS = ("backend", "discovery", "refinement", "sequencer", "auditor", "provider", "instrument")
+KINDS = ("backend", "discovery", "refinement", "sequencer", "auditor", "provider", "instrument", "reader")
 
 
 @dataclass(frozen=True)
@@ -83,8 +83,17 @@ class InstrumentDriverSpec(PluginSpec):
     kind: ClassVar[str] = "instrument"
 
 
+@dataclass(frozen=True)
+class DataReaderSpec(PluginSpec):
+    """A reader of one facility file format.  ``factory() -> tasai.data.readers.DataReader`` (``sniff(path,
+    head)`` recognises the format by content, ``read(path)`` returns a ``ScanFile``).  ``extensions`` lists
+    the usual file endings (shown by ``tasai plugins``; detection never relies on them alone)."""
+    extensions: tuple[str, ...] = ()
+    kind: ClassVar[str] = "reader"
+
+
 SPEC_TYPES: dict[str, type[PluginSpec]] = {
     cls.kind: cls
     for cls in (BackendSpec, DiscoveryPolicySpec, RefinementPolicySpec, SequencerSpec, AuditorSpec,
-                LLMProviderSpec, InstrumentDriverSpec)
+                LLMProviderSpec, InstrumentDriverSpec, DataReaderSpec)
 }

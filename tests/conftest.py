@@ -18,6 +18,11 @@ import pytest
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# instrument hosts write their generated credentials, keys and records here (inherited by every subprocess),
+# never into the user's ~/.local/share/tasai/bus
+if "TASAI_BUS_DIR" not in os.environ:
+    import tempfile as _tempfile
+    os.environ["TASAI_BUS_DIR"] = _tempfile.mkdtemp(prefix="tasai-bus-test-")
 
 _SESSIONS: list = []
 

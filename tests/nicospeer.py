@@ -33,7 +33,8 @@ import numpy as np
 NICOS_VERSION = "3.12.2"
 # the headless services' dependencies (the sdist declares none); lttb/PyQt are GUI-only
 PEER_REQUIREMENTS = ["numpy<2", "scipy", "pyzmq", "rsa", "ldap3", "psutil", "html2text", "toml",
-                     "nicos-pyctl", "setuptools", "wheel"]
+                     "nicos-pyctl", "setuptools", "wheel",
+                     "matplotlib<3.10"]   # nicos_mlz.panda.ariane_commands imports its (GUI-side) map helpers
 HERE = Path(__file__).resolve().parent
 PACKAGE = HERE / "nicos_peer" / "tasai_peer"
 
@@ -252,7 +253,7 @@ class NicosPeer:
     user = "tasai"
 
     def __init__(self, python: Path, nicos_root: Path, workdir: Path, cfg, password: str = "peer-secret",
-                 limits: dict | None = None):
+                 limits: dict | None = None, spec_extra: dict | None = None):
         self.python, self.root, self.dir = Path(python), Path(nicos_root), Path(workdir)
         self.password = password
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -278,6 +279,7 @@ class NicosPeer:
         self.spec = peer_spec(cfg, cache=f"127.0.0.1:{self.cache_port}", daemon=f"127.0.0.1:{self.daemon_port}",
                               dataroot=str(self.dir / "data"), statedir=str(self.statedir),
                               oracle=self.oracle.path, user=self.user, password=password, limits=limits)
+        self.spec.update(spec_extra or {})      # e.g. experiment class and ariane_host (tests/test_nicos_ariane.py)
         (self.dir / "spec.json").write_text(json.dumps(self.spec, indent=1))
         self.env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "HOME": os.environ.get("HOME", "/root"),
                     "LANG": "C.UTF-8", "INSTRUMENT": "tasai_peer.vtas", "PYTHONPATH": str(pkgdir),

@@ -24,5 +24,7 @@ def test_ci_runs_the_readme_commands_verbatim():
     # the main job runs in its own fresh venv (no --system-site-packages), before anything is installed
     assert 'python -m venv "$base_venv"' in ci and "system-site-packages" not in ci
     assert ci.index('python -m venv "$base_venv"') < ci.index(main_job) < ci.index(tests)
+    # the test command runs in a second fresh venv (a new user's: venv's bundled setuptools, no site packages)
+    assert ci.index('python -m venv "$test_venv"') < ci.index('source "$test_venv/bin/activate"') < ci.index(tests)
     # honest exit code: every step's failure is recorded and returned
     assert ci.count("fail ") >= 4 and ci.rstrip().endswith('exit "$status"') and "set -e" not in ci

@@ -446,7 +446,7 @@ def test_global_exploration_escapes_a_wrong_basin_and_records_the_others():
     start hint in a wrong corner (a single local start can stay there), and other basins within basin_dchi2
     are recorded (distinct, worse, sorted) and survive the state round trip; explore=0 records none."""
     d = synth(n=10, seed=3)
-    hint = {"J1": 3.1, "J2": 1.15, "D": 0.95}
+    hint = {"J1": 6.9, "J2": 0.05, "D": 0.95}     # a wrong corner of the detailed-balance landscape (T = 5 K)
     plain, explored = [], []
     for s in range(4):
         for ex, out in ((0, plain), (400, explored)):

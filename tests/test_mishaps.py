@@ -4,6 +4,7 @@ directory (2), a distributed run interrupted while its instrument host hangs (13
 host is gone (3) and, once finished, resumed with the host gone (0: reported, not replayed)."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -50,7 +51,10 @@ def _one_line(r, status: int) -> str:
 
 
 def _meas(folder: Path) -> list[dict]:
-    return [r["data"] for r in read_records(folder) if r["kind"] == "measurement"]
+    """The logged measurements, request ids without a distributed run's nonce (``R-NONCE-SEQ`` -> ``R-SEQ``)."""
+    import re
+    return [dict(r["data"], request_id=re.sub(r"-[0-9a-f]{16}-(\d{5})$", r"-\1", r["data"]["request_id"]))
+            for r in read_records(folder) if r["kind"] == "measurement"]
 
 
 def test_nothing_listening_run_and_watch(tcp_endpoint, tmp_path):
@@ -58,7 +62,8 @@ def test_nothing_listening_run_and_watch(tcp_endpoint, tmp_path):
                  tmp_path)
     line = _one_line(r, 3)
     assert line == (f"tasai: error: bus: could not connect to {tcp_endpoint} within 2 s (nothing listening, or the "
-                    f"host refused our credentials; is the instrument host running?)")
+                    f"host refused our credentials: no credentials (none configured and no credential file of this "
+                    f"endpoint); is the instrument host running?)")
     assert not (tmp_path / "r").exists()               # no run folder for a run that never started
     r, dt = _cli(["watch", "--connect", tcp_endpoint, "--run-id", "x", "--timeout", "2", "--plain"], tmp_path)
     assert f"within 2 s" in _one_line(r, 3)
@@ -108,9 +113,11 @@ def test_distributed_interrupt_while_host_hangs_then_resume(procs, tcp_endpoint,
                              timeout=120, poll=0.002, cwd=tmp_path)
     assert rc == 130 and "Traceback" not in err, err[-3000:]
     n = len(_meas(out))
+    nonce = json.loads((out / "bus-lease.json").read_text())["token"] and \
+        next(r["data"]["id"] for r in read_records(out) if r["kind"] == "request").split("-")[2]
     assert err.strip().splitlines() == [
-        f"tasai: interrupted (SIGINT) while waiting for the instrument (request pilot-s0-{n:05d}) at {n}/{BUDGET} "
-        f"measurements, phase grid; the run log is consistent - continue with: tasai resume {out}"]
+        f"tasai: interrupted (SIGINT) while waiting for the instrument (request pilot-s0-{nonce}-{n:05d}) at "
+        f"{n}/{BUDGET} measurements, phase grid; the run log is consistent - continue with: tasai resume {out}"]
     assert verify_log(out).torn is None
     host.send_signal(signal.SIGKILL)
     host.wait(10)

@@ -385,8 +385,10 @@ def test_monitor_preset(peer):
 
 
 def test_run_logs_nicos_refusals_and_goes_on(peer, tmp_path):
-    """A window reaching past NICOS's stt limits (but inside tasai's model): the points NICOS refuses are in
-    the run log as refusals with NICOS's reason, nothing was counted for them, and the run finishes."""
+    """A window reaching past NICOS's stt limits (but inside tasai's model): the point NICOS refuses is in
+    the run log as a refusal with NICOS's reason and the stt limits it showed, nothing was counted for it, the
+    planner drops every candidate beyond those limits (it was 18 refusals of 48 requests before it learnt them),
+    and the run finishes."""
     out = tmp_path / "limits"
     _idle(peer)
     n0 = len(peer.oracle.calls)
@@ -398,7 +400,41 @@ def test_run_logs_nicos_refusals_and_goes_on(peer, tmp_path):
     ms = [x["data"] for x in recs if x["kind"] == "measurement"]
     print(f"\n{len(refusals)} refused by NICOS, {len(ms)} measured; first: {refusals[0]['reason'] if refusals else None}")
     assert refusals and all("outside limits for stt" in x["reason"] for x in refusals)
+    assert len(refusals) == 1 and refusals[0]["limits"] == {"a4": [-110.0, 110.0]}, refusals
+    warns = [x["data"]["data"] for x in recs if x["kind"] == "event" and x["data"]["type"] == "warning"]
+    assert any(w.get("event") == "candidates_excluded" and "a4 in [-110, 110]" in w["detail"] for w in warns)
     assert not {x["request_id"] for x in refusals} & {m["request_id"] for m in ms}
     assert len(ms) == 30
     _exactly_once(peer, ms, peer.oracle.calls[n0:])
     assert not any(s["info"] == f"tasai {x['request_id']}" for s in peer.scans() for x in refusals)
+
+
+def test_nicos_driver_under_instrument_serve(peer, tmp_path):
+    """The NICOS driver hosted by `tasai instrument serve` (the instrument host next to NICOS), a planner in
+    another process with a truth-free config on the bus: every measurement is NICOS's, counted exactly once."""
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    sets = sum((["--set", o] for o in _overrides(peer, "run.name=pilot_nicos_served", "run.budget=15")), [])
+    _idle(peer)
+    n0 = len(peer.oracle.calls)
+    host = subprocess.Popen([sys.executable, "-m", "tasai", "instrument", "serve", str(PILOT), "--listen", ep,
+                             "--no-stdin", *sets], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT, env=dict(os.environ))
+    try:
+        line = host.stdout.readline()
+        assert line.startswith("READY instrument"), (line, host.stderr.read() if host.poll() is not None else "")
+        assert "driver=nicos" in line
+        # the planner drops the config's [instrument.truth] (the peer's oracle reads it) before planning
+        r = _tasai(["run", str(PILOT), "--out", str(tmp_path / "served"), "-q", "--connect", ep, *sets])
+        assert r.returncode == 0, r.stderr[-3000:]
+    finally:
+        host.terminate()
+        try:
+            host.wait(60)
+        except subprocess.TimeoutExpired:
+            host.kill()
+    ms = _measurements(tmp_path / "served")
+    assert len(ms) == 15 and all(m["source"]["system"] == "nicos" for m in ms)
+    _exactly_once(peer, ms, peer.oracle.calls[n0:])

@@ -17,6 +17,23 @@ ROOT = Path(__file__).parent.parent
 PACKAGE = ROOT / "examples" / "plugin-package"
 
 
+def _setuptools_builds_wheels() -> bool:
+    """The installed setuptools can build the example's wheel without build isolation: it meets the example's
+    ``build-system.requires`` (setuptools>=69) and has a ``bdist_wheel`` command (its own since 70.1, else
+    the ``wheel`` package's).  A fresh venv's bundled setuptools 65 has neither: pip then builds in an
+    isolated environment (downloading setuptools) instead of failing with "invalid command 'bdist_wheel'"."""
+    if importlib.util.find_spec("setuptools") is None:
+        return False
+    from importlib.metadata import version
+    try:
+        major, minor = (int(x) for x in version("setuptools").split(".")[:2])
+    except ValueError:
+        return False
+    if (major, minor) < (69, 0):
+        return False
+    return (major, minor) >= (70, 1) or importlib.util.find_spec("wheel") is not None
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
     """pip-installs a copy of the example package into its own target folder (the source tree stays
@@ -26,7 +43,7 @@ def installed(tmp_path_factory):
     shutil.copytree(PACKAGE, src, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
     site = tmp / "site"
     cmd = [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(site), str(src)]
-    if importlib.util.find_spec("setuptools") is not None:
+    if _setuptools_builds_wheels():
         cmd.insert(5, "--no-build-isolation")  # build with the installed setuptools: no download
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout + p.stderr

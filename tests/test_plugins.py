@@ -12,8 +12,9 @@ from pathlib import Path
 import pytest
 
 import tasai
-from tasai import (AuditorSpec, BackendSpec, DiscoveryPolicySpec, InstrumentDriverSpec, LLMProviderSpec,
-                   RefinementPolicySpec, SequencerSpec, hookimpl)
+from tasai import (AuditorSpec, BackendSpec, DataReaderSpec, DiscoveryPolicySpec, InstrumentDriverSpec,
+                   LLMProviderSpec, RefinementPolicySpec, SequencerSpec, hookimpl)
+from tasai.api import DataReader, Normalisation, ScanFile, numeric_table, read_scan, scan_points
 from tasai import hookspecs
 from tasai.errors import PluginError
 from tasai.plugins import BUILTIN_PLUGINS, Registry, get_plugin_manager
@@ -61,6 +62,24 @@ class KitchenSink:
     def tasai_instrument_drivers(self):
         yield InstrumentDriverSpec(name="ks_instrument", factory=lambda cfg: ("instrument", cfg), summary="ks")
 
+    @hookimpl
+    def tasai_data_readers(self):
+        yield DataReaderSpec(name="ks_reader", factory=KsReader, summary="ks", extensions=(".ks",))
+
+
+class KsReader(DataReader):
+    """A reader of a made-up format: a first line 'KSFORMAT', then 'h k l E counts time' rows."""
+
+    def sniff(self, path, head):
+        return head.startswith("KSFORMAT")
+
+    def read(self, path):
+        lines = path.read_text().splitlines()
+        names = ["h", "k", "l", "E", "counts", "time"]
+        data, line_no = numeric_table(path, [(i + 2, ln) for i, ln in enumerate(lines[1:])], names)
+        return ScanFile(path=str(path), format="ks", columns=names, data=data, roles={n: n for n in names},
+                        lines=line_no, norm=Normalisation("time", "time", 1.0, "ks files count in seconds"))
+
 
 @pytest.fixture
 def ks(pm):
@@ -102,6 +121,17 @@ def test_hook_tasai_llm_providers(ks):
     assert _one(ks, "provider", "ks_provider")[0] == "provider"
     row = [r for r in ks.as_json("provider") if r["name"] == "ks_provider"][0]
     assert row["key_env_var"] == "KS_API_KEY"
+
+
+def test_hook_tasai_data_readers(ks, tmp_path):
+    reader = _one(ks, "reader", "ks_reader")
+    assert isinstance(reader, KsReader)
+    assert [r for r in ks.as_json("reader") if r["name"] == "ks_reader"][0]["extensions"] == [".ks"]
+    f = tmp_path / "x.anything"
+    f.write_text("KSFORMAT\n1 0 0 2.5 40 2\n")
+    scan = read_scan(f, registry=ks)              # found by content, through the registry
+    [p] = scan_points(scan)
+    assert scan.format == "ks" and (p["h"], p["E"], p["counts"], p["intensity"]) == (1.0, 2.5, 40.0, 20.0)
 
 
 def test_hook_tasai_instrument_drivers(ks):

@@ -47,7 +47,7 @@ def test_batch_status_line_and_durations():
     assert st.beam_eta_s == pytest.approx(3600.0)
     line = st.line()
     assert line.startswith("[  physics]   30/90 meas.") and "beam 1800 s (+3600 s to budget)" in line
-    assert "leader M4  P(M4)=0.990 P(M2)=0.010  ratio 99" in line
+    assert "leader M4  P(M4)=0.990 P(M2)=0.010  log10 ratio 2.00" in line
     assert BatchStatus(n=0, budget=5, phase="seed", mode="seed").beam_eta_s is None
     assert [fmt_duration(x) for x in (42, 750, 9000, None)] == ["42 s", "12.5 min", "2.50 h", "?"]
 

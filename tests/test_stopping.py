@@ -32,7 +32,8 @@ def test_decisive_and_precise_stops_early(tmp_path):
     assert summary["stop_reason"] == "decisive and precise" and 10 < n < 40 and n % 5 == 0
     assert summary["decisive"] and summary["evidence_ratio"] >= 100
     lead = summary["models"][summary["leader"]]["params"]
-    assert all(abs(p["stderr"]) <= 0.05 * abs(p["value"]) for p in lead.values() if p["free"])
+    assert all(abs(p["stderr"]) <= 0.05 * abs(p["value"]) for k, p in lead.items() if p["free"]
+               and k not in ("background", "background_slope"))     # the fitted background is a nuisance here
     assert f"after {n} of 40 measurements" in summary["stop_detail"] and "within 0.05 relative stderr" in \
         summary["stop_detail"]
     assert stopped == [{"reason": "decisive and precise", "detail": summary["stop_detail"], "n_measurements": n}]

@@ -303,12 +303,12 @@ def test_watch_folder_follows_a_live_run_and_marks_the_queue(browser, procs, tmp
     assert procs.read_ready(freeze, marker="STOPPED", timeout=300)
     try:
         _wait(page, "Number(document.getElementById('n-points').textContent) === 31 && "
-                    "document.querySelectorAll('#queue-list li').length === 4", 30, "31 points and 4 queued")
+                    "document.querySelectorAll('#queue-list li.pending').length === 4 && document.querySelectorAll('#queue-list li.measured').length === 1", 30, "31 points and 4 queued")
         queued = [e for e in _records(out, "event") if e["type"] == "batch_queued"][-1]["data"]["planned"]
         time.sleep(0.3)
         dom = _dom(page)
         n_queue_plot = page.evaluate("document.getElementById('map').data.find(t => t.meta === 'queued').x.length")
-        items = page.evaluate("[...document.querySelectorAll('#queue-list li')].map(li => li.textContent)")
+        items = page.evaluate("[...document.querySelectorAll('#queue-list li.pending')].map(li => li.textContent)")
         shot = tmp_path / "web-pilot-queued.png"
         page.screenshot(path=str(shot), full_page=True)
     finally:

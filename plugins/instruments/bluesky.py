@@ -204,6 +204,7 @@ class BlueskyTAS(StatefulDriver):
         m = Measurement(request_id=req.id, seq=req.seq, run_id=req.run_id, h=float(hkl[0, 0]), k=float(hkl[0, 1]),
                         l=float(hkl[0, 2]), E=float(E[0]), counts=rd["counts"], count_time=counted,
                         monitor=rd["monitor"], intensity=float(inten), sigma=float(sig), move_time=move,
+                        exposure=float(self.config.noise.counts_per_unit * counted),
                         started_at=start, finished_at=self._clock, angles=rb, instrument=self.config.name,
                         provenance=req.provenance)
         self._done[req.id] = m

@@ -378,6 +378,22 @@ if _tasai['allowed'][0]:
                                  req.id)
         return res, msgs
 
+    def _limits_named(self, why: str) -> dict[str, tuple[float, float]] | None:
+        """NICOS's TAS says ``... outside limits for DEV: ...``: the user limits of that motor, as the tasai angle
+        it drives (``options.motors``), so the planner learns them; None when the reason names no known motor."""
+        import re
+        m = re.search(r"outside limits for (\w+)", why)
+        angle = {dev: a for a, dev in self.opts.motors.items()}.get(m.group(1)) if m else None
+        if angle is None:
+            return None
+        num = r"([-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)"
+        said = re.search(r"limits are \[" + num + r",\s*" + num + r"\]", why)   # NICOS's own words
+        try:
+            lo, hi = (float(x) for x in (said.groups() if said else self._eval(f"{m.group(1)}.userlimits", None)))
+        except Exception:
+            return None
+        return {angle: (lo, hi)} if np.isfinite(lo) and np.isfinite(hi) and lo <= hi else None
+
     def _abort(self, req: MeasurementRequest) -> None:
         try:
             self._link.client.tell("emergency")
@@ -415,7 +431,9 @@ if _tasai['allowed'][0]:
         o = self.opts
         errs = [m[3].strip() for m in msgs if m[2] >= ERROR]
         if not res.get("allowed", [True])[0]:
-            raise RequestRefused(f"NICOS refused {o.tas} -> {res.get('target')}: {res['allowed'][1]}", req.id)
+            why = str(res["allowed"][1])
+            raise RequestRefused(f"NICOS refused {o.tas} -> {res.get('target')}: {why}", req.id,
+                                 limits=self._limits_named(why))
         if "values" not in res:
             pos = res.get("pos")
             why = "; ".join(errs) if errs else (f"{o.tas} read back {pos} instead of {res.get('target')}")
@@ -453,6 +471,7 @@ if _tasai['allowed'][0]:
                   "errors": errs or None}
         m = Measurement(request_id=req.id, seq=req.seq, run_id=req.run_id, h=h, k=k, l=l, E=E, counts=counts,
                         count_time=t_count, monitor=mon if o.preset == "mon" else req.monitor, intensity=inten,
+                        exposure=rt,
                         sigma=sig, move_time=move, started_at=t_start, finished_at=self._clock, angles=angles,
                         instrument=self.config.name, provenance=req.provenance, source=source)
         self._done[req.id] = m

@@ -13,10 +13,16 @@
 
 Behaviour
 
-* The instrument model is :class:`tasai.physics.tas.TASModel`.  The truth intensity is the observation model with
-  the Cooper-Nathans *projected* energy width at each point (``observation.resolution = "none"``: no
-  broadening).
+* The instrument model is :class:`tasai.physics.tas.TASModel`.  The truth intensity is the observation model
+  convolved as ``truth.resolution`` says: ``"sampled"`` (the default: the instrument sees the full 4-D
+  Cooper-Nathans resolution ellipsoid, whatever the planner's model assumes) / ``"linearised"``, ``"projected"`` = the projected energy width only, or ``"observation"`` = the
+  truth's ``[observation]`` setting, where ``resolution = "none"`` means no broadening.  A
+  ``truth.observation.resolution`` wins; with ``kinematics = "none"`` there is no resolution matrix and the
+  observation's own setting applies (see ``tasai.api.truth_observation_config``).
 * A virtual clock: each measurement advances it by move time + count time; nothing sleeps.
+* ``exposure`` (counts per unit intensity) is ``counts_per_unit x count time`` for Poisson (and noise-free)
+  counting, so the fit uses the count likelihood; Gaussian noise has no raw counts (its ``counts`` are the
+  equivalent counts, for the record) and reports ``exposure = None``.
 * Counting noise comes from :mod:`tasai.physics.noise` with a fresh generator per request: the ``seq``-th child of
   the ``noise`` child of the run's SeedSequence (:class:`tasai.run.streams.RunStreams`), never the bare seed and
   never a planner, inference or scenario stream; a resumed run that repeats a sequence number reproduces
@@ -51,7 +57,7 @@ class SimulatedTAS(StatefulDriver):
 
     def __init__(self, config: InstrumentConfig, observation: ObservationConfig | Mapping | None = None,
                  seed: int = 0, registry=None, window: WindowConfig | Mapping | None = None):
-        from tasai.api import NUISANCE, ObservationModel, TASModel
+        from tasai.api import NUISANCE, ObservationModel, TASModel, truth_observation_config
 
         truth = config.truth                # the hidden truth: kept in this driver only (self._obs, self._params)
         self.config = config.without_truth()
@@ -72,18 +78,9 @@ class SimulatedTAS(StatefulDriver):
         fm = registry.create("backend", truth.backend, truth.model, **truth.backend_options)
         phys = {k: v for k, v in truth.params.items() if k not in NUISANCE}
         fm.check_params(phys, where="truth.params")
-        if observation is None:
-            obs_data: dict[str, Any] = ObservationConfig().model_dump()
-        elif isinstance(observation, ObservationConfig):
-            obs_data = observation.model_dump()
-        else:
-            obs_data = ObservationConfig.model_validate(dict(observation)).model_dump()
-        obs_data.update(truth.observation)
-        try:
-            obs = ObservationConfig.model_validate(obs_data)
-        except Exception as exc:
-            raise ConfigError("truth.observation", f"invalid observation override: {exc}") from None
-        self._obs = ObservationModel(fm, obs)
+        obs = truth_observation_config(config, observation)
+        self._obs = ObservationModel(fm, obs, instrument=self.model)
+        getattr(self._obs.model, "hide_values", lambda: None)()   # a backend error never quotes the truth
         self._params = dict(truth.params)
         self._noise = config.noise
         self._clock = 0.0
@@ -94,7 +91,7 @@ class SimulatedTAS(StatefulDriver):
     # ------------------------------------------------------------------------------------ truth
 
     def _truth(self, hkl: np.ndarray, E: np.ndarray) -> np.ndarray:
-        sig = self.model.sigma_e(hkl, E) if self._obs.obs.resolution == "instrument" else None
+        sig = self.model.sigma_e(hkl, E) if self._obs.form == "projected" else None
         return self._obs.intensity(self._params, hkl, E, sigma_e=sig)
 
     # ------------------------------------------------------------------------------------ checks
@@ -153,6 +150,7 @@ class SimulatedTAS(StatefulDriver):
         self._pos = Position(req.h, req.k, req.l, float(req.E), ang)
         m = Measurement(request_id=req.id, seq=req.seq, run_id=req.run_id, h=req.h, k=req.k, l=req.l, E=req.E,
                         counts=float(counts[0]), count_time=t, monitor=req.monitor, intensity=float(inten[0]),
+                        exposure=(self._noise.counts_per_unit * t if self._noise.kind != "gaussian" else None),
                         sigma=float(sig[0]), move_time=move, started_at=start, finished_at=self._clock,
                         angles=ang, instrument=self.config.name, provenance=req.provenance)
         self._done[req.id] = m

@@ -8,8 +8,11 @@ For every candidate x and every *live* model m (posterior weight > ``live_thresh
   exactly the direction that needs data) and σ_m the predicted measurement uncertainty
   at the predicted intensity I_m(x) for the count time (``tasai.physics.noise.predict_sigma`` with the run's
   noise model);
-* model contrast (falsification value):  G_c(x) = (I_L - I_c)² / (2 σ_Lc²) between the leader L and each
-  live competitor c, with σ_Lc² = ½(σ_L² + σ_c²) (the expected log-likelihood ratio per point);
+* model contrast (falsification value):  G_c(x), the expected log-likelihood ratio one point carries between
+  the leader L and each live competitor c (``tasai.physics.noise.expected_llr``, symmetrised): for count noise
+  the Kullback-Leibler divergence of the counts law the fit uses (Poisson, negative binomial with the
+  systematic), for Gaussian noise (I_L - I_c)² / (2 σ_Lc²) with σ_Lc² = ½(σ_L² + σ_c²) - the small-difference
+  limit of the count form;
 * forced diagnostic coverage: while no measurement lies within ``diagnostic_radius`` (in H) of a
   high-symmetry point of the cut, the best candidate of that column receives ``diagnostic_boost`` x the
   largest information in the pool.  High-symmetry points are, by default, the H values where
@@ -32,7 +35,7 @@ Laplace posterior after S): it targets the summed parameter variances (the RMS e
 volume of the credible region, which the log det can shrink by refining parameters already well known.
 Other chi2 basins of a fit (``FitResult.basins``, reported when the inference engine runs its global
 exploration) are competitors of that fit: with ``basin_contrast`` (default) each adds
-v_b (I - I_b)² / (σ² + σ_b²) to the contrast term, v_b = w_m exp(-Δχ²_b/2) / (1 + Σ_b' exp(-Δχ²_b'/2)), so
+v_b G(I, I_b) (the same expected log-likelihood ratio) to the contrast term, v_b = w_m exp(-Δχ²_b/2) / (1 + Σ_b' exp(-Δχ²_b'/2)), so
 points that tell the basins apart gain value (fits without basins are unaffected).
 
 Adaptive count time (``count_times``, a menu in seconds; off by default = the run's fixed count time):
@@ -119,6 +122,13 @@ def high_symmetry_h(cut, H: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     return np.array(sorted(out))
 
 
+def high_symmetry_candidates(c) -> np.ndarray:
+    """A domain's high-symmetry H (path coordinate): where a candidate's Q has every component a multiple of ½."""
+    hkl = np.asarray(c.hkl, float)
+    hs = np.all(np.abs(2 * hkl - np.round(2 * hkl)) < 1e-6, axis=1)
+    return np.unique(np.round(np.asarray(c.H, float)[hs], 9))
+
+
 class InfoRatePolicy(RefinementPolicy):
     name = "info_rate"
 
@@ -131,7 +141,7 @@ class InfoRatePolicy(RefinementPolicy):
         if st is None:
             raise UsageError("the info_rate refinement policy needs ctx.inference (an InferenceState): "
                              "run it in the physics phase after at least one inference update")
-        from tasai.api import noise_from_context, predict_sigma
+        from tasai.api import expected_llr, noise_from_context, predict_sigma
         noise = noise_from_context(ctx, self.opt.noise, "refinement.options.noise")
         o = self.opt
         c = candidates
@@ -179,15 +189,13 @@ class InfoRatePolicy(RefinementPolicy):
                     ref += w * 0.5 * np.log1p(np.einsum("ij,ij->i", A_[n], A_[n]))
             con = np.zeros(N)
             if o.contrast_weight > 0:
-                IL, sL = preds[leader], sg[leader]
+                IL = preds[leader]
                 for n, w in zip(live, wl):
                     if n == leader:
                         continue
-                    var = 0.5 * (sL ** 2 + sg[n] ** 2)
-                    con += w * (IL - preds[n]) ** 2 / (2 * var)
+                    con += w * expected_llr(IL, preds[n], tv, noise)
                 for v, n, Ib in basins:
-                    sb = predict_sigma(Ib, tv, noise)
-                    con += v * (preds[n] - Ib) ** 2 / (sg[n] ** 2 + sb ** 2)
+                    con += v * expected_llr(preds[n], Ib, tv, noise)
             return ref, con, A_, sg
 
         menu = None
@@ -211,7 +219,9 @@ class InfoRatePolicy(RefinementPolicy):
         column = np.full(N, -1)
         diag_h = np.zeros(0)
         if o.forced_seeds and N:
-            diag_h = np.asarray(o.diagnostic_h, float) if o.diagnostic_h is not None else high_symmetry_h(ctx.cut, c.H, tol=max(o.diagnostic_outside, 1e-6))
+            diag_h = (np.asarray(o.diagnostic_h, float) if o.diagnostic_h is not None
+                      else high_symmetry_h(ctx.cut, c.H, tol=max(o.diagnostic_outside, 1e-6))
+                      if ctx.cut.direction is not None else high_symmetry_candidates(c))
             if len(diag_h):
                 bkg = sum(w * st.params(n).get("background", 0.0) for n, w in zip(live, wl))
                 snr = (Ibar - bkg) / sbar

@@ -441,7 +441,9 @@ class EnhancedLogGPPolicy(LogGPPolicy):
         Q_x-Q_y correlation is neglected (diagonal of C), which keeps the result independent of the frame's
         handedness.  Cached per candidate set; needs an instrument model with ``q_sample`` (TASModel)."""
         c = ctx.candidates
-        key = (len(c), float(c.H.sum()), float(c.E.sum()), tuple(np.asarray(ctx.cut.direction, float)))
+        along = c.extra.get("direction") if ctx.cut.direction is None else None   # a domain: per candidate
+        key = (len(c), float(c.H.sum()), float(c.E.sum()),
+               tuple(np.asarray(ctx.cut.direction, float)) if along is None else float(np.abs(along).sum()))
         if getattr(self, "_sig_h_key", None) == key:
             return self._sig_h
         inst = ctx.instrument
@@ -453,14 +455,23 @@ class EnhancedLogGPPolicy(LogGPPolicy):
         res = inst.resolution(c.hkl, c.E)
         C = np.linalg.inv(np.where(np.isfinite(res.matrix), res.matrix, np.eye(4)))
         Q = inst.q_sample(c.hkl)
-        qd_vec = inst.q_sample(np.asarray(ctx.cut.direction, float).reshape(1, 3))[0]
-        qd_len = max(float(np.linalg.norm(qd_vec)), 1e-12)
-        qd = qd_vec / qd_len          # unit cut direction (sample frame)
         qn = np.linalg.norm(Q[:, :2], axis=1)
         qhat = np.where(qn[:, None] > 0, Q[:, :2] / np.maximum(qn, 1e-12)[:, None], np.array([1.0, 0.0]))
-        ux = qhat @ qd[:2]
-        uy = qhat[:, 0] * qd[1] - qhat[:, 1] * qd[0]
-        var = ux ** 2 * C[:, 0, 0] + uy ** 2 * C[:, 1, 1] + qd[2] ** 2 * C[:, 3, 3]
+        if along is None:
+            qd_vec = inst.q_sample(np.asarray(ctx.cut.direction, float).reshape(1, 3))[0]
+            qd_len = max(float(np.linalg.norm(qd_vec)), 1e-12)
+            qd = qd_vec / qd_len          # unit cut direction (sample frame)
+            ux = qhat @ qd[:2]
+            uy = qhat[:, 0] * qd[1] - qhat[:, 1] * qd[0]
+            var = ux ** 2 * C[:, 0, 0] + uy ** 2 * C[:, 1, 1] + qd[2] ** 2 * C[:, 3, 3]
+        else:                             # a domain's path: each candidate's own direction along the path
+            qv = inst.q_sample(np.asarray(along, float))
+            qd_len = np.linalg.norm(qv, axis=1)
+            qd = np.where(qd_len[:, None] > 0, qv / np.maximum(qd_len, 1e-12)[:, None], 0.0)
+            qd_len = np.where(qd_len > 0, qd_len, 1.0)   # a constant-Q part: no width along the path
+            ux = np.sum(qhat * qd[:, :2], axis=1)
+            uy = qhat[:, 0] * qd[:, 1] - qhat[:, 1] * qd[:, 0]
+            var = ux ** 2 * C[:, 0, 0] + uy ** 2 * C[:, 1, 1] + qd[:, 2] ** 2 * C[:, 3, 3]
         ok = np.all(np.isfinite(res.matrix.reshape(len(c), -1)), axis=1)
         if not ok.any():
             from tasai.api import ConfigError

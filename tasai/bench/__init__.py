@@ -41,6 +41,10 @@ BENCHMARKS = {
     "bilayer": "tasai.bench.bilayer",
     "trap": "tasai.bench.trap",
     "latency": "tasai.bench.latency",
+    "count-bias": "tasai.bench.count_bias",
+    "resolution": "tasai.bench.resolution",
+    "replay": "tasai.bench.replay",
+    "fit-scale": "tasai.bench.fit_scale",
 }
 
 

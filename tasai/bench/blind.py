@@ -156,6 +156,13 @@ class Protocol(BaseModel):
     hybrid_set: list[str] = Field(default_factory=list, description="dotted overrides of the hybrid config")
     hybrid_mapping: bool = Field(default=True, description="the hybrid ends with the mapping phase (map_idw with "
                                  "the scorer's interpolation settings) once its model is ready; false = without")
+    truth_resolution: Literal["projected", "linearised", "sampled"] = Field(
+        default="projected", description="PySpinW rows: how the world's instrument resolves the truth (the planner "
+        "keeps the projected width): 'projected' as published, 'sampled' = the full 4-D convolution (the "
+        "misspecified row); the analytic rows have no spectrometer (kinematics = 'none'), so no resolution matrix")
+    truth_order: tuple[int, int, int] = Field(
+        default=(5, 5, 1), description="truth_resolution = 'sampled': Gauss-Hermite nodes along Qx, Qy, Qz (the "
+        "PySpinW spectra do not disperse along c, so one node in Qz loses nothing; PySpinW costs ~0.2 ms per Q)")
 
 
 # paper Table 1 (success, median measurements-to-threshold, *mean* final error) and Table S1 (ms)
@@ -257,23 +264,32 @@ def _spinw_world(sc: SpinWScenario, protocol: Protocol) -> World:
         model = _registry().create("backend", "pyspinw", sc.preset)
     except MissingDependencyError:
         raise
-    obs = ObservationModel(model, ObservationConfig(amplitude=sc.amplitude, background=sc.background,
-                                                    resolution="instrument", lineshape="gaussian"))
     cut = Cut(np.asarray(sc.origin, float), np.array([1.0, 0.0, 0.0]), sc.h_range, sc.e_range)
     # the reference benchmark's spectrometer: Ef 14.7 meV, PG(002), 30' mosaics, 40-40-40-40' horizontal and
     # 120' vertical collimation; the lattice is the spectrum's (3 x 3 x 6 A), not the reference's 4 x 4 x 10
     inst = TASModel(InstrumentConfig(lattice=(3.0, 3.0, 6.0, 90.0, 90.0, 90.0), hcol=(40.0, 40.0, 40.0, 40.0),
                                      start=(sc.origin[0], 0.0, 0.0, 5.0)), cut_direction=cut.direction)
+    obs = ObservationModel(model, ObservationConfig(amplitude=sc.amplitude, background=sc.background,
+                                                    resolution=protocol.truth_resolution, lineshape="gaussian",
+                                                    resolution_order=protocol.truth_order),
+                           instrument=inst)
     params = dict(sc.params)
+    memo: dict = {}          # the truth at points already asked (the scorer's grid at every check): computed once
 
     def truth(H, E):
         hkl = cut.hkl(H)
         E = np.asarray(E, float).reshape(-1)
+        key = (hkl.tobytes(), E.tobytes())
+        if key in memo:
+            return memo[key].copy()
         sig = inst.sigma_e(hkl, E)
         if np.any(~np.isfinite(sig)):
             bad = int(np.flatnonzero(~np.isfinite(sig))[0])
             raise ValueError(f"{sc.name}: point H={float(np.asarray(H).reshape(-1)[bad])}, E={E[bad]} is not reachable")
-        return obs.intensity(params, hkl, E, sig)
+        out = obs.intensity(params, hkl, E, sig)
+        if len(memo) < 4096:
+            memo[key] = out.copy()
+        return out
 
     cands = grid_candidates(cut, protocol.n_h, protocol.n_e, inst)
     return World(sc, protocol, truth, cut, cands, inst)
@@ -457,6 +473,7 @@ class WorldDriver(StatefulDriver):
         self._pos = Position(req.h, req.k, req.l, float(req.E))
         m = Measurement(request_id=req.id, seq=req.seq, run_id=req.run_id, h=req.h, k=req.k, l=req.l, E=req.E,
                         counts=float(round(I * COUNTS_PER_UNIT)), count_time=60.0, intensity=I, sigma=s,
+                        exposure=COUNTS_PER_UNIT,
                         move_time=move, started_at=start, finished_at=self._clock, instrument=self.name,
                         provenance=req.provenance)
         self._done[req.id] = m
@@ -488,7 +505,7 @@ def model_error(world: World, cfg, summary: dict[str, Any], protocol: Protocol) 
     p.update({k: v["value"] for k, v in summary["models"][lead]["params"].items()})
     Hr, Er = reference_grid(world.scenario.h_range, world.scenario.e_range, protocol.reference_n)
     hkl = world.cut.hkl(Hr)
-    sig = world.instrument.sigma_e(hkl, Er) if cand.obs.obs.resolution == "instrument" else None
+    sig = world.instrument.sigma_e(hkl, Er) if cand.obs.obs.resolution != "none" else None
     est = np.maximum(np.asarray(cand.obs.intensity(p, hkl, Er, sig), float).reshape(-1), 0.0)
     tru = np.maximum(np.asarray(world.truth(Hr, Er), float).reshape(-1), 0.0)
     return float(np.sum(np.abs(est - tru) * tru) / (np.sum(tru * tru) + 1e-12))

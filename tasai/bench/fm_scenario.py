@@ -87,7 +87,8 @@ class FMScenario:
         c = self.cands
         t = self.count_times.pop(int(i), self.proto.count_time)
         m = self.request(c.hkl[i], c.E[i], t, phase, policy)
-        self.data.append(float(c.H[i]), (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, phase)
+        self.data.append(float(c.H[i]), (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, phase,
+                         counts=m.counts, exposure=m.exposure)
         self.state = self.engine.update(self.data, np.zeros(len(self.data)), batch_boundary=boundary)
         return m
 

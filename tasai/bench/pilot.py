@@ -8,7 +8,11 @@ at 40, 60 and 90 measurements) and ``llm`` (the same loop with the LLM committee
 discovery: ``--set 'llm_members=[{provider="anthropic"}, ...]'``; without members the row says "skipped").
 LLM rows state the providers and models that answered, the share of valid replies and the batches that fell
 back to the deterministic rule (:func:`tasai.bench.ghost_optic.llm_stats`).
-Every run uses candidates started from their priors.
+Every run uses candidates started from their priors.  ``instrument-sampled`` is ``non-llm`` with the simulated
+instrument seeing the full 4-D Cooper-Nathans resolution (``truth.resolution = "sampled"``) while the planner's
+models keep the projected energy width; every other variant pins the published instrument
+(``truth.resolution = "projected"``).  ``planner-linearised`` keeps the sampled instrument and puts the
+planner's models on ``observation.resolution = "linearised"``.
 """
 from __future__ import annotations
 
@@ -35,7 +39,14 @@ PAPER = {
 }
 
 
-VARIANTS = ("non-llm", "symmetry-seeded", "equal-priors", "llm")
+VARIANTS = ("non-llm", "symmetry-seeded", "equal-priors", "llm", "instrument-sampled", "planner-linearised")
+#: the variant whose simulated instrument convolves the truth with the full 4-D resolution (``truth.resolution
+#: = "sampled"``) while the planner's models keep the projected width: the realistic misspecification.  Every
+#: other variant pins the instrument the headline was published with (``truth.resolution = "projected"``).
+MISSPECIFIED = "instrument-sampled"
+#: the same instrument (sampled) with the planner's models on the linearised 4-D form: does choosing the
+#: richer model in [observation] recover the headline?
+PLANNER_LINEARISED = "planner-linearised"
 
 
 class Protocol(BaseModel):
@@ -52,6 +63,10 @@ class Protocol(BaseModel):
 def _config(variant: str, seed: int, protocol: Protocol):
     from tasai.config import builtin_config, load_config
     raw = builtin_config("pilot")
+    raw["instrument"]["truth"]["resolution"] = ("sampled" if variant in (MISSPECIFIED, PLANNER_LINEARISED)
+                                                else "projected")
+    if variant == PLANNER_LINEARISED:
+        raw["observation"]["resolution"] = "linearised"
     ov = [f"run.seed={seed}", f"run.budget={protocol.budget}", f"run.batch_size={protocol.batch_size}",
           *protocol.overrides]
     if variant == "equal-priors":

@@ -262,6 +262,128 @@ def _latency(R: Results) -> str:
             f"wall clock" + (f" at load average {load}" if load else ""))
 
 
+def _replay_answer(R: Results) -> str:
+    """The replay bench's all-data row (``replay-all-data.json``) until the beam-time rows are committed."""
+    try:
+        return _replay(R)
+    except Missing:
+        pass
+    d = R("replay-all-data")
+    ans = (d.get("extra") or {}).get("answer")
+    if not ans:
+        raise Missing("replay-all-data: no all-data answer")
+    J = d["extra"]["J"]
+    fit = ", ".join(f"{k} {_fmt(ans['values'][k])} +- {_fmt(ans['stderr'][k])}" for k in J)
+    terms = [t for t in ans["per_point"]["term"] if t is not None]
+    n_rec = sum(r["recorded"] for r in d["extra"]["exclusions"])
+    ps = ans.get("pyspinw_check") or {}
+    chk = (f"; PySpinW at the fit: max |dE| {_fmt(ps['max_abs_dE_meV'])} meV over {ps['n_q']} Q"
+           if "max_abs_dE_meV" in ps else "")
+    return (f"HB-3 MnTe: {ans['n_points']} offered of {n_rec} recorded points ({_fmt(ans['beam_time_h'])} h); all data "
+            f"{ans['leader']} {fit} meV, {ans['statistic']} {_fmt(sum(terms) / max(len(terms), 1))} per point{chk}; "
+            f"the beam-time rows (experimenters / random / tasai) have no committed result yet")
+
+
+def _replay(R: Results) -> str:
+    d = R("replay")
+    ans = (d.get("extra") or {}).get("answer")
+    if not ans:
+        raise Missing("replay: no all-data answer")
+    J = d["extra"]["J"]
+    fit = ", ".join(f"{k} {_fmt(ans['values'][k])} +- {_fmt(ans['stderr'][k])}" for k in J)
+    exp = _summary(d, "experimenters").get("beam_time_h", {})
+    exp_t = "never" if exp.get("median") is None else f"{_fmt(exp['median'])} h"
+    tas = med(d, "tasai", "beam_time_h", unit=" h")
+    ratio = med(d, "tasai", "ratio_experimenters_over_tasai")
+    rnd = med(d, "random", "beam_time_h", unit=" h")
+    return (f"HB-3 MnTe, {ans['n_points']} recorded points ({_fmt(ans['beam_time_h'])} h): all data {ans['leader']} "
+            f"{fit} meV; beam time to that answer: experimenters {exp_t}, tasai {tas} ({count(d, 'tasai')}), "
+            f"random {rnd} ({count(d, 'random')}); experimenters / tasai {ratio}; {seeds(d)}")
+
+
+def _optional(R: Results, stem: str, what: str) -> dict:
+    try:
+        return R(stem)
+    except Missing:
+        raise Optional(f"not committed at this commit ({what}: `{stem}.json`)") from None
+
+
+def _pilot_sampled(R: Results) -> str:
+    d = R("pilot-resolution")
+    out = []
+    for pol, lab in (("non-llm", "instrument projected"), ("instrument-sampled", "instrument sampled")):
+        s = _summary(d, pol)
+        par = ", ".join(f"{p} {_fmt(s[p]['median'])} +- {_fmt(s[p + '_stderr']['median'])}" for p in ("J1", "J2", "D"))
+        out.append(f"{lab}: P(M4) {med(d, pol, 'posterior', iqr=False)}, {par}, {count(d, pol)}")
+    return "planner on `projected` in both; " + "; ".join(out) + f" (truth J1 1.25, J2 0.2, D 0.02; {seeds(d)})"
+
+
+def _blind_sampled(R: Results) -> str:
+    d = R("blind-pyspinw-sampled-maps")
+    parts = _blind_parts(d)
+    tail = ""
+    try:
+        h = R("blind-pyspinw_gapped-hybrid-sampled-seed0")
+        r = next(x for x in h["runs"] if x["policy"] == "pyspinw_gapped/hybrid")
+        tail = (f"; hybrid on pyspinw_gapped, seed 0 only (~25 min per run here): final error "
+                f"{_fmt(r['final_error'])}, {'reached' if r.get('success') else 'did not reach'} the threshold")
+    except (Missing, StopIteration):
+        tail = "; the hybrid rows did not run to completion at this commit"
+    return ("the PySpinW rows with the world's instrument on `sampled`, planners on `projected` (the maps are "
+            "scored against that instrument's own truth): " + ". ".join(parts) + tail + f"; {seeds(d)}")
+
+
+def _resolution(R: Results) -> str:
+    d = R("resolution")
+    out = []
+    for meth in ("tasai sampled", "tasai linearised"):
+        rows = [r for r in d["runs"] if r["method"] == meth]
+        ok = sum(bool(r.get("success")) for r in rows)
+        def worst(t):
+            w = {k: 100 * max(abs(r[f"{k}_vs_{t}"]) for r in rows) for k in ("d_centre_fwhm", "d_fwhm", "d_integral")}
+            return (f"centre {w['d_centre_fwhm']:.2g} % of the FWHM, FWHM {w['d_fwhm']:.2g} %, integral "
+                    f"{w['d_integral']:.2g} %")
+        out.append(f"{meth}: {ok}/{len(rows)} scans within 2 % of rescalculator; largest deviations from "
+                   f"rescalculator {worst('peer')}, from the Monte Carlo {worst('mc')}")
+    return ("constant-Q scans, steep and flat mode at 3 Q each, vs rescalculator 2.0.1 ConvRes (accuracy 15) and "
+            "a brute-force 4-D Monte Carlo: " + "; ".join(out))
+
+
+def _latency_resolution(R: Results) -> str:
+    d = R("latency-resolution")
+
+    def row(prefix):
+        r = next((x for x in d["runs"] if x["policy"].startswith(prefix)), None)
+        if r is None:
+            raise Missing(f"latency-resolution: no row {prefix!r}")
+        return r
+    p, lin, sam = row("intensity, projected"), row("intensity, linearised"), row("intensity, sampled")
+    c = row("convolution, tasai sampled")
+    peer = [x for x in d["runs"] if x["policy"].startswith("peer rescalculator 2.0.1 ConvRes")]
+    pe = "; ".join(f"rescalculator accuracy {x['policy'].split('accuracy ')[1].split(')')[0]}: "
+                   f"{_fmt(x['cpu_ms'])} ms CPU, error {100 * x['error']:.2g} %" for x in peer)
+    vs = next((x for x in peer if x["policy"] == c.get("speedup_vs")), None)
+    sp = (f"{c['speedup']:.3g}x wall, {vs['cpu_ms'] / c['cpu_ms']:.3g}x CPU against "
+          f"{vs['policy'].split('ConvRes ')[1].split(', 100')[0]} (goal >= 10x)") if vs else "n/a"
+    return (f"1000 points: projected {_fmt(p['cpu_ms'])} ms, linearised {_fmt(lin['cpu_ms'])} ms "
+            f"({lin['cpu_ms'] / p['cpu_ms']:.2g}x; goal <= 2x), sampled {_fmt(sam['cpu_ms'])} ms (CPU medians); "
+            f"100-point scans, error = largest deviation from a brute-force Monte Carlo: tasai sampled "
+            f"{_fmt(c['cpu_ms'])} ms CPU, error {100 * c['error']:.2g} %; {pe}; speed-up over the fastest "
+            f"rescalculator accuracy at least as accurate: {sp}")
+
+
+def _count_bias(R: Results) -> str:
+    d = R("count-bias")
+    lv = [m.removeprefix("ratio_") for m in ("ratio_1", "ratio_3", "ratio_10", "ratio_30", "ratio_100")]
+
+    def row(pol):
+        return " / ".join(med(d, pol, f"ratio_{x}", iqr=False) for x in lv)
+    return (f"fitted / true level at {' / '.join(lv)} counts per point: Poisson likelihood {row('poisson')} "
+            f"({count(d, 'poisson')} within 3 % at 1 count), with a 3 % systematic {row('poisson_systematic')}; "
+            f"Neyman chi2 (the fit before issue 25) {row('neyman')}; {seeds(d)}, "
+            f"{d.get('config', {}).get('draws', 200)} fits of 20 points per level")
+
+
 ROWS: list[tuple[str, Callable[[Results], str], str]] = [
     ("`blind` (N = 300, map error < 0.20)", _blind, "Table 1, printed per row by `tasai bench blind`"),
     ("`refinement` (time to RMS <= 0.05 meV)", _refinement, "205 s"),
@@ -273,6 +395,14 @@ ROWS: list[tuple[str, Callable[[Results], str], str]] = [
     ("`bilayer` (time to decisive)", _bilayer, "8 (5/5); hybrid 8; none 23 (5/5)"),
     ("`trap` (final P(true))", _trap, "0.843; 0.668; none 0.663"),
     ("`latency`", _latency, "16 ms, ~100 ms; 848 ms (run mean)"),
+    ("`pilot`, instrument resolution misspecified", _pilot_sampled, "(not in the paper)"),
+    ("`blind`, instrument resolution misspecified", _blind_sampled, "(not in the paper)"),
+    ("`resolution` (4-D convolution vs independent code)", _resolution, "(not in the paper)"),
+    ("`latency`, 4-D convolution", _latency_resolution, "(not in the paper)"),
+    ("`count-bias` (20-point constant level)", _count_bias,
+     "(not in the paper; issue 25 measured 0.745 / 0.70 / 0.89 / 0.97 / 0.99 before)"),
+    ("`replay` (real data: beam time to the all-data answer)", _replay_answer,
+     "published J1 3.71, J2 -0.115, J3 0.495 meV (Szuszkiewicz 2006, 21.5 / -0.67 / 2.87 K x 2, bonds once)"),
 ]
 
 
@@ -409,6 +539,30 @@ BEFORE_AFTER: list[tuple[str, str, list[tuple[str, str]]]] = [
 ]
 
 
+#: the bench rows issue 25's count likelihood (and fitted background) change, before (``before-25/``: the
+#: results at 93ac678) beside after
+BEFORE_AFTER_25: list[tuple[str, str, list[tuple[str, str]]]] = [
+    ("pilot", "pilot", [("non-llm", "posterior"), ("non-llm", "success"), ("non-llm", "J1"), ("non-llm", "J2"),
+                        ("non-llm", "J2_stderr"), ("non-llm", "D"), ("symmetry-seeded", "success"),
+                        ("equal-priors", "success")]),
+    ("refinement", "refinement", [("tasai", "time_to_threshold_s"), ("tasai", "success"),
+                                  ("tasai_adaptive", "time_to_threshold_s"), ("random", "time_to_threshold_s")]),
+    ("refinement seeds 0-19", "refinement-seeds0-19", [("tasai", "time_to_threshold_s"), ("tasai", "success"),
+                                                       ("tasai_adaptive", "time_to_threshold_s")]),
+    ("discrimination", "discrimination", [("tasai", "measurements_to_decisive"), ("tasai", "success"),
+                                          ("tasai", "log10_final_ratio"), ("end_to_end", "measurements_to_decisive")]),
+    ("coverage", "coverage", [("laplace", "J1"), ("laplace", "J2"), ("laplace", "D"), ("mcmc", "J1"),
+                              ("mcmc", "J2"), ("mcmc", "D")]),
+    ("ghost-optic", "ghost-optic", [("max_disagreement", "time_to_decisive"), ("max_disagreement", "success"),
+                                    ("none", "success")]),
+    ("bilayer", "bilayer", [("max_disagreement", "time_to_decisive"), ("hybrid", "time_to_decisive"),
+                            ("max_disagreement", "success")]),
+    ("trap", "trap", [("max_disagreement_all", "final_p_true"), ("max_disagreement", "final_p_true")]),
+]
+BEGIN_25 = "<!-- bench-table-25:begin (generated by `tasai bench table` from benchmarks/results; do not edit) -->"
+END_25 = "<!-- bench-table-25:end -->"
+
+
 def _value(doc: dict, pol: str, metric: str) -> str:
     """One figure of a results document, whichever summary format it has (the pre-artifact documents had no
     k/ci95 and coverage as one fraction per method)."""
@@ -438,13 +592,17 @@ def _value(doc: dict, pol: str, metric: str) -> str:
     return med(doc, pol, metric)
 
 
-def render_before_after(folder: str | Path | None = None) -> str:
+def render_before_after(folder: str | Path | None = None, before: str = "before", after: str | None = None,
+                        rows=None) -> str:
     """Before (``benchmarks/results/before/``: the same benches on the code before issue 13) beside after
-    (``benchmarks/results/``), every bench and row items 1-5 change."""
+    (``benchmarks/results/``, or ``before-25/`` once issue 25 re-ran them: the results issue 13 ended with),
+    every bench and row items 1-5 change; with ``before="before-25"`` and :data:`BEFORE_AFTER_25`, issue 25's."""
     f = Path(folder) if folder else RESULTS
-    A, B = Results(f), Results(f / "before")
+    if after is None:
+        after = "before-25" if before == "before" and (f / "before-25").is_dir() else ""
+    A, B = Results(f / after if after else f), Results(f / before)
     lines = ["| bench | row | metric | before | after |", "|---|---|---|---|---|"]
-    for label, stem, cells in BEFORE_AFTER:
+    for label, stem, cells in (BEFORE_AFTER if rows is None else rows):
         try:
             cb = B(stem).get("provenance", {}).get("git_commit", "?")[:7]
             sb = seeds(B(stem))
@@ -511,9 +669,14 @@ def commits_line(folder: Path) -> str:
     by: dict[str, list[str]] = {}
     for p in sorted(Path(folder).glob("*.json")):
         try:
-            c = (json.loads(p.read_text()).get("provenance") or {}).get("git_commit") or "unknown"
+            doc = json.loads(p.read_text())
         except ValueError:
+            doc = None
             c = "unreadable"
+        if doc is not None:
+            if not isinstance(doc, dict):      # not a bench document (e.g. a list of records): not a result row
+                continue
+            c = (doc.get("provenance") or {}).get("git_commit") or "unknown"
         by.setdefault(c[:10], []).append(p.stem)
     if not by:
         return "No results."
@@ -539,28 +702,126 @@ def missing(folder: str | Path | None = None) -> list[str]:
     return out
 
 
-def readme_block(text: str) -> str | None:
+def readme_block(text: str, begin: str = BEGIN, end: str = END) -> str | None:
     """The generated block of a README's text (between the markers), or None without markers."""
-    if BEGIN not in text or END not in text:
+    if begin not in text or end not in text:
         return None
-    return text.split(BEGIN, 1)[1].split(END, 1)[0].strip("\n")
+    return text.split(begin, 1)[1].split(end, 1)[0].strip("\n")
 
 
-def replace_block(text: str, block: str) -> str:
-    if BEGIN not in text or END not in text:
-        raise UsageError(f"README has no generated benchmark table: put the lines\n{BEGIN}\n{END}\n"
+def replace_block(text: str, block: str, begin: str = BEGIN, end: str = END) -> str:
+    if begin not in text or end not in text:
+        raise UsageError(f"README has no generated benchmark table: put the lines\n{begin}\n{end}\n"
                          f"where it belongs")
-    head, rest = text.split(BEGIN, 1)
-    tail = rest.split(END, 1)[1]
-    return f"{head}{BEGIN}\n{block}\n{END}{tail}"
+    head, rest = text.split(begin, 1)
+    tail = rest.split(end, 1)[1]
+    return f"{head}{begin}\n{block}\n{end}{tail}"
 
 
-def _targets(folder: Path, readme: Path | None) -> list[tuple[Path, str]]:
-    """(file, generated block) pairs: README's table, and - when the folder has ``before/`` - the
-    before/after table in the folder's own README.md."""
-    out = [(readme if readme else README, render(folder))]
+#: the markers of the results README's table of how far each headline moves with the instrument on the full
+#: 4-D resolution (issue 26)
+RES_BEGIN = "<!-- resolution-table:begin (generated by `tasai bench table` from benchmarks/results; do not edit) -->"
+RES_END = "<!-- resolution-table:end -->"
+
+
+def _moves_pilot(R: Results) -> list[str]:
+    d = R("pilot-resolution")
+    rows = []
+    truth = {"J1": 1.25, "J2": 0.2, "D": 0.02}
+    try:
+        lin = R("pilot-planner-linearised")
+    except Missing:
+        lin = None
+    for metric in ("posterior", "J1", "J2", "D", "success"):
+        a = count(d, "non-llm") if metric == "success" else med(d, "non-llm", metric, iqr=False)
+        b = (count(d, "instrument-sampled") if metric == "success"
+             else med(d, "instrument-sampled", metric, iqr=False))
+        c = ("not run at this commit" if metric == "posterior" else "") if lin is None else (
+            count(lin, "planner-linearised") if metric == "success"
+            else med(lin, "planner-linearised", metric, iqr=False))
+        move = ""
+        if metric in truth:
+            mb = _summary(d, "instrument-sampled")[metric]["median"]
+            ma = _summary(d, "non-llm")[metric]["median"]
+            move = f"{100 * (mb - ma) / truth[metric]:+.0f} % of the truth"
+        label = "success (M4, P > 0.999, J1, J2, D within 3 sigma and 3 %)" if metric == "success" else metric
+        rows.append(f"| {'pilot (' + seeds(d) + ')' if metric == 'posterior' else ''} | {label} | {a} | {b} | "
+                    f"{c} | {move} |")
+    return rows
+
+
+def _moves_blind(R: Results) -> list[str]:
+    """The PySpinW blind rows: grid and enhanced Log-GP over seeds 0-4 (``blind-pyspinw-sampled-maps.json``),
+    the hybrid on seed 0 of pyspinw_gapped only (``blind-pyspinw_gapped-hybrid-sampled-seed0.json``: ~25 min
+    per run on the loaded machine), against ``blind-pyspinw.json`` (instrument projected)."""
+    base = R("blind-pyspinw")
+    rows = []
+    try:
+        maps = R("blind-pyspinw-sampled-maps")
+    except Missing:
+        maps = None
+    try:
+        hyb = R("blind-pyspinw_gapped-hybrid-sampled-seed0")
+    except Missing:
+        hyb = None
+    if maps is None and hyb is None:
+        raise Missing("blind-pyspinw-sampled-maps.json missing")
+    for sc in ("pyspinw_single", "pyspinw_gapped"):
+        first = True
+        for meth, doc in (("grid", maps), ("enhanced_loggp", maps), ("hybrid", hyb)):
+            pol = f"{sc}/{meth}"
+            if doc is None or pol not in doc["summary"] or pol not in base["summary"]:
+                continue
+            one = doc["seeds"] == [0]
+            for metric in ("final_error", "success"):
+                if one:      # the projected row's seed 0 beside it
+                    b0 = next(r for r in base["runs"] if r["policy"] == pol and r["seed"] == 0)
+                    d0 = next(r for r in doc["runs"] if r["policy"] == pol and r["seed"] == 0)
+                    fmt = (lambda r: ("yes" if r.get("success") else "no")) if metric == "success" else \
+                        (lambda r: _fmt(r["final_error"]))
+                    a, b = fmt(b0), fmt(d0)
+                    move = f"{d0['final_error'] - b0['final_error']:+.3f}" if metric == "final_error" else ""
+                    what = f"{meth} {metric} (seed 0 only)"
+                else:
+                    a = count(base, pol) if metric == "success" else med(base, pol, metric, iqr=False)
+                    b = count(doc, pol) if metric == "success" else med(doc, pol, metric, iqr=False)
+                    move = ""
+                    if metric == "final_error":
+                        move = f"{_summary(doc, pol)[metric]['median'] - _summary(base, pol)[metric]['median']:+.3f}"
+                    what = f"{meth} {metric}"
+                lab = f"blind {sc} ({seeds(maps or hyb)}; projected: blind-pyspinw.json)" if first else ""
+                rows.append(f"| {lab} | {what} | {a} | {b} | | {move} |")
+                first = False
+    return rows
+
+
+def render_resolution_moves(folder: str | Path | None = None) -> str:
+    """The results README's table: each TAS headline with its instrument on 'projected' (as published) and on
+    'sampled' (the full 4-D convolution), the planner on 'projected' in both (and, for the pilot, a third column
+    with the planner on 'linearised')."""
+    R = Results(Path(folder) if folder else RESULTS)
+    lines = ["| bench | metric | instrument projected | instrument sampled | instrument sampled, planner "
+             "linearised | moves by (sampled vs projected) |", "|---|---|---|---|---|---|"]
+    for fn in (_moves_pilot, _moves_blind):
+        try:
+            lines += fn(R)
+        except Missing as exc:
+            lines.append(f"| {fn.__name__.removeprefix('_moves_')} | | NO RESULT ({exc}) | | | |")
+    return "\n".join(lines)
+
+
+def _targets(folder: Path, readme: Path | None) -> list[tuple[Path, str, str, str]]:
+    """(file, generated block, begin, end): README's table, and - when the folder has ``before/`` - the
+    before/after table in the folder's own README.md, and its resolution table when it has those markers."""
+    out = [(readme if readme else README, render(folder), BEGIN, END)]
     if (folder / "before").is_dir():
-        out.append((folder / "README.md", render_before_after(folder)))
+        out.append((folder / "README.md", render_before_after(folder), BEGIN, END))
+    own = folder / "README.md"
+    if (folder / "before-25").is_dir() and own.is_file() and BEGIN_25 in own.read_text():
+        out.append((own, render_before_after(folder, "before-25", "", BEFORE_AFTER_25), BEGIN_25, END_25))
+    own = folder / "README.md"
+    if own.is_file() and RES_BEGIN in own.read_text():
+        out.append((own, render_resolution_moves(folder), RES_BEGIN, RES_END))
     return out
 
 
@@ -571,24 +832,24 @@ def table_command(results: str | None, readme: str | None, check: bool) -> int:
     if readme and not Path(readme).is_file():
         raise UsageError(f"--readme: {readme} not found")
     bad = 0
-    for path, block in _targets(folder, Path(readme) if readme else None):
+    for path, block, begin, end in _targets(folder, Path(readme) if readme else None):
         if not path.is_file():
-            raise UsageError(f"{path} not found (it needs the lines {BEGIN} and {END})")
+            raise UsageError(f"{path} not found (it needs the lines {begin} and {end})")
         text = path.read_text()
-        have = readme_block(text)
+        have = readme_block(text, begin, end)
         if check:
             if have == block:
                 print(f"{path}: the generated table matches {folder}")
                 continue
             bad = 1
             if have is None:
-                print(f"{path}: no generated table (markers {BEGIN!r} ... {END!r} missing)", file=sys.stderr)
+                print(f"{path}: no generated table (markers {begin!r} ... {end!r} missing)", file=sys.stderr)
             else:
                 sys.stderr.writelines(difflib.unified_diff((have + "\n").splitlines(True),
                                                            (block + "\n").splitlines(True),
                                                            f"{path} (as committed)", f"{folder} (results)"))
             continue
-        new = replace_block(text, block)
+        new = replace_block(text, block, begin, end)
         tmp = path.with_suffix(path.suffix + ".tmp")
         tmp.write_text(new)
         tmp.replace(path)

@@ -145,21 +145,29 @@ class _Run:
         from tasai.inference import build_candidates
         from tasai.plugins import default_registry
         from tasai.physics.tas import model_from_config
-        from tasai.physics.window import Cut
+        from tasai.data.domain import experiment_domain, locate
+        from tasai.physics.window import PathDomain
         self.cfg = validate_config(raw)
         self.reg = default_registry()
-        self.cut = Cut.from_config(self.cfg.window)
+        self.cut = experiment_domain(self.cfg)
         self.model = model_from_config(self.cfg.instrument, self.cfg.window)
         self.meas = meas
         self.hkl = np.array([[m["h"], m["k"], m["l"]] for m in meas], float).reshape(-1, 3)
-        self.H = self.cut.H_of(self.hkl) if meas else np.zeros(0)
         self.E = np.array([m["E"] for m in meas], float)
+        if not meas:
+            self.H = np.zeros(0)
+        elif isinstance(self.cut, PathDomain):
+            self.H = locate(self.cut, self.hkl, self.E)
+        else:
+            self.H = self.cut.H_of(self.hkl)
         self.I = np.array([m["intensity"] for m in meas], float)
         self.sig = np.array([m["sigma"] for m in meas], float)
         self.phase = [m["provenance"]["phase"] for m in meas]
         self.probe = np.array([bool(m["provenance"].get("is_falsification_probe")) or m["provenance"]["phase"] == "audit"
                                for m in meas], bool)
         self.summary = summary
+        # a fit of measured data (tasai fit): never a simulated truth, whatever the config's [instrument.truth]
+        self.measured = bool(summary and summary.get("data"))
         self.leader = summary.get("leader") if summary else None
         self.cm = None
         self.values: dict[str, float] = {}
@@ -169,6 +177,18 @@ class _Run:
                 self.cm = cms[self.leader]
                 self.values = {**self.cm.fixed, **(summary.get("frozen") or {}),
                                **{p: v["value"] for p, v in summary["models"][self.leader]["params"].items()}}
+
+    def count_data(self):
+        """The likelihood's view of the points (counts and exposure where known, :mod:`tasai.inference.likelihood`)."""
+        from tasai.inference.engine import count_data
+        from tasai.inference.likelihood import record_counts
+        from tasai.planning.policy import Dataset
+        ce = np.array([record_counts(m) for m in self.meas], float).reshape(-1, 2)
+        d = Dataset(self.H, self.hkl, self.E, self.I, self.sig, np.array([m["count_time"] for m in self.meas], float),
+                    list(self.phase), np.zeros(len(self.E), bool), ce[:, 0], ce[:, 1])
+        ic = self.cfg.inference
+        s = ic.systematic if ic.systematic is not None else self.cfg.instrument.noise.systematic
+        return count_data(d, s, ic.likelihood)
 
     def sigma_e(self, hkl, E):
         return np.nan_to_num(self.model.sigma_e(hkl, E), nan=0.0)
@@ -198,8 +218,8 @@ class _Run:
         return H, E, HH, EE, hkl, ok
 
     def truth_map(self, n_h: int = 121, n_e: int = 100):
-        """The simulated instrument's hidden truth on the cut (None for a real instrument)."""
-        if self.cfg.instrument.truth is None:
+        """The simulated instrument's hidden truth on the cut (None for a real instrument or measured data)."""
+        if self.cfg.instrument.truth is None or self.measured:
             return None
         from tasai.physics.observation import truth_observation
         H, E, HH, EE, hkl, ok = self.grid(n_h, n_e)
@@ -269,7 +289,7 @@ def plot_scan(run: _Run, path: Path, plt) -> None:
             ax.axvline(e, color="black", lw=0.8, ls=":", zorder=1)
         if np.isfinite(Ed[0]).any():
             extra.append(Line2D([], [], color="black", lw=0.8, ls=":", label="fitted mode energies"))
-    if run.cfg.instrument.truth is not None:
+    if run.cfg.instrument.truth is not None and not run.measured:
         from tasai.physics.observation import truth_observation
         t = run.cfg.instrument.truth
         It = truth_observation(run.cfg, run.reg).intensity(dict(t.params), hkl, Eg, run.sigma_e(hkl, Eg))
@@ -316,8 +336,11 @@ def plot_map(run: _Run, path: Path, with_maps: bool, plt) -> None:
     axes = axes[0]
     disp = run.dispersion() if run.cm is not None else None
     e0, e1 = run.cut.e_range
-    d = run.cut.direction if hasattr(run.cut, "direction") else run.cfg.window.direction
-    xlabel = f"H (r.l.u.), Q = {tuple(run.cfg.window.origin)} + H·{tuple(float(x) for x in d)}"
+    if run.cfg.window is not None:
+        d = run.cut.direction if getattr(run.cut, "direction", None) is not None else run.cfg.window.direction
+        xlabel = f"H (r.l.u.), Q = {tuple(run.cfg.window.origin)} + H·{tuple(float(x) for x in d)}"
+    else:
+        xlabel = f"path coordinate (1/Å) through the domain's {len(run.cut.parts)} parts"
     im = None
     for ax, (kind, data) in zip(axes, panels):
         if kind == "measured":
@@ -381,7 +404,9 @@ def plot_map(run: _Run, path: Path, with_maps: bool, plt) -> None:
 def plot_residuals(run: _Run, path: Path, plt) -> None:
     from matplotlib.lines import Line2D
     fit = run.fitted(run.hkl, run.E)
-    z = (run.I - fit) / np.maximum(run.sig, 1e-12)
+    cd = run.count_data()
+    # signed deviance residuals where the points carry counts (the statistic the fit minimised), else (I - fit)/σ
+    z = cd.residuals(fit)
     n = np.arange(1, len(run.E) + 1)
     fig, (a0, a1) = plt.subplots(1, 2, figsize=(12, 4.8))
     lo = max(min(np.nanmin(run.I[run.I > 0]) if np.any(run.I > 0) else 1e-2, np.nanmin(fit)) * 0.7, 1e-3)
@@ -411,12 +436,15 @@ def plot_residuals(run: _Run, path: Path, plt) -> None:
     a1.set_ylim(-lim, lim)
     a1.set_xlim(0, len(n) + 1)
     a1.set_xlabel("measurement number")
-    a1.set_ylabel("normalised residual (I - fit) / σ")
+    word = {"poisson": "deviance", "gaussian": "χ²", "mixed": "deviance + χ²"}[cd.kind]
+    a1.set_ylabel("signed deviance residual" if cd.kind != "gaussian" else "normalised residual (I - fit) / σ")
     chi2 = float(np.sum(z ** 2))
     npar = sum(1 for v in (run.summary or {}).get("models", {}).get(run.leader, {}).get("params", {}).values()
                if v.get("free"))
     dof = max(len(z) - npar, 1)
-    a1.set_title(f"Residuals: χ²/dof = {chi2:.1f}/{dof} = {chi2 / dof:.2f} (grey band: ±2σ)", fontsize=11)
+    q = ((run.summary or {}).get("models", {}).get(run.leader, {}) or {}).get("quality") or {}
+    rng = f", expected {q['range'][0]:.2f}-{q['range'][1]:.2f}" if q.get("range") else ""
+    a1.set_title(f"Residuals: {word}/dof = {chi2:.1f}/{dof} = {chi2 / dof:.2f}{rng} (band ±2)", fontsize=10)
     extra = [Line2D([], [], color="magenta", lw=0.7, alpha=0.6, label="repeats of one point (joined)")] \
         if run.repeats() else []
     if clipped.any():
@@ -605,15 +633,26 @@ def run(args) -> int:
     lines = [f"# Run report: {folder.name}", ""]
     if summary:
         t = summary["time"]
+        from tasai.commands.run import _ratio_text, trust_lines
+        ev = summary.get("evidence_text") or _ratio_text(summary.get("evidence_ratio"))
         lines += [f"- measurements: {summary['n_measurements']}", f"- leader: {summary['leader']} "
-                  f"(decisive: {summary['decisive']}, evidence ratio {_fmt(summary['evidence_ratio'])})",
+                  f"(decisive: {summary['decisive']}, evidence {ev})",
                   f"- beam time: counting {t['science_s']:.0f} s, moves {t['move_s']:.0f} s, total {t['total_s']:.0f} s",
                   "- phases: " + ", ".join(f"{p['phase']} [{p['start']}, {p['end']})" for p in summary["phases"]), "",
                   "| model | posterior | AIC | parameters |", "|---|---|---|---|"]
+        unit = (summary.get("data") or {}).get("unit")      # measured data: the unit of its normalisation
+        if unit:
+            lines.insert(-3, f"- intensities in {unit} (the data's normalisation)")
         for name, m in sorted(summary["models"].items(), key=lambda kv: -kv[1]["posterior"]):
-            pars = ", ".join(with_unit(f"{p} = {v['value']:.5g} ± {v['stderr']:.2g}", param_unit(p))
+            pars = ", ".join(with_unit(f"{p} = {v['value']:.5g} ± {v['stderr']:.2g}", param_unit(p, intensity=unit))
                              for p, v in m["params"].items() if v.get("free"))
             lines.append(f"| {name} | {m['posterior']:.4g} | {m['aic']:.2f} | {pars} |")
+        tl = trust_lines(summary)
+        if tl or rn.measured and rn.cfg.instrument.truth is not None:
+            lines += ["", "## How far to believe the fit", ""]
+            lines += [f"- {x.strip()}" for x in tl]
+            if rn.measured and rn.cfg.instrument.truth is not None:
+                lines.append("- measured data: the config's [instrument.truth] is ignored (no simulated truth is drawn)")
     lines += audit_lines(recs)
     if files:
         lines += ["", "## Figures", ""]

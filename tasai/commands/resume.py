@@ -11,11 +11,12 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from tasai.run.controller import resume_experiment
-    from tasai.commands.run import print_summary, progress_printer
+    from tasai.commands.run import check_refused, print_summary, progress_printer
     progress = progress_printer(args.quiet)
     try:
         res = resume_experiment(args.folder, progress=progress)
     finally:
         progress.close()
     print_summary(res.summary, res.folder)
+    check_refused(res.summary, res.folder)
     return 0

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from collections import deque
 from typing import Any
+from tasai.inference.weights import ratio_text_of
 
 
 def register(sub) -> None:
@@ -30,6 +31,8 @@ def register(sub) -> None:
     p.add_argument("--folder", metavar="DIR", help="watch a run folder instead of the bus (replays a finished run; "
                                                    "needs --web)")
     p.add_argument("--config", help="experiment TOML whose [bus] table gives prefix, credentials and TLS")
+    p.add_argument("--credentials", metavar="FILE", help="the credential file the instrument host printed "
+                                                          "(default: found by endpoint on this machine)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
     p.add_argument("--plain", action="store_true", help="one line per update (default when not a terminal)")
     p.add_argument("--follow", action="store_true", help="keep watching after run_finished")
@@ -90,6 +93,8 @@ class WatchState:
         self.posterior: dict[str, float] = {}
         self.leader: str | None = None
         self.ratio: float | None = None
+        self.log10_ratio: float | None = None
+        self.trust: dict[str, Any] | None = None
         self.queue: list[Any] = []
         self.measurements: deque = deque(maxlen=n_meas)
         self.events: deque = deque(maxlen=n_events)
@@ -134,6 +139,10 @@ class WatchState:
             self.leader = str(d["leader"])
         if isinstance(d.get("evidence_ratio"), (int, float)):
             self.ratio = float(d["evidence_ratio"])
+            self.log10_ratio = d.get("log10_evidence_ratio") if isinstance(d.get("log10_evidence_ratio"),
+                                                                           (int, float)) else None
+        if isinstance(d.get("trust"), dict):
+            self.trust = d["trust"]
         for key in ("queue", "planned"):
             if isinstance(d.get(key), list):
                 self.queue = list(d[key])
@@ -160,7 +169,10 @@ class WatchState:
             top = sorted(self.posterior.items(), key=lambda kv: -kv[1])
             lines.append("posterior  " + "  ".join(f"P({k})={v:.3g}" for k, v in top) +
                          (f"   leader {self.leader}" if self.leader else "") +
-                         (f"   ratio {self.ratio:.3g}" if self.ratio is not None else ""))
+                         (f"   {ratio_text_of(self.ratio, self.log10_ratio)}" if self.ratio is not None else ""))
+        if self.trust:
+            from tasai.commands.run import trust_lines
+            lines.extend(trust_lines({"trust": self.trust}))
         if self.queue:
             lines.append(f"queue ({len(self.queue)}): " + "; ".join(_fmt_point(q) for q in self.queue[:8]))
         lines.append("latest measurements:")
@@ -202,6 +214,8 @@ def run(args) -> int:
         bus_cfg = BusConfig()
     if args.connect:
         bus_cfg = bus_cfg.model_copy(update={"connect": list(args.connect)})
+    if args.credentials:
+        bus_cfg = bus_cfg.model_copy(update={"credentials": args.credentials})
     if not bus_cfg.connect:
         raise UsageError("--connect: give the endpoint of the instrument host, e.g. --connect tcp/127.0.0.1:7447"
                          + (" (or --folder DIR for a run folder)" if args.web else ""))
@@ -221,7 +235,7 @@ def run(args) -> int:
     if args.timeout is not None and args.timeout <= 0:
         raise UsageError(f"--timeout: {args.timeout:g} s; give a positive number of seconds")
     # --timeout also bounds the wait for the connection (default: bus.timeout)
-    with Bus(bus_cfg, args.run_id, listen=[], connect_timeout=args.timeout) as bus:
+    with Bus(bus_cfg, args.run_id, listen=[], connect_timeout=args.timeout, role="watcher") as bus:
         w = Watcher(bus)
         print(f"WATCHING run={args.run_id} connect={','.join(bus.connect)}", flush=True)
         last = time.monotonic()

@@ -2,7 +2,7 @@
 
 A run folder holds
 
-* ``config.json``   the resolved configuration (and ``config.toml``, the text it came from, if any);
+* ``config.json``   the configuration as given (file + overrides; ``config.toml``: the resolved one, as TOML);
 * ``log.jsonl``     append-only records ``{"kind": ..., "data": ..., "n": ..., "crc32": ...}``: every request
                     before it is sent, every measurement or refusal as it arrives, audit decisions and run
                     events.  Each line carries its record number and a CRC-32 of its canonical JSON, and is
@@ -32,6 +32,7 @@ exit status 2), never skipped.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import tempfile
@@ -40,7 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-from tasai.errors import UsageError
+from tasai.errors import TasaiError, UsageError
 from tasai.interrupt import deferred
 
 LOG = "log.jsonl"
@@ -50,21 +51,49 @@ SEED_DATA = "seed_data.json"
 KINDS = ("request", "measurement", "refusal", "audit", "event")
 
 
+def umask() -> int:
+    """The process's umask (read without changing it for more than an instant)."""
+    with _UMASK_LOCK:
+        m = os.umask(0o022)
+        os.umask(m)
+    return m
+
+
+_UMASK_LOCK = __import__("threading").Lock()
+#: the mode of a file that must stay its owner's (credentials, keys): pass it as ``atomic_write(mode=...)``
+PRIVATE = 0o600
+
+
+def file_mode() -> int:
+    """The mode a new file gets from ``open()`` under the current umask (0o666 & ~umask): run folders follow
+    the umask, so a group sharing beam time reads its data when its umask says so (a temporary file from
+    :mod:`tempfile` would be 0600 and its folder 0700 whatever the umask)."""
+    return 0o666 & ~umask()
+
+
+def dir_mode() -> int:
+    return 0o777 & ~umask()
+
+
 def atomic_write(path: Path, data: str | bytes, durable: bool = True, mode: int | None = None) -> None:
     """Write ``data`` to ``path`` by rename: readers see the old file or the new one, never a partial one.
     ``durable`` also fsyncs the file and its folder (survives a power cut, not only a killed process);
-    ``mode`` sets the file's permissions (None keeps the temporary file's owner-only 0600)."""
+    ``mode`` sets the file's permissions (None: what the umask gives a new file, :func:`file_mode`; pass
+    :data:`PRIVATE` for credentials).  An ``OSError`` (a full disk, a read-only folder) names ``path``, never
+    the temporary file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
+    except OSError as exc:
+        raise _named(exc, path) from None
     try:
         with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as f:
             f.write(data)
             f.flush()
             if durable:
                 os.fsync(f.fileno())
-        if mode is not None:
-            os.chmod(tmp, mode)
+        os.chmod(tmp, file_mode() if mode is None else mode)
         os.replace(tmp, path)
         if durable:
             dfd = os.open(str(path.parent), os.O_RDONLY)
@@ -72,12 +101,25 @@ def atomic_write(path: Path, data: str | bytes, durable: bool = True, mode: int 
                 os.fsync(dfd)
             finally:
                 os.close(dfd)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError):
+            raise _named(exc, path) from None
         raise
+
+
+class RunFolderError(TasaiError):
+    """A run folder that cannot be created (a read-only or missing parent, a full disk): exit status 1."""
+
+
+def _named(exc: OSError, path: Path) -> OSError:
+    """``exc`` about ``path`` (the file the user knows) instead of an internal temporary file or none."""
+    if exc.errno is None:
+        return exc
+    return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
 
 
 # ---------------------------------------------------------------------------------------------- records
@@ -149,7 +191,32 @@ def _decode_line(raw: bytes, index: int, allow_legacy: bool) -> tuple[dict[str, 
         legacy = True
     if rec["kind"] not in KINDS or not isinstance(rec["data"], dict):
         return None, f"unknown record kind {rec.get('kind')!r}", legacy
+    if rec["kind"] in _FINITE_KINDS:
+        bad = _non_finite(rec["data"])
+        if bad:
+            return None, (f"the {rec['kind']} record holds a non-finite number ({bad}): no instrument measures "
+                          f"that, and a fit on it cannot be resumed"), legacy
     return {"kind": rec["kind"], "data": rec["data"]}, None, legacy
+
+
+_FINITE_KINDS = ("measurement", "request")
+
+
+def _non_finite(obj: Any, where: str = "") -> str | None:
+    """Where a NaN or infinity sits in a decoded record (None if every number is finite)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return f"{where or 'value'} = {obj}"
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            r = _non_finite(v, f"{where}.{k}" if where else str(k))
+            if r:
+                return r
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            r = _non_finite(v, f"{where}[{i}]")
+            if r:
+                return r
+    return None
 
 
 def verify_log(folder: str | Path) -> LogCheck:
@@ -260,19 +327,33 @@ class RunLog:
             if not exist_ok:
                 raise UsageError(f"--out: run folder {folder} already exists and is not empty "
                                  f"(use `tasai resume {folder}` to continue it, or choose another folder)")
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=str(folder.parent)))
-        # key order is meaningful (e.g. the order of a model's parameters): never sort the config's keys
-        atomic_write(tmp / CONFIG, json.dumps(config, indent=2, default=_json_default))
-        if config_text is not None:
-            atomic_write(tmp / "config.toml", config_text)
-        for name, text in (files or {}).items():
-            atomic_write(tmp / name, text)
-        (tmp / LOG).touch()
-        (tmp / "checkpoints").mkdir()
-        if folder.exists():
-            folder.rmdir()
-        os.replace(tmp, folder)
+        tmp = None
+        up = folder.parent
+        while not up.exists() and up != up.parent:
+            up = up.parent
+        if up.exists() and not up.is_dir():
+            raise RunFolderError(f"cannot create the run folder {folder}: {up} is a file, not a folder")
+        try:
+            folder.parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=str(folder.parent)))
+            os.chmod(tmp, dir_mode())     # mkdtemp makes it 0700: the run folder follows the umask instead
+            # key order is meaningful (e.g. the order of a model's parameters): never sort the config's keys
+            atomic_write(tmp / CONFIG, json.dumps(config, indent=2, default=_json_default))
+            if config_text is not None:
+                atomic_write(tmp / "config.toml", config_text)
+            for name, text in (files or {}).items():
+                atomic_write(tmp / name, text)
+            (tmp / LOG).touch()
+            (tmp / "checkpoints").mkdir()
+            if folder.exists():
+                folder.rmdir()
+            os.replace(tmp, folder)
+        except OSError as exc:
+            # name the folder the user asked for, never the temporary one it is built in (.NAME.xxxxxxxx)
+            if tmp is not None:
+                import shutil
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise RunFolderError(f"cannot create the run folder {folder}: {exc.strerror or exc}") from None
         log = cls(folder)
         log._lock()
         return log
@@ -352,11 +433,37 @@ class RunLog:
                 if self.check is None and (self.folder / LOG).stat().st_size:
                     self._repair()          # continue the numbering of what is there
                     line = encode_record(kind, data, self._n)
-            self._f.write(line)
-            os.fsync(self._f.fileno())
+            try:
+                self._f.write(line)
+                os.fsync(self._f.fileno())
+            except OSError as exc:       # a full disk: say which file (a torn line is repaired on resume)
+                raise _named(exc, self.folder / LOG) from None
             self._n += 1
         for obs in self.observers:
             obs.record(kind, data)
+
+    def append_many(self, kind: str, items) -> int:
+        """Append records of one ``kind`` from an iterable in one write and one fsync (a fit folder's 10^6
+        imported points: a per-record fsync would take hours).  Returns how many; observers see each."""
+        if kind not in KINDS:
+            raise ValueError(f"unknown record kind {kind!r}")
+        lines = []
+        items = list(items)
+        with deferred():
+            if self._f is None:
+                self._lock()
+            for data in items:
+                lines.append(encode_record(kind, data, self._n + len(lines)))
+            try:
+                self._f.write(b"".join(lines))
+                os.fsync(self._f.fileno())
+            except OSError as exc:
+                raise _named(exc, self.folder / LOG) from None
+            self._n += len(lines)
+        for data in items:
+            for obs in self.observers:
+                obs.record(kind, data)
+        return len(lines)
 
     def records(self) -> list[dict[str, Any]]:
         return read_records(self.folder)

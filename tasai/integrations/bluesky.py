@@ -302,6 +302,7 @@ class _BridgeInstrument:
         m = Measurement(request_id=req.id, seq=req.seq, run_id=req.run_id, h=float(hkl[0, 0]), k=float(hkl[0, 1]),
                         l=float(hkl[0, 2]), E=float(E[0]), counts=float(out["counts"]), count_time=t,
                         monitor=float(out["monitor"]), intensity=float(inten), sigma=float(sig), move_time=move,
+                        exposure=float(self.cfg.instrument.noise.counts_per_unit * t),
                         started_at=start, finished_at=self._clock, angles=ang, instrument=self.name,
                         provenance=req.provenance)
         self._pos = Position(m.h, m.k, m.l, m.E, ang)

@@ -4,8 +4,10 @@ One page, updated live over server-sent events, from the run's events: the zenoh
 run (:class:`BusSource`, subscribe-only) or the run folder's ``log.jsonl`` (:class:`FolderSource`, tailed
 from the start, so a finished run is replayed).  The page shows the measured points over the leader's
 predicted map (before the first fit: the preview map of the first candidate with its configured values),
-coloured by phase, the queued batch and the audit probes marked; the posterior per model over measurement
-count; the leader's parameters with error bars; the phase, budget used, beam time; and the last decision
+coloured by their measured intensity on the map's own colour scale (a point that agrees with the prediction
+blends in) with the phase as marker shape, the queued batch and the audit probes marked; the posterior per
+model over measurement count; the leader's parameters with units and error bars (one panel per unit); the
+current batch point by point (measured or waiting); the phase, budget used, beam time; and the last decision
 (mode, injected menu ids, the auditor's choice and reason, an LLM committee's calls).
 
 Stack: starlette (routes, static files, streaming) on uvicorn; Plotly.js served from the ``plotly``
@@ -37,6 +39,9 @@ import numpy as np
 
 STATIC = Path(__file__).with_name("web_static")
 COOKIE = "tasai_token"
+#: marker shape per phase on the map (the colour is the measured intensity)
+PHASE_SYMBOLS = {"seed": "square", "grid": "diamond", "discovery": "triangle-up", "physics": "circle",
+                 "audit": "star", "refinement": "hexagon", "mapping": "cross", "handoff": "x"}
 PHASE_COLOURS = {"seed": "#000000", "grid": "#1f77b4", "discovery": "#17becf", "physics": "#d62728",
                  "audit": "#9467bd", "refinement": "#ff7f0e", "mapping": "#2ca02c", "handoff": "#7f7f7f"}
 
@@ -91,17 +96,21 @@ class MapMaker:
     def __init__(self, cfg, registry=None):
         from tasai.physics.observation import ObservationModel
         from tasai.physics.tas import TASModel
-        from tasai.physics.window import Cut
+        from tasai.data.domain import experiment_domain
         if registry is None:
             from tasai.plugins import default_registry
             registry = default_registry()
         w = cfg.window
-        self.cut = Cut.from_config(w)
-        self.H = np.linspace(w.h_min, w.h_max, w.n_h) if w.n_h > 1 else np.array([w.h_min])
-        self.E = np.linspace(w.e_min, w.e_max, w.n_e) if w.n_e > 1 else np.array([w.e_min])
+        self.cut = experiment_domain(cfg)
+        if w is not None:
+            self.H = np.linspace(w.h_min, w.h_max, w.n_h) if w.n_h > 1 else np.array([w.h_min])
+            self.E = np.linspace(w.e_min, w.e_max, w.n_e) if w.n_e > 1 else np.array([w.e_min])
+        else:                       # a domain: its path coordinate (1/A) and its energy span
+            self.H = np.linspace(*self.cut.h_range, 61)
+            self.E = np.linspace(*self.cut.e_range, 60)
         HH, EE = np.meshgrid(self.H, self.E, indexing="ij")
         self._hkl, self._e = self.cut.hkl(HH.ravel()), EE.ravel()
-        tas = TASModel(cfg.instrument, cut_direction=w.direction)
+        tas = TASModel(cfg.instrument, cut_direction=w.direction if w is not None else None)
         self._ok = tas.reachable_mask(self._hkl, self._e)
         self._sig = np.nan_to_num(tas.sigma_e(self._hkl[self._ok], self._e[self._ok]), nan=0.0) \
             if self._ok.any() else np.zeros(0)
@@ -109,7 +118,7 @@ class MapMaker:
         for mc in cfg.models:
             fwd = registry.create("backend", mc.backend, mc.model, **mc.backend_options)
             ocfg = cfg.observation_for(mc.observation)
-            self._models[mc.name] = (mc, ObservationModel(fwd, ocfg), ocfg.resolution == "instrument")
+            self._models[mc.name] = (mc, ObservationModel(fwd, ocfg, instrument=tas), ocfg.resolution != "none")
         self.first = cfg.models[0].name if cfg.models else None
 
     def compute(self, name: str, values: dict[str, float] | None) -> dict[str, Any] | None:
@@ -130,6 +139,12 @@ class MapMaker:
 
 # ---------------------------------------------------------------------------------------------- state
 
+def _with_units(params: dict) -> dict:
+    """The leader's parameters, each with its ``unit`` (tasai's conventions, :mod:`tasai.physics.units`)."""
+    from tasai.physics.units import param_unit
+    return {p: ({**v, "unit": param_unit(p)} if isinstance(v, dict) else v) for p, v in params.items()}
+
+
 class WebState:
     """What the page shows, built item by item from the run's records/events; every change is also an
     append-only message (``msgs``) that the event stream forwards.  A new page gets :meth:`snapshot`
@@ -143,11 +158,14 @@ class WebState:
         self.window = None
         self.budget = cfg.run.budget if cfg is not None else None
         if cfg is not None:
-            from tasai.physics.window import Cut
-            self.cut = Cut.from_config(cfg.window)
+            from tasai.data.domain import experiment_domain
+            self.cut = experiment_domain(cfg)
             self.window = {"H": list(self.cut.h_range), "E": list(self.cut.e_range)}
         self.points: list[dict] = []
-        self.queue: list[dict] = []
+        self.queue: list[dict] = []              # the current batch's points not measured yet (the map marks them)
+        # the current batch as planned, each point "measured" (with its I) or not: the page lists it, so it
+        # is not empty while the planner fits between batches (a simulated instrument measures a batch in ms)
+        self.batch: dict[str, Any] = {"batch": None, "mode": None, "points": []}
         self.posterior: list[dict] = []          # [{"n", "posterior": {model: p}}]
         self.params: dict[str, Any] = {}         # {"model", "n", "params": {p: {value, stderr, free}}}
         self.decision: dict[str, Any] = {}
@@ -169,14 +187,16 @@ class WebState:
 
     def snapshot(self) -> dict[str, Any]:
         return {"type": "snapshot", "cursor": len(self.msgs), "run_id": self.run_id, "window": self.window,
-                "phase_colours": PHASE_COLOURS, "points": self.points, "queue": self.queue,
+                "phase_colours": PHASE_COLOURS, "phase_symbols": PHASE_SYMBOLS, "points": self.points,
+                "queue": self.queue, "batch": self.batch,
                 "posterior": self.posterior, "params": self.params, "decision": self.decision,
                 "status": self.status, "map": self.map, "final": self.final}
 
     def _H(self, h: float, k: float, l: float) -> float:
         if self.cut is None:
             return float(h)
-        return float(self.cut.H_of(np.array([[h, k, l]]))[0])
+        H = float(self.cut.H_of(np.array([[h, k, l]]))[0])
+        return H if np.isfinite(H) else float("nan")
 
     def _status(self, **upd) -> None:
         self.status.update(upd)
@@ -199,12 +219,17 @@ class WebState:
             if all(abs(float(q[k]) - float(m[k])) < 1e-6 for k in ("h", "k", "l", "E")):
                 del self.queue[i]
                 break
+        for q in self.batch["points"]:          # ... and is marked measured in the batch's list
+            if not q["measured"] and all(abs(float(q[k]) - float(m[k])) < 1e-6 for k in ("h", "k", "l", "E")):
+                q.update(measured=True, I=pt["I"], sigma=pt["sigma"], seq=seq)
+                break
         st = self.status
         st["n"] = max(st["n"], seq + 1)
         st["count_s"] += float(m.get("count_time") or 0.0)
         st["move_s"] += float(m.get("move_time") or 0.0)
         st["clock_s"] = max(st["clock_s"], float(m.get("finished_at") or 0.0))
-        self._emit({"type": "point", "point": pt, "queue": self.queue, "status": dict(st), "seen": time.time()})
+        self._emit({"type": "point", "point": pt, "queue": self.queue, "batch": self.batch, "status": dict(st),
+                    "seen": time.time()})
 
     def event(self, ev: dict) -> bool:
         """Apply one run event; return True when the map should be recomputed."""
@@ -226,13 +251,16 @@ class WebState:
                            "menu_id": q.get("menu_id")}
                           for q in d.get("planned", []) if isinstance(q, dict)]
             st["batch"] = d.get("batch", st["batch"])
+            self.batch = {"batch": d.get("batch"), "mode": d.get("mode"),
+                          "points": [{**q, "measured": False} for q in self.queue]}
             self.decision = {**{k: v for k, v in self.decision.items() if k != "injected"},
                              "batch": d.get("batch"), "mode": d.get("mode"),
                              "queued_menu_ids": [q["menu_id"] for q in self.queue if q.get("menu_id")]}
             if self.decision.get("audit", {}).get("batch") != d.get("batch"):
                 self.decision.pop("audit", None)
                 self.decision["llm_calls"] = []
-            self._emit({"type": "queue", "queue": self.queue, "decision": self.decision, "status": dict(st)})
+            self._emit({"type": "queue", "queue": self.queue, "batch": self.batch, "decision": self.decision,
+                        "status": dict(st)})
         elif t == "audit":
             self.decision = {**self.decision, "audit": {k: d.get(k) for k in (
                 "batch", "mode", "inject_ids", "auditor", "reason", "provider", "model", "fallback",
@@ -256,7 +284,7 @@ class WebState:
             if d.get("evidence_ratio") is not None:
                 st["evidence_ratio"] = _finite(d.get("evidence_ratio"))
             if isinstance(d.get("leader_params"), dict) and d.get("leader"):
-                new = {"model": str(d["leader"]), "n": n, "params": d["leader_params"]}
+                new = {"model": str(d["leader"]), "n": n, "params": _with_units(d["leader_params"])}
                 remap = new["model"] != self.params.get("model") or new["params"] != self.params.get("params")
                 self.params = new
             if t == "batch_planned":
@@ -282,9 +310,10 @@ class WebState:
                       "evidence_ratio": _finite(summary.get("evidence_ratio")), "source": "summary.json"}
         if lead and lead in summary.get("models", {}):
             self.params = {"model": lead, "n": summary.get("n_measurements"),
-                           "params": {p: {"value": v["value"], "free": v.get("free", True),
-                                          "stderr": _finite(v.get("stderr")) if v.get("free", True) else None}
-                                      for p, v in summary["models"][lead]["params"].items()}}
+                           "params": _with_units({p: {"value": v["value"], "free": v.get("free", True),
+                                                      "stderr": _finite(v.get("stderr")) if v.get("free", True)
+                                                      else None}
+                                                  for p, v in summary["models"][lead]["params"].items()})}
         self._status(finished=True, leader=lead, evidence_ratio=_finite(summary.get("evidence_ratio")))
         self._emit({"type": "final", "final": self.final, "params": self.params, "status": dict(self.status)})
 
@@ -418,7 +447,7 @@ class BusSource(_Source):
     def __init__(self, bus_cfg, run_id: str, state: WebState, mapper: MapMaker | None):
         super().__init__(state, mapper)
         from tasai.run.bus import Bus, Watcher
-        self.bus = Bus(bus_cfg, run_id, listen=[])
+        self.bus = Bus(bus_cfg, run_id, listen=[], role="watcher")
         self.watcher = Watcher(self.bus)
 
     async def run(self) -> None:

@@ -29,6 +29,17 @@ class Dataset:
     count_time: np.ndarray
     phase: list[str]
     falsification: np.ndarray  # bool: flagged falsification probes
+    #: raw detector counts and exposure (counts per unit of intensity: I = counts / exposure) per point; NaN
+    #: where the data carry no counts (the likelihood is then Gaussian there, see tasai.inference.likelihood)
+    counts: np.ndarray | None = None
+    exposure: np.ndarray | None = None
+
+    def __post_init__(self):
+        n = len(self.E)
+        if self.counts is None:
+            self.counts = np.full(n, np.nan)
+        if self.exposure is None:
+            self.exposure = np.full(n, np.nan)
 
     @classmethod
     def empty(cls) -> "Dataset":
@@ -38,7 +49,8 @@ class Dataset:
     def __len__(self) -> int:
         return len(self.E)
 
-    def append(self, H, hkl, E, I, sigma, count_time, phase, falsification=False) -> None:
+    def append(self, H, hkl, E, I, sigma, count_time, phase, falsification=False, counts=None,
+               exposure=None) -> None:
         self.H = np.append(self.H, H)
         self.hkl = np.vstack([self.hkl, np.asarray(hkl, float).reshape(1, 3)])
         self.E = np.append(self.E, E)
@@ -47,6 +59,8 @@ class Dataset:
         self.count_time = np.append(self.count_time, count_time)
         self.phase.append(phase)
         self.falsification = np.append(self.falsification, bool(falsification))
+        self.counts = np.append(self.counts, np.nan if counts is None else float(counts))
+        self.exposure = np.append(self.exposure, np.nan if exposure is None else float(exposure))
 
 
 @dataclass

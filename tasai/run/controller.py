@@ -17,8 +17,10 @@ done and at least ``min_active`` active points were measured, estimate the backg
 of the lower half of the discovery intensities; a point is *signal* if (I - b)/sigma > ``signal_snr``.
 Hand off when at least ``min_signal_points`` signal points cover at least ``min_signal_h_bins`` of ten
 equal H bins of the window (a fixed-Q window counts as covered), or when ``max_points`` discovery
-points are spent.  At the handoff the background of every candidate model that lists it in
-``frozen_after_discovery`` is frozen at b (paper section 3.3).
+points are spent.  The background is fitted like any other parameter at every update (issue 25.3: a flat
+``background``, or linear in E with ``background_slope`` free, each with its prior); only a model that lists it
+in ``frozen_after_discovery`` (an explicit opt-in, the paper's section 3.3 rule) has it frozen at b at the
+handoff.
 
 **Stopping** (``stop_reason`` in the summary, a ``stopped`` event): ``budget``; ``decisive and precise`` -
 when ``stop.max_rel_stderr`` is set - decisive evidence (leader / runner-up >= ``stop.decisive_ratio``) with
@@ -50,7 +52,7 @@ import numpy as np
 
 from tasai import interrupt
 from tasai.config import ExperimentConfig
-from tasai.errors import Interrupted, RequestRefused, TasaiError, TransportError, UsageError
+from tasai.errors import ConfigError, Interrupted, RequestRefused, TasaiError, TransportError, UsageError
 from tasai.data.fit import phase_counts, state_summary
 from tasai.instrument import InstrumentDriver, Position
 from tasai.messages import (AuditDecision, EventType, Measurement, MeasurementRequest, Provenance, RecentPoint,
@@ -60,7 +62,9 @@ from tasai.planning.policy import Dataset, LoopContext, Proposal, auditor_proble
 from tasai.run.progress import BatchStatus
 from tasai.data.runlog import SEED_DATA, RunLog, read_records
 from tasai.run.streams import RunStreams
-from tasai.physics.window import Cut, grid_candidates
+from tasai.data.domain import describe, domain_candidates, experiment_domain, locate
+from tasai.physics.window import PathDomain, point_candidates
+from tasai.inference.likelihood import record_counts
 
 
 EVENT_TYPES = frozenset(get_args(EventType))
@@ -161,6 +165,13 @@ class Controller:
         self.batch_executor: Callable[[list[Proposal], str], list[Proposal]] | None = None
         self.stop_reason: str | None = None
         self.stop_detail: str | None = None
+        self._batch_refusals: list[str] = []     # the refusals' reasons of the batch being measured
+        self._all_refused = False                # a whole batch was refused: nothing more is requested
+        # an outside owner of the run (tasai.integrations.ariane: NICOS's qaiscan) may end it (request_stop) and
+        # learn from refusals: on_refusal(request, reason) is called for every refusal, live or replayed
+        self._external_stop: tuple[str, str] | None = None
+        self._learnt_limits: dict[str, tuple[float, float]] = {}   # motor limits refusals showed (see _refused)
+        self.on_refusal: Callable[[MeasurementRequest, str], None] | None = None
 
     def _attach_instrument(self, instrument: InstrumentDriver | None, full_cfg: ExperimentConfig) -> None:
         """The instrument, its position and the window's reachable candidates.  In zenoh mode the planner never
@@ -168,12 +179,18 @@ class Controller:
         full config; the planner's instrument model is a TASModel of the truth-free config either way."""
         cfg = self.cfg
         self._publisher = None
+        self._id_nonce: str | None = None
+        self._lease: dict[str, str] | None = None
         if instrument is None:
             if cfg.bus.mode == "zenoh":
-                from tasai.run.bus import EventPublisher, connect_instrument
+                from tasai.run.bus import EventPublisher, connect_instrument, run_lease
                 from tasai.physics.tas import model_from_config
+                # the run's lease secret and id nonce (kept in the run folder, so a resume is the same owner)
+                lease = run_lease(self.log.folder if self.log is not None else None)
+                self._lease = lease
+                self._id_nonce = lease["nonce"]
                 instrument = connect_instrument(cfg.bus, self.run_id, model_from_config(cfg.instrument, cfg.window),
-                                                on_event=self._event)
+                                                on_event=self._event, lease=lease)
                 self._closers.append(instrument.close)
                 try:
                     self._publisher = EventPublisher(instrument.bus)
@@ -185,11 +202,83 @@ class Controller:
         self.model = instrument.model
         p = instrument.position()
         self.position = Position(p.h, p.k, p.l, p.E)
-        self.cut = Cut.from_config(cfg.window)
-        self.candidates = grid_candidates(self.cut, cfg.window.n_h, cfg.window.n_e, self.model)
+        self.cut = experiment_domain(cfg)
+        self.candidates = domain_candidates(self.cut, cfg, self.model)
+        # an instrument that can measure only given points (the replay driver: the recorded ones its rules offer)
+        # offers them in its description - positions only; the candidates are those of the window or domain
+        # that it offers (on a [window], exactly its offered points), each measured once when it says so
+        self._measure_once = False
+        try:
+            desc = instrument.describe() or {}
+        except Exception:
+            desc = {}
+        offered = desc.get("candidate_points")
+        if offered:
+            pts = np.asarray(offered, float).reshape(-1, 4)
+            if isinstance(self.cut, PathDomain):
+                c = self.candidates
+                key = {tuple(r) for r in np.round(pts, 5)}
+                have = np.round(np.column_stack([c.hkl, c.E]), 5)
+                self.candidates = c.subset(np.flatnonzero([tuple(r) in key for r in have]))
+            else:
+                self.candidates = point_candidates(self.cut, pts[:, :3], pts[:, 3], self.model)
+            self._measure_once = bool(desc.get("measure_once", False))
         if len(self.candidates) == 0:
-            raise UsageError("window: no candidate point in the window is reachable by the instrument "
-                             "(check [window] ranges and [instrument] limits with `tasai resolution`)")
+            key = "window" if cfg.window is not None else "domain"
+            raise UsageError(f"{key}: no candidate point in the {key} is reachable by the instrument "
+                             f"(check [{key}] ranges and [instrument] limits with `tasai resolution`)")
+        self._seed_points = self._configured_seeds()
+        self._check_seeds()
+
+    def _configured_seeds(self) -> list[tuple[float, tuple[float, float, float], float]]:
+        """``seeds`` as (H, hkl, E): an (H, E) pair is a point of the cut (of a domain: its path coordinate); an
+        (h, k, l, E) point must lie on the candidate set (never projected); either kind on no part is refused
+        naming ``seeds[i]``."""
+        out = []
+        for i, sd in enumerate(self.cfg.seeds):
+            if len(sd) == 2:
+                h, e = float(sd[0]), float(sd[1])
+                hkl = tuple(self.cut.hkl([h])[0])
+                if isinstance(self.cut, PathDomain):
+                    at = locate(self.cut, [hkl], [e], 1e-6)[0]
+                    if not (np.isfinite(at) and abs(at - h) <= 1e-6):
+                        raise ConfigError(f"seeds[{i}]", f"(H, E) = ({h:g}, {e:g}) is on no part of the domain (H is "
+                                          f"the path coordinate, 0 to {self.cut.h_range[1]:.4g} 1/A): "
+                                          f"{describe(self.cut)}", value=[h, e])
+                out.append((h, hkl, e))
+            else:
+                hkl, e = tuple(float(x) for x in sd[:3]), float(sd[3])
+                at = float(locate(self.cut, [hkl], [e], 1e-6)[0])
+                if not np.isfinite(at):
+                    raise ConfigError(f"seeds[{i}]", f"(h, k, l, E) = ({hkl[0]:g}, {hkl[1]:g}, {hkl[2]:g}, {e:g}) is on "
+                                      f"no part of the candidate set: {describe(self.cut)}", value=list(sd))
+                out.append((at, hkl, e))
+        return out
+
+    def _check_seeds(self) -> None:
+        """Every configured seed point lies in the window and passes the instrument's limits: checked before
+        the first move (and before any run folder exists), so a bad seed is one line, not a refusal mid-run.
+        (On the candidate set: :meth:`_configured_seeds`.)"""
+        cfg = self.cfg
+        if not cfg.seeds:
+            return
+        w = cfg.window
+        for i, sd in enumerate(cfg.seeds if w is not None else []):   # a [domain]: checked by _configured_seeds
+            if len(sd) != 2:
+                continue                                                # (h, k, l, E): on the cut, checked there
+            h, e = sd
+            if not (w.h_min - 1e-9 <= h <= w.h_max + 1e-9 and w.e_min - 1e-9 <= e <= w.e_max + 1e-9):
+                raise ConfigError(f"seeds[{i}]", f"(H, E) = ({h:g}, {e:g}) is outside the window H in "
+                                  f"[{w.h_min:g}, {w.h_max:g}], E in [{w.e_min:g}, {w.e_max:g}] meV", [h, e])
+        hkl = np.array([p[1] for p in self._seed_points], float).reshape(-1, 3)
+        E = np.array([p[2] for p in self._seed_points], float)
+        reach = self.model.reachable(hkl, E)
+        for i, ok in enumerate(np.asarray(reach.ok, bool)):
+            if not ok:
+                sd = list(cfg.seeds[i])
+                what = "(H, E)" if len(sd) == 2 else "(h, k, l, E)"
+                raise ConfigError(f"seeds[{i}]", f"{what} = ({', '.join(f'{x:g}' for x in sd)}) would be refused by "
+                                  f"the instrument: {reach.reasons[i] or 'not reachable'}", sd)
 
     def _build_inference(self, inference_rng) -> None:
         """The inference engine over the candidate models (None without [[models]])."""
@@ -201,7 +290,7 @@ class Controller:
             ic = cfg.inference
             self.engine = InferenceEngine(self.models, ic, inference_rng,
                                           log=self._event, explore=ic.explore, explore_polish=ic.explore_polish,
-                                          basin_dchi2=ic.basin_dchi2)
+                                          basin_dchi2=ic.basin_dchi2, systematic=cfg.instrument.noise.systematic)
 
     def _build_planners(self) -> None:
         """The discovery and refinement policies, the sequencer and the mapping policy."""
@@ -319,7 +408,8 @@ class Controller:
         seq = self.seq
         self.seq += 1
         req = MeasurementRequest(
-            id=f"{self.run_id}-{seq:05d}", seq=seq, run_id=self.run_id,
+            id=(f"{self.run_id}-{self._id_nonce}-{seq:05d}" if self._id_nonce else f"{self.run_id}-{seq:05d}"),
+            seq=seq, run_id=self.run_id,
             h=float(prop.hkl[0]), k=float(prop.hkl[1]), l=float(prop.hkl[2]), E=float(prop.E),
             count_time=float(prop.count_time or self.cfg.run.count_time),
             provenance=Provenance(phase=phase, policy=prop.policy or "unknown", auditor=prop.auditor,
@@ -336,6 +426,9 @@ class Controller:
                 self._record(m, prop, replayed=True)
                 return m
             if req.id in self.replay.refusals:
+                ref = self.replay.refusals[req.id]
+                self._batch_refusals.append(str(ref.get("reason", "")))
+                self._refused(req, str(ref.get("reason", "")), ref.get("limits"))
                 return None
         elif self.log is not None:
             self.log.append("request", rec)
@@ -347,9 +440,13 @@ class Controller:
         except RequestRefused as exc:
             interrupt.check()   # a reply cut off by an interrupt is not a refusal: log nothing, stop
             ref = {"request_id": req.id, "reason": exc.reason}
+            self._batch_refusals.append(str(exc.reason))
+            if getattr(exc, "limits", None):
+                ref["limits"] = {m: list(v) for m, v in exc.limits.items()}
             if self.log is not None:
                 self.log.append("refusal", ref)
             self._event("refused", ref)
+            self._refused(req, exc.reason, ref.get("limits"))
             return None
         except Exception:
             interrupt.check()
@@ -374,8 +471,10 @@ class Controller:
             if m.request_id not in self.replay.measurements and self.log is not None:
                 self.log.append("measurement", m.model_dump(mode="json"))
             self.measurements.append(m)
-            H = float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0])
-            self.data.append(H, (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, "seed", False)
+            H = self._H_of(m)
+            c, e = record_counts(m)
+            self.data.append(H, (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, "seed", False,
+                             counts=c, exposure=e)
             done.append((Proposal(H=H, E=m.E, hkl=(m.h, m.k, m.l), phase="seed", policy="imported"), m))
         self._after_batch(done, "seed", [])
         self.batch += 1
@@ -390,12 +489,28 @@ class Controller:
             except TypeError:
                 self.instrument.sync(self.position, self.clock)
 
+    def _H_of(self, m: Measurement, prop: Proposal | None = None) -> float:
+        """The H coordinate of a measured point: along the cut (r.l.u.), or on a domain's path - the proposal's
+        own path coordinate when there is one (a candidate's), else where the point lies on the domain."""
+        if not isinstance(self.cut, PathDomain):
+            return float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0])
+        if prop is not None and prop.H is not None and np.isfinite(prop.H):
+            return float(prop.H)
+        return float(locate(self.cut, [[m.h, m.k, m.l]], [m.E])[0])
+
     def _record(self, m: Measurement, prop: Proposal, replayed: bool = False) -> None:
         self.measurements.append(m)
-        H = float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0])
+        H = self._H_of(m, prop)
+        c, e = record_counts(m)
         self.data.append(H, (m.h, m.k, m.l), m.E, m.intensity, m.sigma, m.count_time, m.provenance.phase,
-                         m.provenance.is_falsification_probe)
+                         m.provenance.is_falsification_probe, counts=c, exposure=e)
         self.position = Position(m.h, m.k, m.l, m.E)
+        if self._measure_once and len(self.candidates):
+            # a point measured once is no longer a candidate (the instrument would refuse it)
+            d = np.max(np.abs(self.candidates.hkl - np.array([m.h, m.k, m.l])), axis=1) + np.abs(self.candidates.E - m.E)
+            i = int(np.argmin(d))
+            if d[i] < 1e-6:
+                self.candidates = self.candidates.subset(np.delete(np.arange(len(self.candidates)), i))
         self.science_s += m.count_time
         self.move_s += m.move_time
         self.clock = m.finished_at
@@ -412,12 +527,20 @@ class Controller:
         self._event("batch_queued", {"batch": self.batch, "mode": mode, "planned": [
             {"h": float(p.hkl[0]), "k": float(p.hkl[1]), "l": float(p.hkl[2]), "E": float(p.E),
              "phase": ph, **({"menu_id": p.menu_id} if p.menu_id else {})} for p, ph in zip(props, phases)]})
+        self._batch_refusals = []
         for p, ph in zip(props, phases):
-            if self._time_up():
+            if self._time_up() or self._external_stop is not None:
                 break
+            if self._learnt_limits and not self._within_learnt_limits(p):
+                continue      # planned before a refusal showed the instrument cannot go there: not requested
             m = self._measure(p, ph)
             if m is not None:
                 done.append((p, m))
+        if props and not done and len(self._batch_refusals) == len(props):
+            # every point refused: the instrument's limits and the plan disagree (e.g. a host configured with
+            # other limits than the planner's copy); planning more of the same would only be refused again
+            self._all_refused = True
+            self._stop("refused", refusal_detail(self.batch, self._batch_refusals))
         self._after_batch(done, mode, injected)
         self.batch += 1
         return [m for _, m in done]
@@ -454,10 +577,10 @@ class Controller:
                  "runner_up": st.runner_up if st is not None else None,
                  "evidence_ratio": float(st.evidence_ratio) if st is not None else None,
                  "map_error": self.map_error, "fits": fits,
-                 "points": [{"H": float(self.cut.H_of(np.array([[m.h, m.k, m.l]]))[0]), "E": m.E,
+                 "points": [{"H": self._H_of(m, p), "E": m.E,
                              "I": m.intensity, "sigma": m.sigma, "phase": m.provenance.phase,
                              "menu_id": m.provenance.menu_id,
-                             "is_falsification_probe": m.provenance.is_falsification_probe} for _, m in done]}
+                             "is_falsification_probe": m.provenance.is_falsification_probe} for p, m in done]}
         self.history.append(entry)
         if self.log is not None:
             data = {k: entry[k] for k in ("batch", "n_measurements", "phase", "mode", "injected", "posterior",
@@ -466,6 +589,12 @@ class Controller:
                 data["fits"] = fits
                 data["log10_odds"] = {n: _finite_or_none(v) for n, v in getattr(st, "log10_odds", {}).items()}
             data["leader_params"] = self._leader_params()
+            if st is not None:
+                # the uncapped log10 ratio and how far to believe the leader's fit (tasai watch shows both)
+                data["log10_evidence_ratio"] = _finite_or_none(st.log_evidence_ratio / math.log(10.0))
+                from tasai.data.fit import trust
+                t = trust(st, self.cfg.stop.decisive_ratio)
+                data["trust"] = {"leader": t["leader"], "quality": t["quality"], "warnings": t["warnings"]}
             self._event("batch_planned", data)
         status = BatchStatus(n=len(self.measurements), budget=self.cfg.run.budget, phase=self.phase, mode=mode,
                              leader=st.leader if st is not None else None,
@@ -532,6 +661,8 @@ class Controller:
                 self.phases[-1]["end"] = len(self.measurements)
         # anything from here on is new, even when the replay never had to go live (killed after its last point)
         self._replaying = False
+        if self.stop_reason is None and self._external_stop is not None:
+            self._stop(*self._external_stop)
         if self.stop_reason is None:
             self._stop_at_limit()
         return self._finish_run()
@@ -551,8 +682,7 @@ class Controller:
             self._import_seed_data()
         if self.cfg.seeds:
             self._set_phase("seed")
-            props = [Proposal(H=h, E=e, hkl=tuple(self.cut.hkl([h])[0]), phase="seed", policy="seed")
-                     for h, e in self.cfg.seeds]
+            props = [Proposal(H=h, E=e, hkl=hkl, phase="seed", policy="seed") for h, hkl, e in self._seed_points]
             self._run_batch(props, "seed", [])
 
     def _discovery_phase(self) -> None:
@@ -591,12 +721,18 @@ class Controller:
         return n_grid, n_active
 
     def _hand_off(self, n_discovery: int) -> None:
-        """Freeze the background at its estimate from the discovery data and fit the candidate models."""
-        b = self._background_estimate()
-        self.frozen = {"background": b}
-        self.engine.freeze(self.frozen)
-        self._event("phase_changed", {"phase": "handoff", "background": b, "n_discovery": n_discovery})
-        self._update_inference()
+        """Fit the candidate models on the discovery data.  The background is a fitted parameter of every model
+        (issue 25.3); only models that opt in with ``frozen_after_discovery = ["background"]`` (the paper's rule)
+        get it frozen here, at the median of the lower half of the discovery intensities."""
+        data: dict[str, Any] = {"phase": "handoff", "n_discovery": n_discovery}
+        if any("background" in m.frozen_after_discovery for m in self.models):
+            b = self._background_estimate()
+            self.frozen = {"background": b}
+            self.engine.freeze(self.frozen)
+            data["background"] = b
+        self._event("phase_changed", data)
+        if self.frozen or self.state is None:   # else the fit of the last discovery batch stands (tasai fit agrees)
+            self._update_inference()
 
     def _physics_phase(self) -> None:
         """Phase 4, physics batches (and phase 5, mapping, when configured and the model is ready for it) until
@@ -628,7 +764,8 @@ class Controller:
                 break
             self._set_phase("discovery")
             if not self._run_batch(props, "loggp_active", []):
-                self._stop("nothing left to measure", "every point of the last batch was refused")
+                if self.stop_reason is None:
+                    self._stop("nothing left to measure", "the last batch measured nothing")
                 break
 
     def _stop_at_limit(self) -> None:
@@ -655,6 +792,12 @@ class Controller:
                                      "stop_reason": self.stop_reason})
         if self.log is not None:
             self.log.write_summary(summary)
+        release = getattr(self.instrument, "release", None)
+        if callable(release):       # a distributed run gives its lease on the instrument host back
+            try:
+                release()
+            except Exception:
+                pass
         return RunResult(summary, self.measurements, self.history, self.log.folder if self.log else None, self.events)
 
     def _time_up(self) -> bool:
@@ -663,7 +806,72 @@ class Controller:
         return t is not None and self.clock >= t
 
     def _can_continue(self) -> bool:
-        return len(self.measurements) < self.cfg.run.budget and not self._time_up()
+        return (self._external_stop is None and len(self.measurements) < self.cfg.run.budget
+                and not self._time_up() and not self._all_refused)
+
+    # ------------------------------------------------------------------ an outside owner of the run
+    def request_stop(self, reason: str, detail: str) -> None:
+        """End the run at the next point boundary with this ``stop_reason`` (thread-safe: one assignment); the
+        point being measured finishes or is refused by its instrument."""
+        self._external_stop = (str(reason), str(detail))
+
+    def exclude_candidates(self, mask, reason: str) -> int:
+        """Drop the candidates where the boolean ``mask`` (over :attr:`candidates`) is true - points the
+        instrument has shown it cannot measure - so no policy proposes them again; a ``warning`` event says how
+        many and why.  Returns the number dropped."""
+        mask = np.asarray(mask, bool).reshape(-1)
+        n = int(mask.sum())
+        if n:
+            self.candidates = self.candidates.subset(np.flatnonzero(~mask))
+            self.warn("candidates_excluded", f"{n} candidate point(s) dropped ({len(self.candidates)} left): {reason}")
+            if len(self.candidates) == 0:
+                self.request_stop("nothing left to measure", f"every candidate was excluded ({reason})")
+        return n
+
+    def warn(self, event: str, detail: str) -> None:
+        """A ``warning`` event in the run log (and to watchers), e.g. from an outside owner of the run."""
+        self._event("warning", {"event": event, "detail": detail})
+
+    def _within_learnt_limits(self, p: Proposal) -> bool:
+        ang = self.model.angles(np.array([p.hkl], float), np.array([p.E], float))
+        for m, (lo, hi) in self._learnt_limits.items():
+            a = float(np.asarray(ang.get(m, [np.nan]))[0])
+            if math.isfinite(a) and not lo - 1e-9 <= a <= hi + 1e-9:
+                return False
+        return True
+
+    def _refused(self, req: MeasurementRequest, reason: str, limits: dict | None = None) -> None:
+        """After a refusal (live or replayed, so a resumed run plans exactly as the original did): motor limits
+        the instrument showed drop every candidate outside them; then the outside owner's hook."""
+        if limits:
+            for m, (lo, hi) in limits.items():
+                old = self._learnt_limits.get(m, (-math.inf, math.inf))
+                self._learnt_limits[m] = (max(old[0], float(lo)), min(old[1], float(hi)))
+            ang = self.model.angles(self.candidates.hkl, self.candidates.E)
+            out = np.zeros(len(self.candidates), bool)
+            for m, (lo, hi) in limits.items():
+                a = np.asarray(ang.get(m, np.full(len(self.candidates), np.nan)), float)
+                out |= np.isfinite(a) & ((a < float(lo) - 1e-9) | (a > float(hi) + 1e-9))
+            shown = ", ".join(f"{m} in [{float(lo):g}, {float(hi):g}]" for m, (lo, hi) in limits.items())
+            self.exclude_candidates(out, f"the instrument allows {shown} (learnt from the refusal of {req.id})")
+        if self.on_refusal is not None:
+            self.on_refusal(req, reason)
+
+    @staticmethod
+    def replay_of(log: RunLog) -> "_Replay":
+        """What a verified run log holds for a resumed controller (``Controller(..., replay=...)``)."""
+        return _Replay(log.check.records)
+
+    @staticmethod
+    def run_id_of(log: RunLog) -> str | None:
+        """The run id a log was written under (its ``run_started`` event, else its first request)."""
+        recs = log.check.records
+        for r in recs:
+            d = r.get("data")
+            if r["kind"] == "event" and d.get("type") == "run_started" and isinstance(d.get("data"), dict):
+                if d["data"].get("run_id"):
+                    return d["data"]["run_id"]
+        return next((r["data"]["run_id"] for r in recs if r["kind"] == "request"), None)
 
     def _stop(self, reason: str, detail: str) -> None:
         """Why the run stops: summary ``stop_reason`` / ``stop_detail`` and, at the end of the run, a ``stopped``
@@ -673,8 +881,9 @@ class Controller:
     def _precise_detail(self) -> str:
         st, s = self.state, self.cfg.stop
         fit = st.fits[st.leader]
-        worst = max((abs(fit.stderr.get(p, math.inf)) / max(abs(fit.values.get(p, 0.0)), 1e-12), p) for p in fit.free) \
-            if fit.free else (0.0, "-")
+        ps = self._precise_params(fit)
+        worst = max((abs(fit.stderr.get(p, math.inf)) / max(abs(fit.values.get(p, 0.0)), 1e-12), p) for p in ps) \
+            if ps else (0.0, "-")
         return (f"leader {st.leader} at evidence ratio {st.evidence_ratio:.3g} >= {s.decisive_ratio:g} and every free "
                 f"parameter within {s.max_rel_stderr:g} relative stderr (worst: {worst[1]} at {worst[0]:.2g}), "
                 f"after {len(self.measurements)} of {self.cfg.run.budget} measurements")
@@ -687,10 +896,18 @@ class Controller:
             return False
         return self._leader_precise(s.max_rel_stderr)
 
+    #: the background terms are nuisances of the precision rule: fitted (issue 25.3), but the physics does not wait
+    #: for them to be known to a relative precision (a slope near 0 never would be); before they were frozen
+    PRECISION_EXEMPT = ("background", "background_slope")
+
+    def _precise_params(self, fit) -> list[str]:
+        return [p for p in fit.free if p not in self.PRECISION_EXEMPT]
+
     def _leader_precise(self, rel: float) -> bool:
-        """Every free parameter of the leader's fit has a finite stderr <= ``rel`` x |value|."""
+        """Every free parameter of the leader's fit (the background terms excepted) has a finite stderr <= ``rel``
+        x |value|."""
         fit = self.state.fits[self.state.leader]
-        for p in fit.free:
+        for p in self._precise_params(fit):
             v, e = fit.values.get(p, 0.0), fit.stderr.get(p, math.inf)
             if not (math.isfinite(e) and abs(e) <= rel * max(abs(v), 1e-12)):
                 return False
@@ -745,7 +962,9 @@ class Controller:
                 if it is None:
                     continue  # never an unvetted point
                 injected_ids.append(mid)
-                injected_props.append(Proposal(H=float(self.cut.H_of(np.array([[it.h, it.k, it.l]]))[0]), E=it.E,
+                injected_props.append(Proposal(H=float(locate(self.cut, [[it.h, it.k, it.l]], [it.E], 1e-6)[0])
+                                               if isinstance(self.cut, PathDomain) else
+                                               float(self.cut.H_of(np.array([[it.h, it.k, it.l]]))[0]), E=it.E,
                                                hkl=(it.h, it.k, it.l), score=it.score, phase="audit",
                                                policy=self.cfg.audit.auditor, menu_id=mid,
                                                auditor=decision.auditor,
@@ -874,7 +1093,9 @@ class Controller:
     # ------------------------------------------------------------------ summary
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {"run_id": self.run_id, "seed": self.cfg.run.seed, "n_measurements": len(self.measurements),
-                               **state_summary(self.state, self.cfg.stop.decisive_ratio),
+                               **state_summary(self.state, self.cfg.stop.decisive_ratio,
+                                               [f"batch {m.provenance.batch}" if m.provenance.batch is not None
+                                                else "seed data" for m in self.measurements]),
                                "time": {"science_s": self.science_s, "move_s": self.move_s,
                                         "total_s": self.clock},
                                "phases": self.phases, "frozen": self.frozen,
@@ -897,6 +1118,17 @@ class Controller:
             self.instrument.close()
         except Exception:
             pass
+
+
+def refusal_detail(batch: int, reasons: list[str]) -> str:
+    """``stop_detail`` of a batch the instrument refused entirely: each distinct reason with its count."""
+    counts: dict[str, int] = {}
+    for r in reasons:
+        counts[r] = counts.get(r, 0) + 1
+    top = sorted(counts.items(), key=lambda kv: -kv[1])
+    said = "; ".join(f"{r} ({n} of {len(reasons)})" for r, n in top[:3])
+    more = f"; and {len(top) - 3} other reasons" if len(top) > 3 else ""
+    return f"the instrument refused every point of batch {batch}: {said}{more}"
 
 
 def build_instrument(cfg: ExperimentConfig, registry: Registry | None = None) -> InstrumentDriver:
@@ -936,9 +1168,16 @@ def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, regi
     log = None
     if out is not None:
         try:
-            log = RunLog.create(out, raw if raw is not None else cfg.model_dump(mode="json"), config_text,
-                                files=files)
+            # config.toml: the resolved config (overrides applied, defaults filled in), never the hidden truth on
+            # a planner host (zenoh mode: the instrument host alone holds it); ``config_text``, the file's own
+            # text, is in it already
+            from tasai.config import resolved_toml
+            log = RunLog.create(out, raw if raw is not None else cfg.model_dump(mode="json"),
+                                resolved_toml(cfg, truth=cfg.bus.mode != "zenoh"), files=files)
             _observe(log)
+            if ctl._lease is not None:        # a distributed run: the lease secret goes with its folder
+                from tasai.run.bus import save_run_lease
+                save_run_lease(log.folder, ctl._lease)
         except BaseException:
             ctl.close()
             raise
@@ -950,6 +1189,8 @@ def run_experiment(cfg: ExperimentConfig, *, out: str | Path | None = None, regi
     except TransportError as exc:
         _resumable(exc, log.folder if log is not None else None)
         raise
+    except OSError as exc:
+        raise _unwritable(exc, log.folder if log is not None else None) from None
     finally:
         ctl.close()
         if log is not None:
@@ -961,6 +1202,16 @@ def _resumable(exc: Exception, folder: Path | None) -> None:
     if folder is not None and exc.args:
         exc.args = (f"{exc.args[0]}; the run log is consistent - once the host is back, continue with: "
                     f"tasai resume {folder}", *exc.args[1:])
+
+
+def _unwritable(exc: OSError, folder: Path | None) -> Exception:
+    """A file of the run folder could not be written (a full disk, a folder made read-only mid-run): one line
+    naming the file, and - the log being consistent up to its last whole line - how to continue."""
+    if folder is None:
+        return exc
+    what = f"cannot write {exc.filename}" if exc.filename else "cannot write the run folder"
+    return TasaiError(f"{what}: {exc.strerror or exc}; the run log is consistent - once the folder is writable "
+                      f"again (e.g. space freed), continue with: tasai resume {folder}")
 
 
 def _interrupted(ctl: Controller, folder: Path | None) -> Interrupted:
@@ -1030,6 +1281,9 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
             notify(f"resuming {run_id or cfg.run.name} at {n_done}/{cfg.run.budget} measurements, phase "
                    f"{phase or 'none yet'}" + (f" ({len(pending)} request sent but not answered: sent again with the "
                                               f"same id)" if pending else ""))
+            begin = getattr(progress, "begin", None)    # the bar at once: the replay refits every logged batch
+            if begin is not None:
+                begin(cfg.run.budget, n_done, phase or "seed")
         ctl = Controller(cfg, registry=registry, log=log, replay=replay, progress=progress, run_id=run_id)
         if (log.folder / SEED_DATA).is_file():
             ctl.seed_data = json.loads((log.folder / SEED_DATA).read_text())["measurements"]
@@ -1044,6 +1298,8 @@ def resume_experiment(folder: str | Path, *, registry: Registry | None = None,
     except TransportError as exc:
         _resumable(exc, folder)
         raise
+    except OSError as exc:
+        raise _unwritable(exc, folder) from None
     finally:
         ctl.close()
         log.close()

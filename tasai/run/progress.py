@@ -47,7 +47,8 @@ class BatchStatus:
             top = sorted(self.posterior.items(), key=lambda kv: -kv[1])[:3]
             lead = f"leader {self.leader}  " + " ".join(f"P({k})={v:.3f}" for k, v in top)
             if self.evidence_ratio is not None:
-                lead += f"  ratio {self.evidence_ratio:.3g}"
+                from tasai.inference.weights import ratio_text_of
+                lead += f"  {ratio_text_of(self.evidence_ratio)}"
         eta = self.beam_eta_s
         beam = f"beam {self.beam_s:.0f} s" + (f" (+{eta:.0f} s to budget)" if eta is not None else "")
         return f"[{self.phase:>9}] {self.n:4d}/{self.budget} meas.  {self.mode:<12} {beam}  {lead}".rstrip()
@@ -71,6 +72,9 @@ class _Quiet:
     def status(self, st: BatchStatus) -> None:
         pass
 
+    def begin(self, budget: int, logged: int, phase: str) -> None:
+        pass
+
     def close(self) -> None:
         pass
 
@@ -87,6 +91,9 @@ class _Lines:
 
     def status(self, st: BatchStatus) -> None:
         self(st.line())
+
+    def begin(self, budget: int, logged: int, phase: str) -> None:
+        pass                             # the "resuming ..." line says it; one line per replayed batch follows
 
     def close(self) -> None:
         pass
@@ -114,6 +121,7 @@ class _Bar:
         self.t0 = time.perf_counter()
         self.n0 = 0
         self.info = ""
+        self.logged = 0
 
     def _ensure(self, st: BatchStatus):
         if self.bar is None:
@@ -140,6 +148,15 @@ class _Bar:
         else:
             self.bar.write(msg, file=self.stream)
 
+    def begin(self, budget: int, logged: int, phase: str) -> None:
+        """Draw the bar at once when a run resumes: replaying the log (refitting every logged batch, no instrument)
+        takes seconds, and a lone "resuming ..." line looked like a hang."""
+        self.logged = logged
+        self.info = f"replaying {logged} logged measurements (refitting; the instrument is not asked)"
+        bar = self._ensure(BatchStatus(n=0, budget=budget, phase="replay", mode="replay", replayed=True))
+        bar.set_description_str(f"{'replay':<9}", refresh=False)
+        bar.refresh()
+
     def status(self, st: BatchStatus) -> None:
         if st.replayed:                  # replayed from the log: the wall-time rate starts after it
             self.n0, self.t0 = st.n, time.perf_counter()
@@ -151,6 +168,8 @@ class _Bar:
             lead = f"leader {st.leader} P={st.posterior.get(st.leader, float('nan')):.3f}"
         self.info = (f"{lead} | beam {fmt_duration(st.beam_s)}, ETA {fmt_duration(st.beam_eta_s)} | "
                      f"wall {fmt_duration(wall)}, ETA {fmt_duration(wall_eta)}")
+        if st.replayed and st.n < getattr(self, "logged", 0):
+            self.info = f"replaying the log: {st.n}/{self.logged} | {self.info}"
         bar = self._ensure(st)
         bar.set_description_str(f"{st.phase:<9}", refresh=False)
         bar.n = min(st.n, st.budget)

@@ -104,6 +104,16 @@ def test_joint_gain_is_half_logdet():
     assert pool.gain_fn(S) == pytest.approx(0.5 * np.linalg.slogdet(M)[1], rel=1e-9)
 
 
+def _nb_contrast(Ia, Ib, t, noise):
+    """By hand: the symmetrised KL divergence between the counts laws of two predicted intensities - negative
+    binomial, mean I r t, shape 1/s^2 (tasai.inference.likelihood) - whose log-likelihood is linear in n."""
+    r = noise.counts_per_unit * t
+    a, b, k = np.maximum(Ia * r, 1e-9), np.maximum(Ib * r, 1e-9), 1.0 / noise.systematic ** 2
+    kl_ab = a * np.log(a / b) - (a + k) * np.log((a + k) / (b + k))
+    kl_ba = b * np.log(b / a) - (b + k) * np.log((b + k) / (a + k))
+    return 0.5 * (kl_ab + kl_ba)
+
+
 def test_contrast_term_between_fixed_models():
     obs = ObservationModel(Line(), OBS)
     a = CandidateModel("A", obs, [], {}, {"E0": 5.0, "slope": 4.0}, prior=1.0)
@@ -121,7 +131,11 @@ def test_contrast_term_between_fixed_models():
     wB = st.posterior["B"]                                  # 1/(1+e) with AIC difference 2
     assert wB == pytest.approx(1 / (1 + math.e))
     assert np.allclose(pool.extra["info_refine"], 0.0)
-    assert np.allclose(pool.info, wB * (IA - IB) ** 2 / (2 * var))
+    assert np.allclose(pool.info, wB * _nb_contrast(IA, IB, 10.0, nz))
+    # where the two predictions are close, the counts law's contrast is the Gaussian (dI)^2 / (2 sigma^2)
+    close = np.abs(IA - IB) < 0.05 * IA
+    assert close.any() and np.allclose(_nb_contrast(IA, IB, 10.0, nz)[close], ((IA - IB) ** 2 / (2 * var))[close],
+                                       rtol=0.1)
     assert pool.extra["live"] == ["A", "B"]
     # weight 0 switches it off
     p0 = InfoRatePolicy(noise=NOISE, contrast_weight=0.0, forced_seeds=False).score(ctx_for(st, c), c)
@@ -318,7 +332,7 @@ def test_basin_contrast_hand_computed():
     want = np.zeros(len(c))
     for b, v in zip(f.basins, lr / (1 + lr.sum())):
         Ib = m.obs.intensity(m.params(b["values"]), c.hkl, c.E)
-        want += v * (I - Ib) ** 2 / (s ** 2 + predict_sigma(Ib, 10.0, noise) ** 2)
+        want += v * _nb_contrast(I, Ib, 10.0, noise)
     assert np.allclose(pool.extra["contrast"], want, rtol=1e-12)
     assert np.allclose(pool.info, pool.extra["info_refine"] + want)
     off = InfoRatePolicy(noise=NOISE, forced_seeds=False, basin_contrast=False).score(ctx_for(st, c), c)

@@ -67,9 +67,36 @@ def test_registered_and_interface(registry):
     assert d.model.config.truth is None and d.config.truth is None
 
 
+def test_truth_resolution_forms(registry):
+    obs = ObservationConfig(linewidth=0.0, lineshape="gaussian")
+    # the default: the simulated instrument sees the full 4-D resolution, whatever the planner assumes
+    assert TruthConfig(model="flat", params={}).resolution == "sampled"
+    assert _driver(registry, _cfg(), observation=obs)._obs.form == "sampled"
+    d = _driver(registry, _cfg(truth=TruthConfig(backend="testflat", model="flat", resolution="sampled",
+                                                 params={"E0": 8.0, "amplitude": 50.0, "background": 0.5})),
+                observation=obs, seed=11)
+    assert d._obs.form == "sampled" and d._obs.instrument is d.model
+    pinned = _driver(registry, _cfg(truth=TruthConfig(backend="testflat", model="flat", resolution="projected",
+                                                      params={"E0": 8.0, "amplitude": 50.0, "background": 0.5})),
+                     observation=obs)
+    assert pinned._obs.form == "projected"
+    # an explicit truth.observation.resolution wins; kinematics = 'none' has no matrix: the observation's form
+    over = _driver(registry, _cfg(truth=TruthConfig(backend="testflat", model="flat", params={"E0": 8.0},
+                                                    observation={"resolution": "none"})), observation=obs)
+    assert over._obs.form == "none"
+    toy = _driver(registry, _cfg(kinematics="none", truth=TruthConfig(backend="testflat", model="flat",
+                                                                       resolution="sampled", params={"E0": 8.0})),
+                  observation=obs)
+    assert toy._obs.form == "projected"
+    # a flat mode: the full convolution is the projected Gaussian (to the quadrature's 0.5 %)
+    hkl, E = np.array([[1.0, 1.0, 0.0]] * 3), np.array([7.0, 8.0, 9.0])
+    assert d._truth(hkl, E) == pytest.approx(pinned._truth(hkl, E), rel=5e-3)
+
+
 def test_truth_uses_cn_projected_width_and_counts_are_poisson(registry):
     obs = ObservationConfig(linewidth=0.0, lineshape="gaussian")
-    cfg = _cfg()
+    cfg = _cfg(truth=TruthConfig(backend="testflat", model="flat", resolution="projected",
+                                 params={"E0": 8.0, "amplitude": 50.0, "background": 0.5}))
     d = _driver(registry, cfg, observation=obs, seed=11)
     m = d.measure(_req(0, 1.0, 8.0, t=100.0))
     tas = TASModel(cfg)
@@ -83,7 +110,8 @@ def test_truth_uses_cn_projected_width_and_counts_are_poisson(registry):
     assert m.intensity == pytest.approx(exp_counts / 100.0)
     assert m.sigma == pytest.approx(np.sqrt(exp_counts) / 100.0)
     assert m.angles is not None and set(m.angles) == {"a1", "a2", "a3", "a4", "a5", "a6"}
-    # resolution "none": no broadening, a sharp Gaussian of min_sigma_e only
+    # resolution "none" (and the truth following the observation): no broadening, a sharp Gaussian of min_sigma_e
+    cfg = _cfg(truth=cfg.truth.model_copy(update={"resolution": "observation"}))
     d2 = _driver(registry, cfg, observation=ObservationConfig(resolution="none", lineshape="gaussian",
                                                               min_sigma_e=0.05), seed=11)
     m2 = d2.measure(_req(0, 1.0, 8.0, t=100.0))

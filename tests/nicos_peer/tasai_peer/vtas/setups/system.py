@@ -22,12 +22,15 @@ devices = dict(
     Sample = device('nicos.devices.tas.TASSample',
         description = 'sample',
     ),
-    Exp = device('nicos.devices.experiment.Experiment',
+    # PANDA's experiment device when the spec names an ARIANE planner (it carries ``ariane_host``, which
+    # NICOS's qaiscan reads); the plain one otherwise
+    Exp = device(_spec.get('experiment', 'nicos.devices.experiment.Experiment'),
         description = 'experiment',
         dataroot = _spec['dataroot'],
         sample = 'Sample',
         forcescandata = True,
         errorbehavior = 'abort',
+        **({'ariane_host': _spec['ariane_host']} if _spec.get('ariane_host') else {}),
     ),
     filesink = device('nicos.devices.datasinks.AsciiScanfileSink'),
     holdsink = device('tasai_peer.vtas.devices.HoldSink',
