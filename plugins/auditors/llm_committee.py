@@ -18,7 +18,13 @@ the deterministic rule's choice (``tasai.planning.audit.deterministic_choice``),
 and a ``fallback_reason``.  The committee never emits a point that is not on the menu.
 
 Every call (prompt, reply, provider, model, latency, usage, problem) is handed to the ``log`` callable;
-the decider's record also carries the final decision and whether it was a fallback.
+the decider's record also carries the final decision, whether it was a fallback, the deterministic rule's
+choice for the same request (``rule_choice``) and whether the committee's own decision equals it
+(``agrees_with_rule``: same mode and same set of ids; None on a fallback).
+
+Members whose provider has ``accepts_schema`` (``openai_compatible``; ``gguf`` with ``runtime =
+"llama-server"``) receive the reply schema with every call and constrain their decoding to it
+(structured outputs / grammar sampling); the reply is validated all the same.
 
 Configuration (the paper's pool: Claude Code, Gemini CLI and Codex CLI; any provider plugin works)::
 
@@ -361,7 +367,10 @@ class LLMCommittee(Auditor):
         rec = CallRecord(role=role, member=i, provider=p.name, model=p.model, prompt=prompt)
         t0 = time.monotonic()
         try:
-            reply = p.complete(prompt, system=system, timeout=self.timeout)
+            if getattr(p, "accepts_schema", False):   # the runtime constrains its decoding to the contract
+                reply = p.complete(prompt, system=system, timeout=self.timeout, schema=schema)
+            else:
+                reply = p.complete(prompt, system=system, timeout=self.timeout)
         except ProviderError as exc:
             rec.latency_s = time.monotonic() - t0
             rec.problem = f"{exc.kind}: {exc.message}"
@@ -457,8 +466,22 @@ class LLMCommittee(Auditor):
             decision = self._fallback(request, f"decider {self.labels[d]} ({drec.model}): {drec.problem}",
                                       proposals)
         self._emit(request, drec, decision=decision.model_dump(mode="json"), fallback=decision.fallback,
-                   fallback_reason=decision.fallback_reason)
+                   fallback_reason=decision.fallback_reason, **self._rule_comparison(request, decision))
         return decision
+
+    def _rule_comparison(self, request: AuditRequest, decision: AuditDecision) -> dict[str, Any]:
+        """What the deterministic rule would have chosen for this request, and whether the committee's own
+        (non-fallback) decision chose the same: the same mode and the same set of menu ids.  A valid reply
+        may still choose badly; this is how often the model's choice is the rule's."""
+        try:
+            det = self.fallback(request)
+        except Exception as exc:  # noqa: BLE001 - a comparison must never break a decision
+            return {"rule_choice": None, "agrees_with_rule": None,
+                    "rule_error": f"{type(exc).__name__}: {str(exc)[:160]}"}
+        rule = {"mode": det.mode, "inject_ids": list(det.inject_ids)}
+        same = None if decision.fallback else (decision.mode == det.mode
+                                               and set(decision.inject_ids) == set(det.inject_ids))
+        return {"rule_choice": rule, "agrees_with_rule": same}
 
     def _fallback(self, request: AuditRequest, why: str, proposals: list[CallRecord]) -> AuditDecision:
         notes = [f"proposer {self.labels[r.member]}: {r.code}" for r in proposals if r.problem]

@@ -4,7 +4,13 @@
 * ``openai``: OpenAI Chat Completions or the Responses API (``openai`` SDK);
 * ``gemini``: the Gemini API ``generateContent`` (``google-genai`` SDK);
 * ``openai_compatible``: any endpoint speaking the OpenAI chat-completions wire format (vLLM, llama.cpp
-  server, Ollama) at ``base_url``; the key is optional.
+  server, Ollama) at ``base_url``; the key is optional.  It sends the caller's JSON Schema (the committee's
+  contract, menu ids as an ``enum``) so the server constrains its decoding: option ``structured`` =
+  ``auto`` (default: ``response_format`` of type ``json_schema``, which llama.cpp's ``llama-server``, vLLM
+  and Ollama all honour; a server that answers such a request with HTTP 400/404/422/501 is asked again
+  without it, once, and from then on unconstrained - said in every reply's ``usage``), ``response_format``
+  (always; a refusal is an error), ``json_schema`` (llama.cpp's own top-level request field),
+  ``guided_json`` (vLLM's extra field) or ``off``.
 
 Every provider takes ``model``, ``base_url``, ``timeout`` (seconds), ``max_retries`` (SDK retries; 0 in
 tests), ``max_tokens``, ``temperature``, ``key`` (explicit key; prefer the keys file or the environment)
@@ -38,6 +44,16 @@ class SDKOptions(BaseModel):
 
 class OpenAIOptions(SDKOptions):
     api: Literal["chat", "responses"] = Field(default="chat", description="Chat Completions or Responses API")
+
+
+STRUCTURED = ("auto", "response_format", "json_schema", "guided_json", "off")
+
+
+class OpenAICompatibleOptions(OpenAIOptions):
+    structured: Literal["auto", "response_format", "json_schema", "guided_json", "off"] = Field(
+        default="auto", description="how the reply's JSON Schema reaches the server: auto (response_format, "
+        "dropped once if the server refuses it), response_format, json_schema (llama.cpp's field), guided_json "
+        "(vLLM's field) or off")
 
 
 class GeminiOptions(SDKOptions):
@@ -213,7 +229,7 @@ class OpenAIProvider(_SDKProvider):
             kw["base_url"] = self.base_url
         return openai.OpenAI(**kw)
 
-    def _call(self, client, prompt, system, timeout):
+    def _call(self, client, prompt, system, timeout, structured: dict[str, Any] | None = None):
         if self.api == "responses":
             kw: dict[str, Any] = {"model": self.model, "input": prompt, "max_output_tokens": self.max_tokens,
                                   "timeout": timeout}
@@ -221,6 +237,7 @@ class OpenAIProvider(_SDKProvider):
                 kw["instructions"] = system
             if self.temperature is not None:
                 kw["temperature"] = self.temperature
+            kw.update(structured.get("responses", {}) if structured else {})
             r = client.responses.create(**kw)
             text = getattr(r, "output_text", None)
             if not isinstance(text, str) or not text:
@@ -233,6 +250,7 @@ class OpenAIProvider(_SDKProvider):
         kw = {"model": self.model, "messages": messages, "max_tokens": self.max_tokens, "timeout": timeout}
         if self.temperature is not None:
             kw["temperature"] = self.temperature
+        kw.update(structured.get("chat", {}) if structured else {})
         r = client.chat.completions.create(**kw)
         choices = getattr(r, "choices", None)
         if not choices:
@@ -249,10 +267,37 @@ class OpenAIProvider(_SDKProvider):
                       "output_tokens": getattr(u, "completion_tokens", None)}
 
 
-class OpenAICompatibleProvider(OpenAIProvider):
-    """OpenAI wire format at an arbitrary ``base_url`` (vLLM ``/v1``, llama.cpp, Ollama ``/v1``)."""
+SCHEMA_NAME = "tasai_reply"
+#: statuses with which a server says it does not take a request field (not a transient failure)
+UNSUPPORTED_STATUSES = (400, 404, 422, 501)
 
-    def __init__(self, spec, **kw):
+
+def wire_schema(schema: dict[str, Any]) -> dict[str, Any]:
+    """The schema as sent on the wire: without ``$schema`` (servers' grammar converters reject or ignore it)."""
+    return {k: v for k, v in schema.items() if k != "$schema"}
+
+
+def structured_fields(how: str, schema: dict[str, Any]) -> dict[str, Any]:
+    """The request fields that carry ``schema`` for mode ``how`` (see the module docstring), per API."""
+    s = wire_schema(schema)
+    if how in ("auto", "response_format"):
+        return {"chat": {"response_format": {"type": "json_schema",
+                                             "json_schema": {"name": SCHEMA_NAME, "strict": True, "schema": s}}},
+                "responses": {"text": {"format": {"type": "json_schema", "name": SCHEMA_NAME, "strict": True,
+                                                  "schema": s}}}}
+    if how in ("json_schema", "guided_json"):
+        extra = {"extra_body": {how: s}}
+        return {"chat": extra, "responses": extra}
+    return {}
+
+
+class OpenAICompatibleProvider(OpenAIProvider):
+    """OpenAI wire format at an arbitrary ``base_url`` (vLLM ``/v1``, llama.cpp, Ollama ``/v1``), sending the
+    reply's JSON Schema for constrained decoding (option ``structured``)."""
+
+    accepts_schema = True
+
+    def __init__(self, spec, *, structured: str = "auto", **kw):
         if not kw.get("base_url"):
             from tasai.api import ConfigError
             raise ConfigError("base_url", "the openai_compatible provider needs base_url, e.g. "
@@ -260,7 +305,40 @@ class OpenAICompatibleProvider(OpenAIProvider):
         if not kw.get("model"):
             from tasai.api import ConfigError
             raise ConfigError("model", "the openai_compatible provider needs the served model name")
+        if structured not in STRUCTURED:
+            from tasai.api import ConfigError
+            raise ConfigError("structured", f"{structured!r}: choose one of {', '.join(STRUCTURED)}", structured)
         super().__init__(spec, **kw)
+        self.structured = structured
+        #: False once a server refused the schema field under structured="auto"
+        self.schema_supported: bool | None = None
+
+    def _complete(self, prompt, *, system, timeout, schema=None):
+        how = self.structured if schema is not None else "off"
+        if how == "auto" and self.schema_supported is False:
+            how = "off"
+        if how == "off":
+            text, usage = super()._complete(prompt, system=system, timeout=timeout)
+            return text, {**usage, "constrained": False}
+        client = self.client()
+        try:
+            text, usage = self._call(client, prompt, system, timeout, structured_fields(how, schema))
+            self.schema_supported = True
+        except ProviderError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - mapped onto kinds below
+            err = self._map(exc)
+            if not (how == "auto" and self.schema_supported is None and err.status in UNSUPPORTED_STATUSES):
+                raise err from None
+            # the server may not take response_format: ask once more without it; if that passes, stop sending it
+            try:
+                text, usage = super()._complete(prompt, system=system, timeout=timeout)
+            except ProviderError:
+                raise err from None
+            self.schema_supported = False
+            return text, {**usage, "constrained": False,
+                          "constraint_refused": f"HTTP {err.status}: {err.message[:160]}"}
+        return text, {**usage, "constrained": "response_format" if how == "auto" else how}
 
 
 # ---------------------------------------------------------------------------------------- gemini
@@ -336,7 +414,8 @@ SPECS["gemini"] = LLMProviderSpec(
     name="gemini", factory=_factory(GeminiProvider, "gemini"), options=GeminiOptions,
     summary="Gemini API generateContent via the google-genai SDK", key_env_var="GEMINI_API_KEY", needs_key="gemini")
 SPECS["openai_compatible"] = LLMProviderSpec(
-    name="openai_compatible", factory=_factory(OpenAICompatibleProvider, "openai_compatible"), options=OpenAIOptions,
+    name="openai_compatible", factory=_factory(OpenAICompatibleProvider, "openai_compatible"),
+    options=OpenAICompatibleOptions,
     summary="An on-site OpenAI-compatible endpoint (vLLM, llama.cpp, Ollama) at base_url; key optional",
     key_env_var="OPENAI_COMPATIBLE_API_KEY", needs_key=None)
 

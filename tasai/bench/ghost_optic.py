@@ -173,13 +173,18 @@ def llm_stats(events: list[dict[str, Any]]) -> dict[str, Any]:
         role = "decider" if c.get("role") == "decider" else "proposer"
         b[role] = (b[role] + lat) if role == "decider" else max(b[role], lat)
     s_per = (sum(b["proposer"] + b["decider"] for b in per_batch.values()) / len(per_batch)) if per_batch else None
+    own = [c["agrees_with_rule"] for c in calls if c.get("role") == "decider" and c.get("agrees_with_rule") is not None]
+    constrained = sum(bool((c.get("usage") or {}).get("constrained")) for c in calls)
     return {"llm_members": ", ".join(members) or "none answered", "llm_calls": len(calls),
             "llm_valid_fraction": (sum(bool(c.get("valid")) for c in calls) / len(calls)) if calls else 0.0,
             "llm_batches": len(audits), "llm_fallback_batches": sum(bool(a.get("fallback")) for a in audits),
-            "llm_s_per_decision": s_per}
+            "llm_s_per_decision": s_per,
+            # of the batches the committee decided itself, the share where it chose what the rule chooses
+            "llm_rule_agreement": (sum(own) / len(own)) if own else None,
+            "llm_constrained_calls": constrained}
 
 
-LLM_METRICS = ["llm_valid_fraction", "llm_fallback_batches", "llm_s_per_decision"]
+LLM_METRICS = ["llm_valid_fraction", "llm_fallback_batches", "llm_s_per_decision", "llm_rule_agreement"]
 
 
 def llm_notes(rows: list[dict[str, Any]]) -> list[str]:
@@ -193,8 +198,15 @@ def llm_notes(rows: list[dict[str, Any]]) -> list[str]:
     fb, nb = sum(r["llm_fallback_batches"] for r in llm), sum(r["llm_batches"] for r in llm)
     spd = [r["llm_s_per_decision"] for r in llm if r.get("llm_s_per_decision") is not None]
     per = f"; {float(np.median(spd)):.1f} s per decision (median over runs)" if spd else ""
+    agree = [(r["llm_rule_agreement"], r["llm_batches"] - r["llm_fallback_batches"]) for r in llm
+             if r.get("llm_rule_agreement") is not None]
+    n_own = sum(n for _, n in agree)
+    same = (f"; of the {n_own} batches the committee decided itself, {sum(a * n for a, n in agree) / n_own:.0%} "
+            "chose what the deterministic rule chooses (same mode and menu ids)") if n_own else ""
+    cons = sum(r.get("llm_constrained_calls", 0) for r in llm)
+    how = f"; {cons} of {calls} calls schema-constrained by the runtime" if "llm_constrained_calls" in llm[0] else ""
     return [f"llm: providers/models {', '.join(members)}; {calls} calls, {valid / calls if calls else 0:.0%} valid "
-            f"replies; {fb} of {nb} audited batches fell back to the deterministic rule{per}"]
+            f"replies; {fb} of {nb} audited batches fell back to the deterministic rule{per}{same}{how}"]
 
 
 def policy_setup(bench: str, protocol, raw: dict[str, Any], auditors: dict[str, str]

@@ -271,7 +271,8 @@ class WebState:
             if calls and calls[-1].get("batch") != d.get("batch"):      # a new audited batch's calls
                 calls = []
             calls.append({k: d.get(k) for k in ("batch", "role", "member", "provider", "model", "valid",
-                                                "latency_s", "problem") if k in d})
+                                                "latency_s", "problem", "rule_choice", "agrees_with_rule")
+                          if k in d})
             self.decision = {**self.decision, "llm_calls": calls[-12:]}
             self._emit({"type": "decision", "decision": self.decision})
         elif t in ("batch_planned", "run_finished"):

@@ -60,6 +60,10 @@ class Provider(ABC):
     """One LLM endpoint with one model.  Subclasses implement :meth:`_complete`."""
 
     name: str = "provider"
+    #: True when :meth:`_complete` takes ``schema=`` and asks the runtime to constrain its decoding to that JSON
+    #: Schema (structured outputs / grammar sampling).  Providers without it are called without the schema and
+    #: leave the contract to the caller's parser, exactly as before.
+    accepts_schema: bool = False
 
     def __init__(self, model: str, *, timeout: float = 120.0):
         if not isinstance(model, str) or not model.strip():
@@ -69,15 +73,23 @@ class Provider(ABC):
         self.model = model
         self.timeout = float(timeout)
 
-    def complete(self, prompt: str, *, system: str | None = None, timeout: float | None = None) -> ProviderReply:
-        """Send ``prompt`` (and an optional system message); return the reply text or raise ProviderError."""
+    def complete(self, prompt: str, *, system: str | None = None, timeout: float | None = None,
+                 schema: dict[str, Any] | None = None) -> ProviderReply:
+        """Send ``prompt`` (and an optional system message); return the reply text or raise ProviderError.
+
+        ``schema`` is the JSON Schema the reply must satisfy; a provider with :attr:`accepts_schema` passes it
+        to its runtime (constrained decoding), any other ignores it.  The caller validates the reply either
+        way: a constraint is a help for the model, never a substitute for the check."""
         if not isinstance(prompt, str) or not prompt:
             raise ValueError("prompt must be a non-empty string")
         t = self.timeout if timeout is None else float(timeout)
         if not t > 0:
             raise ValueError(f"timeout must be > 0 (got {timeout!r})")
         t0 = time.monotonic()
-        text, usage = self._complete(prompt, system=system, timeout=t)
+        if schema is not None and self.accepts_schema:
+            text, usage = self._complete(prompt, system=system, timeout=t, schema=schema)
+        else:
+            text, usage = self._complete(prompt, system=system, timeout=t)
         latency = time.monotonic() - t0
         if not isinstance(text, str):
             raise ProviderError("malformed", "the reply holds no text", provider=self.name)

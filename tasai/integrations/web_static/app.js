@@ -178,6 +178,9 @@
     for (const c of d.llm_calls || []) rows.push(["LLM call", (c.role ? c.role + " " : "") +
       `${c.provider}/${c.model} ${c.valid ? "valid" : "INVALID"}` +
       (c.latency_s != null ? ` ${fmt(c.latency_s, 3)} s` : "") + (c.problem ? ` - ${c.problem}` : "")]);
+    for (const c of d.llm_calls || []) if (c.role === "decider" && c.rule_choice) rows.push(["rule's choice",
+      `${c.rule_choice.mode}` + ((c.rule_choice.inject_ids || []).length ? `: ${c.rule_choice.inject_ids.join(", ")}` : "") +
+      (c.agrees_with_rule == null ? "" : (c.agrees_with_rule ? " (the committee chose the same)" : " (the committee chose differently)"))]);
     $("decision-list").replaceChildren(...rows.flatMap(([k, v]) => {
       const dt = document.createElement("dt"), dd = document.createElement("dd");
       dt.textContent = k; dd.textContent = v ?? "-";
