@@ -639,6 +639,78 @@ def _cell(fn, R) -> str:
         return str(exc)
 
 
+#: the LLM committee on a local model (issue 32): (bench, results stem of the constrained run - which also holds
+#: max_disagreement - , stem of the unconstrained run, the bench metrics shown beside the committee's figures)
+LOCAL_LLM: list[tuple[str, str, str, list[str]]] = [
+    ("ghost-optic", "ghost-optic-llm-local", "ghost-optic-llm-local-unconstrained",
+     ["time_to_decisive", "success", "falsification_fraction"]),
+    ("bilayer", "bilayer-llm-local", "bilayer-llm-local-unconstrained", ["time_to_decisive", "success"]),
+    ("trap", "trap-llm-local", "trap-llm-local-unconstrained", ["final_p_true"]),
+]
+
+
+def _llm_pooled(doc: dict, pol: str = "llm") -> dict[str, str]:
+    """The committee's figures of a row, pooled over its runs: valid replies k/n, fallback batches k/n, median
+    seconds per decision, and of the batches it decided itself how many chose what the rule chooses."""
+    import numpy as np
+    runs = [r for r in doc["runs"] if r.get("policy") == pol and "llm_calls" in r]
+    if not runs:
+        raise Missing(f"{doc.get('benchmark')}: no {pol!r} runs")
+    calls = sum(r["llm_calls"] for r in runs)
+    valid = round(sum(r["llm_valid_fraction"] * r["llm_calls"] for r in runs))
+    fb, nb = sum(r["llm_fallback_batches"] for r in runs), sum(r["llm_batches"] for r in runs)
+    spd = [r["llm_s_per_decision"] for r in runs if r.get("llm_s_per_decision") is not None]
+    own = [(r["llm_rule_agreement"], r["llm_batches"] - r["llm_fallback_batches"]) for r in runs
+           if r.get("llm_rule_agreement") is not None]
+    n_own = sum(n for _, n in own)
+    k_own = round(sum(a * n for a, n in own))
+    members = sorted({m for r in runs for m in r["llm_members"].split(", ")})
+    return {"valid": f"{valid}/{calls} ({valid / calls:.0%})" if calls else "0/0",
+            "fallbacks": f"{fb}/{nb}", "s": _fmt(float(np.median(spd))) if spd else "n/a",
+            "rule": f"{k_own}/{n_own}" if n_own else "none decided", "members": ", ".join(members)}
+
+
+def _metric_cell(doc: dict, pol: str, metric: str) -> str:
+    return count(doc, pol) if metric == "success" else med(doc, pol, metric, iqr=False)
+
+
+def render_local_llm(R: "Results") -> list[str]:
+    """The committee on a local model, constrained beside unconstrained (same model file) and beside the
+    deterministic max_disagreement rule of the same run: lines of the README's generated block."""
+    head = ("| bench | row | valid replies | fallback batches | s per decision | own choices = rule's | "
+            "bench metrics | seeds, commit |")
+    lines = ["The LLM committee on a local model (issue 32; `docs/local-llm.md` has the commands): three members on "
+             "one model file, SmolLM2-135M-Instruct Q4_1 at temperatures 0 / 0.5 / 1, *constrained* (llama.cpp's "
+             "llama-server, the committee's JSON Schema as a grammar) and *unconstrained* (gpt4all in-process), "
+             "beside the deterministic rule of the same run:", "", head, "|---|---|---|---|---|---|---|---|"]
+    for bench, stem_c, stem_u, metrics in LOCAL_LLM:
+        first = True
+        for stem, pol, label in ((stem_c, "max_disagreement", "max_disagreement"),
+                                 (stem_c, "llm", "llm, constrained"), (stem_u, "llm", "llm, unconstrained")):
+            name = bench if first else ""
+            try:
+                doc = R(stem)
+            except Missing:
+                lines.append(f"| {name} | {label} | not committed at this commit (`{stem}.json`) | | | | | |")
+                first = False
+                continue
+            try:
+                m = "; ".join(f"{k} {_metric_cell(doc, pol, k)}" for k in metrics)
+                if pol == "llm":
+                    f = _llm_pooled(doc)
+                    cells = [f["valid"], f["fallbacks"], f["s"], f["rule"]]
+                else:
+                    cells = ["-", "-", "-", "-"]
+            except Missing as exc:
+                lines.append(f"| {name} | {label} | NO RESULT ({exc}) | | | | | |")
+                first = False
+                continue
+            lines.append(f"| {name} | {label} | {' | '.join(cells)} | {m} | {seeds(doc)} at "
+                         f"{str(doc['provenance'].get('git_commit', '?'))[:7]} |")
+            first = False
+    return lines
+
+
 def render(folder: str | Path | None = None) -> str:
     """The generated block (markers excluded): the benchmark table and the restated audit targets."""
     R = Results(Path(folder) if folder else RESULTS)
@@ -659,6 +731,7 @@ def render(folder: str | Path | None = None) -> str:
         except Missing:
             continue
         lines.append(f"| {label} | {text} | {'yes' if ok else 'no'} |")
+    lines += [""] + render_local_llm(R)
     lines += ["", "Counts k/n carry the 95 % Wilson score interval; medians are over the seeds stated, with the "
               "interquartile range in brackets.  " + commits_line(R.folder)]
     return "\n".join(lines)
