@@ -23,8 +23,9 @@ Two runtimes (option ``runtime``):
   as with gpt4all; the committee's JSON Schema goes in the request's ``json_schema`` field (option
   ``constrain``, default true), which llama.cpp turns into a grammar its sampler cannot leave - so the
   reply is the contract's object by construction and ``reply_prefix`` is not used.  With ``constrain =
-  false`` the runtime is the same and the reply is free (it starts with ``reply_prefix`` as with gpt4all and
-  runs to the end-of-turn token or ``max_tokens``): the difference between the two is the constraint alone.
+  false`` the runtime is the same and the reply is free (it starts with ``reply_prefix`` as with gpt4all and,
+  with ``stop_after_json``, stops at the first ``}`` - the contract's object is flat): the difference
+  between the two is the constraint alone.
 
 :attr:`GGUFProvider.stats` counts the calls and the replies that held a complete JSON object; the
 committee's run log states, per call, whether the reply passed the contract and (``usage.constrained``)
@@ -329,6 +330,8 @@ class GGUFProvider(Provider):
                                     "cache_prompt": True, "stream": False}
             if constrained:
                 body["json_schema"] = {k: v for k, v in schema.items() if k != "$schema"}
+            elif self.stop_after_json:     # the contract's object is flat: its first "}" closes it
+                body["stop"] = ["}"]
             req = urllib.request.Request(f"http://127.0.0.1:{self._port}/completion", data=json.dumps(body).encode(),
                                          headers={"Content-Type": "application/json"}, method="POST")
             try:
@@ -348,7 +351,9 @@ class GGUFProvider(Provider):
             content = out.get("content")
             if not isinstance(content, str):
                 raise ProviderError("malformed", "llama-server's reply holds no content", provider=self.name)
-            reply = prefix + content      # unconstrained: up to max_tokens; the parser takes the first object
+            reply = prefix + content
+            if not constrained and out.get("stopping_word") == "}":
+                reply += "}"               # llama-server leaves the stop string out of the content
             end = JSONEnd()
             end.feed(reply)
             n = int(out.get("tokens_predicted") or 0)

@@ -640,12 +640,14 @@ def _cell(fn, R) -> str:
 
 
 #: the LLM committee on a local model (issue 32): (bench, results stem of the constrained run - which also holds
-#: max_disagreement - , stem of the unconstrained run, the bench metrics shown beside the committee's figures)
-LOCAL_LLM: list[tuple[str, str, str, list[str]]] = [
-    ("ghost-optic", "ghost-optic-llm-local", "ghost-optic-llm-local-unconstrained",
+#: the deterministic rows - , stem of the unconstrained run, the deterministic rows, the bench metrics shown)
+LOCAL_LLM: list[tuple[str, str, str, list[str], list[str]]] = [
+    ("ghost-optic", "ghost-optic-llm-local", "ghost-optic-llm-local-unconstrained", ["max_disagreement"],
      ["time_to_decisive", "success", "falsification_fraction"]),
-    ("bilayer", "bilayer-llm-local", "bilayer-llm-local-unconstrained", ["time_to_decisive", "success"]),
-    ("trap", "trap-llm-local", "trap-llm-local-unconstrained", ["final_p_true"]),
+    ("bilayer", "bilayer-llm-local", "bilayer-llm-local-unconstrained", ["max_disagreement"],
+     ["time_to_decisive", "success", "falsification_fraction"]),
+    ("trap", "trap-llm-local", "trap-llm-local-unconstrained", ["max_disagreement", "max_disagreement_all"],
+     ["final_p_true", "pocket_probe_used"]),
 ]
 
 
@@ -683,10 +685,10 @@ def render_local_llm(R: "Results") -> list[str]:
              "one model file, SmolLM2-135M-Instruct Q4_1 at temperatures 0 / 0.5 / 1, *constrained* (llama.cpp's "
              "llama-server, the committee's JSON Schema as a grammar) and *unconstrained* (gpt4all in-process), "
              "beside the deterministic rule of the same run:", "", head, "|---|---|---|---|---|---|---|---|"]
-    for bench, stem_c, stem_u, metrics in LOCAL_LLM:
+    for bench, stem_c, stem_u, rules, metrics in LOCAL_LLM:
         first = True
-        for stem, pol, label in ((stem_c, "max_disagreement", "max_disagreement"),
-                                 (stem_c, "llm", "llm, constrained"), (stem_u, "llm", "llm, unconstrained")):
+        for stem, pol, label in ([(stem_c, r, r) for r in rules]
+                                 + [(stem_c, "llm", "llm, constrained"), (stem_u, "llm", "llm, unconstrained")]):
             name = bench if first else ""
             try:
                 doc = R(stem)

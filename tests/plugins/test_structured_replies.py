@@ -173,7 +173,7 @@ def test_llama_server_runtime_unconstrained_keeps_the_prefix(registry, tmp_path,
     finally:
         p.close()
     body = json.loads(rec.read_text().splitlines()[0])["body"]
-    assert "json_schema" not in body and body["prompt"].endswith('<|im_start|>assistant\n{"mode": "')
+    assert "json_schema" not in body and body["stop"] == ["}"] and body["prompt"].endswith('<|im_start|>assistant\n{"mode": "')
     assert r.text.startswith('{"mode": "physics"') and r.usage["constrained"] is False
 
 
