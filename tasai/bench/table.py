@@ -673,7 +673,10 @@ def _llm_pooled(doc: dict, pol: str = "llm") -> dict[str, str]:
 
 
 def _metric_cell(doc: dict, pol: str, metric: str) -> str:
-    return count(doc, pol) if metric == "success" else med(doc, pol, metric, iqr=False)
+    v = _summary(doc, pol).get(metric)
+    if metric == "success" or (isinstance(v, dict) and "k" in v):
+        return count(doc, pol, metric)
+    return med(doc, pol, metric, iqr=False)
 
 
 def render_local_llm(R: "Results") -> list[str]:
