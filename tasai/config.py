@@ -203,6 +203,96 @@ class NoiseConfig(_Cfg):
     gaussian_sigma: float | None = Field(default=None, gt=0, description="gaussian: fixed sigma if given")
 
 
+# the Popovici geometry: sizes and distances in cm, as ResLib's EXP fields and Takin's Popovici tab
+_CM = "cm"
+
+
+class BeamAperture(_Cfg):
+    """The source (the beam's cross-section at the guide exit or the source), the detector or the monitor."""
+    width: float = Field(gt=0, description="cm, horizontal, perpendicular to the beam")
+    height: float = Field(gt=0, description="cm, vertical")
+    shape: Literal["rectangular", "circular"] = Field(
+        default="rectangular", description="'rectangular' (second moment width^2/12) or 'circular' (width = "
+        "height = the diameter; second moment d^2/16)")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.shape == "circular" and self.width != self.height:
+            raise ValueError(f"a circular aperture has one diameter: width ({self.width:g} cm) and height "
+                             f"({self.height:g} cm) must be equal")
+        return self
+
+
+class CrystalGeometry(_Cfg):
+    """A monochromator or analyser: its size and (optional) curvatures."""
+    width: float = Field(gt=0, description="cm, horizontal, along the crystal face")
+    height: float = Field(gt=0, description="cm, vertical")
+    depth: float = Field(gt=0, description="cm, thickness (perpendicular to the face)")
+    rh: float | Literal["optimal"] | None = Field(
+        default=None, description="cm, horizontal radius of curvature; 'optimal' = the focusing radius "
+        "2 L L' / ((L + L') sin theta) at every point; omitted = flat")
+    rv: float | Literal["optimal"] | None = Field(
+        default=None, description="cm, vertical radius of curvature; 'optimal' = 2 L L' sin theta / (L + L') at "
+        "every point; omitted = flat")
+
+    @field_validator("rh", "rv", mode="before")
+    @classmethod
+    def _radius(cls, v):
+        if v is None or v == "optimal":
+            return v
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+        if not ok:
+            raise ValueError(f"a radius of curvature is a number > 0 (cm) or 'optimal' (the focusing radius at every "
+                             f"point); omit the key for a flat crystal; got {v!r}")
+        return float(v)
+
+
+class SampleGeometry(_Cfg):
+    """The sample: a cylinder (diameter, height) or a cuboid (width, depth, height with depth along Q)."""
+    shape: Literal["cylindrical", "cuboid"] = Field(
+        default="cylindrical", description="'cylindrical' (axis vertical; second moment d^2/16 in the plane) or "
+        "'cuboid' (second moments width^2/12 etc.; as ResLib, depth along Q and width perpendicular to Q in the "
+        "plane at every point)")
+    diameter: float | None = Field(default=None, gt=0, description="cm, cylindrical")
+    width: float | None = Field(default=None, gt=0, description="cm, cuboid: in the plane, perpendicular to Q")
+    depth: float | None = Field(default=None, gt=0, description="cm, cuboid: along Q")
+    height: float = Field(gt=0, description="cm, vertical")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.shape == "cylindrical":
+            if self.diameter is None or self.width is not None or self.depth is not None:
+                raise _LimitError("diameter", "a cylindrical sample is given by diameter and height (cm); width and "
+                                  "depth are for shape = 'cuboid'", self.diameter)
+        elif self.width is None or self.depth is None or self.diameter is not None:
+            raise _LimitError("width", "a cuboid sample is given by width (perpendicular to Q), depth (along Q) and "
+                              "height (cm); diameter is for shape = 'cylindrical'", self.width)
+        return self
+
+
+class Distances(_Cfg):
+    """The four arms (cm), and the monochromator-monitor distance."""
+    source_mono: float = Field(gt=0, description="cm, source (guide exit) to monochromator")
+    mono_sample: float = Field(gt=0, description="cm, monochromator to sample")
+    sample_ana: float = Field(gt=0, description="cm, sample to analyser")
+    ana_detector: float = Field(gt=0, description="cm, analyser to detector")
+    mono_monitor: float | None = Field(default=None, gt=0, description="cm, monochromator to monitor; omitted = "
+                                       "mono_sample (the monitor just before the sample)")
+
+
+class GeometryConfig(_Cfg):
+    """Popovici's instrument geometry (all lengths in cm).  With this section the resolution matrix is
+    Popovici's (M. Popovici, Acta Cryst. A31, 507 (1975)); without it, Cooper-Nathans'."""
+    distances: Distances
+    source: BeamAperture
+    mono: CrystalGeometry
+    sample: SampleGeometry
+    ana: CrystalGeometry
+    detector: BeamAperture
+    monitor: BeamAperture | None = Field(default=None, description="the beam monitor's window; omitted = the "
+                                         "source's size (a monitor that sees the whole beam)")
+
+
 class InstrumentConfig(_Cfg):
     driver: str = "simulated_tas"
     name: str = "simulated-tas"
@@ -236,6 +326,9 @@ class InstrumentConfig(_Cfg):
     count_time_limits: tuple[float, float] = Field(default=(0.1, 3600.0), description="s")
     motors: MotorConfig = Field(default_factory=MotorConfig)
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
+    geometry: GeometryConfig | None = Field(
+        default=None, description="Popovici's sizes and distances (cm); present = the Popovici resolution matrix, "
+        "absent = Cooper-Nathans")
     kinematics: Literal["tas", "none"] = Field(
         default="tas", description="'none' only for abstract toy benchmarks with no spectrometer (fixed-Q toys)")
     start: tuple[float, float, float, float] = Field(default=(0.0, 0.0, 0.0, 5.0), description="h, k, l, E")

@@ -1,7 +1,8 @@
 """``tasai resolution [CONFIG] --at h,k,l,E [--at ...] [--json] [--plot FILE] [--set key=value]``.
 
 Per point: reachable or the reason (the failed check or limit), spectrometer angles A1..A6 (degrees), the
-Cooper-Nathans matrix (Gaussian ``exp(-1/2 X^T M X)``, axes ``(Qx, Qy, E, Qz)``: Qx ∥ Q, Qy ⊥ Q in the
+resolution matrix (``resolution_method``: Popovici's when the config has ``[instrument.geometry]``, else
+Cooper-Nathans'; the same in the JSON's ``instrument`` block) (Gaussian ``exp(-1/2 X^T M X)``, axes ``(Qx, Qy, E, Qz)``: Qx ∥ Q, Qy ⊥ Q in the
 scattering plane, Qz vertical, in Å⁻¹, E in meV; so M is in Å², Å/meV and 1/meV²),
 ``fwhm_e_projected`` (the broadening tasai uses) and ``fwhm_e_slice`` (fixed-Q width), and R0.
 With no CONFIG the built-in pilot's instrument is used.  Negative coordinates: ``--at=-1,0,0,5``.
@@ -20,7 +21,7 @@ import math
 
 
 def register(sub) -> None:
-    p = sub.add_parser("resolution", help="kinematics, angles and Cooper-Nathans resolution at given points")
+    p = sub.add_parser("resolution", help="kinematics, angles and the resolution matrix (Cooper-Nathans, or Popovici with [instrument.geometry]) at given points")
     p.add_argument("config", nargs="?", help="experiment TOML (default: the built-in pilot)")
     p.add_argument("--at", action="append", default=[], metavar="H,K,L,E",
                    help="a point in r.l.u. and meV (repeatable; use --at=-1,0,0,5 for a leading minus)")
@@ -66,7 +67,8 @@ def evaluate(model, points) -> list[dict]:
                "matrix": [[_num(x) for x in r] for r in res.matrix[i]] if ok else None,
                "fwhm_e_projected": _num(res.fwhm_e_projected[i]) if ok else None,
                "fwhm_e_slice": _num(res.fwhm_e_slice[i]) if ok else None,
-               "r0": _num(res.r0[i]) if ok and res.r0 is not None else None}
+               "r0": _num(res.r0[i]) if ok and res.r0 is not None else None,
+               "resolution_method": getattr(model, "resolution_method", None) if ok else None}
         if kin is not None:
             row.update({"ki": _num(kin.ki[i]), "kf": _num(kin.kf[i]), "q": _num(kin.q[i])})
         out.append(row)
@@ -100,6 +102,7 @@ def run(args) -> int:
     print(f"instrument {ins.name}: fixed {ins.fixed.upper()}={ins.efixed:g} meV, hcol {'-'.join(f'{c:g}' for c in ins.hcol)} "
           f"(arc min), mosaic {ins.mono_mosaic:g}'/{ins.sample_mosaic:g}'/{ins.ana_mosaic:g}' (mono/sample/analyser, "
           f"arc min), senses {tuple(ins.senses)}, |A4| >= {ins.min_abs_a4:g}°")
+    print(f"resolution: {'Popovici (sizes and distances of [instrument.geometry], cm)' if ins.geometry is not None else 'Cooper-Nathans (no [instrument.geometry] section)'}")
     print(FRAME)
     for r in rows:
         head = f"(h, k, l) = ({r['h']:g}, {r['k']:g}, {r['l']:g}) r.l.u., E = {r['E']:g} meV"
@@ -129,7 +132,7 @@ UNITS = {"h,k,l": "r.l.u.", "E": "meV", "angles": "degrees", "ki,kf,q": "1/Angst
 FRAME = ("frame: X = (dQx, dQy, dE, dQz) from the point; Qx along Q, Qy perpendicular to Q in the scattering "
          "plane, Qz vertical (Å⁻¹), E in meV.\n"
          "M: R(X) = R0 exp(-1/2 X^T M X); entries in Å² (Q-Q), Å/meV (Q-E), 1/meV² (E-E).  "
-         "R0: Cooper-Nathans prefactor in ResLib's normalisation (monitor, Chesser-Axe, kf/ki), relative units "
+         "R0: the prefactor in ResLib's normalisation (monitor, Chesser-Axe, kf/ki), relative units "
          "for comparing points of one instrument.")
 
 

@@ -1,5 +1,7 @@
 """Triple-axis spectrometer model: kinematics, spectrometer angles, Cooper-Nathans resolution, motor times.
 
+With an ``[instrument.geometry]`` section the resolution is Popovici's (:mod:`tasai.physics.popovici`).
+
 Everything here is pure computation on arrays of points; nothing loops over points in Python.
 
 Units and conventions
@@ -155,6 +157,9 @@ class TASModel(InstrumentModel):
                               c.ana_mosaic, c.ana_vmosaic or c.ana_mosaic]) * f
         self._eta_s = c.sample_mosaic * f
         self._eta_sv = (c.sample_vmosaic or c.sample_mosaic) * f
+        #: Popovici's sizes and distances (cm), or None for Cooper-Nathans
+        self.geometry = c.geometry
+        self.resolution_method = "popovici" if c.geometry is not None else "cooper-nathans"
         self.motors = c.motors
         unknown = sorted(set(c.motors.speeds) - set(MOTORS))
         if unknown:
@@ -324,7 +329,8 @@ class TASModel(InstrumentModel):
         return Reach(ok, reasons)
 
     def resolution(self, hkl, E, r0: bool = False) -> Resolution:
-        """Cooper-Nathans resolution at every point (see the module doc); NaN where unreachable."""
+        """The resolution at every point: Popovici's (:mod:`tasai.physics.popovici`) when the config has an
+        ``[instrument.geometry]`` section, else Cooper-Nathans' (see the module doc); NaN where unreachable."""
         hkl, E = self._prep(hkl, E)
         n = len(E)
         if self.kinematics_kind == "none":
@@ -338,9 +344,13 @@ class TASModel(InstrumentModel):
         idx = np.flatnonzero(ok)
         if len(idx):
             kin = self.kinematics(hkl[idx], E[idx])
-            Mi, cov_e, R0i = cooper_nathans(kin.ki, kin.kf, kin.q, kin.theta_m, kin.theta_a, kin.two_theta,
-                                            kin.phi, self._alpha, self._beta, self._eta, self._eta_s,
-                                            self._eta_sv, want_r0=r0)
+            args = (kin.ki, kin.kf, kin.q, kin.theta_m, kin.theta_a, kin.two_theta, kin.phi, self._alpha,
+                    self._beta, self._eta, self._eta_s, self._eta_sv)
+            if self.geometry is not None:
+                from tasai.physics.popovici import popovici
+                Mi, cov_e, R0i = popovici(*args, self.geometry, want_r0=r0)
+            else:
+                Mi, cov_e, R0i = cooper_nathans(*args, want_r0=r0)
             M[idx] = Mi
             fp[idx] = FWHM * np.sqrt(cov_e)
             fs[idx] = FWHM / np.sqrt(Mi[:, 2, 2])
@@ -424,7 +434,9 @@ class TASModel(InstrumentModel):
                 "mosaic": [c.mono_mosaic, c.sample_mosaic, c.ana_mosaic], "hcol": list(c.hcol),
                 "vcol": list(c.vcol), "senses": list(c.senses), "lattice": list(c.lattice),
                 "orient1": list(c.orient1), "orient2": list(c.orient2), "motors": c.motors.model, "min_abs_a4": c.min_abs_a4,
-                "kinematics": c.kinematics, "axes": list(AXES)}
+                "kinematics": c.kinematics, "axes": list(AXES),
+                "resolution_method": self.resolution_method if c.kinematics == "tas" else None,
+                "geometry": c.geometry.model_dump() if c.geometry is not None else None}
 
 
 # ---------------------------------------------------------------------------------------------- CN core
