@@ -296,3 +296,30 @@ def test_cli_resolution_json_reports_the_method(tmp_path, capsys):
     p.write_text(to_toml(data))
     assert main(["resolution", str(p), "--at", "1.15,0,0,7", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["points"][0]["resolution_method"] == "cooper-nathans"
+
+
+def test_mirrored_senses_mirror_the_matrix():
+    """Every scattering sense flipped (HB-3's -+- against +-+), with curved crystals and a cuboid sample: the
+    same matrix with Qy -> -Qy and the same R0 (signs of the angles, the sample's turn and the curvatures)."""
+    g = {**GEOM, "mono": {**GEOM["mono"], "rv": "optimal", "rh": 300.0}, "ana": {**GEOM["ana"], "rh": "optimal"}}
+    hkl = np.array([[1.15, 0.2, 0], [0.85, 0, 0], [1.5, 0.3, 0]])
+    E = np.array([7.0, 12.0, 5.0])
+    a = _tas(g).resolution(hkl, E, r0=True)
+    b = _tas(g, senses=(-1, 1, -1)).resolution(hkl, E, r0=True)
+    F = np.diag([1.0, -1.0, 1.0, 1.0])
+    assert np.max(np.abs(F @ a.matrix @ F - b.matrix)) < 1e-9 * np.abs(a.matrix).max()
+    assert b.r0 == pytest.approx(a.r0, rel=1e-9)
+    assert np.max(np.abs(_tas().resolution(hkl, E).matrix - a.matrix)) > 0.01 * np.abs(a.matrix).max()
+
+
+def test_the_docs_geometry_block_validates():
+    import re
+    import tomllib
+    from pathlib import Path
+    text = (Path(__file__).resolve().parents[1] / "docs" / "resolution.md").read_text()
+    blocks = [tomllib.loads(b) for b in re.findall(r"```toml\n(.*?)```", text, re.S) if "geometry" in b]
+    assert blocks
+    for b in blocks:
+        tas = TASModel(InstrumentConfig(**BASE, geometry=b["instrument"]["geometry"]))
+        assert tas.resolution_method == "popovici"
+        assert np.all(np.isfinite(tas.resolution(np.array([[1.2, 0, 0]]), np.array([5.0])).matrix))

@@ -12,12 +12,23 @@ point).  Per scan and method, the centre of mass, the FWHM (linear interpolation
 * ``monte carlo``: a brute-force Monte Carlo over the full 4-D ellipsoid written here (``mc_samples`` draws of
   ΔX ~ N(0, M⁻¹), the Lorentzian cross-section at X0 + ΔX, times rescalculator-equivalent ``R0 (2π)²/√det M``).
 
+The same six scans with Popovici's matrix (``[instrument.geometry]``, the illustrative thermal-TAS sizes of
+:data:`GEOMETRY`, which ``examples/popovici.toml`` also uses): ``popovici: tasai sampled`` / ``linearised``
+against ``popovici: peer``, neutronpy 2.0.0's Popovici matrix (``method = 1``; rescalculator 2.0.1 has no
+Popovici that runs on Python 3) convolved by rescalculator's ``ConvolutionCalculator``, and against the Monte
+Carlo over the Popovici ellipsoid.  Both sides normalise R0 to the source (ResLib's ``moncor = 0``): ResLib's
+monitor window differs from tasai's (docs/resolution.md).  Each Popovici row also carries
+``d_cov_vs_peer``, the largest relative difference of the covariance's diagonal from neutronpy's, and
+``d_fwhm_vs_cooper_nathans``, how much narrower the Popovici scan is than the Cooper-Nathans one.
+
 Each tasai row carries its deviations from rescalculator and from the Monte Carlo (centre in units of the
 FWHM, FWHM and integral relative); ``success`` = all three within 2 % of rescalculator.  ``--plot`` draws the
 focusing pair: the steep mode's constant-Q scans at h = 1 ± 0.15, projected, linearised and sampled, with
 rescalculator's points.
 """
 from __future__ import annotations
+
+import contextlib
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -31,6 +42,13 @@ GAMMA = 0.3
 STEEP = {"gap": 3.0, "W": 20.0}
 FLAT = {"gap": 3.0, "W": 1.0}
 POINTS = [("steep", 1.15), ("steep", 0.85), ("steep", 1.25), ("flat", 1.1), ("flat", 1.3), ("flat", 1.5)]
+#: Popovici's sizes and distances (cm): illustrative values of a thermal TAS, not any instrument's as-built
+#: dimensions; a cuboid sample (depth along Q) so the sample's turn with Q is exercised
+GEOMETRY = {"distances": {"source_mono": 200.0, "mono_sample": 160.0, "sample_ana": 100.0, "ana_detector": 60.0},
+            "source": {"width": 6.0, "height": 12.0}, "mono": {"width": 15.0, "height": 15.0, "depth": 0.2},
+            "sample": {"shape": "cuboid", "width": 1.0, "depth": 2.0, "height": 2.0},
+            "ana": {"width": 15.0, "height": 15.0, "depth": 0.2}, "detector": {"width": 5.0, "height": 15.0},
+            "monitor": {"width": 6.0, "height": 12.0}}
 
 
 class Protocol(BaseModel):
@@ -52,12 +70,79 @@ class CosMode(ForwardModel):
         return Modes(params["gap"] + params["W"] * (1 - np.cos(2 * np.pi * h)) / 2, np.ones(len(h)))
 
 
-def instrument():
+def instrument(geometry=None):
     from tasai.config import InstrumentConfig
     from tasai.physics.tas import TASModel
     return TASModel(InstrumentConfig(name="thermal TAS (HB-3 like)", hcol=(48, 40, 40, 120), vcol=(120,) * 4,
                                      mono_mosaic=35, ana_mosaic=35, sample_mosaic=30, mono_d=3.354, ana_d=3.354,
-                                     limits={}))
+                                     limits={}, geometry=geometry))
+
+
+def source_r0(tas, hkl, E):
+    """Popovici's R0 normalised to the source (ResLib's moncor = 0), (N,)."""
+    from tasai.physics.popovici import popovici
+    k = tas.kinematics(hkl, E)
+    return popovici(k.ki, k.kf, k.q, k.theta_m, k.theta_a, k.two_theta, k.phi, tas._alpha, tas._beta, tas._eta,
+                    tas._eta_s, tas._eta_sv, tas.geometry, want_r0=True, monitor=False)[2]
+
+
+@contextlib.contextmanager
+def _neutronpy_shims():
+    """neutronpy 2.0.0 on numpy 2: its version string needs ``pkg_resources.require`` and its scattering
+    triangle the removed ``np.complex`` alias; both only for the duration of the call."""
+    import sys
+    import types
+    import warnings
+    added = "pkg_resources" not in sys.modules
+    if added:
+        stub = types.ModuleType("pkg_resources")
+        stub.require = lambda name: [types.SimpleNamespace(version="2.0.0")]
+        sys.modules["pkg_resources"] = stub
+    had = hasattr(np, "complex")
+    if not had:
+        np.complex = complex
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        if added:
+            sys.modules.pop("pkg_resources", None)
+        if not had:
+            del np.complex
+
+
+def neutronpy_popovici(geom=GEOMETRY):
+    """A function (|Q| (N,), E (N,)) -> (R0 source-normalised, M (N, 4, 4) in (Qx, Qy, E, Qz)) by neutronpy 2.0.0's
+    Popovici, for the bench's instrument; None when neutronpy is not usable."""
+    try:
+        with _neutronpy_shims():
+            from neutronpy import Instrument
+            from neutronpy.crystal import Sample
+            from neutronpy.instrument.tas_instrument import _Dummy
+    except Exception:
+        return None
+    s, d = geom["sample"], geom["distances"]
+    samp = Sample(4, 4, 10, 90, 90, 90, u=[1, 0, 0], v=[0, 1, 0], mosaic=30, vmosaic=30, direct=-1,
+                  width=s["width"], depth=s["depth"], height=s["height"], shape="rectangular")
+    ins = Instrument(14.7, samp, hcol=[48, 40, 40, 120], vcol=[120] * 4, mono="PG(002)", mono_mosaic=35,
+                     ana="PG(002)", ana_mosaic=35)
+    ins.mono.dir, ins.ana.dir, ins.infin, ins.method, ins.moncor = 1, 1, -1, 1, 0
+    ins.arms = [d["source_mono"], d["mono_sample"], d["sample_ana"], d["ana_detector"], d["mono_sample"]]
+    for obj, part in ((ins.mono, "mono"), (ins.ana, "ana")):
+        obj.width, obj.height, obj.depth = (geom[part][k] for k in ("width", "height", "depth"))
+    for attr, part, kind in (("guide", "source", "Guide"), ("detector", "detector", "Detector"),
+                             ("monitor", "monitor", "Monitor")):
+        o = _Dummy(kind)
+        o.width, o.height = geom[part]["width"], geom[part]["height"]
+        setattr(ins, attr, o)
+    perm = [0, 1, 3, 2]
+
+    def calc(q, E):
+        with _neutronpy_shims():
+            R0, RM = ins.calc_resolution_in_Q_coords(np.asarray(q, float), np.asarray(E, float))
+        return np.asarray(R0, float), np.asarray(RM, float)[:, perm][:, :, perm]
+    return calc
 
 
 def scan(tas, params, h0, half, n):
@@ -99,8 +184,10 @@ def brute_mc(model, params, kernel, n, seed=0, chunk=20_000):
     return acc / n * kernel.r0_volume
 
 
-def peer(params, hkl, E, accuracy):
-    """rescalculator's ConvolutionCalculator on the scan (None when rescalculator is not installed)."""
+def peer(params, hkl, E, accuracy, matrices=None):
+    """rescalculator's ConvolutionCalculator on the scan (None when rescalculator is not installed); with
+    ``matrices`` (a :func:`neutronpy_popovici` function) it convolves those matrices instead of its own
+    Cooper-Nathans ones (source-normalised R0)."""
     try:
         from lattice_calculator import Lattice
         from rescalculator import ConvolutionCalculator, TASResolution
@@ -120,7 +207,15 @@ def peer(params, hkl, E, accuracy):
         om = p["gap"] + p["W"] * (1 - np.cos(2 * np.pi * H)) / 2
         return (GAMMA / np.pi / ((W - om) ** 2 + GAMMA ** 2))[None, :]
 
-    cc = ConvolutionCalculator(TASResolution(lat, backend="numpy"), backend="numpy")
+    res = TASResolution(lat, backend="numpy")
+    if matrices is not None:
+        class _Given(TASResolution):
+            def ResMat_vectorized(self, Q, W, EXP):
+                R0, M = matrices(np.asarray(Q, float), np.asarray(W, float))
+                return R0, np.moveaxis(M, 0, 2)             # ResLib's (4, 4, N), axes (Qx, Qy, E, Qz)
+        res = _Given(lat, backend="numpy")
+        exp = {**exp, "moncor": 0}
+    cc = ConvolutionCalculator(res, backend="numpy")
     return cc.convolve(sqw, None, hkl[:, 0], hkl[:, 1], hkl[:, 2], E, [exp] * n, params, method="fixed",
                        accuracy=tuple(accuracy))
 
@@ -162,6 +257,55 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                                           and abs(d["d_fwhm"]) <= protocol.tolerance
                                           and abs(d["d_integral"]) <= protocol.tolerance)
             runs.append(row)
+    # Popovici: the same scans with the geometry's matrix, against neutronpy's matrix in rescalculator's ConvRes
+    ptas = instrument(GEOMETRY)
+    npop = neutronpy_popovici()
+    for kind, h0 in POINTS:
+        params = STEEP if kind == "steep" else FLAT
+        progress(f"resolution: Popovici, {kind} mode at h = {h0}")
+        hkl, E = scan(ptas, params, h0, protocol.half_range, protocol.n_e)
+        k = rc.resolution_kernel(ptas, hkl, E)
+        k.r0 = source_r0(ptas, hkl, E)
+        ys = {"tasai sampled": rc.convolved_spectrum(model, params, k, "sampled", GAMMA, norm="r0"),
+              "tasai linearised": rc.convolved_spectrum(model, params, k, "linearised", GAMMA, norm="r0"),
+              "monte carlo": brute_mc(model, params, k, protocol.mc_samples)}
+        d_cov = None
+        if npop is not None:
+            ref = peer(params, hkl, E, protocol.peer_accuracy, matrices=npop)
+            if ref is not None:
+                ys["peer"] = np.asarray(ref, float)
+            _, Mp = npop(ptas.kinematics(hkl, E).q, E)
+            cp, ct = np.linalg.inv(Mp), k.cov
+            d_cov = float(np.max(np.abs(np.diagonal(ct, axis1=1, axis2=2) / np.diagonal(cp, axis1=1, axis2=2) - 1)))
+        scans[(f"popovici-{kind}", h0)] = (E, ys)
+        st = {m: stats(E, y) for m, y in ys.items()}
+        cn_fwhm = next(r["fwhm"] for r in runs if r["mode"] == kind and r["h"] == h0 and r["method"] == "tasai sampled")
+        for m, (c, w, A) in st.items():
+            row = {"policy": f"popovici {kind} h={h0:g}: {m}", "seed": 0, "mode": kind, "h": h0,
+                   "method": f"popovici: {m}", "centre": c, "fwhm": w, "integral": A}
+            if m.startswith("tasai"):
+                if m == "tasai sampled":
+                    row["d_fwhm_vs_cooper_nathans"] = w / cn_fwhm - 1.0
+                if d_cov is not None:
+                    row["d_cov_vs_peer"] = d_cov
+                for other, tag in (("peer", "peer"), ("monte carlo", "mc")):
+                    if other in st:
+                        row.update({f"{key}_vs_{tag}": v for key, v in _dev(st[m], st[other]).items()})
+                if "peer" in st:
+                    d = _dev(st[m], st["peer"])
+                    row["success"] = bool(d["d_centre_fwhm"] <= protocol.tolerance
+                                          and abs(d["d_fwhm"]) <= protocol.tolerance
+                                          and abs(d["d_integral"]) <= protocol.tolerance)
+            runs.append(row)
+    if npop is None:
+        skipped["popovici: peer"] = ("skipped: neutronpy 2.0.0 is not usable (pip install --no-deps "
+                                     "neutronpy==2.0.0)")
+    notes.append("Popovici rows: GEOMETRY of tasai/bench/resolution.py (illustrative thermal-TAS sizes, cm; cuboid "
+                 "sample); peer = neutronpy 2.0.0's Popovici matrix (method = 1) convolved by rescalculator's "
+                 "ConvolutionCalculator; R0 normalised to the source on both sides (moncor = 0): ResLib couples the "
+                 "monitor's height into the horizontal angle, tasai its width (docs/resolution.md); rescalculator "
+                 "2.0.1 has no runnable Popovici (its TASResolution ignores EXP['method']; the Popovici code is in "
+                 "its Python-2 modules)")
     if not any(r["method"] == "rescalculator" for r in runs):
         skipped["rescalculator"] = "skipped: rescalculator is not installed (pip install rescalculator)"
     notes += [f"Lorentzian HWHM {GAMMA} meV; {protocol.n_e} energies over ±{protocol.half_range:g} meV; "
@@ -188,7 +332,8 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
                 model, STEEP, k.subset(slice(40, 41)))[0, 0, :2])}
     return BenchOutput(runs=runs, noise_model="none (expected intensities)",
                        metrics=["centre", "fwhm", "integral", "d_centre_fwhm_vs_peer", "d_fwhm_vs_peer",
-                                "d_integral_vs_peer", "d_centre_fwhm_vs_mc", "d_fwhm_vs_mc", "d_integral_vs_mc"],
+                                "d_integral_vs_peer", "d_centre_fwhm_vs_mc", "d_fwhm_vs_mc", "d_integral_vs_mc",
+                                "d_cov_vs_peer", "d_fwhm_vs_cooper_nathans"],
                        skipped=skipped, notes=notes, extra=extra)
 
 

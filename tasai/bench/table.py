@@ -345,8 +345,20 @@ def _resolution(R: Results) -> str:
                     f"{w['d_integral']:.2g} %")
         out.append(f"{meth}: {ok}/{len(rows)} scans within 2 % of rescalculator; largest deviations from "
                    f"rescalculator {worst('peer')}, from the Monte Carlo {worst('mc')}")
-    return ("constant-Q scans, steep and flat mode at 3 Q each, vs rescalculator 2.0.1 ConvRes (accuracy 15) and "
+    text = ("constant-Q scans, steep and flat mode at 3 Q each, vs rescalculator 2.0.1 ConvRes (accuracy 15) and "
             "a brute-force 4-D Monte Carlo: " + "; ".join(out))
+    pop = [r for r in d["runs"] if r["method"] == "popovici: tasai sampled"]
+    if pop and all("d_fwhm_vs_peer" in r for r in pop):
+        ok = sum(bool(r.get("success")) for r in pop)
+        w = {k: 100 * max(abs(r[f"{k}_vs_peer"]) for r in pop) for k in ("d_centre_fwhm", "d_fwhm", "d_integral")}
+        cov = 100 * max(r["d_cov_vs_peer"] for r in pop)
+        nar = [100 * -r["d_fwhm_vs_cooper_nathans"] for r in pop]
+        text += (f". Popovici (the bench's illustrative sizes): tasai sampled {ok}/{len(pop)} scans within 2 % of "
+                 f"neutronpy 2.0.0's Popovici matrix convolved by rescalculator's ConvRes (largest deviations: "
+                 f"centre {w['d_centre_fwhm']:.2g} % of the FWHM, FWHM {w['d_fwhm']:.2g} %, integral "
+                 f"{w['d_integral']:.2g} %; covariance diagonal {cov:.2g} %); scans {min(nar):.2g}-{max(nar):.2g} % "
+                 f"narrower than Cooper-Nathans")
+    return text
 
 
 def _latency_resolution(R: Results) -> str:
