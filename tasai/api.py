@@ -42,7 +42,7 @@ from tasai.physics import noise
 from tasai.physics.backend import ForwardModel, Modes, as_hkl
 from tasai.physics.groundstate import minimise as minimise_ground_state
 from tasai.physics.magnet import MAGNET_PRESETS, MagnetDescription, MagnetPreset, magnet_preset, parse_magnet_description
-from tasai.physics.noise import expected_llr, noise_from_context, predict_sigma
+from tasai.physics.noise import expected_llr, intensity_from_counts, noise_from_context, predict_sigma
 from tasai.physics.observation import NUISANCE, ObservationModel, truth_observation_config
 from tasai.physics.tas import TASModel
 from tasai.physics.window import Candidates, Cut
@@ -88,7 +88,7 @@ __all__ = [
     "measurements_by_id",
     # building blocks
     "LogGP", "last_refit", "contrast", "near_measured", "IDWMapState", "map_reference", "reference_sigma_e",
-    "noise", "noise_from_context", "predict_sigma", "expected_llr", "NUISANCE", "ObservationModel",
+    "noise", "noise_from_context", "predict_sigma", "intensity_from_counts", "expected_llr", "NUISANCE", "ObservationModel",
     "truth_observation_config", "TASModel", "held_karp", "improve_tour", "move_time_matrix", "path_cost", "Registry",
     "default_registry", "get_plugin_manager",
     "RunStreams", "bluesky_tools",

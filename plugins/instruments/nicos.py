@@ -36,7 +36,6 @@ never a second count.  A repeated request id returns the stored measurement.
 """
 from __future__ import annotations
 
-import math
 import os
 import sys
 import threading
@@ -46,7 +45,8 @@ from typing import Any, Literal, Mapping
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriverSpec, Measurement, MeasurementRequest,
+from tasai.api import (ConfigError, hookimpl, InstrumentConfig, InstrumentDriverSpec, intensity_from_counts, Measurement,
+                       MeasurementRequest,
                        measurements_by_id, MissingDependencyError, Position, RequestRefused, StatefulDriver, TasaiError,
                        UsageError, validate_options)
 
@@ -454,10 +454,8 @@ if _tasai['allowed'][0]:
         recovered = bool(res.get("recovered"))
         # a recovered count's move time was not seen by anyone alive: record 0 and say so in the source
         move = 0.0 if recovered else max(0.0, float(res["t1"]) - float(res["t0"]))
-        noise = self.config.noise
-        rt = noise.counts_per_unit * t_count
-        inten = counts / rt
-        sig = max(math.sqrt(max(counts, 1.0) / rt ** 2 + (noise.systematic * inten) ** 2), noise.floor)
+        rt = self.config.noise.counts_per_unit * t_count
+        inten, sig = (float(x) for x in intensity_from_counts(counts, t_count, self.config.noise))
         t_start = self._clock
         wall = move + t_count if recovered else float(res["t2"]) - float(res["t0"])
         self._clock = t_start + max(wall, move + t_count)

@@ -175,7 +175,16 @@ def provenance(name: str, seeds: list[int], overrides: list[str], json_path: str
     return {"command": " ".join(shlex.quote(c) for c in cmd), "git_commit": _git("rev-parse", "HEAD"),
             "git_dirty": (bool(status) if status is not None else None),
             "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "machine": machine()}
+            "machine": machine(), "load_average_start": _loadavg()}
+
+
+def _loadavg() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages: timings on a shared 2-core machine mean little without them."""
+    import os
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
 
 
 def _num(v) -> float | None:
@@ -278,6 +287,7 @@ def run_benchmark(name: str, seeds: list[int], overrides: list[str], progress: C
     t0 = time.perf_counter()
     out: BenchOutput = mod.run(protocol, seeds, progress or (lambda msg: None))
     prov["wall_s"] = round(time.perf_counter() - t0, 1)
+    prov["load_average_end"] = _loadavg()
     summary = summarise(out)
     doc = {"benchmark": name, "provenance": prov, "config": protocol.model_dump(mode="json"),
            "overrides": list(overrides), "seeds": seeds, "noise_model": out.noise_model, "runs": out.runs,

@@ -251,11 +251,9 @@ def counts_to_intensity(counts: float, monitor: float | None, count_time: float,
     t = float(count_time)
     if monitor_rate and monitor:
         t = float(monitor) / float(monitor_rate)
-    rt = noise.counts_per_unit * t
-    c = float(counts)
-    inten = c / rt
-    sig = max(math.sqrt(max(c, 1.0) / rt ** 2 + (noise.systematic * inten) ** 2), noise.floor)
-    return inten, sig, t
+    from tasai.physics.noise import intensity_from_counts
+    inten, sig = intensity_from_counts(float(counts), t, noise)
+    return float(inten), float(sig), t
 
 
 # ---------------------------------------------------------------------------------------------- the service

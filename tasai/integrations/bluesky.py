@@ -57,13 +57,9 @@ def _import():
 
 
 def intensity_from_counts(counts, count_time, noise) -> tuple[np.ndarray, np.ndarray]:
-    """(intensity, sigma) from detector counts: ``I = counts / (r t)``,
-    ``sigma = max(sqrt(max(counts, 1) / (r t)^2 + (s I)^2), floor)`` (:mod:`tasai.physics.noise`, Poisson)."""
-    c = np.asarray(counts, float)
-    rt = noise.counts_per_unit * np.asarray(count_time, float)
-    inten = c / rt
-    sig = np.sqrt(np.maximum(c, 1.0) / rt ** 2 + (noise.systematic * inten) ** 2)
-    return inten, np.maximum(sig, noise.floor)
+    """(intensity, sigma) from detector counts: the Poisson rule of :func:`tasai.physics.noise.intensity_from_counts`."""
+    from tasai.physics.noise import intensity_from_counts as rule
+    return rule(counts, count_time, noise)
 
 
 # ---------------------------------------------------------------------------------------------- devices

@@ -93,6 +93,17 @@ def expected_llr(I_a, I_b, count_time, cfg: NoiseConfig, systematic: float | Non
     return np.maximum(0.5 * (kl_ab + kl_ba), 0.0)
 
 
+def intensity_from_counts(counts, count_time, cfg: NoiseConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(intensity, sigma) of detector counts by the Poisson rule above: ``intensity = counts / (r t)``,
+    ``sigma = max(sqrt(max(counts, 1) / (r t)^2 + (s intensity)^2), floor)`` (vectorised; scalars give 0-d
+    arrays).  Every driver that reads real counts (NICOS, bluesky, ARIANE) and the simulated instrument use it."""
+    c = np.asarray(counts, float)
+    rt = _rt(count_time, cfg)
+    inten = c / rt
+    sig = np.sqrt(np.maximum(c, 1.0) / rt ** 2 + (cfg.systematic * inten) ** 2)
+    return inten, np.maximum(sig, cfg.floor)
+
+
 def sample(I_true, count_time, cfg: NoiseConfig, rng: np.random.Generator, I_ref=None):
     """Draw a measurement at true intensity ``I_true``: returns ``(counts, intensity, sigma)`` arrays."""
     I = np.asarray(I_true, float)
@@ -101,8 +112,7 @@ def sample(I_true, count_time, cfg: NoiseConfig, rng: np.random.Generator, I_ref
     rt = np.broadcast_to(_rt(count_time, cfg), I.shape)
     if cfg.kind == "poisson":
         counts = rng.poisson(np.maximum(I, 0.0) * rt).astype(float)
-        inten = counts / rt
-        sig = np.sqrt(np.maximum(counts, 1.0) / rt ** 2 + (cfg.systematic * inten) ** 2)
+        inten, sig = intensity_from_counts(counts, count_time, cfg)
     elif cfg.kind == "gaussian":
         sg = _gauss_sigma(I, cfg, I_ref)               # the draw may use the truth ...
         inten = I + sg * rng.standard_normal(I.shape)
