@@ -7,7 +7,8 @@ reslattice.py and respython.py, which do not import).  neutronpy 2.0.0's ``Tripl
 (another ResLib port, ``method = 1``) computes it; it pins numpy < 2, so it is installed with ``--no-deps`` and
 run here with two shims for removed APIs (``pkg_resources.require`` for its version string and the
 ``np.complex`` alias).  Its matrix feeds rescalculator's ``ConvolutionCalculator`` (ResLib ConvRes) for the
-convolved scans, so the peer's matrix *and* its convolution are independent of tasai."""
+convolved scans, so the peer's matrix *and* its convolution are independent of tasai.  A ray trace through the
+exact geometry, written here (the end of the file), checks the matrix without ResLib's matrices."""
 from __future__ import annotations
 
 import contextlib
@@ -323,3 +324,145 @@ def test_the_docs_geometry_block_validates():
         tas = TASModel(InstrumentConfig(**BASE, geometry=b["instrument"]["geometry"]))
         assert tas.resolution_method == "popovici"
         assert np.all(np.isfinite(tas.resolution(np.array([[1.2, 0, 0]]), np.array([5.0])).matrix))
+
+
+# ---------------------------------------------------------------------------------------------- a ray trace
+
+_HB, _FW, _ARC = 2.072142, 2.0 * np.sqrt(2.0 * np.log(2.0)), np.pi / (180 * 60)
+
+
+def _rot(v, a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
+def _unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _ray_trace_cov(tas, hkl, E, geom, n=200_000, seed=0):
+    """Weighted covariance (4, 4) of (dQx, dQy, dE, dQz) over exact neutron paths through the geometry, by
+    adaptive importance sampling of the 13 crossing coordinates (tempered, Gaussian proposals fitted to the
+    weighted samples; the proposal only sets the variance, the weights make the estimate exact)."""
+    k = tas.kinematics(np.atleast_2d(hkl), np.atleast_1d(E))
+    ki0, kf0, q0 = float(k.ki[0]), float(k.kf[0]), float(k.q[0])
+    thm, tha, tt = float(k.theta_m[0]), float(k.theta_a[0]), float(k.two_theta[0])
+    d = geom["distances"]
+    L0, L1, L2, L3 = d["source_mono"], d["mono_sample"], d["sample_ana"], d["ana_detector"]
+    z = np.array([0.0, 0.0, 1.0])
+    u0 = np.array([1.0, 0.0, 0.0]); u1 = _rot(u0, 2 * thm); u2 = _rot(u1, tt); u3 = _rot(u2, 2 * tha)
+    M0 = np.zeros(3); S0 = M0 - L0 * u0; X0 = M0 + L1 * u1; A0 = X0 + L2 * u2; D0 = A0 + L3 * u3
+    gm = _unit(u1 - u0); ga = _unit(u3 - u2)
+    Q0 = ki0 * u1 - kf0 * u2
+    qx = _unit(Q0); qy = np.cross(z, qx)
+    E0 = _HB * (ki0 ** 2 - kf0 ** 2)
+    c = tas.config
+    sa_ = np.asarray(c.hcol, float) * _ARC / _FW
+    sb_ = np.asarray(c.vcol, float) * _ARC / _FW
+    eta = np.array([c.mono_mosaic, c.mono_vmosaic or c.mono_mosaic, c.ana_mosaic, c.ana_vmosaic or c.ana_mosaic]) * _ARC / _FW
+    src, det, mono, ana, samp = (geom[p] for p in ("source", "detector", "mono", "ana", "sample"))
+    fs = 16.0 if src.get("shape") == "circular" else 12.0
+    fd = 16.0 if det.get("shape") == "circular" else 12.0
+    cub = samp.get("shape", "cylindrical") == "cuboid"
+    # the 13 coordinates: (axis vector, origin, prior sigma); the prior is the shapes' second moments
+    axes = [(np.cross(z, u0), S0, src["width"] / np.sqrt(fs)), (z, S0, src["height"] / np.sqrt(fs)),
+            (gm, M0, mono["depth"] / np.sqrt(12)), (np.cross(z, gm), M0, mono["width"] / np.sqrt(12)),
+            (z, M0, mono["height"] / np.sqrt(12)),
+            (qx if cub else u0, X0, (samp["depth"] / np.sqrt(12)) if cub else samp["diameter"] / 4),
+            (qy if cub else np.cross(z, u0), X0, (samp["width"] / np.sqrt(12)) if cub else samp["diameter"] / 4),
+            (z, X0, samp["height"] / np.sqrt(12)),
+            (ga, A0, ana["depth"] / np.sqrt(12)), (np.cross(z, ga), A0, ana["width"] / np.sqrt(12)),
+            (z, A0, ana["height"] / np.sqrt(12)),
+            (np.cross(z, u3), D0, det["width"] / np.sqrt(fd)), (z, D0, det["height"] / np.sqrt(fd))]
+    prior_sd = np.array([a[2] for a in axes])
+    groups = [(0, 2), (2, 5), (5, 8), (8, 11), (11, 13)]
+
+    def inv_r(r):
+        return 0.0 if r is None else 1.0 / r
+
+    def evaluate(U):
+        P = []
+        for lo, hi in groups:
+            p = axes[lo][1] + sum(U[:, j:j + 1] * axes[j][0] for j in range(lo, hi))
+            P.append(p)
+        v = [_unit(P[i + 1] - P[i]) for i in range(4)]
+        loglik = np.zeros(len(U))
+        for i, ui in enumerate((u0, u1, u2, u3)):
+            a = np.arctan2(v[i] @ np.cross(z, ui), v[i] @ ui)
+            b = np.arcsin(np.clip(v[i][:, 2], -1, 1))
+            loglik -= 0.5 * (a / sa_[i]) ** 2 + 0.5 * (b / sb_[i]) ** 2
+        for vin, vout, gn, yy, zz, xtal, eh, ev in ((v[0], v[1], gm, U[:, 3], U[:, 4], mono, eta[0], eta[1]),
+                                                   (v[2], v[3], ga, U[:, 9], U[:, 10], ana, eta[2], eta[3])):
+            greq = _unit(vout - vin)
+            nloc = _unit(gn - yy[:, None] * inv_r(xtal.get("rh")) * np.cross(z, gn)
+                        - zz[:, None] * inv_r(xtal.get("rv")) * z)
+            h = (np.arctan2(greq @ np.cross(z, gn), greq @ gn) - np.arctan2(nloc @ np.cross(z, gn), nloc @ gn))
+            t = np.arcsin(np.clip(greq[:, 2], -1, 1)) - np.arcsin(np.clip(nloc[:, 2], -1, 1))
+            loglik -= 0.5 * (h / eh) ** 2 + 0.5 * (t / ev) ** 2
+        ki = d_m / np.linalg.norm(v[1] - v[0], axis=1)
+        kf = d_a / np.linalg.norm(v[3] - v[2], axis=1)
+        dQ = ki[:, None] * v[1] - kf[:, None] * v[2] - Q0
+        X = np.stack([dQ @ qx, dQ @ qy, _HB * (ki ** 2 - kf ** 2) - E0, dQ @ z], axis=1)
+        return loglik, X
+
+    d_m, d_a = tas.tau_m, tas.tau_a
+    rng = np.random.default_rng(seed)
+    mu, cov = np.zeros(13), np.diag(prior_sd ** 2)
+    for beta, m, inflate in ((0.05, n // 4, 1.0), (0.2, n // 4, 1.0), (0.5, n // 4, 1.0), (1.0, n // 4, 1.0),
+                             (1.0, n, 1.5)):
+        Lc = np.linalg.cholesky(cov * inflate)
+        Z = rng.standard_normal((m, 13))
+        U = mu + Z @ Lc.T
+        logq = -0.5 * np.sum(Z ** 2, axis=1) - np.sum(np.log(np.diag(Lc)))
+        logprior = -0.5 * np.sum((U / prior_sd) ** 2, axis=1)
+        loglik, X = evaluate(U)
+        lw = logprior + beta * loglik - logq
+        w = np.exp(lw - lw.max())
+        w /= w.sum()
+        mu = w @ U
+        cov = (w[:, None] * (U - mu)).T @ (U - mu) + 1e-12 * np.eye(13)
+    ess = 1.0 / np.sum(w ** 2)
+    mean = w @ X
+    cx = (w[:, None] * (X - mean)).T @ (X - mean)
+    cx[1, 1] += (q0 * tas._eta_s) ** 2
+    cx[3, 3] += (q0 * tas._eta_sv) ** 2
+    return cx, mean, ess
+
+
+_CURVED = {**GEOM, "mono": {**GEOM["mono"], "rv": 120.0, "rh": 400.0}, "ana": {**GEOM["ana"], "rh": 250.0},
+           "sample": {"shape": "cylindrical", "diameter": 1.5, "height": 2.0},
+           "source": {"width": 5.0, "height": 5.0, "shape": "circular"}}
+
+
+@pytest.mark.parametrize("geom,senses,hkl,E", [(GEOM, (1, -1, 1), [1.15, 0, 0], 7.0),
+                                               (GEOM, (1, -1, 1), [1.5, 0.3, 0], 4.0),
+                                               (_CURVED, (-1, 1, -1), [1.15, 0, 0], 7.0),
+                                               ("optimal", (1, -1, 1), [0.85, 0, 0], 12.0)],
+                         ids=["flat-cuboid", "flat-cuboid-off-axis", "curved-cylinder-mirrored", "optimal-mono-rv"])
+def test_matrix_matches_an_exact_geometry_ray_trace(geom, senses, hkl, E):
+    """The covariance of (Q, E) over exact neutron paths - points drawn on source, crystals, sample and detector
+    with the shapes' second moments, straight flights between them, Gaussian collimator transmissions of the
+    exact angles, Bragg's law k = tau / |v_out - v_in| on each crystal and the mosaic weight of the block
+    rotation between the required scattering vector and the local normal of the (curved) crystal - written
+    here from the geometry, not from Popovici's matrices.  Widths within 1.5 %, correlations within 0.02; the
+    curved case is > 5 % away from the flat matrix (so the check sees the curvatures)."""
+    if geom == "optimal":
+        tas0 = _tas(GEOM, senses=senses)
+        th = float(tas0.kinematics(np.array([hkl]), np.array([E])).theta_m[0])
+        L0, L1 = GEOM["distances"]["source_mono"], GEOM["distances"]["mono_sample"]
+        rv = 2 * L0 * L1 * abs(np.sin(th)) / (L0 + L1)
+        ours = _tas({**GEOM, "mono": {**GEOM["mono"], "rv": "optimal"}}, senses=senses)
+        geom = {**GEOM, "mono": {**GEOM["mono"], "rv": rv}}
+    else:
+        ours = _tas(geom, senses=senses)
+    cov, mean, ess = _ray_trace_cov(ours, hkl, E, geom, n=50_000, seed=3)
+    assert ess > 5_000
+    C = np.linalg.inv(ours.resolution(np.array([hkl]), np.array([E])).matrix[0])
+    sd, sd_rt = np.sqrt(np.diag(C)), np.sqrt(np.diag(cov))
+    assert sd_rt == pytest.approx(sd, rel=0.015)
+    corr = lambda c: c / np.outer(np.sqrt(np.diag(c)), np.sqrt(np.diag(c)))    # noqa: E731
+    assert np.max(np.abs(corr(cov) - corr(C))) < 0.02
+    if geom is _CURVED:
+        flat = {**geom, "mono": GEOM["mono"], "ana": GEOM["ana"]}
+        C_flat = np.linalg.inv(_tas(flat, senses=senses).resolution(np.array([hkl]), np.array([E])).matrix[0])
+        assert np.max(np.abs(sd_rt / np.sqrt(np.diag(C_flat)) - 1)) > 0.05
