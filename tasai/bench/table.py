@@ -318,16 +318,40 @@ def _pilot_sampled(R: Results) -> str:
     return "planner on `projected` in both; " + "; ".join(out) + f" (truth J1 1.25, J2 0.2, D 0.02; {seeds(d)})"
 
 
+#: the hybrid with the world's instrument on 'sampled', one file per seed (each ~25-60 min on the shared machine):
+#: ``tasai bench blind --seeds N --set 'methods=["hybrid"]' --set 'scenarios=["pyspinw_gapped"]' --set
+#: truth_resolution=sampled --json benchmarks/results/blind-pyspinw_gapped-hybrid-sampled-seedN.json``
+HYBRID_SAMPLED = "blind-pyspinw_gapped-hybrid-sampled-seed{}"
+
+
+def _hybrid_sampled_runs(R: Results) -> list[dict]:
+    """The ``pyspinw_gapped/hybrid`` run of every per-seed file present (seeds 0-4), in seed order."""
+    runs = []
+    for seed in range(5):
+        try:
+            doc = R(HYBRID_SAMPLED.format(seed))
+        except Missing:
+            continue
+        runs += [r for r in doc["runs"] if r["policy"] == "pyspinw_gapped/hybrid" and r["seed"] == seed]
+    return runs
+
+
 def _blind_sampled(R: Results) -> str:
     d = R("blind-pyspinw-sampled-maps")
     parts = _blind_parts(d)
-    tail = ""
-    try:
-        h = R("blind-pyspinw_gapped-hybrid-sampled-seed0")
-        r = next(x for x in h["runs"] if x["policy"] == "pyspinw_gapped/hybrid")
-        tail = (f"; hybrid on pyspinw_gapped, seed 0 only (~25 min per run here): final error "
+    hyb = _hybrid_sampled_runs(R)
+    if len(hyb) == 1:
+        r = hyb[0]
+        tail = (f"; hybrid on pyspinw_gapped, seed {r['seed']} only (~25 min per run here): final error "
                 f"{_fmt(r['final_error'])}, {'reached' if r.get('success') else 'did not reach'} the threshold")
-    except (Missing, StopIteration):
+    elif hyb:
+        k, n = sum(bool(r.get("success")) for r in hyb), len(hyb)
+        lo, hi = wilson_interval(k, n)
+        errs = [r["final_error"] for r in hyb]
+        tail = (f"; hybrid on pyspinw_gapped, seeds {seed_spec([r['seed'] for r in hyb])} (one file per seed, "
+                f"~25 min or more per run here): final error {_fmt(_median(errs))} [{_fmt(_quantile(errs, 0.25))}-"
+                f"{_fmt(_quantile(errs, 0.75))}], {k}/{n} [{lo:.2f}-{hi:.2f}] reached the threshold")
+    else:
         tail = "; the hybrid rows did not run to completion at this commit"
     return ("the PySpinW rows with the world's instrument on `sampled`, planners on `projected` (the maps are "
             "scored against that instrument's own truth): " + ". ".join(parts) + tail + f"; {seeds(d)}")
@@ -762,20 +786,32 @@ def _moves_pilot(R: Results) -> list[str]:
     return rows
 
 
+def _median(x) -> float:
+    return _quantile(x, 0.5)
+
+
+def _quantile(x, q: float) -> float:
+    """Linear-interpolation quantile (numpy's default) without importing numpy here."""
+    v = sorted(float(a) for a in x)
+    pos = q * (len(v) - 1)
+    lo = int(math.floor(pos))
+    hi = min(lo + 1, len(v) - 1)
+    return v[lo] + (v[hi] - v[lo]) * (pos - lo)
+
+
 def _moves_blind(R: Results) -> list[str]:
     """The PySpinW blind rows: grid and enhanced Log-GP over seeds 0-4 (``blind-pyspinw-sampled-maps.json``),
-    the hybrid on seed 0 of pyspinw_gapped only (``blind-pyspinw_gapped-hybrid-sampled-seed0.json``: ~25 min
-    per run on the loaded machine), against ``blind-pyspinw.json`` (instrument projected)."""
+    the hybrid on pyspinw_gapped from one file per seed (:data:`HYBRID_SAMPLED`: ~25 min or more per run on the
+    loaded machine; the seeds present), against ``blind-pyspinw.json`` (instrument projected) on the same seeds."""
     base = R("blind-pyspinw")
     rows = []
     try:
         maps = R("blind-pyspinw-sampled-maps")
     except Missing:
         maps = None
-    try:
-        hyb = R("blind-pyspinw_gapped-hybrid-sampled-seed0")
-    except Missing:
-        hyb = None
+    hyb_runs = _hybrid_sampled_runs(R)
+    hyb = {"seeds": [r["seed"] for r in hyb_runs], "runs": hyb_runs,
+           "summary": {"pyspinw_gapped/hybrid": {}}} if hyb_runs else None
     if maps is None and hyb is None:
         raise Missing("blind-pyspinw-sampled-maps.json missing")
     for sc in ("pyspinw_single", "pyspinw_gapped"):
@@ -785,8 +821,23 @@ def _moves_blind(R: Results) -> list[str]:
             if doc is None or pol not in doc["summary"] or pol not in base["summary"]:
                 continue
             one = doc["seeds"] == [0]
+            per_seed = doc is hyb and not one          # the hybrid's per-seed files: the same seeds of the base
             for metric in ("final_error", "success"):
-                if one:      # the projected row's seed 0 beside it
+                if per_seed:
+                    sd = doc["seeds"]
+                    b_runs = [r for r in base["runs"] if r["policy"] == pol and r["seed"] in sd]
+                    if metric == "success":
+                        def kn(rs):
+                            k, n = sum(bool(r.get("success")) for r in rs), len(rs)
+                            lo, hi = wilson_interval(k, n)
+                            return f"{k}/{n} [{lo:.2f}-{hi:.2f}]"
+                        a, b, move = kn(b_runs), kn(doc["runs"]), ""
+                    else:
+                        ma = _median([r["final_error"] for r in b_runs])
+                        mb = _median([r["final_error"] for r in doc["runs"]])
+                        a, b, move = _fmt(ma), _fmt(mb), f"{mb - ma:+.3f}"
+                    what = f"{meth} {metric} (seeds {seed_spec(sd)}, one file per seed)"
+                elif one:      # the projected row's seed 0 beside it
                     b0 = next(r for r in base["runs"] if r["policy"] == pol and r["seed"] == 0)
                     d0 = next(r for r in doc["runs"] if r["policy"] == pol and r["seed"] == 0)
                     fmt = (lambda r: ("yes" if r.get("success") else "no")) if metric == "success" else \
