@@ -141,19 +141,19 @@ def popovici(ki, kf, q, theta_m, theta_a, two_theta, phi, alpha, beta, eta, eta_
     T[:, 1, 4] -= _inv_radius(geom.mono.rv, L0, L1, sm, True)
     T[:, 2, 9] -= _inv_radius(geom.ana.rh, L2, L3, sa, False)
     T[:, 3, 10] -= _inv_radius(geom.ana.rv, L2, L3, sa, True)
-    # S: the coordinates' precision (block diagonal; the cuboid sample turned into Popovici's sample frame)
-    Sinv = np.zeros((n, 13, 13))
-    diag = np.concatenate([v_src, v_mono, [0.0, 0.0, 0.0], v_ana, v_det])
-    Sinv[:, np.arange(13), np.arange(13)] = diag
+    # S: the coordinates' precision, block diagonal, inverted block by block (the cuboid sample's second
+    # moments turned into Popovici's sample frame: S_sample = R diag(1/v) Rᵀ for covariance R diag(v) Rᵀ)
+    S = np.zeros((n, 13, 13))
+    diag = 1.0 / np.concatenate([v_src, v_mono, [1.0, 1.0, 1.0], v_ana, v_det])
+    S[:, np.arange(13), np.arange(13)] = diag
     if cuboid:
         psi = ths - phi
         c, s = np.cos(psi), np.sin(psi)
         rot = np.zeros((n, 3, 3))
         rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, s, -s, c, 1.0
-        Sinv[:, 5:8, 5:8] = rot @ np.diag(v_samp) @ np.swapaxes(rot, 1, 2)
+        S[:, 5:8, 5:8] = rot @ np.diag(1.0 / v_samp) @ np.swapaxes(rot, 1, 2)
     else:
-        Sinv[:, 5:8, 5:8] = np.diag(v_samp)
-    S = np.linalg.inv(Sinv)
+        S[:, 5:8, 5:8] = np.diag(1.0 / v_samp)
     g = 1.0 / np.array([alpha[0], alpha[1], beta[0], beta[1], alpha[2], alpha[3], beta[2], beta[3]]) ** 2
     f = 1.0 / np.array([eta[0], eta[1], eta[2], eta[3]]) ** 2      # mono h, mono v, ana h, ana v
     G = np.diag(g)
