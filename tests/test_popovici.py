@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import sys
 import types
 import warnings
@@ -158,11 +159,11 @@ def test_large_sizes_approach_cooper_nathans_and_finite_sizes_only_sharpen():
 
 @contextlib.contextmanager
 def _neutronpy_shims():
-    added = "pkg_resources" not in sys.modules
-    if added:
-        stub = types.ModuleType("pkg_resources")
-        stub.require = lambda name: [types.SimpleNamespace(version="2.0.0")]
-        sys.modules["pkg_resources"] = stub
+    # always the stub while neutronpy imports: a real pkg_resources.require would refuse its numpy < 2 pin
+    saved = sys.modules.get("pkg_resources")
+    stub = types.ModuleType("pkg_resources")
+    stub.require = lambda name: [types.SimpleNamespace(version="2.0.0")]
+    sys.modules["pkg_resources"] = stub
     had_complex = hasattr(np, "complex")
     if not had_complex:
         np.complex = complex
@@ -171,8 +172,10 @@ def _neutronpy_shims():
             warnings.simplefilter("ignore")
             yield
     finally:
-        if added:
+        if saved is None:
             sys.modules.pop("pkg_resources", None)
+        else:
+            sys.modules["pkg_resources"] = saved
         if not had_complex:
             del np.complex
 
@@ -185,6 +188,8 @@ def _neutronpy_instrument(moncor=1):
             from neutronpy.crystal import Sample
             from neutronpy.instrument.tas_instrument import _Dummy
         except Exception as exc:  # not installed (pip install --no-deps neutronpy==2.0.0), or it does not import
+            if os.environ.get("CI") == "true":       # the test command installs it: in CI a skip would hide a loss
+                pytest.fail(f"neutronpy 2.0.0 is not usable in CI: {exc!r}")
             pytest.skip(f"neutronpy 2.0.0 is not usable here: {exc!r}")
     g = GEOM
     s = g["sample"]

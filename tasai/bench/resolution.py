@@ -93,11 +93,11 @@ def _neutronpy_shims():
     import sys
     import types
     import warnings
-    added = "pkg_resources" not in sys.modules
-    if added:
-        stub = types.ModuleType("pkg_resources")
-        stub.require = lambda name: [types.SimpleNamespace(version="2.0.0")]
-        sys.modules["pkg_resources"] = stub
+    # always the stub while neutronpy imports: a real pkg_resources.require would refuse its numpy < 2 pin
+    saved = sys.modules.get("pkg_resources")
+    stub = types.ModuleType("pkg_resources")
+    stub.require = lambda name: [types.SimpleNamespace(version="2.0.0")]
+    sys.modules["pkg_resources"] = stub
     had = hasattr(np, "complex")
     if not had:
         np.complex = complex
@@ -106,8 +106,10 @@ def _neutronpy_shims():
             warnings.simplefilter("ignore")
             yield
     finally:
-        if added:
+        if saved is None:
             sys.modules.pop("pkg_resources", None)
+        else:
+            sys.modules["pkg_resources"] = saved
         if not had:
             del np.complex
 
