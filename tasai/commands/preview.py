@@ -1,7 +1,7 @@
 """``tasai preview [CONFIG] [--model NAME] [--resolution FORM] [--plot map.png] [--json FILE] [--set key=value]``.
 
 The expected intensity map over the configured window (the ``[window]`` cut × energy grid, ``n_h × n_e``)
-as the instrument would see it: the observation model convolved with the Cooper-Nathans resolution and the
+as the instrument would see it: the observation model convolved with the instrument's resolution (Cooper-Nathans or Popovici) and the
 kinematic mask (unreachable points are NaN in the map, ``null`` in JSON).  No counting noise.  The
 resolution form is the source's own (the truth: ``truth.resolution``, default ``sampled``, the full 4-D
 convolution; a candidate: its ``observation.resolution``); ``--resolution projected|linearised|sampled|none``

@@ -2,8 +2,8 @@
 
 Per point: reachable or the reason (the failed check or limit), spectrometer angles A1..A6 (degrees), the
 resolution matrix (``resolution_method``: Popovici's when the config has ``[instrument.geometry]``, else
-Cooper-Nathans'; the same in the JSON's ``instrument`` block) (Gaussian ``exp(-1/2 X^T M X)``, axes ``(Qx, Qy, E, Qz)``: Qx ∥ Q, Qy ⊥ Q in the
-scattering plane, Qz vertical, in Å⁻¹, E in meV; so M is in Å², Å/meV and 1/meV²),
+Cooper-Nathans'; the same in the JSON's ``instrument`` block; a Gaussian ``exp(-1/2 X^T M X)``, axes
+``(Qx, Qy, E, Qz)``: Qx ∥ Q, Qy ⊥ Q in the scattering plane, Qz vertical, in Å⁻¹, E in meV; so M is in Å², Å/meV and 1/meV²),
 ``fwhm_e_projected`` (the broadening tasai uses) and ``fwhm_e_slice`` (fixed-Q width), and R0.
 With no CONFIG the built-in pilot's instrument is used.  Negative coordinates: ``--at=-1,0,0,5``.
 
@@ -238,7 +238,8 @@ def plot(cfg, model, points, path: str, registry=None) -> int:
             if i == 0:
                 ax.legend(fontsize=7, loc="best")
     ins = cfg.instrument
-    fig.suptitle(f"Cooper-Nathans resolution: {ins.name}, fixed {ins.fixed.upper()} = {ins.efixed:g} meV, "
+    method = "Popovici" if ins.geometry is not None else "Cooper-Nathans"
+    fig.suptitle(f"{method} resolution: {ins.name}, fixed {ins.fixed.upper()} = {ins.efixed:g} meV, "
                  f"hcol {'-'.join(f'{c:g}' for c in ins.hcol)}'; candidates at their start values", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -1,4 +1,5 @@
-"""The four-dimensional convolution of spin-wave modes with the Cooper-Nathans resolution ellipsoid.
+"""The four-dimensional convolution of spin-wave modes with the resolution ellipsoid (Cooper-Nathans, or Popovici's
+with ``[instrument.geometry]``: the instrument's matrix, whichever it is).
 
 The measured intensity at the spectrometer setting X0 = (Q0, E0) is the cross-section weighted by the
 resolution function around it,
