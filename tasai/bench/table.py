@@ -721,9 +721,11 @@ def render_local_llm(R: "Results") -> list[str]:
     head = ("| bench | row | valid replies | fallback batches | s per decision | own choices = rule's | "
             "bench metrics | seeds, commit |")
     lines = ["The LLM committee on a local model (issue 32; `docs/local-llm.md` has the commands): three members on "
-             "one model file, SmolLM2-135M-Instruct Q4_1 at temperatures 0 / 0.5 / 1, *constrained* (llama.cpp's "
-             "llama-server, the committee's JSON Schema as a grammar) and *unconstrained* (gpt4all in-process), "
-             "beside the deterministic rule of the same run:", "", head, "|---|---|---|---|---|---|---|---|"]
+             "one model file, SmolLM2-135M-Instruct Q4_1 at temperatures 0 / 0.5 / 1, each on llama.cpp's llama-server "
+             "(provider gguf, runtime llama-server): *constrained* (the committee's JSON Schema as a grammar) and "
+             "*unconstrained* (constrain = false: the same runtime, prompt and model, the reply free after the "
+             "prefix), beside the deterministic rules of the same runs; own choices = rule's counts the batches "
+             "the committee decided itself (no fallback) whose mode and ids equal max_disagreement's:", "", head, "|---|---|---|---|---|---|---|---|"]
     for bench, stem_c, stem_u, rules, metrics in LOCAL_LLM:
         first = True
         for stem, pol, label in ([(stem_c, r, r) for r in rules]
