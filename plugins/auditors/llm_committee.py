@@ -23,8 +23,10 @@ choice for the same request (``rule_choice``) and whether the committee's own de
 (``agrees_with_rule``: same mode and same set of ids; None on a fallback).
 
 Members whose provider has ``accepts_schema`` (``openai_compatible``; ``gguf`` with ``runtime =
-"llama-server"``) receive the reply schema with every call and constrain their decoding to it
-(structured outputs / grammar sampling); the reply is validated all the same.
+"llama-server"``) receive :func:`decoding_schema` with every call - the contract, tightened so that a grammar
+also enforces what only the parser checks (ids without repeats, a reason that cannot spell a coordinate) -
+and constrain their decoding to it (structured outputs / grammar sampling); the reply is validated against
+the contract all the same.
 
 Configuration (the paper's pool: Claude Code, Gemini CLI and Codex CLI; any provider plugin works)::
 
@@ -97,6 +99,39 @@ def reply_schema(request: AuditRequest) -> dict[str, Any]:
         "required": ["mode", "inject_ids", "reason"],
         "additionalProperties": False,
     }
+
+
+#: the characters a reason may be generated from under constrained decoding: no ``=``, ``:``, ``~``, ``(``,
+#: ``[`` or ``>`` (so neither raw-coordinate form can be written), no quote, backslash or control character
+REASON_CHARSET = "A-Za-z0-9 ,.;'!?%+*/_-"
+#: under constrained decoding the reason is at most this long (well inside the contract's MAX_REASON, and
+#: short enough to close the object within a small model's max_tokens)
+DECODING_MAX_REASON = 300
+#: inject_ids is spelled out as an enum of id lists (unique by construction) up to this many lists
+MAX_ID_LISTS = 400
+
+
+def decoding_schema(request: AuditRequest) -> dict[str, Any]:
+    """The schema handed to a runtime that constrains its decoding (``Provider.accepts_schema``): a strict
+    subset of :func:`reply_schema`, so every object it admits passes the contract.  Beyond the contract's
+    JSON Schema, the grammar also rules out what only the parser checks: ``inject_ids`` is an ``enum`` of the
+    id lists without repeats (JSON Schema's ``uniqueItems`` is not a grammar), and ``reason`` is drawn from
+    :data:`REASON_CHARSET` with at most :data:`DECODING_MAX_REASON` characters, which cannot spell a raw
+    coordinate.  The reply is validated against :func:`reply_schema` all the same."""
+    import itertools
+    schema = reply_schema(request)
+    ids = [it.id for it in request.menu.items]
+    cap = effective_max_inject(request)
+    lists: list[list[str]] = []
+    for k in range(cap + 1):
+        lists += [list(p) for p in itertools.permutations(ids, k)]
+        if len(lists) > MAX_ID_LISTS:
+            break
+    props = dict(schema["properties"])
+    if len(lists) <= MAX_ID_LISTS:
+        props["inject_ids"] = {"type": "array", "enum": lists}
+    props["reason"] = {"type": "string", "pattern": f"^[{REASON_CHARSET}]{{0,{DECODING_MAX_REASON}}}$"}
+    return {**schema, "properties": props}
 
 
 def effective_max_inject(request: AuditRequest) -> int:
@@ -368,7 +403,7 @@ class LLMCommittee(Auditor):
         t0 = time.monotonic()
         try:
             if getattr(p, "accepts_schema", False):   # the runtime constrains its decoding to the contract
-                reply = p.complete(prompt, system=system, timeout=self.timeout, schema=schema)
+                reply = p.complete(prompt, system=system, timeout=self.timeout, schema=decoding_schema(request))
             else:
                 reply = p.complete(prompt, system=system, timeout=self.timeout)
         except ProviderError as exc:
@@ -551,5 +586,5 @@ def tasai_auditors():
                               "under a strict JSON contract, with deterministic fallback")
 
 
-__all__ = ["LLMCommittee", "make_llm_committee", "parse_reply", "reply_schema", "extract_json_object",
+__all__ = ["LLMCommittee", "make_llm_committee", "parse_reply", "reply_schema", "decoding_schema", "extract_json_object",
            "find_coordinates", "ReplyRejected", "build_members", "prompt_context", "make_environment"]

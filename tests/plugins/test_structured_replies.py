@@ -16,7 +16,8 @@ from tasai.config import CommitteeConfig
 from tasai.planning.audit import deterministic_choice
 from tasai.plugins import Registry, get_plugin_manager
 from tasai.planning.providers import ProviderError
-from tasai_plugins.auditors.llm_committee import make_llm_committee, reply_schema
+from tasai_plugins.auditors.llm_committee import (decoding_schema, find_coordinates, make_llm_committee, parse_reply,
+                                                  reply_schema)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -58,15 +59,20 @@ def test_committee_sends_its_schema_with_the_menu_as_an_enum(registry, srv):
     d = com.decide(req)
     assert (d.mode, d.inject_ids, d.fallback) == ("loggp_active", ["D03"], False)
     assert len(srv.requests) == 3
-    want = {k: v for k, v in reply_schema(req).items() if k != "$schema"}
+    want = {k: v for k, v in decoding_schema(req).items() if k != "$schema"}
+    ids = [it.id for it in req.menu.items]
     for r in srv.requests:
         rf = r.body["response_format"]
         assert rf["type"] == "json_schema" and rf["json_schema"]["name"] == "tasai_reply"
         sch = rf["json_schema"]["schema"]
         assert sch == want and "$schema" not in sch
-        assert sch["properties"]["inject_ids"]["items"]["enum"] == [it.id for it in req.menu.items]
+        # the menu as an enum: every list of at most max_inject distinct menu ids, nothing else
+        lists = sch["properties"]["inject_ids"]["enum"]
+        assert [] in lists and ["D03", "D01"] in lists and ["D01", "D01"] not in lists
+        assert all(len(x) <= 2 and len(set(x)) == len(x) and set(x) <= set(ids) for x in lists)
+        assert len(lists) == 1 + len(ids) + len(ids) * (len(ids) - 1)
         assert sch["properties"]["mode"]["enum"] == ["loggp_active", "physics"]
-        assert sch["properties"]["inject_ids"]["maxItems"] == 2 and sch["additionalProperties"] is False
+        assert sch["required"] == ["mode", "inject_ids", "reason"] and sch["additionalProperties"] is False
     assert all(c["usage"]["constrained"] == "response_format" for c in log)
     # the decider's record: the rule's choice for the same request, and whether the committee chose the same
     rule = deterministic_choice(req, rule="max_disagreement")
@@ -215,3 +221,22 @@ def test_llm_stats_report_rule_agreement_and_constrained_calls():
     (note,) = llm_notes([{**s, "policy": "llm"}])
     assert "of the 3 batches the committee decided itself, 67% chose what the deterministic rule chooses" in note
     assert "12 of 12 calls schema-constrained" in note
+
+
+def test_decoding_schema_is_a_strict_subset_of_the_contract():
+    """Everything the grammar admits passes the contract: the id lists are on the menu, unique and short enough,
+    and a reason drawn from the allowed characters cannot spell a coordinate or an override."""
+    import re
+    req = request()
+    d = decoding_schema(req)
+    pat = re.compile(d["properties"]["reason"]["pattern"])
+    for ids in d["properties"]["inject_ids"]["enum"]:
+        parse_reply(json.dumps({"mode": "physics", "inject_ids": ids, "reason": "D01 tests M_B"}), req)
+    for bad in ("H=0.3", "E: 2", "(0.3, 2)", "[1.0, 0.5]", "E -> 2", "E ~ 2", 'say "hi"', "a\nb", "x" * 301):
+        assert not pat.match(bad), bad
+    ok_reason = "D01 and D03 separate M_A from M_B, 2 probes at 11 meV; the leader's gap is 0.3 wide."
+    assert pat.match(ok_reason) and find_coordinates(ok_reason) is None
+    # a long menu falls back to the contract's array form (no combinatorial enum)
+    from test_committee import menu
+    big = request(menu=menu(n=40))
+    assert "items" in decoding_schema(big)["properties"]["inject_ids"]
