@@ -105,6 +105,7 @@ def run_ghost_optic(member_list: list[dict], tmp_path: Path, prefix: str | None,
     from tasai.config import CommitteeConfig, load_config
     from tasai.run.controller import run_experiment
     from tasai.data.runlog import read_records
+    from tasai.planning.audit import LOGGP_PHASES
     from tasai_plugins.auditors.llm_committee import extract_json_object
     cfg, _ = load_config(ROOT / "examples" / "ghost_optic.toml", overrides=["audit.auditor=llm_committee",
                                                                            "run.budget=19"])
@@ -130,8 +131,9 @@ def run_ghost_optic(member_list: list[dict], tmp_path: Path, prefix: str | None,
             assert pv["menu_id"] in a["decision"]["inject_ids"] and pv["menu_id"] in rows
             it = rows[pv["menu_id"]]
             assert (m["h"], m["k"], m["l"], m["E"]) == (it["h"], it["k"], it["l"], it["E"])
-        else:
-            assert pv["phase"] == a["decision"]["mode"] and np.min(np.abs(grid - m["E"])) < 1e-9
+        else:   # a planner point of the decided mode (a loggp_active batch measures Log-GP discovery points)
+            phases = LOGGP_PHASES if a["decision"]["mode"] == "loggp_active" else {a["decision"]["mode"]}
+            assert pv["phase"] in phases and np.min(np.abs(grid - m["E"])) < 1e-9
     deciders = {c["batch"]: c for c in calls if c["role"] == "decider"}
     assert sorted(deciders) == sorted(audits)
     for b, a in audits.items():
