@@ -33,12 +33,19 @@ PREFIX = '{"mode": "'
 
 
 @pytest.fixture(scope="session")
-def smollm2() -> str:
-    pytest.importorskip("gpt4all", reason="the gguf provider needs gpt4all: pip install 'tasai[local]'")
+def smollm2_file() -> str:
+    """The prepared model file (no runtime needed: llama-server reads it too)."""
     try:
         return str(local_model.prepare())
     except local_model.Unavailable as exc:
         pytest.skip(f"the SmolLM2 model could not be prepared: {exc}")
+
+
+@pytest.fixture(scope="session")
+def smollm2(smollm2_file) -> str:
+    """The model file, for the gpt4all runtime."""
+    pytest.importorskip("gpt4all", reason="the gguf provider needs gpt4all: pip install 'tasai[local]'")
+    return smollm2_file
 
 
 @pytest.fixture(scope="session")
@@ -52,9 +59,9 @@ def llama_server_binary() -> Path:
 
 
 @pytest.fixture(scope="session")
-def llama_peer(llama_server_binary, smollm2):
+def llama_peer(llama_server_binary, smollm2_file):
     """llama-server serving SmolLM2 on 127.0.0.1:<free port>, two slots (the proposers run concurrently)."""
-    srv = llama_server.LlamaServer(llama_server_binary, smollm2, threads=1, ctx=8192, parallel=2)
+    srv = llama_server.LlamaServer(llama_server_binary, smollm2_file, threads=1, ctx=8192, parallel=2)
     try:
         srv.start()
     except llama_server.Unavailable as exc:
@@ -213,7 +220,7 @@ def test_llama_server_constrains_a_single_reply(llama_peer):
     p.close()
 
 
-def test_gguf_provider_runtime_llama_server(llama_server_binary, smollm2):
+def test_gguf_provider_runtime_llama_server(llama_server_binary, smollm2_file):
     """The gguf provider's own runtime llama-server: started as a loopback child on the first call, the schema
     in json_schema, stopped by close()."""
     from tasai.api import default_registry
@@ -221,7 +228,7 @@ def test_gguf_provider_runtime_llama_server(llama_server_binary, smollm2):
     sys.path.insert(0, str(ROOT / "tests" / "plugins"))
     from test_committee import request
     req = request()
-    p = default_registry().create("provider", "gguf", model=smollm2, runtime="llama-server",
+    p = default_registry().create("provider", "gguf", model=smollm2_file, runtime="llama-server",
                                   server=str(llama_server_binary), threads=1, temperature=0.0,
                                   max_tokens=CONSTRAINED_MAX_TOKENS, timeout=300)
     assert p.check() is None and p.accepts_schema
