@@ -5,6 +5,7 @@ import json
 import math
 import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -53,7 +54,14 @@ def test_result_documents_record_how_they_were_made(tmp_path):
     dump_json(doc, path)
     d = json.loads(open(path).read())
     prov = d["provenance"]
-    assert re.fullmatch(r"[0-9a-f]{40}", prov["git_commit"] or "")
+    import subprocess
+    inside = subprocess.run(["git", "rev-parse", "--is-inside-work-tree"], cwd=Path(__file__).parent,
+                            capture_output=True, text=True).stdout.strip() == "true"
+    if inside:                                    # a git checkout: the commit that ran
+        assert re.fullmatch(r"[0-9a-f]{40}", prov["git_commit"] or "")
+    else:                                         # an unpacked archive: no commit is invented
+        assert prov["git_commit"] is None and prov["git_dirty"] is None
+    assert prov["load_average_start"] is None or len(prov["load_average_start"]) == 3
     assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", prov["date_utc"])
     assert prov["machine"]["cpu_count"] >= 1 and prov["machine"]["python"]
     import shlex

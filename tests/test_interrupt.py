@@ -124,8 +124,9 @@ def test_sigint_while_fitting(reference, tmp_path):
 def test_sigint_during_mcmc(reference, tmp_path):
     """After the 10th measurement M4 escalates to emcee (~3 s): the interrupt waits for the step in progress and
     is raised outside emcee (no dump of the likelihood's arguments)."""
-    # the fits before the MCMC take a machine-dependent moment
-    out, n, phase = _interrupt_lands(tmp_path, 10, (1.5, 2.5, 0.8, 3.5), "while MCMC for M4", "inside the MCMC")
+    # the fits before the MCMC take a machine-dependent moment (3.5 s was not enough at load 8 on 2 cores)
+    out, n, phase = _interrupt_lands(tmp_path, 10, (1.5, 2.5, 0.8, 3.5, 6.0, 10.0), "while MCMC for M4",
+                                     "inside the MCMC")
     assert n == 10
     _resume_equals_reference(out, reference, n, phase)
 
