@@ -318,7 +318,7 @@ def _pilot_sampled(R: Results) -> str:
     return "planner on `projected` in both; " + "; ".join(out) + f" (truth J1 1.25, J2 0.2, D 0.02; {seeds(d)})"
 
 
-#: the hybrid with the world's instrument on 'sampled', one file per seed (each ~25-60 min on the shared machine):
+#: the hybrid with the world's instrument on 'sampled', one file per seed (each 15-25 min on the shared machine):
 #: ``tasai bench blind --seeds N --set 'methods=["hybrid"]' --set 'scenarios=["pyspinw_gapped"]' --set
 #: truth_resolution=sampled --json benchmarks/results/blind-pyspinw_gapped-hybrid-sampled-seedN.json``
 HYBRID_SAMPLED = "blind-pyspinw_gapped-hybrid-sampled-seed{}"
@@ -349,7 +349,7 @@ def _blind_sampled(R: Results) -> str:
         lo, hi = wilson_interval(k, n)
         errs = [r["final_error"] for r in hyb]
         tail = (f"; hybrid on pyspinw_gapped, seeds {seed_spec([r['seed'] for r in hyb])} (one file per seed, "
-                f"~25 min or more per run here): final error {_fmt(_median(errs))} [{_fmt(_quantile(errs, 0.25))}-"
+                f"15-25 min per run here): final error {_fmt(_median(errs))} [{_fmt(_quantile(errs, 0.25))}-"
                 f"{_fmt(_quantile(errs, 0.75))}], {k}/{n} [{lo:.2f}-{hi:.2f}] reached the threshold")
     else:
         tail = "; the hybrid rows did not run to completion at this commit"
@@ -801,7 +801,7 @@ def _quantile(x, q: float) -> float:
 
 def _moves_blind(R: Results) -> list[str]:
     """The PySpinW blind rows: grid and enhanced Log-GP over seeds 0-4 (``blind-pyspinw-sampled-maps.json``),
-    the hybrid on pyspinw_gapped from one file per seed (:data:`HYBRID_SAMPLED`: ~25 min or more per run on the
+    the hybrid on pyspinw_gapped from one file per seed (:data:`HYBRID_SAMPLED`: 15-25 min per run on the
     loaded machine; the seeds present), against ``blind-pyspinw.json`` (instrument projected) on the same seeds."""
     base = R("blind-pyspinw")
     rows = []
