@@ -45,6 +45,7 @@ BENCHMARKS = {
     "resolution": "tasai.bench.resolution",
     "replay": "tasai.bench.replay",
     "fit-scale": "tasai.bench.fit_scale",
+    "parallel-seeds": "tasai.bench.parallel_seeds",
 }
 
 
@@ -161,7 +162,8 @@ def machine() -> dict[str, Any]:
             "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS")}
 
 
-def provenance(name: str, seeds: list[int], overrides: list[str], json_path: str | None = None) -> dict[str, Any]:
+def provenance(name: str, seeds: list[int], overrides: list[str], json_path: str | None = None,
+               pool: dict[str, Any] | None = None) -> dict[str, Any]:
     """The command that regenerates a result, the code it ran (git commit; ``dirty`` when tracked files other
     than ``benchmarks/results/`` differ from it), the date (UTC) and the machine."""
     import datetime
@@ -171,11 +173,15 @@ def provenance(name: str, seeds: list[int], overrides: list[str], json_path: str
         cmd += ["--set", o]
     if json_path:
         cmd += ["--json", json_path]
+    if pool and pool.get("mode") == "process pool":
+        cmd += ["--workers", str(pool["workers"])]
+    elif pool and pool.get("mode") == "dask distributed":
+        cmd += ["--scheduler", str(pool["scheduler"])]
     status = _git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)benchmarks/results")
     return {"command": " ".join(shlex.quote(c) for c in cmd), "git_commit": _git("rev-parse", "HEAD"),
             "git_dirty": (bool(status) if status is not None else None),
             "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "machine": machine()}
+            "machine": machine(), "seeds_run": pool or {"mode": "serial", "workers": 1}}
 
 
 def _num(v) -> float | None:
@@ -270,14 +276,25 @@ def format_table(name: str, out: BenchOutput, summary: dict[str, Any], paper: di
 
 
 def run_benchmark(name: str, seeds: list[int], overrides: list[str], progress: Callable[[str], None] | None = None,
-                  json_path: str | None = None):
+                  json_path: str | None = None, workers: int | None = None, scheduler: str | None = None):
+    """Run benchmark ``name`` over ``seeds``.  ``workers`` > 1 (a local process pool) or ``scheduler`` (a Dask
+    scheduler address) spread the runs (:mod:`tasai.bench.parallel`) for benchmarks that declare
+    ``PARALLEL_SEEDS``; the results are the serial run's in every figure but the timings."""
     import time
+    from tasai.bench import parallel
     mod = load(name)
     protocol = make_protocol(mod, overrides)
-    prov = provenance(name, seeds, overrides, json_path)     # before the run: the commit that ran
-    t0 = time.perf_counter()
-    out: BenchOutput = mod.run(protocol, seeds, progress or (lambda msg: None))
-    prov["wall_s"] = round(time.perf_counter() - t0, 1)
+    wants = scheduler is not None or (workers is not None and int(workers) != 1)
+    if wants and not getattr(mod, "PARALLEL_SEEDS", False):
+        able = [n for n, m in BENCHMARKS.items() if getattr(importlib.import_module(m), "PARALLEL_SEEDS", False)]
+        raise UsageError(f"benchmark {name} runs its seeds in one process (--workers/--scheduler are not wired "
+                         f"into it); benchmarks that spread their seeds: {', '.join(able)}")
+    pool = parallel.make_pool(workers, scheduler)
+    with parallel.using(pool):
+        prov = provenance(name, seeds, overrides, json_path, pool.describe())   # before the run: the commit
+        t0 = time.perf_counter()
+        out: BenchOutput = mod.run(protocol, seeds, progress or (lambda msg: None))
+        prov["wall_s"] = round(time.perf_counter() - t0, 1)
     summary = summarise(out)
     doc = {"benchmark": name, "provenance": prov, "config": protocol.model_dump(mode="json"),
            "overrides": list(overrides), "seeds": seeds, "noise_model": out.noise_model, "runs": out.runs,

@@ -48,6 +48,7 @@ from tasai.bench.ghost_optic import (LLM_METRICS, add_decisive_by, add_design_ev
                                      none_notes, plot_traces, policy_setup, region_flagged, run_rows, seed_note, ttd_over_successes)
 
 NAME = "bilayer"
+PARALLEL_SEEDS = True   # runs go through tasai.bench.parallel.run_map (ghost_optic.run_rows)
 TRUE_MODEL = "M_B"
 PAPER = {  # Table S6 medians (five seeds, batch 5, N = 30); Table 5 fractions (one seed)
     "none": {"time_to_decisive": 23, "wrong_leader_dwell": 5, "falsification_fraction": 0.0,

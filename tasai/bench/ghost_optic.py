@@ -37,6 +37,7 @@ from tasai.bench import BenchOutput
 from tasai.errors import UsageError
 
 NAME = "ghost-optic"
+PARALLEL_SEEDS = True   # runs go through tasai.bench.parallel.run_map (run_rows)
 TRUE_MODEL = "M_B"
 PAPER = {  # Table S5 (five seeds, batch 5, N = 30); the one-seed Table 4 is in the notes
     "none": {"time_to_decisive": 30, "wrong_leader_dwell": 25, "success": "2/5"},
@@ -223,34 +224,44 @@ def policy_setup(bench: str, protocol, raw: dict[str, Any], auditors: dict[str, 
     return common, pov, skipped
 
 
+def _run_one(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """One (policy, seed) run through the controller (in a worker when the seeds run in parallel:
+    :mod:`tasai.bench.parallel`); plain data back - the history, the events and the wall time."""
+    from tasai.config import load_config
+    from tasai.run.controller import run_experiment
+    cfg, _ = load_config(data=raw, overrides=overrides)
+    t0 = time.perf_counter()
+    res = run_experiment(cfg)
+    return {"history": res.history, "events": res.events, "wall": time.perf_counter() - t0}
+
+
 def run_rows(raw: dict[str, Any], policy_overrides: dict[str, list[str]], seeds, progress: Callable[[str], None],
              metrics_fn: Callable[[list[dict], Any], dict[str, Any]], common: list[str],
              skipped: dict[str, str]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Run every (policy, seed) through the controller; return metric rows and per-run traces."""
+    """Run every (policy, seed) through the controller; return metric rows and per-run traces.  The runs go
+    through :func:`tasai.bench.parallel.run_map` (serial unless ``--workers`` / ``--scheduler``); metrics are
+    computed here, in this process, in the serial order."""
+    from tasai.bench.parallel import run_map
     from tasai.config import load_config
-    from tasai.run.controller import run_experiment
+    jobs = [(pol, seed, [f"run.seed={seed}", *common, *ov]) for pol, ov in policy_overrides.items()
+            if pol not in skipped for seed in seeds]
     rows, traces = [], {}
-    for pol, ov in policy_overrides.items():
-        if pol in skipped:
-            continue
-        for seed in seeds:
-            cfg, _ = load_config(data=raw, overrides=[f"run.seed={seed}", *common, *ov])
-            t0 = time.perf_counter()
-            res = run_experiment(cfg)
-            wall = time.perf_counter() - t0
-            m = metrics_fn(res.history, cfg)
-            row = {"policy": pol, "seed": seed, **m, "wall_s": wall}
-            if cfg.audit.auditor == "llm_committee":
-                row.update(llm_stats(res.events))
-            rows.append(row)
-            traces.setdefault(pol, {})[str(seed)] = [
-                {"n": h["n_measurements"], "leader": h["leader"], "posterior": h["posterior"], "mode": h["mode"],
-                 "injected": h["injected"], "points": [[p["H"], p["E"], p["phase"]] for p in h["points"]]}
-                for h in res.history]
-            ttd = m.get("time_to_decisive")
-            progress(f"{pol} seed {seed}: decisive at {ttd if ttd is not None else 'never'}, dwell "
-                     f"{m.get('wrong_leader_dwell')}, final P(true) {m.get('final_p_true', float('nan')):.3g} "
-                     f"({wall:.1f} s)")
+    for (pol, seed, ovs), res in zip(jobs, run_map([(_run_one, (raw, ovs)) for _, _, ovs in jobs])):
+        cfg, _ = load_config(data=raw, overrides=ovs)
+        wall = res["wall"]
+        m = metrics_fn(res["history"], cfg)
+        row = {"policy": pol, "seed": seed, **m, "wall_s": wall}
+        if cfg.audit.auditor == "llm_committee":
+            row.update(llm_stats(res["events"]))
+        rows.append(row)
+        traces.setdefault(pol, {})[str(seed)] = [
+            {"n": h["n_measurements"], "leader": h["leader"], "posterior": h["posterior"], "mode": h["mode"],
+             "injected": h["injected"], "points": [[p["H"], p["E"], p["phase"]] for p in h["points"]]}
+            for h in res["history"]]
+        ttd = m.get("time_to_decisive")
+        progress(f"{pol} seed {seed}: decisive at {ttd if ttd is not None else 'never'}, dwell "
+                 f"{m.get('wrong_leader_dwell')}, final P(true) {m.get('final_p_true', float('nan')):.3g} "
+                 f"({wall:.1f} s)")
     return rows, traces
 
 

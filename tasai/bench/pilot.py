@@ -27,6 +27,7 @@ from tasai.bench import BenchOutput
 from tasai.errors import UsageError
 
 NAME = "pilot"
+PARALLEL_SEEDS = True   # runs go through tasai.bench.parallel.run_map (_row)
 TRUE_MODEL = "M4"
 PAPER = {
     "non-llm": {"n_measurements": 87, "posterior": 0.999, "J1": 1.247, "J1_stderr": 0.004, "J2": 0.198,
@@ -92,13 +93,53 @@ def _config(variant: str, seed: int, protocol: Protocol):
     return cfg
 
 
-def run(protocol: Protocol, seeds, progress) -> BenchOutput:
+def _row(variant: str, seed: int, protocol: Protocol) -> dict[str, Any]:
+    """One (variant, seed) run and its row (in a worker when the seeds run in parallel:
+    :mod:`tasai.bench.parallel`)."""
     from tasai.run.controller import run_experiment
-    from tasai.bench.ghost_optic import LLM_METRICS, llm_notes, llm_skip_reason, llm_stats
+    from tasai.bench.ghost_optic import llm_stats
+    cfg = _config(variant, seed, protocol)
+    truth = cfg.instrument.truth.params
+    t0 = time.perf_counter()
+    res = run_experiment(cfg, progress=None)
+    wall = time.perf_counter() - t0
+    s = res.summary
+    m = s["models"].get(TRUE_MODEL, {})
+    row = {"policy": variant, "seed": seed, "n_measurements": s["n_measurements"],
+           "posterior": m.get("posterior"), "leader": s["leader"], "decisive": s["decisive"],
+           "evidence_ratio": s["evidence_ratio"], "wall_s": wall, "total_s": s["time"]["total_s"]}
+    ok = s["leader"] == TRUE_MODEL
+    for p in ("J1", "J2", "D"):
+        v = m.get("params", {}).get(p, {})
+        row[p], row[f"{p}_stderr"] = v.get("value"), v.get("stderr")
+        if v:
+            err = abs(v["value"] - truth[p])
+            ok = ok and err <= 3 * v["stderr"] + 1e-15 and err <= 0.03 * abs(truth[p])
+        else:
+            ok = False
+    row["success"] = bool(ok and (m.get("posterior") or 0) > 0.999)
+    if variant == "llm":
+        row.update(llm_stats(res.events))
+    for n in (40, 60, 90):
+        h = [e for e in res.history if e["n_measurements"] <= n and e["posterior"]]
+        if h:
+            row[f"p_true_at_{n}"] = h[-1]["posterior"].get(TRUE_MODEL)
+            row[f"leader_at_{n}"] = h[-1]["leader"]
+    # the per-batch course of the run (what `--plot` draws: the paper's Figs 9-10)
+    row["trace"] = [{"n": e["n_measurements"], "posterior": e["posterior"],
+                     "params": (e.get("fits") or {}).get(TRUE_MODEL, {}).get("params", {})}
+                    for e in res.history if e.get("posterior")]
+    return row
+
+
+def run(protocol: Protocol, seeds, progress) -> BenchOutput:
+    from tasai.bench.ghost_optic import LLM_METRICS, llm_notes, llm_skip_reason
+    from tasai.bench.parallel import run_map
     runs, skipped, notes = [], {}, []
     bad = [v for v in protocol.variants if v not in VARIANTS]
     if bad:
         raise UsageError(f"bench.pilot.variants: unknown variant(s) {bad}; choose from {list(VARIANTS)}")
+    jobs = []
     for variant in protocol.variants:
         if variant == "llm":
             why = llm_skip_reason(_config(variant, seeds[0], protocol).audit.committee if protocol.llm_members
@@ -106,41 +147,11 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
             if why:
                 skipped[variant] = why
                 continue
-        for seed in seeds:
-            cfg = _config(variant, seed, protocol)
-            truth = cfg.instrument.truth.params
-            t0 = time.perf_counter()
-            res = run_experiment(cfg, progress=None)
-            wall = time.perf_counter() - t0
-            s = res.summary
-            m = s["models"].get(TRUE_MODEL, {})
-            row = {"policy": variant, "seed": seed, "n_measurements": s["n_measurements"],
-                   "posterior": m.get("posterior"), "leader": s["leader"], "decisive": s["decisive"],
-                   "evidence_ratio": s["evidence_ratio"], "wall_s": wall, "total_s": s["time"]["total_s"]}
-            ok = s["leader"] == TRUE_MODEL
-            for p in ("J1", "J2", "D"):
-                v = m.get("params", {}).get(p, {})
-                row[p], row[f"{p}_stderr"] = v.get("value"), v.get("stderr")
-                if v:
-                    err = abs(v["value"] - truth[p])
-                    ok = ok and err <= 3 * v["stderr"] + 1e-15 and err <= 0.03 * abs(truth[p])
-                else:
-                    ok = False
-            row["success"] = bool(ok and (m.get("posterior") or 0) > 0.999)
-            if variant == "llm":
-                row.update(llm_stats(res.events))
-            for n in (40, 60, 90):
-                h = [e for e in res.history if e["n_measurements"] <= n and e["posterior"]]
-                if h:
-                    row[f"p_true_at_{n}"] = h[-1]["posterior"].get(TRUE_MODEL)
-                    row[f"leader_at_{n}"] = h[-1]["leader"]
-            # the per-batch course of the run (what `--plot` draws: the paper's Figs 9-10)
-            row["trace"] = [{"n": e["n_measurements"], "posterior": e["posterior"],
-                             "params": (e.get("fits") or {}).get(TRUE_MODEL, {}).get("params", {})}
-                            for e in res.history if e.get("posterior")]
-            runs.append(row)
-            progress(f"pilot {variant} seed {seed}: leader {s['leader']} P(M4)={row['posterior']} "
-                     f"J1={row['J1']} J2={row['J2']} D={row['D']} ({wall:.0f} s)")
+        jobs += [(variant, seed) for seed in seeds]
+    for (variant, seed), row in zip(jobs, run_map([(_row, (v, sd, protocol)) for v, sd in jobs])):
+        runs.append(row)
+        progress(f"pilot {variant} seed {seed}: leader {row['leader']} P(M4)={row['posterior']} "
+                 f"J1={row['J1']} J2={row['J2']} D={row['D']} ({row['wall_s']:.0f} s)")
     notes.append("success = leader M4 with posterior > 0.999 and J1, J2, D within 3 sigma and 3 % of the truth")
     notes += llm_notes(runs)
     return BenchOutput(runs=runs, noise_model="Poisson (counts = I*60 s) with a 3 % systematic floor in quadrature, "

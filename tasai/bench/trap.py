@@ -35,6 +35,7 @@ from tasai.bench import BenchOutput
 from tasai.bench.ghost_optic import LLM_METRICS, llm_notes, load_example, plot_traces, policy_setup, run_rows
 
 NAME = "trap"
+PARALLEL_SEEDS = True   # runs go through tasai.bench.parallel.run_map (ghost_optic.run_rows)
 TRUE_MODEL = "M4"
 PAPER = {  # Supplementary S5.3 (one seed)
     "none": {"final_p_true": 0.663, "pocket_probe_used": 0.0},

@@ -16,6 +16,12 @@ def register(sub) -> None:
     p.add_argument("--json", metavar="FILE", help="write the full result JSON")
     p.add_argument("--plot", metavar="FILE", help="write a figure")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a protocol parameter")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="run the seeds in N local worker processes, BLAS pinned to one thread each (default 1: "
+                        "serial); the results are the serial run's but for timings")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the seeds on a Dask distributed cluster, e.g. tcp://host:8786 (extra 'dask'; the "
+                        "workers must run the same tasai)")
     p.add_argument("--results", metavar="DIR", help="table: the results folder (default benchmarks/results)")
     p.add_argument("--readme", metavar="FILE", help="table: the README to update (default README.md)")
     p.add_argument("--check", action="store_true",
@@ -31,7 +37,8 @@ def run(args) -> int:
     seeds = parse_seeds(args.seeds)
     quiet = getattr(args, "quiet", False)
     progress = (lambda m: None) if quiet else (lambda m: print(f"  .. {m}", file=sys.stderr, flush=True))
-    mod, out, doc = run_benchmark(args.name, seeds, args.set, progress, json_path=args.json)
+    mod, out, doc = run_benchmark(args.name, seeds, args.set, progress, json_path=args.json,
+                                  workers=args.workers, scheduler=args.scheduler)
     print(format_table(args.name, out, doc["summary"], doc["paper"]))
     if args.json:
         dump_json(doc, args.json)
