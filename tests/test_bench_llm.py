@@ -64,6 +64,21 @@ def test_ghost_optic_llm_row_runs_with_a_configured_committee(committee):
     inj = [h["injected"] for h in out.extra["traces"]["llm"]["0"] if h["mode"] != "seed"]
     assert inj[0] == ["D00"] and all(i in ([], ["D00"]) for i in inj)
     assert r["time_to_decisive"] == 9 and r["wrong_leader_dwell"] == 0
+    # the headline row's committee saw the shipped (generic) hint, not the benchmark designer's
+    sent = "\n".join(json.dumps(q.body) for s in servers for q in s.requests)
+    assert "A spin-wave experiment along a one-dimensional cut" in sent
+    assert "well sampled" not in sent and "weak additional mode" not in sent
+
+
+@pytest.mark.timeout(300)
+def test_designer_hint_is_a_labelled_variant(committee):
+    from tasai.bench import ghost_optic
+    members, servers = committee
+    out = ghost_optic.run(ghost_optic.Protocol(policies=["llm"], llm_members=members, llm_hint="designer", budget=9),
+                          [0], lambda s: None)
+    assert [r["policy"] for r in out.runs] == ["llm_designer_hint"]
+    sent = "\n".join(json.dumps(q.body) for s in servers for q in s.requests)
+    assert "well sampled" in sent
 
 
 @pytest.mark.timeout(300)

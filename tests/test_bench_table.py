@@ -140,3 +140,39 @@ def test_pilot_symmetry_seeds_follow_the_highest_prior_not_a_name():
     # the same seeds when M4 keeps the highest prior under another distribution of the rest
     other = _config("symmetry-seeded", 0, Protocol(overrides=["models.M1.prior=0.15", "models.M2.prior=0.05"]))
     assert other.seeds == base.seeds
+
+
+def test_every_readme_table_is_generated_or_declared_reference():
+    """Issue 29 item 4: README's "Stopping" table is generated from committed results, and no table of README.md
+    or benchmarks/results/README.md holds a figure outside a generated block."""
+    text = table.README.read_text()
+    assert table.readme_block(text, table.STOP_BEGIN, table.STOP_END) == table.render_stopping()
+    assert "NO RESULT" not in table.render_stopping()
+    assert table.readme_problems(table.RESULTS, None) == []
+
+
+def test_a_hand_typed_figure_is_caught(tmp_path, capsys):
+    """Plant a typed figure three ways; each is caught: in a generated block (`--check` differs), in a new table
+    outside the blocks (not declared), and in a reference table (a cell that looks measured)."""
+    from tasai.cli import main
+    good = table.README.read_text()
+    readme = tmp_path / "README.md"
+    args = ["bench", "table", "--results", str(table.RESULTS), "--readme", str(readme), "--check"]
+    readme.write_text(good)
+    assert main(args) == 0
+    block = table.readme_block(good, table.STOP_BEGIN, table.STOP_END)
+    row = block.splitlines()[2]
+    typed = re.sub(r"\| (\d+) s \|", lambda m: f"| {int(m.group(1)) + 1} s |", row, count=1)
+    assert typed != row
+    readme.write_text(good.replace(row, typed))
+    assert main(args) == 1
+    planted = "\n\n| pilot | stops at |\n|---|---|\n| typed by hand | 45 |\n"
+    readme.write_text(good + planted)
+    assert main(args) == 1
+    assert any("outside the generated blocks" in p for p in table.unbacked_tables(good + planted))
+    ref = good.replace("| `budget` | `run.budget` measurements are done (the pilot: 90) |",
+                       "| `budget` | `run.budget` measurements are done (the pilot: 90, in 5829 s) |")
+    assert ref != good
+    assert [p for p in table.unbacked_tables(ref) if "'5829 s'" in p]
+    readme.write_text(ref)
+    assert main(args) == 1

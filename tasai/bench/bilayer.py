@@ -45,7 +45,7 @@ from tasai.bench import BenchOutput
 from tasai.run.streams import RunStreams
 from tasai.errors import UsageError
 from tasai.bench.ghost_optic import (LLM_METRICS, add_decisive_by, add_design_evidence, apply_seed_rule, llm_notes, load_example,
-                                     none_notes, plot_traces, policy_setup, region_flagged, run_rows, seed_note, ttd_over_successes)
+                                     none_notes, plot_traces, LLM_HINT_FIELD, policy_setup, region_flagged, run_rows, seed_note, ttd_over_successes)
 
 NAME = "bilayer"
 PARALLEL_SEEDS = True   # runs go through tasai.bench.parallel.run_map (ghost_optic.run_rows)
@@ -85,6 +85,7 @@ class Protocol(BaseModel):
                                "(first_batch_ceiling, ~6 s); 0 = do not compute it")
     config: str | None = Field(default=None, description="experiment TOML (default examples/bilayer.toml)")
     llm_members: list[dict] = Field(default_factory=list)
+    llm_hint: str = LLM_HINT_FIELD
     overrides: list[str] = Field(default_factory=list)
 
 

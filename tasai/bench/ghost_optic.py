@@ -48,6 +48,29 @@ PAPER = {  # Table S5 (five seeds, batch 5, N = 30); the one-seed Table 4 is in 
 }
 AUDITORS = {"none": "none", "loggp": "loggp_only", "max_disagreement": "max_disagreement", "llm": "llm_committee"}
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+#: the benchmark designer's prompt hints (labelled variants only; the default prompts ship hints/generic.j2)
+DESIGNER_HINTS = Path(__file__).resolve().parent / "designer_hints"
+#: bench -> its designer hint (DESIGNER_HINTS / "hints" / NAME.j2)
+DESIGNER_HINT = {"ghost-optic": "ghost_optic", "bilayer": "bilayer", "trap": "trap", "pilot": "afm_gap"}
+#: the name of the llm row when it runs with the designer's hint (never the headline "llm")
+DESIGNER_ROW = "llm_designer_hint"
+LLM_HINT_FIELD = Field(default="generic", description="the llm row's prompt hint: 'generic' (the shipped one, "
+                       "what a user knows before the experiment: the headline) or 'designer' (the benchmark "
+                       "designer's hint from tasai/bench/designer_hints: a labelled variant, row "
+                       "llm_designer_hint)")
+
+
+def llm_hint_overrides(bench: str, hint: str) -> tuple[str, list[str]]:
+    """The llm row's name and its config overrides for the protocol's ``llm_hint``: ``generic`` keeps the
+    shipped prompts (row ``llm``); ``designer`` points ``audit.committee.templates`` at
+    :data:`DESIGNER_HINTS` and ``audit.scenario`` at the bench's hint (row :data:`DESIGNER_ROW`)."""
+    if hint == "generic":
+        return "llm", ['audit.scenario="generic"']
+    if hint == "designer":
+        return DESIGNER_ROW, [f'audit.scenario="{DESIGNER_HINT[bench]}"',
+                              f'audit.committee.templates="{DESIGNER_HINTS.as_posix()}"']
+    raise UsageError(f"bench.{bench}.llm_hint: {hint!r}; use generic (the shipped prompt hint, the headline) or "
+                     f"designer (the benchmark designer's hint, a labelled variant)")
 
 
 class Protocol(BaseModel):
@@ -65,6 +88,7 @@ class Protocol(BaseModel):
     config: str | None = Field(default=None, description="experiment TOML (default examples/ghost_optic.toml)")
     llm_members: list[dict[str, Any]] = Field(default_factory=list,
                                               description="audit.committee.members for the llm row (none: skipped)")
+    llm_hint: str = LLM_HINT_FIELD
     overrides: list[str] = Field(default_factory=list, description="extra dotted config overrides for every row")
 
 
@@ -210,17 +234,20 @@ def policy_setup(bench: str, protocol, raw: dict[str, Any], auditors: dict[str, 
     for pol in protocol.policies:
         if pol not in auditors:
             raise UsageError(f"bench.{bench}.policies: unknown policy {pol!r}; choose from {list(auditors)}")
-        pov[pol] = [f"audit.auditor={auditors[pol]}"]
+        ov = [f"audit.auditor={auditors[pol]}"]
         if pol == "llm":
+            pol, hint_ov = llm_hint_overrides(bench, getattr(protocol, "llm_hint", "generic"))
+            ov += hint_ov
             if protocol.llm_members:   # validated like any config (errors name the member and key, exit 2)
                 from tasai.config import load_config
                 raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
-                cfg, _ = load_config(data=raw, overrides=[*common, *pov[pol]])
+                cfg, _ = load_config(data=raw, overrides=[*common, *ov])
                 why = llm_skip_reason(cfg.audit.committee)
             else:
                 why = llm_skip_reason(None)
             if why:
                 skipped[pol] = why
+        pov[pol] = ov
     return common, pov, skipped
 
 

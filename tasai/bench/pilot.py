@@ -41,6 +41,8 @@ PAPER = {
 
 
 VARIANTS = ("non-llm", "symmetry-seeded", "equal-priors", "llm", "instrument-sampled", "planner-linearised")
+#: the llm variant's row name with the designer's hint (tasai.bench.ghost_optic.DESIGNER_ROW)
+LLM_ROW = {"generic": "llm", "designer": "llm_designer_hint"}
 #: the variant whose simulated instrument convolves the truth with the full 4-D resolution (``truth.resolution
 #: = "sampled"``) while the planner's models keep the projected width: the realistic misspecification.  Every
 #: other variant pins the instrument the headline was published with (``truth.resolution = "projected"``).
@@ -57,7 +59,9 @@ class Protocol(BaseModel):
     batch_size: int = Field(default=5, ge=1)
     llm_members: list[dict[str, Any]] = Field(
         default_factory=list, description="audit.committee.members of the llm variant (none: the row is skipped)")
-    llm_scenario: str = Field(default="afm_gap", description="prompt hint of the llm variant's committee")
+    llm_hint: str = Field(default="generic", description="the llm variant's prompt hint: 'generic' (the shipped "
+                          "one: the headline) or 'designer' (the benchmark designer's afm_gap hint from "
+                          "tasai/bench/designer_hints: a labelled variant, row llm_designer_hint)")
     overrides: list[str] = []
 
 
@@ -74,7 +78,8 @@ def _config(variant: str, seed: int, protocol: Protocol):
         ov += [f"models.{m}.prior=0.25" for m in ("M1", "M2", "M3", "M4")]
     if variant == "llm":   # the same loop with the committee auditing every batch (S5.4)
         raw.setdefault("audit", {})["auditor"] = "llm_committee"
-        raw["audit"]["scenario"] = protocol.llm_scenario
+        from tasai.bench.ghost_optic import llm_hint_overrides
+        ov += llm_hint_overrides("pilot", protocol.llm_hint)[1]
         raw["audit"].setdefault("committee", {})["members"] = protocol.llm_members
     cfg, raw = load_config(data=raw, overrides=ov)
     if variant == "symmetry-seeded":
@@ -105,9 +110,10 @@ def _row(variant: str, seed: int, protocol: Protocol) -> dict[str, Any]:
     wall = time.perf_counter() - t0
     s = res.summary
     m = s["models"].get(TRUE_MODEL, {})
-    row = {"policy": variant, "seed": seed, "n_measurements": s["n_measurements"],
+    row = {"policy": LLM_ROW[protocol.llm_hint] if variant == "llm" else variant, "seed": seed, "n_measurements": s["n_measurements"],
            "posterior": m.get("posterior"), "leader": s["leader"], "decisive": s["decisive"],
-           "evidence_ratio": s["evidence_ratio"], "wall_s": wall, "total_s": s["time"]["total_s"]}
+           "evidence_ratio": s["evidence_ratio"], "wall_s": wall, "total_s": s["time"]["total_s"],
+           "stop_reason": s.get("stop_reason")}
     ok = s["leader"] == TRUE_MODEL
     for p in ("J1", "J2", "D"):
         v = m.get("params", {}).get(p, {})
@@ -139,13 +145,16 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     bad = [v for v in protocol.variants if v not in VARIANTS]
     if bad:
         raise UsageError(f"bench.pilot.variants: unknown variant(s) {bad}; choose from {list(VARIANTS)}")
+    if protocol.llm_hint not in LLM_ROW:
+        raise UsageError(f"bench.pilot.llm_hint: {protocol.llm_hint!r}; use generic (the shipped prompt hint, the "
+                         f"headline) or designer (the benchmark designer's hint, a labelled variant)")
     jobs = []
     for variant in protocol.variants:
         if variant == "llm":
             why = llm_skip_reason(_config(variant, seeds[0], protocol).audit.committee if protocol.llm_members
                                   and seeds else None)
             if why:
-                skipped[variant] = why
+                skipped[LLM_ROW[protocol.llm_hint]] = why
                 continue
         jobs += [(variant, seed) for seed in seeds]
     for (variant, seed), row in zip(jobs, run_map([(_row, (v, sd, protocol)) for v, sd in jobs])):

@@ -32,7 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from tasai.bench import BenchOutput
-from tasai.bench.ghost_optic import LLM_METRICS, llm_notes, load_example, plot_traces, policy_setup, run_rows
+from tasai.bench.ghost_optic import LLM_HINT_FIELD, LLM_METRICS, llm_notes, load_example, plot_traces, policy_setup, run_rows
 
 NAME = "trap"
 PARALLEL_SEEDS = True   # runs go through tasai.bench.parallel.run_map (ghost_optic.run_rows)
@@ -60,6 +60,7 @@ class Protocol(BaseModel):
     eliminate_by: int = Field(default=6, ge=1, description="m3_eliminated_by_N: P(M3) < 0.01 at a batch end by N")
     config: str | None = Field(default=None, description="experiment TOML (default examples/trap.toml)")
     llm_members: list[dict] = Field(default_factory=list)
+    llm_hint: str = LLM_HINT_FIELD
     overrides: list[str] = Field(default_factory=list)
 
 

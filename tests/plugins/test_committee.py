@@ -3,6 +3,7 @@ contract, rotation, fallbacks, templates, the no-truth guarantee and a fuzzed re
 from __future__ import annotations
 
 import json
+import re
 import sys
 import threading
 import time
@@ -435,9 +436,21 @@ def test_user_templates_override_and_strict_undefined(registry, tmp_path):
                            registry=registry)
 
 
-@pytest.mark.parametrize("scenario", ["generic", "ghost_optic", "bilayer", "trap", "afm_gap"])
+#: the benchmark designer's hints: a labelled variant's templates folder, never the default prompts
+DESIGNER = ["ghost_optic", "bilayer", "trap", "afm_gap"]
+
+
+def _designer_dir() -> str:
+    from tasai.bench.ghost_optic import DESIGNER_HINTS
+    return str(DESIGNER_HINTS)
+
+
+@pytest.mark.parametrize("scenario", ["generic", *DESIGNER])
 def test_every_hint_renders(registry, scenario):
-    com = make_llm_committee({"members": [{"provider": "claude_cli"}]}, registry=registry, scenario=scenario)
+    committee = {"members": [{"provider": "claude_cli"}]}
+    if scenario != "generic":
+        committee["templates"] = _designer_dir()
+    com = make_llm_committee(committee, registry=registry, scenario=scenario)
     req = request(scenario=scenario)
     text = com.render("decider.j2", req, reply_schema(req), proposals=[])
     for part in ("WHAT YOU MAY DO", "STATE", "CANDIDATE MENU", "RECENT MEASUREMENTS", "REPLY CONTRACT",
@@ -464,7 +477,8 @@ def test_prompt_packet_carries_no_truth(registry):
                              budget=cfg.run.budget, max_inject=cfg.audit.max_inject, posterior=post, menu=m,
                              window={"H": [cfg.window.h_min, cfg.window.h_max], "E": [cfg.window.e_min, cfg.window.e_max]},
                              scenario="afm_gap")
-    com = make_llm_committee({"members": [{"provider": "claude_cli"}]}, registry=registry)
+    com = make_llm_committee({"members": [{"provider": "claude_cli"}], "templates": _designer_dir()},
+                             registry=registry)
     texts = [com.render("proposer.j2", req, reply_schema(req)),
              com.render("decider.j2", req, reply_schema(req), proposals=[]),
              com.env.get_template("system.j2").render()]
@@ -630,3 +644,42 @@ def test_a_run_under_hostile_replies_measures_only_vetted_points(trio, keys, tmp
     assert not all(c["valid"] for c in calls) and all(c["problem"] for c in calls if not c["valid"])
     assert max(len(c["reply"] or "") for c in calls) <= cfg.audit.committee.max_reply_chars + 100
 
+
+
+def test_default_prompts_ship_no_benchmark_knowledge(registry):
+    """Issue 29 item 3: the shipped prompts carry only the generic hint (what a user knows before the
+    experiment); the benchmark designer's hints live in tasai/bench/designer_hints and are reached only through
+    a templates folder - a labelled variant."""
+    from tasai_plugins.auditors.llm_committee import available_scenarios, builtin_templates_dir, make_environment
+    assert available_scenarios(make_environment()) == ["generic"]
+    shipped = "\n".join(p.read_text() for p in builtin_templates_dir().rglob("*.j2"))
+    designer = "\n".join((Path(_designer_dir()) / "hints" / f"{n}.j2").read_text() for n in DESIGNER)
+    # no sentence of a designer hint, and none of the benchmarks' tell-tale phrases, is in the shipped prompts
+    sentences = [x.strip() for x in re.split(r"(?<=\.)\s+", designer) if x.strip()]
+    assert len(sentences) >= 12
+    for sentence in sentences:
+        assert sentence not in shipped, sentence
+    for phrase in ("lower-ranked model", "top two", "optic", "bilayer", "bright peak", "well sampled",
+                   "gap_check", "midzone", "antiferromagnet", "ridge"):
+        assert phrase.lower() not in shipped.lower(), phrase
+    for name in DESIGNER:
+        with pytest.raises(ConfigError, match="audit.scenario"):
+            make_llm_committee({"members": [{"provider": "claude_cli"}]}, registry=registry, scenario=name)
+
+
+def test_bench_examples_use_the_shipped_hint_and_label_the_designer_variant():
+    from tasai.bench import ghost_optic
+    from tasai.config import load_config
+    for ex in ("ghost_optic", "bilayer", "trap"):
+        cfg, _ = load_config(data=ghost_optic.load_example(ex, None))
+        assert cfg.audit.scenario == "generic", ex
+    proto = ghost_optic.Protocol(policies=["llm"])
+    _, pov, skipped = ghost_optic.policy_setup("ghost-optic", proto, ghost_optic.load_example("ghost_optic", None),
+                                               ghost_optic.AUDITORS)
+    assert list(pov) == ["llm"] and 'audit.scenario="generic"' in pov["llm"]
+    proto = ghost_optic.Protocol(policies=["llm"], llm_hint="designer")
+    _, pov, skipped = ghost_optic.policy_setup("ghost-optic", proto, ghost_optic.load_example("ghost_optic", None),
+                                               ghost_optic.AUDITORS)
+    assert list(pov) == [ghost_optic.DESIGNER_ROW] and list(skipped) == [ghost_optic.DESIGNER_ROW]
+    assert 'audit.scenario="ghost_optic"' in pov[ghost_optic.DESIGNER_ROW]
+    assert any(o.startswith("audit.committee.templates=") for o in pov[ghost_optic.DESIGNER_ROW])
