@@ -37,6 +37,7 @@ from tasai.bench import BenchOutput
 from tasai.errors import UsageError
 
 NAME = "ghost-optic"
+PARALLEL_SEEDS = True   # runs go through tasai.bench.parallel.run_map (run_rows)
 TRUE_MODEL = "M_B"
 PAPER = {  # Table S5 (five seeds, batch 5, N = 30); the one-seed Table 4 is in the notes
     "none": {"time_to_decisive": 30, "wrong_leader_dwell": 25, "success": "2/5"},
@@ -47,6 +48,29 @@ PAPER = {  # Table S5 (five seeds, batch 5, N = 30); the one-seed Table 4 is in 
 }
 AUDITORS = {"none": "none", "loggp": "loggp_only", "max_disagreement": "max_disagreement", "llm": "llm_committee"}
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+#: the benchmark designer's prompt hints (labelled variants only; the default prompts ship hints/generic.j2)
+DESIGNER_HINTS = Path(__file__).resolve().parent / "designer_hints"
+#: bench -> its designer hint (DESIGNER_HINTS / "hints" / NAME.j2)
+DESIGNER_HINT = {"ghost-optic": "ghost_optic", "bilayer": "bilayer", "trap": "trap", "pilot": "afm_gap"}
+#: the name of the llm row when it runs with the designer's hint (never the headline "llm")
+DESIGNER_ROW = "llm_designer_hint"
+LLM_HINT_FIELD = Field(default="generic", description="the llm row's prompt hint: 'generic' (the shipped one, "
+                       "what a user knows before the experiment: the headline) or 'designer' (the benchmark "
+                       "designer's hint from tasai/bench/designer_hints: a labelled variant, row "
+                       "llm_designer_hint)")
+
+
+def llm_hint_overrides(bench: str, hint: str) -> tuple[str, list[str]]:
+    """The llm row's name and its config overrides for the protocol's ``llm_hint``: ``generic`` keeps the
+    shipped prompts (row ``llm``); ``designer`` points ``audit.committee.templates`` at
+    :data:`DESIGNER_HINTS` and ``audit.scenario`` at the bench's hint (row :data:`DESIGNER_ROW`)."""
+    if hint == "generic":
+        return "llm", ['audit.scenario="generic"']
+    if hint == "designer":
+        return DESIGNER_ROW, [f'audit.scenario="{DESIGNER_HINT[bench]}"',
+                              f'audit.committee.templates="{DESIGNER_HINTS.as_posix()}"']
+    raise UsageError(f"bench.{bench}.llm_hint: {hint!r}; use generic (the shipped prompt hint, the headline) or "
+                     f"designer (the benchmark designer's hint, a labelled variant)")
 
 
 class Protocol(BaseModel):
@@ -64,6 +88,7 @@ class Protocol(BaseModel):
     config: str | None = Field(default=None, description="experiment TOML (default examples/ghost_optic.toml)")
     llm_members: list[dict[str, Any]] = Field(default_factory=list,
                                               description="audit.committee.members for the llm row (none: skipped)")
+    llm_hint: str = LLM_HINT_FIELD
     overrides: list[str] = Field(default_factory=list, description="extra dotted config overrides for every row")
 
 
@@ -221,48 +246,61 @@ def policy_setup(bench: str, protocol, raw: dict[str, Any], auditors: dict[str, 
     for pol in protocol.policies:
         if pol not in auditors:
             raise UsageError(f"bench.{bench}.policies: unknown policy {pol!r}; choose from {list(auditors)}")
-        pov[pol] = [f"audit.auditor={auditors[pol]}"]
+        ov = [f"audit.auditor={auditors[pol]}"]
         if pol == "llm":
+            pol, hint_ov = llm_hint_overrides(bench, getattr(protocol, "llm_hint", "generic"))
+            ov += hint_ov
             if protocol.llm_members:   # validated like any config (errors name the member and key, exit 2)
                 from tasai.config import load_config
                 raw.setdefault("audit", {}).setdefault("committee", {})["members"] = protocol.llm_members
-                cfg, _ = load_config(data=raw, overrides=[*common, *pov[pol]])
+                cfg, _ = load_config(data=raw, overrides=[*common, *ov])
                 why = llm_skip_reason(cfg.audit.committee)
             else:
                 why = llm_skip_reason(None)
             if why:
                 skipped[pol] = why
+        pov[pol] = ov
     return common, pov, skipped
+
+
+def _run_one(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """One (policy, seed) run through the controller (in a worker when the seeds run in parallel:
+    :mod:`tasai.bench.parallel`); plain data back - the history, the events and the wall time."""
+    from tasai.config import load_config
+    from tasai.run.controller import run_experiment
+    cfg, _ = load_config(data=raw, overrides=overrides)
+    t0 = time.perf_counter()
+    res = run_experiment(cfg)
+    return {"history": res.history, "events": res.events, "wall": time.perf_counter() - t0}
 
 
 def run_rows(raw: dict[str, Any], policy_overrides: dict[str, list[str]], seeds, progress: Callable[[str], None],
              metrics_fn: Callable[[list[dict], Any], dict[str, Any]], common: list[str],
              skipped: dict[str, str]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Run every (policy, seed) through the controller; return metric rows and per-run traces."""
+    """Run every (policy, seed) through the controller; return metric rows and per-run traces.  The runs go
+    through :func:`tasai.bench.parallel.run_map` (serial unless ``--workers`` / ``--scheduler``); metrics are
+    computed here, in this process, in the serial order."""
+    from tasai.bench.parallel import run_map
     from tasai.config import load_config
-    from tasai.run.controller import run_experiment
+    jobs = [(pol, seed, [f"run.seed={seed}", *common, *ov]) for pol, ov in policy_overrides.items()
+            if pol not in skipped for seed in seeds]
     rows, traces = [], {}
-    for pol, ov in policy_overrides.items():
-        if pol in skipped:
-            continue
-        for seed in seeds:
-            cfg, _ = load_config(data=raw, overrides=[f"run.seed={seed}", *common, *ov])
-            t0 = time.perf_counter()
-            res = run_experiment(cfg)
-            wall = time.perf_counter() - t0
-            m = metrics_fn(res.history, cfg)
-            row = {"policy": pol, "seed": seed, **m, "wall_s": wall}
-            if cfg.audit.auditor == "llm_committee":
-                row.update(llm_stats(res.events))
-            rows.append(row)
-            traces.setdefault(pol, {})[str(seed)] = [
-                {"n": h["n_measurements"], "leader": h["leader"], "posterior": h["posterior"], "mode": h["mode"],
-                 "injected": h["injected"], "points": [[p["H"], p["E"], p["phase"]] for p in h["points"]]}
-                for h in res.history]
-            ttd = m.get("time_to_decisive")
-            progress(f"{pol} seed {seed}: decisive at {ttd if ttd is not None else 'never'}, dwell "
-                     f"{m.get('wrong_leader_dwell')}, final P(true) {m.get('final_p_true', float('nan')):.3g} "
-                     f"({wall:.1f} s)")
+    for (pol, seed, ovs), res in zip(jobs, run_map([(_run_one, (raw, ovs)) for _, _, ovs in jobs])):
+        cfg, _ = load_config(data=raw, overrides=ovs)
+        wall = res["wall"]
+        m = metrics_fn(res["history"], cfg)
+        row = {"policy": pol, "seed": seed, **m, "wall_s": wall}
+        if cfg.audit.auditor == "llm_committee":
+            row.update(llm_stats(res["events"]))
+        rows.append(row)
+        traces.setdefault(pol, {})[str(seed)] = [
+            {"n": h["n_measurements"], "leader": h["leader"], "posterior": h["posterior"], "mode": h["mode"],
+             "injected": h["injected"], "points": [[p["H"], p["E"], p["phase"]] for p in h["points"]]}
+            for h in res["history"]]
+        ttd = m.get("time_to_decisive")
+        progress(f"{pol} seed {seed}: decisive at {ttd if ttd is not None else 'never'}, dwell "
+                 f"{m.get('wrong_leader_dwell')}, final P(true) {m.get('final_p_true', float('nan')):.3g} "
+                 f"({wall:.1f} s)")
     return rows, traces
 
 
