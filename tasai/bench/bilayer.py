@@ -45,7 +45,7 @@ from tasai.bench import BenchOutput
 from tasai.run.streams import RunStreams
 from tasai.errors import UsageError
 from tasai.bench.ghost_optic import (LLM_METRICS, add_decisive_by, add_design_evidence, apply_seed_rule, llm_notes, load_example,
-                                     none_notes, plot_traces, LLM_HINT_FIELD, policy_setup, region_flagged, run_rows, seed_note, ttd_over_successes)
+                                     none_notes, plot_traces, LLM_HINT_FIELD, RIVAL_FIELD, apply_rival_rule, rival_note, policy_setup, region_flagged, run_rows, seed_note, ttd_over_successes)
 
 NAME = "bilayer"
 PARALLEL_SEEDS = True   # runs go through tasai.bench.parallel.run_map (ghost_optic.run_rows)
@@ -81,6 +81,7 @@ class Protocol(BaseModel):
                        "the headline) or 'paper' (the paper's seeds on the true acoustic energy at H = 0.24: a "
                        "labelled variant)")
     decisive_by: int = Field(default=8, ge=1, description="decisive_by_N: decisive at or before N measurements")
+    rival: str = RIVAL_FIELD
     ceiling_draws: int = Field(default=400, ge=0, description="noise draws of the first-batch ceiling "
                                "(first_batch_ceiling, ~6 s); 0 = do not compute it")
     config: str | None = Field(default=None, description="experiment TOML (default examples/bilayer.toml)")
@@ -360,6 +361,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     if protocol.md_mode_rule not in ("hybrid_router", "physics"):
         raise UsageError(f"bench.bilayer.md_mode_rule: {protocol.md_mode_rule!r}; use hybrid_router or physics")
     raw = load_example("bilayer", protocol.config)
+    fixed = apply_rival_rule(raw, protocol.rival, NAME)
     seed_pts = apply_seed_rule(raw, protocol.seeds, "bench.bilayer.seeds")
     common, pov, skipped = policy_setup("bilayer", protocol, raw, AUDITORS)
     for pol, opt in (("max_disagreement", protocol.md_mode_rule), ("max_disagreement_router", "hybrid_router")):
@@ -393,6 +395,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
            "not the reference's bare sigma_I^2)" if target != "none" else "and the reference's bare sigma_I^2 (target = none)")
         + "; its coverage labels (z >= falsify_z) feed the router only",
         seed_note(protocol.seeds, seed_pts),
+        rival_note(protocol.rival, fixed, cfg0),
     ]
     add_design_evidence(rows, traces, cfg0, TRUE_MODEL)
     notes += none_notes(rows, "none", "; the reference's none never re-measured a point (it consumed its candidate "

@@ -59,6 +59,10 @@ LLM_HINT_FIELD = Field(default="generic", description="the llm row's prompt hint
                        "designer's hint from tasai/bench/designer_hints: a labelled variant, row "
                        "llm_designer_hint)")
 
+RIVAL_FIELD = Field(default="free", description="rival hypotheses: 'free' (their unknowns free within the "
+                    "example's priors, not centred on the truth: the headline) or 'fixed' (the paper's protocol: "
+                    "fixed at the truth's values, a labelled variant)")
+
 
 def llm_hint_overrides(bench: str, hint: str) -> tuple[str, list[str]]:
     """The llm row's name and its config overrides for the protocol's ``llm_hint``: ``generic`` keeps the
@@ -85,6 +89,7 @@ class Protocol(BaseModel):
                        "the headline) or 'paper' (the paper's seeds, symmetric about the true E_ac: a labelled "
                        "variant)")
     decisive_by: int = Field(default=9, ge=1, description="decisive_by_N: decisive at or before N measurements")
+    rival: str = RIVAL_FIELD
     config: str | None = Field(default=None, description="experiment TOML (default examples/ghost_optic.toml)")
     llm_members: list[dict[str, Any]] = Field(default_factory=list,
                                               description="audit.committee.members for the llm row (none: skipped)")
@@ -163,6 +168,42 @@ def apply_seed_rule(raw: dict[str, Any], rule: str, where: str) -> list[list[flo
         out += [[H, e] for e in prior_seed_energies(cfg, H, n)]
     raw["seeds"] = out
     return out
+
+
+#: the paper's fixed-value protocol of each bench's rival hypotheses (the truth's values: a labelled variant)
+FIXED_RIVALS = {
+    "ghost-optic": {"M_B": {"E_op": 15.0, "w_op": 0.05}},
+    "bilayer": {"M_A": {"D": 0.10, "z_bi": 0.35}, "M_B": {"J_perp": 0.45, "D": 0.10, "z_bi": 0.35, "z_perp": 1.0}},
+}
+
+
+def apply_rival_rule(raw: dict[str, Any], rule: str, bench: str) -> dict[str, dict[str, float]]:
+    """``free``: the example's candidates as they stand.  ``fixed``: the paper's protocol - the rival's unknowns
+    (:data:`FIXED_RIVALS`) fixed at the truth's values in ``raw``.  Returns what was fixed."""
+    if rule == "free":
+        return {}
+    if rule != "fixed":
+        raise UsageError(f"bench.{bench}.rival: {rule!r}; use free (the headline: the rivals' unknowns free within "
+                         f"priors) or fixed (the paper's truth-valued protocol, a labelled variant)")
+    fixed = FIXED_RIVALS[bench]
+    for m in raw.get("models", []):
+        for k, v in fixed.get(m.get("name"), {}).items():
+            m.setdefault("params", {})[k] = {"fixed": True, "value": float(v)}
+    return fixed
+
+
+def rival_note(rule: str, fixed: dict[str, dict[str, float]], cfg) -> str:
+    if rule == "fixed":
+        return ("rival: the paper's fixed-value protocol (a labelled variant, --set rival=fixed): "
+                + "; ".join(f"{m} " + ", ".join(f"{k} = {v:g}" for k, v in p.items()) for m, p in fixed.items())
+                + " - the truth's values")
+    parts = []
+    for m in cfg.models:
+        free = [f"{k} {p.prior_mean:g} +- {p.prior_sigma:g} in [{p.min:g}, {p.max:g}]" for k, p in m.params.items()
+                if not p.fixed and k not in ("amplitude",) and p.prior_mean is not None]
+        parts.append(f"{m.name}: " + ", ".join(free))
+    return ("rival: every candidate's unknowns free within priors not centred on the truth (the headline; "
+            "--set rival=fixed is the paper's protocol): " + "; ".join(parts))
 
 
 def llm_skip_reason(committee=None) -> str | None:
@@ -381,6 +422,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
     from tasai.physics.noise import describe
     from tasai.config import load_config
     raw = load_example("ghost_optic", protocol.config)
+    fixed = apply_rival_rule(raw, protocol.rival, NAME)
     seed_pts = apply_seed_rule(raw, protocol.seeds, "bench.ghost-optic.seeds")
     common, pov, skipped = policy_setup("ghost-optic", protocol, raw, AUDITORS)
     rows, traces = run_rows(raw, pov, seeds, progress, _metrics(protocol), common, skipped)
@@ -396,6 +438,7 @@ def run(protocol: Protocol, seeds, progress) -> BenchOutput:
         "simulated noise is drawn with the true intensity as I_ref and reports sigma at the observed intensity; "
         "the planner's sigma uses the leader's prediction",
         seed_note(protocol.seeds, seed_pts),
+        rival_note(protocol.rival, fixed, cfg),
     ]
     notes += llm_notes(rows)
     add_design_evidence(rows, traces, cfg, TRUE_MODEL)

@@ -212,8 +212,33 @@ def _seeds_from_priors(R: Results, name: str, middle: Callable[[dict], str], pap
             f"{paper_tail(pap)}")
 
 
+def rival(doc: dict) -> str:
+    """How a ghost-optic / bilayer result treated the rival hypothesis's unknowns: ``free`` (within priors, the
+    headline since issue 29) or ``fixed`` (at the truth's values: the paper's protocol; a result made before the
+    ``rival`` option existed has no such key in its config and was made that way)."""
+    return (doc.get("config") or {}).get("rival", "fixed")
+
+
+def _free_rivals(R: Results, name: str, middle: Callable[[dict], str]) -> str:
+    """The headline with the rivals' unknowns free (``NAME-free-rivals.json``), before the fixed-rival figures."""
+    try:
+        d = R(f"{name}-free-rivals")
+    except Missing:
+        return "rivals free within priors (the headline): not run at this commit. "
+    if rival(d) != "free":
+        raise Missing(f"{name}-free-rivals.json was not run with the rivals free")
+    md = "max_disagreement"
+    return (f"rivals free within priors (the headline, `{name}-free-rivals.json`, {seeds(d)}): max-disagreement "
+            f"{med(d, md, 'time_to_decisive')} ({count(d, md)}), first batch {count(d, md, 'decisive_first_batch')}, "
+            f"{middle(d)}. Rivals fixed at the truth's values (the paper's protocol, `--set rival=fixed`; the files "
+            f"below were made that way): ")
+
+
 def _ghost(R: Results) -> str:
-    return _seeds_from_priors(
+    return _free_rivals(R, "ghost-optic", lambda d: (
+        f"dwell {med(d, 'max_disagreement', 'wrong_leader_dwell')}; none {med(d, 'none', 'time_to_decisive')} "
+        f"({count(d, 'none')}); bare Log-GP {med(d, 'loggp', 'time_to_decisive')} ({count(d, 'loggp')})")) + \
+        _seeds_from_priors(
         R, "ghost-optic",
         lambda d: (f"dwell {med(d, 'max_disagreement', 'wrong_leader_dwell')}; none "
                    f"{med(d, 'none', 'time_to_decisive')} ({count(d, 'none')}); bare Log-GP "
@@ -222,7 +247,9 @@ def _ghost(R: Results) -> str:
 
 
 def _bilayer(R: Results) -> str:
-    return _seeds_from_priors(
+    return _free_rivals(R, "bilayer", lambda d: (
+        f"hybrid router {med(d, 'hybrid', 'time_to_decisive')} ({count(d, 'hybrid')}); none "
+        f"{med(d, 'none', 'time_to_decisive')} ({count(d, 'none')})")) + _seeds_from_priors(
         R, "bilayer",
         lambda d: (f"{count(d, 'max_disagreement')}; hybrid router {med(d, 'hybrid', 'time_to_decisive')} "
                    f"({count(d, 'hybrid')}); none {med(d, 'none', 'time_to_decisive')} ({count(d, 'none')})"),
