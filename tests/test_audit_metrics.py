@@ -160,7 +160,8 @@ def test_trap_top_two_is_blind_in_the_first_audited_batch():
 @pytest.mark.timeout(120)
 def test_ghost_optic_first_batch_falsifies_only_with_the_audit():
     from tasai.bench import ghost_optic
-    out = ghost_optic.run(ghost_optic.Protocol(policies=["none", "max_disagreement"], budget=9), [0], lambda m: None)
+    out = ghost_optic.run(ghost_optic.Protocol(policies=["none", "max_disagreement"], budget=9, rival="fixed"), [0],
+                          lambda m: None)
     rows = {r["policy"]: r for r in out.runs}
     assert rows["max_disagreement"]["time_to_decisive"] == 9 and rows["max_disagreement"]["wrong_leader_dwell"] == 0
     assert rows["max_disagreement"]["falsification_fraction"] == 1.0
@@ -179,7 +180,7 @@ def test_bilayer_hybrid_explores_with_the_reference_bilayer_explorer():
     "none", the old behaviour) stays on the bright acoustic branch next to the seeds, where the two models
     agree: P(M_B) < 0.1 after it and not decisive by 13 in either seed."""
     from tasai.bench import bilayer
-    proto = dict(policies=["hybrid"], budget=13, bound=False, ceiling_draws=0)
+    proto = dict(policies=["hybrid"], budget=13, bound=False, ceiling_draws=0, rival="fixed")
     out = bilayer.run(bilayer.Protocol(**proto), [0, 1], lambda m: None)
     for seed in ("0", "1"):
         tr = out.extra["traces"]["hybrid"][seed]
@@ -206,6 +207,15 @@ def test_bilayer_hybrid_explores_with_the_reference_bilayer_explorer():
 
 
 @pytest.mark.timeout(120)
+def _fixed_bilayer():
+    """The bilayer example with the rivals fixed at the truth's values (the paper's protocol, ``rival=fixed``):
+    the exact diagnostics below are defined for that two-parameter pair."""
+    from tasai.bench import ghost_optic
+    raw = ghost_optic.load_example("bilayer", None)
+    ghost_optic.apply_rival_rule(raw, "fixed", "bilayer")
+    return raw
+
+
 def test_bilayer_one_probe_bound():
     """The bench's evidence bound: the frozen value equals the notes' closed form (section 3.3: Lorentzian
     gamma / ((E - E0)^2 + gamma^2) without 1/pi, w_op = sin^2(pi z_bi L)) maximised over the same grid, and
@@ -213,7 +223,7 @@ def test_bilayer_one_probe_bound():
     import math
     from tasai.bench import bilayer, ghost_optic
     from tasai.config import load_config
-    cfg, _ = load_config(data=ghost_optic.load_example("bilayer", None))
+    cfg, _ = load_config(data=_fixed_bilayer())
     b = bilayer.one_probe_bound(cfg, "M_B", 100.0, max_probes=60)["M_A"]
     H, E = np.meshgrid(np.linspace(0, 0.5, 101), np.linspace(0, 22, 181), indexing="ij")
     w = 8.0 * (1 - np.cos(2 * np.pi * H)) + 0.1                     # 2 J S (2 - 2 cos 2 pi H) + D (2S - 1)
@@ -238,7 +248,7 @@ def test_profile_refit_sampling_agrees_with_direct_fits():
     from scipy.optimize import minimize_scalar
     from tasai.bench import bilayer, ghost_optic
     from tasai.config import load_config
-    cfg, _ = load_config(data=ghost_optic.load_example("bilayer", None))
+    cfg, _ = load_config(data=_fixed_bilayer())
     P = bilayer.ProfileRefit.build(cfg, "M_A", "M_B")
     S = [int(np.argmax(P.yC)), 1234, 4321]
     llr = P.sample_llr(S, 6, np.random.default_rng(5))
@@ -266,14 +276,14 @@ def test_bilayer_first_batch_ceiling():
     of 'every run'."""
     from tasai.bench import bilayer, ghost_optic
     from tasai.config import load_config
-    cfg, _ = load_config(data=ghost_optic.load_example("bilayer", None))
+    cfg, _ = load_config(data=_fixed_bilayer())
     r = bilayer.first_batch_ceiling(cfg, draws=200)
     assert r["engine_chi2"] <= r["profile_chi2"] + 1e-6            # the grid profile can only be above the optimum
     assert r["profile_chi2"] - r["engine_chi2"] < 0.01 * r["profile_chi2"]
     assert r["greedy5"]["mean_ln_ratio"] > 2 * r["need"] and r["greedy5"]["p_decisive"] > 0.85
     assert r["pair_fill"]["p_decisive"] < min(0.85, r["greedy5"]["p_decisive"] - 0.1)
     assert len(r["pair_fill"]["points"]) == len(r["greedy5"]["points"]) == cfg.run.batch_size
-    cfg1, _ = load_config(data=ghost_optic.load_example("bilayer", None), overrides=[
+    cfg1, _ = load_config(data=_fixed_bilayer(), overrides=[
         "models.M_A.params.D={min = 0.0, max = 1.0}"])
     assert bilayer.first_batch_ceiling(cfg1, draws=10) is None      # not the two-parameter pair it is exact for
 

@@ -55,7 +55,9 @@ def _check_llm_rows(rows, servers, notes):
 def test_ghost_optic_llm_row_runs_with_a_configured_committee(committee):
     from tasai.bench import ghost_optic
     members, servers = committee
-    out = ghost_optic.run(ghost_optic.Protocol(policies=["llm"], llm_members=members), [0], lambda s: None)
+    # the paper's fixed-rival protocol, where the first menu row is the true optic line (decisive at 9)
+    out = ghost_optic.run(ghost_optic.Protocol(policies=["llm"], llm_members=members, rival="fixed"), [0],
+                          lambda s: None)
     assert "llm" not in out.skipped
     _check_llm_rows(out.runs, servers, out.notes)
     r = out.runs[0]

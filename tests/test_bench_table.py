@@ -184,3 +184,31 @@ def test_a_hand_typed_figure_is_caught(tmp_path, capsys):
     assert [p for p in table.unbacked_tables(ref) if "'5829 s'" in p]
     readme.write_text(ref)
     assert main(args) == 1
+
+
+def test_rival_unknowns_are_free_within_priors_not_centred_on_the_truth():
+    """Issue 29 item 1: in the headline every unknown of ghost-optic's and bilayer's candidates that the truth
+    also has is free, with a prior not centred on the truth's value; ``rival=fixed`` is the paper's protocol
+    (the truth's values) and is said so in the notes."""
+    from tasai.bench.ghost_optic import FIXED_RIVALS, apply_rival_rule, load_example, rival_note
+    from tasai.config import load_config
+    for name, bench in (("ghost_optic", "ghost-optic"), ("bilayer", "bilayer")):
+        raw = load_example(name, None)
+        cfg, _ = load_config(data=raw)
+        truth = cfg.instrument.truth.params
+        for m in cfg.models:
+            for k in FIXED_RIVALS[bench].get(m.name, {}):
+                p = m.params[k]
+                if k == "z_perp":          # the bilayer hypothesis itself (one neighbour across), not an unknown
+                    assert p.fixed
+                    continue
+                assert not p.fixed and p.prior_mean is not None, (name, m.name, k)
+                assert abs(p.prior_mean - truth[k]) >= 0.5 * p.prior_sigma, (name, m.name, k)
+                assert p.min < truth[k] < p.max
+        fixed = apply_rival_rule(raw, "fixed", bench)
+        cfg_f, _ = load_config(data=raw)
+        for m in cfg_f.models:
+            for k, v in fixed.get(m.name, {}).items():
+                assert m.params[k].fixed and m.params[k].value == truth[k] == v
+        assert "labelled variant" in rival_note("fixed", fixed, cfg_f)
+        assert "not centred on the truth" in rival_note("free", {}, cfg)

@@ -234,7 +234,10 @@ def _bilayer_after_seeds():
     from tasai.inference import InferenceEngine, build_candidates
     from tasai.physics.observation import truth_observation
     from tasai.physics.window import grid_candidates
-    cfg, _ = load_config(data=load_example("bilayer", None))
+    from tasai.bench.ghost_optic import apply_rival_rule
+    raw = load_example("bilayer", None)
+    apply_rival_rule(raw, "fixed", "bilayer")     # the paper's pair: the closed form below needs it
+    cfg, _ = load_config(data=raw)
     t = cfg.instrument.truth
     truth = truth_observation(cfg)
     cut = Cut.from_config(cfg.window)
