@@ -16,6 +16,7 @@ def _figures(doc: dict) -> dict:
     return figures(doc)
 
 
+@pytest.mark.slow      # 24 s at load 3, 41-64 s at load 7-9 on the shared 2-core machine: over the 30 s budget
 def test_serial_workers_and_dask_agree_in_every_figure():
     distributed = pytest.importorskip("distributed")
     _, _, serial = run_benchmark(BENCH, SEEDS, SET)
@@ -31,6 +32,15 @@ def test_serial_workers_and_dask_agree_in_every_figure():
                                                                 for s in SEEDS]
     assert _figures(pooled) == ref
     assert _figures(dask) == ref
+
+
+def test_two_workers_agree_with_serial():
+    """The default suite's share of the check above: one run per worker (trap, max_disagreement, seeds 0-1)."""
+    sset = ['policies=["max_disagreement"]']
+    _, _, serial = run_benchmark(BENCH, [0, 1], sset)
+    _, _, pooled = run_benchmark(BENCH, [0, 1], sset, workers=2)
+    assert pooled["provenance"]["seeds_run"]["workers"] == 2
+    assert _figures(pooled) == _figures(serial)
 
 
 def test_workers_pin_blas_to_one_thread():
