@@ -129,8 +129,12 @@ class BlueskyTAS(StatefulDriver):
             try:
                 self.motors[m].check_value(ang[m])
             except LimitError as exc:
+                # ophyd says the motor's range ("outside of range: [lo, hi]"): the planner learns it
+                import re
+                rng = re.search(r"range: \[\s*([-+0-9.eE]+),\s*([-+0-9.eE]+)\s*\]", str(exc))
+                limits = {m: (float(rng.group(1)), float(rng.group(2)))} if rng else None
                 raise RequestRefused(f"{m.upper()}={ang[m]:.4g}° refused by the EPICS motor {self.pvs[m]} "
-                                     f"(LimitError: {exc})", req.id) from None
+                                     f"(LimitError: {exc})", req.id, limits=limits) from None
         return ang
 
     def _reconnect(self, deadline: float, req_id: str) -> None:

@@ -528,6 +528,7 @@ class Controller:
             {"h": float(p.hkl[0]), "k": float(p.hkl[1]), "l": float(p.hkl[2]), "E": float(p.E),
              "phase": ph, **({"menu_id": p.menu_id} if p.menu_id else {})} for p, ph in zip(props, phases)]})
         self._batch_refusals = []
+        limits_before = dict(self._learnt_limits)
         for p, ph in zip(props, phases):
             if self._time_up() or self._external_stop is not None:
                 break
@@ -536,9 +537,11 @@ class Controller:
             m = self._measure(p, ph)
             if m is not None:
                 done.append((p, m))
-        if props and not done and len(self._batch_refusals) == len(props):
+        if props and not done and len(self._batch_refusals) == len(props) \
+                and self._learnt_limits == limits_before:
             # every point refused: the instrument's limits and the plan disagree (e.g. a host configured with
-            # other limits than the planner's copy); planning more of the same would only be refused again
+            # other limits than the planner's copy); planning more of the same would only be refused again.
+            # A batch whose refusals taught new motor limits goes on: the candidates beyond them are dropped
             self._all_refused = True
             self._stop("refused", refusal_detail(self.batch, self._batch_refusals))
         self._after_batch(done, mode, injected)
