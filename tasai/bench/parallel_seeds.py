@@ -67,3 +67,29 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     return BenchOutput(runs=rows, noise_model=f"that of {protocol.bench}", metrics=["wall_s", "speedup",
                                                                                       "identical"],
                        notes=notes, extra={"load": load}, success_key="identical")
+
+
+def plot(output, path: str) -> None:
+    """Wall time and speedup against the number of workers, with the load average of each run beside its bar."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    runs = output["runs"] if isinstance(output, dict) else output.runs
+    load = (output.get("extra") or {}).get("load", {}) if isinstance(output, dict) else (output.extra or {}).get("load", {})
+    w = [int(r["workers"]) for r in runs]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(8.5, 3.6))
+    a.bar([str(x) for x in w], [r["wall_s"] for r in runs], color="C0")
+    a.set_xlabel("workers")
+    a.set_ylabel("wall time (s)")
+    b.plot(w, [r["speedup"] for r in runs], "o-", label="measured")
+    b.plot(w, w, ":", color="black", label="ideal")
+    b.set_xlabel("workers")
+    b.set_ylabel("speedup")
+    b.legend(frameon=False, fontsize=8)
+    if load:
+        a.set_title("load before -> after: " + "; ".join(f"{k}: {v}" for k, v in list(load.items())[:2]), fontsize=7)
+    fig.suptitle("seeds in parallel (figures identical to the serial run)" if all(r.get("identical") for r in runs)
+                 else "seeds in parallel")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
