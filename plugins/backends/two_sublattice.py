@@ -188,14 +188,7 @@ class TwoSublatticeModel(ForwardModel):
 
     # ---- parameters
     def _values(self, params: Mapping[str, float], where: str = "params") -> dict[str, float]:
-        missing = [n for n in self.param_names if n not in params]
-        if missing:
-            raise ConfigError(where, f"model {self.name!r} needs parameters {missing}; it takes "
-                                     f"{list(self.param_names)}")
-        p = {n: float(params[n]) for n in self.param_names}
-        for n, v in p.items():
-            if not np.isfinite(v):
-                raise ConfigError(f"{where}.{n}", f"{n} = {v!r} must be finite", value=v)
+        p = self.finite_params(params, where)
         S = self.desc.value(self.desc.magnetic_sites()[0].S, p)
         if S <= 0:
             raise ConfigError(f"{where}.S", f"spin length must be > 0, got {S}", value=S)

@@ -63,6 +63,19 @@ class ForwardModel(ABC):
             raise ConfigError(where, f"model {self.name!r} has no parameters {unknown}; it takes {list(self.param_names)}")
         return {p: float(params[p]) for p in self.param_names}
 
+    def finite_params(self, params: Mapping[str, float], where: str = "params") -> dict[str, float]:
+        """This model's parameter values from ``params`` (other keys ignored), each present and finite, else a
+        :class:`ConfigError` naming the missing names or the non-finite one."""
+        missing = [n for n in self.param_names if n not in params]
+        if missing:
+            raise ConfigError(where, f"model {self.name!r} needs parameters {missing}; it takes "
+                                     f"{list(self.param_names)}")
+        p = {n: float(params[n]) for n in self.param_names}
+        for n, v in p.items():
+            if not np.isfinite(v):
+                raise ConfigError(f"{where}.{n}", f"{n} = {v!r} must be finite", value=v)
+        return p
+
     def mode_gradients(self, params: Mapping[str, float], hkl: np.ndarray,
                        names: Sequence[str] | None = None, rel_step: float = 1e-5):
         """d(energies)/dp and d(weights)/dp for each parameter in ``names``: dict name -> (dE, dW), each (N, M).
