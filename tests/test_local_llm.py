@@ -72,7 +72,7 @@ def llama_peer(llama_server_binary, smollm2_file):
 
 
 #: constrained replies end only when the object closes: room for a reason of up to 500 characters
-CONSTRAINED_MAX_TOKENS = 200
+CONSTRAINED_MAX_TOKENS = 512   # = llm_committee.DECODING_MIN_MAX_TOKENS: no admitted object is cut off
 
 
 def constrained_members(peer) -> list[dict]:

@@ -61,6 +61,7 @@ import json
 import math
 import re
 import time
+import warnings
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -104,9 +105,15 @@ def reply_schema(request: AuditRequest) -> dict[str, Any]:
 #: the characters a reason may be generated from under constrained decoding: no ``=``, ``:``, ``~``, ``(``,
 #: ``[`` or ``>`` (so neither raw-coordinate form can be written), no quote, backslash or control character
 REASON_CHARSET = "A-Za-z0-9 ,.;'!?%+*/_-"
-#: under constrained decoding the reason is at most this long (well inside the contract's MAX_REASON, and
-#: short enough to close the object within a small model's max_tokens)
-DECODING_MAX_REASON = 300
+#: under constrained decoding the reason is at most this long (well inside the contract's MAX_REASON).  A
+#: token is at least one character, so the longest object the grammar admits - this reason, the longest id
+#: list, and the whitespace llama.cpp's JSON grammar allows between tokens - is under
+#: :data:`DECODING_MIN_MAX_TOKENS` tokens: a member given at least that many cannot be cut off mid-object.
+#: (CI of 2026-12-22: with 300 characters and max_tokens 200, SmolLM2 at T=1 wrote "1.3.7.3.3..." into the
+#: reason until the budget ran out - an object never closed, one invalid reply in nine.)
+DECODING_MAX_REASON = 120
+#: the max_tokens a constrained member needs so that no admitted object is cut off (see tests)
+DECODING_MIN_MAX_TOKENS = 512
 #: inject_ids is spelled out as an enum of id lists (unique by construction) up to this many lists
 MAX_ID_LISTS = 400
 
@@ -574,6 +581,13 @@ def make_llm_committee(committee: CommitteeConfig | dict | None = None, *, log=N
         members, labels = list(providers), [p.name for p in providers]
     else:
         members, labels = build_members(committee, registry)
+    for p, label in zip(members, labels):
+        budget = getattr(p, "max_tokens", None)
+        if getattr(p, "accepts_schema", False) and isinstance(budget, int) and budget < DECODING_MIN_MAX_TOKENS:
+            warnings.warn(f"audit.committee member {label}: max_tokens = {budget} may cut a constrained reply off "
+                          f"before its object closes (the longest object the grammar admits needs up to "
+                          f"{DECODING_MIN_MAX_TOKENS}); a cut reply is invalid and the batch may fall back",
+                          stacklevel=2)
     return LLMCommittee(members, decider=committee.decider, labels=labels, timeout=committee.timeout,
                         max_reply_chars=committee.max_reply_chars, templates=committee.templates, log=log,
                         fallback=fallback, fallback_rule=committee.fallback_rule, scenario=scenario)

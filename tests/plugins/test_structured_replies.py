@@ -7,6 +7,7 @@ record says what the deterministic rule would have chosen and whether the commit
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -232,7 +233,7 @@ def test_decoding_schema_is_a_strict_subset_of_the_contract():
     pat = re.compile(d["properties"]["reason"]["pattern"])
     for ids in d["properties"]["inject_ids"]["enum"]:
         parse_reply(json.dumps({"mode": "physics", "inject_ids": ids, "reason": "D01 tests M_B"}), req)
-    for bad in ("H=0.3", "E: 2", "(0.3, 2)", "[1.0, 0.5]", "E -> 2", "E ~ 2", 'say "hi"', "a\nb", "x" * 301):
+    for bad in ("H=0.3", "E: 2", "(0.3, 2)", "[1.0, 0.5]", "E -> 2", "E ~ 2", 'say "hi"', "a\nb", "x" * 121):
         assert not pat.match(bad), bad
     ok_reason = "D01 and D03 separate M_A from M_B, 2 probes at 11 meV; the leader's gap is 0.3 wide."
     assert pat.match(ok_reason) and find_coordinates(ok_reason) is None
@@ -240,3 +241,42 @@ def test_decoding_schema_is_a_strict_subset_of_the_contract():
     from test_committee import menu
     big = request(menu=menu(n=40))
     assert "items" in decoding_schema(big)["properties"]["inject_ids"]
+
+
+@pytest.mark.parametrize("n_menu", [4, 40])
+def test_the_longest_admitted_object_fits_the_constrained_token_budget(n_menu):
+    """A member with max_tokens = DECODING_MIN_MAX_TOKENS is never cut off mid-object: the longest object the
+    grammar admits (longest mode, longest id list, the longest reason, and llama.cpp's JSON-grammar whitespace -
+    up to a newline pair and 20 blanks - after every structural character) has fewer characters than that
+    budget, and a token is at least one character."""
+    from test_committee import menu
+    from tasai_plugins.auditors.llm_committee import DECODING_MAX_REASON, DECODING_MIN_MAX_TOKENS
+    req = request(menu=menu(n=n_menu))
+    d = decoding_schema(req)["properties"]
+    ids = d["inject_ids"]
+    if "enum" in ids:
+        longest_ids = max(ids["enum"], key=lambda v: len(json.dumps(v)))
+    else:
+        longest_ids = sorted(ids["items"]["enum"], key=len)[-ids["maxItems"]:]
+    obj = {"mode": max(d["mode"]["enum"], key=len), "inject_ids": longest_ids, "reason": "x" * DECODING_MAX_REASON}
+    text = json.dumps(obj, separators=(",", ":"))
+    structural = sum(text.count(c) for c in "{}[],:")
+    worst = len(text) + 22 * (structural + 1)
+    assert re.fullmatch(d["reason"]["pattern"], "x" * DECODING_MAX_REASON)
+    assert not re.fullmatch(d["reason"]["pattern"], "x" * (DECODING_MAX_REASON + 1))
+    assert worst < DECODING_MIN_MAX_TOKENS, (worst, text)
+
+
+def test_a_constrained_member_with_too_small_a_budget_is_warned_about(srv):
+    from tasai_plugins.auditors.llm_committee import DECODING_MIN_MAX_TOKENS
+    member = {"provider": "openai_compatible", "model": "smol",
+              "options": {"base_url": srv.url + "/v1", "max_retries": 0, "max_tokens": 200}}
+    reg = Registry(get_plugin_manager(load_entrypoints=False))
+    with pytest.warns(UserWarning, match=r"max_tokens = 200 may cut a constrained reply off .* up to "
+                                         rf"{DECODING_MIN_MAX_TOKENS}"):
+        make_llm_committee(CommitteeConfig.model_validate({"members": [member] * 3}), registry=reg)
+    roomy = {**member, "options": {**member["options"], "max_tokens": DECODING_MIN_MAX_TOKENS}}
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make_llm_committee(CommitteeConfig.model_validate({"members": [roomy] * 3}), registry=reg)
