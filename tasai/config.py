@@ -480,6 +480,13 @@ class DiscoveryConfig(_Cfg):
     min_signal_points: int = Field(default=6, ge=1)
     min_signal_h_bins: int = Field(default=3, ge=1, description="distinct H bins (of 10) holding signal")
     options: dict[str, Any] = Field(default_factory=dict)
+    hand_back: bool = Field(default=False, description="after the handoff, when no candidate model fits (every "
+                            "model's deviance per dof at least misfit_ratio x its expected value and above the "
+                            "2-sd range counting noise allows), say so in the run log and give the batches back "
+                            "to this discovery policy (model-agnostic mapping) until a candidate fits again")
+    misfit_ratio: float = Field(default=3.0, gt=1, description="hand_back: deviance per dof over its expected "
+                                "value (tasai.inference.likelihood) above which a model does not fit")
+    misfit_min_dof: int = Field(default=10, ge=1, description="hand_back: no verdict on fewer degrees of freedom")
 
 
 class RefinementConfig(_Cfg):
@@ -564,6 +571,10 @@ class MappingConfig(_Cfg):
     max_redchi: float = Field(default=3.0, gt=0, description="...and the leader's reduced chi^2 is at most this")
     min_physics: int = Field(default=0, ge=0, description="...and at least this many physics-phase points were measured")
     n_ref: int = Field(default=30, ge=2, le=200, description="reference grid (n_ref x n_ref) of the map-error check")
+    pool_agreeing: bool = Field(default=True, description="decisive about the map: rivals whose fitted map agrees "
+                                "with the leader's to map_error (a nested class at its boundary, e.g. a second "
+                                "branch of weight 0) are pooled with the leader before the decisive ratio is "
+                                "checked; false = the leader alone must be decisive")
 
 
 class StopConfig(_Cfg):

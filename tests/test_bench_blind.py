@@ -54,7 +54,8 @@ def test_example_config_is_the_bench_hybrid():
     from tasai.config import load_config
     cfg, _ = load_config(Path(__file__).parent.parent / "examples" / "blind_hybrid.toml")
     world = make_world("single_branch", Protocol())
-    ref, _ = controller_config(world, "hybrid", 0, 300, Protocol())
+    # the example is the scenario's own class (the bench's hybrid_own column; the headline gives the family)
+    ref, _ = controller_config(world, "hybrid", 0, 300, Protocol(candidates="own"))
     assert [m.model_dump() for m in cfg.models] == [m.model_dump() for m in ref.models]
     for key in ("window", "observation", "discovery", "refinement", "sequencer", "inference", "run", "mapping"):
         assert getattr(cfg, key) == getattr(ref, key), key
@@ -101,7 +102,7 @@ def test_physics_only_column_runs_through_the_controller():
 
 def test_hybrid_column_discovers_then_hands_off():
     p = Protocol(budget=40, hybrid_set=["discovery.grid_points=10", "discovery.options.grid_points=10",
-                                        "discovery.max_points=20"], **SMALL)
+                                        "discovery.max_points=20"], candidates="own", **SMALL)
     world, trace = _run("hybrid", "single_branch", 1, p)
     assert len(trace) == 40
     _on_grid(world, trace)
@@ -122,7 +123,7 @@ def test_hybrid_column_discovers_then_hands_off():
 def test_harness_rows_and_skips():
     from tasai.bench import summarise
     from tasai.bench.blind import run
-    p = Protocol(budget=15, scenarios=["weak_signal"], methods=["physics", "hybrid"], **SMALL)
+    p = Protocol(budget=15, scenarios=["weak_signal"], methods=["physics", "hybrid"], candidates="own", **SMALL)
     out = run(p, [0], lambda m: None)
     s = summarise(out)
     off = Protocol(controller_pyspinw=False)
@@ -185,3 +186,78 @@ def test_hybrid_maps_the_single_branch_below_the_threshold():
     row = score_trace(world, trace, p)
     assert row["n_measurements"] == 300
     assert row["success"] and row["final_error"] < 0.16, row["final_error"]
+
+
+# ---------------------------------------------------------------------------- issue 29: family, truth absent, hand-back
+def test_candidate_sets_family_truth_absent_own():
+    """``family`` = every class with equal priors; ``truth_absent`` drops the true class and every class that
+    contains it exactly (two_branches with A2 = 0 is the single branch), so no candidate can represent the truth."""
+    from tasai.bench.blind import FAMILY, SPINW_SCENARIOS, candidate_models, candidate_names
+    for name, sc in SCENARIOS.items():
+        world = make_world(name, Protocol(**SMALL))
+        fam = candidate_models(world, "family")
+        assert [m["model"] for m in fam] == list(FAMILY) and len({m["prior"] for m in fam}) == 1
+        assert [m["model"] for m in candidate_models(world, "own")] == [sc.model]
+        absent = candidate_names(sc, "truth_absent")[1]
+        assert absent and sc.model not in absent
+    assert candidate_names(SCENARIOS["two_branches"], "truth_absent")[1] == ["blind_single_branch", "blind_gap_mode"]
+    for name in ("single_branch", "weak_signal", "sharp_feature"):
+        assert candidate_names(SCENARIOS[name], "truth_absent")[1] == ["blind_gap_mode"]
+    assert candidate_names(SPINW_SCENARIOS["pyspinw_gapped"], "truth_absent")[1] == ["blind_pyspinw_single"]
+    assert candidate_names(SPINW_SCENARIOS["pyspinw_single"], "truth_absent")[1] == []   # nothing left: skipped
+    assert METHODS["hybrid_truth_absent"].unsupported("pyspinw_single", Protocol()).startswith("skipped:")
+    assert METHODS["hybrid_truth_absent"].unsupported("gap_mode", Protocol()) is None
+
+
+class _Fit:
+    def __init__(self, per, exp=1.0, dof=50, hi=1.6):
+        self.quality = {"statistic": "deviance", "per_dof": per, "expected_per_dof": exp, "dof": dof,
+                        "range": [exp - (hi - exp), hi]}
+
+
+class _State:
+    def __init__(self, **fits):
+        self.fits = fits
+
+
+def test_no_candidate_fits_rule():
+    """Every model must be well above its noise range (>= ratio x expected and above the 2-sd range) for the
+    verdict; one fitting model, or too few dof, is no verdict."""
+    from tasai.run.controller import no_candidate_fits
+    assert no_candidate_fits(_State(a=_Fit(40.0), b=_Fit(3.5)), 3.0, 10)[0]
+    assert not no_candidate_fits(_State(a=_Fit(40.0), b=_Fit(1.1)), 3.0, 10)[0]       # b fits
+    assert not no_candidate_fits(_State(a=_Fit(40.0), b=_Fit(2.5)), 3.0, 10)[0]       # b above range, not 3x
+    assert not no_candidate_fits(_State(a=_Fit(40.0, dof=5)), 3.0, 10)[0]             # too few dof
+    # a low-count fit: expected deviance per point well under 1, so 3x of it is what counts
+    assert no_candidate_fits(_State(a=_Fit(1.4, exp=0.4, hi=0.6)), 3.0, 10)[0]
+    assert not no_candidate_fits(_State(), 3.0, 10)[0]
+    bad, detail = no_candidate_fits(_State(a=_Fit(40.0)), 3.0, 10)
+    assert "deviance per dof 40" in detail and "expected 1" in detail
+
+
+def test_hybrid_hands_back_when_the_true_class_is_absent():
+    """gap_mode with the gap class removed: the single and two-branch fits are far outside the counting noise,
+    the run log says so and the rest of the budget is model-agnostic discovery (enhanced Log-GP); without the
+    rule the batches after the handoff are physics."""
+    hs = ["discovery.grid_points=10", "discovery.options.grid_points=10", "discovery.max_points=15",
+          "discovery.misfit_min_dof=5", "inference.n_starts=1"]   # one start per fit: a fast test
+    p = Protocol(budget=25, hybrid_set=hs, candidates="truth_absent", **SMALL)
+    world, trace = _run("hybrid", "gap_mode", 0, p)
+    hb = trace.summary["hand_back"]
+    assert hb["active_at_end"] and len(hb["events"]) == 1
+    at = hb["events"][0]["n_measurements"]
+    assert at == 15 and "deviance per dof" in hb["events"][0]["detail"]
+    last = trace.summary["phases"][-1]
+    assert last["phase"] == "discovery" and last["start"] == 10 and last["end"] == 25   # no physics batch at all
+    assert set(trace.summary["phase_counts"]) == {"grid", "discovery"}
+    assert trace.summary["stop_reason"] == "budget"
+
+
+def test_hybrid_with_the_true_class_does_not_hand_back():
+    hs = ["discovery.grid_points=10", "discovery.options.grid_points=10", "discovery.max_points=15",
+          "discovery.misfit_min_dof=5", "inference.n_starts=1"]   # one start per fit: a fast test
+    p = Protocol(budget=30, hybrid_set=hs, candidates="own", **SMALL)
+    _, trace = _run("hybrid", "gap_mode", 0, p)
+    assert trace.summary["hand_back"] == {"active_at_end": False, "events": []}
+    assert trace.summary["phase_counts"].get("discovery", 0) == 5
+    assert trace.summary["phase_counts"]["physics"] + trace.summary["phase_counts"].get("mapping", 0) == 15

@@ -39,12 +39,21 @@ replay the noise generator.
 benchmark's world behind the instrument interface (:class:`WorldDriver`: the same truth, the same noise
 from the same ``noise_rng``; the config holds no truth), in batches of ``controller_batch`` (5) with 60 s counts:
 
-* candidates (``candidates = "own"``): the scenario's Hamiltonian class (``blind_*``), every parameter
-  (incl. amplitude and background) free over the broad bounds of :data:`CANDIDATE_PRIORS`, the same for
-  every scenario, fits started from the prior means and random draws - never the truth.  ``"family"`` uses
-  the three classes of :data:`FAMILY` at once (the posterior selects).  With ``own`` the physics columns
-  know the Hamiltonian class but none of its parameters (the reference's TAS-AI column instead fitted one
-  fixed square-lattice FM model, with a different dispersion, to every scenario);
+* candidates (``candidates = "family"``, the default since issue 29): every class of :data:`FAMILY` (the
+  PySpinW rows: :data:`PYSPINW_FAMILY`) with equal priors, the posterior selects; every parameter (incl.
+  amplitude and background) free over the broad bounds of :data:`CANDIDATE_PRIORS`, the same for every
+  scenario, fits started from the prior means and random draws - never the truth.  ``"truth_absent"``
+  removes the true class and every class that contains it exactly (:data:`CONTAINS`: two_branches with
+  A2 = 0 is the single branch), so no candidate can represent the truth (column ``hybrid_truth_absent``).
+  ``"own"`` (the default before issue 29, column ``hybrid_own``) gives only the scenario's class: the physics
+  columns then know the Hamiltonian class, its evidence ratio is at the cap from the start (the reference's
+  TAS-AI column instead fitted one fixed square-lattice FM model, with a different dispersion, to every
+  scenario);
+* the hand-back (``hybrid_hand_back``, on): when no candidate fits - every model's Poisson deviance per dof
+  at least 3 x its expected value under counting noise and above its 2-sd range
+  (:func:`tasai.run.controller.no_candidate_fits`) - the run log says so (warning ``no_candidate_fits``) and
+  the batches go back to enhanced Log-GP (phase ``discovery``) until a candidate fits again; the rows record
+  ``handed_back_at`` (measurement counts) and ``handed_back_at_end``;
 * ``physics``: ``physics_seeds`` (8) uninformed space-filling Halton seed points (snapped to the candidate
   grid), discovery off (``grid_points = max_points = 0``), then info_rate + greedy to the budget;
 * ``hybrid``: the full loop - enhanced Log-GP coarse grid and active discovery, the automatic handoff
@@ -147,8 +156,14 @@ class Protocol(BaseModel):
     # physics-only and hybrid (the controller)
     controller_batch: int = Field(default=5, ge=1, le=50, description="controller batch size (physics, hybrid)")
     physics_seeds: int = Field(default=8, ge=0, le=100, description="physics-only: uninformed Halton seed points")
-    candidates: Literal["own", "family"] = Field(
-        default="own", description="controller candidates: the scenario's Hamiltonian class, or all of FAMILY")
+    candidates: Literal["own", "family", "truth_absent"] = Field(
+        default="family", description="candidates of the physics / hybrid columns: every class of the family "
+        "with equal priors (FAMILY; PYSPINW_FAMILY on the PySpinW rows), the family without the classes that can "
+        "represent the truth, or the scenario's own class only (before issue 29 the default; it starts the "
+        "hybrid at the evidence cap)")
+    hybrid_hand_back: bool = Field(default=True, description="hybrid: discovery.hand_back - when no candidate "
+                                   "fits (deviance per dof well above what the counting noise allows), the "
+                                   "batches go back to enhanced Log-GP")
     controller_mcmc: bool = Field(default=False, description="inference.mcmc of the controller runs")
     controller_pyspinw: bool = Field(default=True, description="run physics / hybrid on the PySpinW rows too "
                                      "(PySpinW candidates; about 1-2 min per run at N = 300)")
@@ -350,6 +365,33 @@ CANDIDATE_PRIORS: dict[str, dict[str, float]] = {
 #: the distinct Hamiltonian classes of the analytic scenarios (weak_signal and sharp_feature are the
 #: single-branch class with D = 0, which its bounds include)
 FAMILY = ("blind_single_branch", "blind_two_branches", "blind_gap_mode")
+#: the PySpinW rows' family: the two S = 1 AFM chain presets (the gapped one with D = 0 is the single one)
+PYSPINW_FAMILY = ("blind_pyspinw_single", "blind_pyspinw_gapped")
+#: each truth model's class in its family
+TRUE_CLASS = {"blind_weak_signal": "blind_single_branch", "blind_sharp_feature": "blind_single_branch"}
+#: classes that contain another one exactly (two_branches with A2 = 0 is the single branch; the gapped chain
+#: with D = 0 is the single chain; both within the bounds of :data:`CANDIDATE_PRIORS`): ``truth_absent``
+#: removes the true class *and* every class that contains it, else the truth would still be representable
+CONTAINS = {"blind_single_branch": ("blind_two_branches",), "blind_pyspinw_single": ("blind_pyspinw_gapped",)}
+
+
+def candidate_names(scenario, which: str) -> tuple[str, list[str]]:
+    """(backend, class names) of the candidates ``which`` = ``own`` (the scenario's class only), ``family``
+    (every class of the family, equal priors) or ``truth_absent`` (the family without every class that can
+    represent the truth: its own class and the classes containing it, :data:`CONTAINS`)."""
+    if isinstance(scenario, SpinWScenario):
+        backend, fam, own = "pyspinw", list(PYSPINW_FAMILY), scenario.preset
+    else:
+        backend, fam, own = "analytic", list(FAMILY), scenario.model
+    if which == "own":
+        return backend, [own]
+    if which == "family":
+        return backend, fam
+    if which == "truth_absent":
+        true = TRUE_CLASS.get(own, own)
+        drop = {true, *CONTAINS.get(true, ())}
+        return backend, [n for n in fam if n not in drop]
+    raise ValueError(f"candidates: unknown choice {which!r} (own, family, truth_absent)")
 
 
 def halton(n: int, skip: int = 1) -> np.ndarray:
@@ -384,12 +426,13 @@ def seed_points(world: World, n: int) -> list[tuple[float, float]]:
 
 
 def candidate_models(world: World, which: str) -> list[dict[str, Any]]:
-    """Candidate model tables: ``own`` = the scenario's Hamiltonian class only (its parameters unknown, free
-    over the broad :data:`CANDIDATE_PRIORS`), ``family`` = every class of :data:`FAMILY` with equal priors."""
-    if isinstance(world.scenario, SpinWScenario):  # the preset's S = 1 AFM chain, its couplings unknown
-        backend, names = "pyspinw", [world.scenario.preset]
-    else:
-        backend, names = "analytic", [world.scenario.model] if which == "own" else list(FAMILY)
+    """Candidate model tables (:func:`candidate_names`): ``own`` = the scenario's Hamiltonian class only,
+    ``family`` = every class of the family (:data:`FAMILY`, :data:`PYSPINW_FAMILY`) with equal priors,
+    ``truth_absent`` = the family without the classes that can represent the truth; every parameter unknown,
+    free over the broad :data:`CANDIDATE_PRIORS`."""
+    backend, names = candidate_names(world.scenario, which)
+    if not names:
+        raise ValueError(f"{world.scenario.name}: no candidate class left for candidates = {which!r}")
     out = []
     for name in names:
         fm = _registry().create("backend", backend, name)
@@ -399,9 +442,10 @@ def candidate_models(world: World, which: str) -> list[dict[str, Any]]:
     return out
 
 
-def controller_config(world: World, method: str, seed: int, budget: int, protocol: Protocol):
+def controller_config(world: World, method: str, seed: int, budget: int, protocol: Protocol,
+                      candidates: str | None = None):
     """The experiment config of a physics-only or hybrid run on ``world`` (no truth in it: the instrument is
-    the benchmark's :class:`WorldDriver`)."""
+    the benchmark's :class:`WorldDriver`); ``candidates`` overrides ``protocol.candidates``."""
     from tasai.config import apply_overrides, validate_config
     sc = world.scenario
     raw: dict[str, Any] = {
@@ -414,7 +458,7 @@ def controller_config(world: World, method: str, seed: int, budget: int, protoco
         # the planner's noise model = the benchmark's: Poisson, 100 counts/s per unit x 60 s = 6000 per unit
         "instrument": {"kinematics": "none", "start": [0.0, 0.0, 0.0, 5.0],
                        "noise": {"kind": "poisson", "counts_per_unit": COUNTS_PER_UNIT / 60.0, "systematic": 0.0}},
-        "models": candidate_models(world, protocol.candidates),
+        "models": candidate_models(world, candidates or protocol.candidates),
         "refinement": {"policy": "info_rate"},
         "sequencer": {"name": "greedy"},
         "inference": {"mcmc": protocol.controller_mcmc},
@@ -428,7 +472,8 @@ def controller_config(world: World, method: str, seed: int, budget: int, protoco
         raw["seeds"] = [list(p) for p in seed_points(world, protocol.physics_seeds)]
         raw = apply_overrides(raw, protocol.physics_set)
     elif method == "hybrid":
-        raw["discovery"] = {"policy": "enhanced_loggp", "handoff": "auto", "options": dict(protocol.loggp_options)}
+        raw["discovery"] = {"policy": "enhanced_loggp", "handoff": "auto", "options": dict(protocol.loggp_options),
+                            "hand_back": protocol.hybrid_hand_back}
         if protocol.hybrid_mapping:
             raw["mapping"] = {"policy": "map_idw", "options": {"n_ref": protocol.reference_n}}
         raw = apply_overrides(raw, protocol.hybrid_set)
@@ -511,7 +556,8 @@ def model_error(world: World, cfg, summary: dict[str, Any], protocol: Protocol) 
     return float(np.sum(np.abs(est - tru) * tru) / (np.sum(tru * tru) + 1e-12))
 
 
-def _controller_method(method: str):
+def _controller_method(method: str, candidates: str | None = None):
+    """A physics / hybrid column; ``candidates`` fixes the candidate set (else ``protocol.candidates``)."""
     def fn(scenario: str, seed: int, rng: np.random.Generator, budget: int, *, noise_rng: np.random.Generator,
            world: World | None = None, protocol: Protocol | None = None) -> Trace:
         # the controller derives its planner and inference streams from the same run seed (tasai.run.streams);
@@ -519,7 +565,7 @@ def _controller_method(method: str):
         from tasai.run.controller import run_experiment
         protocol = protocol or Protocol()
         world = world or make_world(scenario, protocol)
-        cfg, _ = controller_config(world, method, seed, budget, protocol)
+        cfg, _ = controller_config(world, method, seed, budget, protocol, candidates)
         drv = WorldDriver(world, noise_rng)
         res = run_experiment(cfg, instrument=drv)
         trace = Trace()
@@ -530,10 +576,17 @@ def _controller_method(method: str):
         trace.summary = res.summary
         trace.model_error = model_error(world, cfg, res.summary, protocol)
         return trace
-    fn.__name__ = f"method_{method}"
-    fn.unsupported = lambda sc, protocol: (
-        "skipped: controller_pyspinw = false (the PySpinW candidates cost about 1-2 min per run)"
-        if sc in SPINW_SCENARIOS and not protocol.controller_pyspinw else None)
+    fn.__name__ = f"method_{method}" + (f"_{candidates}" if candidates else "")
+
+    def unsupported(sc, protocol):
+        if sc in SPINW_SCENARIOS and not protocol.controller_pyspinw:
+            return "skipped: controller_pyspinw = false (the PySpinW candidates cost about 1-2 min per run)"
+        scen = SPINW_SCENARIOS.get(sc) or SCENARIOS.get(sc)
+        if scen is not None and not candidate_names(scen, candidates or protocol.candidates)[1]:
+            return (f"skipped: no class of the family is left once every class that can represent {sc}'s truth "
+                    "is removed")
+        return None
+    fn.unsupported = unsupported
     return fn
 
 #: method name -> fn(scenario, seed, rng, budget, *, noise_rng) -> Trace of (H, E, I, sigma)
@@ -565,6 +618,10 @@ def register_method(name: str, fn: Callable[..., Trace]) -> None:
 # the controller's columns (paper Table 1 "TAS-AI (physics)" and the hybrid as an extra column)
 register_method("physics", _controller_method("physics"))
 register_method("hybrid", _controller_method("hybrid"))
+# the hybrid with a fixed candidate set, whatever ``candidates`` says: the true class removed (with every class
+# containing it), and the scenario's own class only (the old default, a labelled variant)
+register_method("hybrid_truth_absent", _controller_method("hybrid", "truth_absent"))
+register_method("hybrid_own", _controller_method("hybrid", "own"))
 
 
 def score_trace(world: World, trace: Trace, protocol: Protocol) -> dict[str, Any]:
@@ -653,6 +710,10 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                     lead = (summ.get("models") or {}).get(summ.get("leader")) or {}
                     row["leader_params"] = {k: v["value"] for k, v in (lead.get("params") or {}).items()}
                     row["frozen"] = summ.get("frozen") or {}
+                    if "hand_back" in summ:  # discovery.hand_back: when no candidate fitted, and whether at the end
+                        hb = summ["hand_back"]
+                        row["handed_back_at"] = [e["n_measurements"] for e in hb["events"]]
+                        row["handed_back_at_end"] = hb["active_at_end"]
                 runs.append(row)
                 progress(f"{sc}/{m} seed {seed}: final error {row['final_error']:.3f}, to threshold "
                          f"{row['measurements_to_threshold']}, {row['ms_per_suggestion']:.2f} ms/suggestion, "

@@ -12,6 +12,12 @@ Phases (each measurement's phase is in the run log):
                   its map precisely (:meth:`Controller._map_ready`), the rest of the budget goes to the map-aware
                   policy (:mod:`tasai.planning.mapping`); back to physics whenever the rule stops holding.
 
+**Hand-back** (``discovery.hand_back = true``, off by default): before every batch after the handoff, when no
+candidate model fits - each model's deviance per dof well above the range counting noise allows
+(:func:`no_candidate_fits`) - a ``no_candidate_fits`` warning says so and the batch goes back to the discovery
+policy (phase ``discovery``, model-agnostic mapping) instead of physics or mapping; a candidate that fits again
+takes the batches back (``candidate_fits_again``).  The summary's ``hand_back`` lists when it happened.
+
 **Handoff rule** (``discovery.handoff = "auto"``): after each discovery batch, once the coarse grid is
 done and at least ``min_active`` active points were measured, estimate the background b as the median
 of the lower half of the discovery intensities; a point is *signal* if (I - b)/sigma > ``signal_snr``.
@@ -307,6 +313,8 @@ class Controller:
         self.sequencer = self.reg.create("sequencer", cfg.sequencer.name, **cfg.sequencer.options)
         self.mapper = None
         self._warned_no_info = False
+        self._handing_back = False          # discovery.hand_back: no candidate fits, discovery has the batches
+        self.hand_backs: list[dict[str, Any]] = []
         self.map_error: float | None = None
         if cfg.mapping.policy is not None:
             if self.engine is None:
@@ -743,6 +751,15 @@ class Controller:
         cfg = self.cfg
         while self._can_continue():
             n = min(cfg.run.batch_size, cfg.run.budget - len(self.measurements))
+            if self._handed_back():
+                self._set_phase("discovery")
+                props = self._discovery_props(n, [])
+                if not props or not self._run_batch(props, "loggp_active", []):
+                    if self.stop_reason is None:
+                        self._stop("nothing left to measure", f"the discovery policy {cfg.discovery.policy!r} "
+                                                              "(handed back: no candidate fits) proposed no point")
+                    break
+                continue
             if self.mapper is not None and self._map_ready():
                 self._set_phase("mapping")
                 self._mapping_batch(n)
@@ -924,7 +941,7 @@ class Controller:
         loop, so a model that stops qualifying (a new leader, a worse fit) hands the batch back to physics."""
         st, mc = self.state, self.cfg.mapping
         self.map_error = None       # recorded with the batch: None = not evaluated (an earlier condition failed)
-        if st is None or not st.decisive(self.cfg.stop.decisive_ratio):
+        if st is None or not self._map_decisive():
             return False
         if sum(ph in ("physics", "audit") for ph in self.data.phase) < mc.min_physics:
             return False
@@ -936,6 +953,67 @@ class Controller:
         from tasai.planning.mapping import expected_model_map_error
         self.map_error = expected_model_map_error(st, st.leader, self.cut, self.model, mc.n_ref)
         return self.map_error <= mc.map_error
+
+    def _map_decisive(self) -> bool:
+        """The leader is decisive (``stop.decisive_ratio``) - or, with ``mapping.pool_agreeing``, decisive about
+        the *map*: the rivals still in the running whose fitted maps agree with the leader's (truth-weighted
+        error sum |I_rival - I_lead| I_lead / sum I_lead^2 on the map-error reference grid, at most
+        ``mapping.map_error``) are pooled with it, and the pool's posterior is at least the ratio times every
+        other model's.  Nested classes (a model that contains the leader at a boundary of its parameters) are
+        never decisive against it by the evidence alone, but predict the same map."""
+        st, ratio, mc = self.state, self.cfg.stop.decisive_ratio, self.cfg.mapping
+        if st.decisive(ratio):
+            return True
+        if not mc.pool_agreeing or len(st.posterior) < 2:
+            return False
+        from tasai.planning.mapping import map_reference, reference_sigma_e
+        post, lead = st.posterior, st.leader
+        pool, against = float(post[lead]), 0.0
+        H, E = map_reference(self.cut, mc.n_ref)
+        hkl = self.cut.hkl(H)
+        sig = reference_sigma_e(self.model, hkl, E)
+        T = None
+        for name, p in post.items():
+            if name == lead:
+                continue
+            if p * ratio < pool:        # already out of the running: no need to compare its map
+                against = max(against, float(p))
+                continue
+            if T is None:
+                T = np.maximum(np.asarray(st.predict(lead, hkl, E, sig), float).reshape(-1), 0.0)
+            R = np.maximum(np.asarray(st.predict(name, hkl, E, sig), float).reshape(-1), 0.0)
+            d = float(np.sum(np.abs(R - T) * T) / (np.sum(T * T) + 1e-12))
+            if math.isfinite(d) and d <= mc.map_error:
+                pool += float(p)
+            else:
+                against = max(against, float(p))
+        return pool >= ratio * against
+
+    def _handed_back(self) -> bool:
+        """The hand-back rule (``discovery.hand_back``): when no candidate fits (:func:`no_candidate_fits`), the
+        batch goes back to the discovery policy; re-evaluated before every batch, so a candidate that fits again
+        (a refit out of a local minimum) takes the batches back.  Each change is a ``warning`` event (and a
+        progress line): ``no_candidate_fits`` with every model's deviance per dof and the range counting
+        noise allows, or ``candidate_fits_again``."""
+        d = self.cfg.discovery
+        if not d.hand_back or not self.discovery_enabled or self.state is None:
+            return False
+        bad, detail = no_candidate_fits(self.state, d.misfit_ratio, d.misfit_min_dof)
+        if bad != self._handing_back:
+            self._handing_back = bad
+            if bad:
+                self.hand_backs.append({"n_measurements": len(self.measurements), "batch": self.batch,
+                                        "detail": detail})
+                msg = (f"no candidate model fits ({detail}): control goes back to the model-agnostic discovery "
+                       f"policy {d.policy!r}")
+                ev = "no_candidate_fits"
+            else:
+                msg = f"a candidate fits again ({detail}): back to physics"
+                ev = "candidate_fits_again"
+            self._event("warning", {"event": ev, "batch": self.batch, "n_measurements": len(self.measurements),
+                                    "detail": msg})
+            self.progress(f"warning: {msg}")
+        return bad
 
     def _mapping_batch(self, n: int) -> None:
         ctx = self._ctx()
@@ -1104,6 +1182,8 @@ class Controller:
                                "phases": self.phases, "frozen": self.frozen,
                                "stop_reason": self.stop_reason, "stop_detail": self.stop_detail,
                                "phase_counts": phase_counts(self.data.phase)}
+        if self.cfg.discovery.hand_back:
+            out["hand_back"] = {"active_at_end": self._handing_back, "events": list(self.hand_backs)}
         return out
 
     def close(self) -> None:
@@ -1121,6 +1201,31 @@ class Controller:
             self.instrument.close()
         except Exception:
             pass
+
+
+def no_candidate_fits(state, ratio: float, min_dof: int) -> tuple[bool, str]:
+    """(True when no candidate fits, what each model's fit says).  A model does not fit when its statistic per
+    degree of freedom (the count-statistics deviance of :mod:`tasai.inference.likelihood`, chi^2 off the count
+    path; :func:`tasai.inference.engine.fit_quality`) is above the 2-sd range it would have if the model were
+    right *and* at least ``ratio`` times its expected value.  A model with fewer than ``min_dof`` degrees of
+    freedom, or no quality record, counts as fitting (no verdict yet); so does an empty state."""
+    fits = getattr(state, "fits", None) or {}
+    if not fits:
+        return False, "no fits"
+    said, bad = [], []
+    for name, f in fits.items():
+        q = getattr(f, "quality", None) or {}
+        per, exp, rng = q.get("per_dof"), q.get("expected_per_dof"), q.get("range") or [None, None]
+        if q.get("dof") is None or q["dof"] < min_dof or exp is None or rng[1] is None:
+            said.append(f"{name}: no verdict ({q.get('dof', 0)} dof)")
+            bad.append(False)
+            continue
+        per = math.inf if per is None else float(per)
+        miss = per > float(rng[1]) and per >= ratio * max(float(exp), 1e-12)
+        bad.append(miss)
+        said.append(f"{name}: {q.get('statistic', 'statistic')} per dof {per:.3g}, expected {float(exp):.3g} "
+                    f"(2-sd range up to {float(rng[1]):.3g}) over {q['dof']} dof")
+    return all(bad), "; ".join(said)
 
 
 def refusal_detail(batch: int, reasons: list[str]) -> str:
