@@ -49,6 +49,52 @@ def test_seeds_come_from_the_prior_not_the_truth():
         assert sc.cands.E[i] == pytest.approx(omega_fm(prior, [h])[0] + de, abs=0.13)
 
 
+def test_planner_nuisances_are_drawn_from_priors_never_from_the_truth():
+    """Issue 29: the planner's amplitude, background, linewidth and temperature are drawn per seed from priors not
+    centred on the truth (one spawned child each), the instrument keeps simulating the truth's, amplitude and
+    background are fitted; nuisance = 'truth' is the old set-up."""
+    from tasai.bench.refinement import NUISANCE_PRIORS, Protocol, Scenario, planner_nuisance
+    p = Protocol()
+    assert p.nuisance == "prior"
+    truth = {"amplitude": p.amplitude, "background": p.background, "linewidth": p.linewidth,
+             "temperature": p.temperature}
+    for k, v in NUISANCE_PRIORS.items():
+        assert v["median"] != truth[k]
+    draws = [planner_nuisance(p.nuisance_priors, s) for s in range(6)]
+    assert all(d != draws[0] for d in draws[1:])
+    for k in truth:
+        assert len({d[k] for d in draws}) == 6 and all(d[k] != truth[k] for d in draws)
+    # the draws do not move with the truth: another truth, the same planner values
+    other = Protocol(amplitude=3.0, background=0.2, linewidth=1.1, temperature=20.0)
+    sc, sc2 = Scenario(p, 2, 0, default_registry()), Scenario(other, 2, 1, default_registry())
+    assert sc.planner_nuisance == sc2.planner_nuisance == draws[2]
+    assert sc.obs.obs.amplitude == draws[2]["amplitude"] and sc.obs.obs.linewidth == draws[2]["linewidth"]
+    assert sc.obs.obs.temperature == draws[2]["temperature"]
+    assert (sc.obs_cfg.amplitude, sc.obs_cfg.linewidth) == (p.amplitude, p.linewidth)   # the instrument's truth
+    m = sc.model
+    assert m.free == ["J1", "J2", "D", "amplitude", "background"]
+    assert m.prior_mean["amplitude"] == draws[2]["amplitude"] and m.prior_mean["background"] == draws[2]["background"]
+    old = Scenario(Protocol(nuisance="truth"), 2, 0, default_registry())
+    assert old.planner_nuisance is None and old.model.free == ["J1", "J2", "D"]
+    assert old.obs.obs.amplitude == p.amplitude and old.obs.obs.linewidth == p.linewidth
+
+
+def test_a_optimal_trace_over_the_targeted_parameters_only():
+    """With amplitude and background fitted, info_rate's a_params = (J1, J2, D) scores the trace of their block,
+    not of every free parameter's (other units); without fitted nuisances it changes nothing."""
+    from tasai.bench.refinement import Protocol, Scenario
+    reg = default_registry()
+    for nz, same in (("prior", False), ("truth", True)):
+        sc = Scenario(Protocol(nuisance=nz), 0, 0, reg)
+        for i in sc.seed_points():
+            sc.measure(i, "seed", "seed")
+        ctx = sc.ctx()
+        a = reg.create("refinement", "info_rate", criterion="a_optimal", a_params=["J1", "J2", "D"]).score(ctx, sc.cands)
+        b = reg.create("refinement", "info_rate", criterion="a_optimal").score(ctx, sc.cands)
+        assert np.allclose(a.info, b.info) == same
+        assert np.all(np.isfinite(a.info)) and a.info.max() > 0
+
+
 def test_refinement_metrics_are_defined_on_the_trace():
     from tasai.bench.refinement import Protocol, run_policy
     p = Protocol(budget=9)
@@ -149,11 +195,12 @@ def test_latency_rows_have_the_contract_keys():
         assert r["ms"] is None or r["ms"] > 0
 
 
-def _default_refinement_row(seeds):
-    """The refinement bench's headline row as shipped (``Protocol()`` defaults: the protocol's fixed 10 s) over
-    ``seeds``: (median time to threshold with never = inf, successes)."""
+def _default_refinement_row(seeds, **kw):
+    """The refinement bench's headline planner (``Protocol()`` defaults: the protocol's fixed 10 s) over
+    ``seeds``: (median time to threshold with never = inf, successes).  The issue-20 targets below were set on
+    the truth's nuisance values (``nuisance = "truth"``, the set-up before issue 29), and are checked there."""
     from tasai.bench.refinement import Protocol, run
-    p = Protocol(policies=["tasai"])
+    p = Protocol(policies=["tasai"], **kw)
     out = run(p, list(seeds), lambda m: None)
     t = [math.inf if r["time_to_threshold_s"] is None else r["time_to_threshold_s"] for r in out.runs]
     assert all(y["count"] == p.count_time for r in out.runs for y in r["trace"])      # fixed 10 s, every point
@@ -166,12 +213,12 @@ def test_refinement_default_row_reaches_the_threshold_on_every_seed_0_4_within_1
     never)."""
     from tasai.bench.refinement import Protocol
     assert Protocol().policy_options.get("criterion") == "a_optimal"
-    m, k = _default_refinement_row(range(5))
+    m, k = _default_refinement_row(range(5), nuisance="truth")
     assert k == 5 and m <= 170.0
 
 
 @pytest.mark.slow
 def test_refinement_default_row_on_seeds_0_19_within_170_s():
     """The same target judged on seeds 0-19 (the d_optimal default: 178 s, 16/20)."""
-    m, k = _default_refinement_row(range(20))
+    m, k = _default_refinement_row(range(20), nuisance="truth")
     assert k >= 19 and m <= 170.0

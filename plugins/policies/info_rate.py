@@ -81,6 +81,10 @@ class InfoRateOptions(BaseModel):
     criterion: Literal["d_optimal", "a_optimal"] = Field(
         default="d_optimal", description="refinement information: 'd_optimal' = ½ log det gain (the paper's "
         "InfoGain, nats); 'a_optimal' = fraction of the posterior variance trace tr(Σ) a point or set removes")
+    a_params: list[str] | None = Field(
+        default=None, description="a_optimal: the parameters whose variance trace counts (e.g. the exchanges, "
+        "not the fitted amplitude and background, whose variances are in other units); None = every free "
+        "parameter.  Names a model does not fit are ignored; a model fitting none of them counts all")
     basin_contrast: bool = Field(default=True, description="treat the other chi2 basins a fit reports "
                                  "(FitResult.basins, from the engine's global exploration) as competitors of the "
                                  "best fit: contrast term weighted by each basin's likelihood ratio")
@@ -153,12 +157,17 @@ class InfoRatePolicy(RefinementPolicy):
         wl = wl / wl.sum()
         leader = live[0] if st.leader not in live else st.leader
         preds, grads, Ls = {}, {}, {}
+        Lt: dict[str, np.ndarray] = {}      # a_params: rows of L for the targeted parameters (trace of their block)
         for n in live:
             preds[n] = st.predict(n, c.hkl, c.E, c.sigma_e)
             f = st.fits[n]
             if f.free:
                 grads[n] = st.gradient(n, c.hkl, c.E, c.sigma_e)
                 Ls[n] = _sqrt_psd(f.planning_cov() if hasattr(f, "planning_cov") else np.asarray(f.cov, float))
+                if o.a_params is not None:  # the trace of the targeted parameters' block: L's rows for them
+                    rows = [i for i, k in enumerate(getattr(f, "free", ())) if k in o.a_params]
+                    if rows and len(rows) < len(Ls[n]):
+                        Lt[n] = Ls[n][rows]
 
         basins = []  # (weight, model, predicted intensity) of other chi2 basins of the live fits
         if o.basin_contrast and o.contrast_weight > 0:
@@ -184,7 +193,7 @@ class InfoRatePolicy(RefinementPolicy):
                 if n not in A_:
                     continue
                 if o.criterion == "a_optimal":
-                    ref += w * _a_gain(A_[n], Ls[n], np.eye(A_[n].shape[1]))
+                    ref += w * _a_gain(A_[n], Lt.get(n, Ls[n]), np.eye(A_[n].shape[1]))
                 else:
                     ref += w * 0.5 * np.log1p(np.einsum("ij,ij->i", A_[n], A_[n]))
             con = np.zeros(N)
@@ -254,7 +263,7 @@ class InfoRatePolicy(RefinementPolicy):
                 As_ = A[idx]
                 M = np.eye(A.shape[1]) + As_.T @ As_
                 if a_opt:
-                    Lc = Ls[n]
+                    Lc = Lt.get(n, Ls[n])
                     tr = float(np.sum(Lc * Lc))
                     g += weights[n] * (1.0 - float(np.trace(Lc @ np.linalg.solve(M, Lc.T))) / tr if tr > 0 else 0.0)
                 else:
@@ -275,7 +284,7 @@ class InfoRatePolicy(RefinementPolicy):
                 p = A.shape[1]
                 M = np.eye(p) + (A[idx].T @ A[idx] if idx.size else 0.0)
                 if a_opt:
-                    out += weights[n] * _a_gain(A, Ls[n], M)
+                    out += weights[n] * _a_gain(A, Lt.get(n, Ls[n]), M)
                     continue
                 X = np.linalg.solve(M, A.T)
                 out += weights[n] * 0.5 * np.log1p(np.einsum("ij,ji->i", A, X))
@@ -297,7 +306,8 @@ class InfoRatePolicy(RefinementPolicy):
 def _a_gain(A: np.ndarray, L: np.ndarray, M: np.ndarray) -> np.ndarray:
     """A-optimal marginal gain of each row a_j of ``A`` (= g_jᵀL/σ_j) given the information M = I + A_SᵀA_S
     of a set S already chosen: the posterior covariance is Σ_S = L M⁻¹ Lᵀ, adding j removes
-    |L M⁻¹ a_j|² / (1 + a_jᵀ M⁻¹ a_j) from its trace (Sherman-Morrison); returned as a fraction of tr(Σ)."""
+    |L M⁻¹ a_j|² / (1 + a_jᵀ M⁻¹ a_j) from its trace (Sherman-Morrison); returned as a fraction of tr(Σ).
+    With ``L`` restricted to some rows (``a_params``), the same for the trace of those parameters' block."""
     tr = float(np.sum(L * L))
     if tr <= 0 or A.size == 0:
         return np.zeros(len(A))

@@ -6,8 +6,12 @@ to its budget (18 points, fast Laplace loop).  At the end:
 
 * Laplace: the nominal 90 % interval of each parameter is value ± 1.645·stderr from the final fit
   (a parameter pinned at a bound uses its one-sided curvature, see :mod:`tasai.inference.laplace`);
-* MCMC: the engine's escalation stage (emcee over J1, J2, D inside the bounds, flat prior) is run on the
-  same final data and the interval is the 5-95 % quantile range of the chain.
+* MCMC: the engine's escalation stage (emcee over the free parameters inside the bounds, flat prior) is run
+  on the same final data and the interval is the 5-95 % quantile range of the chain.
+
+The planner's nuisances are those of the refinement bench (issue 29: drawn per seed from priors not centred on
+the truth, amplitude and background fitted, linewidth and temperature fixed at the draws);
+``--set refinement.nuisance=truth`` gives the truth's own values (the set-up before issue 29).
 
 ``covered_<p>`` = whether a seed's interval contains the true value (a yes/no metric: the summary counts it
 k/n with its binomial interval, which is the coverage); ``width_<p>`` = the interval width (meV), medianed.
@@ -99,7 +103,11 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                 row[f"covered_{p}"] = bool(lo <= truth[p] <= hi)
                 row[f"width_{p}"] = float(hi - lo)
             runs.append(row)
-    notes = [f"nominal {protocol.level:.2f} intervals at the end of the refinement run (budget "
+    notes = [("planner's nuisances drawn per seed from priors (refinement.nuisance = 'prior': amplitude and "
+              "background fitted, linewidth and temperature fixed at the draws, never the truth's)"
+              if protocol.refinement.nuisance == "prior" else "refinement.nuisance = 'truth': the planner has "
+              "the truth's amplitude, background, linewidth and temperature (the set-up before issue 29)"),
+             f"nominal {protocol.level:.2f} intervals at the end of the refinement run (budget "
              f"{protocol.refinement.budget}), {len(seeds)} seeds; Laplace = value ± z·stderr, MCMC = 5-95 % "
              f"chain quantiles ({protocol.mcmc_walkers} walkers x {protocol.mcmc_steps} steps, half burn-in)"]
     if len(seeds) < protocol.min_seeds:

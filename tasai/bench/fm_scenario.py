@@ -23,10 +23,15 @@ class FMScenario:
 
     def __init__(self, proto, seed: int, registry, *, stream: int, run_id: str, motors,
                  start: tuple[float, float, float, float], models: Callable[[Any], list], inference,
-                 log: Callable[[str, dict], None] | None = None, engine_options: dict | None = None):
+                 log: Callable[[str, dict], None] | None = None, engine_options: dict | None = None,
+                 planner_nuisance: dict[str, float] | None = None):
         """``models(obs) -> [CandidateModel, ...]`` builds the candidates on the scenario's observation
         model; ``inference`` is an :class:`tasai.config.InferenceConfig`; ``motors`` a ``MotorConfig``;
-        ``engine_options`` are keyword options of :class:`tasai.inference.InferenceEngine` (e.g. ``explore``)."""
+        ``engine_options`` are keyword options of :class:`tasai.inference.InferenceEngine` (e.g. ``explore``).
+        ``planner_nuisance`` (amplitude, background, linewidth, temperature) are the values of the *planner's*
+        observation model (its fixed values, and the defaults of fitted amplitude / background); None = the
+        protocol's, i.e. the truth's own (the set-up before issue 29).  The instrument always simulates the
+        protocol's (the truth's)."""
         from tasai.config import InstrumentConfig, NoiseConfig, ObservationConfig, TruthConfig, WindowConfig
         from tasai.inference import InferenceEngine
         from tasai.physics.observation import ObservationModel
@@ -42,9 +47,13 @@ class FMScenario:
         streams = RunStreams(seed)
         self.rng = streams.planner_rng(stream)
         self.engine_rng = streams.inference_rng(stream)
+        # the truth's observation (the simulated instrument's), and the planner's (its own nuisance values)
         self.obs_cfg = ObservationConfig(amplitude=proto.amplitude, background=proto.background,
                                          temperature=proto.temperature, linewidth=proto.linewidth,
                                          lineshape="lorentzian", resolution="none")
+        self.planner_nuisance = dict(planner_nuisance) if planner_nuisance is not None else None
+        self.planner_obs_cfg = self.obs_cfg if planner_nuisance is None else self.obs_cfg.model_copy(
+            update={k: float(planner_nuisance[k]) for k in ("amplitude", "background", "temperature", "linewidth")})
         self.window = WindowConfig(origin=(0, 0, 0), direction=(1, 1, 0), h_min=proto.h_min, h_max=proto.h_max,
                                    e_min=proto.e_min, e_max=proto.e_max, n_h=proto.n_h, n_e=proto.n_e)
         self.noise = NoiseConfig(kind="poisson", counts_per_unit=proto.rate, systematic=0.0)
@@ -55,7 +64,7 @@ class FMScenario:
         self.cut = Cut.from_config(self.window)
         self.cands = grid_candidates(self.cut, proto.n_h, proto.n_e, self.driver.model)
         self.fwd = registry.create("backend", "analytic", "fm_square")
-        self.obs = ObservationModel(self.fwd, self.obs_cfg)
+        self.obs = ObservationModel(self.fwd, self.planner_obs_cfg)
         self.models = list(models(self.obs))
         self.events: list[tuple[str, dict]] = []
         self.engine = InferenceEngine(self.models, inference, self.engine_rng,

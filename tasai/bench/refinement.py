@@ -13,7 +13,7 @@ seeds at H = 0.07, 0.18, 0.30 with E = ω_prior(H) + {0, +0.35, -0.35} (ω_prior
 Every policy uses the same action space (the reachable 47 x 199 candidate grid of the window H ∈ [0.02,
 0.48], E ∈ [0.5, 50]), the same batch size (1: re-planned after every point), the same simulated
 instrument (registry driver ``simulated_tas`` with ``kinematics = "none"``) and the same inference engine
-(fits of J1, J2, D after every point; amplitude and background known; ``explore`` > 0 adds the engine's
+(fits of J1, J2, D - and of amplitude and background, see below - after every point; ``explore`` > 0 adds the engine's
 global chi2 exploration, off by default: it did not change the medians, see ``InferenceEngine``).  The fits
 are MAP (``prior_in_fit = true``, every row alike): the protocol's priors J1 = 4.2 +- 1.0, J2 = 0.35 +- 0.3,
 D = 0.12 +- 0.15 (the reference's start model as the means; the widths were fixed with the benchmark, before
@@ -21,6 +21,14 @@ MAP existed) enter the fitted objective, so the estimate maximises the posterior
 covariance already used.  With 3-6 points the maximum-likelihood fit sits in far basins (J2 pinned at a
 bound) and the planner chases them; the prior keeps the early estimates physical.  ``--set
 prior_in_fit=false`` gives the maximum-likelihood rows.  Policies:
+
+Nuisances (issue 29): the planner does not get the truth's amplitude, background, linewidth and temperature.
+Each seed draws them from the priors of :data:`NUISANCE_PRIORS` (none centred on the truth; one
+SeedSequence.spawn() child of the seed's ``scenario`` stream per parameter, :func:`planner_nuisance`, the same
+draws for every policy of a seed); amplitude and background are then fitted (MAP, the draws as prior means),
+linewidth and temperature stay at the draws (the planner's observation model is not the instrument's).  The
+A-optimal criterion counts the trace of (J1, J2, D) only (``a_params``).  ``--set nuisance=truth`` is the
+set-up before issue 29 (the truth's values, amplitude and background known), a labelled variant.
 
 * ``tasai`` (the headline row): registry refinement policy ``info_rate`` with the A-optimal criterion +
   registry sequencer ``greedy`` (α = info^γ / (count + move), γ = 0.7), at the protocol's fixed 10 s.  The
@@ -59,7 +67,7 @@ at least ``min_points`` = 4 points - fewer points than 3 parameters + 1 can cros
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -78,6 +86,38 @@ PAPER = {
 }
 
 PARAMS = ("J1", "J2", "D")
+
+#: what a scientist knows of the nuisances before the experiment (log-normal: median, log_sigma), none centred
+#: on the truth (amplitude 1, background 0.01, linewidth 0.5 meV, temperature 5 K): the absolute scale to a
+#: factor ~1.5, the background to a factor ~1.6, the linewidth from the resolution and a previous scan to
+#: ~20 %, the sample temperature from a thermometer that reads 0.3 K high to ~5 %.  Each seed draws the
+#: planner's values from these (:func:`planner_nuisance`)
+NUISANCE_PRIORS: dict[str, dict[str, float]] = {
+    "amplitude": {"median": 0.7, "log_sigma": 0.4},
+    "background": {"median": 0.02, "log_sigma": 0.5},
+    "linewidth": {"median": 0.6, "log_sigma": 0.2},
+    "temperature": {"median": 5.3, "log_sigma": 0.05},
+}
+#: the ``scenario`` stream key of the nuisance draws (tasai.run.streams): one spawned child per parameter
+NUISANCE_STREAM = 29
+#: fitted nuisances (nuisance = 'prior'): bounds, and the prior width relative to the drawn mean (amplitude) or
+#: absolute (background)
+NUISANCE_FIT = {"amplitude": {"bounds": (0.02, 20.0), "sigma_rel": 1.0},
+                "background": {"bounds": (0.0, 1.0), "sigma_abs": 0.05}}
+
+
+def planner_nuisance(priors: dict[str, dict[str, float]], seed: int) -> dict[str, float]:
+    """The planner's nuisance values of run ``seed``: each drawn from its log-normal prior with its own spawned
+    child of the seed's ``scenario`` stream (``RunStreams(seed).seq("scenario", NUISANCE_STREAM, i)``), so the
+    draws depend on the seed and the priors only - never on the truth - and are the same for every policy."""
+    from tasai.run.streams import RunStreams
+    st = RunStreams(seed)
+    out = {}
+    for i, name in enumerate(("amplitude", "background", "linewidth", "temperature")):
+        pr = priors[name]
+        z = float(st.rng("scenario", NUISANCE_STREAM, i).standard_normal())
+        out[name] = float(pr["median"] * math.exp(pr["log_sigma"] * z))
+    return out
 
 
 class Protocol(BaseModel):
@@ -110,12 +150,20 @@ class Protocol(BaseModel):
     policies: list[str] = Field(default_factory=lambda: ["tasai", "random", "grid", "loggp", "tasai_adaptive"])
     gamma: float = Field(default=0.7, gt=0)
     sequencer: str = "greedy"
-    policy_options: dict = Field(default_factory=lambda: {"criterion": "a_optimal"},
+    nuisance: Literal["prior", "truth"] = Field(
+        default="prior", description="the planner's amplitude, background, linewidth and temperature: 'prior' = "
+        "drawn per seed from nuisance_priors (never from the truth; amplitude and background then fitted, "
+        "with the draws as prior means); 'truth' = the truth's own values, amplitude and background known (the "
+        "set-up before issue 29, a labelled variant)")
+    nuisance_priors: dict[str, dict[str, float]] = Field(
+        default_factory=lambda: {k: dict(v) for k, v in NUISANCE_PRIORS.items()},
+        description="log-normal priors (median, log_sigma) of the planner's nuisance values")
+    policy_options: dict = Field(default_factory=lambda: {"criterion": "a_optimal", "a_params": list(PARAMS)},
                                  description="options of the info_rate policy (tasai row): the A-optimal criterion "
                                  "(the bench's target is the RMS error of J1, J2, D, all in meV); "
                                  "policy_options.criterion=d_optimal gives the paper's log-det InfoGain row")
     sequencer_options: dict = Field(default_factory=dict, description="options of the sequencer (tasai row)")
-    lookahead_policy_options: dict = Field(default_factory=lambda: {"criterion": "a_optimal"},
+    lookahead_policy_options: dict = Field(default_factory=lambda: {"criterion": "a_optimal", "a_params": list(PARAMS)},
                                            description="info_rate options of the tasai_lookahead row")
     adaptive_policy_options: dict = Field(
         default_factory=lambda: {"count_times": [5.0, 10.0, 20.0, 40.0]},
@@ -154,16 +202,26 @@ class Scenario(FMScenario):
         from tasai.config import InferenceConfig, MotorConfig
         from tasai.inference import CandidateModel
 
+        nz = planner_nuisance(proto.nuisance_priors, seed) if proto.nuisance == "prior" else None
+        free, bounds = list(PARAMS), dict(proto.bounds)
+        pm, ps = dict(proto.prior_mean), dict(proto.prior_sigma)
+        if nz is not None:      # amplitude and background fitted, their drawn values the prior means
+            for k, f in NUISANCE_FIT.items():
+                free.append(k)
+                bounds[k] = f["bounds"]
+                pm[k] = nz[k]
+                ps[k] = f["sigma_rel"] * nz[k] if "sigma_rel" in f else f["sigma_abs"]
+
         def models(obs):
-            return [CandidateModel(name="fm", obs=obs, free=list(PARAMS), bounds=dict(proto.bounds),
-                                   fixed={"S": proto.truth.get("S", 1.0)}, prior_mean=dict(proto.prior_mean),
-                                   prior_sigma=dict(proto.prior_sigma))]
+            return [CandidateModel(name="fm", obs=obs, free=free, bounds=bounds,
+                                   fixed={"S": proto.truth.get("S", 1.0)}, prior_mean=pm, prior_sigma=ps)]
         super().__init__(proto, seed, registry, stream=stream, run_id=f"bench-{NAME}-{seed}-{stream}",
                          motors=MotorConfig(model="simple", v_h=proto.v_h, v_e=proto.v_e, overhead=proto.overhead),
                          start=proto.start, models=models,
                          inference=InferenceConfig(mcmc=proto.mcmc, prior_in_fit=proto.prior_in_fit,
                                                    **(inference_overrides or {})),
-                         engine_options={"explore": proto.explore, "explore_polish": proto.explore_polish})
+                         engine_options={"explore": proto.explore, "explore_polish": proto.explore_polish},
+                         planner_nuisance=nz)
         self.model = self.models[0]
 
     def measure(self, i: int, phase: str, policy: str) -> None:
@@ -265,6 +323,9 @@ def run_policy(name: str, proto: Protocol, seed: int, registry, stream: int) -> 
             "final_rms": last["rms"], "elapsed_s": last["t"], "success": hit is not None,
             "final": {p: last[p] for p in PARAMS},
             "stderr": dict(sc.state.fits["fm"].stderr),
+            "planner_nuisance": sc.planner_nuisance,
+            "final_nuisance": {k: sc.state.fits["fm"].values[k] for k in NUISANCE_FIT
+                               if k in sc.state.fits["fm"].values},
             "move_s": float(sum(r["move"] for r in sc.trace)),
             "trace": sc.trace}
 
@@ -289,6 +350,16 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                 if protocol.prior_in_fit else "maximum-likelihood fits") + ")",
              "time_to_threshold_s in the rows is the median over the runs that reached it (see success); the "
              "line below counts a run that never reaches it as infinite",
+             ("planner's nuisances from priors, never the truth's: each seed draws amplitude, background, "
+              "linewidth and temperature from log-normal priors (" + ", ".join(
+                  f"{k} median {v['median']:g} x/ exp({v['log_sigma']:g})" for k, v in protocol.nuisance_priors.items())
+              + "), one spawned child of the seed's scenario stream each; amplitude and background are fitted "
+              "(the draws their prior means), linewidth and temperature fixed at the draws; the instrument "
+              f"simulates the truth's ({protocol.amplitude:g}, {protocol.background:g}, {protocol.linewidth:g} meV, "
+              f"{protocol.temperature:g} K); the A-optimal trace is over J1, J2, D (a_params)"
+              if protocol.nuisance == "prior" else
+              "nuisance = 'truth' (labelled variant, the set-up before issue 29): the planner's amplitude, "
+              "background, linewidth and temperature are the truth's, amplitude and background known"),
              "time = instrument clock (move + count); the paper's 170 s is one searched seed, its five-seed "
              "median 205 s",
              f"tasai row: info_rate criterion {protocol.policy_options.get('criterion', 'd_optimal')}, sequencer "
