@@ -212,3 +212,40 @@ def test_rival_unknowns_are_free_within_priors_not_centred_on_the_truth():
                 assert m.params[k].fixed and m.params[k].value == truth[k] == v
         assert "labelled variant" in rival_note("fixed", fixed, cfg_f)
         assert "not centred on the truth" in rival_note("free", {}, cfg)
+
+
+def test_blind_family_target_needs_every_scenario_and_the_truth_absent_row_no_worse_than_loggp(tmp_path):
+    """Issue 29: the family target is met only with every scenario present, the family hybrid below 0.20 in
+    >= 4/5 and the truth-absent hybrid's median final error at most enhanced Log-GP's on each."""
+    from tasai.bench import BenchOutput, summarise
+
+    def doc(sc, fam_ok, absent, loggp):
+        runs = []
+        for seed in range(5):
+            for m, err in (("hybrid", 0.1 if seed < fam_ok else 0.3), ("hybrid_truth_absent", absent),
+                           ("enhanced_loggp", loggp)):
+                runs.append({"policy": f"{sc}/{m}", "scenario": sc, "method": m, "seed": seed, "final_error": err,
+                             "success": err < 0.2, "measurements_to_threshold": 100 if err < 0.2 else None,
+                             "handed_back_at": [30] if m == "hybrid_truth_absent" else None})
+        out = BenchOutput(runs=runs, noise_model="poisson", metrics=["measurements_to_threshold", "final_error"])
+        return {"benchmark": "blind", "seeds": list(range(5)), "runs": runs, "summary": summarise(out),
+                "config": {"candidates": "family", "threshold": 0.2, "budget": 300}}
+    res = tmp_path / "r"
+    res.mkdir()
+
+    def write(**over):
+        for sc in table.BLIND_FAMILY_SCENARIOS:
+            fam_ok, absent, loggp = over.get(sc, (5, 0.40, 0.42))
+            (res / f"blind-family-{sc}.json").write_text(json.dumps(doc(sc, fam_ok, absent, loggp)))
+    write()
+    text, ok = table._t_blind_family(table.Results(res))
+    assert ok and "5/5" in text
+    write(gap_mode=(5, 0.45, 0.42))                   # truth absent worse than enhanced Log-GP on one scenario
+    assert not table._t_blind_family(table.Results(res))[1]
+    write(two_branches=(3, 0.40, 0.42))               # family below 0.20 in 3/5 only
+    assert not table._t_blind_family(table.Results(res))[1]
+    write()
+    (res / "blind-family-weak_signal.json").unlink()  # a scenario not run: not met, and said so
+    text, ok = table._t_blind_family(table.Results(res))
+    assert not ok and "weak_signal not run" in text
+    assert "handed back to enhanced Log-GP in 5/5" in table._blind_family(table.Results(res))

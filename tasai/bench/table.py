@@ -123,8 +123,14 @@ def _median_of(vals: list[float]) -> str:
 # ---------------------------------------------------------------------------------------------- the rows
 
 
+#: the hybrid's label by the candidates its run had (``config.candidates``; before issue 29 always ``own``)
+HYBRID_LABEL = {"own": "hybrid (own class only)", "family": "hybrid (family)", "truth_absent": "hybrid (truth absent)"}
+
+
 def _blind_parts(d: dict) -> list[str]:
-    names = {"grid": "grid", "enhanced_loggp": "enhanced Log-GP", "hybrid": "hybrid"}
+    names = {"grid": "grid", "enhanced_loggp": "enhanced Log-GP",
+             "hybrid": HYBRID_LABEL[d.get("config", {}).get("candidates", "own")],
+             "hybrid_own": HYBRID_LABEL["own"], "hybrid_truth_absent": "hybrid (true class removed)"}
     parts = []
     for sc in dict.fromkeys(r["scenario"] for r in d["runs"]):
         cells = []
@@ -154,6 +160,56 @@ def _blind(R: Results) -> str:
         tail = f"; {seeds(d)}; the PySpinW rows are not in these results"
     return (f"error < {_fmt(d['config']['threshold'])} within N = {d['config']['budget']}: k/n, median measurements "
             f"to it (over the seeds that reach it), median final error. " + ". ".join(parts) + tail)
+
+
+#: the issue-29 blind rows, one file per analytic scenario (each ~25 min on the shared machine):
+#: ``tasai bench blind --seeds 0-4 --set 'methods=["grid","enhanced_loggp","hybrid","hybrid_truth_absent"]'
+#: --set 'scenarios=["SC"]' --json benchmarks/results/blind-family-SC.json`` (candidates = family, the default)
+BLIND_FAMILY = "blind-family-{}"
+BLIND_FAMILY_SCENARIOS = ("single_branch", "two_branches", "weak_signal", "sharp_feature", "gap_mode")
+
+
+def _blind_family_docs(R: Results) -> dict[str, dict]:
+    docs = {}
+    for sc in BLIND_FAMILY_SCENARIOS:
+        try:
+            docs[sc] = R(BLIND_FAMILY.format(sc))
+        except Missing:
+            continue
+    if not docs:
+        raise Missing(f"{BLIND_FAMILY.format('*')}.json missing")
+    return docs
+
+
+def _absent_vs_loggp(d: dict, sc: str) -> tuple[float, float, int, int]:
+    """(median final error of the truth-absent hybrid, of enhanced Log-GP, seeds where the hybrid's is at most
+    enhanced Log-GP's, seeds compared)."""
+    by = {m: {r["seed"]: r["final_error"] for r in d["runs"] if r["policy"] == f"{sc}/{m}"}
+          for m in ("hybrid_truth_absent", "enhanced_loggp")}
+    a, g = by["hybrid_truth_absent"], by["enhanced_loggp"]
+    if not a or not g:
+        raise Missing(f"blind-family-{sc}: no hybrid_truth_absent or enhanced_loggp rows")
+    common = sorted(set(a) & set(g))
+    return _median(list(a.values())), _median(list(g.values())), sum(a[k] <= g[k] for k in common), len(common)
+
+
+def _blind_family(R: Results) -> str:
+    docs = _blind_family_docs(R)
+    parts = []
+    for sc in BLIND_FAMILY_SCENARIOS:
+        if sc not in docs:
+            parts.append(f"**{sc}**: not run at this commit")
+            continue
+        d = docs[sc]
+        part = _blind_parts(d)[0]
+        ma, mg, k, n = _absent_vs_loggp(d, sc)
+        handed = count_where(d, f"{sc}/hybrid_truth_absent", lambda r: bool(r.get("handed_back_at")))
+        parts.append(part + f"; true class removed: handed back to enhanced Log-GP in {handed}, final error at most "
+                            f"enhanced Log-GP's on {k}/{n} seeds ({seeds(d)})")
+    return ("candidates = every class of the family with equal priors (single branch, two branches, gap mode); the "
+            "second hybrid row without every class that can represent the truth (hand-back to enhanced Log-GP "
+            "when no candidate fits); error < 0.2 within N = 300: k/n, median measurements to it, median final "
+            "error. " + ". ".join(parts))
 
 
 def _refinement(R: Results) -> str:
@@ -449,7 +505,10 @@ def _count_bias(R: Results) -> str:
 
 
 ROWS: list[tuple[str, Callable[[Results], str], str]] = [
-    ("`blind` (N = 300, map error < 0.20)", _blind, "Table 1, printed per row by `tasai bench blind`"),
+    ("`blind`, family of classes and true class removed (issue 29; N = 300, map error < 0.20)", _blind_family,
+     "(not in the paper)"),
+    ("`blind`, the scenario's own class only (variant: the hybrid knows the class)", _blind,
+     "Table 1, printed per row by `tasai bench blind`"),
     ("`refinement` (time to RMS <= 0.05 meV)", _refinement, "205 s"),
     ("`discrimination` (NN vs J1-J2)", _discrimination, "8 (after its seeds; locating not counted)"),
     ("`scheduling`", _scheduling, "60 min, 83 %"),
@@ -554,7 +613,27 @@ def _t_refinement(R):
     return "; ".join(parts), ok
 
 
+def _t_blind_family(R):
+    """Issue 29: the family hybrid below 0.20 in >= 4/5 on every scenario; the truth-absent hybrid's median final
+    error at most enhanced Log-GP's on every scenario."""
+    docs = _blind_family_docs(R)
+    parts, ok = [], len(docs) == len(BLIND_FAMILY_SCENARIOS)
+    for sc in BLIND_FAMILY_SCENARIOS:
+        if sc not in docs:
+            parts.append(f"{sc} not run")
+            continue
+        d = docs[sc]
+        fam = count(d, f"{sc}/hybrid")
+        ma, mg, k, n = _absent_vs_loggp(d, sc)
+        parts.append(f"{sc}: family {fam}; truth absent {_fmt(ma)} vs enhanced Log-GP {_fmt(mg)} ({k}/{n} seeds at "
+                     f"most)")
+        ok = ok and int(fam.split("/")[0]) >= 4 and ma <= mg
+    return "; ".join(parts) + " (seeds 0-4)", ok
+
+
 TARGETS: list[tuple[str, Callable[[Results], tuple[str, bool]]]] = [
+    ("blind (issue 29): family hybrid below 0.20 in >= 4/5 on every scenario; true class removed: median final "
+     "error <= enhanced Log-GP's on every scenario", _t_blind_family),
     ("refinement, default row (fixed 10 s): median time to RMS <= 0.05 meV <= 170 s on seeds 0-4 and on seeds "
      "0-19", _t_refinement),
     ("ghost-optic batch 5: decisive by 9 in >= 39/40, dwell 0", _t_ghost),
@@ -656,6 +735,36 @@ def _value(doc: dict, pol: str, metric: str) -> str:
     return med(doc, pol, metric)
 
 
+class _Chain:
+    """The first of several results folders that has a stem (:class:`Results` semantics)."""
+
+    def __init__(self, *folders: Results):
+        self.folders = folders
+
+    def __call__(self, stem: str) -> dict:
+        for R in self.folders:
+            try:
+                return R(stem)
+            except Missing:
+                continue
+        raise Missing(f"{stem}.json missing")
+
+
+#: issue 29 item 1: the refinement and coverage benches with the planner's nuisances drawn from priors, before
+#: (``before-29/``: the truth's amplitude, background, linewidth and temperature) beside after
+BEFORE_AFTER_29: list[tuple[str, str, list[tuple[str, str]]]] = [
+    ("refinement", "refinement", [("tasai", "time_to_threshold_s"), ("tasai", "success"), ("tasai", "final_rms"),
+                                  ("tasai_adaptive", "time_to_threshold_s"), ("tasai_adaptive", "success"),
+                                  ("random", "time_to_threshold_s"), ("random", "success")]),
+    ("refinement seeds 0-19", "refinement-seeds0-19", [("tasai", "time_to_threshold_s"), ("tasai", "success"),
+                                                       ("tasai", "final_rms")]),
+    ("coverage", "coverage", [("laplace", "J1"), ("laplace", "J2"), ("laplace", "D"), ("mcmc", "J1"),
+                              ("mcmc", "J2"), ("mcmc", "D")]),
+]
+BEGIN_29 = "<!-- bench-table-29:begin (generated by `tasai bench table` from benchmarks/results; do not edit) -->"
+END_29 = "<!-- bench-table-29:end -->"
+
+
 def render_before_after(folder: str | Path | None = None, before: str = "before", after: str | None = None,
                         rows=None) -> str:
     """Before (``benchmarks/results/before/``: the same benches on the code before issue 13) beside after
@@ -664,7 +773,12 @@ def render_before_after(folder: str | Path | None = None, before: str = "before"
     f = Path(folder) if folder else RESULTS
     if after is None:
         after = "before-25" if before == "before" and (f / "before-25").is_dir() else ""
-    A, B = Results(f / after if after else f), Results(f / before)
+    if before == "before-25" and not after and (f / "before-29").is_dir():
+        # the results issue 25 ended with: those issue 29 replaced are in before-29/, the rest still here
+        A = _Chain(Results(f / "before-29"), Results(f))
+    else:
+        A = Results(f / after if after else f)
+    B = Results(f / before)
     lines = ["| bench | row | metric | before | after |", "|---|---|---|---|---|"]
     for label, stem, cells in (BEFORE_AFTER if rows is None else rows):
         try:
@@ -1081,6 +1195,8 @@ def _targets(folder: Path, readme: Path | None) -> list[tuple[Path, str, str, st
     own = folder / "README.md"
     if (folder / "before-25").is_dir() and own.is_file() and BEGIN_25 in own.read_text():
         out.append((own, render_before_after(folder, "before-25", "", BEFORE_AFTER_25), BEGIN_25, END_25))
+    if (folder / "before-29").is_dir() and own.is_file() and BEGIN_29 in own.read_text():
+        out.append((own, render_before_after(folder, "before-29", "", BEFORE_AFTER_29), BEGIN_29, END_29))
     own = folder / "README.md"
     if own.is_file() and RES_BEGIN in own.read_text():
         out.append((own, render_resolution_moves(folder), RES_BEGIN, RES_END))
