@@ -215,7 +215,8 @@ def _blind_family(R: Results) -> str:
 def _refinement(R: Results) -> str:
     d = R("refinement")
     rows = [("tasai", "default (fixed 10 s)"), ("tasai_adaptive", "adaptive count time"), ("random", "random")]
-    return "; ".join(f"{lab} {med(d, p, 'time_to_threshold_s', unit=' s')}, {count(d, p)}" for p, lab in rows) + \
+    return f"{_nuisance_label(d)}: " + "; ".join(f"{lab} {med(d, p, 'time_to_threshold_s', unit=' s')}, {count(d, p)}"
+                                                 for p, lab in rows) + \
         f" (median over the runs that reach it; {seeds(d)})"
 
 
@@ -253,7 +254,7 @@ def _coverage(R: Results) -> str:
         except Missing:
             if meth == "laplace":
                 raise
-    return "; ".join(out) + f" (J1 / J2 / D, intervals containing the truth; {seeds(d)})"
+    return f"{_nuisance_label(d)}: " + "; ".join(out) + f" (J1 / J2 / D, intervals containing the truth; {seeds(d)})"
 
 
 def _seeds_from_priors(R: Results, name: str, middle: Callable[[dict], str], paper_tail: Callable[[dict], str]) -> str:
@@ -600,6 +601,14 @@ def _t_trap(R):
     return text, int(c.split("/")[0]) >= 39 and k == n
 
 
+def _nuisance_label(d: dict) -> str:
+    """Which nuisance values the planner had (issue 29): drawn from priors, or the truth's (files made before the
+    ``nuisance`` option have no such key: the truth's)."""
+    cfg = d.get("config") or {}
+    cfg = cfg.get("refinement", cfg)        # coverage nests the refinement protocol
+    return "nuisances from priors" if cfg.get("nuisance") == "prior" else "the truth's nuisances"
+
+
 def _t_refinement(R):
     """The default refinement row (``tasai``: the protocol's fixed 10 s) on seeds 0-4 and on seeds 0-19: median
     time to threshold over all runs (a run that never gets there counts as infinitely late) <= 170 s."""
@@ -607,7 +616,7 @@ def _t_refinement(R):
     for stem in ("refinement", "refinement-seeds0-19"):
         d = R(stem)
         m, _ = _censored_median(d, "tasai", "time_to_threshold_s")
-        parts.append(f"{seeds(d)}: {_fmt(m) + ' s' if math.isfinite(m) else 'never'} over all "
+        parts.append(f"{seeds(d)} ({_nuisance_label(d)}): {_fmt(m) + ' s' if math.isfinite(m) else 'never'} over all "
                      f"{sum(r['policy'] == 'tasai' for r in d['runs'])} runs (never = inf), {count(d, 'tasai')}")
         ok = ok and m <= 170
     return "; ".join(parts), ok
@@ -766,7 +775,7 @@ END_29 = "<!-- bench-table-29:end -->"
 
 
 def render_before_after(folder: str | Path | None = None, before: str = "before", after: str | None = None,
-                        rows=None) -> str:
+                        rows=None, only_rerun: bool = False) -> str:
     """Before (``benchmarks/results/before/``: the same benches on the code before issue 13) beside after
     (``benchmarks/results/``, or ``before-25/`` once issue 25 re-ran them: the results issue 13 ended with),
     every bench and row items 1-5 change; with ``before="before-25"`` and :data:`BEFORE_AFTER_25`, issue 25's."""
@@ -781,6 +790,8 @@ def render_before_after(folder: str | Path | None = None, before: str = "before"
     B = Results(f / before)
     lines = ["| bench | row | metric | before | after |", "|---|---|---|---|---|"]
     for label, stem, cells in (BEFORE_AFTER if rows is None else rows):
+        if only_rerun and not (f / before / f"{stem}.json").is_file():
+            continue        # not re-run yet: the results folder still holds the old file, no before/after pair
         try:
             cb = B(stem).get("provenance", {}).get("git_commit", "?")[:7]
             sb = seeds(B(stem))
@@ -1196,7 +1207,7 @@ def _targets(folder: Path, readme: Path | None) -> list[tuple[Path, str, str, st
     if (folder / "before-25").is_dir() and own.is_file() and BEGIN_25 in own.read_text():
         out.append((own, render_before_after(folder, "before-25", "", BEFORE_AFTER_25), BEGIN_25, END_25))
     if (folder / "before-29").is_dir() and own.is_file() and BEGIN_29 in own.read_text():
-        out.append((own, render_before_after(folder, "before-29", "", BEFORE_AFTER_29), BEGIN_29, END_29))
+        out.append((own, render_before_after(folder, "before-29", "", BEFORE_AFTER_29, only_rerun=True), BEGIN_29, END_29))
     own = folder / "README.md"
     if own.is_file() and RES_BEGIN in own.read_text():
         out.append((own, render_resolution_moves(folder), RES_BEGIN, RES_END))
