@@ -29,7 +29,7 @@ members() {   # $1 = true|false (constrain)
     local out="" t
     for t in 0.0 0.5 1.0; do
         out+="${out:+, }{provider=\"gguf\", options={model=\"$model\", runtime=\"llama-server\", server=\"$server\", "
-        out+="constrain=$1, threads=1, temperature=$t, max_tokens=200, reply_prefix='{\"mode\": \"', timeout=400}}"
+        out+="constrain=$1, threads=1, temperature=$t, max_tokens=512, reply_prefix='{\"mode\": \"', timeout=400}}"
     done
     echo "[$out]"
 }
