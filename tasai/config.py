@@ -97,6 +97,11 @@ class ObservationConfig(_Cfg):
         "with one node is covered by the second-order expansion alone)")
     resolution_mixture: float = Field(
         default=0.65, ge=0.0, lt=1.0, description="sampled: share lambda of the Q covariance carried by the nodes")
+    resolution_fallback: float | None = Field(
+        default=None, gt=0.0, description="linearised: the points where a mode's second-order change across the "
+        "Q ellipsoid exceeds this multiple of its linearised width (a gapless mode's zone centre, where the group "
+        "velocity at the point says nothing about the cone around it) are evaluated by the sampled form; None = "
+        "linearised everywhere")
 
     @field_validator("resolution_order")
     @classmethod

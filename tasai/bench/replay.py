@@ -275,6 +275,89 @@ def _point_terms(d, pred) -> np.ndarray:
     return ((I - mu) / np.asarray(d.sigma, float)) ** 2
 
 
+# ---------------------------------------------------------------------------------------------- design
+
+
+#: a model is "determined by the cut" when one prior sigma along its least-determined parameter direction moves
+#: the modes along the cut by at least this rms (meV, median over prior draws): about the precision of a peak
+#: centre from one energy scan of ~100 points, a tenth of HB-3's 1.22 meV elastic FWHM.  For MnTe the candidates
+#: sit at 0.26-11 meV and the three-coupling model at 0.015: the verdict holds for any threshold in [0.03, 0.25]
+DETERMINED_RMS = 0.1
+
+
+def design(cfg, draws: int = 64, n_h: int = 41, seed: int = 0) -> dict[str, Any]:
+    """What the cut can determine, from the design alone (the window's Q, the candidates' priors; no count):
+    for every candidate, and for all couplings free together, the prior-whitened Jacobian of the sorted mode
+    energies along the cut (``n_h`` Q's) with respect to its free physical parameters, at ``draws`` parameter
+    sets drawn from the priors (clipped to the bounds): the median smallest singular value as an rms shift
+    (meV per prior sigma), the singular vectors at the prior means, and the cosine of the mean-field
+    Neel-temperature combination 2 J1 + 12 J3 - 6 J2 with the least-determined direction of the all-J model."""
+    from tasai.inference import build_candidates
+    models = build_candidates(cfg)
+    H = np.linspace(cfg.window.h_min, cfg.window.h_max, n_h)
+    hkl = np.asarray(cfg.window.origin, float)[None, :] + H[:, None] * np.asarray(cfg.window.direction, float)
+    fm = models[0].obs.model
+    desc = getattr(fm, "desc", None)      # the Hamiltonian's parameters (not a linewidth: it moves no energy)
+    phys = [k for k in (desc.params if desc is not None and getattr(desc, "params", None) else fm.param_names)]
+    prior: dict[str, tuple[float, float, float, float]] = {}
+    for mc in cfg.models:
+        for k, spec in mc.params.items():
+            if k in phys and not spec.fixed and k not in prior:
+                prior[k] = (spec.prior_mean, spec.prior_sigma, spec.min, spec.max)
+    rng = np.random.default_rng(seed)
+
+    def energies(vals):
+        return np.sort(fm.modes(vals, hkl).energies, axis=1).ravel()
+
+    def jac(vals, free):
+        e0 = energies(vals)
+        out = []
+        for k in free:
+            mu, sd, lo, hi = prior[k]
+            h = 1e-4 * sd
+            up = dict(vals)
+            up[k] = vals[k] + h if vals[k] + h <= hi else vals[k] - h
+            out.append((energies(up) - e0) / (up[k] - vals[k]) * sd)       # meV per prior sigma
+        return np.stack(out, 1)
+
+    sets = {mc.name: [k for k in phys if k in mc.params and not mc.params[k].fixed] for mc in cfg.models}
+    sets["all couplings"] = [k for k in phys if k in prior and k.startswith("J")]
+    sets["all couplings + D"] = [k for k in phys if k in prior]
+    base = {k: 0.0 for k in fm.param_names}
+    base.update({k: 0.3 for k in fm.param_names if k not in phys})      # e.g. a linewidth: any value
+    out: dict[str, Any] = {"n_q": n_h, "draws": draws, "threshold_rms_meV": DETERMINED_RMS, "models": {}}
+    samples = []
+    for _ in range(draws):
+        v = dict(base)
+        for k, (mu, sd, lo, hi) in prior.items():
+            v[k] = float(np.clip(rng.normal(mu, sd), lo, hi))
+        samples.append(v)
+    mean = dict(base, **{k: float(np.clip(mu, lo, hi)) for k, (mu, sd, lo, hi) in prior.items()})
+    for name, free in sets.items():
+        if not free:
+            continue
+        mins = []
+        for v in samples:
+            vv = {k: (v[k] if k in free else base[k]) for k in base}
+            try:
+                mins.append(np.linalg.svd(jac(vv, free), compute_uv=False).min())
+            except Exception:           # an unstable draw (negative stiffness) is skipped
+                continue
+        vm = {k: (mean[k] if k in free else base[k]) for k in base}
+        u, sv, vt = np.linalg.svd(jac(vm, free), full_matrices=False)
+        rms = float(np.median(mins)) / math.sqrt(2 * n_h) if mins else math.nan
+        out["models"][name] = {"free": free, "median_min_rms_meV": rms, "determined": bool(rms >= DETERMINED_RMS),
+                               "singular_values_at_prior_means": sv.tolist(),
+                               "directions_at_prior_means": vt.tolist()}
+    allj = out["models"].get("all couplings")
+    if allj and {"J1", "J2", "J3"} <= set(allj["free"]):
+        sd = {k: prior[k][1] for k in allj["free"]}
+        tn = np.array([{"J1": 2.0, "J2": -6.0, "J3": 12.0}.get(k, 0.0) * sd[k] for k in allj["free"]])  # whitened
+        weak = np.asarray(allj["directions_at_prior_means"][-1])
+        out["neel_cosine_with_weakest"] = float(abs(tn @ weak) / np.linalg.norm(tn))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- rows
 
 
@@ -412,6 +495,11 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     cfg = load_config(protocol)
     sc = Scorer(protocol, cfg)
     progress(f"replay: {sc.driver.describe()['n_recorded']} recorded points, {len(sc.offered)} offered")
+    des = design(cfg)
+    progress("design (no counts): " + ", ".join(f"{n} {'determined' if d['determined'] else 'NOT determined'} "
+                                                f"({d['median_min_rms_meV']:.2g} meV rms per prior sigma)"
+                                                for n, d in des["models"].items()) +
+             f"; Neel combination vs the weakest direction: cosine {des.get('neel_cosine_with_weakest', math.nan):.2f}")
     answer = sc.answer(progress)
     runs: list[dict[str, Any]] = []
     rows = protocol.rows
@@ -451,7 +539,7 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
     return BenchOutput(runs=runs, noise_model="recorded counts (real data); the likelihood is the inference "
                                               "engine's (Poisson where counts are known)",
                        metrics=["beam_time_h", "measurements", "ratio_experimenters_over_tasai"],
-                       notes=notes, extra={"answer": answer, "exclusions": drv["excluded"],
+                       notes=notes, extra={"answer": answer, "design": des, "exclusions": drv["excluded"],
                                            "driver_notes": drv.get("notes", []), "rules": drv["rules"],
                                            "J": sc.J, "published_K": PUBLISHED_K})
 

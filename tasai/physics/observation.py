@@ -113,7 +113,7 @@ class ObservationModel:
             return ff * convolved_spectrum(self.model, phys, self._kernels(hkl, E), self.form, o.linewidth,
                                            o.lineshape, o.resolution_norm, o.resolution_order,
                                            o.resolution_mixture, o.min_sigma_e, modes=modes,
-                                           temperature=o.temperature)
+                                           temperature=o.temperature, fallback=o.resolution_fallback)
         m = modes if modes is not None else self.model.modes(phys, hkl)
         sig = np.zeros(len(E)) if sigma_e is None or self.obs.resolution == "none" else np.asarray(sigma_e, float)
         sig = np.maximum(np.nan_to_num(sig, nan=0.0), self.obs.min_sigma_e)

@@ -274,6 +274,37 @@ def linearised_profiles(kernel: ResolutionKernel, modes: Modes, slopes: np.ndarr
                         modes.lineshape or shape)
 
 
+def curved_points(model: ForwardModel, params: Mapping[str, float], kernel: ResolutionKernel, modes: Modes,
+                  slopes: np.ndarray, tol: float, min_sigma: float = 0.0) -> np.ndarray:
+    """(N,) bool: the points where the linearised form does not hold - a mode's second-order change across
+    the Q ellipsoid exceeds ``tol`` x its linearised Gaussian width.
+
+    With C_QQ = L Lᵀ and s_j = L e_j (one sigma along each whitened axis), h_j = ω(Q0 + s_j) + ω(Q0 - s_j)
+    - 2 ω(Q0) is the curvature along s_j; the second-order expansion of the module doc shifts the line by
+    ½ Σ h_j and widens it by ½ Σ h_j² in variance, so the error of the linearisation is
+    d = sqrt((½ Σ h_j)² + ½ Σ h_j²), compared with sqrt(aᵀ C a) of :func:`linearised_sigma` (floored at
+    ``min_sigma``).  Only modes carrying weight count (above 1e-6 of the point's strongest).  At a gapless
+    mode's zone centre (a cone: v = 0 at the apex, ω = |v| |ΔQ| around it) h_j is of order the whole
+    resolution-broadened cone, so the flag is raised there and only near there.  One backend call on 6N
+    points."""
+    n = len(kernel)
+    cqq = kernel.cov[:, _Q][:, :, _Q]
+    L = np.zeros_like(cqq)
+    good = np.abs(np.linalg.det(cqq)) > 0
+    if not np.any(good):
+        return np.zeros(n, bool)
+    L[good] = np.linalg.cholesky(cqq[good])
+    steps = np.concatenate([np.moveaxis(L, 2, 0), -np.moveaxis(L, 2, 0)])          # (6, N, 3) in Å⁻¹
+    pts = kernel.hkl[None] + np.einsum("nij,knj->kni", kernel.to_hkl, steps)
+    e = model.modes(params, pts.reshape(-1, 3)).energies.reshape(6, n, -1)
+    h = e[:3] + e[3:] - 2.0 * modes.energies[None]                                  # (3, N, M)
+    d = np.sqrt((0.5 * h.sum(axis=0)) ** 2 + 0.5 * np.sum(h ** 2, axis=0))
+    sig = np.maximum(linearised_sigma(kernel, slopes), max(min_sigma, 1e-9))
+    w = np.abs(np.asarray(modes.weights, float))
+    live = w > 1e-6 * np.maximum(w.max(axis=1, keepdims=True), 1e-300)
+    return good & np.any(live & (d > tol * sig), axis=1)
+
+
 def gauss_hermite_nodes(order=DEFAULT_ORDER) -> tuple[np.ndarray, np.ndarray]:
     """Tensor-product probabilists' Gauss-Hermite nodes (S, 3) and weights (S,) summing to 1 for N(0, I₃)."""
     order = tuple(int(o) for o in order)
@@ -344,10 +375,13 @@ def sampled_spectrum(model: ForwardModel, params: Mapping[str, float], kernel: R
 def convolved_spectrum(model: ForwardModel, params: Mapping[str, float], kernel: ResolutionKernel, form: str,
                        default_gamma: float = 0.0, shape: str = "lorentzian", norm: str = "area",
                        order=DEFAULT_ORDER, lam: float = DEFAULT_LAMBDA, min_sigma: float = 0.0,
-                       modes: Modes | None = None, temperature: float | None = None) -> np.ndarray:
+                       modes: Modes | None = None, temperature: float | None = None,
+                       fallback: float | None = None) -> np.ndarray:
     """Σ_m w_m L_m ⊗ R (N,) in the ``linearised`` or ``sampled`` form; ``norm = "r0"``: ResLib's ConvRes
     normalisation (times :attr:`ResolutionKernel.r0_volume`), ``"area"``: a unit-normalised resolution.
-    ``temperature`` (K): the thermal weights and energy-gain mirrors of :func:`thermal_modes`."""
+    ``temperature`` (K): the thermal weights and energy-gain mirrors of :func:`thermal_modes`.
+    ``fallback`` (linearised only): the points :func:`curved_points` flags at this tolerance are evaluated by the
+    sampled form instead (a cone's apex inside the ellipsoid, where the linearisation does not hold)."""
     form = canonical_form(form)
     if temperature is not None:
         model = _Thermal(model, temperature)
@@ -359,6 +393,12 @@ def convolved_spectrum(model: ForwardModel, params: Mapping[str, float], kernel:
             m = modes if modes is not None else model.modes(params, kernel.hkl)
             v = mode_slopes(model, params, kernel, modes=m)
         out = np.sum(m.weights * linearised_profiles(kernel, m, v, default_gamma, shape, min_sigma), axis=1)
+        if fallback is not None:
+            bad = np.flatnonzero(curved_points(model, params, kernel, m, v, fallback, min_sigma))
+            if bad.size:
+                out = out.copy()
+                out[bad] = sampled_spectrum(model, params, kernel.subset(bad), default_gamma, shape, order, lam,
+                                            min_sigma)
     elif form == "sampled":
         out = sampled_spectrum(model, params, kernel, default_gamma, shape, order, lam, min_sigma)
     else:
