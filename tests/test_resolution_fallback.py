@@ -81,3 +81,29 @@ def test_far_from_the_apex_nothing_changes(tas):
     near = rc.resolution_kernel(tas, np.tile(G, (len(E), 1)), E)
     mn = Cone().modes({"v": V}, near.hkl)
     assert rc.curved_points(Cone(), {"v": V}, near, mn, rc.mode_slopes(Cone(), {"v": V}, near, modes=mn), 3.0).all()
+
+
+def test_walkers_of_a_convolved_model_are_each_evaluated_at_their_own_parameters(tas):
+    """walker_chi2 (the global exploration and the vectorised MCMC) used to stack the walkers' modes into one
+    spectrum call made with the *first* walker's parameters - the convolution re-evaluates the backend at those
+    (group velocities, the sampled nodes), so every walker got walker 0's spectrum.  Each walker must equal its
+    own intensity."""
+    from tasai.inference import CandidateModel
+    from tasai.inference.engine import walker_chi2
+    from tasai.inference.likelihood import CountData
+    E = np.linspace(2.0, 9.0, 15)
+    hkl = np.tile(G + [0.01, 0.0, 0.0], (len(E), 1))
+    for form, fb in (("sampled", None), ("linearised", 3.0)):
+        obs = ObservationModel(Cone(), ObservationConfig(resolution=form, linewidth=GAMMA,
+                                                         resolution_fallback=fb), instrument=tas)
+        m = CandidateModel(name="cone", obs=obs, free=["v", "amplitude"], bounds={"v": (20.0, 120.0),
+                                                                                    "amplitude": (0.5, 20.0)},
+                           fixed={"background": 1.0})
+        I = obs.intensity({"v": V, "amplitude": 5.0, "background": 1.0}, hkl, E)
+        sigma = np.sqrt(np.maximum(I, 1.0))
+        X = (hkl, E, I, sigma, np.zeros(len(E)), CountData.build(I, sigma))
+        th = np.array([[30.0, 4.0], [V, 5.0], [110.0, 6.0]])
+        got = walker_chi2(m, X)(th)
+        ref = np.array([walker_chi2(m, X)(t[None])[0] for t in th])
+        assert got == pytest.approx(ref, rel=1e-10)
+        assert np.ptp(ref) > 1.0 and ref[1] == pytest.approx(0.0, abs=1e-9)

@@ -896,7 +896,9 @@ def walker_chi2(m: CandidateModel, X):
             p.update(zip(free, map(float, t)))
             ps.append(obs.full_params(p))
         modes = [obs.model.modes({k: p[k] for k in names}, hkl) for p in ps]
-        stacked = _stack_modes(modes)
+        # the 4-D convolution evaluates the backend again at its own parameters (group velocities, the sampled
+        # fallback's nodes): stacked walkers would all get the first walker's, so each is evaluated alone
+        stacked = None if getattr(obs, "_kernels", None) is not None else _stack_modes(modes)
         if stacked is None:
             pred = np.stack([obs.spectrum(p, hkl, E, sig_e, modes=md) for p, md in zip(ps, modes)])
         else:

@@ -73,6 +73,7 @@ _E = 2
 DEFAULT_ORDER = (6, 6, 1)
 DEFAULT_LAMBDA = 0.65
 FD_STEP = 1e-4          # Å⁻¹, forward-difference step of the group velocity
+FALLBACK_CHUNK = 512    # points per sampled evaluation of the linearised form's fallback
 
 
 def canonical_form(name: str) -> str:
@@ -397,8 +398,10 @@ def convolved_spectrum(model: ForwardModel, params: Mapping[str, float], kernel:
             bad = np.flatnonzero(curved_points(model, params, kernel, m, v, fallback, min_sigma))
             if bad.size:
                 out = out.copy()
-                out[bad] = sampled_spectrum(model, params, kernel.subset(bad), default_gamma, shape, order, lam,
-                                            min_sigma)
+                for i in range(0, bad.size, FALLBACK_CHUNK):       # bounded memory: 7 x nodes backend points each
+                    b = bad[i:i + FALLBACK_CHUNK]
+                    out[b] = sampled_spectrum(model, params, kernel.subset(b), default_gamma, shape, order, lam,
+                                              min_sigma)
     elif form == "sampled":
         out = sampled_spectrum(model, params, kernel, default_gamma, shape, order, lam, min_sigma)
     else:
