@@ -1082,8 +1082,11 @@ def render_replay(folder: str | Path | None = None) -> str:
     R = Results(Path(folder) if folder else RESULTS)
     try:
         d = R("replay")
-    except Missing as exc:
-        return f"NO RESULT ({exc})"
+    except Missing:
+        try:
+            d = R("replay-all-data")          # the all-data answer alone, until the beam-time rows are committed
+        except Missing as exc:
+            return f"NO RESULT ({exc})"
     ex = d.get("extra") or {}
     ans = ex.get("answer") or {}
     out = []
