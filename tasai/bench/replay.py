@@ -75,6 +75,9 @@ class Protocol(BaseModel):
     batch_size: int = Field(default=10, ge=1)
     grid_points: int | None = Field(default=None, ge=0, description="tasai: coarse discovery grid (None: the config's)")
     mcmc: bool = False
+    answer: str | None = Field(default=None, description="a results file of this bench (e.g. benchmarks/results/"
+                               "replay-all-data.json) whose all-data answer is adopted instead of refitting it; its "
+                               "leader must be one of this config's candidates and its point count the offered one")
 
 
 # ---------------------------------------------------------------------------------------------- set-up
@@ -500,7 +503,20 @@ def run(protocol: Protocol, seeds: list[int], progress) -> BenchOutput:
                                                 f"({d['median_min_rms_meV']:.2g} meV rms per prior sigma)"
                                                 for n, d in des["models"].items()) +
              f"; Neel combination vs the weakest direction: cosine {des.get('neel_cosine_with_weakest', math.nan):.2f}")
-    answer = sc.answer(progress)
+    if protocol.answer:
+        import json
+        from tasai.errors import UsageError
+        src = _resolve(protocol.answer)
+        answer = json.loads(src.read_text())["extra"]["answer"]
+        names = [m.name for m in cfg.models]
+        if answer["leader"] not in names or answer["n_points"] != len(sc.offered):
+            raise UsageError(f"bench.replay.answer: {protocol.answer!r} answers leader {answer['leader']!r} on "
+                             f"{answer['n_points']} points; this config has candidates {names} and "
+                             f"{len(sc.offered)} offered points")
+        sc.adopt(answer)
+        progress(f"all data: adopted from {protocol.answer} (leader {answer['leader']})")
+    else:
+        answer = sc.answer(progress)
     runs: list[dict[str, Any]] = []
     rows = protocol.rows
     if "all_data" in rows:
