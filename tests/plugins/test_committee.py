@@ -2,6 +2,7 @@
 contract, rotation, fallbacks, templates, the no-truth guarantee and a fuzzed reply parser."""
 from __future__ import annotations
 
+import importlib
 import json
 import re
 import sys
@@ -48,6 +49,11 @@ def keys(monkeypatch, tmp_path):
 
 @pytest.fixture(scope="module")
 def _servers():
+    # the providers' SDKs are imported here, once, so that no member's first call spends its 2 s committee
+    # timeout importing them (google-genai alone took longer than that at load 5: the first committee test
+    # fell back to the rule in a default run on 2026-12-22)
+    for mod in ("anthropic", "openai", "google.genai", "google.genai.types"):
+        importlib.import_module(mod)
     s = [LLMServer(), LLMServer(), LLMServer()]
     yield s
     for x in s:
