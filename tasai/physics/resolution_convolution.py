@@ -275,6 +275,17 @@ def linearised_profiles(kernel: ResolutionKernel, modes: Modes, slopes: np.ndarr
                         modes.lineshape or shape)
 
 
+def _q_whitening(kernel: ResolutionKernel) -> tuple[np.ndarray, np.ndarray]:
+    """(L (N, 3, 3), good (N,)): the Cholesky factor of each point's Q block, C_QQ = L Lᵀ, and which points
+    have one (a singular block - an unreachable point - keeps L = 0)."""
+    cqq = kernel.cov[:, _Q][:, :, _Q]
+    L = np.zeros_like(cqq)
+    good = np.abs(np.linalg.det(cqq)) > 0
+    if np.any(good):
+        L[good] = np.linalg.cholesky(cqq[good])
+    return L, good
+
+
 def curved_points(model: ForwardModel, params: Mapping[str, float], kernel: ResolutionKernel, modes: Modes,
                   slopes: np.ndarray, tol: float, min_sigma: float = 0.0) -> np.ndarray:
     """(N,) bool: the points where the linearised form does not hold - a mode's second-order change across
@@ -289,12 +300,9 @@ def curved_points(model: ForwardModel, params: Mapping[str, float], kernel: Reso
     resolution-broadened cone, so the flag is raised there and only near there.  One backend call on 6N
     points."""
     n = len(kernel)
-    cqq = kernel.cov[:, _Q][:, :, _Q]
-    L = np.zeros_like(cqq)
-    good = np.abs(np.linalg.det(cqq)) > 0
+    L, good = _q_whitening(kernel)
     if not np.any(good):
         return np.zeros(n, bool)
-    L[good] = np.linalg.cholesky(cqq[good])
     steps = np.concatenate([np.moveaxis(L, 2, 0), -np.moveaxis(L, 2, 0)])          # (6, N, 3) in Å⁻¹
     pts = kernel.hkl[None] + np.einsum("nij,knj->kni", kernel.to_hkl, steps)
     e = model.modes(params, pts.reshape(-1, 3)).energies.reshape(6, n, -1)
@@ -330,12 +338,8 @@ def sampled_spectrum(model: ForwardModel, params: Mapping[str, float], kernel: R
     n, s = len(kernel), len(w)
     # λ per whitened axis: an axis with one node carries no share (its whole variance stays analytic)
     lam_d = np.array([lam if int(o) > 1 else 0.0 for o in order])
-    cqq = kernel.cov[:, _Q][:, :, _Q]
     # whitening: C_QQ = L Lᵀ (unreachable points: L = 0, all nodes at the centre)
-    L = np.zeros_like(cqq)
-    good = np.abs(np.linalg.det(cqq)) > 0
-    if np.any(good):
-        L[good] = np.linalg.cholesky(cqq[good])
+    L, _ = _q_whitening(kernel)
     dq = np.einsum("nij,sj->nsi", L, np.sqrt(lam_d) * z)                     # (N, S, 3) node centres, Å⁻¹
     hkl_nodes = kernel.hkl[:, None, :] + np.einsum("nij,nsj->nsi", kernel.to_hkl, dq)
     flat = hkl_nodes.reshape(-1, 3)
@@ -358,7 +362,7 @@ def sampled_spectrum(model: ForwardModel, params: Mapping[str, float], kernel: R
     # conditional (slice) variance stays; with r = Σ_j u_j s_j (u ~ N(0, I)), E - ω(m + r) ≈ const
     # + Σ_j (c·s_j - g_j) u_j - ½ Σ_j h_j u_j²: mean -½ Σ h_j, variance Σ (c·s_j - g_j)² + ½ Σ h_j²
     ceq = kernel.cov[:, _E, _Q]
-    c_coef = _solve(cqq, ceq)                                                  # (N, 3): E-mean per ΔQ
+    c_coef = _solve(kernel.cov[:, _Q][:, :, _Q], ceq)                         # (N, 3): E-mean per ΔQ
     shift = np.einsum("ni,nsi->ns", c_coef, dq)                                 # (N, S)
     slice_var = np.maximum(kernel.cov[:, _E, _E] - np.einsum("ni,ni->n", ceq, c_coef), 0.0)
     cs = np.einsum("ni,nij->jn", c_coef, S)                                     # (3, N): c·s_j
