@@ -711,9 +711,7 @@ BEFORE_AFTER_25: list[tuple[str, str, list[tuple[str, str]]]] = [
                             ("max_disagreement", "success")]),
     ("trap", "trap", [("max_disagreement_all", "final_p_true"), ("max_disagreement", "final_p_true")]),
     # blind maps: only the hybrid fits counts (grid and enhanced Log-GP are model-agnostic), so its rows
-    ("blind", "blind", [(f"{sc}/hybrid", m) for sc in ("single_branch", "two_branches", "weak_signal",
-                                                        "sharp_feature", "gap_mode")
-                        for m in ("final_error", "success")]),
+    ("blind", "blind", [(f"{sc}/hybrid", m) for sc in BLIND_FAMILY_SCENARIOS for m in ("final_error", "success")]),
     ("blind-pyspinw", "blind-pyspinw", [(f"{sc}/hybrid", m) for sc in ("pyspinw_single", "pyspinw_gapped")
                                         for m in ("final_error", "success")]),
 ]
